@@ -1,0 +1,26 @@
+# Two commands do all set-up on a fresh machine:
+#   make run    creates .venv if missing, installs, runs the paper's continuous scene headless
+#   make test   creates .venv if missing, installs, runs the tests
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+SCENE ?= config/paper_continuous.yaml
+
+.PHONY: run test install clean bench
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+run: $(STAMP)
+	$(VENV)/bin/tsm-sim run $(SCENE) --json run_summary.json
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+clean:
+	rm -rf $(VENV) build *.egg-info run_summary.json

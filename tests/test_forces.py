@@ -1,0 +1,197 @@
+"""Contact forces: Newton's third law, the deck models (paper Eq. 14-21), outlets and walls."""
+import math
+
+import numpy as np
+import pytest
+
+from tsm_sim.forces import P_SIZE, machine_contact
+from tsm_sim.geometry import (EV_CROSS, EV_EXIT, EV_LOST_WALL, EV_NONE, G_P, G_W, G_WR, G_Z, ST_FALLING,
+                              ST_LEFT, ST_LOST, ST_NORMAL, Geometry, mesh_nearest_solid, reduced_hole_passes)
+from tsm_sim.integrate import pair_forces
+from tsm_sim.scene import Scene
+from tsm_sim.simulator import Simulator
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return Simulator(Scene.from_dict({"feed.mode": "none", "particles.initial":
+                                      [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01]}))
+
+
+@pytest.fixture(scope="module")
+def geo_sim():
+    return Simulator(Scene.from_dict({"feed.mode": "none", "mesh.model": "geometric", "particles.initial":
+                                      [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01]}))
+
+
+def _mc(sim, x, y, z, r, kk, st=ST_NORMAL, v=(0.0, 0.0, 0.0)):
+    m = 2500 * 4 / 3 * math.pi * r ** 3
+    out = machine_contact(x, y, z, v[0], v[1], v[2], 0.0, 0.0, 0.0, r, m, kk, st, sim.geo, sim.prm)
+    return np.array(out[:3]), out[6], out[7], out[8]
+
+
+def test_newton_third_law(rng, sim):
+    n = 400
+    pos = rng.random((n, 3)) * 0.12          # dense: many overlapping pairs
+    rad = rng.choice([0.010, 0.014, 0.018], n)
+    vel = rng.normal(size=(n, 3))
+    omg = rng.normal(size=(n, 3)) * 50
+    mass = 2500 * 4 / 3 * np.pi * rad ** 3
+    lev = np.zeros(n, dtype=np.int64)
+    st = np.zeros(n, dtype=np.int64)
+    frc, trq = pair_forces(pos, vel, omg, rad, mass, lev, st, sim.prm)
+    scale = np.abs(frc).max()
+    assert scale > 1.0                      # there are contacts
+    assert np.abs(frc.sum(axis=0)).max() < 1e-12 * scale * n
+    # torques are non-trivial (friction acts) but forces still balance
+    assert np.abs(trq).max() > 0
+
+
+def test_different_levels_do_not_interact_unless_falling(sim):
+    pos = np.array([[0.0, 0.0, 0.0], [0.015, 0.0, 0.0]])
+    rad = np.array([0.01, 0.01])
+    z = np.zeros((2, 3))
+    mass = np.full(2, 0.01)
+    f_same, _ = pair_forces(pos, z, z, rad, mass, np.array([2, 2]), np.array([0, 0]), sim.prm)
+    f_diff, _ = pair_forces(pos, z, z, rad, mass, np.array([2, 1]), np.array([0, 0]), sim.prm)
+    f_fall, _ = pair_forces(pos, z, z, rad, mass, np.array([2, 1]), np.array([ST_FALLING, 0]), sim.prm)
+    assert f_same[1, 0] > 0 and np.all(f_diff == 0) and f_fall[1, 0] == f_same[1, 0]
+
+
+def test_reduced_hole_rule(sim):
+    """Eq. 14-16 case by case on deck 2 (w = 11 mm, b = 0.8 w, pitch 2w + g = 33 mm)."""
+    geo = sim.geo
+    kk = 1
+    w, wr, p = geo[kk, G_W], geo[kk, G_WR], geo[kk, G_P]
+    assert w == pytest.approx(0.011) and wr == pytest.approx(0.0022) and p == pytest.approx(0.033)
+    assert reduced_hole_passes(0.0, 0.0, 0.010, geo, kk)                 # centred, small
+    assert reduced_hole_passes(0.0021, -0.0021, 0.010, geo, kk)          # inside the reduced hole
+    assert not reduced_hole_passes(0.0023, 0.0, 0.010, geo, kk)          # in the hole but within b of its edge
+    assert not reduced_hole_passes(0.0, 0.0, 0.011, geo, kk)             # r = w: too big
+    assert not reduced_hole_passes(0.0, 0.0, 0.012, geo, kk)
+    assert reduced_hole_passes(3 * p + 0.001, -2 * p, 0.010, geo, kk)    # another hole of the lattice
+    assert not reduced_hole_passes(p / 2, 0.0, 0.010, geo, kk)           # over a bar
+    assert not reduced_hole_passes(0.0, 0.0, 0.005, geo, 0)              # level 1: solid floor
+    # holes whose square leaves the deck disc (R = 0.8 m) are closed
+    i = math.floor(0.8 / p)
+    assert not reduced_hole_passes(i * p, 0.0, 0.005, geo, kk)
+    assert reduced_hole_passes((i - 1) * p, 0.0, 0.005, geo, kk)
+
+
+def test_reduced_hole_pass_reflect_and_never_caught_half_way(sim):
+    kk = 1
+    zk = sim.geo[kk, G_Z]
+    p = sim.geo[kk, G_P]
+    r = 0.010
+    # touching over a bar: reflected upwards, stays on its level
+    f, kk2, st, ev = _mc(sim, p / 2, 0.0, zk + 0.8 * r, r, kk)
+    assert f[2] > 0 and kk2 == kk and st == ST_NORMAL and ev == EV_NONE
+    # touching over a reduced hole: no force, starts falling
+    f, kk2, st, ev = _mc(sim, 0.0, 0.0, zk + 0.8 * r, r, kk)
+    assert np.all(f == 0) and st == ST_FALLING
+    # falling and now over a bar, centre in the deck plane: still no deck force
+    f, kk2, st, ev = _mc(sim, p / 2, 0.0, zk, r, kk, ST_FALLING)
+    assert np.all(f == 0) and st == ST_FALLING and kk2 == kk
+    # centre r below the deck: it has crossed to the level below, counted
+    f, kk2, st, ev = _mc(sim, p / 2, 0.0, zk - 1.01 * r, r, kk, ST_FALLING)
+    assert kk2 == kk - 1 and st == ST_NORMAL and ev == EV_CROSS
+    # an oversized particle is reflected even when centred over a hole
+    f, kk2, st, ev = _mc(sim, 0.0, 0.0, zk + 0.8 * 0.012, 0.012, kk)
+    assert f[2] > 0 and st == ST_NORMAL
+
+
+def test_spring_force_value(sim):
+    """A resting overlap delta gives k delta (wall stiffness 1e5 N/m) with no velocity."""
+    zk = sim.geo[0, G_Z]
+    f, *_ = _mc(sim, 0.1, 0.1, zk + 0.009, 0.010, 0)
+    assert f[2] == pytest.approx(1e5 * 0.001, rel=1e-12)
+    assert f[0] == 0 and f[1] == 0
+
+
+def test_geometric_nearest_point(geo_sim):
+    geo = geo_sim.geo
+    kk = 2                                      # deck of level 3: w = 13 mm
+    zk, w, p = geo[kk, G_Z], geo[kk, G_W], geo[kk, G_P]
+    # face: over a bar the nearest solid point is straight below
+    px, py, pz, kind = mesh_nearest_solid(p / 2, 0.3 * p, zk + 0.004, geo, kk)
+    assert (px, py, pz, kind) == (pytest.approx(p / 2), pytest.approx(0.3 * p), zk, 0)
+    # edge: inside a hole near its +x edge
+    px, py, pz, kind = mesh_nearest_solid(p + w - 0.002, 0.001, zk + 0.004, geo, kk)
+    assert kind == 1 and px == pytest.approx(p + w) and py == pytest.approx(0.001)
+    # near a corner of the hole: the nearer of the two edges
+    px, py, pz, kind = mesh_nearest_solid(w - 0.003, -(w - 0.001), zk, geo, kk)
+    assert kind == 1 and py == pytest.approx(-w) and px == pytest.approx(w - 0.003)
+
+
+def test_geometric_mesh_contacts(geo_sim):
+    geo = geo_sim.geo
+    kk = 2
+    zk, w = geo[kk, G_Z], geo[kk, G_W]
+    # a small sphere centred in a hole passes without touching
+    f, kk2, st, ev = _mc(geo_sim, 0.0, 0.0, zk + 0.005, 0.010, kk)
+    assert np.all(f == 0) and st == ST_FALLING
+    # an oversized sphere centred in the hole rests on all four edges: net force straight up
+    r = 0.016
+    f, kk2, st, ev = _mc(geo_sim, 0.0, 0.0, zk + 0.008, r, kk)
+    d = math.hypot(w, 0.008)
+    assert f[2] == pytest.approx(4 * 1e5 * (r - d) * 0.008 / d, rel=1e-9)
+    assert abs(f[0]) < 1e-9 and abs(f[1]) < 1e-9
+    # in a hole's corner: both edges push, along the diagonal towards the hole centre
+    f, *_ = _mc(geo_sim, w - 0.004, w - 0.004, zk + 0.002, 0.006, kk)
+    assert f[0] < 0 and f[1] < 0 and f[0] == pytest.approx(f[1], rel=1e-12)
+    # over a bar: face contact
+    f, *_ = _mc(geo_sim, geo[kk, G_P] / 2, 0.0, zk + 0.009, 0.010, kk)
+    assert f[2] == pytest.approx(1e5 * 0.001) and f[0] == 0
+    # below the plate, centre r under it: crossed
+    f, kk2, st, ev = _mc(geo_sim, 0.0, 0.0, zk - 0.0101, 0.010, kk, ST_FALLING)
+    assert kk2 == kk - 1 and ev == EV_CROSS
+
+
+def test_wall_outlets_and_edges(sim):
+    g = Geometry.from_scene(sim.scene)
+    R = g.radius[0]
+    kk = 0
+    zk = g.z[0]
+    r = 0.01
+    z = zk + 0.03                               # inside the outlet height (0.06 m)
+    half = g.outlet_half_width                  # 10 deg
+    # solid wall between the outlets: pushed inwards by k delta
+    a = math.radians(90)
+    f, kk2, st, ev = _mc(sim, (R - 0.009) * math.cos(a), (R - 0.009) * math.sin(a), z, r, kk)
+    assert f[1] == pytest.approx(-1e5 * 0.001, rel=1e-9) and abs(f[0]) < 1e-9
+    # inside the outlet at phi' = 0: no force, and leaving once the centre reaches R
+    f, kk2, st, ev = _mc(sim, R - 0.009, 0.0, z, r, kk)
+    assert np.all(f == 0) and ev == EV_NONE
+    f, kk2, st, ev = _mc(sim, R + 1e-6, 0.0, z, r, kk)
+    assert st == ST_LEFT and ev == EV_EXIT
+    # the outlet at phi' = 180 deg too
+    f, kk2, st, ev = _mc(sim, -(R + 1e-6), 0.0, z, r, kk)
+    assert ev == EV_EXIT
+    # above the outlet height the wall is solid
+    f, kk2, st, ev = _mc(sim, R - 0.009, 0.0, zk + 0.1, r, kk)
+    assert f[0] < 0
+    f, kk2, st, ev = _mc(sim, R + 1e-6, 0.0, zk + 0.1, r, kk)
+    assert st == ST_LOST and ev == EV_LOST_WALL
+    # next to the opening's vertical edge (inside the window): pushed away from the edge, not through it
+    a = half - 0.5 * r / R
+    f, *_ = _mc(sim, (R - 0.002) * math.cos(a), (R - 0.002) * math.sin(a), z, r, kk)
+    tangential = -f[0] * math.sin(a) + f[1] * math.cos(a)
+    assert tangential < 0
+    # a particle passing through a deck cannot exit: the wall is solid for it
+    f, kk2, st, ev = _mc(sim, R - 0.009, 0.0, g.z[1] + 0.001, r, 1, ST_FALLING)
+    assert f[0] < 0 and ev == EV_NONE
+
+
+def test_lid_inlet_and_tube(sim):
+    g = Geometry.from_scene(sim.scene)
+    top = g.levels - 1
+    r = 0.01
+    # under the lid, outside the inlet: pushed down
+    f, *_ = _mc(sim, 0.3, 0.0, g.z_top - 0.009, r, top)
+    assert f[2] == pytest.approx(-1e5 * 0.001)
+    # in the inlet, centred: free to fall in
+    f, *_ = _mc(sim, 0.0, 0.0, g.z_top, r, top)
+    assert np.all(f == 0)
+    # above the lid inside the feed tube, touching its wall: pushed back to the axis
+    f, *_ = _mc(sim, g.inlet_radius - 0.009, 0.0, g.z_top + 0.05, r, top)
+    assert f[0] == pytest.approx(-1e5 * 0.001)

@@ -1,0 +1,440 @@
+"""Tests for tsm_sim.kinematics (paper Eq. 6-12).
+
+Reference values, finite differences against the analytic partial and total
+derivatives, orthonormality, angular velocity and the live-tuning class.
+"""
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_REPO = Path(__file__).resolve().parents[1]
+if str(_REPO) not in sys.path:
+    sys.path.insert(0, str(_REPO))
+
+from tsm_sim import kinematics as km  # noqa: E402
+from tsm_sim.kinematics import (  # noqa: E402
+    MACH_SIZE,
+    MachineMotion,
+    frame_derivs,
+    machine_at,
+    ramp,
+    to_vessel,
+    vessel_point_velocity,
+)
+
+VECTORS = _REPO.parent / "shared" / "data" / "kinematics_vectors.json"
+RPM = 2.0 * math.pi / 60.0
+
+
+# ---------------------------------------------------------------------------
+# Independent literal transcription of Eq. 6-7 (model.md section 2)
+# ---------------------------------------------------------------------------
+def r_ref(phi, alpha, beta, eps, u, e):
+    c, s = math.cos(phi), math.sin(phi)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    cb, sb = math.cos(beta), math.sin(beta)
+    return np.array([
+        u * c - u * c * cb + e * s - eps * s + u * s * sa * sb - e * s * ca,
+        u * s - u * s * cb - e * c + eps * c - u * c * sa * sb + e * c * ca,
+        u * sb * ca + e * sa,
+    ])
+
+
+def A_ref(phi, alpha, beta):
+    c, s = math.cos(phi), math.sin(phi)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    cb, sb = math.cos(beta), math.sin(beta)
+    return np.array([
+        [c * cb - s * sa * sb, s * cb + c * sa * sb, -ca * sb],
+        [-s * ca, c * ca, sa],
+        [c * sb + s * sa * cb, s * sb - c * sa * cb, ca * cb],
+    ])
+
+
+def eval_derivs(phi, alpha, beta, eps, u, e):
+    out = dict(
+        r=np.zeros(3), A=np.zeros((3, 3)),
+        dr_dphi=np.zeros(3), dA_dphi=np.zeros((3, 3)),
+        dr_dalpha=np.zeros(3), dA_dalpha=np.zeros((3, 3)),
+        dr_dbeta=np.zeros(3), dA_dbeta=np.zeros((3, 3)),
+        dr_deps=np.zeros(3),
+    )
+    frame_derivs(phi, alpha, beta, eps, u, e, out["r"], out["A"],
+                 out["dr_dphi"], out["dA_dphi"], out["dr_dalpha"],
+                 out["dA_dalpha"], out["dr_dbeta"], out["dA_dbeta"],
+                 out["dr_deps"])
+    return out
+
+
+def eval_machine(mach, t):
+    r, A, rd, Ad, om = (np.full(3, np.nan), np.full((3, 3), np.nan),
+                        np.full(3, np.nan), np.full((3, 3), np.nan),
+                        np.full(3, np.nan))
+    machine_at(mach, t, r, A, rd, Ad, om)
+    return r, A, rd, Ad, om
+
+
+def random_params(rng, max_angle_deg):
+    a = math.radians(max_angle_deg)
+    return dict(
+        phi=rng.uniform(-2 * math.pi, 2 * math.pi),
+        alpha=rng.uniform(-a, a),
+        beta=rng.uniform(-a, a),
+        eps=rng.uniform(0.0, 0.3),
+        u=rng.uniform(0.05, 0.3),
+        e=rng.uniform(0.05, 0.3),
+    )
+
+
+def param_sets():
+    rng = np.random.default_rng(12345)
+    sets = [random_params(rng, 2.0) for _ in range(4)]
+    sets += [random_params(rng, 30.0) for _ in range(4)]
+    sets.append(dict(phi=0.3, alpha=math.radians(30), beta=math.radians(-30),
+                     eps=0.3, u=0.15, e=0.10))
+    return sets
+
+
+PARAM_SETS = param_sets()
+
+
+# ---------------------------------------------------------------------------
+# Reference vectors
+# ---------------------------------------------------------------------------
+def _load_cases():
+    if not VECTORS.is_file():
+        pytest.skip(f"reference vectors not found at {VECTORS}")
+    with open(VECTORS) as f:
+        return json.load(f)["cases"]
+
+
+def test_reference_vectors():
+    cases = _load_cases()
+    assert len(cases) > 0
+    for case in cases:
+        phi = case["phase_rad"]
+        alpha = math.radians(case["alpha_deg"])
+        beta = math.radians(case["beta_deg"])
+        eps, u, e = case["eccentricity_m"], case["u_m"], case["e_m"]
+        omega = case["speed_rpm"] * RPM
+        want = {k: np.array(case[k]) for k in ("r", "A", "r_dot", "A_dot")}
+
+        d = eval_derivs(phi, alpha, beta, eps, u, e)
+        got = dict(r=d["r"], A=d["A"], r_dot=omega * d["dr_dphi"],
+                   A_dot=omega * d["dA_dphi"])
+        for k in want:
+            np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-12,
+                                       err_msg=f"frame_derivs {k} {case}")
+
+        # Same through the packed kernel (constant alpha/beta/eps, no ramps).
+        m = MachineMotion(case["speed_rpm"], case["alpha_deg"], case["beta_deg"],
+                          eps, u, e, ramp_time_s=0.5, phase0_rad=phi - omega * 2.0)
+        r, A, rd, Ad, _ = m.frame(2.0)
+        for k, v in (("r", r), ("A", A), ("r_dot", rd), ("A_dot", Ad)):
+            np.testing.assert_allclose(v, want[k], rtol=0, atol=1e-12,
+                                       err_msg=f"machine_at {k} {case}")
+
+
+# ---------------------------------------------------------------------------
+# Eq. 6-7 and partial derivatives
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("p", PARAM_SETS)
+def test_frame_matches_equations(p):
+    d = eval_derivs(**p)
+    np.testing.assert_allclose(d["r"], r_ref(**p), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(d["A"], A_ref(p["phi"], p["alpha"], p["beta"]),
+                               rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("p", PARAM_SETS)
+@pytest.mark.parametrize("var", ["phi", "alpha", "beta", "eps"])
+def test_partials_finite_differences(p, var):
+    h = 1e-6
+    d = eval_derivs(**p)
+    hi, lo = dict(p), dict(p)
+    hi[var] += h
+    lo[var] -= h
+    dr_fd = (r_ref(**hi) - r_ref(**lo)) / (2 * h)
+    dA_fd = (A_ref(hi["phi"], hi["alpha"], hi["beta"])
+             - A_ref(lo["phi"], lo["alpha"], lo["beta"])) / (2 * h)
+    np.testing.assert_allclose(d["dr_d" + var], dr_fd, rtol=0, atol=1e-8)
+    if var == "eps":
+        np.testing.assert_array_equal(dA_fd, 0.0)
+    else:
+        np.testing.assert_allclose(d["dA_d" + var], dA_fd, rtol=0, atol=1e-8)
+
+
+def test_partials_overwrite_outputs():
+    p = PARAM_SETS[-1]
+    out = {k: np.full(v.shape, 7.0) for k, v in eval_derivs(**p).items()}
+    frame_derivs(p["phi"], p["alpha"], p["beta"], p["eps"], p["u"], p["e"],
+                 *[out[k] for k in ("r", "A", "dr_dphi", "dA_dphi", "dr_dalpha",
+                                    "dA_dalpha", "dr_dbeta", "dA_dbeta",
+                                    "dr_deps")])
+    ref = eval_derivs(**p)
+    for k in out:
+        np.testing.assert_array_equal(out[k], ref[k])
+
+
+def test_A_orthonormal():
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        p = random_params(rng, 89.0)
+        A = eval_derivs(**p)["A"]
+        np.testing.assert_allclose(A @ A.T, np.eye(3), rtol=0, atol=1e-14)
+        assert abs(np.linalg.det(A) - 1.0) < 1e-13
+
+
+# ---------------------------------------------------------------------------
+# ramp
+# ---------------------------------------------------------------------------
+def test_ramp():
+    assert ramp(0.5, 1.0, 3.0, 1.0, 2.0) == (1.0, 0.0)
+    v, rate = ramp(1.5, 1.0, 3.0, 1.0, 2.0)
+    assert v == pytest.approx(1.5) and rate == pytest.approx(1.0)
+    v, rate = ramp(2.0, 1.0, 3.0, 1.0, 2.0)
+    assert v == pytest.approx(2.0) and rate == pytest.approx(1.0)
+    assert ramp(3.0, 1.0, 3.0, 1.0, 2.0) == (3.0, 0.0)
+    assert ramp(10.0, 1.0, 3.0, 1.0, 2.0) == (3.0, 0.0)
+    # step
+    assert ramp(0.999, 1.0, 3.0, 1.0, 0.0) == (1.0, 0.0)
+    assert ramp(1.0, 1.0, 3.0, 1.0, 0.0) == (3.0, 0.0)
+    assert ramp(5.0, 1.0, 3.0, 1.0, -1.0) == (3.0, 0.0)
+    # decreasing ramp
+    v, rate = ramp(1.25, 3.0, 1.0, 1.0, 0.5)
+    assert v == pytest.approx(2.0) and rate == pytest.approx(-4.0)
+
+
+# ---------------------------------------------------------------------------
+# Packed layout
+# ---------------------------------------------------------------------------
+def test_packed_layout():
+    names = ["MACH_PHI0", "MACH_OMEGA", "MACH_T0", "MACH_U", "MACH_E"]
+    for q in ("ALPHA", "BETA", "EPS"):
+        names += [f"MACH_{q}_{f}" for f in ("V0", "V1", "T0", "T")]
+    idx = [getattr(km, n) for n in names]
+    assert all(isinstance(i, int) for i in idx)
+    assert sorted(idx) == list(range(MACH_SIZE))
+    m = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, phase0_rad=0.2)
+    pk = m.packed()
+    assert pk.dtype == np.float64 and pk.shape == (MACH_SIZE,)
+    assert pk[km.MACH_OMEGA] == pytest.approx(50.0 * RPM)
+    assert pk[km.MACH_PHI0] == pytest.approx(0.2)
+    assert pk[km.MACH_U] == 0.15 and pk[km.MACH_E] == 0.10
+    assert pk[km.MACH_ALPHA_V1] == pytest.approx(math.radians(1.0))
+    assert pk[km.MACH_BETA_V1] == pytest.approx(math.radians(0.65))
+    assert pk[km.MACH_EPS_V1] == 0.04
+
+
+# ---------------------------------------------------------------------------
+# Total time derivatives during ramps, omega_l
+# ---------------------------------------------------------------------------
+def ramping_machine(large=False):
+    if large:
+        m = MachineMotion(120.0, 20.0, -10.0, 0.05, 0.2, 0.12, 1.0, phase0_rad=0.4)
+        m.set_alpha_deg(35.0, 0.2)
+        m.set_beta_deg(25.0, 0.25)
+        m.set_eccentricity_m(0.25, 0.1)
+    else:
+        m = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, phase0_rad=0.1)
+        m.set_alpha_deg(2.0, 0.1)
+        m.set_beta_deg(-1.5, 0.15)
+        m.set_eccentricity_m(0.02, 0.05)
+    return m
+
+
+@pytest.mark.parametrize("large", [False, True])
+def test_total_derivatives_during_ramp(large):
+    m = ramping_machine(large)
+    mach = m.packed()
+    h = 1e-6
+    for t in (0.27, 0.33, 0.41):
+        vals = m.values(t)
+        assert vals["alpha_rate"] != 0 and vals["beta_rate"] != 0
+        assert vals["eps_rate"] != 0
+        r, A, rd, Ad, _ = eval_machine(mach, t)
+        r_p, A_p, *_ = eval_machine(mach, t + h)
+        r_m, A_m, *_ = eval_machine(mach, t - h)
+        np.testing.assert_allclose(rd, (r_p - r_m) / (2 * h), rtol=0, atol=1e-8)
+        np.testing.assert_allclose(Ad, (A_p - A_m) / (2 * h), rtol=0, atol=1e-8)
+        # consistency with the chain rule over frame_derivs
+        d = eval_derivs(vals["phi"], vals["alpha"], vals["beta"], vals["eps"],
+                        m.u_m, m.e_m)
+        np.testing.assert_allclose(r, d["r"], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(A, d["A"], rtol=0, atol=1e-14)
+        rd_chain = (vals["omega"] * d["dr_dphi"] + vals["alpha_rate"] * d["dr_dalpha"]
+                    + vals["beta_rate"] * d["dr_dbeta"] + vals["eps_rate"] * d["dr_deps"])
+        Ad_chain = (vals["omega"] * d["dA_dphi"] + vals["alpha_rate"] * d["dA_dalpha"]
+                    + vals["beta_rate"] * d["dA_dbeta"])
+        np.testing.assert_allclose(rd, rd_chain, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Ad, Ad_chain, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("large", [False, True])
+def test_omega_l_vessel_fixed_point(large):
+    m = ramping_machine(large)
+    mach = m.packed()
+    h = 1e-6
+    rng = np.random.default_rng(3)
+    for t in (0.0, 0.27, 0.41, 3.0):
+        r, A, rd, Ad, om = eval_machine(mach, t)
+        # S = -A_dot A^T is skew-symmetric
+        S = -Ad @ A.T
+        np.testing.assert_allclose(S, -S.T, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(om, [S[2, 1], S[0, 2], S[1, 0]], rtol=0, atol=1e-14)
+        r_p, A_p, *_ = eval_machine(mach, t + h)
+        r_m, A_m, *_ = eval_machine(mach, t - h)
+        for _ in range(3):
+            q_l = rng.uniform(-0.5, 0.5, 3)
+            v_fd = ((r_p + A_p.T @ q_l) - (r_m + A_m.T @ q_l)) / (2 * h)
+            v_an = rd + A.T @ np.cross(om, q_l)
+            np.testing.assert_allclose(v_an, v_fd, rtol=0, atol=1e-8)
+            np.testing.assert_allclose(vessel_point_velocity(q_l, rd, A, om), v_an,
+                                       rtol=0, atol=1e-14)
+            # such a point is at rest relative to the vessel
+            q_g = r + A.T @ q_l
+            ql2, vl = to_vessel(q_g, v_an, r, A, rd, Ad)
+            np.testing.assert_allclose(ql2, q_l, rtol=0, atol=1e-14)
+            np.testing.assert_allclose(vl, 0.0, rtol=0, atol=1e-12)
+    # the spin about the shaft dominates: |omega_l| ~ omega
+    _, _, _, _, om = eval_machine(mach, 3.0)
+    assert np.linalg.norm(om) == pytest.approx(m.values(3.0)["omega"], rel=0.5)
+
+
+def test_to_vessel_formula():
+    m = ramping_machine(True)
+    r, A, rd, Ad, _ = m.frame(0.3)
+    q_g = np.array([0.1, -0.2, 0.3])
+    v_g = np.array([1.0, 2.0, -0.5])
+    q_l, v_l = to_vessel(q_g, v_g, r, A, rd, Ad)
+    np.testing.assert_allclose(q_l, A @ (q_g - r), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(v_l, A @ (v_g - rd) + Ad @ (q_g - r), rtol=0, atol=1e-13)
+
+
+# ---------------------------------------------------------------------------
+# MachineMotion
+# ---------------------------------------------------------------------------
+def test_speed_change_phase_continuous():
+    m = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, phase0_rad=0.3)
+    t1 = 1.7
+    assert m.phase(t1) == pytest.approx(0.3 + 50.0 * RPM * t1, abs=1e-12)
+    phi_before = m.phase(t1)
+    r_before, A_before, *_ = m.frame(t1)
+    m.set_speed_rpm(120.0, t1)
+    assert m.speed_rpm == pytest.approx(120.0)
+    assert m.phase(t1) == pytest.approx(phi_before, abs=1e-12)
+    r_after, A_after, *_ = m.frame(t1)
+    np.testing.assert_allclose(r_after, r_before, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(A_after, A_before, rtol=0, atol=1e-12)
+    dt = 1e-3
+    assert (m.phase(t1 + dt) - m.phase(t1)) / dt == pytest.approx(120.0 * RPM, rel=1e-9)
+    assert m.values(t1 + 0.5)["omega"] == pytest.approx(120.0 * RPM)
+    # the frame rotates at the new speed: r_dot = omega_new * dr/dphi
+    v = m.values(t1 + 0.5)
+    d = eval_derivs(v["phi"], v["alpha"], v["beta"], v["eps"], 0.15, 0.10)
+    np.testing.assert_allclose(m.frame(t1 + 0.5)[2], 120.0 * RPM * d["dr_dphi"],
+                               rtol=0, atol=1e-12)
+    # a second change keeps continuity too
+    phi2 = m.phase(4.0)
+    m.set_speed_rpm(10.0, 4.0)
+    assert m.phase(4.0) == pytest.approx(phi2, abs=1e-12)
+    assert m.phase(5.0) == pytest.approx(phi2 + 10.0 * RPM, abs=1e-12)
+
+
+@pytest.mark.parametrize("setter,key,scale,start,target", [
+    ("set_alpha_deg", "alpha", math.radians(1.0), 1.0, 3.0),
+    ("set_beta_deg", "beta", math.radians(1.0), 0.65, -2.0),
+    ("set_eccentricity_m", "eps", 1.0, 0.04, 0.025),
+])
+def test_ramp_reaches_target_linearly(setter, key, scale, start, target):
+    T = 0.5
+    kw = dict(alpha_deg=1.0, beta_deg=0.65, eccentricity_m=0.04)
+    m = MachineMotion(50.0, u_m=0.15, e_m=0.10, ramp_time_s=T, **kw)
+    t0 = 2.0
+    assert m.values(t0)[key] == pytest.approx(start * scale, abs=1e-15)
+    getattr(m, setter)(target, t0)
+    prop = {"alpha": "alpha_deg", "beta": "beta_deg", "eps": "eccentricity_m"}[key]
+    assert getattr(m, prop) == pytest.approx(target)
+    v0, v1 = start * scale, target * scale
+    assert m.values(t0 - 0.1)[key] == pytest.approx(v0, abs=1e-15)
+    assert m.values(t0)[key] == pytest.approx(v0, abs=1e-15)
+    for f in (0.1, 0.25, 0.5, 0.9):
+        vals = m.values(t0 + f * T)
+        assert vals[key] == pytest.approx(v0 + f * (v1 - v0), abs=1e-14)
+        assert vals[key + "_rate"] == pytest.approx((v1 - v0) / T, abs=1e-13)
+    for dt in (T, T + 1e-9, T + 3.0):
+        vals = m.values(t0 + dt)
+        assert vals[key] == pytest.approx(v1, abs=1e-15)
+        assert vals[key + "_rate"] == 0.0
+    # other quantities untouched
+    for other in {"alpha", "beta", "eps"} - {key}:
+        assert m.values(t0 + 0.25)[other + "_rate"] == 0.0
+
+
+def test_retarget_mid_ramp_is_continuous():
+    T = 0.5
+    m = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, T)
+    m.set_alpha_deg(3.0, 1.0)
+    t1 = 1.2  # 40 % of the way: 1.8 deg
+    a_mid = m.values(t1)["alpha"]
+    assert a_mid == pytest.approx(math.radians(1.8), abs=1e-14)
+    r_b, A_b, *_ = m.frame(t1)
+    m.set_alpha_deg(0.0, t1)
+    assert m.values(t1)["alpha"] == pytest.approx(a_mid, abs=1e-15)
+    r_a, A_a, *_ = m.frame(t1)
+    np.testing.assert_allclose(r_a, r_b, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(A_a, A_b, rtol=0, atol=1e-14)
+    # new ramp: from 1.8 deg to 0 over a full ramp_time
+    assert m.values(t1 + 0.25)["alpha"] == pytest.approx(math.radians(0.9), abs=1e-14)
+    assert m.values(t1 + 0.25)["alpha_rate"] == pytest.approx(
+        -math.radians(1.8) / T, abs=1e-13)
+    assert m.values(t1 + T)["alpha"] == pytest.approx(0.0, abs=1e-15)
+    # new ramp time applies to ramps started afterwards
+    m.set_ramp_time_s(2.0)
+    assert m.ramp_time_s == 2.0
+    m.set_eccentricity_m(0.05, 3.0)
+    assert m.values(4.0)["eps"] == pytest.approx(0.045, abs=1e-15)
+    m.set_ramp_time_s(0.0)  # step
+    m.set_beta_deg(2.0, 5.0)
+    assert m.values(5.0)["beta"] == pytest.approx(math.radians(2.0), abs=1e-15)
+    with pytest.raises(ValueError):
+        m.set_ramp_time_s(-1.0)
+
+
+def test_pose_quaternion():
+    for large in (False, True):
+        m = ramping_machine(large)
+        for t in (0.0, 0.3, 1.1, 7.3, 12.9):
+            pos, q = m.pose(t)
+            r, A, *_ = m.frame(t)
+            np.testing.assert_allclose(pos, r, rtol=0, atol=1e-15)
+            assert q.shape == (4,)
+            assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-14)
+            x, y, z, w = q
+            R = np.array([
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ])
+            np.testing.assert_allclose(R, A.T, rtol=0, atol=1e-13)
+            # R maps K_l components to K_g components
+            q_l = np.array([0.1, 0.2, 0.3])
+            np.testing.assert_allclose(A @ (pos + R @ q_l - r), q_l, rtol=0, atol=1e-13)
+
+
+def test_quaternion_all_branches():
+    # rotations by ~pi about each axis hit every branch of the conversion
+    for axis in np.eye(3):
+        for ang in (0.1, 3.1, math.pi):
+            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]],
+                          [-axis[1], axis[0], 0]])
+            R = np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
+            q = km._rotation_to_quaternion(R)
+            want = np.append(axis * math.sin(ang / 2), math.cos(ang / 2))
+            # q and -q are the same rotation
+            assert min(np.abs(q - want).max(), np.abs(q + want).max()) < 1e-12

@@ -1,0 +1,131 @@
+"""The Simulator end to end: invariant, determinism, time step rules, live changes, faults."""
+import math
+
+import numpy as np
+import pytest
+
+from conftest import still_machine
+from tsm_sim.geometry import ST_LEFT
+from tsm_sim.scene import Scene, SceneError
+from tsm_sim.simulator import Simulator
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    sim = Simulator(Scene.from_file("config/paper_continuous.yaml"))
+    rows = []
+    sim.advance(1.0, rows.append)
+    return sim, rows
+
+
+def test_paper_run_invariant_and_feed(paper_run):
+    sim, rows = paper_run
+    assert sim.counter.lost == 0
+    assert len(rows) == 10                     # a report every 0.1 s, each one checked the invariant
+    for row in rows:
+        assert row["fed"] == row["in_machine"] + row["left"] + row["lost"]
+        # fed on schedule (147/s), at most a few insertions waiting for room at the nozzle
+        due = math.floor(147 * row["t"] + 1e-9)
+        assert due - 5 <= row["fed"] <= due
+    # particles that have left are not in the working arrays
+    assert len(sim.state) == sim.in_machine
+    assert np.all(sim.state.st < ST_LEFT)
+    assert sim.max_overlap_ratio < 0.25
+    s = sim.summary()
+    assert sum(lv["present"] for lv in s["levels"]) == s["in_machine"]
+    assert s["levels"][0]["gangue"] == 0
+
+
+def test_deterministic_same_seed():
+    a = Simulator(Scene.from_file("config/paper_continuous.yaml"))
+    b = Simulator(Scene.from_file("config/paper_continuous.yaml"))
+    c = Simulator(Scene.from_file("config/paper_continuous.yaml"), seed=7)
+    for s in (a, b, c):
+        s.advance(0.25)
+    assert np.array_equal(a.state.pos, b.state.pos) and np.array_equal(a.state.omg, b.state.omg)
+    assert not np.array_equal(a.state.rad, c.state.rad) or not np.array_equal(a.state.pos, c.state.pos)
+
+
+def test_time_step_auto_and_refused():
+    sc = Scene.from_file("config/paper_continuous.yaml")
+    sim = Simulator(sc)
+    tc = min(sim.contact_times())
+    assert sim.dt == pytest.approx(tc / 20)
+    # the lightest (10 mm) pair: m* = m/2, t_c = pi / omega_d
+    m = 2500 * 4 / 3 * math.pi * 0.01 ** 3
+    z = -math.log(0.8) / math.sqrt(math.pi ** 2 + math.log(0.8) ** 2)
+    assert tc == pytest.approx(math.pi / (math.sqrt(1e5 / (m / 2)) * math.sqrt(1 - z * z)), rel=1e-12)
+    assert Simulator(sc.with_changes({"solver.dt": tc / 10})).dt == tc / 10
+    with pytest.raises(SceneError, match=r"solver\.dt = .* t_c/10"):
+        Simulator(sc.with_changes({"solver.dt": tc / 9}))
+
+
+def test_live_changes():
+    sim = Simulator(Scene.from_file("config/paper_continuous.yaml"))
+    sim.advance(0.1)
+    phi0 = sim.motion.phase(sim.t)
+    sim.set_param("machine.speed_rpm", 100.0)
+    assert sim.motion.phase(sim.t) == pytest.approx(phi0)          # no jump
+    t0 = sim.t
+    sim.advance(0.1)
+    assert sim.motion.phase(sim.t) - phi0 == pytest.approx(100 * 2 * math.pi / 60 * (sim.t - t0))
+    # tilt ramps
+    sim.set_param("machine.alpha_deg", 2.0)
+    assert math.degrees(sim.motion.values(sim.t)["alpha"]) == pytest.approx(1.0)
+    # stiffer contacts shorten the automatic step
+    dt = sim.dt
+    sim.set_param("contact.particle.stiffness", 4e5)
+    assert sim.dt == pytest.approx(dt / 2, rel=0.05) or sim.dt < dt
+    # refused changes leave everything as it was
+    before = sim.scene
+    for key, value in [("geometry.levels", 4), ("machine.speed_rpm", 80), ("machine.speed_rpm", 1e9),
+                       ("machine.speed_rpm", float("nan")), ("mesh.model", "wire")]:
+        with pytest.raises(SceneError):
+            sim.set_param(key, value)
+    assert sim.scene == before
+    sim.set_param("solver.dt", sim.dt)
+    with pytest.raises(SceneError, match="t_c/10"):
+        sim.set_param("contact.particle.stiffness", 1e9)
+    assert sim.scene["contact.particle.stiffness"] == 4e5
+    rate_before = sim.feeder.rate
+    sim.set_param("feed.rate", 50.0)
+    assert sim.feeder.rate == 50.0 != rate_before
+
+
+def test_fault_detected_and_reported():
+    # a particle placed beyond the wall (not in an outlet) is lost, loudly, with the reason
+    sc = still_machine([(0.0, 0.805, 0.12, 0.0, 0.0, 0.0, 0.01), (0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01)])
+    sim = Simulator(sc)
+    sim.advance(0.01)
+    s = sim.summary()
+    assert s["lost"] == 1 and s["fed"] == 2 and s["in_machine"] == 1
+    ev = s["lost_events"][0]
+    assert ev["pid"] == 0 and "wall" in ev["reason"] and ev["level"] == 1
+
+
+def test_position_verlet_free_fall():
+    """Both integrators are exact for constant acceleration."""
+    for integ in ("velocity_verlet", "position_verlet"):
+        sc = still_machine([(0.1, 0.0, 0.62, 0.3, 0.0, 0.0, 0.01)], solver__integrator=integ)
+        sim = Simulator(sc)
+        sim.advance(0.1)
+        t = sim.t
+        assert sim.state.pos[0, 0] == pytest.approx(0.1 + 0.3 * t, rel=1e-9)
+        assert sim.state.pos[0, 2] == pytest.approx(0.62 - 0.5 * 9.81 * t * t, rel=1e-9)
+
+
+def test_batch_and_stepped_scenes_run():
+    sc = Scene.from_file("config/paper_batch.yaml")
+    sim = Simulator(sc)
+    assert sim.fed == 3483 and sim.in_machine == 3483
+    # at rest relative to the vessel at t = 0: each particle moves with the vessel point under it
+    r, A, rd, Ad, _ = sim.motion.frame(0.0)
+    ql = (sim.state.pos - r) @ A.T
+    vl = (sim.state.vel - rd) @ A.T + (sim.state.pos - r) @ Ad.T
+    assert np.abs(vl).max() < 1e-12
+    assert ql[:, 2].min() > sim.geometry.z[-1] and ql[:, 2].max() < sim.geometry.z_top
+    sim.advance(0.02)
+    assert sim.counter.lost == 0
+    st = Simulator(Scene.from_file("config/stepped.yaml"))
+    st.advance(0.3)
+    assert 40 <= st.fed <= 44 and st.counter.lost == 0

@@ -1,0 +1,287 @@
+"""Time integration (paper Eq. 22): velocity Verlet (default) and the paper's position Verlet.
+
+One call of :func:`run_chunk` advances the whole particle set by many steps inside compiled code.
+Each step is two parallel passes over the particles, both race-free (particle i writes only row i):
+
+1. kick-drift (velocity Verlet) or velocity estimate (position Verlet), then the machine contacts of
+   i in the vessel frame K_l (Eq. 8-10: q_l = A (q_g - r), v_l = A (v_g - dr/dt) + dA/dt (q_g - r)),
+   transformed back with A^T. State changes (deck crossing, exit, lost) happen here, flagged per
+   particle and collected serially afterwards in event order.
+2. pair contacts from the Verlet list, then the closing kick (velocity Verlet) or the position update
+   x_(n+1) = 2 x_n - x_(n-1) + h^2 a_n (position Verlet).
+
+Velocity-dependent forces (damping, friction) need a velocity at the force time. Velocity Verlet uses
+the prediction v_(n+1) ~ v_(n+1/2) + h/2 a_n (second order); position Verlet uses the paper's
+backward difference (x_n - x_(n-1)) / h (first order in the damping term). The accuracy benchmark
+compares the two.
+"""
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .forces import (P_DT, P_G, P_RMAX, P_ROT, P_SKIN, machine_contact, pair_force_on)
+from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
+from .kinematics import machine_at
+from .neighbours import build_neighbours
+
+INTEGRATOR_VELOCITY_VERLET = 0
+INTEGRATOR_POSITION_VERLET = 1
+
+# stats vector written by run_chunk
+S_STEPS = 0        # steps done in this call
+S_REBUILDS = 1     # neighbour-list builds in this call
+S_MAX_OVERLAP = 2  # largest overlap / radius seen in this call
+S_PAIR_SLOTS = 3   # neighbour-list entries at the last build
+S_SIZE = 4
+
+
+@njit(cache=True, inline="always")
+def _machine_pass_one(i, pos, vv, ww, rad, mass, lev, st, r, A, rd, Ad, wl, geo, prm):
+    """Transform particle i to K_l, apply machine contacts, return K_g force/torque and new state."""
+    qx = pos[i, 0] - r[0]
+    qy = pos[i, 1] - r[1]
+    qz = pos[i, 2] - r[2]
+    ux = vv[i, 0] - rd[0]
+    uy = vv[i, 1] - rd[1]
+    uz = vv[i, 2] - rd[2]
+    x = A[0, 0] * qx + A[0, 1] * qy + A[0, 2] * qz
+    y = A[1, 0] * qx + A[1, 1] * qy + A[1, 2] * qz
+    z = A[2, 0] * qx + A[2, 1] * qy + A[2, 2] * qz
+    vx = A[0, 0] * ux + A[0, 1] * uy + A[0, 2] * uz + Ad[0, 0] * qx + Ad[0, 1] * qy + Ad[0, 2] * qz
+    vy = A[1, 0] * ux + A[1, 1] * uy + A[1, 2] * uz + Ad[1, 0] * qx + Ad[1, 1] * qy + Ad[1, 2] * qz
+    vz = A[2, 0] * ux + A[2, 1] * uy + A[2, 2] * uz + Ad[2, 0] * qx + Ad[2, 1] * qy + Ad[2, 2] * qz
+    ox = ww[i, 0]
+    oy = ww[i, 1]
+    oz = ww[i, 2]
+    wx = A[0, 0] * ox + A[0, 1] * oy + A[0, 2] * oz - wl[0]
+    wy = A[1, 0] * ox + A[1, 1] * oy + A[1, 2] * oz - wl[1]
+    wz = A[2, 0] * ox + A[2, 1] * oy + A[2, 2] * oz - wl[2]
+    fx, fy, fz, tx, ty, tz, kk, s, ev, ovl = machine_contact(x, y, z, vx, vy, vz, wx, wy, wz,
+                                                             rad[i], mass[i], lev[i], st[i], geo, prm)
+    gx = A[0, 0] * fx + A[1, 0] * fy + A[2, 0] * fz
+    gy = A[0, 1] * fx + A[1, 1] * fy + A[2, 1] * fz
+    gz = A[0, 2] * fx + A[1, 2] * fy + A[2, 2] * fz
+    hx = A[0, 0] * tx + A[1, 0] * ty + A[2, 0] * tz
+    hy = A[0, 1] * tx + A[1, 1] * ty + A[2, 1] * tz
+    hz = A[0, 2] * tx + A[1, 2] * ty + A[2, 2] * tz
+    return gx, gy, gz, hx, hy, hz, kk, s, ev, ovl, x, y, z
+
+
+@njit(cache=True, parallel=True)
+def _pass_one(n, integrator, t, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, inv_i, lev, st,
+              ref, evc, evx, ovl, r, A, rd, Ad, wl, geo, prm):
+    """First pass of a step; returns (number of events flagged, number of particles past skin/2)."""
+    h = prm[P_DT]
+    g = prm[P_G]
+    rot = prm[P_ROT] > 0.5
+    half2 = 0.25 * prm[P_SKIN] * prm[P_SKIN]
+    nev = 0
+    moved = 0
+    for i in prange(n):
+        if st[i] >= ST_LEFT:
+            continue
+        im = 1.0 / mass[i]
+        if integrator == INTEGRATOR_VELOCITY_VERLET:
+            for d in range(3):
+                a = frc[i, d] * im
+                if d == 2:
+                    a -= g
+                vel[i, d] += 0.5 * h * a
+                pos[i, d] += h * vel[i, d]
+                veval[i, d] = vel[i, d] + 0.5 * h * a
+                if rot:
+                    al = trq[i, d] * inv_i[i]
+                    omg[i, d] += 0.5 * h * al
+                    weval[i, d] = omg[i, d] + 0.5 * h * al
+                else:
+                    weval[i, d] = 0.0
+        else:
+            for d in range(3):
+                veval[i, d] = (pos[i, d] - prev[i, d]) / h
+                weval[i, d] = omg[i, d] if rot else 0.0
+        dx = pos[i, 0] - ref[i, 0]
+        dy = pos[i, 1] - ref[i, 1]
+        dz = pos[i, 2] - ref[i, 2]
+        if dx * dx + dy * dy + dz * dz > half2:
+            moved += 1
+        fin = True
+        for d in range(3):
+            if not (math.isfinite(pos[i, d]) and math.isfinite(veval[i, d]) and math.isfinite(weval[i, d])):
+                fin = False
+        if not fin:
+            st[i] = ST_LOST
+            evc[i] = EV_LOST_NAN
+            nev += 1
+            continue
+        gx, gy, gz, hx, hy, hz, kk, s, ev, o, x, y, z = _machine_pass_one(
+            i, pos, veval, weval, rad, mass, lev, st, r, A, rd, Ad, wl, geo, prm)
+        frc[i, 0] = gx
+        frc[i, 1] = gy
+        frc[i, 2] = gz
+        trq[i, 0] = hx
+        trq[i, 1] = hy
+        trq[i, 2] = hz
+        lev[i] = kk
+        st[i] = s
+        if o > ovl[i]:
+            ovl[i] = o
+        if ev != EV_NONE:
+            evc[i] = ev
+            evx[i, 0] = x
+            evx[i, 1] = y
+            evx[i, 2] = z
+            nev += 1
+    return nev, moved
+
+
+@njit(cache=True, parallel=True)
+def _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, inv_i, lev, st,
+              nb, nbc, ovl, prm):
+    """Second pass: pair forces, then the closing kick or the position-Verlet update."""
+    h = prm[P_DT]
+    g = prm[P_G]
+    rot = prm[P_ROT] > 0.5
+    for i in prange(n):
+        if st[i] >= ST_LEFT:
+            continue
+        fx, fy, fz, tx, ty, tz, o = pair_force_on(i, pos, veval, weval, rad, mass, lev, st, nb, nbc, prm)
+        frc[i, 0] += fx
+        frc[i, 1] += fy
+        frc[i, 2] += fz
+        trq[i, 0] += tx
+        trq[i, 1] += ty
+        trq[i, 2] += tz
+        if o > ovl[i]:
+            ovl[i] = o
+        im = 1.0 / mass[i]
+        for d in range(3):
+            a = frc[i, d] * im
+            if d == 2:
+                a -= g
+            if integrator == INTEGRATOR_VELOCITY_VERLET:
+                vel[i, d] += 0.5 * h * a
+                if rot:
+                    omg[i, d] += 0.5 * h * trq[i, d] * inv_i[i]
+            else:
+                xn = 2.0 * pos[i, d] - prev[i, d] + h * h * a
+                xnew[i, d] = xn
+                vel[i, d] = (xn - pos[i, d]) / h
+                if rot:
+                    omg[i, d] += h * trq[i, d] * inv_i[i]
+
+
+@njit(cache=True, parallel=True)
+def _shift_positions(n, pos, prev, xnew, st):
+    for i in prange(n):
+        if st[i] >= ST_LEFT:
+            continue
+        for d in range(3):
+            prev[i, d] = pos[i, d]
+            pos[i, d] = xnew[i, d]
+
+
+@njit(cache=True)
+def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, inv_i, lev, st, pid,
+              mach, geo, prm, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, stats, nb_width):
+    """Advance the first ``len(rad)`` particles by up to ``nsteps`` steps of prm[P_DT] from time t0.
+
+    Arrays (N = number of working particles): pos, vel, omg, frc, trq, prev (N, 3) float64 in K_g
+    [m, m/s, rad/s, N, N m, m]; rad [m], mass [kg], inv_i = 1/I [1/(kg m^2)] (N,); lev (0-based level),
+    st (state ST_*), pid (particle id) (N,) int64. mach: packed machine state (tsm_sim.kinematics);
+    geo: per-level table (tsm_sim.geometry); prm: parameter vector (tsm_sim.forces).
+    Events (crossings, exits, lost) are appended to ev_* (capacity len(ev_t)); the call returns early
+    when fewer than N free slots remain. frc/trq hold the forces of the current positions on return.
+
+    Returns:
+        the neighbour-list width to use next time; stats[S_*] are filled.
+    """
+    n = rad.shape[0]
+    h = prm[P_DT]
+    skin = prm[P_SKIN]
+    rmax = prm[P_RMAX]
+    veval = np.empty((n, 3))
+    weval = np.empty((n, 3))
+    xnew = np.empty((n, 3))
+    evc = np.zeros(n, dtype=np.int64)
+    evx = np.zeros((n, 3))
+    ovl = np.zeros(n)
+    r = np.empty(3)
+    A = np.empty((3, 3))
+    rd = np.empty(3)
+    Ad = np.empty((3, 3))
+    wl = np.empty(3)
+    ref = pos.copy()
+    nb, nbc = build_neighbours(pos, rad, st, n, skin, rmax, nb_width)
+    rebuilds = 1
+    cap = ev_t.shape[0]
+    done = 0
+    for s in range(nsteps):
+        if ev_n[0] + n > cap:
+            break
+        # time at which pass one evaluates the machine: after the drift (VV) or now (PV)
+        if integrator == INTEGRATOR_VELOCITY_VERLET:
+            tm = t0 + (s + 1) * h
+        else:
+            tm = t0 + s * h
+        machine_at(mach, tm, r, A, rd, Ad, wl)
+        nev, moved = _pass_one(n, integrator, tm, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass,
+                               inv_i, lev, st, ref, evc, evx, ovl, r, A, rd, Ad, wl, geo, prm)
+        if nev > 0:
+            for i in range(n):
+                if evc[i] != EV_NONE:
+                    k = ev_n[0]
+                    ev_kind[k] = evc[i]
+                    ev_pid[k] = pid[i]
+                    ev_lev[k] = lev[i]
+                    ev_t[k] = tm
+                    ev_pos[k, 0] = evx[i, 0]
+                    ev_pos[k, 1] = evx[i, 1]
+                    ev_pos[k, 2] = evx[i, 2]
+                    ev_n[0] = k + 1
+                    evc[i] = EV_NONE
+        if moved > 0:
+            nb, nbc = build_neighbours(pos, rad, st, n, skin, rmax, nb.shape[1])
+            ref[:, :] = pos
+            rebuilds += 1
+        _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, inv_i, lev, st,
+                  nb, nbc, ovl, prm)
+        if integrator == INTEGRATOR_POSITION_VERLET:
+            _shift_positions(n, pos, prev, xnew, st)
+        done += 1
+    mo = 0.0
+    for i in range(n):
+        mo = max(mo, ovl[i])
+    slots = 0
+    for i in range(n):
+        slots += nbc[i]
+    stats[0] = done
+    stats[1] = rebuilds
+    stats[2] = mo
+    stats[3] = slots
+    return nb.shape[1]
+
+
+@njit(cache=True, parallel=True)
+def _pair_pass(n, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm, frc, trq):
+    for i in prange(n):
+        if st[i] >= ST_LEFT:
+            continue
+        fx, fy, fz, tx, ty, tz, o = pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm)
+        frc[i, 0] = fx
+        frc[i, 1] = fy
+        frc[i, 2] = fz
+        trq[i, 0] = tx
+        trq[i, 1] = ty
+        trq[i, 2] = tz
+
+
+@njit(cache=True)
+def pair_forces(pos, vel, omg, rad, mass, lev, st, prm):
+    """Pair contact forces [N] and torques [N m] (N, 3) on every particle, for tests and benchmarks."""
+    n = rad.shape[0]
+    nb, nbc = build_neighbours(pos, rad, st, n, prm[P_SKIN], prm[P_RMAX], 32)
+    frc = np.zeros((n, 3))
+    trq = np.zeros((n, 3))
+    _pair_pass(n, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm, frc, trq)
+    return frc, trq

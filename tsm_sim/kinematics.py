@@ -1,0 +1,614 @@
+"""Kinematics of the tumbler screening machine vessel (paper Eq. 6-12).
+
+Reference: Alkhaldi & Eberhard, "Particle screening phenomena in an oblique
+multi-level tumbling reservoir: a numerical study using discrete element
+simulation", Granular Matter 9:415-429 (2007), Eq. 6-12; design notes:
+``shared/design/model.md`` section 2.
+
+Frames
+------
+* ``K_g`` {O; x, y, z}: inertial frame, z up.
+* ``K_l`` {O'; x', y', z'}: vessel frame, origin at the base of the auxiliary
+  shaft on the inclined plate, rotating with the vessel.
+
+Quantities (all SI: m, rad, s)
+------------------------------
+* ``r`` (3,): translation O -> O' expressed in K_g (Eq. 6).
+* ``A`` (3, 3): rotation K_g -> K_l (Eq. 7), i.e. ``q_l = A (q_g - r)``.
+* Particle position/velocity in the vessel frame (Eq. 8-10)::
+
+      q_l = A (q_g - r)
+      v_l = A (v_g - r_dot) + A_dot (q_g - r)
+
+  ``v_l`` is the particle velocity relative to the vessel, in K_l components.
+* ``r_dot``, ``A_dot``: time derivatives (Eq. 11-12). The paper writes
+  ``phi = omega t``; here the phase is integrated from the speed,
+  ``phi(t) = PHI0 + OMEGA (t - T0)``, and alpha, beta, eps may be ramped
+  linearly in time (live tuning), so the *total* derivatives are used::
+
+      r_dot = omega dr/dphi + alpha_dot dr/dalpha + beta_dot dr/dbeta
+              + eps_dot dr/deps
+      A_dot = omega dA/dphi + alpha_dot dA/dalpha + beta_dot dA/dbeta
+
+  (A does not depend on eps.)
+* Angular velocity of the vessel in K_l components: with the skew matrix
+  ``S = -A_dot A^T`` (so that ``A_dot = -S A``),
+  ``omega_l = (S[2,1], S[0,2], S[1,0])``; a vessel-fixed point ``q_l`` has
+  the inertial velocity ``r_dot + A^T (omega_l x q_l)``.
+
+Numba kernels (``@njit(cache=True)``) contain no physical constants; unit
+conversions (deg -> rad, rpm -> rad/s) happen only in the Python class
+:class:`MachineMotion`.
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = [
+    "frame_derivs",
+    "ramp",
+    "machine_at",
+    "to_vessel",
+    "vessel_point_velocity",
+    "MachineMotion",
+    "MACH_PHI0",
+    "MACH_OMEGA",
+    "MACH_T0",
+    "MACH_U",
+    "MACH_E",
+    "MACH_ALPHA_V0",
+    "MACH_ALPHA_V1",
+    "MACH_ALPHA_T0",
+    "MACH_ALPHA_T",
+    "MACH_BETA_V0",
+    "MACH_BETA_V1",
+    "MACH_BETA_T0",
+    "MACH_BETA_T",
+    "MACH_EPS_V0",
+    "MACH_EPS_V1",
+    "MACH_EPS_T0",
+    "MACH_EPS_T",
+    "MACH_SIZE",
+]
+
+# ---------------------------------------------------------------------------
+# Packed machine-state layout (float64 array of length MACH_SIZE)
+# ---------------------------------------------------------------------------
+#: phase anchor phi(T0) [rad]
+MACH_PHI0 = 0
+#: rotation speed omega [rad/s]
+MACH_OMEGA = 1
+#: phase anchor time [s]; phi(t) = PHI0 + OMEGA * (t - T0)
+MACH_T0 = 2
+#: plate dimension u [m]
+MACH_U = 3
+#: plate dimension e [m]
+MACH_E = 4
+#: alpha ramp: start value [rad], end value [rad], start time [s], duration [s]
+MACH_ALPHA_V0 = 5
+MACH_ALPHA_V1 = 6
+MACH_ALPHA_T0 = 7
+MACH_ALPHA_T = 8
+#: beta ramp: start value [rad], end value [rad], start time [s], duration [s]
+MACH_BETA_V0 = 9
+MACH_BETA_V1 = 10
+MACH_BETA_T0 = 11
+MACH_BETA_T = 12
+#: eps ramp: start value [m], end value [m], start time [s], duration [s]
+MACH_EPS_V0 = 13
+MACH_EPS_V1 = 14
+MACH_EPS_T0 = 15
+MACH_EPS_T = 16
+#: length of the packed array
+MACH_SIZE = 17
+
+
+# ---------------------------------------------------------------------------
+# Eq. 6-7 and partial derivatives
+# ---------------------------------------------------------------------------
+@njit(cache=True)
+def frame_derivs(phi, alpha, beta, eps, u, e, r, A, dr_dphi, dA_dphi,
+                 dr_dalpha, dA_dalpha, dr_dbeta, dA_dbeta, dr_deps):
+    """Evaluate Eq. 6 (r), Eq. 7 (A) and their analytic partial derivatives.
+
+    All output arrays are preallocated float64 arrays and are overwritten.
+
+    Args:
+        phi: rotation phase [rad].
+        alpha: plate inclination angle alpha [rad].
+        beta: plate inclination angle beta [rad].
+        eps: shaft eccentricity [m].
+        u: plate dimension u [m].
+        e: plate dimension e [m].
+        r: out (3,), translation O -> O' in K_g [m] (Eq. 6).
+        A: out (3, 3), rotation K_g -> K_l [-] (Eq. 7).
+        dr_dphi: out (3,), dr/dphi [m/rad].
+        dA_dphi: out (3, 3), dA/dphi [1/rad].
+        dr_dalpha: out (3,), dr/dalpha [m/rad].
+        dA_dalpha: out (3, 3), dA/dalpha [1/rad].
+        dr_dbeta: out (3,), dr/dbeta [m/rad].
+        dA_dbeta: out (3, 3), dA/dbeta [1/rad].
+        dr_deps: out (3,), dr/deps [-] (A does not depend on eps).
+
+    Returns:
+        None (results are written into the output arrays).
+    """
+    c = math.cos(phi)
+    s = math.sin(phi)
+    ca = math.cos(alpha)
+    sa = math.sin(alpha)
+    cb = math.cos(beta)
+    sb = math.sin(beta)
+
+    # r_x = u c (1 - cb) + s G,  r_y = u s (1 - cb) - c G,
+    # G = e - eps - e ca + u sa sb
+    g = e - eps - e * ca + u * sa * sb
+    omc = 1.0 - cb
+    r[0] = u * c * omc + s * g
+    r[1] = u * s * omc - c * g
+    r[2] = u * sb * ca + e * sa
+
+    dr_dphi[0] = -u * s * omc + c * g
+    dr_dphi[1] = u * c * omc + s * g
+    dr_dphi[2] = 0.0
+
+    g_a = e * sa + u * ca * sb
+    dr_dalpha[0] = s * g_a
+    dr_dalpha[1] = -c * g_a
+    dr_dalpha[2] = -u * sb * sa + e * ca
+
+    g_b = u * sa * cb
+    dr_dbeta[0] = u * c * sb + s * g_b
+    dr_dbeta[1] = u * s * sb - c * g_b
+    dr_dbeta[2] = u * cb * ca
+
+    dr_deps[0] = -s
+    dr_deps[1] = c
+    dr_deps[2] = 0.0
+
+    A[0, 0] = c * cb - s * sa * sb
+    A[0, 1] = s * cb + c * sa * sb
+    A[0, 2] = -ca * sb
+    A[1, 0] = -s * ca
+    A[1, 1] = c * ca
+    A[1, 2] = sa
+    A[2, 0] = c * sb + s * sa * cb
+    A[2, 1] = s * sb - c * sa * cb
+    A[2, 2] = ca * cb
+
+    # d/dphi: column 0 -> -column 1, column 1 -> column 0, column 2 -> 0
+    for i in range(3):
+        dA_dphi[i, 0] = -A[i, 1]
+        dA_dphi[i, 1] = A[i, 0]
+        dA_dphi[i, 2] = 0.0
+
+    dA_dalpha[0, 0] = -s * ca * sb
+    dA_dalpha[0, 1] = c * ca * sb
+    dA_dalpha[0, 2] = sa * sb
+    dA_dalpha[1, 0] = s * sa
+    dA_dalpha[1, 1] = -c * sa
+    dA_dalpha[1, 2] = ca
+    dA_dalpha[2, 0] = s * ca * cb
+    dA_dalpha[2, 1] = -c * ca * cb
+    dA_dalpha[2, 2] = -sa * cb
+
+    dA_dbeta[0, 0] = -c * sb - s * sa * cb
+    dA_dbeta[0, 1] = -s * sb + c * sa * cb
+    dA_dbeta[0, 2] = -ca * cb
+    dA_dbeta[1, 0] = 0.0
+    dA_dbeta[1, 1] = 0.0
+    dA_dbeta[1, 2] = 0.0
+    dA_dbeta[2, 0] = c * cb - s * sa * sb
+    dA_dbeta[2, 1] = s * cb + c * sa * sb
+    dA_dbeta[2, 2] = -ca * sb
+
+
+# ---------------------------------------------------------------------------
+# Ramps
+# ---------------------------------------------------------------------------
+@njit(cache=True)
+def ramp(t, v0, v1, t0, T):
+    """Linear ramp from ``v0`` at ``t0`` to ``v1`` at ``t0 + T``.
+
+    Before ``t0`` the value is ``v0``, after ``t0 + T`` it is ``v1``, both with
+    zero rate. ``T <= 0`` means a step: ``v1`` (rate 0) for ``t >= t0``,
+    ``v0`` (rate 0) before.
+
+    Args:
+        t: time [s].
+        v0: start value [any unit U].
+        v1: end value [U].
+        t0: ramp start time [s].
+        T: ramp duration [s].
+
+    Returns:
+        (value [U], rate [U/s]).
+    """
+    if T <= 0.0:
+        if t >= t0:
+            return v1, 0.0
+        return v0, 0.0
+    if t <= t0:
+        return v0, 0.0
+    if t >= t0 + T:
+        return v1, 0.0
+    rate = (v1 - v0) / T
+    return v0 + rate * (t - t0), rate
+
+
+# ---------------------------------------------------------------------------
+# Frame at time t from the packed machine state
+# ---------------------------------------------------------------------------
+@njit(cache=True)
+def machine_at(mach, t, r, A, r_dot, A_dot, omega_l):
+    """Evaluate the vessel frame at simulated time ``t``.
+
+    Uses the packed machine state (layout ``MACH_*``): phase
+    ``phi = PHI0 + OMEGA (t - T0)``, ramped alpha, beta, eps with their rates,
+    Eq. 6-7 for ``r`` and ``A`` and the total time derivatives (Eq. 11-12
+    generalised to ramps). Allocation-free (scalar locals only).
+
+    Args:
+        mach: (MACH_SIZE,) float64 packed machine state (SI units).
+        t: simulated time [s].
+        r: out (3,), translation O -> O' in K_g [m].
+        A: out (3, 3), rotation K_g -> K_l [-].
+        r_dot: out (3,), total time derivative of r [m/s].
+        A_dot: out (3, 3), total time derivative of A [1/s].
+        omega_l: out (3,), vessel angular velocity in K_l components [rad/s],
+            from ``S = -A_dot A^T``: ``(S[2,1], S[0,2], S[1,0])``.
+
+    Returns:
+        None (results are written into the output arrays).
+    """
+    om = mach[MACH_OMEGA]
+    phi = mach[MACH_PHI0] + om * (t - mach[MACH_T0])
+    u = mach[MACH_U]
+    e = mach[MACH_E]
+    alpha, ad = ramp(t, mach[MACH_ALPHA_V0], mach[MACH_ALPHA_V1],
+                     mach[MACH_ALPHA_T0], mach[MACH_ALPHA_T])
+    beta, bd = ramp(t, mach[MACH_BETA_V0], mach[MACH_BETA_V1],
+                    mach[MACH_BETA_T0], mach[MACH_BETA_T])
+    eps, epsd = ramp(t, mach[MACH_EPS_V0], mach[MACH_EPS_V1],
+                     mach[MACH_EPS_T0], mach[MACH_EPS_T])
+
+    c = math.cos(phi)
+    s = math.sin(phi)
+    ca = math.cos(alpha)
+    sa = math.sin(alpha)
+    cb = math.cos(beta)
+    sb = math.sin(beta)
+
+    # --- r (Eq. 6) and its total derivative
+    g = e - eps - e * ca + u * sa * sb
+    omc = 1.0 - cb
+    r[0] = u * c * omc + s * g
+    r[1] = u * s * omc - c * g
+    r[2] = u * sb * ca + e * sa
+
+    # dG/dt = alpha_dot dG/dalpha + beta_dot dG/dbeta + eps_dot dG/deps
+    g_dot = ad * (e * sa + u * ca * sb) + bd * (u * sa * cb) - epsd
+    omc_dot = bd * sb
+    r_dot[0] = om * (-u * s * omc + c * g) + u * c * omc_dot + s * g_dot
+    r_dot[1] = om * (u * c * omc + s * g) + u * s * omc_dot - c * g_dot
+    r_dot[2] = ad * (-u * sb * sa + e * ca) + bd * (u * cb * ca)
+
+    # --- A (Eq. 7)
+    a00 = c * cb - s * sa * sb
+    a01 = s * cb + c * sa * sb
+    a02 = -ca * sb
+    a10 = -s * ca
+    a11 = c * ca
+    a12 = sa
+    a20 = c * sb + s * sa * cb
+    a21 = s * sb - c * sa * cb
+    a22 = ca * cb
+    A[0, 0] = a00
+    A[0, 1] = a01
+    A[0, 2] = a02
+    A[1, 0] = a10
+    A[1, 1] = a11
+    A[1, 2] = a12
+    A[2, 0] = a20
+    A[2, 1] = a21
+    A[2, 2] = a22
+
+    # --- total derivative of A
+    d00 = -om * a01 + ad * (-s * ca * sb) + bd * (-c * sb - s * sa * cb)
+    d01 = om * a00 + ad * (c * ca * sb) + bd * (-s * sb + c * sa * cb)
+    d02 = ad * (sa * sb) + bd * (-ca * cb)
+    d10 = -om * a11 + ad * (s * sa)
+    d11 = om * a10 + ad * (-c * sa)
+    d12 = ad * ca
+    d20 = -om * a21 + ad * (s * ca * cb) + bd * a00
+    d21 = om * a20 + ad * (-c * ca * cb) + bd * a01
+    d22 = ad * (-sa * cb) + bd * (-ca * sb)
+    A_dot[0, 0] = d00
+    A_dot[0, 1] = d01
+    A_dot[0, 2] = d02
+    A_dot[1, 0] = d10
+    A_dot[1, 1] = d11
+    A_dot[1, 2] = d12
+    A_dot[2, 0] = d20
+    A_dot[2, 1] = d21
+    A_dot[2, 2] = d22
+
+    # --- omega_l from S = -A_dot A^T
+    omega_l[0] = -(d20 * a10 + d21 * a11 + d22 * a12)   # S[2,1]
+    omega_l[1] = -(d00 * a20 + d01 * a21 + d02 * a22)   # S[0,2]
+    omega_l[2] = -(d10 * a00 + d11 * a01 + d12 * a02)   # S[1,0]
+
+
+# ---------------------------------------------------------------------------
+# Helpers for tests and Python callers
+# ---------------------------------------------------------------------------
+@njit(cache=True)
+def to_vessel(q_g, v_g, r, A, r_dot, A_dot):
+    """Transform a particle state from K_g to the vessel frame K_l (Eq. 8-10).
+
+    Args:
+        q_g: (3,) particle position in K_g [m].
+        v_g: (3,) particle velocity in K_g [m/s].
+        r: (3,) translation O -> O' in K_g [m].
+        A: (3, 3) rotation K_g -> K_l [-].
+        r_dot: (3,) time derivative of r [m/s].
+        A_dot: (3, 3) time derivative of A [1/s].
+
+    Returns:
+        (q_l, v_l): new (3,) arrays; ``q_l = A (q_g - r)`` [m] and
+        ``v_l = A (v_g - r_dot) + A_dot (q_g - r)`` [m/s], the velocity
+        relative to the vessel in K_l components.
+    """
+    q_l = np.empty(3)
+    v_l = np.empty(3)
+    d0 = q_g[0] - r[0]
+    d1 = q_g[1] - r[1]
+    d2 = q_g[2] - r[2]
+    w0 = v_g[0] - r_dot[0]
+    w1 = v_g[1] - r_dot[1]
+    w2 = v_g[2] - r_dot[2]
+    for i in range(3):
+        q_l[i] = A[i, 0] * d0 + A[i, 1] * d1 + A[i, 2] * d2
+        v_l[i] = (A[i, 0] * w0 + A[i, 1] * w1 + A[i, 2] * w2
+                  + A_dot[i, 0] * d0 + A_dot[i, 1] * d1 + A_dot[i, 2] * d2)
+    return q_l, v_l
+
+
+@njit(cache=True)
+def vessel_point_velocity(q_l, r_dot, A, omega_l):
+    """Inertial velocity of a vessel-fixed point.
+
+    Args:
+        q_l: (3,) point position in K_l [m].
+        r_dot: (3,) time derivative of r [m/s].
+        A: (3, 3) rotation K_g -> K_l [-].
+        omega_l: (3,) vessel angular velocity in K_l components [rad/s].
+
+    Returns:
+        (3,) new array, ``r_dot + A^T (omega_l x q_l)`` in K_g [m/s].
+    """
+    w0 = omega_l[1] * q_l[2] - omega_l[2] * q_l[1]
+    w1 = omega_l[2] * q_l[0] - omega_l[0] * q_l[2]
+    w2 = omega_l[0] * q_l[1] - omega_l[1] * q_l[0]
+    v = np.empty(3)
+    for i in range(3):
+        v[i] = r_dot[i] + A[0, i] * w0 + A[1, i] * w1 + A[2, i] * w2
+    return v
+
+
+def _rotation_to_quaternion(R):
+    """Unit quaternion (x, y, z, w) of a proper rotation matrix R (Shepperd)."""
+    R = np.asarray(R, dtype=np.float64)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        S = math.sqrt(tr + 1.0) * 2.0
+        w = 0.25 * S
+        x = (R[2, 1] - R[1, 2]) / S
+        y = (R[0, 2] - R[2, 0]) / S
+        z = (R[1, 0] - R[0, 1]) / S
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        S = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2.0
+        w = (R[2, 1] - R[1, 2]) / S
+        x = 0.25 * S
+        y = (R[0, 1] + R[1, 0]) / S
+        z = (R[0, 2] + R[2, 0]) / S
+    elif R[1, 1] > R[2, 2]:
+        S = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2.0
+        w = (R[0, 2] - R[2, 0]) / S
+        x = (R[0, 1] + R[1, 0]) / S
+        y = 0.25 * S
+        z = (R[1, 2] + R[2, 1]) / S
+    else:
+        S = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2.0
+        w = (R[1, 0] - R[0, 1]) / S
+        x = (R[0, 2] + R[2, 0]) / S
+        y = (R[1, 2] + R[2, 1]) / S
+        z = 0.25 * S
+    q = np.array([x, y, z, w])
+    q /= np.linalg.norm(q)
+    if q[3] < 0.0:
+        q = -q
+    return q
+
+
+# ---------------------------------------------------------------------------
+# Live machine settings
+# ---------------------------------------------------------------------------
+_RPM_TO_RAD_S = 2.0 * math.pi / 60.0
+
+
+class MachineMotion:
+    """Live kinematic settings of the tumbler screening machine.
+
+    Holds the rotation speed (phase integrated from the speed, so a speed
+    change never makes the vessel jump) and linear ramps of alpha, beta and
+    eps (a target change is applied over ``ramp_time_s``, starting from the
+    current ramped value). :meth:`packed` exports the state for the numba
+    kernels (:func:`machine_at`).
+
+    Args:
+        speed_rpm: rotation speed [rpm].
+        alpha_deg: inclination alpha [deg].
+        beta_deg: inclination beta [deg].
+        eccentricity_m: shaft eccentricity eps [m].
+        u_m: plate dimension u [m].
+        e_m: plate dimension e [m].
+        ramp_time_s: duration of alpha/beta/eps ramps [s] (0 = step).
+        phase0_rad: phase at t = 0 [rad].
+    """
+
+    def __init__(self, speed_rpm, alpha_deg, beta_deg, eccentricity_m, u_m,
+                 e_m, ramp_time_s, phase0_rad=0.0):
+        self._m = np.zeros(MACH_SIZE, dtype=np.float64)
+        self._m[MACH_PHI0] = self._finite(phase0_rad, "phase0_rad")
+        self._m[MACH_OMEGA] = self._finite(speed_rpm, "speed_rpm") * _RPM_TO_RAD_S
+        self._m[MACH_T0] = 0.0
+        self._m[MACH_U] = self._finite(u_m, "u_m")
+        self._m[MACH_E] = self._finite(e_m, "e_m")
+        self._ramp_time = 0.0
+        self.set_ramp_time_s(ramp_time_s)
+        a = math.radians(self._finite(alpha_deg, "alpha_deg"))
+        b = math.radians(self._finite(beta_deg, "beta_deg"))
+        ep = self._finite(eccentricity_m, "eccentricity_m")
+        for base, v in ((MACH_ALPHA_V0, a), (MACH_BETA_V0, b), (MACH_EPS_V0, ep)):
+            self._m[base] = v        # V0
+            self._m[base + 1] = v    # V1
+            self._m[base + 2] = 0.0  # T0
+            self._m[base + 3] = 0.0  # T (step; V0 == V1 so it is constant)
+
+    # -- helpers --------------------------------------------------------
+    @staticmethod
+    def _finite(x, name):
+        x = float(x)
+        if not math.isfinite(x):
+            raise ValueError(f"{name} must be finite, got {x!r}")
+        return x
+
+    def _ramp_value(self, base, t):
+        m = self._m
+        return ramp(float(t), m[base], m[base + 1], m[base + 2], m[base + 3])
+
+    def _start_ramp(self, base, target, t):
+        t = self._finite(t, "t")
+        current, _ = self._ramp_value(base, t)
+        self._m[base] = current
+        self._m[base + 1] = target
+        self._m[base + 2] = t
+        self._m[base + 3] = self._ramp_time
+
+    # -- setters --------------------------------------------------------
+    def set_speed_rpm(self, rpm, t):
+        """Change the speed immediately at time ``t`` [s]; the phase stays continuous."""
+        rpm = self._finite(rpm, "rpm")
+        t = self._finite(t, "t")
+        self._m[MACH_PHI0] = self.phase(t)
+        self._m[MACH_T0] = t
+        self._m[MACH_OMEGA] = rpm * _RPM_TO_RAD_S
+
+    def set_alpha_deg(self, value, t):
+        """Ramp alpha to ``value`` [deg] starting at time ``t`` [s] from its current value."""
+        self._start_ramp(MACH_ALPHA_V0, math.radians(self._finite(value, "alpha_deg")), t)
+
+    def set_beta_deg(self, value, t):
+        """Ramp beta to ``value`` [deg] starting at time ``t`` [s] from its current value."""
+        self._start_ramp(MACH_BETA_V0, math.radians(self._finite(value, "beta_deg")), t)
+
+    def set_eccentricity_m(self, value, t):
+        """Ramp eps to ``value`` [m] starting at time ``t`` [s] from its current value."""
+        self._start_ramp(MACH_EPS_V0, self._finite(value, "eccentricity_m"), t)
+
+    def set_ramp_time_s(self, T):
+        """Set the duration [s] of ramps started from now on (running ramps are unchanged)."""
+        T = self._finite(T, "ramp_time_s")
+        if T < 0.0:
+            raise ValueError(f"ramp_time_s must be >= 0, got {T!r}")
+        self._ramp_time = T
+
+    # -- queries --------------------------------------------------------
+    def phase(self, t):
+        """Rotation phase phi(t) [rad] (not wrapped)."""
+        m = self._m
+        return float(m[MACH_PHI0] + m[MACH_OMEGA] * (float(t) - m[MACH_T0]))
+
+    def values(self, t):
+        """Kinematic values at time ``t`` [s].
+
+        Returns:
+            dict with ``phi`` [rad], ``omega`` [rad/s], ``alpha``, ``beta``
+            [rad], ``eps`` [m] and ``alpha_rate``, ``beta_rate`` [rad/s],
+            ``eps_rate`` [m/s].
+        """
+        a, ad = self._ramp_value(MACH_ALPHA_V0, t)
+        b, bd = self._ramp_value(MACH_BETA_V0, t)
+        ep, epd = self._ramp_value(MACH_EPS_V0, t)
+        return {
+            "phi": self.phase(t),
+            "omega": float(self._m[MACH_OMEGA]),
+            "alpha": float(a), "alpha_rate": float(ad),
+            "beta": float(b), "beta_rate": float(bd),
+            "eps": float(ep), "eps_rate": float(epd),
+        }
+
+    def frame(self, t):
+        """Frame at time ``t`` [s] via :func:`machine_at`.
+
+        Returns:
+            (r [m], A [-], r_dot [m/s], A_dot [1/s], omega_l [rad/s]) as new
+            numpy arrays.
+        """
+        r, A, r_dot, A_dot, omega_l = (np.empty(3), np.empty((3, 3)), np.empty(3),
+                                       np.empty((3, 3)), np.empty(3))
+        machine_at(self._m, float(t), r, A, r_dot, A_dot, omega_l)
+        return r, A, r_dot, A_dot, omega_l
+
+    def packed(self):
+        """Copy of the packed float64 state array (length MACH_SIZE) for the kernels."""
+        return self._m.copy()
+
+    def pose(self, t):
+        """Vessel pose in K_g at time ``t`` [s].
+
+        Returns:
+            (position (3,) of O' in K_g = r [m], quaternion (x, y, z, w) of
+            the rotation ``R = A^T`` mapping K_l components to K_g components).
+        """
+        r, A, _, _, _ = self.frame(t)
+        return r, _rotation_to_quaternion(A.T)
+
+    # -- current targets -------------------------------------------------
+    @property
+    def speed_rpm(self):
+        """Current speed [rpm]."""
+        return float(self._m[MACH_OMEGA]) / _RPM_TO_RAD_S
+
+    @property
+    def alpha_deg(self):
+        """Target alpha [deg]."""
+        return math.degrees(self._m[MACH_ALPHA_V1])
+
+    @property
+    def beta_deg(self):
+        """Target beta [deg]."""
+        return math.degrees(self._m[MACH_BETA_V1])
+
+    @property
+    def eccentricity_m(self):
+        """Target eccentricity eps [m]."""
+        return float(self._m[MACH_EPS_V1])
+
+    @property
+    def ramp_time_s(self):
+        """Duration [s] of ramps started from now on."""
+        return self._ramp_time
+
+    @property
+    def u_m(self):
+        """Plate dimension u [m]."""
+        return float(self._m[MACH_U])
+
+    @property
+    def e_m(self):
+        """Plate dimension e [m]."""
+        return float(self._m[MACH_E])

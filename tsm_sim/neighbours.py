@@ -1,0 +1,126 @@
+"""Neighbour search: a cell list feeding a Verlet list with a skin, O(N) and parallel over particles.
+
+Particles are binned into cubic cells of edge >= 2 r_max + skin over the bounding box of the active
+particles (counting sort, serial: a few ns per particle). Each particle then scans the 27 cells around
+its own (parallel, race-free: particle i writes only row i) and keeps every active j != i with
+|q_i - q_j| < r_i + r_j + skin. The list is full (each pair appears in both rows) so the force loop can
+run in parallel without atomics. It stays valid while no particle has moved more than skin / 2 since the
+build (the caller checks the displacement each step).
+"""
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .geometry import ST_LEFT
+
+
+@njit(cache=True)
+def bin_particles(pos, st, n, cell):
+    """Counting sort of the active particles into cells of edge ``cell`` [m].
+
+    Returns:
+        (lo (3,), dims (3,), start (ncell+1,), order (n_active,), cidx (n,)) with cidx = -1 for inactive.
+    """
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for i in range(n):
+        if st[i] >= ST_LEFT:
+            continue
+        for d in range(3):
+            v = pos[i, d]
+            if v < lo[d]:
+                lo[d] = v
+            if v > hi[d]:
+                hi[d] = v
+    dims = np.ones(3, dtype=np.int64)
+    for d in range(3):
+        if hi[d] >= lo[d]:
+            dims[d] = max(1, int((hi[d] - lo[d]) / cell) + 1)
+        else:
+            lo[d] = 0.0
+    ncell = dims[0] * dims[1] * dims[2]
+    cidx = np.full(n, -1, dtype=np.int64)
+    count = np.zeros(ncell + 1, dtype=np.int64)
+    for i in range(n):
+        if st[i] >= ST_LEFT:
+            continue
+        cx = min(int((pos[i, 0] - lo[0]) / cell), dims[0] - 1)
+        cy = min(int((pos[i, 1] - lo[1]) / cell), dims[1] - 1)
+        cz = min(int((pos[i, 2] - lo[2]) / cell), dims[2] - 1)
+        c = (cz * dims[1] + cy) * dims[0] + cx
+        cidx[i] = c
+        count[c + 1] += 1
+    for c in range(ncell):
+        count[c + 1] += count[c]
+    order = np.empty(count[ncell], dtype=np.int64)
+    fill = count[:ncell].copy()
+    for i in range(n):
+        c = cidx[i]
+        if c >= 0:
+            order[fill[c]] = i
+            fill[c] += 1
+    return lo, dims, count, order, cidx
+
+
+@njit(cache=True, parallel=True)
+def fill_neighbours(pos, rad, cidx, dims, start, order, n, skin, nb, nbc):
+    """Row i of ``nb`` gets the neighbours of i; returns the largest row length needed."""
+    width = nb.shape[1]
+    for i in prange(n):
+        c = cidx[i]
+        cnt = 0
+        if c >= 0:
+            cx = c % dims[0]
+            cy = (c // dims[0]) % dims[1]
+            cz = c // (dims[0] * dims[1])
+            xi = pos[i, 0]
+            yi = pos[i, 1]
+            zi = pos[i, 2]
+            ri = rad[i] + skin
+            for z in range(max(cz - 1, 0), min(cz + 2, dims[2])):
+                for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
+                    for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
+                        cc = (z * dims[1] + y) * dims[0] + x
+                        for k in range(start[cc], start[cc + 1]):
+                            j = order[k]
+                            if j == i:
+                                continue
+                            dx = xi - pos[j, 0]
+                            dy = yi - pos[j, 1]
+                            dz = zi - pos[j, 2]
+                            rc = ri + rad[j]
+                            if dx * dx + dy * dy + dz * dz < rc * rc:
+                                if cnt < width:
+                                    nb[i, cnt] = j
+                                cnt += 1
+        nbc[i] = cnt
+    need = 0
+    for i in range(n):
+        need = max(need, nbc[i])
+    return need
+
+
+@njit(cache=True)
+def build_neighbours(pos, rad, st, n, skin, rmax, width):
+    """Verlet list for the first n particles: (nb (n, width'), nbc (n,)) with width' >= width."""
+    cell = 2.0 * rmax + skin
+    lo, dims, start, order, cidx = bin_particles(pos, st, n, cell)
+    while True:
+        nb = np.empty((n, width), dtype=np.int64)
+        nbc = np.zeros(n, dtype=np.int64)
+        need = fill_neighbours(pos, rad, cidx, dims, start, order, n, skin, nb, nbc)
+        if need <= width:
+            return nb, nbc
+        width = max(2 * width, need + 8)
+
+
+def brute_force_neighbours(pos, rad, st, skin):
+    """Reference O(N^2) neighbour sets (for tests): list of sets."""
+    n = len(rad)
+    act = st < ST_LEFT
+    d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
+    rc = rad[:, None] + rad[None, :] + skin
+    m = (d < rc) & act[:, None] & act[None, :]
+    np.fill_diagonal(m, False)
+    return [set(np.nonzero(m[i])[0].tolist()) for i in range(n)]

@@ -1,0 +1,401 @@
+"""The Simulator: a scene's machine, particles, feed and counters, advanced by the numba kernels.
+
+Data flow: Scene (validated) -> Simulator (state arrays, kernels) -> reports and snapshots. The Python
+loop only schedules: it runs the compiled kernel for as many steps as fit before the next feed time,
+report time or snapshot, then inserts due particles, drains the kernel's events (deck crossings, exits,
+lost particles), drops particles that have left and checks the particle invariant at every report.
+Live changes (``set_param``) go through the same Scene validation as the scene file.
+"""
+import math
+import time
+
+import numpy as np
+
+from .contact import contact_time, zeta_from_restitution
+from .counting import Counter, check_invariant
+from .feed import ContinuousFeeder, FeedError, batch_positions, beverloo_rate, package_radii
+from .forces import (P_DT, P_G, P_GEOM, P_H, P_INLET, P_KP, P_KW, P_LEVELS, P_LIMIT, P_MUP, P_MUW,
+                     P_OUTH, P_OUTHALF, P_OUTN, P_RMAX, P_ROT, P_SIZE, P_SKIN, P_TUBE, P_VREG, P_ZP, P_ZTOP,
+                     P_ZW)
+from .geometry import (EV_CROSS, EV_EXIT, LOST_REASONS, ST_FALLING, ST_LEFT, Geometry)
+from .integrate import (INTEGRATOR_POSITION_VERLET, INTEGRATOR_VELOCITY_VERLET, S_MAX_OVERLAP, S_REBUILDS,
+                        S_SIZE, S_STEPS, run_chunk)
+from .kinematics import MachineMotion
+from .scene import Scene, SceneError
+from .state import ParticleState
+
+FEED_RETRY_S = 1e-3      # a delayed insertion is retried this much later [s]
+MAX_CHUNK_STEPS = 5000   # keeps progress and events responsive
+
+
+class SimulationFault(RuntimeError):
+    """A numerical fault the run cannot continue from."""
+
+
+class Simulator:
+    """One run of a scene.
+
+    Args:
+        scene: a validated tsm_sim.scene.Scene.
+        seed: overrides ``solver.seed`` when given.
+    """
+
+    def __init__(self, scene, seed=None):
+        if seed is not None:
+            scene = scene.with_changes({"solver.seed": int(seed)})
+        self.scene = scene
+        self.geometry = Geometry.from_scene(scene)
+        self.motion = MachineMotion(scene["machine.speed_rpm"], scene["machine.alpha_deg"],
+                                    scene["machine.beta_deg"], scene["machine.eccentricity_m"],
+                                    scene["machine.plate_u_m"], scene["machine.plate_e_m"],
+                                    scene["machine.ramp_time_s"], scene["machine.phase0_rad"])
+        self.rng = np.random.default_rng(scene["solver.seed"])
+        self.state = ParticleState()
+        self.counter = Counter(self.geometry.levels)
+        self.t = 0.0
+        self.steps = 0
+        self.particle_steps = 0
+        self.rebuilds = 0
+        self.max_overlap_ratio = 0.0
+        self.kernel_time = 0.0
+        self.pid_radius = []
+        self.pid_cls = []
+        self.series = []
+        self.paused = False
+        self._nb_width = 32
+        self._stats = np.zeros(S_SIZE)
+        self._ev_n = np.zeros(1, dtype=np.int64)
+        self._alloc_events(4096)
+        init = np.asarray(scene["particles.initial"], dtype=np.float64).reshape(-1, 7)
+        self.package = (package_radii(np.asarray(scene["particles.radii_mm"]) * 1e-3, scene["particles.counts"],
+                                      self.rng) if scene["feed.mode"] != "none" else np.zeros(0))
+        all_r = np.concatenate([init[:, 6], self.package])
+        if len(all_r) == 0:
+            raise SceneError("the scene has no particles: feed.mode = none and particles.initial = []")
+        self.r_min = float(all_r.min())
+        self.r_max = float(all_r.max())
+        self.prm = np.zeros(P_SIZE)
+        self.geo = self.geometry.table()
+        self._apply_contact_and_solver(scene)
+        self.feeder = None
+        self._next_feed_try = 0.0
+        if init.shape[0]:
+            self._add_initial(init)
+        mode = scene["feed.mode"]
+        if mode == "continuous":
+            self.feeder = ContinuousFeeder(self.package, self._feed_rate(scene),
+                                           scene["feed.nozzle_radius_mm"] * 1e-3,
+                                           self.geometry.z_top + scene["feed.nozzle_gap_m"],
+                                           math.sqrt(2 * scene["solver.gravity"] * scene["feed.drop_height_m"]),
+                                           self.rng)
+        elif mode == "batch":
+            self._add_batch()
+        self._next_report = 0.0
+        self.report()
+
+    # ------------------------------------------------------------------ set-up
+    def _alloc_events(self, cap):
+        self._ev_kind = np.zeros(cap, dtype=np.int64)
+        self._ev_pid = np.zeros(cap, dtype=np.int64)
+        self._ev_lev = np.zeros(cap, dtype=np.int64)
+        self._ev_t = np.zeros(cap)
+        self._ev_pos = np.zeros((cap, 3))
+
+    def _feed_rate(self, scene):
+        if not scene["feed.rate_from_nozzle"]:
+            return scene["feed.rate"]
+        d_mean = 2.0 * float(np.mean(self.package)) if len(self.package) else 2.0 * self.r_min
+        try:
+            return beverloo_rate(scene["feed.nozzle_radius_mm"] * 1e-3, d_mean)
+        except FeedError as exc:
+            raise SceneError(str(exc)) from None
+
+    def contact_times(self, scene=None):
+        """Contact times [s] of the lightest particle-particle and particle-wall pairs."""
+        scene = scene or self.scene
+        m_min = scene["particles.density"] * 4.0 / 3.0 * math.pi * self.r_min ** 3
+        tpp = contact_time(scene["contact.particle.stiffness"], m_min / 2, scene["contact.particle.restitution"])
+        tpw = contact_time(scene["contact.wall.stiffness"], m_min, scene["contact.wall.restitution"])
+        return tpp, tpw
+
+    def _time_step(self, scene):
+        """The step for ``scene``: automatic t_c / divisor, or the user's, refused above t_c / 10."""
+        tc = min(self.contact_times(scene))
+        dt = scene["solver.dt"]
+        if dt == 0.0:
+            return tc / scene["solver.dt_divisor"], tc
+        if dt > tc / 10.0:
+            raise SceneError(f"solver.dt = {dt:g} s is too large: the lightest contact lasts t_c = {tc:.4g} s "
+                             f"(contact.*.stiffness, particles.density, smallest radius {self.r_min * 1e3:g} mm) "
+                             f"and the step may be at most t_c/10 = {tc / 10:.4g} s; use 0 for automatic "
+                             f"(t_c/solver.dt_divisor)")
+        return dt, tc
+
+    def _apply_contact_and_solver(self, scene):
+        dt, tc = self._time_step(scene)
+        p = self.prm
+        old_dt = p[P_DT]
+        p[P_DT] = dt
+        p[P_G] = scene["solver.gravity"]
+        p[P_KP] = scene["contact.particle.stiffness"]
+        p[P_ZP] = zeta_from_restitution(scene["contact.particle.restitution"])
+        p[P_MUP] = scene["contact.particle.friction"]
+        p[P_KW] = scene["contact.wall.stiffness"]
+        p[P_ZW] = zeta_from_restitution(scene["contact.wall.restitution"])
+        p[P_MUW] = scene["contact.wall.friction"]
+        p[P_VREG] = scene["contact.slip_speed"]
+        p[P_LIMIT] = 1.0 if scene["contact.limit_force"] else 0.0
+        p[P_SKIN] = scene["solver.skin_ratio"] * self.r_min
+        g = self.geometry
+        p[P_H] = g.H
+        p[P_ZTOP] = g.z_top
+        p[P_INLET] = g.inlet_radius
+        p[P_TUBE] = scene["geometry.inlet_tube_height_m"]
+        p[P_OUTH] = g.outlet_height
+        p[P_OUTN] = g.outlets
+        p[P_OUTHALF] = g.outlet_half_width
+        p[P_GEOM] = 1.0 if scene["mesh.model"] == "geometric" else 0.0
+        p[P_ROT] = 1.0 if (p[P_MUP] > 0.0 or p[P_MUW] > 0.0) else 0.0
+        p[P_RMAX] = self.r_max
+        p[P_LEVELS] = g.levels
+        self.dt = dt
+        self.t_contact = tc
+        self.integrator = (INTEGRATOR_POSITION_VERLET if scene["solver.integrator"] == "position_verlet"
+                           else INTEGRATOR_VELOCITY_VERLET)
+        if old_dt and old_dt != dt:
+            self.state.reset_prev(dt, p[P_G])
+
+    def _new_pids(self, radii):
+        radii = np.asarray(radii, dtype=np.float64).reshape(-1)
+        pid = np.arange(len(self.pid_radius), len(self.pid_radius) + len(radii))
+        cls = self.geometry.target_level(radii)
+        self.pid_radius.extend(radii.tolist())
+        self.pid_cls.extend(cls.tolist())
+        return pid, cls
+
+    def _level_of(self, z_l):
+        g = self.geometry
+        return np.clip(np.floor((z_l - g.z[0]) / g.H), 0, g.levels - 1).astype(np.int64)
+
+    def _add_initial(self, init):
+        r, A, rd, Ad, _ = self.motion.frame(self.t)
+        ql = (init[:, :3] - r) @ A.T
+        pid, cls = self._new_pids(init[:, 6])
+        self.state.append(init[:, :3], init[:, 3:6], init[:, 6], self.scene["particles.density"],
+                          self._level_of(ql[:, 2]), cls, pid, self.dt, self.prm[P_G])
+
+    def _add_batch(self):
+        g = self.geometry
+        try:
+            ql = batch_positions(self.package, g.z[-1], g.H, g.radius[-1], self.rng)
+        except FeedError as exc:
+            raise SceneError(str(exc)) from None
+        r, A, rd, Ad, _ = self.motion.frame(self.t)
+        qg = r + ql @ A          # A^T q_l, row-wise
+        vg = rd + ql @ Ad        # d/dt (A^T) q_l: at rest relative to the vessel
+        pid, cls = self._new_pids(self.package)
+        self.state.append(qg, vg, self.package, self.scene["particles.density"], g.levels - 1, cls, pid, self.dt, self.prm[P_G])
+
+    # ------------------------------------------------------------------ counts
+    @property
+    def fed(self):
+        return len(self.pid_radius)
+
+    @property
+    def in_machine(self):
+        return int(np.count_nonzero(self.state.st < ST_LEFT))
+
+    @property
+    def delayed(self):
+        return self.feeder.delayed if self.feeder else 0
+
+    def present_per_level(self):
+        """Particles in the machine per level (M,), level 1 first."""
+        s = self.state
+        return np.bincount(s.lev[s.st < ST_LEFT], minlength=self.geometry.levels)
+
+    def report(self):
+        """Check the invariant and append a row to the time series; returns the row."""
+        check_invariant(self.fed, self.in_machine, self.counter.left, self.counter.lost)
+        win = self.scene["solver.window_s"]
+        c, ci, has = self.counter.efficiency(self.t)
+        cw, ciw, hasw = self.counter.efficiency(self.t, win)
+        s, g, over, cross = self.counter.counts()
+        row = dict(t=self.t, efficiency=c, efficiency_window=cw, c_i=ci.tolist(), c_i_window=ciw.tolist(),
+                   sorted=s.tolist(), gangue=g.tolist(), crossings=cross.tolist(),
+                   present=self.present_per_level().tolist(), fed=self.fed, in_machine=self.in_machine,
+                   left=self.counter.left, lost=self.counter.lost, delayed=self.delayed)
+        self.series.append(row)
+        dt_rep = self.scene["solver.report_interval_s"]
+        self._next_report = (math.floor(self.t / dt_rep + 1e-6) + 1) * dt_rep
+        return row
+
+    # ------------------------------------------------------------------ stepping
+    def _feed(self):
+        f = self.feeder
+        if f is None or f.exhausted or self.t + 1e-12 < self._next_feed_try:
+            return
+        if f.due(self.t + 1e-12) <= f.fed:
+            return
+        s = self.state
+        act = s.st < ST_LEFT
+        new = f.insert(self.t + 1e-12, s.pos[act], s.rad[act])
+        if new:
+            p = np.array([n[0] for n in new])
+            v = np.array([n[1] for n in new])
+            r = np.array([n[2] for n in new])
+            pid, cls = self._new_pids(r)
+            s.append(p, v, r, self.scene["particles.density"], self.geometry.levels - 1, cls, pid, self.dt, self.prm[P_G])
+        self._next_feed_try = self.t + FEED_RETRY_S if f.due(self.t + 1e-12) > f.fed else 0.0
+
+    def _next_stop(self, t_end):
+        stops = [t_end, self._next_report]
+        f = self.feeder
+        if f is not None and not f.exhausted:
+            stops.append(max(f.next_due_time(), self._next_feed_try))
+        return min(stops)
+
+    def _drain_events(self):
+        n = int(self._ev_n[0])
+        for k in range(n):
+            kind = int(self._ev_kind[k])
+            pid = int(self._ev_pid[k])
+            lev = int(self._ev_lev[k]) + 1
+            t = float(self._ev_t[k])
+            if kind == EV_EXIT:
+                self.counter.record_exit(t, lev, self.pid_cls[pid])
+            elif kind == EV_CROSS:
+                self.counter.record_cross(t, lev + 1)
+            else:
+                self.counter.record_lost(dict(pid=pid, t=t, level=lev, reason=LOST_REASONS.get(kind, "unknown"),
+                                              position_vessel=self._ev_pos[k].tolist(),
+                                              radius=self.pid_radius[pid]))
+        self._ev_n[0] = 0
+        return n
+
+    def step_chunk(self, nsteps):
+        """Run the kernel for up to nsteps steps from the current time; returns the steps done."""
+        s = self.state
+        n = len(s)
+        if n == 0:
+            self.t += nsteps * self.dt
+            self.steps += nsteps
+            return nsteps
+        if len(self._ev_t) < 2 * n + 64:
+            self._alloc_events(4 * n + 64)
+        mach = self.motion.packed()
+        t0 = time.perf_counter()
+        self._nb_width = run_chunk(nsteps, self.t, self.integrator, s.pos, s.vel, s.omg, s.frc, s.trq, s.prev,
+                                   s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach, self.geo, self.prm,
+                                   self._ev_kind, self._ev_pid, self._ev_lev, self._ev_t, self._ev_pos,
+                                   self._ev_n, self._stats, self._nb_width)
+        self.kernel_time += time.perf_counter() - t0
+        done = int(self._stats[S_STEPS])
+        self.rebuilds += int(self._stats[S_REBUILDS])
+        self.max_overlap_ratio = max(self.max_overlap_ratio, float(self._stats[S_MAX_OVERLAP]))
+        self.t += done * self.dt
+        self.steps += done
+        self.particle_steps += done * n
+        if self._drain_events():
+            s.compact()
+        return done
+
+    def advance(self, duration, on_report=None):
+        """Advance by ``duration`` simulated seconds; ``on_report(row)`` is called at every report."""
+        t_end = self.t + duration
+        while self.t < t_end - 0.5 * self.dt:
+            self._feed()
+            t_stop = self._next_stop(t_end)
+            n = int(math.ceil((t_stop - self.t) / self.dt - 1e-9))
+            self.step_chunk(min(max(n, 1), MAX_CHUNK_STEPS))
+            if self.t >= self._next_report - 0.5 * self.dt:
+                row = self.report()
+                if on_report is not None:
+                    on_report(row)
+        self._feed()
+
+    # ------------------------------------------------------------------ live changes
+    LIVE_PREFIXES = ("machine.", "contact.", "feed.", "solver.", "mesh.")
+
+    def set_param(self, key, value):
+        """Validate and apply a live parameter change at the current time; returns the new Scene.
+
+        Raises SceneError (nothing changed) for an invalid value, a read-only key, or a change that
+        would make the time step too large.
+        """
+        from .scene import SPECS
+        spec = SPECS.get(key)
+        if spec is not None and spec.read_only:
+            raise SceneError(f"{key} is read-only: changing it needs a restart (reset with the new scene)")
+        new = self.scene.with_changes({key: value})
+        if key.startswith(("contact.", "solver.dt", "solver.gravity", "solver.skin", "mesh.model")):
+            self._time_step(new)   # refuses before anything changes
+        if key == "feed.rate" or key.startswith("feed.nozzle_radius") or key == "feed.rate_from_nozzle":
+            rate = self._feed_rate(new)
+            if self.feeder:
+                self.feeder.set_rate(rate, self.t)
+        self.scene = new
+        v = new[key]
+        m = self.motion
+        if key == "machine.speed_rpm":
+            m.set_speed_rpm(v, self.t)
+        elif key == "machine.alpha_deg":
+            m.set_alpha_deg(v, self.t)
+        elif key == "machine.beta_deg":
+            m.set_beta_deg(v, self.t)
+        elif key == "machine.eccentricity_m":
+            m.set_eccentricity_m(v, self.t)
+        elif key == "machine.ramp_time_s":
+            m.set_ramp_time_s(v)
+        elif key == "mesh.clearance_ratio" or key == "mesh.model":
+            self.geometry = Geometry.from_scene(new)
+            self.geo = self.geometry.table()
+        elif key == "feed.drop_height_m" and self.feeder:
+            self.feeder.speed = math.sqrt(2 * new["solver.gravity"] * v)
+        elif key == "feed.nozzle_gap_m" and self.feeder:
+            self.feeder.nozzle_z = self.geometry.z_top + v
+        elif key == "feed.nozzle_radius_mm" and self.feeder:
+            self.feeder.nozzle_radius = v * 1e-3
+        self._apply_contact_and_solver(new)
+        return new
+
+    # ------------------------------------------------------------------ output
+    def snapshot(self):
+        """Current state by particle id: dict with t, pid, position, velocity, angular_velocity (K_g)."""
+        s = self.state
+        act = s.st < ST_LEFT
+        return dict(t=self.t, pid=s.pid[act].copy(), position=s.pos[act].copy(), velocity=s.vel[act].copy(),
+                    angular_velocity=s.omg[act].copy(), level=s.lev[act] + 1, falling=s.st[act] == ST_FALLING)
+
+    def summary(self, wall_time=None):
+        """The run summary (the ``tsm-sim run --json`` schema of architecture.md)."""
+        c, ci, has = self.counter.efficiency(self.t)
+        cw, ciw, hasw = self.counter.efficiency(self.t, self.scene["solver.window_s"])
+        s, g, over, cross = self.counter.counts()
+        present = self.present_per_level()
+        levels = []
+        for k in range(self.geometry.levels):
+            levels.append(dict(level=k + 1, sorted=int(s[k]), gangue=int(g[k]), oversize=int(over[k]),
+                               left=int(s[k] + g[k] + over[k]), efficiency=float(100.0 * ci[k]),
+                               has_data=bool(has[k]), efficiency_window=float(100.0 * ciw[k]),
+                               present=int(present[k]), deck_crossings=int(cross[k]) if k > 0 else 0))
+        wall = self.kernel_time if wall_time is None else wall_time
+        return dict(efficiency=float(c), efficiency_window=float(cw), window_s=self.scene["solver.window_s"],
+                    levels=levels, fed=self.fed, in_machine=self.in_machine, left=self.counter.left,
+                    lost=self.counter.lost, lost_events=self.counter.lost_events, delayed=self.delayed,
+                    sim_time=self.t, wall_time=wall, kernel_time=self.kernel_time, steps=self.steps,
+                    particle_steps=self.particle_steps,
+                    particle_steps_per_s=self.particle_steps / wall if wall > 0 else 0.0,
+                    dt=self.dt, contact_time=self.t_contact, neighbour_builds=self.rebuilds,
+                    max_overlap_ratio=self.max_overlap_ratio, seed=self.scene["solver.seed"],
+                    parameters=self.scene.as_flat_dict(), series=self.series)
+
+
+def warm_up():
+    """Compile (or load from the numba cache) the kernels on a two-particle scene; returns seconds."""
+    t0 = time.perf_counter()
+    scene = Scene.from_dict({"feed.mode": "none", "machine.speed_rpm": 10.0,
+                             "particles.initial": [0.0, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01,
+                                                   0.021, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01]})
+    Simulator(scene).step_chunk(2)
+    return time.perf_counter() - t0

@@ -1,0 +1,78 @@
+"""Particle state, struct-of-arrays: one contiguous float64/int64 array per field.
+
+Only particles still in the machine are held (the working set); a particle that leaves or is lost is
+dropped at the next compaction, and its id, radius and fate stay in the simulator's records.
+"""
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from .geometry import ST_LEFT, ST_NORMAL
+
+
+@dataclass
+class ParticleState:
+    """Working arrays for N particles (all inertial frame K_g).
+
+    Attributes:
+        pos (N, 3) [m]; vel (N, 3) [m/s]; omg (N, 3) angular velocity [rad/s];
+        frc (N, 3) [N] and trq (N, 3) [N m] at the current positions (velocity Verlet);
+        prev (N, 3) [m]: position one step earlier (position Verlet);
+        rad (N,) [m]; mass (N,) [kg]; inv_i (N,) 1/I with I = 2/5 m r^2 [1/(kg m^2)];
+        lev (N,) level index, 0-based; st (N,) state (tsm_sim.geometry.ST_*); pid (N,) particle id;
+        cls (N,) target level, 1-based (size class).
+    """
+    pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    vel: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    omg: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    frc: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    trq: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    prev: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    mass: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    inv_i: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lev: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    st: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    pid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    cls: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    def __len__(self):
+        return len(self.rad)
+
+    def append(self, pos, vel, rad, density, level, cls, pid, dt, gravity):
+        """Add particles at rest in spin. pos, vel (k, 3); rad (k,) [m]; density [kg/m^3];
+        level (k,) 0-based; cls (k,) 1-based target level; pid (k,); dt [s] and gravity [m/s^2]
+        seed ``prev`` (see reset_prev)."""
+        pos = np.atleast_2d(np.asarray(pos, dtype=np.float64))
+        vel = np.atleast_2d(np.asarray(vel, dtype=np.float64))
+        rad = np.asarray(rad, dtype=np.float64).reshape(-1)
+        mass = density * 4.0 / 3.0 * np.pi * rad ** 3
+        k = len(rad)
+        new = dict(pos=pos, vel=vel, omg=np.zeros((k, 3)), frc=np.zeros((k, 3)), trq=np.zeros((k, 3)),
+                   prev=self._history(pos, vel, dt, gravity), rad=rad, mass=mass, inv_i=1.0 / (0.4 * mass * rad ** 2),
+                   lev=np.broadcast_to(np.asarray(level, dtype=np.int64), (k,)).copy(),
+                   st=np.full(k, ST_NORMAL, dtype=np.int64),
+                   pid=np.asarray(pid, dtype=np.int64).reshape(-1),
+                   cls=np.asarray(cls, dtype=np.int64).reshape(-1))
+        for f in fields(self):
+            setattr(self, f.name, np.ascontiguousarray(np.concatenate([getattr(self, f.name), new[f.name]])))
+
+    def compact(self):
+        """Drop particles that have left or are lost; returns how many were dropped."""
+        keep = self.st < ST_LEFT
+        dropped = int(len(keep) - keep.sum())
+        if dropped:
+            for f in fields(self):
+                setattr(self, f.name, np.ascontiguousarray(getattr(self, f.name)[keep]))
+        return dropped
+
+    @staticmethod
+    def _history(pos, vel, dt, gravity):
+        """Position one step back, x - h v + h^2/2 g: position Verlet then follows a free flight exactly."""
+        prev = pos - dt * vel
+        prev[:, 2] -= 0.5 * dt * dt * gravity
+        return prev
+
+    def reset_prev(self, dt, gravity):
+        """Re-seed the position-Verlet history (at the start and after a time-step change)."""
+        self.prev = self._history(self.pos, self.vel, dt, gravity)
