@@ -20,7 +20,7 @@ tsm_sim:
       base_height_m: 0.05      # h0: level 1's floor above O' [m]
       level_height_m: 0.20     # H [m]
       inlet_radius_m: 0.10     # central inlet in the lid [m]
-      inlet_tube_height_m: 0.2      # feed tube above the inlet (not in the paper): particles that bounce up stay in
+      inlet_tube_height_m: 0.3 # capped feed tube on the inlet, the nozzle inside it (not in the paper)
       outlets_per_level: 2     # at phi' = 0 and 180 deg
       outlet_width_deg: 20.0   # angular width of each outlet [deg]
       outlet_height_m: 0.06    # outlet height above the deck [m]

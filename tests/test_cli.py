@@ -25,6 +25,9 @@ BATCH = str(ROOT / "config" / "paper_batch.yaml")
 def run_cli(*args, cwd=ROOT, timeout=300):
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    # these runs have a few particles: numba's thread barriers per step would dominate, and on a busy
+    # machine they stall for a time slice each (a 0.2 s run then takes a minute instead of a second)
+    env.setdefault("NUMBA_NUM_THREADS", "1")
     return subprocess.run([sys.executable, "-m", "tsm_sim.cli", "run", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
 

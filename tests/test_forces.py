@@ -195,3 +195,13 @@ def test_lid_inlet_and_tube(sim):
     # above the lid inside the feed tube, touching its wall: pushed back to the axis
     f, *_ = _mc(sim, g.inlet_radius - 0.009, 0.0, g.z_top + 0.05, r, top)
     assert f[0] == pytest.approx(-1e5 * 0.001)
+
+
+def test_feed_tube_cap(sim):
+    g = Geometry.from_scene(sim.scene)
+    top = g.levels - 1
+    h = sim.scene["geometry.inlet_tube_height_m"]
+    f, *_ = _mc(sim, 0.0, 0.0, g.z_top + h - 0.009, 0.01, top)
+    assert f[2] == pytest.approx(-1e5 * 0.001)           # the cap pushes it back down
+    f, kk2, st, ev = _mc(sim, 0.0, 0.0, g.z_top + h + 0.001, 0.01, top)
+    assert st == ST_LOST                                  # above the cap: escaped, reported

@@ -26,7 +26,7 @@ TABLE = {
     "geometry.base_height_m": ("double", 0.05, 0.0, 1.0),
     "geometry.level_height_m": ("double", 0.20, 0.05, 2.0),
     "geometry.inlet_radius_m": ("double", 0.10, 0.02, 1.0),
-    "geometry.inlet_tube_height_m": ("double", 0.2, 0.0, 2.0),
+    "geometry.inlet_tube_height_m": ("double", 0.3, 0.0, 2.0),
     "geometry.outlets_per_level": ("integer", 2, 1, 8),
     "geometry.outlet_width_deg": ("double", 20.0, 1.0, 90.0),
     "geometry.outlet_height_m": ("double", 0.06, 0.01, 1.0),

@@ -195,8 +195,10 @@ def machine_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
         if dzl > 0.0 and rho2 > R * R:
             return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_LID, 0.0
         inlet = prm[P_INLET]
-        if dzl > 0.0 and dzl < prm[P_TUBE]:
-            # feed tube: a thin cylinder of radius inlet standing on the lid, contact from either side
+        tube = prm[P_TUBE]
+        if dzl > 0.0 and dzl < tube:
+            # feed tube: a thin cylinder of radius inlet standing on the lid, contact from either side,
+            # closed by a cap at its top (the feed hopper's outlet, above the nozzle)
             rho = math.sqrt(rho2)
             dr = rho - inlet
             if abs(dr) < rad and rho > 0.0:
@@ -204,6 +206,12 @@ def machine_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
                 a, b, c, d, e, f, o = surface_contact(s * x, s * y, 0.0, abs(dr), rad, m,
                                                       vx, vy, vz, wx, wy, wz, prm)
                 fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+            dcap = tube - dzl
+            if dcap < rad and dr < 0.0:
+                a, b, c, d, e, f, o = surface_contact(0.0, 0.0, -dcap, dcap, rad, m, vx, vy, vz, wx, wy, wz, prm)
+                fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+        elif tube > 0.0 and dzl >= tube and rho2 < inlet * inlet:
+            return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_CEILING, 1.0
         if abs(dzl) < rad:
             if rho2 >= inlet * inlet:
                 a, b, c, d, e, f, o = surface_contact(0.0, 0.0, dzl, abs(dzl), rad, m, vx, vy, vz, wx, wy, wz, prm)

@@ -126,9 +126,9 @@ def _build_specs() -> list[ParamSpec]:
         _d("geometry.base_height_m", 0.05, 0.0, 1.0, "m", "height h0 of level 1's floor above O' [m]"),
         _d("geometry.level_height_m", 0.20, 0.05, 2.0, "m", "level height H [m]"),
         _d("geometry.inlet_radius_m", 0.10, 0.02, 1.0, "m", "radius of the lid's central inlet [m]"),
-        _d("geometry.inlet_tube_height_m", 0.2, 0.0, 2.0, "m",
-           "height of the feed tube above the inlet [m] (keeps particles that bounce up through the "
-           "inlet in the machine; 0 = no tube)"),
+        _d("geometry.inlet_tube_height_m", 0.3, 0.0, 2.0, "m",
+           "height of the capped feed tube standing on the inlet [m]; the nozzle is inside it, and it "
+           "keeps particles that bounce up through the inlet in the machine; 0 = open inlet"),
         _i("geometry.outlets_per_level", 2, 1, 8, "",
            "outlet openings per level (count), equally spaced from phi'=0 in K_l"),
         _d("geometry.outlet_width_deg", 20.0, 1.0, 90.0, "deg", "angular width of each outlet [deg]"),
@@ -388,6 +388,12 @@ def _check_cross(p: Mapping[str, Any]) -> None:
     if not nozzle > max(r_mm):
         raise SceneError(f"feed.nozzle_radius_mm = {nozzle} must be > the largest "
                          f"particles.radii_mm = {max(r_mm)} (a particle must fit the nozzle)")
+    tube, gap = p["geometry.inlet_tube_height_m"], p["feed.nozzle_gap_m"]
+    need = gap + 9.0 * max(r_mm) * 1e-3
+    if tube > 0.0 and not tube >= need:
+        raise SceneError(f"geometry.inlet_tube_height_m = {tube} is too low for the nozzle inside it: "
+                         f"feed.nozzle_gap_m = {gap} plus the nozzle queue of 9 radii of the largest "
+                         f"particle needs at least {need:.3f} m (or 0 for an open inlet)")
     if p["solver.dt"] < 0.0:  # the range already refuses it; kept so the rule is written down
         raise SceneError(f"solver.dt = {p['solver.dt']} must be 0 (automatic) or positive")
 

@@ -9,6 +9,7 @@ Live changes (``set_param``) go through the same Scene validation as the scene f
 import math
 import time
 
+import numba
 import numpy as np
 
 from .contact import contact_time, zeta_from_restitution
@@ -26,6 +27,10 @@ from .state import ParticleState
 
 FEED_RETRY_S = 1e-3      # a delayed insertion is retried this much later [s]
 MAX_CHUNK_STEPS = 5000   # keeps progress and events responsive
+# Below this many particles one thread is faster: each step crosses two parallel regions, and their
+# barriers cost more than the split saves (paper scene, ~1,300 particles, 15 s: 40.3 s wall with one
+# thread, 44.9 s with two; see README). Results are identical either way.
+PARALLEL_MIN_PARTICLES = 4000
 
 
 class SimulationFault(RuntimeError):
@@ -62,6 +67,7 @@ class Simulator:
         self.pid_cls = []
         self.series = []
         self.paused = False
+        self.max_threads = numba.config.NUMBA_NUM_THREADS
         self._nb_width = 32
         self._stats = np.zeros(S_SIZE)
         self._ev_n = np.zeros(1, dtype=np.int64)
@@ -227,7 +233,7 @@ class Simulator:
                    left=self.counter.left, lost=self.counter.lost, delayed=self.delayed)
         self.series.append(row)
         dt_rep = self.scene["solver.report_interval_s"]
-        self._next_report = (math.floor(self.t / dt_rep + 1e-6) + 1) * dt_rep
+        self._next_report = (math.floor((self.t + 0.5 * self.dt) / dt_rep) + 1) * dt_rep
         return row
 
     # ------------------------------------------------------------------ stepping
@@ -284,6 +290,9 @@ class Simulator:
         if len(self._ev_t) < 2 * n + 64:
             self._alloc_events(4 * n + 64)
         mach = self.motion.packed()
+        threads = 1 if n < PARALLEL_MIN_PARTICLES else self.max_threads
+        if numba.get_num_threads() != threads:
+            numba.set_num_threads(threads)
         t0 = time.perf_counter()
         self._nb_width = run_chunk(nsteps, self.t, self.integrator, s.pos, s.vel, s.omg, s.frc, s.trq, s.prev,
                                    s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach, self.geo, self.prm,
