@@ -17,10 +17,10 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/tsm-sim run $(SCENE) --json run_summary.json
+	$(VENV)/bin/tsm-sim run $(SCENE) --json run_summary.json --plot run_efficiency.png
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
 clean:
-	rm -rf $(VENV) build *.egg-info run_summary.json
+	rm -rf $(VENV) build *.egg-info run_summary.json run_efficiency.png

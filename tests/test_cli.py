@@ -249,3 +249,10 @@ def test_seed_option_overrides_solver_seed(tmp_path):
     assert ja["fed"] == jb["fed"] and ja["delayed"] == jb["delayed"]
     assert ja["in_machine"] == jb["in_machine"] and ja["steps"] == jb["steps"]
     assert 7 - 5 <= ja["fed"] <= math.floor(147 * 0.05) == 7
+
+
+def test_plot_written(tmp_path):
+    png = tmp_path / "c.png"
+    proc = run_cli(TWO, "--duration", "0.05", "--quiet", "--plot", str(png))
+    assert proc.returncode == 0, proc.stderr
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

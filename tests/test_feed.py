@@ -16,7 +16,7 @@ from tsm_sim import feed as feed_module
 from tsm_sim.scene import Scene
 
 ROOT = Path(__file__).resolve().parents[1]
-PAPER_RADII = np.array([10.0, 12.0, 14.0, 16.0, 18.0]) * 1e-3
+PAPER_RADII = np.array([10.0, 12.0, 14.0, 16.0, 18.0]) / 1000.0  # as the simulator converts mm
 PAPER_COUNTS = [1210, 832, 611, 467, 363]
 # a crowded exit may queue the new particle up to this many radii higher inside the nozzle (feed.py)
 QUEUE_DEPTH = getattr(feed_module, "QUEUE_DEPTH", 0.0)
@@ -462,6 +462,6 @@ def test_simulator_fed_radii_follow_package_order(paper_run):
     s = sim.state
     np.testing.assert_array_equal(s.rad, fed[s.pid])
     # the package is seeded by solver.seed: the same scene gives the same order
-    again = package_radii(np.asarray(sim.scene["particles.radii_mm"]) * 1e-3, sim.scene["particles.counts"],
+    again = package_radii(np.asarray(sim.scene["particles.radii_mm"]) / 1000.0, sim.scene["particles.counts"],
                           np.random.default_rng(sim.scene["solver.seed"]))
     np.testing.assert_array_equal(again, sim.package)

@@ -205,3 +205,16 @@ def test_feed_tube_cap(sim):
     assert f[2] == pytest.approx(-1e5 * 0.001)           # the cap pushes it back down
     f, kk2, st, ev = _mc(sim, 0.0, 0.0, g.z_top + h + 0.001, 0.01, top)
     assert st == ST_LOST                                  # above the cap: escaped, reported
+
+
+def test_size_class_and_deck_rule_agree_at_the_boundary(sim):
+    """r = w exactly (mm values converted the same way): class k, and deck k does not let it pass."""
+    g = Geometry.from_scene(sim.scene)
+    for k in range(1, g.levels):
+        w = g.half_width[k]
+        assert w == float(sim.scene["mesh.half_width_mm"][k - 1]) / 1000.0
+        assert g.target_level(np.array([w]))[0] == k + 1
+        assert not reduced_hole_passes(0.0, 0.0, w, sim.geo, k)
+        below = np.nextafter(w, 0.0)
+        assert g.target_level(np.array([below]))[0] == k and reduced_hole_passes(0.0, 0.0, below, sim.geo, k)
+    assert g.target_level(np.array([0.013]))[0] == 3          # a literal 0.013 m is the 13 mm class

@@ -1,7 +1,7 @@
 """``tsm-sim``: the headless command line.
 
     tsm-sim run SCENE.yaml [--duration S] [--seed N] [--set key=value ...] [--json PATH]
-                           [--states PATH.npz --state-every S]
+                           [--states PATH.npz --state-every S] [--plot PATH.png]
 
 Bad input (scene file, --set values, options) exits with code 2 and one clear line, no traceback.
 A run in which particles were lost (a numerical fault) reports each one and exits with code 3.
@@ -66,6 +66,7 @@ def build_parser():
     r.add_argument("--states", metavar="PATH.npz", help="write particle states (inertial frame) as npz")
     r.add_argument("--state-every", type=_positive, default=0.1, metavar="S",
                    help="interval of the --states snapshots [s] (default 0.1)")
+    r.add_argument("--plot", metavar="PATH.png", help="write a PNG of c(t), c_i(t) and the counts per level")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no table")
     return p
 
@@ -135,6 +136,7 @@ def cmd_run(args):
     try:
         _check_writable("--json", args.json)
         _check_writable("--states", args.states)
+        _check_writable("--plot", args.plot)
         overrides = dict(parse_set_argument(s) for s in args.set)
         scene = Scene.from_file(args.scene, overrides)
         jit_time = warm_up()
@@ -175,6 +177,9 @@ def cmd_run(args):
                 json.dump(summary, fh, indent=1)
         if args.states:
             _write_states(args.states, snaps, sim)
+        if args.plot:
+            from .plots import plot_series
+            plot_series(summary["series"], args.plot, title=f"{args.scene}, seed {summary['seed']}")
     except OSError as exc:
         sys.stderr.write(f"tsm-sim: error: cannot write the output: {exc}\n")
         return EXIT_BAD_INPUT

@@ -40,7 +40,11 @@ def beverloo_rate(nozzle_radius_m, mean_diameter_m):
     d = 1.4 * mean_diameter_m
     top = 2.0 * nozzle_radius_m - d
     ref = 2.0 * PAPER_NOZZLE_RADIUS - d
-    if top <= 0.0:
+    if ref <= 0.0:
+        raise FeedError(f"feed.rate_from_nozzle: particles of mean diameter {mean_diameter_m * 1e3:.1f} mm do not "
+                        f"flow through the paper's 30 mm radius anchor nozzle (Beverloo needs 60 mm > 1.4 d); "
+                        f"give feed.rate instead")
+    if top <= 1e-12 * ref:
         raise FeedError(f"feed.nozzle_radius_mm = {nozzle_radius_m * 1e3:g}: a nozzle of diameter "
                         f"{2 * nozzle_radius_m * 1e3:g} mm does not flow particles of mean diameter "
                         f"{mean_diameter_m * 1e3:.1f} mm (Beverloo needs D > 1.4 d = {d * 1e3:.1f} mm)")

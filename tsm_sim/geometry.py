@@ -102,7 +102,7 @@ class Geometry:
         H = scene["geometry.level_height_m"]
         z = h0 + H * np.arange(m, dtype=np.float64)
         w = np.zeros(m)
-        w[1:] = np.array(scene["mesh.half_width_mm"], dtype=np.float64) * 1e-3
+        w[1:] = np.array(scene["mesh.half_width_mm"], dtype=np.float64) / 1000.0  # exact: 13.0 / 1000.0 == 0.013
         g = w / scene["mesh.w_over_g"]
         b = w * scene["mesh.clearance_ratio"]
         n = np.zeros(m, dtype=np.int64)

@@ -27,9 +27,10 @@ from .state import ParticleState
 
 FEED_RETRY_S = 1e-3      # a delayed insertion is retried this much later [s]
 MAX_CHUNK_STEPS = 5000   # keeps progress and events responsive
-# Below this many particles one thread is faster: each step crosses two parallel regions, and their
-# barriers cost more than the split saves (paper scene, ~1,300 particles, 15 s: 40.3 s wall with one
-# thread, 44.9 s with two; see README). Results are identical either way.
+# Below this many particles the kernels run on one thread: each step crosses two parallel regions, and
+# at the paper scene's ~1,300 particles their barriers eat the gain (bench.paper_scene, 15 s simulated:
+# 38.7 s wall on one thread, 38.1 s on two, idle machine), while on a loaded machine every barrier waits
+# for a time slice and two threads ran 5-15 times slower. Results are identical either way.
 PARALLEL_MIN_PARTICLES = 4000
 
 
@@ -73,7 +74,7 @@ class Simulator:
         self._ev_n = np.zeros(1, dtype=np.int64)
         self._alloc_events(4096)
         init = np.asarray(scene["particles.initial"], dtype=np.float64).reshape(-1, 7)
-        self.package = (package_radii(np.asarray(scene["particles.radii_mm"]) * 1e-3, scene["particles.counts"],
+        self.package = (package_radii(np.asarray(scene["particles.radii_mm"]) / 1000.0, scene["particles.counts"],
                                       self.rng) if scene["feed.mode"] != "none" else np.zeros(0))
         all_r = np.concatenate([init[:, 6], self.package])
         if len(all_r) == 0:
@@ -90,7 +91,7 @@ class Simulator:
         mode = scene["feed.mode"]
         if mode == "continuous":
             self.feeder = ContinuousFeeder(self.package, self._feed_rate(scene),
-                                           scene["feed.nozzle_radius_mm"] * 1e-3,
+                                           scene["feed.nozzle_radius_mm"] / 1000.0,
                                            self.geometry.z_top + scene["feed.nozzle_gap_m"],
                                            math.sqrt(2 * scene["solver.gravity"] * scene["feed.drop_height_m"]),
                                            self.rng)
@@ -112,7 +113,7 @@ class Simulator:
             return scene["feed.rate"]
         d_mean = 2.0 * float(np.mean(self.package)) if len(self.package) else 2.0 * self.r_min
         try:
-            return beverloo_rate(scene["feed.nozzle_radius_mm"] * 1e-3, d_mean)
+            return beverloo_rate(scene["feed.nozzle_radius_mm"] / 1000.0, d_mean)
         except FeedError as exc:
             raise SceneError(str(exc)) from None
 
@@ -364,7 +365,7 @@ class Simulator:
         elif key == "feed.nozzle_gap_m" and self.feeder:
             self.feeder.nozzle_z = self.geometry.z_top + v
         elif key == "feed.nozzle_radius_mm" and self.feeder:
-            self.feeder.nozzle_radius = v * 1e-3
+            self.feeder.nozzle_radius = v / 1000.0
         self._apply_contact_and_solver(new)
         return new
 
