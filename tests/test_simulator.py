@@ -129,3 +129,13 @@ def test_batch_and_stepped_scenes_run():
     st = Simulator(Scene.from_file("config/stepped.yaml"))
     st.advance(0.3)
     assert 40 <= st.fed <= 44 and st.counter.lost == 0
+
+
+def test_nan_is_a_reported_fault():
+    sc = still_machine([(0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01), (-0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01)])
+    sim = Simulator(sc)
+    sim.state.vel[1, 0] = np.nan
+    sim.advance(0.001)
+    s = sim.summary()
+    assert s["lost"] == 1 and s["lost_events"][0]["pid"] == 1 and "NaN" in s["lost_events"][0]["reason"]
+    assert s["fed"] == s["in_machine"] + s["left"] + s["lost"]

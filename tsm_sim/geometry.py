@@ -53,7 +53,6 @@ EV_LOST_CEILING = 5
 EV_LOST_DECK = 6
 EV_LOST_LID = 7
 EV_LOST_NAN = 8
-EV_LOST_OVERLAP = 9
 LOST_REASONS = {
     EV_LOST_WALL: "crossed the vessel wall outside an outlet",
     EV_LOST_FLOOR: "went through the solid floor of level 1",
@@ -61,7 +60,6 @@ LOST_REASONS = {
     EV_LOST_DECK: "went through the solid part of a deck",
     EV_LOST_LID: "fell off the lid outside the vessel",
     EV_LOST_NAN: "has a NaN or infinite position or velocity",
-    EV_LOST_OVERLAP: "overlaps another particle by more than its radius",
 }
 
 

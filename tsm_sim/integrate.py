@@ -191,7 +191,8 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
     st (state ST_*), pid (particle id) (N,) int64. mach: packed machine state (tsm_sim.kinematics);
     geo: per-level table (tsm_sim.geometry); prm: parameter vector (tsm_sim.forces).
     Events (crossings, exits, lost) are appended to ev_* (capacity len(ev_t)); the call returns early
-    when fewer than N free slots remain. frc/trq hold the forces of the current positions on return.
+    when fewer than N free slots remain. With velocity Verlet, frc/trq hold the forces of the current
+    positions on return (the next call's first half kick uses them); position Verlet recomputes them.
 
     Returns:
         the neighbour-list width to use next time; stats[S_*] are filled.

@@ -67,7 +67,6 @@ class Simulator:
         self.pid_radius = []
         self.pid_cls = []
         self.series = []
-        self.paused = False
         self.max_threads = numba.config.NUMBA_NUM_THREADS
         self._nb_width = 32
         self._stats = np.zeros(S_SIZE)
@@ -325,8 +324,6 @@ class Simulator:
         self._feed()
 
     # ------------------------------------------------------------------ live changes
-    LIVE_PREFIXES = ("machine.", "contact.", "feed.", "solver.", "mesh.")
-
     def set_param(self, key, value):
         """Validate and apply a live parameter change at the current time; returns the new Scene.
 
