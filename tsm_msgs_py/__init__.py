@@ -1,17 +1,18 @@
 """tsm_msgs_py: the message contract of the twin over standard ROS 2 types (see architecture.md).
 
-Topic names and frame ids are fixed here so the node, the monitor, the recorder and users' scripts
-agree; the converters between numpy arrays and messages follow with the ROS node (issue 5).
+Topic names, types, QoS, frame ids and array layouts live in :mod:`tsm_msgs_py.contract` (ROS-free) and
+are re-exported here; :mod:`tsm_msgs_py.convert` turns numpy arrays into messages and back (needs the
+ROS message packages); :mod:`tsm_msgs_py.definitions` builds the concatenated ros2msg definition texts
+that MCAP schemas need (reads the installed .msg files, no rclpy).
 """
-NODE_SIM = "tsm_sim"
-NODE_MONITOR = "tsm_monitor"
-FRAME_WORLD = "world"
-FRAME_VESSEL = "vessel"
-TOPIC_CLOCK = "/clock"
-TOPIC_MACHINE_POSE = "/tsm/machine_pose"
-TOPIC_PARTICLES = "/tsm/particles"
-TOPIC_LEVEL_COUNTS = "/tsm/level_counts"
-TOPIC_EFFICIENCY = "/tsm/efficiency"
-TOPIC_MACHINE_MARKERS = "/tsm/machine_markers"
-SERVICE_RESET = "/tsm_sim/reset"
-SERVICE_PAUSE = "/tsm_sim/pause"
+from .contract import (  # noqa: F401
+    BEST_EFFORT, COUNT_COLUMNS, COUNT_DIM_LABELS, COUNT_GANGUE, COUNT_PASSED, COUNT_PRESENT,
+    COUNT_SORTED, EFFICIENCY_DIM_LABELS, EFFICIENCY_ROWS, FRAME_VESSEL, FRAME_WORLD, NODE_MONITOR,
+    NODE_SIM, PARTICLE_DTYPE, PARTICLE_FIELDS, POINT_STEP, RELIABLE, SERVICE_PAUSE, SERVICE_RESET,
+    SERVICE_TYPE_PAUSE, SERVICE_TYPE_RESET, STATE_FALLING, STATE_IN_MACHINE, STATE_LEFT, STATE_LOST,
+    STATE_NAMES, TOPIC_CLOCK, TOPIC_EFFICIENCY, TOPIC_LEVEL_COUNTS, TOPIC_MACHINE_MARKERS,
+    TOPIC_MACHINE_POSE, TOPIC_PARTICLES, TOPICS, TRANSIENT_LOCAL, VOLATILE, TopicSpec,
+    efficiency_columns, message_class, pack_counts, pack_particles, particle_fields, qos_profile, split_sec,
+    topic_spec,
+)
+from .definitions import message_definition  # noqa: F401
