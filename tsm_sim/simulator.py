@@ -29,7 +29,7 @@ FEED_RETRY_S = 1e-3      # a delayed insertion is retried this much later [s]
 MAX_CHUNK_STEPS = 5000   # keeps progress and events responsive
 # Below this many particles the kernels run on one thread: each step crosses two parallel regions, and
 # at the paper scene's ~1,300 particles their barriers eat the gain (bench.paper_scene, 15 s simulated:
-# 38.7 s wall on one thread, 38.1 s on two, idle machine), while on a loaded machine every barrier waits
+# 38.7 / 41.9 s wall on one thread, 38.1 / 48.0 s on two, in two runs), while on a loaded machine every barrier waits
 # for a time slice and two threads ran 5-15 times slower. Results are identical either way.
 PARALLEL_MIN_PARTICLES = 4000
 
