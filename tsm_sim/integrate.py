@@ -69,7 +69,7 @@ def _machine_pass_one(i, pos, vv, ww, rad, mass, lev, st, r, A, rd, Ad, wl, geo,
 
 
 @njit(cache=True, parallel=True)
-def _pass_one(n, integrator, t, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, inv_i, lev, st,
+def _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, inv_i, lev, st,
               ref, evc, evx, ovl, r, A, rd, Ad, wl, geo, prm):
     """First pass of a step; returns (number of events flagged, number of particles past skin/2)."""
     h = prm[P_DT]
@@ -226,7 +226,7 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
         else:
             tm = t0 + s * h
         machine_at(mach, tm, r, A, rd, Ad, wl)
-        nev, moved = _pass_one(n, integrator, tm, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass,
+        nev, moved = _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass,
                                inv_i, lev, st, ref, evc, evx, ovl, r, A, rd, Ad, wl, geo, prm)
         if nev > 0:
             for i in range(n):
