@@ -62,3 +62,8 @@ tsm_sim:
       window_s: 5.0            # sliding window for the windowed efficiency [s]
       seed: 1
       real_time_factor: 0.0    # 0 = as fast as possible (headless); 1.0 = wall clock
+    publish:                   # the node's topics (tsm-sim node); rates per simulated second
+      pose_rate_hz: 30.0       # /tsm/machine_pose [Hz]
+      counts_rate_hz: 10.0     # /tsm/level_counts [Hz]
+      particles_rate_hz: 10.0  # /tsm/particles [Hz], built only while someone subscribes
+      markers_rate_hz: 10.0    # /tsm/machine_markers [Hz], 0 = once at start

@@ -62,6 +62,10 @@ TABLE = {
     "solver.window_s": ("double", 5.0, 0.1, 1000.0),
     "solver.seed": ("integer", 1, 0, 2**31 - 1),
     "solver.real_time_factor": ("double", 0.0, 0.0, 100.0),
+    "publish.pose_rate_hz": ("double", 30.0, 0.0, 1000.0),
+    "publish.counts_rate_hz": ("double", 10.0, 0.0, 1000.0),
+    "publish.particles_rate_hz": ("double", 10.0, 0.0, 1000.0),
+    "publish.markers_rate_hz": ("double", 10.0, 0.0, 1000.0),
 }
 
 

@@ -12,9 +12,12 @@ Layouts
   ``PARTICLE_DTYPE`` is that layout; point_step = ``PARTICLE_DTYPE.itemsize`` (one pad byte keeps
   every float32 4-byte aligned).
 * ``/tsm/level_counts`` (std_msgs/UInt32MultiArray): a (M, 4) table, row k = level k + 1, columns
-  ``COUNT_COLUMNS`` = sorted, gangue, present, passed; dims labelled ``COUNT_DIM_LABELS``.
+  ``COUNT_COLUMNS`` = sorted, gangue, present, passed; dims labelled ``COUNT_DIM_LABELS``. The type has
+  no header, so the simulated time rides in the layout's padding: data_offset = 2, data[0:2] = (sec,
+  nanosec); the table follows (MultiArrayLayout readers skip the padding).
 * ``/tsm/efficiency`` (std_msgs/Float64MultiArray): a (2, M + 1) table, rows ``EFFICIENCY_ROWS`` =
-  cumulative, window; columns c, c_1 .. c_M (``efficiency_columns(M)``); dims ``EFFICIENCY_DIM_LABELS``.
+  cumulative, window; columns c, c_1 .. c_M (``efficiency_columns(M)``); dims ``EFFICIENCY_DIM_LABELS``;
+  data_offset = 1, data[0] = the simulated time [s].
   Values are passed through unchanged (the simulator reports c in % and c_i as fractions; paper Eq. 23-24).
 """
 from __future__ import annotations
@@ -97,8 +100,9 @@ TOPICS = {
                                 TRANSIENT_LOCAL, 1, None,
                                 "efficiency c and c_i, cumulative and windowed (Eq. 23-24)"),
     TOPIC_MACHINE_MARKERS: TopicSpec(TOPIC_MACHINE_MARKERS, "visualization_msgs/msg/MarkerArray", RELIABLE,
-                                     TRANSIENT_LOCAL, 1, FRAME_VESSEL,
-                                     "vessel walls, decks and outlets for RViz / Foxglove"),
+                                     TRANSIENT_LOCAL, 1, FRAME_WORLD,
+                                     "vessel walls, decks and outlets for RViz / Foxglove, placed at the "
+                                     "machine pose (no tf needed)"),
 }
 
 

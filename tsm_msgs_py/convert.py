@@ -130,8 +130,14 @@ def _table(msg, dtype, ncols_default):
     return data[:rows * cols].reshape(rows, cols)
 
 
-def counts_to_msg(counts) -> UInt32MultiArray:
-    """(M, 4) counts (columns COUNT_COLUMNS, level 1 first) -> std_msgs/UInt32MultiArray, dims labelled."""
+def counts_to_msg(counts, stamp_sec=None) -> UInt32MultiArray:
+    """(M, 4) counts (columns COUNT_COLUMNS, level 1 first) -> std_msgs/UInt32MultiArray, dims labelled.
+
+    Args:
+        counts: the table. stamp_sec: simulated time [s] of the counts, or None. The type has no header,
+            so the time travels in the layout's padding: data_offset = 2 and data[0:2] = (sec, nanosec);
+            any reader that follows MultiArrayLayout skips it (see :func:`counts_stamp`).
+    """
     a = np.ascontiguousarray(counts)
     if a.ndim != 2 or a.shape[1] != len(COUNT_COLUMNS):
         raise ValueError(f"counts must be (M, {len(COUNT_COLUMNS)}), got {a.shape}")
@@ -139,8 +145,9 @@ def counts_to_msg(counts) -> UInt32MultiArray:
         raise ValueError("counts must be non-negative")
     msg = UInt32MultiArray()
     msg.layout.dim = _dims(COUNT_DIM_LABELS, a.shape)
-    msg.layout.data_offset = 0
-    msg.data = array.array("I", a.astype(np.uint32).tobytes())
+    pad = np.zeros(0, dtype=np.uint32) if stamp_sec is None else np.array(split_sec(stamp_sec), dtype=np.uint32)
+    msg.layout.data_offset = int(pad.size)
+    msg.data = array.array("I", np.concatenate([pad, a.astype(np.uint32).ravel()]).tobytes())
     return msg
 
 
@@ -149,12 +156,20 @@ def msg_to_counts(msg) -> np.ndarray:
     return _table(msg, np.uint32, len(COUNT_COLUMNS)).copy()
 
 
-def efficiency_to_msg(c_cum, ci_cum, c_win, ci_win) -> Float64MultiArray:
+def counts_stamp(msg):
+    """Simulated time [s] carried in a level_counts message's padding, None if it has none."""
+    if msg.layout.data_offset < 2:
+        return None
+    return float(msg.data[0]) + float(msg.data[1]) * 1e-9
+
+
+def efficiency_to_msg(c_cum, ci_cum, c_win, ci_win, stamp_sec=None) -> Float64MultiArray:
     """Efficiencies -> std_msgs/Float64MultiArray, rows (cumulative, window) x columns (c, c_1 .. c_M).
 
     Args:
         c_cum, c_win: overall efficiency c (paper Eq. 24); ci_cum, ci_win: per-level c_i (M,) (Eq. 23).
         Values are not rescaled; NaN is allowed where a level has no data.
+        stamp_sec: simulated time [s], or None; carried as padding (data_offset = 1, data[0] = t).
     """
     ci_cum = np.asarray(ci_cum, dtype=np.float64).reshape(-1)
     ci_win = np.asarray(ci_win, dtype=np.float64).reshape(-1)
@@ -165,9 +180,15 @@ def efficiency_to_msg(c_cum, ci_cum, c_win, ci_win) -> Float64MultiArray:
     table[1, 0], table[1, 1:] = c_win, ci_win
     msg = Float64MultiArray()
     msg.layout.dim = _dims(EFFICIENCY_DIM_LABELS, table.shape)
-    msg.layout.data_offset = 0
-    msg.data = array.array("d", table.tobytes())
+    pad = np.zeros(0) if stamp_sec is None else np.array([float(stamp_sec)])
+    msg.layout.data_offset = int(pad.size)
+    msg.data = array.array("d", np.concatenate([pad, table.ravel()]).tobytes())
     return msg
+
+
+def efficiency_stamp(msg):
+    """Simulated time [s] carried in an efficiency message's padding, None if it has none."""
+    return float(msg.data[0]) if msg.layout.data_offset >= 1 else None
 
 
 def msg_to_efficiency(msg) -> dict:
@@ -275,3 +296,47 @@ def machine_markers(radii_per_level, level_floor_z, level_height, inlet_radius, 
         ring.points = _ring(float(inlet_radius), z[-1] + H)
         out.markers.append(ring)
     return out
+
+
+def _quat_mul(a, b):
+    """Hamilton product of quaternions (x, y, z, w)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
+
+
+def _quat_rotate(q, v):
+    """Rotate vector v (3,) by the unit quaternion q (x, y, z, w)."""
+    x, y, z, w = q
+    u = np.array([x, y, z])
+    v = np.asarray(v, dtype=np.float64)
+    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
+
+
+def place_markers(markers: MarkerArray, position, quat_xyzw, frame_id=FRAME_WORLD, stamp_sec=None) -> MarkerArray:
+    """Move markers built in the vessel frame into ``frame_id`` at the vessel pose (in place).
+
+    The contract allows no tf2 messages, so viewers get the machine where it is: each marker's pose
+    becomes (R p + r, q_vessel * q_marker) for the vessel pose (r, q_vessel) of Eq. 6-7.
+
+    Args:
+        markers: MarkerArray in the vessel frame (machine_markers). position: r (3,) [m].
+        quat_xyzw: vessel orientation (x, y, z, w). stamp_sec: new header stamp [s], None keeps it.
+    Returns:
+        the same MarkerArray, now in frame_id and not frame-locked.
+    """
+    q = tuple(float(c) for c in np.asarray(quat_xyzw, dtype=np.float64).reshape(4))
+    r = np.asarray(position, dtype=np.float64).reshape(3)
+    t = stamp(stamp_sec) if stamp_sec is not None else None
+    for m in markers.markers:
+        p, o = m.pose.position, m.pose.orientation
+        pw = r + _quat_rotate(q, (p.x, p.y, p.z))
+        qw = _quat_mul(q, (o.x, o.y, o.z, o.w))
+        m.pose.position = Point(x=float(pw[0]), y=float(pw[1]), z=float(pw[2]))
+        m.pose.orientation = Quaternion(x=qw[0], y=qw[1], z=qw[2], w=qw[3])
+        m.header.frame_id = frame_id
+        m.frame_locked = False
+        if t is not None:
+            m.header.stamp = t
+    return markers

@@ -2,6 +2,7 @@
 
     tsm-sim run SCENE.yaml [--duration S] [--seed N] [--set key=value ...] [--json PATH]
                            [--states PATH.npz --state-every S] [--plot PATH.png]
+    tsm-sim node [SCENE.yaml] [--duration S] [--seed N] [--ros-args ...]
 
 Bad input (scene file, --set values, options) exits with code 2 and one clear line, no traceback.
 A run in which particles were lost (a numerical fault) reports each one and exits with code 3.
@@ -68,6 +69,13 @@ def build_parser():
                    help="interval of the --states snapshots [s] (default 0.1)")
     r.add_argument("--plot", metavar="PATH.png", help="write a PNG of c(t), c_i(t) and the counts per level")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    n = sub.add_parser("node", help="run the ROS 2 node tsm_sim (live parameters, topics, services)",
+                       epilog="Standard ROS arguments follow --ros-args, e.g. "
+                              "--ros-args -p machine.speed_rpm:=80.0 -r __ns:=/line1")
+    n.add_argument("scene", nargs="?", help="scene file (default: the paper's continuous scene)")
+    n.add_argument("--duration", type=_finite_nonneg,
+                   help="stop after this many simulated seconds (default: run until SIGINT/SIGTERM)")
+    n.add_argument("--seed", type=_seed, help="random seed (overrides solver.seed)")
     return p
 
 
@@ -194,10 +202,32 @@ def cmd_run(args):
     return EXIT_FAULT if summary["lost"] else 0
 
 
+def cmd_node(args, ros_args):
+    from .scene import Scene, SceneError
+    try:
+        scene = Scene.from_file(args.scene) if args.scene else Scene.defaults()
+        if args.seed is not None:
+            scene = scene.with_changes({"solver.seed": args.seed})
+        from .node import run_node
+        return run_node(scene, ros_args, args.duration)
+    except (SceneError, OSError) as exc:
+        sys.stderr.write(f"tsm-sim node: error: {exc}\n")
+        return EXIT_BAD_INPUT
+
+
 def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args = None
+    if "--ros-args" in argv:   # standard ROS arguments go to rclpy untouched
+        i = argv.index("--ros-args")
+        argv, ros_args = argv[:i], ["tsm-sim"] + argv[i:]
     args = build_parser().parse_args(argv)
     if args.command == "run":
+        if ros_args:
+            build_parser().error("--ros-args is only for 'tsm-sim node'")
         return cmd_run(args)
+    if args.command == "node":
+        return cmd_node(args, ros_args)
     return EXIT_BAD_INPUT
 
 

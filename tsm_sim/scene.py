@@ -187,6 +187,15 @@ def _build_specs() -> list[ParamSpec]:
         _i("solver.seed", 1, 0, 2**31 - 1, "", "random seed (no unit)"),
         _d("solver.real_time_factor", 0.0, 0.0, 100.0, "",
            "simulated over wall-clock time (dimensionless): 1.0 = wall clock, 0 = as fast as possible"),
+        _d("publish.pose_rate_hz", 30.0, 0.0, 1000.0, "Hz",
+           "rate of /tsm/machine_pose [1/s of simulated time]; 0 = off"),
+        _d("publish.counts_rate_hz", 10.0, 0.0, 1000.0, "Hz",
+           "rate of /tsm/level_counts [1/s of simulated time]; 0 = off"),
+        _d("publish.particles_rate_hz", 10.0, 0.0, 1000.0, "Hz",
+           "rate of /tsm/particles [1/s of simulated time], built only while someone subscribes; 0 = off"),
+        _d("publish.markers_rate_hz", 10.0, 0.0, 1000.0, "Hz",
+           "rate of /tsm/machine_markers [1/s of simulated time], the machine drawn in world at its pose; "
+           "0 = once at start"),
     ]
     out = []
     for spec in s:

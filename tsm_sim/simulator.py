@@ -324,23 +324,31 @@ class Simulator:
         self._feed()
 
     # ------------------------------------------------------------------ live changes
+    def check_changes(self, changes):
+        """Validate live changes {key: value} together without applying them; returns the new Scene.
+
+        Raises SceneError for an invalid value, a read-only key, or a change that would make the time
+        step too large or the feed rate impossible.
+        """
+        from .scene import SPECS
+        for key in changes:
+            spec = SPECS.get(key)
+            if spec is not None and spec.read_only:
+                raise SceneError(f"{key} is read-only: changing it needs a restart (reset with the new scene)")
+        new = self.scene.with_changes(changes)
+        self._time_step(new)
+        self._feed_rate(new)
+        return new
+
     def set_param(self, key, value):
         """Validate and apply a live parameter change at the current time; returns the new Scene.
 
-        Raises SceneError (nothing changed) for an invalid value, a read-only key, or a change that
-        would make the time step too large.
+        Raises SceneError (nothing changed) as :meth:`check_changes` does.
         """
-        from .scene import SPECS
-        spec = SPECS.get(key)
-        if spec is not None and spec.read_only:
-            raise SceneError(f"{key} is read-only: changing it needs a restart (reset with the new scene)")
-        new = self.scene.with_changes({key: value})
-        if key.startswith(("contact.", "solver.dt", "solver.gravity", "solver.skin", "mesh.model")):
-            self._time_step(new)   # refuses before anything changes
+        new = self.check_changes({key: value})
         if key == "feed.rate" or key.startswith("feed.nozzle_radius") or key == "feed.rate_from_nozzle":
-            rate = self._feed_rate(new)
             if self.feeder:
-                self.feeder.set_rate(rate, self.t)
+                self.feeder.set_rate(self._feed_rate(new), self.t)
         self.scene = new
         v = new[key]
         m = self.motion

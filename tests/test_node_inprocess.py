@@ -1,0 +1,169 @@
+"""In-process tests of tsm_sim.node: descriptors, value conversion, the arrays behind the messages, the
+publication schedule, the skipped cloud and fault handling (the node object is driven tick by tick).
+"""
+import math
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 100))
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+rclpy = pytest.importorskip("rclpy")
+
+from tests.conftest import still_machine  # noqa: E402
+from tsm_msgs_py import contract as tm  # noqa: E402
+from tsm_msgs_py import convert  # noqa: E402
+from tsm_sim import node as tn  # noqa: E402
+from tsm_sim.scene import SPECS, Scene  # noqa: E402
+from tsm_sim.simulator import Simulator  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    yield ctx
+    ctx.try_shutdown()
+
+
+def test_descriptors_state_unit_range_and_read_only():
+    for key, spec in SPECS.items():
+        d = tn.descriptor(spec)
+        assert d.name == key and d.description == spec.description and d.read_only == spec.read_only
+        if spec.kind == "double" and spec.lo is not None:
+            assert (d.floating_point_range[0].from_value, d.floating_point_range[0].to_value) == (spec.lo, spec.hi)
+        if spec.kind == "integer":
+            assert (d.integer_range[0].from_value, d.integer_range[0].to_value) == (spec.lo, spec.hi)
+        if spec.choices:
+            assert all(c in d.additional_constraints for c in spec.choices)
+        # the description states the unit, or says there is none
+        assert "[" in d.description or any(w in d.description for w in ("dimensionless", "no unit", "count")), key
+
+
+def test_values_round_trip_between_scene_and_ros():
+    import array
+    sc = Scene.defaults()
+    for key, spec in SPECS.items():
+        v = tn.to_ros_value(spec, sc[key])
+        if isinstance(v, list):
+            v = array.array("d" if spec.kind == "double_array" else "q", v)
+        assert tn.from_ros_value(spec, v) == sc[key], key
+    assert tn.to_ros_value(SPECS["particles.initial"], []) is None
+    assert tn.from_ros_value(SPECS["particles.initial"], None) == []
+
+
+def test_schedule_publishes_at_multiples_of_the_period():
+    s = tn.Schedule(10.0, 0.0)
+    dt = 3.6e-5
+    times = [k * dt for k in range(int(1.0 / dt) + 2)]
+    due = [t for t in times if s.due(t, dt / 2)]
+    assert len(due) == 10
+    np.testing.assert_allclose(due, np.arange(1, 11) / 10.0, atol=dt)
+    off = tn.Schedule(0.0, 0.0)
+    assert not any(off.due(t, dt / 2) for t in times)
+
+
+def _sim_with_particles():
+    sim = Simulator(Scene.defaults())
+    sim.advance(0.6)   # fed particles on the way down through level 5 and the feed tube
+    assert len(sim.state) > 20
+    return sim
+
+
+def test_cloud_and_counts_arrays_are_the_simulator_state():
+    sim = _sim_with_particles()
+    snap = sim.snapshot()
+    xyz, rad, lev, cls, state = tn.cloud_arrays(sim)
+    np.testing.assert_array_equal(xyz, snap["position"])
+    np.testing.assert_array_equal(lev, snap["level"])
+    np.testing.assert_array_equal(rad, np.asarray(sim.pid_radius)[snap["pid"]])
+    np.testing.assert_array_equal(cls, sim.geometry.target_level(rad))
+    np.testing.assert_array_equal(state == tm.STATE_FALLING, snap["falling"])
+    pts = convert.cloud_to_particles(convert.particles_to_cloud(sim.t, xyz, rad, lev, cls, state))
+    np.testing.assert_allclose(pts["z"], xyz[:, 2].astype(np.float32))
+    table = tn.counts_table(sim)
+    s, g, _, cross = sim.counter.counts()
+    np.testing.assert_array_equal(table[:, tm.COUNT_PRESENT], sim.present_per_level())
+    np.testing.assert_array_equal(table[:, tm.COUNT_SORTED], s)
+    np.testing.assert_array_equal(table[1:, tm.COUNT_PASSED], cross[1:])
+    assert table[:, tm.COUNT_PRESENT].sum() == sim.in_machine
+    msg = convert.counts_to_msg(table, stamp_sec=sim.t)
+    assert abs(convert.counts_stamp(msg) - sim.t) < 1e-9
+    np.testing.assert_array_equal(convert.msg_to_counts(msg), table)
+
+
+def test_markers_follow_the_vessel_pose():
+    sim = Simulator(Scene.defaults())
+    t = 0.37
+    arr = tn.markers_at(sim, t)
+    r, q = sim.motion.pose(t)
+    _, A, _, _, _ = sim.motion.frame(t)
+    walls = [m for m in arr.markers if m.ns == "wall"]
+    g = sim.geometry
+    for k, m in enumerate(walls):   # the wall centre of level k is A^T (0, 0, z_k + H/2) + r
+        want = r + A.T @ np.array([0.0, 0.0, g.z[k] + g.H / 2])
+        got = np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z])
+        np.testing.assert_allclose(got, want, atol=1e-12)
+        mq = m.pose.orientation
+        assert abs(abs(float(np.dot([mq.x, mq.y, mq.z, mq.w], q))) - 1.0) < 1e-12
+    assert all(m.header.frame_id == "world" and abs(convert.to_sec(m.header.stamp) - t) < 1e-9
+               for m in arr.markers)
+
+
+def _ticks(node, n):
+    for _ in range(n):
+        node._on_tick()
+
+
+def test_cloud_is_only_built_for_a_subscriber(context):
+    from sensor_msgs.msg import PointCloud2
+    node = tn.make_node(Scene.defaults().with_changes({"publish.particles_rate_hz": 100.0}), context=context)
+    try:
+        _ticks(node, 5)
+        assert node.sim.t > 0.05 and node.clouds_built == 0 and node.clouds_skipped >= 5
+        node.create_subscription(PointCloud2, tm.TOPIC_PARTICLES, lambda m: None, tm.qos_profile(tm.TOPIC_PARTICLES))
+        built = node.clouds_built
+        _ticks(node, 5)
+        assert node.clouds_built > built
+    finally:
+        node.destroy_node()
+
+
+def test_a_lost_particle_stops_the_node_and_reset_recovers(context):
+    from std_srvs.srv import SetBool, Trigger
+    # a particle placed beyond the wall (not in an outlet) is lost: reported, the run stops
+    sc = still_machine([(0.0, 0.805, 0.12, 0.0, 0.0, 0.0, 0.01), (0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01)])
+    node = tn.make_node(sc, context=context, node_name="tsm_sim_fault")
+    try:
+        _ticks(node, 3)
+        assert node.fault and "lost" in node.fault
+        t_fault = node.sim.t
+        _ticks(node, 3)
+        assert node.sim.t == t_fault   # stopped, not silently going on
+        res = node._on_pause(SetBool.Request(data=False), SetBool.Response())
+        assert not res.success and "reset" in res.message
+        fed = node.sim.fed
+        assert fed == node.sim.in_machine + node.sim.counter.left + node.sim.counter.lost
+        res = node._on_reset(Trigger.Request(), Trigger.Response())
+        assert res.success and node.fault is None and node.sim.t == 0.0
+    finally:
+        node.destroy_node()
+
+
+def test_live_change_is_validated_then_applied(context):
+    from rclpy.parameter import Parameter
+    node = tn.make_node(Scene.defaults(), context=context, node_name="tsm_sim_live")
+    try:
+        _ticks(node, 2)
+        res = node.set_parameters([Parameter("machine.alpha_deg", Parameter.Type.DOUBLE, 2.0)])[0]
+        assert res.successful
+        assert node.sim.scene["machine.alpha_deg"] == 2.0 and node.sim.motion.alpha_deg == pytest.approx(2.0)
+        res = node.set_parameters([Parameter("solver.dt", Parameter.Type.DOUBLE, 1e-3)])[0]
+        assert not res.successful and "t_c" in res.reason and node.sim.scene["solver.dt"] == 0.0
+        res = node.set_parameters([Parameter("solver.real_time_factor", Parameter.Type.DOUBLE, 0.5)])[0]
+        assert res.successful and node._rtf == 0.5
+        res = node.set_parameters([Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, math.inf)])[0]
+        assert not res.successful and node.sim.motion.speed_rpm == 50.0
+    finally:
+        node.destroy_node()
