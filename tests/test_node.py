@@ -363,6 +363,26 @@ class TestPaperNode:
         # the live value survives the reset (parameters are the scene)
         assert c.get(["machine.speed_rpm"]) == [80.0]
 
+    def test_command_line_verbs_speak_like_ros2(self, paper_node):
+        """tsm-sim param/topic/service: the services ros2 param set etc. call, with their output."""
+        def cli(*args):
+            r = subprocess.run([sys.executable, "-m", "tsm_sim.cli", *args], env=node_env(), capture_output=True,
+                               text=True, timeout=60)
+            return r.returncode, r.stdout, r.stderr
+
+        rc, out, err = cli("param", "set", "/tsm_sim", "machine.speed_rpm", "70")
+        assert rc == 1 and "Setting parameter failed: Wrong parameter type" in err
+        rc, out, err = cli("param", "set", "/tsm_sim", "machine.speed_rpm", "70.0")
+        assert rc == 0 and out.strip() == "Set parameter successful"
+        rc, out, err = cli("param", "get", "/tsm_sim", "machine.speed_rpm")
+        assert out.strip() == "Double value is: 70.0"
+        rc, out, err = cli("param", "describe", "/tsm_sim", "geometry.levels")
+        assert "Type: integer" in out and "Read only: true" in out and "Min value: 2" in out
+        rc, out, err = cli("topic", "echo", "/tsm/level_counts", "--once")
+        assert rc == 0 and "label: level" in out and "label: count" in out and out.rstrip().endswith("---")
+        rc, out, err = cli("service", "call", "/tsm_sim/pause", "false")
+        assert rc == 0 and "success=True" in out
+
 
 # ----------------------------------------------------------------------------- an analytic scene
 def test_resting_spheres_cloud_is_the_static_solution(context, tmp_path):

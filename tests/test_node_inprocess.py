@@ -167,3 +167,15 @@ def test_live_change_is_validated_then_applied(context):
         assert not res.successful and node.sim.motion.speed_rpm == 50.0
     finally:
         node.destroy_node()
+
+
+def test_echo_and_describe_text_have_the_ros2_layout():
+    from tsm_sim import rostool
+    table = np.array([[1, 0, 3, 0], [2, 5, 4, 7]], dtype=np.uint32)
+    text = rostool.message_yaml(convert.counts_to_msg(table, stamp_sec=1.5))
+    assert text.split("\n")[:4] == ["layout:", "  dim:", "  - label: level", "    size: 2"]
+    assert "data_offset: 2" in text and text.split("data:\n")[1].split("\n")[:3] == ["- 1", "- 500000000", "- 1"]
+    d = tn.descriptor(SPECS["machine.speed_rpm"])
+    assert rostool.descriptor_text(d).split("\n") == [
+        "Parameter name: machine.speed_rpm", "  Type: double", f"  Description: {d.description}",
+        "  Constraints:", "    Min value: 0.0", "    Max value: 300.0"]

@@ -3,6 +3,7 @@
     tsm-sim run SCENE.yaml [--duration S] [--seed N] [--set key=value ...] [--json PATH]
                            [--states PATH.npz --state-every S] [--plot PATH.png]
     tsm-sim node [SCENE.yaml] [--duration S] [--seed N] [--ros-args ...]
+    tsm-sim param set|get|describe|list NODE ..., topic echo TOPIC, service call SERVICE [DATA]
 
 Bad input (scene file, --set values, options) exits with code 2 and one clear line, no traceback.
 A run in which particles were lost (a numerical fault) reports each one and exits with code 3.
@@ -76,6 +77,8 @@ def build_parser():
     n.add_argument("--duration", type=_finite_nonneg,
                    help="stop after this many simulated seconds (default: run until SIGINT/SIGTERM)")
     n.add_argument("--seed", type=_seed, help="random seed (overrides solver.seed)")
+    from .rostool import add_parsers
+    add_parsers(sub, _Parser)
     return p
 
 
@@ -228,6 +231,9 @@ def main(argv=None):
         return cmd_run(args)
     if args.command == "node":
         return cmd_node(args, ros_args)
+    if args.command in ("param", "topic", "service"):
+        from .rostool import run
+        return run(args)
     return EXIT_BAD_INPUT
 
 
