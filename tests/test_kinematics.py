@@ -27,7 +27,7 @@ from tsm_sim.kinematics import (  # noqa: E402
     vessel_point_velocity,
 )
 
-VECTORS = _REPO.parent / "shared" / "data" / "kinematics_vectors.json"
+VECTORS = _REPO / "tests" / "data" / "kinematics_vectors.json"   # a copy of shared/data/, so CI has it
 RPM = 2.0 * math.pi / 60.0
 
 

@@ -1,0 +1,50 @@
+"""tsm_monitor.efficiency against hand-computed cases (paper Eq. 23-24)."""
+import math
+
+import numpy as np
+import pytest
+
+from tsm_monitor.efficiency import EfficiencyTracker, format_table, level_efficiency
+from tsm_sim.counting import efficiency as core_efficiency
+
+
+def table(rows):
+    """(M, 4) counts from rows (sorted, gangue, present, passed), level 1 first."""
+    return np.array(rows, dtype=np.int64)
+
+
+def test_hand_computed_levels_including_one_without_data():
+    # level 1: 8 sorted, 0 gangue -> 100 %; level 2: 3 of 4 -> 75 %; level 3: nothing left yet
+    c, ci, has = level_efficiency([8, 3, 0], [0, 1, 0])
+    assert ci[0] == 100.0 and ci[1] == 75.0 and math.isnan(ci[2])
+    assert list(has) == [True, True, False]
+    assert c == pytest.approx((100.0 + 75.0 + 0.0) / 3)
+    # the same numbers as the simulator's own counter (c in %, c_i there as fractions)
+    c2, ci2, has2 = core_efficiency([8, 3, 0], [0, 1, 0])
+    assert c2 == pytest.approx(c) and np.allclose(100 * ci2[has2], ci[has])
+
+
+def test_window_is_the_difference_of_cumulative_counts():
+    tr = EfficiencyTracker(window_s=1.0)
+    tr.add(0.0, table([[0, 0, 0, 0], [0, 0, 5, 0]]))
+    tr.add(0.5, table([[2, 0, 3, 0], [1, 3, 2, 4]]))
+    tr.add(1.0, table([[4, 0, 3, 2], [2, 4, 1, 6]]))
+    p = tr.add(2.0, table([[10, 0, 3, 5], [12, 4, 1, 16]]))
+    # cumulative: level 1 10/10, level 2 12/16
+    assert p.c_i[0] == 100.0 and p.c_i[1] == pytest.approx(75.0)
+    assert p.c == pytest.approx((100.0 + 75.0) / 2)
+    # window (1.0, 2.0]: level 2 sorted 10, gangue 0 -> 100 %; level 1 6 of 6
+    assert p.c_i_window[1] == 100.0 and p.c_window == 100.0
+    # sifting rate through level 2's deck: (16 - 6) / 1.0 s
+    assert p.sift_rate[1] == pytest.approx(10.0)
+
+
+def test_reset_starts_a_new_series_and_steady_state():
+    tr = EfficiencyTracker(window_s=1.0)
+    for k, s in enumerate([0, 1, 2, 6, 8, 10, 12]):   # c cumulative: level 1 sorted only -> 100 after k=1
+        tr.add(0.1 * k, table([[s, 0, 0, 0], [s, s, 0, 0]]))
+    # level 1 100 %, level 2 50 % once data arrive: c = 75 from t = 0.1 on, 0 at t = 0
+    assert tr.steady_since() == pytest.approx(0.1)
+    assert "efficiency c = 75.0 %" in format_table(tr)
+    tr.add(0.0, table([[0, 0, 0, 0], [0, 0, 0, 0]]))
+    assert len(tr.points) == 1 and tr.points[0].c == 0.0

@@ -1,0 +1,148 @@
+"""Screening efficiency from the level counts (paper Eq. 23-24; model.md section 7), ROS-free.
+
+The monitor, the offline MCAP report and the tests all use this one module, so the live and the
+recorded efficiency are the same numbers.
+
+    c_i = s_i / (s_i + g_i)          level i, from the particles that left through its outlets (Eq. 23)
+    c   = (100 / M) sum_i c_i  [%]   (Eq. 24); a level with no data yet counts as c_i = 0 in the sum
+
+Cumulative values use all counts since t = 0 (the paper's curves). Windowed values use the counts of
+the last W seconds, the difference of two cumulative tables, so they answer a parameter change within
+W. Sifting rates are deck crossings per second over the window. Everything here is in percent (c and
+c_i) and simulated seconds.
+"""
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# columns of the level_counts table (tsm_msgs_py.contract.COUNT_COLUMNS)
+SORTED, GANGUE, PRESENT, PASSED = range(4)
+STEADY_BAND_PCT = 2.0    # c within this many percentage points counts as steady
+
+
+def level_efficiency(sorted_counts, gangue_counts):
+    """Eq. 23-24 on per-level counts.
+
+    Args:
+        sorted_counts, gangue_counts: (M,) counts, level 1 first.
+    Returns:
+        (c [%], c_i (M,) [%] with NaN where a level has no data, has_data (M,) bool).
+    """
+    s = np.asarray(sorted_counts, dtype=np.float64)
+    g = np.asarray(gangue_counts, dtype=np.float64)
+    tot = s + g
+    has = tot > 0
+    ci = np.full(s.shape, np.nan)
+    np.divide(100.0 * s, tot, out=ci, where=has)
+    c = float(np.where(has, ci, 0.0).sum() / len(s)) if len(s) else 0.0
+    return c, ci, has
+
+
+@dataclass
+class EfficiencyPoint:
+    """The efficiency at one time: cumulative and windowed (percent), sifting rates [1/s]."""
+    t: float
+    c: float
+    c_i: np.ndarray
+    c_window: float
+    c_i_window: np.ndarray
+    sift_rate: np.ndarray   # deck crossings per second over the window, per level (level 1: 0)
+    has_data: np.ndarray
+
+
+@dataclass
+class EfficiencyTracker:
+    """Efficiency over time from a stream of (t, counts) tables.
+
+    Args:
+        window_s: sliding window W [s] of the windowed values.
+    """
+    window_s: float = 5.0
+    times: list = field(default_factory=list)
+    tables: list = field(default_factory=list)
+    points: list = field(default_factory=list)
+
+    def reset(self):
+        self.times.clear()
+        self.tables.clear()
+        self.points.clear()
+
+    def add(self, t, counts):
+        """Add the (M, 4) cumulative counts at simulated time t [s]; returns the EfficiencyPoint.
+
+        A time earlier than the last one (the simulation was reset) starts a new series.
+        """
+        counts = np.asarray(counts, dtype=np.int64)
+        if self.times and t < self.times[-1]:
+            self.reset()
+        self.times.append(float(t))
+        self.tables.append(counts)
+        c, ci, has = level_efficiency(counts[:, SORTED], counts[:, GANGUE])
+        old = self._table_at(t - self.window_s)
+        d = counts - old
+        cw, ciw, _ = level_efficiency(d[:, SORTED], d[:, GANGUE])
+        span = t - self._time_at(t - self.window_s)
+        rate = d[:, PASSED] / span if span > 0 else np.zeros(len(counts))
+        p = EfficiencyPoint(float(t), c, ci, cw, ciw, rate.astype(np.float64), has)
+        self.points.append(p)
+        return p
+
+    def _index_at(self, t):
+        """Index of the last table at or before t, -1 if none."""
+        return bisect.bisect_right(self.times, t + 1e-12) - 1
+
+    def _table_at(self, t):
+        k = self._index_at(t)
+        return self.tables[k] if k >= 0 else np.zeros_like(self.tables[-1])
+
+    def _time_at(self, t):
+        k = self._index_at(t)
+        return self.times[k] if k >= 0 else 0.0
+
+    def steady_since(self, band=STEADY_BAND_PCT, windowed=False):
+        """Earliest time from which c stayed within ``band`` points of its latest value [s], or NaN."""
+        if not self.points:
+            return math.nan
+        vals = np.array([p.c_window if windowed else p.c for p in self.points])
+        ts = np.array([p.t for p in self.points])
+        outside = np.nonzero(np.abs(vals - vals[-1]) > band)[0]
+        if len(outside) == 0:
+            return float(ts[0])
+        k = outside[-1] + 1
+        return float(ts[k]) if k < len(ts) else math.nan
+
+    def table_rows(self):
+        """The latest point as rows for a printed table (top level first)."""
+        p = self.points[-1]
+        last = self.tables[-1]
+        rows = []
+        for k in reversed(range(len(last))):
+            rows.append(dict(level=k + 1, sorted=int(last[k, SORTED]), gangue=int(last[k, GANGUE]),
+                             present=int(last[k, PRESENT]), passed=int(last[k, PASSED]),
+                             c_i=float(p.c_i[k]), c_i_window=float(p.c_i_window[k]),
+                             sift_rate=float(p.sift_rate[k])))
+        return rows
+
+
+def format_table(tracker):
+    """The efficiency table as text, top level first, as tsm-sim run prints it."""
+    if not tracker.points:
+        return "no level counts received"
+    p = tracker.points[-1]
+    lines = [f"{'level':>5} {'sorted':>7} {'gangue':>7} {'c_i [%]':>8} {'window':>7} {'present':>8} "
+             f"{'passed':>7} {'sift/s':>7}"]
+    for r in tracker.table_rows():
+        ci = "no data" if math.isnan(r["c_i"]) else f"{r['c_i']:.1f}"
+        cw = "-" if math.isnan(r["c_i_window"]) else f"{r['c_i_window']:.1f}"
+        lines.append(f"{r['level']:>5} {r['sorted']:>7} {r['gangue']:>7} {ci:>8} {cw:>7} {r['present']:>8} "
+                     f"{r['passed']:>7} {r['sift_rate']:>7.1f}")
+    steady = tracker.steady_since()
+    lines.append(f"efficiency c = {p.c:.1f} % cumulative, {p.c_window:.1f} % over the last "
+                 f"{tracker.window_s:g} s, at t = {p.t:.2f} s"
+                 + (f"; steady (within {STEADY_BAND_PCT:g} points) since t = {steady:.1f} s"
+                    if not math.isnan(steady) else ""))
+    return "\n".join(lines)
