@@ -217,7 +217,8 @@ class TestPaperNode:
         assert lv.read_only and lv.integer_range[0].from_value == 2 and lv.integer_range[0].to_value == 10
         assert "reduced_hole" in d["mesh.model"].additional_constraints
         assert d["particles.initial"].type == Parameter.Type.DOUBLE_ARRAY.value
-        assert c.get(["machine.speed_rpm", "solver.real_time_factor", "feed.mode"]) == [50.0, 1.0, "continuous"]
+        assert c.get(["machine.speed_rpm", "solver.real_time_factor", "feed.mode", "particles.initial"]) == \
+            [50.0, 1.0, "continuous", []]
 
 
     def test_pose_follows_eq6_7_and_a_speed_change(self, paper_node):
@@ -268,6 +269,7 @@ class TestPaperNode:
         proc, c = paper_node
         names = sorted(SPECS)
         before = c.get(names)
+        assert len(before) == len(names)   # every parameter has a value (none NOT_SET)
         rng = random.Random(7)
         bad = [_random_bad(rng) for _ in range(1000)]
         refused = 0

@@ -18,7 +18,7 @@ Layouts
 * ``/tsm/efficiency`` (std_msgs/Float64MultiArray): a (2, M + 1) table, rows ``EFFICIENCY_ROWS`` =
   cumulative, window; columns c, c_1 .. c_M (``efficiency_columns(M)``); dims ``EFFICIENCY_DIM_LABELS``;
   data_offset = 1, data[0] = the simulated time [s].
-  Values are passed through unchanged (the simulator reports c in % and c_i as fractions; paper Eq. 23-24).
+  The monitor publishes c and every c_i in percent (paper Eq. 23-24), NaN where a level has no data.
 """
 from __future__ import annotations
 

@@ -77,6 +77,9 @@ def build_parser():
     n.add_argument("--duration", type=_finite_nonneg,
                    help="stop after this many simulated seconds (default: run until SIGINT/SIGTERM)")
     n.add_argument("--seed", type=_seed, help="random seed (overrides solver.seed)")
+    n.add_argument("--start-paused", action="store_true",
+                   help="start paused; resume with the service /tsm_sim/pause (data: false)")
+    n.add_argument("--json", metavar="PATH", help="write the run summary (the tsm-sim run --json schema) at exit")
     from .rostool import add_parsers
     add_parsers(sub, _Parser)
     return p
@@ -211,8 +214,9 @@ def cmd_node(args, ros_args):
         scene = Scene.from_file(args.scene) if args.scene else Scene.defaults()
         if args.seed is not None:
             scene = scene.with_changes({"solver.seed": args.seed})
+        _check_writable("--json", args.json)
         from .node import run_node
-        return run_node(scene, ros_args, args.duration)
+        return run_node(scene, ros_args, args.duration, args.start_paused, args.json)
     except (SceneError, OSError) as exc:
         sys.stderr.write(f"tsm-sim node: error: {exc}\n")
         return EXIT_BAD_INPUT

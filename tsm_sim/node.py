@@ -156,7 +156,7 @@ class Schedule:
 
 
 # ---------------------------------------------------------------------------- the node
-def make_node(scene, duration=None, context=None, node_name="tsm_sim"):
+def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_paused=False):
     """Build the TsmSimNode (imports rclpy here, so the core never needs it)."""
     from rclpy.node import Node
 
@@ -168,7 +168,7 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim"):
             self.duration = duration
             self.finished = False
             self.fault = None
-            self.paused = False
+            self.paused = bool(start_paused)   # a recorder can subscribe before t = 0 moves on
             self.sim = self._declare_and_build(scene)
             self._create_interfaces()
             self._reset_clocks()
@@ -185,9 +185,9 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim"):
             values = {}
             for key, spec in SPECS.items():
                 v = to_ros_value(spec, scene0[key])
-                arg = ros_type(spec) if v is None else v
                 try:
-                    p = self.declare_parameter(key, arg, descriptor(spec))
+                    p = self._declare_empty(key, spec) if v is None else \
+                        self.declare_parameter(key, v, descriptor(spec))
                 except Exception as exc:   # rclpy raises its own types for a bad override
                     raise SceneError(f"parameter {key}: {exc}") from None
                 values[key] = from_ros_value(spec, p.value)
@@ -196,6 +196,17 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim"):
             self.add_on_set_parameters_callback(self._on_set)
             self.add_post_set_parameters_callback(self._on_post_set)
             return sim
+
+        def _declare_empty(self, key, spec):
+            """Declare an array parameter whose value is [] (rclpy cannot infer a type from [])."""
+            from rclpy.parameter import Parameter
+            d = descriptor(spec)
+            d.read_only = False   # set the empty value first, then apply the real descriptor
+            p = self.declare_parameter(key, ros_type(spec), d)
+            if p.type_ == Parameter.Type.NOT_SET:   # no override from --ros-args / --params-file
+                self.set_parameters([Parameter(key, ros_type(spec), [])])
+            self.set_descriptor(key, descriptor(spec))
+            return self.get_parameter(key)
 
         def _create_interfaces(self):
             from rosgraph_msgs.msg import Clock
@@ -402,8 +413,23 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim"):
     return TsmSimNode()
 
 
-def run_node(scene, ros_args, duration=None):
-    """Run the node until SIGINT/SIGTERM (or ``duration`` simulated seconds); returns the exit code."""
+def write_summary(node, path, wall_time):
+    """The run summary of ``tsm-sim run --json`` for the node's simulation, to ``path``."""
+    import json
+    summary = node.sim.summary(wall_time)
+    summary["jit_time"] = node.jit_time
+    summary["fault"] = node.fault
+    with open(path, "w") as fh:
+        json.dump(summary, fh, indent=1)
+
+
+def run_node(scene, ros_args, duration=None, start_paused=False, json_path=None):
+    """Run the node until SIGINT/SIGTERM (or ``duration`` simulated seconds); returns the exit code.
+
+    Args:
+        start_paused: start paused (resume with /tsm_sim/pause false), so that recorders and monitors
+            subscribe before the first step. json_path: write the run summary there at the end.
+    """
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
@@ -411,10 +437,12 @@ def run_node(scene, ros_args, duration=None):
 
     rclpy.init(args=ros_args)
     node = None
+    t0 = None
     try:
-        node = make_node(scene, duration)
+        node = make_node(scene, duration, start_paused=start_paused)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
+        t0 = time.perf_counter()
         while rclpy.ok() and not node.finished:
             executor.spin_once(timeout_sec=0.1)
         return 0
@@ -422,6 +450,8 @@ def run_node(scene, ros_args, duration=None):
         return 0
     finally:
         if node is not None:
+            if json_path:
+                write_summary(node, json_path, time.perf_counter() - t0 if t0 else 0.0)
             t_end = node.sim.t
             node.destroy_node()
             # the node's logger would try the shut-down /rosout publisher

@@ -1,0 +1,110 @@
+"""``tsm-monitor``: the monitor node, and the offline report of a recording.
+
+    tsm-monitor [--window S] [--viewer] [--serve] [--rrd PATH] [--mcap PATH] [--no-particles]
+                [--sim-node NAME] [--ros-args ...]
+    tsm-monitor report FILE.mcap [--json PATH] [--plots DIR] [--window S]
+
+The node runs until SIGINT/SIGTERM, then closes the .rrd and .mcap files and prints the efficiency
+table. Bad options exit with code 2 and one line.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+EXIT_BAD_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(EXIT_BAD_INPUT)
+
+
+def _window(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text!r}: a window > 0 s is required")
+    return v
+
+
+def build_parser():
+    p = _Parser(prog="tsm-monitor", description="Efficiency of the running twin: topics, rerun, MCAP.")
+    p.add_argument("--window", type=_window, default=5.0, help="sliding window of the windowed efficiency [s]")
+    p.add_argument("--viewer", action="store_true", help="spawn (or connect to) a local rerun viewer")
+    p.add_argument("--serve", action="store_true", help="serve the rerun stream over gRPC for a remote viewer")
+    p.add_argument("--rrd", metavar="PATH", help="write the rerun recording to this .rrd file")
+    p.add_argument("--mcap", metavar="PATH", help="record the twin's topics to this MCAP file (rosbag2 style)")
+    p.add_argument("--no-particles", action="store_true", help="do not log the particle cloud to rerun")
+    p.add_argument("--sim-node", default="/tsm_sim", help="fully qualified name of the sim node (default /tsm_sim)")
+    p.add_argument("--levels", type=int, default=5, help="number of levels, for the rerun labels (default 5)")
+    return p
+
+
+def run_monitor(args, ros_args):
+    """Run the monitor node until shutdown; returns the exit code."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    from .efficiency import format_table
+    from .node import make_monitor
+
+    rclpy.init(args=ros_args)
+    rlog = recorder = node = None
+    try:
+        if args.rrd or args.viewer or args.serve:
+            from .rerun_log import RerunLog
+            rlog = RerunLog(rrd=args.rrd, viewer=args.viewer, serve=args.serve, levels=args.levels)
+            if rlog.url:
+                print(f"rerun: connect a viewer to {rlog.url}", flush=True)
+        node = make_monitor(window_s=args.window, sim_node=args.sim_node, rerun_log=rlog,
+                            particles=not args.no_particles)
+        if args.mcap:
+            from .record import McapRecorder
+            recorder = McapRecorder(node, args.mcap)
+        ex = SingleThreadedExecutor()
+        ex.add_node(node)
+        while rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if recorder is not None:
+            recorder.close()
+        if rlog is not None:
+            rlog.close()
+        if node is not None:
+            print(format_table(node.tracker))
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["report"]:
+        from .report import main as report_main
+        return report_main(argv[1:])
+    ros_args = None
+    if "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        argv, ros_args = argv[:i], ["tsm-monitor"] + argv[i:]
+    args = build_parser().parse_args(argv)
+    for opt in ("rrd", "mcap"):
+        path = getattr(args, opt)
+        if path:
+            from tsm_sim.cli import _check_writable
+            try:
+                _check_writable(f"--{opt}", path)
+            except OSError as exc:
+                sys.stderr.write(f"tsm-monitor: error: {exc}\n")
+                return EXIT_BAD_INPUT
+    return run_monitor(args, ros_args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

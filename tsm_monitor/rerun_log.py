@@ -1,0 +1,173 @@
+"""rerun logging of the twin: particles, the moving machine, efficiency curves and parameter changes.
+
+Entities (timeline ``sim_time``, simulated seconds):
+
+    /world/particles         Points3D coloured by size class (an AnnotationContext labels the classes)
+    /world/machine/...       the vessel walls, decks, outlets and inlet, from /tsm/machine_markers
+                             (already placed at the machine pose, so they move with it)
+    /world/pose              the vessel frame's origin and axes (Eq. 6-7)
+    /plots/c/{cumulative,window}, /plots/c_i/level_k[/window], /plots/counts/level_k/{sorted,gangue}
+    /plots/c/changes         a point on the c curve at each parameter change
+    /log/params              one text entry per parameter change (what, from, to, when)
+
+The default blueprint puts the 3D view beside the efficiency plots, the layout an operator tunes with.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+APP_ID = "tsm_twin"
+TIMELINE = "sim_time"
+CLASS_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+                (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+
+
+def blueprint(levels):
+    """The default layout: 3D view left, c / c_i / counts plots and the change log right."""
+    import rerun.blueprint as rrb
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="machine", origin="/world"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="efficiency c [%]", origin="/plots/c"),
+                rrb.TimeSeriesView(name="c_i per level [%]", origin="/plots/c_i"),
+                rrb.TimeSeriesView(name="sorted / gangue per level", origin="/plots/counts"),
+                rrb.TextLogView(name="parameter changes", origin="/log"),
+                row_shares=[3, 3, 3, 1]),
+            column_shares=[3, 2]),
+        collapse_panels=True)
+
+
+class RerunLog:
+    """One rerun recording with its sinks.
+
+    Args:
+        rrd: path of an .rrd file to write, or None.
+        viewer: spawn (or connect to) a local viewer.
+        serve: serve over gRPC for a remote viewer (the URL is in ``self.url``).
+        levels: number of levels M (for the blueprint and the class labels).
+        radii_mm: radius of each size class [mm] (for the labels), or None.
+    """
+
+    def __init__(self, rrd=None, viewer=False, serve=False, levels=5, radii_mm=None):
+        import rerun as rr
+        self.rr = rr
+        self.levels = levels
+        self.rec = rr.RecordingStream(APP_ID)
+        bp = blueprint(levels)
+        sinks = []
+        self.url = None
+        if rrd:
+            sinks.append(rr.FileSink(str(rrd)))
+        if viewer:
+            rr.spawn(connect=False, hide_welcome_screen=True)
+            sinks.append(rr.GrpcSink())
+        if sinks:
+            self.rec.set_sinks(*sinks, default_blueprint=bp)
+        if serve:
+            self.url = self.rec.serve_grpc(default_blueprint=bp)
+        self._last_c = 0.0
+        self._static(levels, radii_mm)
+
+    def _static(self, levels, radii_mm):
+        rr = self.rr
+        labels = []
+        for k in range(1, levels + 1):
+            txt = f"class {k}: kept by level {k}"
+            labels.append(rr.AnnotationInfo(id=k, label=txt, color=CLASS_COLORS[(k - 1) % len(CLASS_COLORS)]))
+        self.rec.log("/world", rr.AnnotationContext(labels), static=True)
+        self.rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        for k in range(1, levels + 1):
+            col = CLASS_COLORS[(k - 1) % len(CLASS_COLORS)]
+            self.rec.log(f"/plots/c_i/level_{k}", rr.SeriesLines(colors=[col], names=[f"c_{k}"]), static=True)
+            self.rec.log(f"/plots/counts/level_{k}/sorted", rr.SeriesLines(colors=[col], names=[f"s_{k}"]),
+                         static=True)
+            self.rec.log(f"/plots/counts/level_{k}/gangue",
+                         rr.SeriesLines(colors=[tuple(c // 2 for c in col)], names=[f"g_{k}"]), static=True)
+        self.rec.log("/plots/c/cumulative", rr.SeriesLines(colors=[(20, 20, 20)], names=["c cumulative"]),
+                     static=True)
+        self.rec.log("/plots/c/window", rr.SeriesLines(colors=[(200, 60, 60)], names=["c window"]), static=True)
+        self.rec.log("/plots/c/changes", rr.SeriesPoints(colors=[(0, 90, 255)], names=["parameter change"],
+                                                         marker_sizes=[6.0]), static=True)
+
+    def _time(self, t):
+        self.rec.set_time(TIMELINE, duration=float(t))
+
+    # ------------------------------------------------------------------ data
+    def log_efficiency(self, point, counts):
+        """An EfficiencyPoint (tsm_monitor.efficiency) and its (M, 4) counts table."""
+        rr = self.rr
+        self._time(point.t)
+        self.rec.log("/plots/c/cumulative", rr.Scalars(point.c))
+        self.rec.log("/plots/c/window", rr.Scalars(point.c_window))
+        self._last_c = point.c
+        for k in range(len(counts)):
+            if not math.isnan(point.c_i[k]):
+                self.rec.log(f"/plots/c_i/level_{k + 1}", rr.Scalars(point.c_i[k]))
+            self.rec.log(f"/plots/counts/level_{k + 1}/sorted", rr.Scalars(float(counts[k, 0])))
+            self.rec.log(f"/plots/counts/level_{k + 1}/gangue", rr.Scalars(float(counts[k, 1])))
+
+    def log_particles(self, t, pts):
+        """A PARTICLE_DTYPE array (tsm_msgs_py.convert.cloud_to_particles) at time t [s]."""
+        self._time(t)
+        pos = np.stack([pts["x"], pts["y"], pts["z"]], axis=1)
+        self.rec.log("/world/particles", self.rr.Points3D(pos, radii=pts["radius"],
+                                                          class_ids=pts["size_class"].astype(np.uint16)))
+
+    def log_pose(self, t, position, quat_xyzw):
+        """The vessel frame (Eq. 6-7) at time t [s]."""
+        self._time(t)
+        self.rec.log("/world/pose", self.rr.Transform3D(translation=position,
+                                                        quaternion=self.rr.Quaternion(xyzw=quat_xyzw)),
+                     self.rr.TransformAxes3D(0.3))
+
+    def log_markers(self, t, marker_array):
+        """The machine from a visualization_msgs/MarkerArray in world: rings, discs, outlet boxes."""
+        self._time(t)
+        strips, outlets_c, outlets_h, outlets_q = [], [], [], []
+        for m in marker_array.markers:
+            q = (m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w)
+            c = np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z])
+            if m.ns in ("wall", "deck", "floor"):
+                r = 0.5 * m.scale.x
+                dz = [-0.5 * m.scale.z, 0.5 * m.scale.z] if m.ns == "wall" else [0.0]
+                for z in dz:
+                    strips.append(_ring_world(c, q, r, z))
+            elif m.ns == "outlet":
+                outlets_c.append(c)
+                outlets_h.append([0.5 * m.scale.x, 0.5 * m.scale.y, 0.5 * m.scale.z])
+                outlets_q.append(self.rr.Quaternion(xyzw=q))
+            elif m.ns == "inlet":
+                pts = np.array([[p.x, p.y, p.z] for p in m.points])
+                strips.append(np.array([_rotate(q, p) + c for p in pts]))
+        self.rec.log("/world/machine/rings", self.rr.LineStrips3D(strips, radii=0.002, colors=[(90, 110, 140)]))
+        if outlets_c:
+            self.rec.log("/world/machine/outlets", self.rr.Boxes3D(centers=outlets_c, half_sizes=outlets_h,
+                                                                   quaternions=outlets_q,
+                                                                   colors=[(255, 140, 25)]))
+
+    def log_change(self, t, name, old, new):
+        """A parameter change: a text entry and a point on the c curve."""
+        rr = self.rr
+        self._time(t)
+        self.rec.log("/log/params", rr.TextLog(f"t = {t:.3f} s: {name} {old!r} -> {new!r}", level="INFO"))
+        self.rec.log("/plots/c/changes", rr.Scalars(self._last_c))
+
+    def close(self):
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def _rotate(q, v):
+    x, y, z, w = q
+    u = np.array([x, y, z])
+    v = np.asarray(v, dtype=np.float64)
+    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
+
+
+def _ring_world(centre, q, radius, z, n=48):
+    th = np.linspace(0.0, 2 * math.pi, n + 1)
+    local = np.stack([radius * np.cos(th), radius * np.sin(th), np.full_like(th, z)], axis=1)
+    return np.array([_rotate(q, p) for p in local]) + centre
