@@ -256,3 +256,19 @@ def test_plot_written(tmp_path):
     proc = run_cli(TWO, "--duration", "0.05", "--quiet", "--plot", str(png))
     assert proc.returncode == 0, proc.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_numerical_fault_exits_3_and_keeps_the_last_good_state(tmp_path):
+    # a sphere placed beyond the wall escapes at once: exit 3, one clear line, the state written
+    proc = run_cli(TWO, "--set", "particles.initial=[0.0, 0.805, 0.12, 0.0, 0.0, 0.0, 0.01]",
+                   "--duration", "0.1", "--json", "out.json", "--fault-state", "last.npz", cwd=tmp_path)
+    assert proc.returncode == 3, proc.stderr
+    assert "Traceback" not in proc.stderr
+    line = [ln for ln in proc.stderr.splitlines() if "numerical fault" in ln]
+    assert len(line) == 1 and "particle 0" in line[0] and "contact.wall.stiffness" in line[0]
+    assert "last.npz" in line[0]
+    st = np.load(tmp_path / "last.npz")
+    assert st["pid"].tolist() == [0] and st["position"].shape == (1, 3) and float(st["t"]) == 0.0
+    summary = json.loads((tmp_path / "out.json").read_text())
+    assert summary["lost"] == 0 and summary["fed"] == summary["in_machine"] == 1
+    assert summary["faults"][0]["kind"] == "escape"

@@ -40,7 +40,7 @@ def spin_until(ex, pred, timeout, what):
 
 
 def test_monitor_live_against_the_sim_node(tmp_path):
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_DOMAIN_ID=str(DOMAIN_ID))   # other modules set theirs
     proc = subprocess.Popen([sys.executable, "-m", "tsm_sim.cli", "node", "--duration", "3.0", "--start-paused",
                              "--ros-args", "-p", "solver.real_time_factor:=0.0"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

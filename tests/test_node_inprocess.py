@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 100))
+DOMAIN_ID = 20 + os.getpid() % 90   # 20..109: test_monitor uses 10..18, test_node 120..219
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 rclpy = pytest.importorskip("rclpy")
 
@@ -22,7 +22,7 @@ from tsm_sim.simulator import Simulator  # noqa: E402
 @pytest.fixture(scope="module")
 def context():
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
     yield ctx
     ctx.try_shutdown()
 
@@ -137,14 +137,15 @@ def test_a_lost_particle_stops_the_node_and_reset_recovers(context):
     node = tn.make_node(sc, context=context, node_name="tsm_sim_fault")
     try:
         _ticks(node, 3)
-        assert node.fault and "lost" in node.fault
+        assert node.fault and "numerical fault" in node.fault and "particle 0" in node.fault
+        assert "/tsm_sim_fault/reset" in node.fault
         t_fault = node.sim.t
         _ticks(node, 3)
         assert node.sim.t == t_fault   # stopped, not silently going on
         res = node._on_pause(SetBool.Request(data=False), SetBool.Response())
         assert not res.success and "reset" in res.message
-        fed = node.sim.fed
-        assert fed == node.sim.in_machine + node.sim.counter.left + node.sim.counter.lost
+        # rolled back to the last good state: nothing lost
+        assert node.sim.counter.lost == 0 and node.sim.fed == node.sim.in_machine == 2
         res = node._on_reset(Trigger.Request(), Trigger.Response())
         assert res.success and node.fault is None and node.sim.t == 0.0
     finally:

@@ -7,7 +7,7 @@ import pytest
 from conftest import still_machine
 from tsm_sim.geometry import ST_LEFT
 from tsm_sim.scene import Scene, SceneError
-from tsm_sim.simulator import Simulator
+from tsm_sim.simulator import SimulationFault, Simulator
 
 
 @pytest.fixture(scope="module")
@@ -92,15 +92,55 @@ def test_live_changes():
     assert sim.feeder.rate == 50.0 != rate_before
 
 
-def test_fault_detected_and_reported():
-    # a particle placed beyond the wall (not in an outlet) is lost, loudly, with the reason
+def _fault(sim, duration):
+    """Advance until the expected SimulationFault; returns it."""
+    with pytest.raises(SimulationFault) as info:
+        sim.advance(duration)
+    return info.value
+
+
+def test_escape_stops_the_run_at_the_last_good_state():
+    # a particle placed beyond the wall (not in an outlet) escapes: the run stops, saying who, where, when
     sc = still_machine([(0.0, 0.805, 0.12, 0.0, 0.0, 0.0, 0.01), (0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01)])
     sim = Simulator(sc)
-    sim.advance(0.01)
-    s = sim.summary()
-    assert s["lost"] == 1 and s["fed"] == 2 and s["in_machine"] == 1
-    ev = s["lost_events"][0]
-    assert ev["pid"] == 0 and "wall" in ev["reason"] and ev["level"] == 1
+    f = _fault(sim, 0.01)
+    assert f.info["kind"] == "escape" and f.info["pid"] == 0 and f.info["level"] == 1 and "wall" in f.info["detail"]
+    assert "particle 0" in str(f) and "contact.wall.stiffness" in str(f)
+    # nothing lost: the state is the one before the failing stretch, the invariant holds with lost = 0
+    assert sim.t == f.info["t_last_good"] == f.last_good["t"] and sim.counter.lost == 0
+    assert sim.fed == sim.in_machine == 2 and len(f.last_good["pid"]) == 2
+    assert sim.summary()["faults"][0]["pid"] == 0
+
+
+def test_nan_stops_the_run():
+    sc = still_machine([(0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01), (-0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01)])
+    sim = Simulator(sc)
+    sim.state.vel[1, 0] = np.nan
+    f = _fault(sim, 0.001)
+    assert f.info["kind"] == "nan" and f.info["pid"] == 1 and "NaN" in f.info["detail"]
+    assert sim.counter.lost == 0 and sim.fed == sim.in_machine == 2
+
+
+def test_runaway_overlap_stops_the_run():
+    # a soft wall (k = 20 N/m) cannot stop a 10 mm glass sphere at 2 m/s within half a radius
+    sc = still_machine([(0.0, 0.0, 0.10, 0.0, 0.0, -2.0, 0.01)], contact__wall__stiffness=20.0,
+                       contact__particle__stiffness=20.0, solver__gravity=0.0)
+    sim = Simulator(sc)
+    f = _fault(sim, 0.2)
+    assert f.info["kind"] == "overlap" and f.info["pid"] == 0 and "of its radius" in f.info["detail"]
+    # located to the step: the sphere is then past half a radius into the floor (z_floor = 0.05 m), by
+    # less than one step's travel at 2 m/s
+    depth = 0.06 - f.info["position"][2]
+    assert 0.005 < depth < 0.005 + 2.0 * sim.dt
+    assert sim.t < f.info["t"] and sim.counter.lost == 0
+
+
+def test_speed_jump_stops_the_run():
+    sc = still_machine([(0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01), (-0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01)])
+    sim = Simulator(sc)
+    sim.state.vel[0] = (0.0, 0.0, 10.0 * sim.speed_limit())
+    f = _fault(sim, 0.001)
+    assert f.info["kind"] == "speed" and f.info["pid"] == 0 and "m/s" in f.info["detail"]
 
 
 def test_position_verlet_free_fall():
@@ -129,13 +169,3 @@ def test_batch_and_stepped_scenes_run():
     st = Simulator(Scene.from_file("config/stepped.yaml"))
     st.advance(0.3)
     assert 40 <= st.fed <= 44 and st.counter.lost == 0
-
-
-def test_nan_is_a_reported_fault():
-    sc = still_machine([(0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01), (-0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01)])
-    sim = Simulator(sc)
-    sim.state.vel[1, 0] = np.nan
-    sim.advance(0.001)
-    s = sim.summary()
-    assert s["lost"] == 1 and s["lost_events"][0]["pid"] == 1 and "NaN" in s["lost_events"][0]["reason"]
-    assert s["fed"] == s["in_machine"] + s["left"] + s["lost"]

@@ -70,6 +70,8 @@ def build_parser():
                    help="interval of the --states snapshots [s] (default 0.1)")
     r.add_argument("--plot", metavar="PATH.png", help="write a PNG of c(t), c_i(t) and the counts per level")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    r.add_argument("--fault-state", metavar="PATH.npz", default="tsm_fault_state.npz",
+                   help="where a numerical fault writes the last good state (default tsm_fault_state.npz)")
     n = sub.add_parser("node", help="run the ROS 2 node tsm_sim (live parameters, topics, services)",
                        epilog="Standard ROS arguments follow --ros-args, e.g. "
                               "--ros-args -p machine.speed_rpm:=80.0 -r __ns:=/line1")
@@ -146,7 +148,7 @@ def _check_writable(option, path):
 
 def cmd_run(args):
     from .scene import Scene, SceneError, parse_set_argument
-    from .simulator import Simulator, warm_up
+    from .simulator import SimulationFault, Simulator, warm_up
     try:
         _check_writable("--json", args.json)
         _check_writable("--states", args.states)
@@ -170,13 +172,17 @@ def cmd_run(args):
             bar.refresh()
 
     snaps = []
-    if args.states:
-        snaps.append(sim.snapshot())
-        while sim.t < duration - 0.5 * sim.dt:
-            sim.advance(min(args.state_every, duration - sim.t), on_report)
+    fault = None
+    try:
+        if args.states:
             snaps.append(sim.snapshot())
-    else:
-        sim.advance(duration, on_report)
+            while sim.t < duration - 0.5 * sim.dt:
+                sim.advance(min(args.state_every, duration - sim.t), on_report)
+                snaps.append(sim.snapshot())
+        else:
+            sim.advance(duration, on_report)
+    except SimulationFault as exc:
+        fault = exc
     sim.report()
     wall = time.perf_counter() - t_wall
     if bar is not None:
@@ -200,6 +206,14 @@ def cmd_run(args):
     if not args.quiet:
         print(f"Tumbler screening machine: {args.scene}")
         print(efficiency_table(summary))
+    if fault is not None:
+        try:
+            np.savez_compressed(args.fault_state, **fault.last_good)
+            where = f"last good state written to {args.fault_state}"
+        except OSError as exc:
+            where = f"the last good state could not be written: {exc}"
+        sys.stderr.write(f"tsm-sim: {fault}; {where}\n")
+        return EXIT_FAULT
     for ev in summary["lost_events"]:
         sys.stderr.write(f"tsm-sim: numerical fault: particle {ev['pid']} (r = {ev['radius'] * 1e3:g} mm) "
                          f"{ev['reason']} at t = {ev['t']:.5f} s, level {ev['level']}, vessel-frame position "

@@ -33,7 +33,8 @@ S_STEPS = 0        # steps done in this call
 S_REBUILDS = 1     # neighbour-list builds in this call
 S_MAX_OVERLAP = 2  # largest overlap / radius seen in this call
 S_PAIR_SLOTS = 3   # neighbour-list entries at the last build
-S_SIZE = 4
+S_MAX_OVERLAP_AT = 4  # working-array index of the particle with that largest overlap
+S_SIZE = 5
 
 
 @njit(cache=True, inline="always")
@@ -251,8 +252,11 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
             _shift_positions(n, pos, prev, xnew, st)
         done += 1
     mo = 0.0
+    imo = -1
     for i in range(n):
-        mo = max(mo, ovl[i])
+        if ovl[i] > mo:
+            mo = ovl[i]
+            imo = i
     slots = 0
     for i in range(n):
         slots += nbc[i]
@@ -260,6 +264,7 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
     stats[1] = rebuilds
     stats[2] = mo
     stats[3] = slots
+    stats[4] = imo
     return nb.shape[1]
 
 

@@ -33,6 +33,7 @@ MAX_ADVANCE_S = 0.02     # longest simulated stretch between two budget checks [
 MAX_LAG_S = 1.0          # behind real time by more than this [s wall]: re-anchor instead of catching up
 STATUS_EVERY_S = 5.0     # simulated seconds between status log lines
 
+SERVICE_RESET_NAME = "reset"   # private: /tsm_sim/reset (tsm_msgs_py.contract.SERVICE_RESET)
 PUBLISH_KEYS = ("publish.pose_rate_hz", "publish.counts_rate_hz", "publish.particles_rate_hz",
                 "publish.markers_rate_hz")
 
@@ -224,8 +225,7 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
             self.pub_particles = pub(tm.TOPIC_PARTICLES)
             self.pub_markers = pub(tm.TOPIC_MACHINE_MARKERS)
             # private names: /tsm_sim/reset in the root namespace, /<ns>/tsm_sim/reset otherwise
-            self.srv_reset = self.create_service(Trigger, "~/" + tm.SERVICE_RESET.rsplit("/", 1)[1],
-                                                 self._on_reset)
+            self.srv_reset = self.create_service(Trigger, "~/" + SERVICE_RESET_NAME, self._on_reset)
             self.srv_pause = self.create_service(SetBool, "~/" + tm.SERVICE_PAUSE.rsplit("/", 1)[1],
                                                  self._on_pause)
             self.clouds_built = 0
@@ -237,7 +237,6 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
             self._anchor = (time.monotonic(), t)
             self._sched = {k: Schedule(sc[k], t) for k in PUBLISH_KEYS}
             self._next_status = t + STATUS_EVERY_S
-            self._lost_seen = self.sim.counter.lost
 
         # -------------------------------------------------------------- parameters
         def _scene_changes(self, params):
@@ -340,10 +339,10 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
                     nxt = min(s.next for s in self._sched.values())
                     t_to = min(target, sim.t + MAX_ADVANCE_S, max(nxt, sim.t + sim.dt))
                     sim.advance(max(t_to - sim.t, sim.dt))
-                    if self._check_faults():
-                        break
                     self._publish_all()
-            except (SimulationFault, InvariantError) as exc:
+            except SimulationFault as exc:   # the simulator rolled back to its last good state
+                self._set_fault(f"{exc}; call {self._reset_name()} to start again")
+            except InvariantError as exc:
                 self._set_fault(f"{type(exc).__name__}: {exc}")
             self._publish_clock()
             self._status()
@@ -352,22 +351,8 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
                 self.finished = True
                 self.get_logger().info(f"finished: {self.duration:g} s simulated")
 
-        def _check_faults(self):
-            lost = self.sim.counter.lost_events
-            if len(lost) == self._lost_seen:
-                return False
-            for ev in lost[self._lost_seen:]:
-                self.get_logger().error(
-                    f"numerical fault: particle {ev['pid']} (r = {ev['radius'] * 1e3:g} mm) {ev['reason']} at "
-                    f"t = {ev['t']:.5f} s, level {ev['level']}, vessel-frame position "
-                    f"{np.round(ev['position_vessel'], 4).tolist()} m; reduce solver.dt (or raise "
-                    f"solver.dt_divisor) or raise contact.*.stiffness, then call {self._reset_name()}")
-            self._lost_seen = len(lost)
-            self._set_fault(f"{len(lost)} particle(s) lost")
-            return True
-
         def _reset_name(self):
-            return self.srv_reset.srv_name
+            return self.get_fully_qualified_name() + "/" + SERVICE_RESET_NAME
 
         def _set_fault(self, what):
             self.fault = what

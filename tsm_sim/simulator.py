@@ -18,9 +18,9 @@ from .feed import ContinuousFeeder, FeedError, batch_positions, beverloo_rate, p
 from .forces import (P_DT, P_G, P_GEOM, P_H, P_INLET, P_KP, P_KW, P_LEVELS, P_LIMIT, P_MUP, P_MUW,
                      P_OUTH, P_OUTHALF, P_OUTN, P_RMAX, P_ROT, P_SIZE, P_SKIN, P_TUBE, P_VREG, P_ZP, P_ZTOP,
                      P_ZW)
-from .geometry import (EV_CROSS, EV_EXIT, LOST_REASONS, ST_FALLING, ST_LEFT, Geometry)
-from .integrate import (INTEGRATOR_POSITION_VERLET, INTEGRATOR_VELOCITY_VERLET, S_MAX_OVERLAP, S_REBUILDS,
-                        S_SIZE, S_STEPS, run_chunk)
+from .geometry import (EV_CROSS, EV_EXIT, EV_LOST_NAN, LOST_REASONS, ST_FALLING, ST_LEFT, Geometry)
+from .integrate import (INTEGRATOR_POSITION_VERLET, INTEGRATOR_VELOCITY_VERLET, S_MAX_OVERLAP,
+                        S_MAX_OVERLAP_AT, S_REBUILDS, S_SIZE, S_STEPS, run_chunk)
 from .kinematics import MachineMotion
 from .scene import Scene, SceneError
 from .state import ParticleState
@@ -34,8 +34,32 @@ MAX_CHUNK_STEPS = 5000   # keeps progress and events responsive
 PARALLEL_MIN_PARTICLES = 4000
 
 
+FAULT_OVERLAP_RATIO = 0.5   # an overlap beyond half a radius is a numerical fault, not a contact
+FAULT_SPEED_FACTOR = 5.0    # a particle faster than this many times what gravity and the machine give
+
+
 class SimulationFault(RuntimeError):
-    """A numerical fault the run cannot continue from."""
+    """A numerical fault the run cannot continue from.
+
+    Attributes:
+        info: dict with ``kind`` (escape, nan, overlap, speed), ``pid``, ``t`` [s], ``position`` (K_g) [m],
+            ``level`` (1-based) and ``advice`` (what to change).
+        last_good: the Simulator's state before the failing stretch (``Simulator.snapshot()`` plus the
+            per-particle arrays), already restored into the Simulator, so nothing is lost.
+    """
+
+    def __init__(self, message, info, last_good):
+        super().__init__(message)
+        self.info = info
+        self.last_good = last_good
+
+
+ADVICE = {
+    "escape": "reduce solver.dt (or raise solver.dt_divisor) or raise contact.wall.stiffness",
+    "nan": "reduce solver.dt (or raise solver.dt_divisor); check particles.initial for overlapping spheres",
+    "overlap": "raise contact.*.stiffness, or reduce feed.rate / feed.drop_height_m, or reduce solver.dt",
+    "speed": "reduce solver.dt (or raise solver.dt_divisor); check particles.initial for overlapping spheres",
+}
 
 
 class Simulator:
@@ -67,6 +91,7 @@ class Simulator:
         self.pid_radius = []
         self.pid_cls = []
         self.series = []
+        self.faults = []
         self.max_threads = numba.config.NUMBA_NUM_THREADS
         self._nb_width = 32
         self._stats = np.zeros(S_SIZE)
@@ -280,13 +305,34 @@ class Simulator:
         return n
 
     def step_chunk(self, nsteps):
-        """Run the kernel for up to nsteps steps from the current time; returns the steps done."""
-        s = self.state
-        n = len(s)
-        if n == 0:
+        """Run the kernel for up to nsteps steps from the current time; returns the steps done.
+
+        Raises SimulationFault (with the state rolled back to before this chunk) on a numerical fault:
+        a particle leaving the vessel other than through an outlet, NaN/inf, an overlap beyond
+        FAULT_OVERLAP_RATIO of a radius, or a speed beyond :meth:`speed_limit`.
+        """
+        if len(self.state) == 0:
             self.t += nsteps * self.dt
             self.steps += nsteps
             return nsteps
+        good = self._save()
+        done = self._run_kernel(nsteps)
+        fault = self._fault_in_chunk()
+        if fault is not None:
+            self._restore(good)
+            self._raise_fault(fault, done, good)
+        self.t += done * self.dt
+        self.steps += done
+        self.particle_steps += done * len(self.state)
+        self.max_overlap_ratio = max(self.max_overlap_ratio, float(self._stats[S_MAX_OVERLAP]))
+        if self._drain_events():
+            self.state.compact()
+        return done
+
+    def _run_kernel(self, nsteps):
+        """One run_chunk call from self.t (time and counters not advanced); returns the steps done."""
+        s = self.state
+        n = len(s)
         if len(self._ev_t) < 2 * n + 64:
             self._alloc_events(4 * n + 64)
         mach = self.motion.packed()
@@ -299,15 +345,104 @@ class Simulator:
                                    self._ev_kind, self._ev_pid, self._ev_lev, self._ev_t, self._ev_pos,
                                    self._ev_n, self._stats, self._nb_width)
         self.kernel_time += time.perf_counter() - t0
-        done = int(self._stats[S_STEPS])
         self.rebuilds += int(self._stats[S_REBUILDS])
-        self.max_overlap_ratio = max(self.max_overlap_ratio, float(self._stats[S_MAX_OVERLAP]))
-        self.t += done * self.dt
-        self.steps += done
-        self.particle_steps += done * n
-        if self._drain_events():
-            s.compact()
-        return done
+        return int(self._stats[S_STEPS])
+
+    # ------------------------------------------------------------------ faults
+    def speed_limit(self):
+        """Fastest plausible particle speed [m/s] x FAULT_SPEED_FACTOR: free fall from the nozzle through
+        the whole machine, plus the fastest wall (rotation at the largest radius, the eccentric orbit)."""
+        g = self.geometry
+        sc = self.scene
+        fall = math.sqrt(2.0 * sc["solver.gravity"] * (g.z_top + sc["geometry.inlet_tube_height_m"]
+                                                        + sc["feed.nozzle_gap_m"] + sc["feed.drop_height_m"]
+                                                        + abs(float(g.z[0]))))
+        omega = abs(self.motion.values(self.t)["omega"])
+        wall = omega * (float(np.max(g.radius)) + 2.0 * sc["machine.eccentricity_m"]
+                        + sc["machine.plate_u_m"] + sc["machine.plate_e_m"])
+        return FAULT_SPEED_FACTOR * (fall + wall + 1.0)
+
+    def _save(self):
+        from dataclasses import fields
+        s = self.state
+        return dict(t=self.t, arrays={f.name: getattr(s, f.name).copy() for f in fields(s)})
+
+    def _restore(self, good):
+        for name, arr in good["arrays"].items():
+            setattr(self.state, name, arr.copy())
+        self.t = good["t"]
+        self._ev_n[0] = 0   # the failed stretch's events (exits, crossings) never happened
+
+    def _fault_in_chunk(self):
+        """The first fault of the last kernel call as (kind, source, index, value), or None.
+
+        source "event": index into the kernel's event buffer (escape, NaN seen by the kernel);
+        source "particle": index into the working arrays (NaN velocity, overlap, speed).
+        """
+        for k in range(int(self._ev_n[0])):
+            kind = int(self._ev_kind[k])
+            if kind not in (EV_EXIT, EV_CROSS):
+                return ("nan" if kind == EV_LOST_NAN else "escape", "event", k, None)
+        s = self.state
+        v2 = np.einsum("ij,ij->i", s.vel, s.vel)
+        if not np.all(np.isfinite(v2)):
+            return ("nan", "particle", int(np.nonzero(~np.isfinite(v2))[0][0]), None)
+        if float(self._stats[S_MAX_OVERLAP]) > FAULT_OVERLAP_RATIO:
+            return ("overlap", "particle", int(self._stats[S_MAX_OVERLAP_AT]), float(self._stats[S_MAX_OVERLAP]))
+        vmax = self.speed_limit()
+        i = int(np.argmax(v2))
+        if v2[i] > vmax * vmax:
+            return ("speed", "particle", i, math.sqrt(v2[i]))
+        return None
+
+    def _locate(self, fault, done):
+        """Replay the failed stretch one step at a time from the restored state, to the first step
+        showing a fault; returns its description (see :meth:`_describe`). The state is restored after."""
+        good = self._save()
+        try:
+            for _ in range(max(done, 1)):
+                self._run_kernel(1)
+                self.t += self.dt
+                f = self._fault_in_chunk()
+                if f is not None:
+                    return self._describe(f)
+            return self._describe(fault)
+        finally:
+            self._restore(good)
+
+    def _describe(self, f):
+        """(kind, pid, t [s], level, position [m], frame, detail) of a fault found after a kernel call."""
+        kind, source, k, val = f
+        if source == "event":
+            return (kind, int(self._ev_pid[k]), float(self._ev_t[k]), int(self._ev_lev[k]) + 1,
+                    self._ev_pos[k].tolist(), "vessel frame", LOST_REASONS.get(int(self._ev_kind[k]), "escaped"))
+        s = self.state
+        i = min(k, len(s) - 1)
+        detail = {"nan": "has a NaN/inf velocity",
+                  "overlap": f"overlaps by {val or 0:.0%} of its radius (limit {FAULT_OVERLAP_RATIO:.0%})",
+                  "speed": f"moves at {val or 0:.3g} m/s, above the {self.speed_limit():.3g} m/s that gravity "
+                           f"and the machine can give"}[kind]
+        return kind, int(s.pid[i]), self.t, int(s.lev[i]) + 1, s.pos[i].tolist(), "inertial frame", detail
+
+    def _raise_fault(self, fault, done, good):
+        """Describe the fault (located to its step when the chunk was longer than one) and raise it."""
+        kind, pid, t, lev, where, frame, detail = self._locate(fault, done)
+        self._ev_n[0] = 0
+        info = dict(kind=kind, pid=pid, t=t, position=[float(v) for v in where], frame=frame, level=lev,
+                    radius=float(self.pid_radius[pid]), detail=detail, advice=ADVICE[kind],
+                    t_last_good=float(good["t"]))
+        msg = (f"numerical fault at t = {t:.5f} s: particle {pid} (r = {info['radius'] * 1e3:g} mm, level {lev}) "
+               f"{detail}, at {np.round(where, 4).tolist()} m ({frame}); {ADVICE[kind]}. The run stopped at the "
+               f"last good state, t = {good['t']:.5f} s")
+        self.faults.append(info)
+        raise SimulationFault(msg, info, self.last_good_state())
+
+    def last_good_state(self):
+        """The current state (after a fault: the restored last good state) as arrays by particle."""
+        s = self.state
+        return dict(t=self.t, pid=s.pid.copy(), position=s.pos.copy(), velocity=s.vel.copy(),
+                    angular_velocity=s.omg.copy(), radius=s.rad.copy(), level=s.lev + 1,
+                    target_level=s.cls.copy(), state=s.st.copy(), fed=self.fed, left=self.counter.left)
 
     def advance(self, duration, on_report=None):
         """Advance by ``duration`` simulated seconds; ``on_report(row)`` is called at every report."""
@@ -403,6 +538,7 @@ class Simulator:
                     particle_steps_per_s=self.particle_steps / wall if wall > 0 else 0.0,
                     dt=self.dt, contact_time=self.t_contact, neighbour_builds=self.rebuilds,
                     max_overlap_ratio=self.max_overlap_ratio, seed=self.scene["solver.seed"],
+                    faults=self.faults,
                     parameters=self.scene.as_flat_dict(), series=self.series)
 
 
