@@ -13,6 +13,7 @@ tsm_sim:
       plate_u_m: 0.15          # plate dimension u [m], not in the paper
       plate_e_m: 0.10          # plate dimension e [m], not in the paper
       ramp_time_s: 0.5         # alpha/beta/eccentricity changes ramp over this time [s]
+      speed_ramp_time_s: 0.5   # a speed change accelerates the drive linearly over this time [s]
       phase0_rad: 0.0          # initial phase [rad]
     geometry:
       levels: 5                # [paper] M = 5 levels (an integer parameter)

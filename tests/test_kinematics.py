@@ -214,7 +214,7 @@ def test_ramp():
 # Packed layout
 # ---------------------------------------------------------------------------
 def test_packed_layout():
-    names = ["MACH_PHI0", "MACH_OMEGA", "MACH_T0", "MACH_U", "MACH_E"]
+    names = ["MACH_PHI0", "MACH_OMEGA", "MACH_T0", "MACH_U", "MACH_E", "MACH_OMEGA1", "MACH_OMEGA_T"]
     for q in ("ALPHA", "BETA", "EPS"):
         names += [f"MACH_{q}_{f}" for f in ("V0", "V1", "T0", "T")]
     idx = [getattr(km, n) for n in names]
@@ -344,6 +344,34 @@ def test_speed_change_phase_continuous():
     m.set_speed_rpm(10.0, 4.0)
     assert m.phase(4.0) == pytest.approx(phi2, abs=1e-12)
     assert m.phase(5.0) == pytest.approx(phi2 + 10.0 * RPM, abs=1e-12)
+
+
+def test_speed_ramp_integrates_the_phase_exactly():
+    T, t1 = 0.5, 1.2
+    m = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, phase0_rad=0.1, speed_ramp_time_s=T)
+    phi1 = m.phase(t1)
+    m.set_speed_rpm(250.0, t1)
+    assert m.speed_rpm == pytest.approx(250.0) and m.phase(t1) == pytest.approx(phi1, abs=1e-12)
+    # the speed is linear in time over the ramp, then constant
+    for tau, want in ((0.0, 50.0), (0.25, 150.0), (0.5, 250.0), (2.0, 250.0)):
+        assert m.values(t1 + tau)["omega"] == pytest.approx(want * RPM, rel=1e-12)
+    # the phase is the speed's integral (trapezoid on a fine grid), through and after the ramp
+    ts = np.linspace(t1, t1 + 1.5, 30001)
+    om = np.array([m.values(t)["omega"] for t in ts])
+    integral = phi1 + np.concatenate([[0.0], np.cumsum(0.5 * (om[1:] + om[:-1]) * np.diff(ts))])
+    got = np.array([m.phase(t) for t in ts])
+    np.testing.assert_allclose(got, integral, atol=1e-8)
+    # mid-ramp, the frame's velocity is the finite difference of its position
+    t, h = t1 + 0.2, 1e-6
+    r_p, A_p, *_ = m.frame(t + h)
+    r_m, A_m, *_ = m.frame(t - h)
+    _, _, rd, Ad, _ = m.frame(t)
+    np.testing.assert_allclose(rd, (r_p - r_m) / (2 * h), atol=1e-7)
+    np.testing.assert_allclose(Ad, (A_p - A_m) / (2 * h), atol=1e-7)
+    # a change during a ramp starts from the speed reached so far
+    m.set_speed_rpm(0.0, t1 + 0.25)
+    assert m.values(t1 + 0.25)["omega"] == pytest.approx(150.0 * RPM, rel=1e-12)
+    assert m.values(t1 + 0.75)["omega"] == 0.0
 
 
 @pytest.mark.parametrize("setter,key,scale,start,target", [

@@ -241,10 +241,12 @@ class TestPaperNode:
         (res,) = c.set(Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, 80.0))
         assert res.successful, res.reason
         t_set = c.sim_time()
-        c.spin_until(lambda: sum(convert.to_sec(m.header.stamp) > t_set + 0.2
+        # the drive accelerates over machine.speed_ramp_time_s (0.5 s), then turns at the new speed
+        t_done = t_set + Scene.defaults()["machine.speed_ramp_time_s"] + 0.1
+        c.spin_until(lambda: sum(convert.to_sec(m.header.stamp) > t_done
                                  for m in c.msgs[tm.TOPIC_MACHINE_POSE]) >= 6, 30.0, "poses after the change")
         after = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE]
-                 if convert.to_sec(m.header.stamp) > t_set + 0.2]
+                 if convert.to_sec(m.header.stamp) > t_done]
         np.testing.assert_allclose(_rate_rpm(after), 80.0, rtol=1e-6)
         c.spin_until(lambda: any(p.name == "machine.speed_rpm" for e in c.events[n_events:]
                                  for p in e.changed_parameters), 10.0, "/parameter_events")
@@ -361,7 +363,7 @@ class TestPaperNode:
         c.spin_until(lambda: after_reset(), 10.0, "counts after the reset")
         counts = convert.msg_to_counts(c.msgs[tm.TOPIC_LEVEL_COUNTS][after_reset()[0]])
         assert counts[:, [tm.COUNT_SORTED, tm.COUNT_GANGUE, tm.COUNT_PASSED]].sum() == 0
-        assert c.sim_time() < 0.5
+        c.spin_until(lambda: c.sim_time() < 0.5, 10.0, "the clock to restart")
         # the live value survives the reset (parameters are the scene)
         assert c.get(["machine.speed_rpm"]) == [80.0]
 

@@ -20,6 +20,7 @@ TABLE = {
     "machine.plate_u_m": ("double", 0.15, 0.0, 1.0),
     "machine.plate_e_m": ("double", 0.10, 0.0, 1.0),
     "machine.ramp_time_s": ("double", 0.5, 0.0, 10.0),
+    "machine.speed_ramp_time_s": ("double", 0.5, 0.0, 60.0),
     "machine.phase0_rad": ("double", 0.0, -6.2832, 6.2832),
     "geometry.levels": ("integer", 5, 2, 10),
     "geometry.radius_m": ("double_array", [0.8], 0.1, 3.0),

@@ -67,8 +67,10 @@ def test_live_changes():
     sim.set_param("machine.speed_rpm", 100.0)
     assert sim.motion.phase(sim.t) == pytest.approx(phi0)          # no jump
     t0 = sim.t
-    sim.advance(0.1)
-    assert sim.motion.phase(sim.t) - phi0 == pytest.approx(100 * 2 * math.pi / 60 * (sim.t - t0))
+    sim.advance(0.7)   # through the 0.5 s speed ramp: the phase gains the mean of 50 and 100 rpm over it
+    T = sim.scene["machine.speed_ramp_time_s"]
+    rpm = 2 * math.pi / 60
+    assert sim.motion.phase(sim.t) - phi0 == pytest.approx(75 * rpm * T + 100 * rpm * (sim.t - t0 - T))
     # tilt ramps
     sim.set_param("machine.alpha_deg", 2.0)
     assert math.degrees(sim.motion.values(sim.t)["alpha"]) == pytest.approx(1.0)

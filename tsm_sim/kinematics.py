@@ -70,6 +70,8 @@ __all__ = [
     "MACH_EPS_V1",
     "MACH_EPS_T0",
     "MACH_EPS_T",
+    "MACH_OMEGA1",
+    "MACH_OMEGA_T",
     "MACH_SIZE",
 ]
 
@@ -101,8 +103,12 @@ MACH_EPS_V0 = 13
 MACH_EPS_V1 = 14
 MACH_EPS_T0 = 15
 MACH_EPS_T = 16
+#: speed ramp: target speed [rad/s] and duration [s]; the speed goes linearly from OMEGA at T0 to
+#: OMEGA1 at T0 + OMEGA_T and the phase is its exact integral (OMEGA_T = 0: a step at T0)
+MACH_OMEGA1 = 17
+MACH_OMEGA_T = 18
 #: length of the packed array
-MACH_SIZE = 17
+MACH_SIZE = 19
 
 
 # ---------------------------------------------------------------------------
@@ -241,12 +247,34 @@ def ramp(t, v0, v1, t0, T):
 # ---------------------------------------------------------------------------
 # Frame at time t from the packed machine state
 # ---------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def spin(t, phi0, om0, om1, t0, T):
+    """Phase and speed of a linear speed ramp from ``om0`` at ``t0`` to ``om1`` at ``t0 + T``.
+
+    The phase is the exact integral of the speed, so it is continuous and smooth through the ramp.
+    ``T <= 0`` is a step to ``om1`` at ``t0``; before ``t0`` the speed is ``om0``.
+
+    Args:
+        t: time [s]; phi0: phase at t0 [rad]; om0, om1: speeds [rad/s]; t0: start [s]; T: duration [s].
+    Returns:
+        (phi [rad], omega [rad/s]).
+    """
+    dt = t - t0
+    if dt <= 0.0:
+        return phi0 + om0 * dt, om0
+    if T <= 0.0:
+        return phi0 + om1 * dt, om1
+    if dt < T:
+        return phi0 + om0 * dt + 0.5 * (om1 - om0) * dt * dt / T, om0 + (om1 - om0) * dt / T
+    return phi0 + 0.5 * (om0 + om1) * T + om1 * (dt - T), om1
+
+
 @njit(cache=True)
 def machine_at(mach, t, r, A, r_dot, A_dot, omega_l):
     """Evaluate the vessel frame at simulated time ``t``.
 
-    Uses the packed machine state (layout ``MACH_*``): phase
-    ``phi = PHI0 + OMEGA (t - T0)``, ramped alpha, beta, eps with their rates,
+    Uses the packed machine state (layout ``MACH_*``): phase and speed from :func:`spin`
+    (a speed ramp integrated exactly), ramped alpha, beta, eps with their rates,
     Eq. 6-7 for ``r`` and ``A`` and the total time derivatives (Eq. 11-12
     generalised to ramps). Allocation-free (scalar locals only).
 
@@ -263,8 +291,7 @@ def machine_at(mach, t, r, A, r_dot, A_dot, omega_l):
     Returns:
         None (results are written into the output arrays).
     """
-    om = mach[MACH_OMEGA]
-    phi = mach[MACH_PHI0] + om * (t - mach[MACH_T0])
+    phi, om = spin(t, mach[MACH_PHI0], mach[MACH_OMEGA], mach[MACH_OMEGA1], mach[MACH_T0], mach[MACH_OMEGA_T])
     u = mach[MACH_U]
     e = mach[MACH_E]
     alpha, ad = ramp(t, mach[MACH_ALPHA_V0], mach[MACH_ALPHA_V1],
@@ -460,11 +487,14 @@ class MachineMotion:
     """
 
     def __init__(self, speed_rpm, alpha_deg, beta_deg, eccentricity_m, u_m,
-                 e_m, ramp_time_s, phase0_rad=0.0):
+                 e_m, ramp_time_s, phase0_rad=0.0, speed_ramp_time_s=0.0):
         self._m = np.zeros(MACH_SIZE, dtype=np.float64)
         self._m[MACH_PHI0] = self._finite(phase0_rad, "phase0_rad")
         self._m[MACH_OMEGA] = self._finite(speed_rpm, "speed_rpm") * _RPM_TO_RAD_S
+        self._m[MACH_OMEGA1] = self._m[MACH_OMEGA]
         self._m[MACH_T0] = 0.0
+        self._speed_ramp = 0.0
+        self.set_speed_ramp_time_s(speed_ramp_time_s)
         self._m[MACH_U] = self._finite(u_m, "u_m")
         self._m[MACH_E] = self._finite(e_m, "e_m")
         self._ramp_time = 0.0
@@ -500,12 +530,28 @@ class MachineMotion:
 
     # -- setters --------------------------------------------------------
     def set_speed_rpm(self, rpm, t):
-        """Change the speed immediately at time ``t`` [s]; the phase stays continuous."""
+        """Change the speed at time ``t`` [s] from its current value, linearly over the speed ramp time
+        (0: at once); the phase stays continuous (it is the speed's integral)."""
         rpm = self._finite(rpm, "rpm")
         t = self._finite(t, "t")
-        self._m[MACH_PHI0] = self.phase(t)
+        phi, om = self._spin(t)
+        self._m[MACH_PHI0] = phi
         self._m[MACH_T0] = t
-        self._m[MACH_OMEGA] = rpm * _RPM_TO_RAD_S
+        self._m[MACH_OMEGA] = om
+        self._m[MACH_OMEGA1] = rpm * _RPM_TO_RAD_S
+        self._m[MACH_OMEGA_T] = self._speed_ramp
+
+    def set_speed_ramp_time_s(self, T):
+        """Set the duration [s] of speed changes started from now on (0 = a step in speed)."""
+        T = self._finite(T, "speed_ramp_time_s")
+        if T < 0.0:
+            raise ValueError(f"speed_ramp_time_s must be >= 0, got {T!r}")
+        self._speed_ramp = T
+
+    def _spin(self, t):
+        m = self._m
+        phi, om = spin(float(t), m[MACH_PHI0], m[MACH_OMEGA], m[MACH_OMEGA1], m[MACH_T0], m[MACH_OMEGA_T])
+        return float(phi), float(om)
 
     def set_alpha_deg(self, value, t):
         """Ramp alpha to ``value`` [deg] starting at time ``t`` [s] from its current value."""
@@ -529,8 +575,7 @@ class MachineMotion:
     # -- queries --------------------------------------------------------
     def phase(self, t):
         """Rotation phase phi(t) [rad] (not wrapped)."""
-        m = self._m
-        return float(m[MACH_PHI0] + m[MACH_OMEGA] * (float(t) - m[MACH_T0]))
+        return self._spin(t)[0]
 
     def values(self, t):
         """Kinematic values at time ``t`` [s].
@@ -545,7 +590,7 @@ class MachineMotion:
         ep, epd = self._ramp_value(MACH_EPS_V0, t)
         return {
             "phi": self.phase(t),
-            "omega": float(self._m[MACH_OMEGA]),
+            "omega": self._spin(t)[1],
             "alpha": float(a), "alpha_rate": float(ad),
             "beta": float(b), "beta_rate": float(bd),
             "eps": float(ep), "eps_rate": float(epd),
@@ -580,8 +625,8 @@ class MachineMotion:
     # -- current targets -------------------------------------------------
     @property
     def speed_rpm(self):
-        """Current speed [rpm]."""
-        return float(self._m[MACH_OMEGA]) / _RPM_TO_RAD_S
+        """Target speed [rpm] (reached at the end of a speed ramp)."""
+        return float(self._m[MACH_OMEGA1]) / _RPM_TO_RAD_S
 
     @property
     def alpha_deg(self):

@@ -118,6 +118,8 @@ def _build_specs() -> list[ParamSpec]:
         _d("machine.plate_e_m", 0.10, 0.0, 1.0, "m", "plate dimension e [m] (not in the paper)"),
         _d("machine.ramp_time_s", 0.5, 0.0, 10.0, "s",
            "ramp duration for changes of alpha, beta and eccentricity [s]"),
+        _d("machine.speed_ramp_time_s", 0.5, 0.0, 60.0, "s",
+           "duration of a speed change [s], the drive accelerating linearly; 0 = a step in speed"),
         _d("machine.phase0_rad", 0.0, -6.2832, 6.2832, "rad", "initial rotation phase phi [rad]"),
         _i("geometry.levels", 5, 2, 10, "", "number of levels M (count)"),
         ParamSpec("geometry.radius_m", "double_array", [0.8],

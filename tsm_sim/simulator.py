@@ -78,7 +78,8 @@ class Simulator:
         self.motion = MachineMotion(scene["machine.speed_rpm"], scene["machine.alpha_deg"],
                                     scene["machine.beta_deg"], scene["machine.eccentricity_m"],
                                     scene["machine.plate_u_m"], scene["machine.plate_e_m"],
-                                    scene["machine.ramp_time_s"], scene["machine.phase0_rad"])
+                                    scene["machine.ramp_time_s"], scene["machine.phase0_rad"],
+                                    scene["machine.speed_ramp_time_s"])
         self.rng = np.random.default_rng(scene["solver.seed"])
         self.state = ParticleState()
         self.counter = Counter(self.geometry.levels)
@@ -108,6 +109,7 @@ class Simulator:
         self.prm = np.zeros(P_SIZE)
         self.geo = self.geometry.table()
         self._apply_contact_and_solver(scene)
+        check_feed_reaches_inlet(scene, self.r_max)
         self.feeder = None
         self._next_feed_try = 0.0
         if init.shape[0]:
@@ -473,6 +475,7 @@ class Simulator:
         new = self.scene.with_changes(changes)
         self._time_step(new)
         self._feed_rate(new)
+        check_feed_reaches_inlet(new, self.r_max)
         return new
 
     def set_param(self, key, value):
@@ -497,6 +500,8 @@ class Simulator:
             m.set_eccentricity_m(v, self.t)
         elif key == "machine.ramp_time_s":
             m.set_ramp_time_s(v)
+        elif key == "machine.speed_ramp_time_s":
+            m.set_speed_ramp_time_s(v)
         elif key == "mesh.clearance_ratio" or key == "mesh.model":
             self.geometry = Geometry.from_scene(new)
             self.geo = self.geometry.table()
@@ -540,6 +545,44 @@ class Simulator:
                     max_overlap_ratio=self.max_overlap_ratio, seed=self.scene["solver.seed"],
                     faults=self.faults,
                     parameters=self.scene.as_flat_dict(), series=self.series)
+
+
+def inlet_excursion(scene, samples=72):
+    """Largest horizontal distance [m] of the inlet centre (the lid's centre) from the shaft axis over a
+    revolution, for the scene's alpha, beta and eccentricity (Eq. 6-7; the nozzle is fixed on that axis)."""
+    from .kinematics import frame_derivs
+    r, A = np.empty(3), np.empty((3, 3))
+    scratch = [np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)),
+               np.empty(3)]
+    g = Geometry.from_scene(scene)
+    lid = np.array([0.0, 0.0, g.z_top])
+    out = 0.0
+    for phi in np.linspace(0.0, 2.0 * math.pi, samples, endpoint=False):
+        frame_derivs(phi, math.radians(scene["machine.alpha_deg"]), math.radians(scene["machine.beta_deg"]),
+                     scene["machine.eccentricity_m"], scene["machine.plate_u_m"], scene["machine.plate_e_m"],
+                     r, A, *scratch)
+        c = r + A.T @ lid
+        out = max(out, math.hypot(c[0], c[1]))
+    return out
+
+
+def check_feed_reaches_inlet(scene, r_max):
+    """Refuse a continuous feed whose stream misses the inlet as the vessel gyrates (SceneError).
+
+    The nozzle is fixed in K_g on the shaft axis (model.md section 4) while the inlet moves with the
+    vessel: the stream disc (nozzle radius + largest particle) must stay inside the inlet at every phase.
+    """
+    if scene["feed.mode"] != "continuous":
+        return
+    exc = inlet_excursion(scene)
+    need = exc + scene["feed.nozzle_radius_mm"] / 1000.0 + r_max
+    if need > scene["geometry.inlet_radius_m"] + 1e-12:
+        raise SceneError(
+            f"machine.eccentricity_m = {scene['machine.eccentricity_m']:g} m with alpha {scene['machine.alpha_deg']:g} "
+            f"and beta {scene['machine.beta_deg']:g} deg moves the inlet up to {exc:.3f} m off the fixed nozzle's axis: "
+            f"the feed stream (feed.nozzle_radius_mm {scene['feed.nozzle_radius_mm']:g} + largest particle "
+            f"{r_max * 1e3:g} mm) would miss the inlet of geometry.inlet_radius_m = {scene['geometry.inlet_radius_m']:g} m; "
+            f"it needs an inlet radius >= {need:.3f} m, or a smaller eccentricity or tilt")
 
 
 def warm_up():
