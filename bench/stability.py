@@ -9,7 +9,9 @@ reports ``case``, ``ok``, ``max_overlap_ratio`` (largest overlap / radius seen),
 reported. The elastic, frictionless closed box also reports its energy drift over 10^6 steps.
 
 Cases (the paper's continuous scene unless named otherwise; cases with eccentricity 0.3 m or tilts of 5 deg
-use a 0.4 m inlet, see WIDE_INLET_M): time step at the refusal limit t_c/10; speed 0 to 300 rpm; alpha and beta at their limits;
+use a 0.4 m inlet, see WIDE_INLET_M; cases at 250-300 rpm use k = 1e6 N/m, and one at 300 rpm with the
+default k = 1e5 N/m must end in a reported overlap fault): time step at the refusal limit t_c/10; speed 0 to
+300 rpm; alpha and beta at their limits;
 eccentricity 0 and 0.3 m; the batch dump of all 3,483 particles at once; live jumps mid-run (speed 1 ->
 250 rpm, eccentricity 0 -> 0.3 m, alpha 0 -> 2 deg); stiffness x10 at the automatic step; feed from 1
 to 2,000 particles/s; particles inserted touching; the elastic closed box.
@@ -34,6 +36,7 @@ BATCH = ROOT / "config" / "paper_batch.yaml"
 # The nozzle is fixed on the shaft axis; large eccentricities and tilts move the paper's 0.1 m inlet off
 # the feed stream (Simulator refuses that), so those cases widen the inlet (and the feed tube with it).
 WIDE_INLET_M = 0.4
+STIFF = {"contact.particle.stiffness": 1e6, "contact.wall.stiffness": 1e6}
 
 
 def paper(**changes):
@@ -41,8 +44,11 @@ def paper(**changes):
     return Scene.from_file(PAPER).with_changes(changes)
 
 
-def run_case(name, scene, duration, jumps=(), extra=None):
-    """Run ``scene`` for ``duration`` [s] with live changes ``jumps`` = [(t, key, value)]; returns a row."""
+def run_case(name, scene, duration, jumps=(), extra=None, expect=None):
+    """Run ``scene`` for ``duration`` [s] with live changes ``jumps`` = [(t, key, value)]; returns a row.
+
+    ``expect``: a fault kind the case is meant to provoke; then ok = that fault was detected and reported.
+    """
     t0 = time.perf_counter()
     fault = None
     sim = None
@@ -64,6 +70,9 @@ def run_case(name, scene, duration, jumps=(), extra=None):
                in_machine=int(s.get("in_machine", 0)), left=int(s.get("left", 0)), dt=float(s.get("dt", 0.0)),
                steps=int(s.get("steps", 0)))
     row["ok"] = row["ok"] and row["max_overlap_ratio"] < 0.5
+    row["expected_fault"] = expect
+    if expect is not None:
+        row["ok"] = fault is not None and fault.info["kind"] == expect and row["lost"] == 0
     if extra:
         row.update(extra(sim))
     return row
@@ -148,12 +157,19 @@ def touching_scene(n=5, layers=3, radius=0.015):
 # ---------------------------------------------------------------------------- the matrix
 def cases(quick):
     """(name, thunk) for every case; durations in simulated seconds."""
-    d = 1.0 if quick else 3.0
+    d = 1.5 if quick else 5.0
     out = [("dt_at_refusal_limit_tc_over_10", lambda: run_case("dt_at_refusal_limit_tc_over_10",
                                                                paper(**{"solver.dt_divisor": 10.0}), d))]
-    for rpm in (0.0, 50.0, 150.0, 300.0):
+    for rpm in (0.0, 50.0, 150.0):
         out.append((f"speed_{rpm:g}_rpm", lambda rpm=rpm: run_case(f"speed_{rpm:g}_rpm",
                                                                  paper(**{"machine.speed_rpm": rpm}), d)))
+    # Above ~200 rpm particles flung from the centre hit the wall at up to omega R (25 m/s at 300 rpm):
+    # with k = 1e5 N/m that overlaps more than half a radius, a real fault the detector must report;
+    # ten times the stiffness (the automatic step follows) keeps the run healthy.
+    out.append(("speed_300_rpm_k1e6", lambda: run_case("speed_300_rpm_k1e6",
+                                                       paper(**{"machine.speed_rpm": 300.0, **STIFF}), d)))
+    out.append(("speed_300_rpm_k1e5_expect_overlap_fault", lambda: run_case(
+        "speed_300_rpm_k1e5_expect_overlap_fault", paper(**{"machine.speed_rpm": 300.0}), d, expect="overlap")))
     wide = {"geometry.inlet_radius_m": WIDE_INLET_M}
     for name, ch in (("alpha_5_deg", {"machine.alpha_deg": 5.0, **wide}),
                      ("beta_5_deg", {"machine.beta_deg": 5.0, **wide}),
@@ -161,11 +177,11 @@ def cases(quick):
                      ("alpha_beta_0_deg", {"machine.alpha_deg": 0.0, "machine.beta_deg": 0.0}),
                      ("eccentricity_0_m", {"machine.eccentricity_m": 0.0}),
                      ("eccentricity_0.3_m", {"machine.eccentricity_m": 0.3, **wide}),
-                     ("stiffness_x10_auto_step", {"contact.particle.stiffness": 1e6, "contact.wall.stiffness": 1e6}),
+                     ("stiffness_x10_auto_step", STIFF),
                      ("feed_1_per_s", {"feed.rate": 1.0}), ("feed_2000_per_s", {"feed.rate": 2000.0})):
         out.append((name, lambda name=name, ch=ch: run_case(name, paper(**ch), d)))
     half = 0.5 * d
-    for name, key, v0, v1, ch in (("jump_speed_1_to_250_rpm", "machine.speed_rpm", 1.0, 250.0, {}),
+    for name, key, v0, v1, ch in (("jump_speed_1_to_250_rpm_k1e6", "machine.speed_rpm", 1.0, 250.0, STIFF),
                                   ("jump_eccentricity_0_to_0.3_m", "machine.eccentricity_m", 0.0, 0.3, wide),
                                   ("jump_alpha_0_to_2_deg", "machine.alpha_deg", 0.0, 2.0, {})):
         out.append((name, lambda name=name, key=key, v0=v0, v1=v1, ch=ch:

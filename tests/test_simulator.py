@@ -46,6 +46,25 @@ def test_deterministic_same_seed():
     assert not np.array_equal(a.state.rad, c.state.rad) or not np.array_equal(a.state.pos, c.state.pos)
 
 
+def test_two_threads_give_the_same_result_as_one(monkeypatch):
+    """The kernels write per particle only (no reductions across particles in the forces), so the
+    thread count does not change a single bit; the chunking (report and feed times) is the same."""
+    import numba
+    from tsm_sim import simulator as simmod
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here")
+    runs = []
+    for threads in (1, 2):
+        monkeypatch.setattr(simmod, "PARALLEL_MIN_PARTICLES", 0 if threads == 2 else 10 ** 9)
+        sim = Simulator(Scene.from_file("config/paper_batch.yaml"))
+        sim.max_threads = threads
+        sim.advance(0.01)
+        runs.append(sim)
+    a, b = runs
+    assert np.array_equal(a.state.pos, b.state.pos) and np.array_equal(a.state.vel, b.state.vel)
+    assert np.array_equal(a.state.omg, b.state.omg)
+
+
 def test_time_step_auto_and_refused():
     sc = Scene.from_file("config/paper_continuous.yaml")
     sim = Simulator(sc)

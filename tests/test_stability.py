@@ -21,7 +21,8 @@ def test_particles_inserted_touching_stay_healthy():
 
 
 def test_speed_jump_to_250_rpm_is_ramped_and_healthy():
-    row = st.run_case("jump", st.paper(**{"machine.speed_rpm": 1.0}), 0.6, jumps=[(0.1, "machine.speed_rpm", 250.0)])
+    row = st.run_case("jump", st.paper(**{"machine.speed_rpm": 1.0, **st.STIFF}), 0.6,
+                      jumps=[(0.1, "machine.speed_rpm", 250.0)])
     assert row["ok"], row["fault"]
     assert row["lost"] == 0 and row["max_overlap_ratio"] < 0.5
 
