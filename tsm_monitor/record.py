@@ -22,13 +22,15 @@ Command line::
     tsm-record [--out FILE.mcap] [--topics T ...] [--duration S] [--compression zstd|lz4|none]
                [--ros-args ...]
 
-stops on SIGINT/SIGTERM (or after S wall seconds) and finishes the file (summary and indexes).
+stops on SIGINT/SIGTERM (or after S wall seconds), writes what the middleware had already received
+(:func:`drain`) and finishes the file (summary and indexes).
 """
 from __future__ import annotations
 
 import argparse
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -193,7 +195,8 @@ class McapRecorder:
         depth: history depth of the subscriptions. callback_group: for the subscriptions and the timer.
     Attributes:
         counts: topic -> messages written. path: the file.
-    The callbacks take a lock, so a MultiThreadedExecutor may run them in parallel.
+    The callbacks take a lock, so a MultiThreadedExecutor may run them in parallel. To stop without
+    losing what was already received, run :func:`drain` on the node's executor before :meth:`close`.
     """
 
     def __init__(self, node, path, topics=None, compression="zstd", chunk_size=CHUNK_SIZE, flush_s=FLUSH_S,
@@ -342,17 +345,39 @@ def _split_ros_args(argv):
     return argv, None
 
 
-def _spin(executor, duration):
-    """Spin until SIGINT/SIGTERM shut the context down or ``duration`` wall seconds passed."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
+class _StopFlag:
+    """SIGINT/SIGTERM set this instead of shutting ROS down, so the recorder can still take what the
+    middleware already received (and acknowledged) before it finishes the file."""
 
+    def __init__(self):
+        self.signal = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum, frame):
+        self.signal = signum
+
+
+def _spin(executor, stop: _StopFlag, duration):
+    """Spin until a signal arrived or ``duration`` wall seconds passed."""
     t_end = math.inf if duration is None else time.monotonic() + duration
-    try:
-        while rclpy.ok() and time.monotonic() < t_end:
-            executor.spin_once(timeout_sec=0.05)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+    while stop.signal is None and time.monotonic() < t_end:
+        executor.spin_once(timeout_sec=0.05)
+
+
+def drain(executor, recorder, quiet_s=0.2, max_s=2.0):
+    """Run the callbacks of messages already received until none came for quiet_s (at most max_s) [s].
+
+    Without this, messages a reliable publisher saw acknowledged just before the stop would be in the
+    subscriptions' queues but never written.
+    """
+    t_end = time.monotonic() + max_s
+    last, t_last = sum(recorder.counts.values()), time.monotonic()
+    while time.monotonic() < t_end and time.monotonic() - t_last < quiet_s:
+        executor.spin_once(timeout_sec=0.02)
+        n = sum(recorder.counts.values())
+        if n != last:
+            last, t_last = n, time.monotonic()
 
 
 def main(argv=None) -> int:
@@ -360,6 +385,7 @@ def main(argv=None) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
 
     argv = list(sys.argv[1:] if argv is None else argv)
     ours, ros_args = _split_ros_args(argv)
@@ -374,7 +400,8 @@ def main(argv=None) -> int:
     except (KeyError, ValueError, ImportError) as exc:
         print(f"tsm-record: {exc.args[0] if exc.args else exc}", file=sys.stderr)
         return 2
-    rclpy.init(args=ros_args)   # installs the SIGINT/SIGTERM handlers that end _spin
+    stop = _StopFlag()
+    rclpy.init(args=ros_args, signal_handler_options=SignalHandlerOptions.NO)
     node = Node("tsm_record")
     recorder = McapRecorder(node, out, args.topics, compression=args.compression, chunk_size=args.chunk_size,
                             depth=args.depth)
@@ -382,7 +409,8 @@ def main(argv=None) -> int:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         print(f"recording {len(recorder.topics)} topics to {out}", flush=True)
-        _spin(executor, args.duration)
+        _spin(executor, stop, args.duration)
+        drain(executor, recorder)
     finally:
         recorder.close()
         print("\n".join(recorder.summary_lines()), flush=True)

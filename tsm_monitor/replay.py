@@ -157,10 +157,15 @@ class Player:
                     self._publish(topic, data)
             if not self.sleep_until(t0[0] + (msg.log_time - t0[1]) * 1e-9 / self.rate):
                 return False
-            if self.synth_clock and ch.topic in tm.TOPICS:
-                # only the contract's stamps are simulated time; others fell back to wall time
-                self._clock_to(msg.publish_time)
-            self._publish(ch.topic, msg.data)
+            try:
+                if self.synth_clock and ch.topic in tm.TOPICS:
+                    # only the contract's stamps are simulated time; others fell back to wall time
+                    self._clock_to(msg.publish_time)
+                self._publish(ch.topic, msg.data)
+            except Exception:
+                if self.node.context.ok():
+                    raise
+                return False   # a signal shut the context down between the check and the publish
         self.wall_s += time.monotonic() - w_start
         return True
 

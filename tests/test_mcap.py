@@ -1,0 +1,548 @@
+"""Tests of MCAP recording, replay and the offline report (tsm_monitor.record / replay / report).
+
+Recordings are read back with mcap's own readers and mcap-ros2-support's decoder (an implementation
+independent of the recorder). The sim node, tsm-record and tsm-replay run in their own processes (real
+cross-process discovery); every test process gets its own ROS_DOMAIN_ID from its pid (30..119, clear of
+test_node's 120..219) and discovery stays on this host.
+"""
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DOMAIN_ID = 30 + os.getpid() % 90
+os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+rclpy = pytest.importorskip("rclpy")
+pytest.importorskip("mcap_ros2")
+from mcap.reader import NonSeekingReader, SeekingReader, make_reader  # noqa: E402
+from mcap.stream_reader import StreamReader  # noqa: E402
+from mcap_ros2.decoder import DecoderFactory  # noqa: E402
+from rclpy.duration import Duration  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+
+from tsm_monitor import mcap_io, record, replay, report  # noqa: E402
+from tsm_monitor.efficiency import EfficiencyTracker  # noqa: E402
+from tsm_msgs_py import contract as tm  # noqa: E402
+from tsm_msgs_py import convert  # noqa: E402
+from tsm_msgs_py.definitions import message_definition  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+START_TIMEOUT_S = 180.0        # a cold numba cache compiles the kernels in the node process first
+LOAD_POINTS, LOAD_RATE_HZ, LOAD_S = 3500, 30.0, 3.0
+LOAD_TOPIC = "/tsm_test/particles"
+QOS_KEYS = ["history", "depth", "reliability", "durability", "deadline", "lifespan", "liveliness",
+            "liveliness_lease_duration", "avoid_ros_namespace_conventions"]
+
+
+def env():
+    return dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+                PYTHONUNBUFFERED="1", PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+
+
+def start(module, *args):
+    """``python -m module args`` in its own process, output to a pipe read when it ends."""
+    return subprocess.Popen([sys.executable, "-m", module, *args], env=env(), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def stop(proc, sig=signal.SIGINT, timeout=30.0):
+    """Send sig (if still running) and return (returncode, output)."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        pytest.fail(f"{proc.args} did not stop on {sig!r}:\n{out}")
+    return proc.returncode, out
+
+
+@pytest.fixture(scope="module")
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    yield ctx
+    ctx.try_shutdown()
+
+
+class Spinner:
+    """Nodes of this process on one executor; spin_until(pred) with a timeout."""
+
+    def __init__(self, context, *nodes):
+        self.executor = SingleThreadedExecutor(context=context)
+        for n in nodes:
+            self.executor.add_node(n)
+
+    def spin_until(self, pred, timeout, what):
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            self.executor.spin_once(timeout_sec=0.02)
+            if pred():
+                return
+        pytest.fail(f"timed out after {timeout:g} s waiting for {what}")
+
+    def spin_for(self, seconds):
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            self.executor.spin_once(timeout_sec=0.02)
+
+
+def decoded(path, reader_cls=None):
+    """[(channel, message, decoded ROS message)] by mcap-ros2-support's decoder, in file order."""
+    with open(path, "rb") as f:
+        factories = [DecoderFactory()]
+        reader = reader_cls(f, decoder_factories=factories) if reader_cls else make_reader(f, decoder_factories=factories)
+        return [(ch, m, d) for _, ch, m, d in reader.iter_decoded_messages(log_time_order=False)]
+
+
+# ----------------------------------------------------------------------------- format helpers (no graph)
+def test_qos_yaml_round_trip_and_older_integer_bags():
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy
+
+    q = tm.qos_profile(tm.TOPIC_LEVEL_COUNTS)
+    text = mcap_io.qos_yaml([q])
+    import yaml
+    (d,) = yaml.safe_load(text)
+    assert list(d) == QOS_KEYS
+    assert d["history"] == "keep_last" and d["depth"] == 1 and d["reliability"] == "reliable"
+    assert d["durability"] == "transient_local" and d["liveliness"] == "system_default"
+    (back,) = mcap_io.qos_from_yaml(text)
+    assert (back.history, back.depth, back.reliability, back.durability) == (q.history, 1, q.reliability, q.durability)
+    # rosbag2 metadata version <= 8 (Humble, Iron) wrote the policies as rmw's integers
+    old = ("- history: 1\n  depth: 5\n  reliability: 2\n  durability: 2\n  deadline: {sec: 9223372036, "
+           "nsec: 854775807}\n  lifespan: {sec: 9223372036, nsec: 854775807}\n  liveliness: 1\n"
+           "  liveliness_lease_duration: {sec: 9223372036, nsec: 854775807}\n"
+           "  avoid_ros_namespace_conventions: false\n")
+    (o,) = mcap_io.qos_from_yaml(old)
+    assert o.history == HistoryPolicy.KEEP_LAST and o.depth == 5 and o.durability == DurabilityPolicy.VOLATILE
+    assert o.liveliness == LivelinessPolicy.AUTOMATIC and o.deadline.nanoseconds == mcap_io.INFINITE_NS
+    assert mcap_io.qos_from_yaml("") == []
+
+
+def test_stamps_come_straight_from_the_cdr_bytes():
+    from rosgraph_msgs.msg import Clock
+    from visualization_msgs.msg import MarkerArray
+
+    t = 12.345678901
+    ns = 12_345_678_901
+    pose = convert.pose_to_msg(t, [0, 0, 0], [0, 0, 0, 1])
+    cloud = convert.particles_to_cloud(t, np.zeros((3, 3)), 0.01, 1, 1, 0)
+    counts = convert.counts_to_msg(np.zeros((5, 4), dtype=np.uint32), stamp_sec=t)
+    markers = convert.machine_markers([0.8] * 2, [0.05, 0.25], 0.2, 0.1, [0.0], 0.1, 0.06, stamp_sec=t)
+    cases = [(pose, "geometry_msgs/msg/PoseStamped"), (cloud, "sensor_msgs/msg/PointCloud2"),
+             (Clock(clock=convert.stamp(t)), "rosgraph_msgs/msg/Clock"),
+             (counts, "std_msgs/msg/UInt32MultiArray"), (markers, "visualization_msgs/msg/MarkerArray")]
+    for msg, type_name in cases:
+        assert mcap_io.stamp_reader(type_name)(serialize_message(msg)) == ns, type_name
+    assert mcap_io.stamp_reader("visualization_msgs/msg/MarkerArray")(serialize_message(MarkerArray())) is None
+    assert mcap_io.stamp_reader("std_msgs/msg/UInt32MultiArray")(serialize_message(convert.counts_to_msg(
+        np.zeros((5, 4), dtype=np.uint32)))) is None       # counts without a stamp
+    assert mcap_io.stamp_reader("std_msgs/msg/String") is None
+
+
+# ----------------------------------------------------------------------------- a recorded sim node
+@pytest.fixture(scope="module")
+def sim_recording(context, tmp_path_factory):
+    """The sim node (3 simulated s, as fast as it runs) recorded by an McapRecorder in this process while
+    a live subscription of the same counts feeds an EfficiencyTracker (window 1 s).
+
+    Discovery on localhost takes seconds, longer than the sim needs for 3 s, so the node starts nearly
+    standing still (real_time_factor 1e-4) and is let go (0 = as fast as possible) once the recorder and
+    the live subscription hear it.
+    """
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from std_msgs.msg import UInt32MultiArray
+
+    path = tmp_path_factory.mktemp("sim") / "sim.mcap"
+    rec_node, live = Node("tsm_test_recorder", context=context), Node("tsm_test_live", context=context)
+    recorder = record.McapRecorder(rec_node, path)
+    tracker, live_counts = EfficiencyTracker(window_s=1.0), []
+
+    def on_counts(msg):
+        live_counts.append(msg)
+        tracker.add(convert.counts_stamp(msg), convert.msg_to_counts(msg))
+    # the contract's reliability and durability; deeper history so this test subscriber drops nothing
+    live.create_subscription(UInt32MultiArray, tm.TOPIC_LEVEL_COUNTS, on_counts,
+                             record.subscription_qos(tm.TOPICS[tm.TOPIC_LEVEL_COUNTS]))
+    params = AsyncParameterClient(live, f"/{tm.NODE_SIM}")
+    spin = Spinner(context, rec_node, live)
+    proc = start("tsm_sim.cli", "node", "--duration", "3", "--ros-args", "-p", "solver.real_time_factor:=0.0001")
+    try:
+        spin.spin_until(lambda: proc.poll() is not None or (params.services_are_ready() and live_counts and all(
+            recorder.counts[t] for t in (tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_MARKERS))),
+            START_TIMEOUT_S, "the sim node's topics and parameter services")
+        assert proc.poll() is None, stop(proc)[1]
+        fut = params.set_parameters([Parameter("solver.real_time_factor", Parameter.Type.DOUBLE, 0.0)])
+        spin.spin_until(fut.done, 30.0, "set real_time_factor")
+        assert fut.result().results[0].successful
+        spin.spin_until(lambda: proc.poll() is not None, 120.0, "the sim node to finish 3 s")
+        spin.spin_for(0.5)   # what is still queued
+    finally:
+        counts = recorder.close()
+        rc, out = stop(proc)
+        rec_node.destroy_node()
+        live.destroy_node()
+    assert rc == 0, out
+    assert counts[tm.TOPIC_LEVEL_COUNTS] > 20 and counts[tm.TOPIC_MACHINE_POSE] > 60, (counts, out)
+    yield dict(path=path, counts=counts, tracker=tracker, live_counts=live_counts)
+
+
+def test_recording_is_rosbag2s_mcap_and_decodes_with_the_independent_reader(sim_recording):
+    path, counts = sim_recording["path"], sim_recording["counts"]
+    with open(path, "rb") as f:
+        reader = SeekingReader(f)
+        header, summary = reader.get_header(), reader.get_summary()
+    assert header.profile == "ros2" and header.library.startswith("tsm_monitor.record/")
+    assert summary.chunk_indexes and {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
+    assert all(ci.message_index_offsets for ci in summary.chunk_indexes)   # indexed
+    topics = {ch.topic: ch for ch in summary.channels.values()}
+    contract = {tm.TOPIC_CLOCK, tm.TOPIC_MACHINE_POSE, tm.TOPIC_PARTICLES, tm.TOPIC_LEVEL_COUNTS,
+                tm.TOPIC_MACHINE_MARKERS}
+    assert contract <= set(topics) <= contract | set(record.EXTRA_TOPICS)
+    stats = summary.statistics.channel_message_counts
+    assert {t: stats[ch.id] for t, ch in topics.items()} == {t: n for t, n in counts.items() if n}
+    for topic, ch in topics.items():
+        spec = tm.TOPICS.get(topic) or record.EXTRA_TOPICS[topic]
+        schema = summary.schemas[ch.schema_id]
+        assert ch.message_encoding == "cdr" and schema.encoding == "ros2msg" and schema.name == spec.type
+        assert schema.data.decode() == message_definition(spec.type)
+        import yaml
+        offers = yaml.safe_load(ch.metadata["offered_qos_profiles"])
+        assert offers and all(list(o) == QOS_KEYS for o in offers)
+        assert offers[0]["reliability"] == spec.reliability and offers[0]["durability"] == spec.durability
+    _check_decoded(path, summary)
+
+
+def _check_decoded(path, summary):
+    """Every message decodes (mcap-ros2-support); publish_time is the simulated stamp; log_time per
+    topic is the reception order; no sequence gaps (no message of a reliable topic lost)."""
+    msgs = decoded(path)
+    assert len(msgs) == summary.statistics.message_count
+    seqs, logs = defaultdict(list), defaultdict(list)
+    clock_max = 0
+    for ch, m, d in msgs:
+        seqs[ch.topic].append(m.sequence)
+        logs[ch.topic].append(m.log_time)
+        if ch.topic not in tm.TOPICS:   # extras: stamped by the latest /clock
+            assert m.publish_time <= clock_max or clock_max == 0
+            continue
+        if ch.topic == tm.TOPIC_LEVEL_COUNTS:
+            assert d.layout.data_offset == 2
+            expected = d.data[0] * 10**9 + d.data[1]
+        else:
+            t = {tm.TOPIC_CLOCK: lambda: d.clock,
+                 tm.TOPIC_MACHINE_MARKERS: lambda: d.markers[0].header.stamp}.get(ch.topic, lambda: d.header.stamp)()
+            expected = t.sec * 10**9 + t.nanosec
+        assert m.publish_time == expected, ch.topic
+        if ch.topic == tm.TOPIC_CLOCK:
+            clock_max = max(clock_max, m.publish_time)
+    for topic in (tm.TOPIC_MACHINE_POSE, tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_MARKERS):
+        # from the first message heard on: the publisher's sequence numbers without a gap
+        assert np.all(np.diff(seqs[topic]) == 1), topic
+    assert all(np.all(np.diff(v) >= 0) for v in logs.values())
+
+
+def _live_series(tracker):
+    nan = lambda x: None if math.isnan(x) else x  # noqa: E731
+    pts = tracker.points
+    return dict(t=[p.t for p in pts], c=[nan(p.c) for p in pts], c_window=[nan(p.c_window) for p in pts],
+                c_i=[[nan(v) for v in p.c_i] for p in pts], c_i_window=[[nan(v) for v in p.c_i_window] for p in pts])
+
+
+def test_report_equals_the_live_efficiency_point_by_point(sim_recording, tmp_path, capsys):
+    path, live = sim_recording["path"], sim_recording["tracker"]
+    out_json, plots = tmp_path / "report.json", tmp_path / "plots"
+    assert report.main([str(path), "--json", str(out_json), "--plots", str(plots), "--window", "1.0"]) == 0
+    printed = capsys.readouterr().out
+    assert "efficiency c =" in printed and "over the last 1 s" in printed
+    data = json.loads(out_json.read_text())
+    # the same counts stream, one point per message, the same numbers
+    recorded = [deserialize_message(bytes(m.data), type(sim_recording["live_counts"][0]))
+                for _, _, m in mcap_io.iter_messages(path, topics=[tm.TOPIC_LEVEL_COUNTS])]
+    assert len(recorded) == len(sim_recording["live_counts"]) > 20
+    assert data["series"] == _live_series(live)
+    p, last = live.points[-1], live.tables[-1]
+    assert data["efficiency"] == p.c > 0 and data["efficiency_window"] == p.c_window
+    assert data["sim_time"] == p.t == pytest.approx(3.0, abs=1e-3)
+    assert data["steady_since"] == live.steady_since() and data["window_s"] == 1.0 and data["complete"]
+    assert [lv["level"] for lv in data["levels"]] == list(range(1, len(last) + 1))
+    for k, lv in enumerate(data["levels"]):
+        assert [lv["sorted"], lv["gangue"], lv["present"], lv["passed"]] == last[k].tolist()
+        assert lv["efficiency"] == (None if math.isnan(p.c_i[k]) else p.c_i[k])
+        assert lv["sift_rate"] == p.sift_rate[k]
+    assert data["messages"] == {t: n for t, n in sorted(sim_recording["counts"].items()) if n}
+    for name in ("efficiency.png", "efficiency_levels.png", "counts.png"):
+        assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_reads_a_file_cut_short(sim_recording, tmp_path, capsys):
+    """A file without its end (what SIGKILL leaves) reports on the complete chunks before the cut."""
+    cut = tmp_path / "cut.mcap"
+    data = Path(sim_recording["path"]).read_bytes()
+    cut.write_bytes(data[:int(len(data) * 0.7)])
+    out_json = tmp_path / "cut.json"
+    assert report.main([str(cut), "--json", str(out_json), "--window", "1.0"]) == 0
+    assert "not finished" in capsys.readouterr().out
+    part, full = json.loads(out_json.read_text()), _live_series(sim_recording["tracker"])
+    n = len(part["series"]["t"])
+    assert not part["complete"] and 0 < n < len(full["t"])
+    assert part["series"]["c"] == full["c"][:n]
+
+
+# ----------------------------------------------------------------------------- tsm-record under load, signals
+def publish_clouds(pubs, points, rate_hz, seconds, seed=0):
+    """Publish a fresh random cloud of ``points`` points (contract layout) on every publisher at rate_hz.
+
+    Returns:
+        (messages per publisher, achieved rate [Hz]); message k is stamped k / rate_hz [s].
+    """
+    rng = np.random.default_rng(seed)
+    n = int(round(rate_hz * seconds))
+    t0 = time.monotonic()
+    for k in range(n):
+        cloud = convert.particles_to_cloud(k / rate_hz, rng.uniform(-0.8, 0.8, (points, 3)),
+                                           rng.uniform(0.01, 0.018, points), rng.integers(1, 6, points),
+                                           rng.integers(1, 6, points), 0)
+        for p in pubs:
+            p.publish(cloud)
+        time.sleep(max(0.0, t0 + (k + 1) / rate_hz - time.monotonic()))
+    return n, n / (time.monotonic() - t0)
+
+
+def _recorder_and_publishers(context, path, *topics_args):
+    """tsm-record on the load topics and this process's publishers of them, matched."""
+    from sensor_msgs.msg import PointCloud2
+
+    proc = start("tsm_monitor.record", "--out", str(path), "--topics", *topics_args)
+    node = Node(f"tsm_test_load_{len(topics_args)}", context=context)
+    pubs = [node.create_publisher(PointCloud2, LOAD_TOPIC, QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))]
+    if tm.TOPIC_PARTICLES in topics_args:
+        pubs.append(node.create_publisher(PointCloud2, tm.TOPIC_PARTICLES, tm.qos_profile(tm.TOPIC_PARTICLES)))
+    t_end = time.monotonic() + 60.0
+    while not all(p.get_subscription_count() for p in pubs):
+        assert proc.poll() is None and time.monotonic() < t_end, stop(proc)[1]
+        time.sleep(0.02)
+    time.sleep(0.2)   # matched on our side; give the recorder's side the same moment
+    return proc, node, pubs
+
+
+def test_record_under_load_drops_nothing_and_sigint_leaves_an_indexed_file(context, tmp_path):
+    """3,500-point clouds at 30 Hz on a reliable test topic and the contract's best-effort particles topic."""
+    path = tmp_path / "load.mcap"
+    proc, node, (rel, best) = _recorder_and_publishers(
+        context, path, f"{LOAD_TOPIC}:sensor_msgs/msg/PointCloud2", tm.TOPIC_PARTICLES)
+    try:
+        n, rate = publish_clouds([rel, best], LOAD_POINTS, LOAD_RATE_HZ, LOAD_S)
+        rel.wait_for_all_acked(Duration(seconds=5.0))
+        time.sleep(0.3)   # best effort has no acknowledgements
+        rc, out = stop(proc, signal.SIGINT)
+    finally:
+        node.destroy_node()
+    assert rc == 0 and "Traceback" not in out, out
+    with open(path, "rb") as f:
+        summary = SeekingReader(f).get_summary()
+    got = {ch.topic: summary.statistics.channel_message_counts[cid] for cid, ch in summary.channels.items()}
+    print(f"load: {n} clouds of {LOAD_POINTS} points per topic at {rate:.1f} Hz; recorded {got}; "
+          f"{path.stat().st_size / 1e6:.1f} MB in {summary.statistics.chunk_count} chunks")
+    assert got[LOAD_TOPIC] == n
+    # best effort may lose on the way (the transport's right; 0 lost in every run here)
+    assert got[tm.TOPIC_PARTICLES] >= 0.95 * n
+    msgs = [(m, d) for ch, m, d in decoded(path) if ch.topic == LOAD_TOPIC]
+    assert [m.sequence for m, _ in msgs] == list(range(1, n + 1))
+    assert [m.publish_time for m, _ in msgs] == [round(k / LOAD_RATE_HZ * 1e9) for k in range(n)]
+    assert all(d.width == LOAD_POINTS and len(d.data) == LOAD_POINTS * tm.POINT_STEP for _, d in msgs)
+
+
+def test_sigkill_leaves_a_file_whose_complete_chunks_read(context, tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc, node, (rel,) = _recorder_and_publishers(context, path, f"{LOAD_TOPIC}:sensor_msgs/msg/PointCloud2")
+    try:
+        n, _ = publish_clouds([rel], LOAD_POINTS, LOAD_RATE_HZ, 2.5)
+        time.sleep(0.1)
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=30)
+    finally:
+        node.destroy_node()
+    assert path.read_bytes()[-8:] != b"\x89MCAP0\r\n"   # no footer: the indexed reader has nothing to go by
+    stream = []
+    with open(path, "rb") as f:          # mcap's streaming reader reads every complete chunk
+        try:
+            for rec in StreamReader(f).records:
+                stream.append(rec)
+        except Exception as exc:         # the cut: end of file inside the last record
+            print(f"stream reader stopped at the cut: {type(exc).__name__}")
+    n_read = sum(type(r).__name__ == "Message" for r in stream)
+    flushed = n - LOAD_RATE_HZ * (record.FLUSH_S + 0.5)   # a chunk is closed every FLUSH_S
+    print(f"SIGKILL: {n} published, {n_read} in complete chunks, {path.stat().st_size / 1e6:.1f} MB")
+    assert flushed <= n_read <= n
+    # the same messages through the decoder and through the project's reader (replay, report)
+    with open(path, "rb") as f:
+        reader, dec = NonSeekingReader(f, decoder_factories=[DecoderFactory()]), []
+        try:
+            for _, ch, m, d in reader.iter_decoded_messages(log_time_order=False):
+                dec.append((m.publish_time, d.width))
+        except Exception:
+            pass
+    assert dec == [(round(k / LOAD_RATE_HZ * 1e9), LOAD_POINTS) for k in range(n_read)]
+    contents = mcap_io.scan(path)
+    assert contents.truncated and not contents.indexed and contents.counts == {LOAD_TOPIC: n_read}
+
+
+# ----------------------------------------------------------------------------- tsm-replay
+def _recorded(path, topics):
+    """topic -> [(log_time, data bytes)] in log-time order."""
+    out = defaultdict(list)
+    for _, ch, m in mcap_io.in_log_time_order(mcap_io.iter_messages(path, topics=topics)):
+        out[ch.topic].append((m.log_time, bytes(m.data)))
+    return out
+
+
+def _raw_listener(context, name, topics):
+    """A node with raw subscriptions (contract reliability/durability, deep history); topic -> [(t [s], bytes)]."""
+    node = Node(name, context=context)
+    got = defaultdict(list)
+    for topic in topics:
+        spec = tm.TOPICS[topic]
+        # the middleware's reception time: callbacks of a process starved of CPU run late, in bursts
+        node.create_subscription(spec.msg_class(), topic,
+                                 lambda d, info, topic=topic: got[topic].append((info["received_timestamp"] * 1e-9, d)),
+                                 record.subscription_qos(spec, 500), raw=True)
+    return node, got
+
+
+def _assert_delivered(spec, got, sent):
+    """Reliable: exactly what was sent. Best effort: in order, at most 5 % lost on the way (never seen here
+    on one host, but it is the transport's right; the recorder is tested with a reliable topic)."""
+    if spec.reliability == tm.RELIABLE:
+        assert got == sent, spec.name
+        return
+    it = iter(sent)
+    assert all(any(g == s for s in it) for g in got), f"{spec.name}: out of order or altered"
+    assert len(got) >= 0.95 * len(sent), f"{spec.name}: {len(got)} of {len(sent)}"
+
+
+def test_replay_republishes_every_message_with_its_timing_and_clock(sim_recording, context):
+    path = str(sim_recording["path"])
+    topics = [t for t in tm.TOPICS if sim_recording["counts"][t]]   # the contract's, /parameter_events aside
+    want = _recorded(path, topics)
+    logs = [lt for v in want.values() for lt, _ in v]
+    rec_span = (max(logs) - min(logs)) * 1e-9
+    node, got = _raw_listener(context, "tsm_test_replay", topics)
+    spin, spans = Spinner(context, node), {}
+    try:
+        for rate in (1.0, 4.0):
+            got.clear()
+            proc = start("tsm_monitor.replay", path, "--rate", str(rate), "--wait-for-subscribers", "--delay", "0.2",
+                         "--topics", *topics)
+            spin.spin_until(lambda: proc.poll() is not None, 60.0, f"tsm-replay --rate {rate:g} to end")
+            spin.spin_for(0.3)
+            rc, out = stop(proc)
+            assert rc == 0 and "replayed" in out, out
+            for topic in topics:   # every message, the same bytes, in the recorded order
+                _assert_delivered(tm.TOPICS[topic], [d for _, d in got[topic]], [d for _, d in want[topic]])
+            recv = [t for v in got.values() for t, _ in v]
+            spans[rate] = max(recv) - min(recv)
+    finally:
+        node.destroy_node()
+    print(f"replay: recorded span {rec_span:.3f} s, received over {spans[1.0]:.3f} s at rate 1, "
+          f"{spans[4.0]:.3f} s at rate 4")
+    assert spans[1.0] == pytest.approx(rec_span, rel=0.1, abs=0.05)
+    assert spans[4.0] == pytest.approx(rec_span / 4, rel=0.15, abs=0.05)
+    assert tm.TOPIC_CLOCK in topics and len(got[tm.TOPIC_CLOCK]) == sim_recording["counts"][tm.TOPIC_CLOCK]
+
+
+def test_replay_synthesized_clock_start_and_loop_stop_on_sigterm(sim_recording, context):
+    """--clock synthesized --start 1.5 --loop: /clock from the stamps, nothing before 1.5 s but the latched
+    counts, time starting over at each loop; SIGTERM ends it cleanly."""
+    from geometry_msgs.msg import PoseStamped
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import UInt32MultiArray
+
+    path, start_s = str(sim_recording["path"]), 1.5
+    played = [tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_POSE]
+    stamps = sorted({m.publish_time for _, _, m in mcap_io.iter_messages(path, topics=played)})
+    node = Node("tsm_test_replay_clock", context=context)
+    clock, counts = [], []
+    node.create_subscription(Clock, tm.TOPIC_CLOCK, lambda m: clock.append(m.clock.sec * 10**9 + m.clock.nanosec),
+                             QoSProfile(depth=500))
+    node.create_subscription(UInt32MultiArray, tm.TOPIC_LEVEL_COUNTS, lambda m: counts.append(convert.counts_stamp(m)),
+                             record.subscription_qos(tm.TOPICS[tm.TOPIC_LEVEL_COUNTS], 500))
+    poses = []
+    node.create_subscription(PoseStamped, tm.TOPIC_MACHINE_POSE, lambda m: poses.append(convert.to_sec(m.header.stamp)),
+                             record.subscription_qos(tm.TOPICS[tm.TOPIC_MACHINE_POSE], 500))
+    proc = start("tsm_monitor.replay", path, "--clock", "synthesized", "--start", str(start_s), "--rate", "4", "--loop",
+                 "--wait-for-subscribers", "--delay", "0.2", "--topics", *played)
+    loops = lambda: sum(b < a for a, b in zip(clock, clock[1:]))  # noqa: E731
+    try:
+        Spinner(context, node).spin_until(lambda: loops() >= 1 and len(clock) > 2 * loops() + 5 or proc.poll() is not None,
+                                          60.0, "a second loop")
+        rc, out = stop(proc, signal.SIGTERM)
+    finally:
+        node.destroy_node()
+    assert rc == 0 and "replayed" in out, out
+    first = clock[:next(k for k in range(1, len(clock)) if clock[k] < clock[k - 1])]
+    assert np.all(np.diff(first) > 0) and first[0] >= start_s * 1e9 and set(first) <= set(stamps)
+    assert first[-1] == stamps[-1]
+    later = [s for s in stamps if s >= start_s * 1e9]
+    assert len(first) >= 0.9 * len(later)
+    # each loop: the counts latched before the start first, then the counts from the start on
+    recorded = sim_recording["tracker"].times
+    before = max(t for t in recorded if t < start_s)
+    assert counts[0] == pytest.approx(before, abs=1e-9)
+    back = [k for k in range(1, len(counts)) if counts[k] < counts[k - 1]]   # where the next loop began
+    loop1 = counts[1:back[0] if back else len(counts)]
+    assert loop1 == pytest.approx([t for t in recorded if t >= start_s], abs=1e-9)
+    assert min(poses[:len(poses) // 2]) >= start_s   # the first loop's poses: none before the start
+
+
+# ----------------------------------------------------------------------------- bad input
+def _one_line_error(capsys, *words):
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for w in words:
+        assert w in err, err
+
+
+def test_bad_input_exits_2_with_one_line(tmp_path, capsys):
+    from mcap.writer import Writer
+    from rosgraph_msgs.msg import Clock
+
+    text = tmp_path / "notes.mcap"
+    text.write_text("not a recording\n")
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    clock_only = tmp_path / "clock.mcap"
+    with open(clock_only, "wb") as f:     # a valid MCAP without level counts
+        w = Writer(f)
+        w.start(profile="ros2", library="test")
+        sid = w.register_schema("rosgraph_msgs/msg/Clock", "ros2msg", message_definition("rosgraph_msgs/msg/Clock").encode())
+        cid = w.register_channel("/clock", "cdr", sid, {"offered_qos_profiles": ""})
+        w.add_message(cid, log_time=1, data=serialize_message(Clock()), publish_time=0)
+        w.finish()
+    cases = [(report.main, [str(tmp_path / "missing.mcap")], ["no such file"]),
+             (report.main, [str(text)], ["not an MCAP"]), (report.main, [str(empty)], ["not an MCAP"]),
+             (report.main, [str(clock_only)], ["no /tsm/level_counts", "/clock"]),
+             (report.main, [str(clock_only), "--window", "0"], ["--window"]),
+             (replay.main, [str(tmp_path / "missing.mcap")], ["no such file"]),
+             (replay.main, [str(text)], ["not an MCAP"]),
+             (replay.main, [str(clock_only), "--topics", "/tsm/particles"], ["not in", "/tsm/particles"]),
+             (record.main, ["--topics", "/no/such/topic"], ["unknown topic"]),
+             (record.main, ["--out", str(tmp_path / "no" / "dir.mcap")], ["no such directory"])]
+    for main, args, words in cases:
+        assert main(args) == 2, (main.__module__, args)
+        _one_line_error(capsys, *words)
