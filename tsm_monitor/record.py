@@ -351,11 +351,15 @@ class _StopFlag:
 
     def __init__(self):
         self.signal = None
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handler)
+        self._old = {sig: signal.signal(sig, self._handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _handler(self, signum, frame):
         self.signal = signum
+
+    def restore(self):
+        """Put the previous handlers back (main() may run inside another program)."""
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
 
 
 def _spin(executor, stop: _StopFlag, duration):
@@ -417,6 +421,7 @@ def main(argv=None) -> int:
         node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
+        stop.restore()
     return 0
 
 
