@@ -1,5 +1,6 @@
 # Two commands do all set-up on a fresh machine:
-#   make run    creates .venv if missing, installs, runs the paper's continuous scene headless
+#   make run    creates .venv if missing, installs, runs the main job: the twin (sim node + monitor) on the
+#               paper's continuous scene, writing run/run.mcap, run/run.rrd, run/summary.json
 #   make test   creates .venv if missing, installs, runs the tests
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
@@ -7,7 +8,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 SCENE ?= config/paper_continuous.yaml
 
-.PHONY: run test install clean bench
+.PHONY: run run-headless test install clean bench
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,10 +18,13 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
+	$(VENV)/bin/tsm-twin $(SCENE) --out run
+
+run-headless: $(STAMP)
 	$(VENV)/bin/tsm-sim run $(SCENE) --json run_summary.json --plot run_efficiency.png
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
 clean:
-	rm -rf $(VENV) build *.egg-info run_summary.json run_efficiency.png
+	rm -rf $(VENV) build *.egg-info run_summary.json run_efficiency.png run

@@ -500,7 +500,10 @@ def test_replay_synthesized_clock_start_and_loop_stop_on_sigterm(sim_recording, 
     assert first[-1] == stamps[-1]
     later = [s for s in stamps if s >= start_s * 1e9]
     assert len(first) >= 0.9 * len(later)
-    # each loop: the counts latched before the start first, then the counts from the start on
+    # each loop: the counts latched before the start first, then the counts from the start on. A latched
+    # (transient local) message can reach a subscription twice when it matches the publisher during the
+    # first publications: drop repeats of the same stamp
+    counts = [c for k, c in enumerate(counts) if k == 0 or c != counts[k - 1]]
     recorded = sim_recording["tracker"].times
     before = max(t for t in recorded if t < start_s)
     assert counts[0] == pytest.approx(before, abs=1e-9)

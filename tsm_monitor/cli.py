@@ -53,7 +53,7 @@ def run_monitor(args, ros_args):
     from .node import make_monitor
 
     rclpy.init(args=ros_args)
-    rlog = recorder = node = None
+    rlog = recorder = node = ex = None
     try:
         if args.rrd or args.viewer or args.serve:
             from .rerun_log import RerunLog
@@ -73,6 +73,9 @@ def run_monitor(args, ros_args):
         pass
     finally:
         if recorder is not None:
+            from .record import drain
+            if ex is not None and rclpy.ok():
+                drain(ex, recorder)
             recorder.close()
         if rlog is not None:
             rlog.close()

@@ -79,6 +79,10 @@ class EfficiencyTracker:
         counts = np.asarray(counts, dtype=np.int64)
         if self.times and t < self.times[-1]:
             self.reset()
+        elif self.times and t == self.times[-1]:   # the same instant again (a repeated message)
+            self.times.pop()
+            self.tables.pop()
+            self.points.pop()
         self.times.append(float(t))
         self.tables.append(counts)
         c, ci, has = level_efficiency(counts[:, SORTED], counts[:, GANGUE])

@@ -61,8 +61,12 @@ def make_monitor(context=None, window_s=5.0, sim_node="/tsm_sim", rerun_log=None
             self.create_timer(1.0, self._on_timer)
 
         def _sub(self, topic, cb):
+            from .record import subscription_qos
             spec = tm.TOPICS[topic]
-            self.create_subscription(spec.msg_class(), topic, cb, tm.qos_profile(topic))
+            # the contract's reliability and durability, a deeper history: a busy executor (rerun logging
+            # a cloud) must not drop counts
+            depth = 5 if topic == tm.TOPIC_PARTICLES else 100
+            self.create_subscription(spec.msg_class(), topic, cb, subscription_qos(spec, depth))
 
         # ------------------------------------------------------------------ inputs
         def _on_clock(self, msg):

@@ -170,6 +170,7 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
             self.finished = False
             self.fault = None
             self.paused = bool(start_paused)   # a recorder can subscribe before t = 0 moves on
+            self.wall_running = 0.0            # wall time spent stepping (not paused) [s]
             self.sim = self._declare_and_build(scene)
             self._create_interfaces()
             self._reset_clocks()
@@ -236,6 +237,7 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
             self._rtf = sc["solver.real_time_factor"]
             self._anchor = (time.monotonic(), t)
             self._sched = {k: Schedule(sc[k], t) for k in PUBLISH_KEYS}
+            self._last_pub = {}
             self._next_status = t + STATUS_EVERY_S
 
         # -------------------------------------------------------------- parameters
@@ -330,6 +332,20 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
                 self._publish_clock()
                 return
             w_start = time.monotonic()
+            try:
+                self._step_until(w_start)
+            finally:
+                self.wall_running += time.monotonic() - w_start
+            self._publish_clock()
+            self._status()
+            sim = self.sim
+            if self.duration is not None and sim.t >= self.duration - 0.5 * sim.dt and not self.finished:
+                self._publish_all(force=True)
+                self.finished = True
+                self.get_logger().info(f"finished: {self.duration:g} s simulated")
+
+        def _step_until(self, w_start):
+            """Simulate up to the pacing target for at most TICK_BUDGET_S, publishing what falls due."""
             target = self._target_time(w_start)
             if self.duration is not None:
                 target = min(target, self.duration)
@@ -344,12 +360,6 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
                 self._set_fault(f"{exc}; call {self._reset_name()} to start again")
             except InvariantError as exc:
                 self._set_fault(f"{type(exc).__name__}: {exc}")
-            self._publish_clock()
-            self._status()
-            if self.duration is not None and sim.t >= self.duration - 0.5 * sim.dt and not self.finished:
-                self._publish_all(force=True)
-                self.finished = True
-                self.get_logger().info(f"finished: {self.duration:g} s simulated")
 
         def _reset_name(self):
             return self.get_fully_qualified_name() + "/" + SERVICE_RESET_NAME
@@ -381,6 +391,11 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
             sim, t = self.sim, self.sim.t
             tol = 0.5 * sim.dt
             due = {k: s.due(t, tol) or force for k, s in self._sched.items()}
+            for k in due:   # a forced publication (pause, end, fault) never repeats one of this instant
+                if force and self._last_pub.get(k) == t:
+                    due[k] = False
+                elif due[k]:
+                    self._last_pub[k] = t
             if due["publish.pose_rate_hz"]:
                 pos, quat = sim.motion.pose(t)
                 self.pub_pose.publish(pose_to_msg(t, pos, quat))
@@ -422,12 +437,10 @@ def run_node(scene, ros_args, duration=None, start_paused=False, json_path=None)
 
     rclpy.init(args=ros_args)
     node = None
-    t0 = None
     try:
         node = make_node(scene, duration, start_paused=start_paused)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        t0 = time.perf_counter()
         while rclpy.ok() and not node.finished:
             executor.spin_once(timeout_sec=0.1)
         return 0
@@ -436,7 +449,7 @@ def run_node(scene, ros_args, duration=None, start_paused=False, json_path=None)
     finally:
         if node is not None:
             if json_path:
-                write_summary(node, json_path, time.perf_counter() - t0 if t0 else 0.0)
+                write_summary(node, json_path, node.wall_running)
             t_end = node.sim.t
             node.destroy_node()
             # the node's logger would try the shut-down /rosout publisher

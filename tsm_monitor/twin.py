@@ -1,0 +1,195 @@
+"""``tsm-twin``: the main job. Starts the sim node and the monitor, runs a scene, records it, reports.
+
+    tsm-twin [SCENE.yaml] [--duration S] [--out DIR] [--viewer] [--seed N] [--domain-id N]
+
+The sim node runs in its own process (``tsm-sim node --start-paused``, as fast as possible) so it has
+a core to itself; this process runs the monitor node, the MCAP recorder and the rerun log. Once the
+recorder's subscriptions have matched the sim node's publishers the run is resumed, so the file starts
+at t = 0. At the end DIR holds ``run.mcap`` (the topics, rosbag2 style), ``run.rrd`` (rerun) and
+``summary.json`` (the ``tsm-sim run --json`` schema, plus a ``monitor`` section), and the efficiency
+table is printed. Exit codes: 0, 2 for bad input, 3 if the simulation hit a numerical fault.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+EXIT_BAD_INPUT = 2
+EXIT_FAULT = 3
+DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "config" / "paper_continuous.yaml"
+START_TIMEOUT_S = 300.0   # the sim node's first start on a fresh clone compiles the kernels
+DRAIN_S = 1.0             # wall time to receive the last messages after the sim node ends [s]
+SETTLE_S = 0.5            # wall time between seeing the sim node's publishers and resuming it [s]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(EXIT_BAD_INPUT)
+
+
+def _duration(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"{text!r}: a finite duration > 0 s is required")
+    return v
+
+
+def build_parser():
+    p = _Parser(prog="tsm-twin", description="Run the digital twin: sim node + monitor, record, report.")
+    p.add_argument("scene", nargs="?", default=str(DEFAULT_SCENE), help="scene file (default: the paper's)")
+    p.add_argument("--duration", type=_duration, help="simulated seconds (default: solver.duration_s)")
+    p.add_argument("--out", default="run", help="output directory (default ./run)")
+    p.add_argument("--viewer", action="store_true", help="also show the run live in a rerun viewer")
+    p.add_argument("--seed", type=int, help="random seed (overrides solver.seed)")
+    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for both nodes (default: the environment's, else 0)")
+    return p
+
+
+def _sim_command(args, duration, summary_path):
+    cmd = [sys.executable, "-m", "tsm_sim.cli", "node", args.scene, "--duration", repr(duration),
+           "--start-paused", "--json", str(summary_path)]
+    if args.seed is not None:
+        cmd += ["--seed", str(args.seed)]
+    return cmd + ["--ros-args", "-p", "solver.real_time_factor:=0.0"]
+
+
+def _wait_and_resume(node, ex, proc):
+    """Wait for the sim node's publishers and pause service, then resume it; False if it died."""
+    from std_srvs.srv import SetBool
+    from tsm_msgs_py import contract as tm
+    client = node.create_client(SetBool, tm.SERVICE_PAUSE)
+    t_end = time.monotonic() + START_TIMEOUT_S
+    topics = (tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_POSE, tm.TOPIC_PARTICLES, tm.TOPIC_MACHINE_MARKERS)
+    while time.monotonic() < t_end and proc.poll() is None:
+        ex.spin_once(timeout_sec=0.1)
+        if client.service_is_ready() and all(node.count_publishers(t) > 0 for t in topics):
+            # we see its publishers; give its side of the discovery a moment to see our subscriptions
+            t_settle = time.monotonic() + SETTLE_S
+            while time.monotonic() < t_settle:
+                ex.spin_once(timeout_sec=0.05)
+            fut = client.call_async(SetBool.Request(data=False))
+            while not fut.done() and proc.poll() is None:
+                ex.spin_once(timeout_sec=0.1)
+            return fut.done() and fut.result().success
+    return False
+
+
+def _progress(duration):
+    if not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+    return tqdm(total=duration, unit="sim s", file=sys.stderr, dynamic_ncols=True,
+                bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}] {postfix}")
+
+
+def run_twin(args):
+    """The main job; returns the exit code."""
+    from tsm_sim.scene import Scene, SceneError
+    try:
+        scene = Scene.from_file(args.scene)
+    except (SceneError, OSError) as exc:
+        sys.stderr.write(f"tsm-twin: error: {exc}\n")
+        return EXIT_BAD_INPUT
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if not os.access(out, os.W_OK):
+            raise OSError(f"--out {out}: not writable")
+    except OSError as exc:
+        sys.stderr.write(f"tsm-twin: error: {exc}\n")
+        return EXIT_BAD_INPUT
+    duration = scene["solver.duration_s"] if args.duration is None else args.duration
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    paths = dict(mcap=out / "run.mcap", rrd=out / "run.rrd", summary=out / "summary.json")
+    for p in paths.values():
+        if p.exists():
+            p.unlink()
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from .efficiency import format_table
+    from .node import make_monitor
+    from .record import McapRecorder, drain
+    from .rerun_log import RerunLog
+
+    rclpy.init()
+    rlog = RerunLog(rrd=paths["rrd"], viewer=args.viewer, levels=scene["geometry.levels"])
+    node = make_monitor(window_s=scene["solver.window_s"], rerun_log=rlog)
+    recorder = McapRecorder(node, str(paths["mcap"]))
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    proc = subprocess.Popen(_sim_command(args, duration, paths["summary"]), env=dict(os.environ))
+    bar = _progress(duration)
+    t_wall = time.perf_counter()
+    try:
+        if not _wait_and_resume(node, ex, proc):
+            sys.stderr.write("tsm-twin: error: the sim node did not come up (see its messages above)\n")
+            proc.terminate()
+            return EXIT_FAULT
+        while proc.poll() is None:
+            ex.spin_once(timeout_sec=0.05)
+            if bar is not None:
+                bar.n = min(node.sim_time, duration)
+                p = node.tracker.points[-1] if node.tracker.points else None
+                bar.set_postfix_str(f"c={p.c:.1f}%" if p else "", refresh=False)
+                bar.refresh()
+        t_drain = time.monotonic() + DRAIN_S
+        while time.monotonic() < t_drain:
+            ex.spin_once(timeout_sec=0.05)
+        drain(ex, recorder)
+    except KeyboardInterrupt:
+        proc.terminate()
+    finally:
+        if bar is not None:
+            bar.close()
+        if proc.poll() is None:
+            proc.wait(timeout=30)
+        recorder.close()
+        rlog.close()
+        table = format_table(node.tracker)
+        monitor = dict(efficiency=node.tracker.points[-1].c if node.tracker.points else None,
+                       efficiency_window=node.tracker.points[-1].c_window if node.tracker.points else None,
+                       steady_since=node.tracker.steady_since(), changes=node.changes,
+                       counts_messages=len(node.tracker.points), wall_time=time.perf_counter() - t_wall,
+                       files={k: str(v) for k, v in paths.items()})
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return _finish(paths, monitor, table, proc.returncode, args.scene)
+
+
+def _finish(paths, monitor, table, sim_rc, scene_file):
+    """Add the monitor's section to summary.json, print the tables; returns the exit code."""
+    from tsm_sim.cli import efficiency_table
+    if not paths["summary"].exists():
+        sys.stderr.write(f"tsm-twin: error: the sim node wrote no summary (exit code {sim_rc})\n")
+        return EXIT_FAULT
+    summary = json.loads(paths["summary"].read_text())
+    summary["monitor"] = monitor
+    summary["scene_file"] = scene_file
+    paths["summary"].write_text(json.dumps(summary, indent=1))
+    print(f"Tumbler screening machine digital twin: {scene_file}")
+    print(efficiency_table(summary))
+    print(f"monitor (from /tsm/level_counts): {table.splitlines()[-1]}")
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return EXIT_FAULT if summary["lost"] or summary.get("fault") else 0
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    return run_twin(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
