@@ -15,7 +15,7 @@ VIEWER=$!
 trap 'kill $VIEWER 2>/dev/null || true' EXIT
 for _ in $(seq 1 30); do curl -sf -o /dev/null "http://127.0.0.1:$PORT/" && break; sleep 1; done
 URL="http://127.0.0.1:$PORT?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A9876%2Fproxy&renderer=webgl"
-timeout 180 chromium --headless=new --no-sandbox --use-angle=swiftshader --enable-unsafe-swiftshader \
-  --ignore-gpu-blocklist --window-size=1600,900 --virtual-time-budget=40000 --screenshot="$PNG" "$URL" \
+timeout 400 chromium --headless=new --no-sandbox --use-angle=swiftshader --enable-unsafe-swiftshader \
+  --ignore-gpu-blocklist --window-size=1600,900 --virtual-time-budget=${BUDGET_MS:-120000} --screenshot="$PNG" "$URL" \
   >/tmp/tsm_chromium.log 2>&1
 echo "wrote $PNG"
