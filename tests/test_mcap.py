@@ -466,6 +466,40 @@ def test_replay_republishes_every_message_with_its_timing_and_clock(sim_recordin
     assert tm.TOPIC_CLOCK in topics and len(got[tm.TOPIC_CLOCK]) == sim_recording["counts"][tm.TOPIC_CLOCK]
 
 
+def test_monitor_on_a_replay_reproduces_the_live_efficiency(sim_recording, context):
+    """tsm-replay -> the monitor node, exactly as live: the same efficiency at the same simulated times."""
+    from tsm_monitor.node import make_monitor
+    from std_msgs.msg import Float64MultiArray
+    path = str(sim_recording["path"])
+    mon = make_monitor(context=context, window_s=sim_recording["tracker"].window_s, node_name="tsm_monitor_replayed")
+    probe = Node("tsm_test_eff_probe", context=context)
+    eff = []
+    probe.create_subscription(Float64MultiArray, tm.TOPIC_EFFICIENCY, eff.append,
+                              record.subscription_qos(tm.TOPICS[tm.TOPIC_EFFICIENCY], 500))
+    spin = Spinner(context, mon, probe)
+    live = sim_recording["tracker"]
+    try:
+        proc = start("tsm_monitor.replay", path, "--rate", "2", "--wait-for-subscribers", "--delay", "0.3",
+                     "--topics", tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS)
+        spin.spin_until(lambda: proc.poll() is not None, 60.0, "tsm-replay to end")
+        spin.spin_for(0.5)
+        rc, out = stop(proc)
+    finally:
+        mon.destroy_node()
+        probe.destroy_node()
+    assert rc == 0, out
+    got = {round(p.t, 9): p for p in mon.tracker.points}
+    want = {round(p.t, 9): p for p in live.points}
+    assert set(got) == set(want) and len(got) >= 20
+    for t, p in want.items():
+        q = got[t]
+        assert q.c == pytest.approx(p.c, abs=1e-12) and q.c_window == pytest.approx(p.c_window, abs=1e-12)
+        assert np.allclose(q.c_i, p.c_i, equal_nan=True)
+    # what the replayed monitor published is what it computed
+    last = convert.msg_to_efficiency(eff[-1])
+    assert last["c"] == pytest.approx(live.points[-1].c, abs=1e-12)
+
+
 def test_replay_synthesized_clock_start_and_loop_stop_on_sigterm(sim_recording, context):
     """--clock synthesized --start 1.5 --loop: /clock from the stamps, nothing before 1.5 s but the latched
     counts, time starting over at each loop; SIGTERM ends it cleanly."""
