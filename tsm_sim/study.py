@@ -291,8 +291,11 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            {"machine.beta_deg": 0.65}, (("machine.alpha_deg", [0.0, 0.5, 1.0, 1.25, 2.0]),),
            notes=("paper: alpha = 1 deg, beta = 0.65 deg is the optimum at c = 78.2 %",)),
     Preset("paper-fig14", "Fig. 15a-b", "efficiency against beta at alpha = 0",
-           {"machine.alpha_deg": 0.0}, (("machine.beta_deg", [0.0, 0.65, 1.0, 2.0]),),
-           notes=("paper: at alpha = 0, c rises with beta to 76 % at beta = 0.65 deg",)),
+           {"machine.alpha_deg": 0.0, "geometry.inlet_radius_m": 0.12},
+           (("machine.beta_deg", [0.0, 0.65, 1.0, 2.0]),),
+           notes=("geometry.inlet_radius_m is 0.12 m for every point: at beta = 2 deg the inlet moves "
+                  "0.054 m off the fixed nozzle's axis and the feed stream needs 0.102 m",
+                  "paper: at alpha = 0, c rises with beta to 76 % at beta = 0.65 deg")),
     Preset("paper-fig16", "Fig. 16", "efficiency against shaft eccentricity",
            {"geometry.inlet_radius_m": 0.4},
            (("machine.eccentricity_m", [0.0, 0.03, 0.05, 0.1, 0.15, 0.3]),),
@@ -507,9 +510,27 @@ class DaskRunner:
         self.client.close()
 
 
-def make_runner(scheduler: str | None, workers: int | None):
-    """A DaskRunner for ``scheduler``, else a LocalRunner with ``workers`` processes."""
-    return DaskRunner(scheduler) if scheduler else LocalRunner(workers)
+class RunnerHandle:
+    """Creates the runner on first use and keeps it (warm workers) until :meth:`close`.
+
+    Args:
+        scheduler: Dask scheduler address, or None for the local pool; workers: local pool size.
+    """
+
+    def __init__(self, scheduler: str | None = None, workers: int | None = None):
+        self.scheduler, self.workers = scheduler, workers
+        self._runner = None
+
+    def get(self):
+        """The DaskRunner (``scheduler`` given) or LocalRunner, created on the first call."""
+        if self._runner is None:
+            self._runner = DaskRunner(self.scheduler) if self.scheduler else LocalRunner(self.workers)
+        return self._runner
+
+    def close(self) -> None:
+        if self._runner is not None:
+            self._runner.close()
+            self._runner = None
 
 
 def check_scheduler(address: str | None, workers: int | None) -> None:
@@ -569,41 +590,36 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-def execute(points: list[Point], store: PointStore, runner_factory, on_done=None) -> tuple[list, list]:
+def execute(points: list[Point], store: PointStore, get_runner, on_done=None) -> tuple[list, list]:
     """Run the points not yet in ``store``; returns (records in the order of ``points``, errors).
 
     Args:
-        points: the study's points; store: where finished points are kept;
-        runner_factory: () -> runner, called only if a point has to run;
+        points: the points; store: where finished points are kept;
+        get_runner: () -> runner (e.g. RunnerHandle.get), called only if a point has to run;
         on_done: called with (record, resumed: bool) for every point.
 
     Returns:
         records (dicts; None for a point whose worker raised something other than a simulation fault),
         errors: [(point, message)] for those (not stored: they run again next time).
     """
-    by_key = {}
-    todo = []
+    by_key, todo = {}, []
     for p in points:
         rec = store.load(p)
         if rec is None:
             todo.append(p)
-        else:
-            by_key[p.key] = rec
-            if on_done:
-                on_done(rec, True)
+            continue
+        by_key[p.key] = rec
+        if on_done:
+            on_done(_for_point(rec, p), True)
     errors = []
     if todo:
-        runner = runner_factory()
-        try:
-            for p, outcome in runner.run(_unique(todo)):
-                if isinstance(outcome, BaseException):
-                    errors.append((p, f"{type(outcome).__name__}: {' '.join(str(outcome).split())}"))
-                    continue
-                by_key[p.key] = store.save(p, outcome)
-                if on_done:
-                    on_done(by_key[p.key], False)
-        finally:
-            runner.close()
+        for p, outcome in get_runner().run(_unique(todo)):
+            if isinstance(outcome, BaseException):
+                errors.append((p, f"{type(outcome).__name__}: {' '.join(str(outcome).split())}"))
+                continue
+            by_key[p.key] = store.save(p, outcome)
+            if on_done:
+                on_done(_for_point(by_key[p.key], p), False)
     return [_for_point(by_key.get(p.key), p) for p in points], errors
 
 
@@ -763,10 +779,11 @@ def run_study(study: Study, out: Path, scheduler: str | None = None, workers: in
     points = study.points()
     on_done, bar, counts = _reporter(len(points), quiet)
     t0 = time.perf_counter()
+    runner = RunnerHandle(scheduler, workers)
     try:
-        records, errors = execute(points, PointStore(out / "points"), lambda: make_runner(scheduler, workers),
-                                  on_done)
+        records, errors = execute(points, PointStore(out / "points"), runner.get, on_done)
     finally:
+        runner.close()
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
