@@ -316,15 +316,16 @@ def run_calibration(cal: dict, out: Path, scheduler: str | None, workers: int | 
     Args:
         cal: :func:`build_calibration`'s dict; objective: replaces the simulations (tests).
     """
-    runner = RunnerHandle(scheduler, workers)
     bar = _bar(quiet)
-    sim = SimObjective(cal["base"], cal["targets"], cal["seeds"], cal["duration"], PointStore(out / "points"),
-                       runner, lambda rec, resumed: bar.update(1) if bar is not None else None)
     t0 = time.perf_counter()
     try:
-        found = fit(objective or sim, cal["space"], cal["start"], cal["grid"], cal["iterations"], cal["rounds"])
+        with RunnerHandle(scheduler, workers) as runner:
+            sim = SimObjective(cal["base"], cal["targets"], cal["seeds"], cal["duration"],
+                               PointStore(out / "points"), runner,
+                               lambda rec, resumed: bar.update(1) if bar is not None else None)
+            found = fit(objective or sim, cal["space"], cal["start"], cal["grid"], cal["iterations"],
+                        cal["rounds"])
     finally:
-        runner.close()
         if bar is not None:
             bar.close()
     result = dict(param=cal["space"][0][0], also_friction=len(cal["space"]) > 1,

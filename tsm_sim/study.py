@@ -472,11 +472,21 @@ class LocalRunner:
             exc = fut.exception()
             yield futures[fut], (exc if exc is not None else fut.result())
 
-    def close(self) -> None:
-        """Stop the workers; points not started are cancelled."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+    def close(self, abort: bool = False) -> None:
+        """Stop the workers; points not started are cancelled.
+
+        Args:
+            abort: also kill the points running now (an interrupted study: they would otherwise be
+                waited for, and are not stored, so a rerun does them again).
+        """
+        if self._pool is None:
+            return
+        if abort:
+            # ProcessPoolExecutor has no public way to stop a running task before Python 3.14
+            for proc in list(getattr(self._pool, "_processes", {}).values()):
+                proc.terminate()
+        self._pool.shutdown(wait=not abort, cancel_futures=True)
+        self._pool = None
 
 
 class DaskRunner:
@@ -501,12 +511,15 @@ class DaskRunner:
         from dask.distributed import as_completed as dask_completed
         futures = {self.client.submit(run_point, p.scene, p.seed, p.duration, key=f"tsm-point-{p.key}",
                                       pure=False, retries=0): p for p in points}
+        self._futures = list(futures)
         for fut in dask_completed(futures):
             exc = fut.exception()
             yield futures[fut], (exc if exc is not None else fut.result())
 
-    def close(self) -> None:
-        """Disconnect (the cluster keeps running)."""
+    def close(self, abort: bool = False) -> None:
+        """Disconnect (the cluster keeps running); ``abort`` cancels the points not finished."""
+        if abort and getattr(self, "_futures", None):
+            self.client.cancel(self._futures)
         self.client.close()
 
 
@@ -527,10 +540,17 @@ class RunnerHandle:
             self._runner = DaskRunner(self.scheduler) if self.scheduler else LocalRunner(self.workers)
         return self._runner
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        """Close the runner if one was made (``abort``: stop the points running now too)."""
         if self._runner is not None:
-            self._runner.close()
+            self._runner.close(abort)
             self._runner = None
+
+    def __enter__(self) -> "RunnerHandle":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(abort=exc_type is not None)
 
 
 def check_scheduler(address: str | None, workers: int | None) -> None:
@@ -779,11 +799,10 @@ def run_study(study: Study, out: Path, scheduler: str | None = None, workers: in
     points = study.points()
     on_done, bar, counts = _reporter(len(points), quiet)
     t0 = time.perf_counter()
-    runner = RunnerHandle(scheduler, workers)
     try:
-        records, errors = execute(points, PointStore(out / "points"), runner.get, on_done)
+        with RunnerHandle(scheduler, workers) as runner:
+            records, errors = execute(points, PointStore(out / "points"), runner.get, on_done)
     finally:
-        runner.close()
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0

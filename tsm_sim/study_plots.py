@@ -16,6 +16,15 @@ def _numeric(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _distinct(values) -> list:
+    """The distinct values in order of appearance (arrays are values too, so no set)."""
+    out = []
+    for v in values:
+        if v not in out:
+            out.append(v)
+    return out
+
+
 def _x_positions(values: list) -> tuple[list, list | None]:
     """x coordinates of the swept values: the values themselves if numeric, else 0, 1, ... with labels."""
     if all(_numeric(v) for v in values):
@@ -45,9 +54,9 @@ def plot_c_against(path: Path, study, rows: list[dict]) -> None:
 
     x_key, line_key = study.x_key, study.line_key
     swept = [r for r in rows if x_key in r["params"]]
-    x_values = list(dict.fromkeys(r["params"][x_key] for r in swept))
+    x_values = _distinct(r["params"][x_key] for r in swept)
     xs, ticks = _x_positions(x_values)
-    lines = list(dict.fromkeys(r["params"].get(line_key) for r in swept)) if line_key else [None]
+    lines = _distinct(r["params"].get(line_key) for r in swept) if line_key else [None]
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
     colors = plt.cm.viridis(np.linspace(0, 0.85, max(len(lines), 1) + 1))
     for j, lv in enumerate(lines):
