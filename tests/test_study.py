@@ -6,7 +6,6 @@ targets, one seed and 0.3 s.
 """
 import csv
 import json
-import math
 import os
 import subprocess
 import sys

@@ -321,6 +321,22 @@ def _overrides(set_args: list[str]) -> dict:
     return out
 
 
+def _grid_of(target: str, sweeps: list[str]) -> tuple[Preset | None, list]:
+    """The preset named ``target`` (or None for a scene file) and the parsed sweeps (StudyError)."""
+    preset = PRESETS.get(target)
+    if preset is not None:
+        if sweeps:
+            raise StudyError(f"{target} is a preset with its own grid: --sweep is not allowed "
+                             f"(give a scene file to sweep freely)")
+        return preset, [(k, list(v)) for k, v in preset.sweeps]
+    if not os.path.exists(target):
+        raise StudyError(f"{target}: no such scene file and not a preset ({', '.join(PRESETS)})")
+    if not sweeps:
+        raise StudyError(f"{target}: give at least one --sweep KEY=V1,V2,... (or a preset: "
+                         f"{', '.join(PRESETS)})")
+    return None, [parse_sweep(s) for s in sweeps]
+
+
 def build_study(target: str, sweeps: list[str], sets: list[str], seeds: int | None,
                 duration: float | None) -> Study:
     """Resolve the command line into a validated :class:`Study` (nothing is run).
@@ -333,30 +349,21 @@ def build_study(target: str, sweeps: list[str], sets: list[str], seeds: int | No
     Raises:
         SceneError, StudyError: bad input, one line.
     """
-    preset = PRESETS.get(target)
-    if preset is not None and sweeps:
-        raise StudyError(f"{target} is a preset with its own grid: --sweep is not allowed "
-                         f"(give a scene file to sweep freely)")
-    if preset is None and not os.path.exists(target):
-        raise StudyError(f"{target}: no such scene file and not a preset ({', '.join(PRESETS)})")
-    if preset is None and not sweeps:
-        raise StudyError(f"{target}: give at least one --sweep KEY=V1,V2,... (or a preset: "
-                         f"{', '.join(PRESETS)})")
+    preset, parsed = _grid_of(target, sweeps)
     user = _overrides(sets)
-    fixed = {**(preset.fixed if preset else {}), **user}
-    parsed = [(k, list(v)) for k, v in preset.sweeps] if preset else [parse_sweep(s) for s in sweeps]
     for key, _ in parsed:
         if key in user:
             raise StudyError(f"{key} is both swept and given with --set: give it once")
-    scene = Scene.from_file(target, fixed) if preset is None else Scene(fixed)
-    cases = expand_grid(parsed) + [dict(c) for c in (preset.extra_cases if preset else ())]
-    n_seeds = seeds if seeds is not None else (preset.seeds if preset else 1)
+    fixed = {**(preset.fixed if preset else {}), **user}
+    scene = Scene(fixed) if preset else Scene.from_file(target, fixed)
     dur = duration if duration is not None else (preset.duration if preset else scene["solver.duration_s"])
-    study = Study(name=target if preset else Path(target).stem,
+    study = Study(name=preset.name if preset else Path(target).stem,
                   title=f"{preset.name} ({preset.figure}): {preset.title}" if preset else
                   f"{target}: sweep of {', '.join(k for k, _ in parsed)}",
-                  base=scene.as_flat_dict(), fixed=fixed, sweeps=parsed, cases=cases,
-                  seeds=seed_list(scene, n_seeds), duration=float(dur), scene_file=None if preset else target,
+                  base=scene.as_flat_dict(), fixed=fixed, sweeps=parsed,
+                  cases=expand_grid(parsed) + [dict(c) for c in (preset.extra_cases if preset else ())],
+                  seeds=seed_list(scene, seeds if seeds is not None else (preset.seeds if preset else 1)),
+                  duration=float(dur), scene_file=None if preset else target,
                   notes=list(preset.notes) if preset else [], x_key=parsed[0][0],
                   line_key=parsed[1][0] if len(parsed) > 1 else None)
     validate_cases(study.base, study.cases, study.seeds[0])
@@ -781,7 +788,6 @@ def _reporter(total: int, quiet: bool):
 def print_table(study: Study, rows: list[dict], out: Path, files: list[str]) -> None:
     """The result table on stdout: one line per case with c mean and its 95 % CI."""
     width = max([len(r["label"]) for r in rows] + [4])
-    print(study.title)
     print(f"{'case':<{width}}  {'seeds':>5}  {'c [%]':>7}  {'95% CI':>8}  {'s_1':>7}")
     for r in rows:
         c = r["c"]
@@ -797,6 +803,9 @@ def run_study(study: Study, out: Path, scheduler: str | None = None, workers: in
               quiet: bool = False, plots: bool = True) -> int:
     """Run (or resume) ``study`` into ``out``, write results, plots and the table; returns the exit code."""
     points = study.points()
+    print(study.title, flush=True)
+    for note in study.notes:    # what a preset fixed, and why, is said before its runs start
+        print(f"note: {note}", flush=True)
     on_done, bar, counts = _reporter(len(points), quiet)
     t0 = time.perf_counter()
     try:
