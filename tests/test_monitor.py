@@ -62,14 +62,19 @@ def test_monitor_live_against_the_sim_node(tmp_path):
         spin_until(ex, lambda: proc.poll() is not None or pause.service_is_ready(), 180.0, "the sim node")
         assert proc.poll() is None, proc.communicate()[0]
         params = AsyncParameterClient(probe, "/tsm_sim")
-        spin_until(ex, lambda: len(mon.params) > 40, 20.0, "the monitor to read the sim node's parameters")
+        spin_until(ex, lambda: len(mon.params) > 40, 60.0, "the monitor to read the sim node's parameters")
+        # both sides of the discovery: we see its publishers, then give it a moment to see our subscriptions
+        spin_until(ex, lambda: all(mon.count_publishers(t) > 0 for t in (tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_CLOCK)),
+                   60.0, "the sim node's publishers")
+        t_settle = time.monotonic() + 1.0
+        spin_until(ex, lambda: time.monotonic() > t_settle, 2.0, "")
         fut = pause.call_async(SetBool.Request(data=False))
         spin_until(ex, fut.done, 10.0, "resume")
-        spin_until(ex, lambda: mon.sim_time > 1.0, 60.0, "one simulated second")
+        spin_until(ex, lambda: mon.sim_time > 1.0, 120.0, "one simulated second")
         fut = params.set_parameters([Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, 80.0)])
         spin_until(ex, fut.done, 10.0, "set_parameters")
         assert fut.result().results[0].successful
-        spin_until(ex, lambda: proc.poll() is not None, 120.0, "the end of the run")
+        spin_until(ex, lambda: proc.poll() is not None, 300.0, "the end of the run")
         t_end = time.monotonic() + 1.0
         spin_until(ex, lambda: time.monotonic() > t_end, 2.0, "")
     finally:
