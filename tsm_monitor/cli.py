@@ -48,11 +48,14 @@ def run_monitor(args, ros_args):
     """Run the monitor node until shutdown; returns the exit code."""
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     from .efficiency import format_table
     from .node import make_monitor
+    from .record import _StopFlag
 
-    rclpy.init(args=ros_args)
+    stop = _StopFlag()   # SIGINT/SIGTERM stop the loop; ROS stays up to drain what already arrived
+    rclpy.init(args=ros_args, signal_handler_options=SignalHandlerOptions.NO)
     rlog = recorder = node = ex = None
     try:
         if args.rrd or args.viewer or args.serve:
@@ -67,7 +70,7 @@ def run_monitor(args, ros_args):
             recorder = McapRecorder(node, args.mcap)
         ex = SingleThreadedExecutor()
         ex.add_node(node)
-        while rclpy.ok():
+        while rclpy.ok() and stop.signal is None:
             ex.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -84,6 +87,7 @@ def run_monitor(args, ros_args):
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
+        stop.restore()
     return 0
 
 

@@ -124,7 +124,11 @@ def run_twin(args):
     from .record import McapRecorder, drain
     from .rerun_log import RerunLog
 
-    rclpy.init()
+    from rclpy.signals import SignalHandlerOptions
+
+    from .record import _StopFlag
+    stop = _StopFlag()   # Ctrl-C / SIGTERM: stop the sim node, then drain and close the files
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     rlog = RerunLog(rrd=paths["rrd"], viewer=args.viewer, levels=scene["geometry.levels"])
     node = make_monitor(window_s=scene["solver.window_s"], rerun_log=rlog)
     recorder = McapRecorder(node, str(paths["mcap"]))
@@ -139,6 +143,10 @@ def run_twin(args):
             proc.terminate()
             return EXIT_FAULT
         while proc.poll() is None:
+            if stop.signal is not None:
+                proc.terminate()   # the node writes its summary on SIGTERM
+                proc.wait(timeout=60)
+                break
             ex.spin_once(timeout_sec=0.05)
             if bar is not None:
                 bar.n = min(node.sim_time, duration)
@@ -166,6 +174,7 @@ def run_twin(args):
                        files={k: str(v) for k, v in paths.items()})
         node.destroy_node()
         rclpy.try_shutdown()
+        stop.restore()
     return _finish(paths, monitor, table, proc.returncode, args.scene)
 
 
