@@ -568,7 +568,15 @@ class Family(NamedTuple):
 
 # The sections, in order. The scene level (the paper scene ensemble) is to be added here as "scene",
 # with its own JSON keys, table and plots.
-FAMILIES = {"impact": Family(impact_family, print_impact_table, plot_impact)}
+def _scene_family():
+    from . import work_precision_scene as ws
+    return Family(lambda quick: ws.scene_family(quick, SCENE_OPTIONS.get("seeds"), SCENE_OPTIONS.get("duration"),
+                                                SCENE_OPTIONS.get("workers")),
+                  ws.print_scene_table, ws.plot_scene)
+
+
+SCENE_OPTIONS = {}
+FAMILIES = {"impact": Family(impact_family, print_impact_table, plot_impact), "scene": None}
 
 
 def main(argv=None):
@@ -576,7 +584,14 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help=f"divisors {QUICK_DIVISORS} instead of {DIVISORS}")
     p.add_argument("--json", default=str(RESULTS / "work_precision.json"))
     p.add_argument("--plots", default=str(RESULTS), help="folder for the PNG plots")
+    p.add_argument("--only", choices=sorted(FAMILIES), action="append",
+                   help="run only this family (impact: closed-form contacts; scene: the paper scene ensembles)")
+    p.add_argument("--seeds", type=int, help="scene family: seeds per setting (default 5, --quick 3)")
+    p.add_argument("--duration", type=float, help="scene family: simulated seconds (default 15, --quick 4)")
+    p.add_argument("--workers", type=int, help="scene family: worker processes (default: the CPU count)")
     a = p.parse_args(argv)
+    SCENE_OPTIONS.update(seeds=a.seeds, duration=a.duration, workers=a.workers)
+    old_json = json.loads(Path(a.json).read_text()) if a.only and Path(a.json).exists() else {}
     jit = warm_up_cases()
     out = dict(benchmark="work_precision", quick=a.quick, warm_up_time=jit,
                machine=dict(cpus=numba.config.NUMBA_NUM_THREADS, python=platform.python_version(),
@@ -584,7 +599,11 @@ def main(argv=None):
     Path(a.plots).mkdir(parents=True, exist_ok=True)
     plots = []
     t0 = time.perf_counter()
-    for family in FAMILIES.values():
+    out = {**old_json, **out}   # --only keeps the other family's results in the file
+    for name in FAMILIES:
+        if a.only and name not in a.only:
+            continue
+        family = FAMILIES[name] or _scene_family()
         result = family.run(a.quick)
         out.update(result)
         family.report(result)

@@ -91,6 +91,8 @@ class Simulator:
         self.kernel_time = 0.0
         self.pid_radius = []
         self.pid_cls = []
+        self.pid_t0 = []      # time each particle entered [s]
+        self.residence = []   # time in the machine of each particle that left [s]
         self.series = []
         self.faults = []
         self.max_threads = numba.config.NUMBA_NUM_THREADS
@@ -204,6 +206,7 @@ class Simulator:
         cls = self.geometry.target_level(radii)
         self.pid_radius.extend(radii.tolist())
         self.pid_cls.extend(cls.tolist())
+        self.pid_t0.extend([self.t] * len(radii))
         return pid, cls
 
     def _level_of(self, z_l):
@@ -297,6 +300,7 @@ class Simulator:
             t = float(self._ev_t[k])
             if kind == EV_EXIT:
                 self.counter.record_exit(t, lev, self.pid_cls[pid])
+                self.residence.append(t - self.pid_t0[pid])
             elif kind == EV_CROSS:
                 self.counter.record_cross(t, lev + 1)
             else:
@@ -541,6 +545,7 @@ class Simulator:
                     sim_time=self.t, wall_time=wall, kernel_time=self.kernel_time, steps=self.steps,
                     particle_steps=self.particle_steps,
                     particle_steps_per_s=self.particle_steps / wall if wall > 0 else 0.0,
+                    mean_residence_time=float(np.mean(self.residence)) if self.residence else None,
                     dt=self.dt, contact_time=self.t_contact, neighbour_builds=self.rebuilds,
                     max_overlap_ratio=self.max_overlap_ratio, seed=self.scene["solver.seed"],
                     faults=self.faults,

@@ -1,0 +1,230 @@
+"""Run time against error on the paper's scene (issue 3): the scene family of bench.work_precision.
+
+A granular flow is chaotic, so settings are compared by statistics over seeds, never by trajectories.
+Observables at the end of the run: c (paper Eq. 24), c_i per level (Eq. 23), the sorted counts per level
+and the mean residence time of the particles that left. The reference is the finest setting (automatic
+step t_c/50, everything else default), its ensemble mean over the seeds with a 95 % confidence interval
+(Student t). Each candidate setting (step fraction, stiffness x0.1 / x0.3, integrator, friction
+regularisation, deck model, b/w) reports its wall time (kernel time of one run, mean over seeds) and its
+error against the reference with the 95 % CI of that difference (Welch). The default is the cheapest
+setting whose error stays within the seed-to-seed noise (the CI of the difference contains 0).
+
+The geometric deck model is the accurate reference of the reduced-hole model; b/w is calibrated by
+interpolating the reduced-hole c over the b/w values run to the geometric model's c (fitted value,
+residual, speed-up).
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "config" / "paper_continuous.yaml"
+REFERENCE = "reference_dt_tc_over_50"
+# (name, changes): the candidates; b/w values for the calibration are added by settings()
+CANDIDATES = [
+    (REFERENCE, {"solver.dt_divisor": 50.0}),
+    ("default", {}),
+    ("dt_tc_over_10", {"solver.dt_divisor": 10.0}),
+    ("stiffness_x0.3", {"contact.particle.stiffness": 3.0e4, "contact.wall.stiffness": 3.0e4}),
+    ("stiffness_x0.1", {"contact.particle.stiffness": 1.0e4, "contact.wall.stiffness": 1.0e4}),
+    ("position_verlet", {"solver.integrator": "position_verlet"}),
+    ("slip_speed_x10", {"contact.slip_speed": 0.1}),
+    ("geometric_deck", {"mesh.model": "geometric"}),
+]
+BW_VALUES = (0.5, 0.65, 0.9)   # with the default 0.8: the reduced-hole curve c(b/w) for the calibration
+
+
+def settings(quick):
+    """The (name, changes) list to run."""
+    out = list(CANDIDATES)
+    bws = BW_VALUES[::2] if quick else BW_VALUES
+    out += [(f"reduced_hole_bw_{b:g}", {"mesh.clearance_ratio": b}) for b in bws]
+    return out
+
+
+def run_point(name, changes, seed, duration):
+    """One run (in a worker process): the observables of the paper scene with ``changes`` at ``duration``."""
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+    from tsm_sim.scene import Scene
+    from tsm_sim.simulator import SimulationFault, Simulator
+    scene = Scene.from_file(PAPER).with_changes({**changes, "solver.seed": int(seed)})
+    sim = Simulator(scene)
+    t0 = time.perf_counter()
+    fault = None
+    try:
+        sim.advance(duration)
+    except SimulationFault as exc:
+        fault = str(exc)
+    wall = time.perf_counter() - t0
+    s = sim.summary(wall)
+    return dict(setting=name, seed=int(seed), c=s["efficiency"], c_i=[lv["efficiency"] for lv in s["levels"]],
+                sorted=[lv["sorted"] for lv in s["levels"]], residence=s["mean_residence_time"],
+                wall_time=wall, kernel_time=s["kernel_time"], steps=s["steps"], dt=s["dt"], fault=fault,
+                sim_time=s["sim_time"])
+
+
+def t_quantile(df):
+    """Two-sided 97.5 % quantile of Student's t with df degrees of freedom (table + asymptote)."""
+    table = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
+             10: 2.228, 12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042}
+    if df <= 0:
+        return math.inf
+    keys = sorted(table)
+    for k in keys:
+        if df <= k:
+            return table[k]
+    return 1.96 + 2.4 / df
+
+
+def mean_ci(x):
+    """(mean, 95 % CI half width) of the values x."""
+    x = np.asarray(x, dtype=np.float64)
+    if len(x) < 2:
+        return float(x.mean()) if len(x) else math.nan, math.inf
+    return float(x.mean()), float(t_quantile(len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x)))
+
+
+def diff_ci(a, b):
+    """(mean(a) - mean(b), 95 % CI half width of the difference), Welch-Satterthwaite."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    se = math.sqrt(va + vb)
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1)) if va + vb > 0 else len(a) + len(b) - 2
+    return float(a.mean() - b.mean()), float(t_quantile(int(df)) * se)
+
+
+def run_all(quick, seeds, duration, workers):
+    """Every setting x seed on a process pool; returns the point dicts."""
+    jobs = [(name, ch, seed) for name, ch in settings(quick) for seed in range(1, seeds + 1)]
+    points = []
+    ctx = get_context("spawn")
+    os.environ["NUMBA_NUM_THREADS"] = "1"
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futs = [pool.submit(run_point, n, ch, s, duration) for n, ch, s in jobs]
+        for k, f in enumerate(as_completed(futs)):
+            p = f.result()
+            points.append(p)
+            print(f"  [{k + 1}/{len(jobs)}] {p['setting']:<28} seed {p['seed']}: c = {p['c']:.1f} %, "
+                  f"{p['wall_time']:.1f} s" + (f"  FAULT {p['fault']}" if p["fault"] else ""), flush=True)
+    return points
+
+
+def summarise(points):
+    """Per setting: wall time, c with CI, the error against the reference with the CI of the difference."""
+    by = {}
+    for p in points:
+        by.setdefault(p["setting"], []).append(p)
+    ref = by[REFERENCE]
+    rc = [p["c"] for p in ref]
+    rows = []
+    for name, pts in by.items():
+        c = [p["c"] for p in pts]
+        m, ci = mean_ci(c)
+        d, dci = diff_ci(c, rc) if name != REFERENCE else (0.0, mean_ci(rc)[1])
+        ci_err = np.array([p["c_i"] for p in pts]).mean(0) - np.array([p["c_i"] for p in ref]).mean(0)
+        srt = np.array([p["sorted"] for p in pts]).mean(0)
+        srt_ref = np.array([p["sorted"] for p in ref]).mean(0)
+        res = [p["residence"] for p in pts if p["residence"] is not None]
+        res_ref = [p["residence"] for p in ref if p["residence"] is not None]
+        rows.append(dict(setting=name, n=len(pts), wall_time=float(np.mean([p["wall_time"] for p in pts])),
+                         c=m, c_ci95=ci, error=abs(d), difference=d, difference_ci95=dci,
+                         within_noise=bool(abs(d) <= dci), c_i_rms_error=float(np.sqrt(np.mean(ci_err ** 2))),
+                         sorted_rel_error=float(np.abs(srt - srt_ref).sum() / max(srt_ref.sum(), 1.0)),
+                         residence=float(np.mean(res)) if res else None,
+                         residence_rel_error=(abs(np.mean(res) - np.mean(res_ref)) / np.mean(res_ref)
+                                              if res and res_ref else None),
+                         faults=sum(p["fault"] is not None for p in pts)))
+    rows.sort(key=lambda r: r["wall_time"])
+    return rows
+
+
+def choose_default(rows):
+    """The cheapest deck-model-preserving setting whose error is within the seed noise."""
+    ok = [r for r in rows if r["within_noise"] and r["faults"] == 0 and r["setting"] != REFERENCE
+          and not r["setting"].startswith(("reduced_hole_bw", "geometric"))]
+    return min(ok, key=lambda r: r["wall_time"])["setting"] if ok else "default"
+
+
+def calibrate_bw(rows):
+    """b/w at which the reduced-hole c equals the geometric deck's c (linear interpolation)."""
+    by = {r["setting"]: r for r in rows}
+    if "geometric_deck" not in by:
+        return None
+    target = by["geometric_deck"]["c"]
+    pts = [(0.8, by["default"]["c"])] + [(float(n.rsplit("_", 1)[1]), r["c"]) for n, r in by.items()
+                                         if n.startswith("reduced_hole_bw_")]
+    pts.sort()
+    bw, cs = np.array([p[0] for p in pts]), np.array([p[1] for p in pts])
+    best = None
+    for k in range(len(bw) - 1):
+        lo, hi = cs[k] - target, cs[k + 1] - target
+        if lo == 0 or lo * hi < 0:
+            best = bw[k] + (bw[k + 1] - bw[k]) * (-lo) / (hi - lo) if hi != lo else bw[k]
+            break
+    if best is None:   # no bracket: the b/w run whose c is nearest
+        best = float(bw[np.argmin(np.abs(cs - target))])
+    fit = float(np.interp(best, bw, cs))
+    speed = by["geometric_deck"]["wall_time"] / by["default"]["wall_time"]
+    return dict(fitted_bw=float(best), geometric_c=target, reduced_hole_c_at_fit=fit, residual=fit - target,
+                curve=[dict(bw=float(b), c=float(c)) for b, c in pts], speed_up=speed,
+                geometric_ci95=by["geometric_deck"]["c_ci95"])
+
+
+def scene_family(quick, seeds=None, duration=None, workers=None):
+    """Run the scene family; returns the JSON keys ``scene``, ``default`` and ``calibration``."""
+    seeds = seeds or (3 if quick else 5)
+    duration = duration or (4.0 if quick else 15.0)
+    workers = workers or (os.cpu_count() or 2)
+    print(f"\nScene level: {len(settings(quick))} settings x {seeds} seeds, {duration:g} s simulated each, "
+          f"{workers} workers")
+    t0 = time.perf_counter()
+    points = run_all(quick, seeds, duration, workers)
+    rows = summarise(points)
+    return dict(scene=rows, scene_points=points, default=choose_default(rows), calibration=calibrate_bw(rows),
+                scene_config=dict(seeds=seeds, duration=duration, workers=workers, reference=REFERENCE,
+                                  run_time=time.perf_counter() - t0))
+
+
+def print_scene_table(result):
+    print(f"\n{'setting':<28} {'wall s':>7} {'c [%]':>13} {'error':>6} {'95% CI':>7} {'noise?':>6} "
+          f"{'c_i rms':>7} {'sorted':>7} {'resid.':>7}")
+    for r in result["scene"]:
+        res = "-" if r["residence_rel_error"] is None else f"{r['residence_rel_error']:.1%}"
+        print(f"{r['setting']:<28} {r['wall_time']:7.1f} {r['c']:6.1f} +-{r['c_ci95']:4.1f} {r['error']:6.2f} "
+              f"{r['difference_ci95']:7.2f} {'yes' if r['within_noise'] else 'no':>6} {r['c_i_rms_error']:7.2f} "
+              f"{r['sorted_rel_error']:7.1%} {res:>7}")
+    print(f"chosen default: {result['default']}")
+    cal = result["calibration"]
+    if cal:
+        print(f"b/w calibration: reduced-hole c matches the geometric deck's {cal['geometric_c']:.1f} % "
+              f"(+-{cal['geometric_ci95']:.1f}) at b/w = {cal['fitted_bw']:.3f} (residual {cal['residual']:+.2f} "
+              f"points); the geometric deck costs {cal['speed_up']:.2f}x the reduced-hole wall time")
+
+
+def plot_scene(result, outdir):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = result["scene"]
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for r in rows:
+        ax.errorbar(r["wall_time"], r["error"], yerr=r["difference_ci95"], fmt="o",
+                    color="tab:green" if r["within_noise"] else "tab:red", capsize=3)
+        ax.annotate(r["setting"], (r["wall_time"], r["error"]), fontsize=7, xytext=(4, 3),
+                    textcoords="offset points")
+    ax.set_xlabel("wall time per run [s]")
+    ax.set_ylabel("|c - c_reference| [points], bar: 95 % CI of the difference")
+    ax.set_title(f"Paper scene, {result['scene_config']['duration']:g} s: run time against error "
+                 f"({result['scene_config']['seeds']} seeds); green = within seed noise")
+    fig.tight_layout()
+    path = Path(outdir) / "work_precision_scene.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [str(path)]
