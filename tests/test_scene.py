@@ -30,6 +30,8 @@ TABLE = {
     "geometry.outlets_per_level": ("integer", 2, 1, 8),
     "geometry.outlet_width_deg": ("double", 20.0, 1.0, 90.0),
     "geometry.outlet_height_m": ("double", 0.06, 0.01, 1.0),
+    "geometry.shape": ("string", "cylinder", None, None),
+    "geometry.box_m": ("double_array", [0.34, 0.34, 1.2], 0.001, 100.0),
     "mesh.model": ("string", "reduced_hole", None, None),
     "mesh.clearance_ratio": ("double", 0.8, 0.0, 0.99),
     "mesh.half_width_mm": ("double_array", [11.0, 13.0, 15.0, 17.0], 1.0, 200.0),
@@ -232,6 +234,8 @@ def test_validate_value_normalises():
                                          "geometry.level_height_m = 0.2"]),
     ({"geometry.inlet_radius_m": 0.8}, ["geometry.inlet_radius_m = 0.8", "geometry.radius_m"]),
     ({"feed.nozzle_radius_mm": 18.0}, ["feed.nozzle_radius_mm = 18.0", "particles.radii_mm = 18.0"]),
+    ({"geometry.shape": "box"}, ["geometry.shape = 'box'", "feed.mode = 'none'", "'continuous'"]),
+    ({"geometry.box_m": [0.3, 0.3]}, ["geometry.box_m", "2 values", "allowed length 3 .. 3"]),
 ])
 def test_cross_field_checks(changes, parts):
     raises(parts, Scene.defaults().with_changes, changes)

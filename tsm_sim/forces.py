@@ -35,7 +35,14 @@ P_ROT = 18        # 1: integrate rotation and friction torques
 P_RMAX = 19       # largest particle radius [m] (cell size)
 P_LEVELS = 20     # number of levels M
 P_TUBE = 21       # feed tube height above the lid [m]
-P_SIZE = 22
+P_SHAPE = 22      # vessel shape: 0 cylinder (levels, decks, outlets), 1 box
+P_BOX_HX = 23     # box half width lx / 2 along x' [m]
+P_BOX_HY = 24     # box half width ly / 2 along y' [m]
+P_BOX_H = 25      # box wall height lz [m] (open top)
+P_SIZE = 26
+
+SHAPE_CYLINDER = 0
+SHAPE_BOX = 1
 
 
 @njit(cache=True, inline="always")
@@ -103,8 +110,45 @@ def surface_contact(dx, dy, dz, dist, rad, m, vx, vy, vz, wx, wy, wz, prm):
 
 
 @njit(cache=True)
+def box_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, prm):
+    """Contacts of one particle with the box vessel's floor z' = 0 and side walls x' = +-lx/2,
+    y' = +-ly/2 (of height lz; above it the top is open). Arguments and return as machine_contact."""
+    fx = fy = fz = tx = ty = tz = 0.0
+    ovl = 0.0
+    if z < rad:
+        if z <= 0.0:
+            return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_FLOOR, 1.0
+        a, b, c, d, e, f, o = surface_contact(0.0, 0.0, z, z, rad, m, vx, vy, vz, wx, wy, wz, prm)
+        fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+    hx = prm[P_BOX_HX]
+    hy = prm[P_BOX_HY]
+    if z > prm[P_BOX_H]:
+        if abs(x) >= hx or abs(y) >= hy:
+            return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_WALL, 1.0
+        return fx, fy, fz, tx, ty, tz, kk, st, EV_NONE, ovl
+    # side walls: (distance of the centre from the plane, outward axis), one per wall
+    for side in range(4):
+        if side == 0:
+            dist, ex, ey = x + hx, 1.0, 0.0
+        elif side == 1:
+            dist, ex, ey = hx - x, -1.0, 0.0
+        elif side == 2:
+            dist, ex, ey = y + hy, 0.0, 1.0
+        else:
+            dist, ex, ey = hy - y, 0.0, -1.0
+        if dist < rad:
+            if dist <= 0.0:
+                return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_WALL, 1.0
+            a, b, c, d, e, f, o = surface_contact(ex * dist, ey * dist, 0.0, dist, rad, m,
+                                                  vx, vy, vz, wx, wy, wz, prm)
+            fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+    return fx, fy, fz, tx, ty, tz, kk, st, EV_NONE, ovl
+
+
+@njit(cache=True)
 def machine_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
-    """All machine contacts of one particle at level kk (0-based), everything in K_l.
+    """All machine contacts of one particle at level kk (0-based), everything in K_l (the box vessel's
+    walls through :func:`box_contact` when prm[P_SHAPE] is SHAPE_BOX).
 
     Args:
         x, y, z: centre [m]; vx..vz: velocity relative to the vessel [m/s]; wx..wz: spin relative to
@@ -112,6 +156,8 @@ def machine_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
     Returns:
         (fx, fy, fz, tx, ty, tz, kk', st', event, max overlap ratio).
     """
+    if prm[P_SHAPE] == SHAPE_BOX:
+        return box_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, prm)
     fx = fy = fz = tx = ty = tz = 0.0
     ovl = 0.0
     ev = EV_NONE

@@ -5,6 +5,11 @@ Level k spans z' in [z_k, z_k + H]. Its floor is the solid floor (level 1) or a 
 ceiling is the underside of the deck above (solid: nothing rises through a deck) or, for the top level,
 the lid with the central inlet. Its cylindrical wall of radius R_k is open at the outlets.
 
+Box vessel (``geometry.shape = box``, for benchmarks against other DEM codes and for tests): one level,
+an open-top box |x'| <= lx/2, |y'| <= ly/2, 0 <= z' <= lz with five plane walls (floor and four sides of
+height lz); no decks, outlets, lid or inlet. A centre that crosses a wall plane is a numerical fault
+(lost), as for the cylinder.
+
 Deck models:
 * ``reduced_hole`` (paper Eq. 14-16): the deck is a zero-thickness plane. A particle that touches it
   (centre less than r above the plane) passes if r < w and its centre lies within the central
@@ -90,10 +95,14 @@ class Geometry:
     outlets: int
     outlet_half_width: float
     geometric: bool
+    shape: str = "cylinder"
+    box: tuple = ()
 
     @classmethod
     def from_scene(cls, scene):
         """Build the geometry from a validated Scene (see tsm_sim.scene)."""
+        if scene["geometry.shape"] == "box":
+            return cls._box(scene)
         m = int(scene["geometry.levels"])
         radius = np.array(scene.radii_per_level(), dtype=np.float64)
         h0 = scene["geometry.base_height_m"]
@@ -114,6 +123,23 @@ class Geometry:
                    outlets=int(scene["geometry.outlets_per_level"]),
                    outlet_half_width=math.radians(scene["geometry.outlet_width_deg"]) / 2,
                    geometric=scene["mesh.model"] == "geometric")
+
+    @classmethod
+    def _box(cls, scene):
+        """The box vessel: one level spanning z' in [0, lz], no deck, outlets or inlet contact.
+
+        The cylinder-only fields keep harmless values: the radius of the circle around the footprint (for
+        drawings), the scene's inlet and outlet sizes (the kernels ignore them for a box).
+        """
+        lx, ly, lz = (float(v) for v in scene["geometry.box_m"])
+        zero = np.zeros(1)
+        return cls(levels=1, z=zero.copy(), H=lz, z_top=lz, radius=np.array([math.hypot(lx, ly) / 2]),
+                   half_width=zero.copy(), bar=zero.copy(), clearance=zero.copy(),
+                   n_holes=np.zeros(1, dtype=np.int64), mesh_radius=np.array([math.hypot(lx, ly) / 2]),
+                   inlet_radius=scene["geometry.inlet_radius_m"], outlet_height=scene["geometry.outlet_height_m"],
+                   outlets=int(scene["geometry.outlets_per_level"]),
+                   outlet_half_width=math.radians(scene["geometry.outlet_width_deg"]) / 2,
+                   geometric=False, shape="box", box=(lx, ly, lz))
 
     def table(self):
         """The per-level table ``geo`` (M, GEO_SIZE) read by the kernels."""

@@ -133,6 +133,14 @@ def _build_specs() -> list[ParamSpec]:
            "outlet openings per level (count), equally spaced from phi'=0 in K_l"),
         _d("geometry.outlet_width_deg", 20.0, 1.0, 90.0, "deg", "angular width of each outlet [deg]"),
         _d("geometry.outlet_height_m", 0.06, 0.01, 1.0, "m", "outlet height above the deck [m]"),
+        ParamSpec("geometry.shape", "string", "cylinder",
+                  "vessel shape (no unit): cylinder (the M-level screening machine) or box (one open-top "
+                  "box of size geometry.box_m, no decks or outlets: benchmarks and tests)",
+                  choices=("cylinder", "box")),
+        ParamSpec("geometry.box_m", "double_array", [0.34, 0.34, 1.2],
+                  "inner size lx, ly, lz [m] of the box vessel (geometry.shape = box): it spans "
+                  "|x'| <= lx/2, |y'| <= ly/2, 0 <= z' <= lz in K_l, walls on all sides but the top",
+                  0.001, 100.0, unit="m", min_len=3, max_len=3),
         ParamSpec("mesh.model", "string", "reduced_hole",
                   "deck contact model (no unit): reduced_hole (paper Eq. 14-16) or geometric",
                   choices=("reduced_hole", "geometric")),
@@ -403,6 +411,9 @@ def _check_cross(p: Mapping[str, Any]) -> None:
         raise SceneError(f"geometry.inlet_tube_height_m = {tube} is too low for the nozzle inside it: "
                          f"feed.nozzle_gap_m = {gap} plus the nozzle queue of 9 radii of the largest "
                          f"particle needs at least {need:.3f} m (or 0 for an open inlet)")
+    if p["geometry.shape"] == "box" and p["feed.mode"] != "none":
+        raise SceneError(f"geometry.shape = 'box' needs feed.mode = 'none' (got {p['feed.mode']!r}): the box "
+                         f"has no inlet or deck to feed; give its particles in particles.initial")
     if p["solver.dt"] < 0.0:  # the range already refuses it; kept so the rule is written down
         raise SceneError(f"solver.dt = {p['solver.dt']} must be 0 (automatic) or positive")
 

@@ -15,9 +15,9 @@ import numpy as np
 from .contact import contact_time, zeta_from_restitution
 from .counting import Counter, check_invariant
 from .feed import ContinuousFeeder, FeedError, batch_positions, beverloo_rate, package_radii
-from .forces import (P_DT, P_G, P_GEOM, P_H, P_INLET, P_KP, P_KW, P_LEVELS, P_LIMIT, P_MUP, P_MUW,
-                     P_OUTH, P_OUTHALF, P_OUTN, P_RMAX, P_ROT, P_SIZE, P_SKIN, P_TUBE, P_VREG, P_ZP, P_ZTOP,
-                     P_ZW)
+from .forces import (P_BOX_H, P_BOX_HX, P_BOX_HY, P_DT, P_G, P_GEOM, P_H, P_INLET, P_KP, P_KW, P_LEVELS,
+                     P_LIMIT, P_MUP, P_MUW, P_OUTH, P_OUTHALF, P_OUTN, P_RMAX, P_ROT, P_SHAPE, P_SIZE, P_SKIN,
+                     P_TUBE, P_VREG, P_ZP, P_ZTOP, P_ZW, SHAPE_BOX, SHAPE_CYLINDER)
 from .geometry import (EV_CROSS, EV_EXIT, LOST_REASONS, ST_FALLING, ST_LEFT, Geometry)
 from .integrate import (INTEGRATOR_POSITION_VERLET, INTEGRATOR_VELOCITY_VERLET, S_MAX_OVERLAP, S_REBUILDS,
                         S_SIZE, S_STEPS, run_chunk)
@@ -164,6 +164,11 @@ class Simulator:
         p[P_ROT] = 1.0 if (p[P_MUP] > 0.0 or p[P_MUW] > 0.0) else 0.0
         p[P_RMAX] = self.r_max
         p[P_LEVELS] = g.levels
+        p[P_SHAPE] = SHAPE_BOX if g.shape == "box" else SHAPE_CYLINDER
+        if g.shape == "box":
+            p[P_BOX_HX] = 0.5 * g.box[0]
+            p[P_BOX_HY] = 0.5 * g.box[1]
+            p[P_BOX_H] = g.box[2]
         self.dt = dt
         self.t_contact = tc
         self.integrator = (INTEGRATOR_POSITION_VERLET if scene["solver.integrator"] == "position_verlet"
