@@ -109,7 +109,7 @@ def surface_contact(dx, dy, dz, dist, rad, m, vx, vy, vz, wx, wy, wz, prm):
     return fx, fy, fz, tx, ty, tz, delta / rad
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def box_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, prm):
     """Contacts of one particle with the box vessel's floor z' = 0 and side walls x' = +-lx/2,
     y' = +-ly/2 (of height lz; above it the top is open). Arguments and return as machine_contact."""
@@ -126,29 +126,32 @@ def box_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, prm):
         if abs(x) >= hx or abs(y) >= hy:
             return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_WALL, 1.0
         return fx, fy, fz, tx, ty, tz, kk, st, EV_NONE, ovl
-    # side walls: (distance of the centre from the plane, outward axis), one per wall
-    for side in range(4):
-        if side == 0:
-            dist, ex, ey = x + hx, 1.0, 0.0
-        elif side == 1:
-            dist, ex, ey = hx - x, -1.0, 0.0
-        elif side == 2:
-            dist, ex, ey = y + hy, 0.0, 1.0
-        else:
-            dist, ex, ey = hy - y, 0.0, -1.0
-        if dist < rad:
-            if dist <= 0.0:
-                return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_WALL, 1.0
-            a, b, c, d, e, f, o = surface_contact(ex * dist, ey * dist, 0.0, dist, rad, m,
-                                                  vx, vy, vz, wx, wy, wz, prm)
-            fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+    # side walls: distance of the centre from each plane; (ex, ey) points from the wall into the box
+    if min(x + hx, hx - x, y + hy, hy - y) < rad:
+        for side in range(4):
+            if side == 0:
+                dist, ex, ey = x + hx, 1.0, 0.0
+            elif side == 1:
+                dist, ex, ey = hx - x, -1.0, 0.0
+            elif side == 2:
+                dist, ex, ey = y + hy, 0.0, 1.0
+            else:
+                dist, ex, ey = hy - y, 0.0, -1.0
+            if dist < rad:
+                if dist <= 0.0:
+                    return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_WALL, 1.0
+                a, b, c, d, e, f, o = surface_contact(ex * dist, ey * dist, 0.0, dist, rad, m,
+                                                      vx, vy, vz, wx, wy, wz, prm)
+                fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
     return fx, fy, fz, tx, ty, tz, kk, st, EV_NONE, ovl
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def machine_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
-    """All machine contacts of one particle at level kk (0-based), everything in K_l (the box vessel's
-    walls through :func:`box_contact` when prm[P_SHAPE] is SHAPE_BOX).
+    """All machine contacts of one particle at level kk (0-based), everything in K_l: the box vessel's
+    walls (:func:`box_contact`) when prm[P_SHAPE] is SHAPE_BOX, the cylinder's otherwise.
+
+    Inlined into the integrator's pass (a numba call costs about as much as the box's wall checks).
 
     Args:
         x, y, z: centre [m]; vx..vz: velocity relative to the vessel [m/s]; wx..wz: spin relative to
@@ -158,6 +161,13 @@ def machine_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
     """
     if prm[P_SHAPE] == SHAPE_BOX:
         return box_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, prm)
+    return cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm)
+
+
+@njit(cache=True, inline="always")
+def cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
+    """Contacts with the M-level cylindrical vessel: floor or deck, ceiling or lid and feed tube, wall
+    and outlets. Arguments and return as :func:`machine_contact`."""
     fx = fy = fz = tx = ty = tz = 0.0
     ovl = 0.0
     ev = EV_NONE

@@ -37,28 +37,56 @@ S_SIZE = 4
 
 
 @njit(cache=True, inline="always")
-def _machine_pass_one(i, pos, vv, ww, rad, mass, lev, st, r, A, rd, Ad, wl, geo, prm):
-    """Transform particle i to K_l, apply machine contacts, return K_g force/torque and new state."""
-    qx = pos[i, 0] - r[0]
-    qy = pos[i, 1] - r[1]
-    qz = pos[i, 2] - r[2]
-    ux = vv[i, 0] - rd[0]
-    uy = vv[i, 1] - rd[1]
-    uz = vv[i, 2] - rd[2]
-    x = A[0, 0] * qx + A[0, 1] * qy + A[0, 2] * qz
-    y = A[1, 0] * qx + A[1, 1] * qy + A[1, 2] * qz
-    z = A[2, 0] * qx + A[2, 1] * qy + A[2, 2] * qz
-    vx = A[0, 0] * ux + A[0, 1] * uy + A[0, 2] * uz + Ad[0, 0] * qx + Ad[0, 1] * qy + Ad[0, 2] * qz
-    vy = A[1, 0] * ux + A[1, 1] * uy + A[1, 2] * uz + Ad[1, 0] * qx + Ad[1, 1] * qy + Ad[1, 2] * qz
-    vz = A[2, 0] * ux + A[2, 1] * uy + A[2, 2] * uz + Ad[2, 0] * qx + Ad[2, 1] * qy + Ad[2, 2] * qz
-    ox = ww[i, 0]
-    oy = ww[i, 1]
-    oz = ww[i, 2]
-    wx = A[0, 0] * ox + A[0, 1] * oy + A[0, 2] * oz - wl[0]
-    wy = A[1, 0] * ox + A[1, 1] * oy + A[1, 2] * oz - wl[1]
-    wz = A[2, 0] * ox + A[2, 1] * oy + A[2, 2] * oz - wl[2]
+def frame_is_still(r, A, rd, Ad, wl):
+    """True when K_l = K_g exactly (A = I; r, dr/dt, dA/dt, w_l = 0): a vessel at rest, untilted."""
+    for a in range(3):
+        if r[a] != 0.0 or rd[a] != 0.0 or wl[a] != 0.0:
+            return False
+        for b in range(3):
+            if A[a, b] != (1.0 if a == b else 0.0) or Ad[a, b] != 0.0:
+                return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _machine_pass_one(i, pos, vv, ww, rad, mass, lev, st, r, A, rd, Ad, wl, still, geo, prm):
+    """Transform particle i to K_l, apply machine contacts, return K_g force/torque and new state.
+
+    ``still`` (frame_is_still) skips the transforms, which are then the identity.
+    """
+    if still:
+        x = pos[i, 0]
+        y = pos[i, 1]
+        z = pos[i, 2]
+        vx = vv[i, 0]
+        vy = vv[i, 1]
+        vz = vv[i, 2]
+        wx = ww[i, 0]
+        wy = ww[i, 1]
+        wz = ww[i, 2]
+    else:
+        qx = pos[i, 0] - r[0]
+        qy = pos[i, 1] - r[1]
+        qz = pos[i, 2] - r[2]
+        ux = vv[i, 0] - rd[0]
+        uy = vv[i, 1] - rd[1]
+        uz = vv[i, 2] - rd[2]
+        x = A[0, 0] * qx + A[0, 1] * qy + A[0, 2] * qz
+        y = A[1, 0] * qx + A[1, 1] * qy + A[1, 2] * qz
+        z = A[2, 0] * qx + A[2, 1] * qy + A[2, 2] * qz
+        vx = A[0, 0] * ux + A[0, 1] * uy + A[0, 2] * uz + Ad[0, 0] * qx + Ad[0, 1] * qy + Ad[0, 2] * qz
+        vy = A[1, 0] * ux + A[1, 1] * uy + A[1, 2] * uz + Ad[1, 0] * qx + Ad[1, 1] * qy + Ad[1, 2] * qz
+        vz = A[2, 0] * ux + A[2, 1] * uy + A[2, 2] * uz + Ad[2, 0] * qx + Ad[2, 1] * qy + Ad[2, 2] * qz
+        ox = ww[i, 0]
+        oy = ww[i, 1]
+        oz = ww[i, 2]
+        wx = A[0, 0] * ox + A[0, 1] * oy + A[0, 2] * oz - wl[0]
+        wy = A[1, 0] * ox + A[1, 1] * oy + A[1, 2] * oz - wl[1]
+        wz = A[2, 0] * ox + A[2, 1] * oy + A[2, 2] * oz - wl[2]
     fx, fy, fz, tx, ty, tz, kk, s, ev, ovl = machine_contact(x, y, z, vx, vy, vz, wx, wy, wz,
                                                              rad[i], mass[i], lev[i], st[i], geo, prm)
+    if still:
+        return fx, fy, fz, tx, ty, tz, kk, s, ev, ovl, x, y, z
     gx = A[0, 0] * fx + A[1, 0] * fy + A[2, 0] * fz
     gy = A[0, 1] * fx + A[1, 1] * fy + A[2, 1] * fz
     gz = A[0, 2] * fx + A[1, 2] * fy + A[2, 2] * fz
@@ -69,53 +97,93 @@ def _machine_pass_one(i, pos, vv, ww, rad, mass, lev, st, r, A, rd, Ad, wl, geo,
 
 
 @njit(cache=True, parallel=True)
-def _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, inv_i, lev, st,
-              ref, evc, evx, ovl, r, A, rd, Ad, wl, geo, prm):
-    """First pass of a step; returns (number of events flagged, number of particles past skin/2)."""
+def _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass, inv_i, lev, st,
+              ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm):
+    """First pass of a step; returns (number of events flagged, number of particles past skin/2).
+
+    imass = 1 / mass (N,) [1/kg]. The arithmetic is written out per component, in the same order as the
+    per-dimension loops it replaced, so results are unchanged to the last bit.
+    """
     h = prm[P_DT]
+    hh = 0.5 * h
     g = prm[P_G]
     rot = prm[P_ROT] > 0.5
+    vv = integrator == INTEGRATOR_VELOCITY_VERLET
     half2 = 0.25 * prm[P_SKIN] * prm[P_SKIN]
     nev = 0
     moved = 0
     for i in prange(n):
         if st[i] >= ST_LEFT:
             continue
-        im = 1.0 / mass[i]
-        if integrator == INTEGRATOR_VELOCITY_VERLET:
-            for d in range(3):
-                a = frc[i, d] * im
-                if d == 2:
-                    a -= g
-                vel[i, d] += 0.5 * h * a
-                pos[i, d] += h * vel[i, d]
-                veval[i, d] = vel[i, d] + 0.5 * h * a
-                if rot:
-                    al = trq[i, d] * inv_i[i]
-                    omg[i, d] += 0.5 * h * al
-                    weval[i, d] = omg[i, d] + 0.5 * h * al
-                else:
-                    weval[i, d] = 0.0
+        if vv:
+            im = imass[i]
+            ax = frc[i, 0] * im
+            ay = frc[i, 1] * im
+            az = frc[i, 2] * im - g
+            ux = vel[i, 0] + hh * ax
+            uy = vel[i, 1] + hh * ay
+            uz = vel[i, 2] + hh * az
+            vel[i, 0] = ux
+            vel[i, 1] = uy
+            vel[i, 2] = uz
+            px = pos[i, 0] + h * ux
+            py = pos[i, 1] + h * uy
+            pz = pos[i, 2] + h * uz
+            pos[i, 0] = px
+            pos[i, 1] = py
+            pos[i, 2] = pz
+            ex = ux + hh * ax
+            ey = uy + hh * ay
+            ez = uz + hh * az
+            if rot:
+                ii = inv_i[i]
+                bx = trq[i, 0] * ii
+                by = trq[i, 1] * ii
+                bz = trq[i, 2] * ii
+                ox = omg[i, 0] + hh * bx
+                oy = omg[i, 1] + hh * by
+                oz = omg[i, 2] + hh * bz
+                omg[i, 0] = ox
+                omg[i, 1] = oy
+                omg[i, 2] = oz
+                wx = ox + hh * bx
+                wy = oy + hh * by
+                wz = oz + hh * bz
+            else:
+                wx = wy = wz = 0.0
         else:
-            for d in range(3):
-                veval[i, d] = (pos[i, d] - prev[i, d]) / h
-                weval[i, d] = omg[i, d] if rot else 0.0
-        dx = pos[i, 0] - ref[i, 0]
-        dy = pos[i, 1] - ref[i, 1]
-        dz = pos[i, 2] - ref[i, 2]
+            px = pos[i, 0]
+            py = pos[i, 1]
+            pz = pos[i, 2]
+            ex = (px - prev[i, 0]) / h
+            ey = (py - prev[i, 1]) / h
+            ez = (pz - prev[i, 2]) / h
+            if rot:
+                wx = omg[i, 0]
+                wy = omg[i, 1]
+                wz = omg[i, 2]
+            else:
+                wx = wy = wz = 0.0
+        veval[i, 0] = ex
+        veval[i, 1] = ey
+        veval[i, 2] = ez
+        weval[i, 0] = wx
+        weval[i, 1] = wy
+        weval[i, 2] = wz
+        dx = px - ref[i, 0]
+        dy = py - ref[i, 1]
+        dz = pz - ref[i, 2]
         if dx * dx + dy * dy + dz * dz > half2:
             moved += 1
-        fin = True
-        for d in range(3):
-            if not (math.isfinite(pos[i, d]) and math.isfinite(veval[i, d]) and math.isfinite(weval[i, d])):
-                fin = False
+        fin = (math.isfinite(px) & math.isfinite(py) & math.isfinite(pz) & math.isfinite(ex) & math.isfinite(ey)
+               & math.isfinite(ez) & math.isfinite(wx) & math.isfinite(wy) & math.isfinite(wz))
         if not fin:
             st[i] = ST_LOST
             evc[i] = EV_LOST_NAN
             nev += 1
             continue
         gx, gy, gz, hx, hy, hz, kk, s, ev, o, x, y, z = _machine_pass_one(
-            i, pos, veval, weval, rad, mass, lev, st, r, A, rd, Ad, wl, geo, prm)
+            i, pos, veval, weval, rad, mass, lev, st, r, A, rd, Ad, wl, still, geo, prm)
         frc[i, 0] = gx
         frc[i, 1] = gy
         frc[i, 2] = gz
@@ -136,35 +204,50 @@ def _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, m
 
 
 @njit(cache=True, parallel=True)
-def _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, inv_i, lev, st,
+def _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i, lev, st,
               nb, nbc, ovl, prm):
-    """Second pass: pair forces, then the closing kick or the position-Verlet update."""
+    """Second pass: pair forces, then the closing kick or the position-Verlet update (imass = 1 / mass)."""
     h = prm[P_DT]
+    hh = 0.5 * h
+    h2 = h * h
     g = prm[P_G]
     rot = prm[P_ROT] > 0.5
+    vv = integrator == INTEGRATOR_VELOCITY_VERLET
     for i in prange(n):
         if st[i] >= ST_LEFT:
             continue
         fx, fy, fz, tx, ty, tz, o = pair_force_on(i, pos, veval, weval, rad, mass, lev, st, nb, nbc, prm)
-        frc[i, 0] += fx
-        frc[i, 1] += fy
-        frc[i, 2] += fz
-        trq[i, 0] += tx
-        trq[i, 1] += ty
-        trq[i, 2] += tz
+        fx += frc[i, 0]
+        fy += frc[i, 1]
+        fz += frc[i, 2]
+        tx += trq[i, 0]
+        ty += trq[i, 1]
+        tz += trq[i, 2]
+        frc[i, 0] = fx
+        frc[i, 1] = fy
+        frc[i, 2] = fz
+        trq[i, 0] = tx
+        trq[i, 1] = ty
+        trq[i, 2] = tz
         if o > ovl[i]:
             ovl[i] = o
-        im = 1.0 / mass[i]
-        for d in range(3):
-            a = frc[i, d] * im
-            if d == 2:
-                a -= g
-            if integrator == INTEGRATOR_VELOCITY_VERLET:
-                vel[i, d] += 0.5 * h * a
-                if rot:
-                    omg[i, d] += 0.5 * h * trq[i, d] * inv_i[i]
-            else:
-                xn = 2.0 * pos[i, d] - prev[i, d] + h * h * a
+        im = imass[i]
+        ax = fx * im
+        ay = fy * im
+        az = fz * im - g
+        if vv:
+            vel[i, 0] += hh * ax
+            vel[i, 1] += hh * ay
+            vel[i, 2] += hh * az
+            if rot:
+                ii = inv_i[i]
+                omg[i, 0] += hh * tx * ii
+                omg[i, 1] += hh * ty * ii
+                omg[i, 2] += hh * tz * ii
+        else:
+            for d in range(3):
+                a = ax if d == 0 else (ay if d == 1 else az)
+                xn = 2.0 * pos[i, d] - prev[i, d] + h2 * a
                 xnew[i, d] = xn
                 vel[i, d] = (xn - pos[i, d]) / h
                 if rot:
@@ -207,6 +290,7 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
     evc = np.zeros(n, dtype=np.int64)
     evx = np.zeros((n, 3))
     ovl = np.zeros(n)
+    imass = 1.0 / mass
     r = np.empty(3)
     A = np.empty((3, 3))
     rd = np.empty(3)
@@ -226,8 +310,9 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
         else:
             tm = t0 + s * h
         machine_at(mach, tm, r, A, rd, Ad, wl)
-        nev, moved = _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass,
-                               inv_i, lev, st, ref, evc, evx, ovl, r, A, rd, Ad, wl, geo, prm)
+        still = frame_is_still(r, A, rd, Ad, wl)
+        nev, moved = _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass,
+                               inv_i, lev, st, ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm)
         if nev > 0:
             for i in range(n):
                 if evc[i] != EV_NONE:
@@ -245,8 +330,8 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
             nb, nbc = build_neighbours(pos, rad, st, n, skin, rmax, nb.shape[1])
             ref[:, :] = pos
             rebuilds += 1
-        _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, inv_i, lev, st,
-                  nb, nbc, ovl, prm)
+        _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i, lev,
+                  st, nb, nbc, ovl, prm)
         if integrator == INTEGRATOR_POSITION_VERLET:
             _shift_positions(n, pos, prev, xnew, st)
         done += 1
