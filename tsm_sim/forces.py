@@ -343,18 +343,24 @@ def pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm):
     rot = prm[P_ROT] > 0.5
     ri = rad[i]
     mi = mass[i]
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    li = lev[i]
+    fall_i = st[i] == ST_FALLING
     for q in range(nbc[i]):
         j = nb[i, q]
-        if st[j] >= ST_LEFT:
-            continue
-        if lev[j] != lev[i] and st[i] != ST_FALLING and st[j] != ST_FALLING:
-            continue
-        dx = pos[i, 0] - pos[j, 0]
-        dy = pos[i, 1] - pos[j, 1]
-        dz = pos[i, 2] - pos[j, 2]
+        # most list entries are within the skin but not touching: test the distance first
+        dx = xi - pos[j, 0]
+        dy = yi - pos[j, 1]
+        dz = zi - pos[j, 2]
         rs = ri + rad[j]
         d2 = dx * dx + dy * dy + dz * dz
         if d2 >= rs * rs:
+            continue
+        if st[j] >= ST_LEFT:
+            continue
+        if lev[j] != li and not fall_i and st[j] != ST_FALLING:
             continue
         d = math.sqrt(d2)
         if d <= 0.0:

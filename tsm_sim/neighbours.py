@@ -103,11 +103,15 @@ def fill_neighbours(pos, rad, cidx, dims, start, order, n, skin, nb, nbc):
 
 @njit(cache=True)
 def build_neighbours(pos, rad, st, n, skin, rmax, width):
-    """Verlet list for the first n particles: (nb (n, width'), nbc (n,)) with width' >= width."""
+    """Verlet list for the first n particles: (nb (n, width') int32, nbc (n,)) with width' >= width.
+
+    A row holds the neighbour indices of particle i in the order of the cell scan; int32 halves the list's
+    memory traffic in the force loop.
+    """
     cell = 2.0 * rmax + skin
     lo, dims, start, order, cidx = bin_particles(pos, st, n, cell)
     while True:
-        nb = np.empty((n, width), dtype=np.int64)
+        nb = np.empty((n, width), dtype=np.int32)
         nbc = np.zeros(n, dtype=np.int64)
         need = fill_neighbours(pos, rad, cidx, dims, start, order, n, skin, nb, nbc)
         if need <= width:

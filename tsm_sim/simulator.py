@@ -68,7 +68,7 @@ class Simulator:
         self.pid_cls = []
         self.series = []
         self.max_threads = numba.config.NUMBA_NUM_THREADS
-        self._nb_width = 32
+        self._nb_width = 8       # neighbour-list row width, grown by the build as needed
         self._stats = np.zeros(S_SIZE)
         self._ev_n = np.zeros(1, dtype=np.int64)
         self._alloc_events(4096)
