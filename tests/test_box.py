@@ -116,3 +116,27 @@ def test_lattice_in_a_box_settles_without_loss():
     z = sim.state.pos[:, 2]
     assert sim.counter.lost == 0 and len(sim.state) == 27
     assert z.max() == pytest.approx(5 * R, abs=2e-3) and np.abs(sim.state.vel).max() < 0.05
+
+
+def test_one_and_two_threads_give_identical_states(monkeypatch):
+    """The serial pair pass (each pair once, mirrored) and the parallel full-list pass agree to the bit."""
+    import numba
+
+    from tsm_sim import simulator as simmod
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("needs two numba threads")
+    pts = [(-0.17 + 0.011 + 0.022 * i, -0.17 + 0.011 + 0.022 * j, 0.011 + 0.022 * k, 0.01 * i, -0.02 * j, 0.0, R)
+           for k in range(4) for j in range(5) for i in range(5)]
+    states = []
+    for threads in (1, 2):
+        monkeypatch.setattr(simmod, "PARALLEL_MIN_PARTICLES", 0 if threads > 1 else 10 ** 9)
+        sim = Simulator(box_scene(pts, solver__dt=2e-5))
+        sim.max_threads = threads
+        sim.advance(0.04)
+        states.append((sim.state.pos.copy(), sim.state.vel.copy(), sim.state.omg.copy(), sim.rebuilds))
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    (p1, v1, w1, b1), (p2, v2, w2, b2) = states
+    assert b1 == b2 and np.abs(w1).max() > 0      # contacts with friction happened
+    np.testing.assert_array_equal(p1, p2)
+    np.testing.assert_array_equal(v1, v2)
+    np.testing.assert_array_equal(w1, w2)

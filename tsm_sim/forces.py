@@ -325,8 +325,30 @@ def cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
 
 
 @njit(cache=True, inline="always")
+def pair_law(dx, dy, dz, d2, rs, mi, mj, vx, vy, vz, ax, ay, az, k, zeta, mu, vreg, limit, rot):
+    """Contact law of a touching pair (d2 < rs^2), scalars only: force on i and torque on i over r_i.
+
+    Args:
+        dx, dy, dz: q_i - q_j [m]; d2: its squared length [m^2]; rs = r_i + r_j [m]; mi, mj [kg];
+        vx, vy, vz: v_i - v_j [m/s]; ax, ay, az: r_i w_i + r_j w_j [m/s]; k, zeta, mu, vreg, limit, rot as
+        apply_contact.
+    Returns:
+        (ok, fx, fy, fz, ex, ey, ez, delta): ok False for coincident centres; the torque on i is r_i e;
+        delta = rs - d [m]. Swapping i and j gives exactly -F and the same e (every operation is mirrored).
+    """
+    d = math.sqrt(d2)
+    if d <= 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    inv = 1.0 / d
+    c = damping_coefficient(zeta, k, mi * mj / (mi + mj))
+    a, b, cc, e, f, g = apply_contact(dx * inv, dy * inv, dz * inv, rs - d, vx, vy, vz, ax, ay, az, 1.0,
+                                      k, c, mu, vreg, limit, rot)
+    return True, a, b, cc, e, f, g, rs - d
+
+
+@njit(cache=True, inline="always")
 def pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm):
-    """Sum of the contact forces and torques of all neighbours on particle i (K_g).
+    """Sum of the contact forces and torques of all neighbours on particle i (K_g), full list.
 
     The pair is evaluated with the same operations from both sides, so F_ij = -F_ji exactly. Two
     particles on different levels do not interact (a deck lies between them) unless one of them is
@@ -356,31 +378,20 @@ def pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm):
         dz = zi - pos[j, 2]
         rs = ri + rad[j]
         d2 = dx * dx + dy * dy + dz * dz
-        if d2 >= rs * rs:
+        if d2 >= rs * rs or st[j] >= ST_LEFT or (lev[j] != li and not fall_i and st[j] != ST_FALLING):
             continue
-        if st[j] >= ST_LEFT:
+        ok, a, b, cc, e, f, g, dl = pair_law(dx, dy, dz, d2, rs, mi, mass[j],
+                                             vel[i, 0] - vel[j, 0], vel[i, 1] - vel[j, 1], vel[i, 2] - vel[j, 2],
+                                             ri * omg[i, 0] + rad[j] * omg[j, 0], ri * omg[i, 1] + rad[j] * omg[j, 1],
+                                             ri * omg[i, 2] + rad[j] * omg[j, 2], k, zeta, mu, vreg, limit, rot)
+        if not ok:
             continue
-        if lev[j] != li and not fall_i and st[j] != ST_FALLING:
-            continue
-        d = math.sqrt(d2)
-        if d <= 0.0:
-            continue
-        inv = 1.0 / d
-        mj = mass[j]
-        c = damping_coefficient(zeta, k, mi * mj / (mi + mj))
-        # angular term r_i w_i + r_j w_j, passed with lever arm 1
-        ax = ri * omg[i, 0] + rad[j] * omg[j, 0]
-        ay = ri * omg[i, 1] + rad[j] * omg[j, 1]
-        az = ri * omg[i, 2] + rad[j] * omg[j, 2]
-        a, b, cc, e, f, g = apply_contact(dx * inv, dy * inv, dz * inv, rs - d,
-                                          vel[i, 0] - vel[j, 0], vel[i, 1] - vel[j, 1], vel[i, 2] - vel[j, 2],
-                                          ax, ay, az, 1.0, k, c, mu, vreg, limit, rot)
         fx += a
         fy += b
         fz += cc
-        # apply_contact's torque used lever arm 1; the torque on i has lever arm r_i
+        # pair_law's torque used lever arm 1; the torque on i has lever arm r_i
         tx += ri * e
         ty += ri * f
         tz += ri * g
-        ovl = max(ovl, (rs - d) / ri)
+        ovl = max(ovl, dl / ri)
     return fx, fy, fz, tx, ty, tz, ovl

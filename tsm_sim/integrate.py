@@ -8,7 +8,9 @@ Each step is two parallel passes over the particles, both race-free (particle i 
    transformed back with A^T. State changes (deck crossing, exit, lost) happen here, flagged per
    particle and collected serially afterwards in event order.
 2. pair contacts from the Verlet list, then the closing kick (velocity Verlet) or the position update
-   x_(n+1) = 2 x_n - x_(n-1) + h^2 a_n (position Verlet).
+   x_(n+1) = 2 x_n - x_(n-1) + h^2 a_n (position Verlet). On one thread this pass is a serial sweep that
+   evaluates each pair once and hands the mirrored result to the partner's row (Newton's third law,
+   _pass_two_serial); each row is still summed in its own order, so both ways give the same bits.
 
 Velocity-dependent forces (damping, friction) need a velocity at the force time. Velocity Verlet uses
 the prediction v_(n+1) ~ v_(n+1/2) + h/2 a_n (second order); position Verlet uses the paper's
@@ -20,10 +22,11 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .forces import (P_DT, P_G, P_RMAX, P_ROT, P_SKIN, machine_contact, pair_force_on)
-from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
+from .forces import (P_DT, P_G, P_KP, P_LIMIT, P_MUP, P_RMAX, P_ROT, P_SKIN, P_VREG, P_ZP, machine_contact,
+                     pair_force_on, pair_law)
+from .geometry import EV_LOST_NAN, EV_NONE, ST_FALLING, ST_LEFT, ST_LOST
 from .kinematics import machine_at
-from .neighbours import build_neighbours
+from .neighbours import build_neighbours, mirror_slots
 
 INTEGRATOR_VELOCITY_VERLET = 0
 INTEGRATOR_POSITION_VERLET = 1
@@ -203,10 +206,52 @@ def _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, m
     return nev, moved
 
 
+@njit(cache=True, inline="always")
+def _close_step(i, vv, rot, h, hh, h2, g, fx, fy, fz, tx, ty, tz, o, pos, vel, omg, frc, trq, prev, xnew, imass,
+                inv_i, ovl):
+    """Add the pair sums to particle i's machine force and torque, then kick (VV) or update x (PV)."""
+    fx += frc[i, 0]
+    fy += frc[i, 1]
+    fz += frc[i, 2]
+    tx += trq[i, 0]
+    ty += trq[i, 1]
+    tz += trq[i, 2]
+    frc[i, 0] = fx
+    frc[i, 1] = fy
+    frc[i, 2] = fz
+    trq[i, 0] = tx
+    trq[i, 1] = ty
+    trq[i, 2] = tz
+    if o > ovl[i]:
+        ovl[i] = o
+    im = imass[i]
+    ax = fx * im
+    ay = fy * im
+    az = fz * im - g
+    if vv:
+        vel[i, 0] += hh * ax
+        vel[i, 1] += hh * ay
+        vel[i, 2] += hh * az
+        if rot:
+            ii = inv_i[i]
+            omg[i, 0] += hh * tx * ii
+            omg[i, 1] += hh * ty * ii
+            omg[i, 2] += hh * tz * ii
+    else:
+        for d in range(3):
+            a = ax if d == 0 else (ay if d == 1 else az)
+            xn = 2.0 * pos[i, d] - prev[i, d] + h2 * a
+            xnew[i, d] = xn
+            vel[i, d] = (xn - pos[i, d]) / h
+            if rot:
+                omg[i, d] += h * trq[i, d] * inv_i[i]
+
+
 @njit(cache=True, parallel=True)
 def _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i, lev, st,
               nb, nbc, ovl, prm):
-    """Second pass: pair forces, then the closing kick or the position-Verlet update (imass = 1 / mass)."""
+    """Second pass, parallel: pair forces from the full list, then the closing kick or the position-Verlet
+    update (imass = 1 / mass)."""
     h = prm[P_DT]
     hh = 0.5 * h
     h2 = h * h
@@ -217,6 +262,92 @@ def _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, 
         if st[i] >= ST_LEFT:
             continue
         fx, fy, fz, tx, ty, tz, o = pair_force_on(i, pos, veval, weval, rad, mass, lev, st, nb, nbc, prm)
+        _close_step(i, vv, rot, h, hh, h2, g, fx, fy, fz, tx, ty, tz, o, pos, vel, omg, frc, trq, prev, xnew,
+                    imass, inv_i, ovl)
+
+
+@njit(cache=True)
+def _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i,
+                     lev, st, nb, nbc, mate, pbuf, pstamp, stamp, ovl, prm):
+    """Second pass on one thread, each pair evaluated once (Newton's third law), bitwise as _pass_two.
+
+    The sweep runs in increasing i. A neighbour j > i is evaluated in i's turn; on contact its mirror
+    (-F, e, overlap; pair_law mirrors exactly) goes to j's slot mate[i, q] (where i sits in j's row) of
+    pbuf (N, width, 7), stamped with ``stamp``. A neighbour j < i was evaluated in j's turn: its slot is
+    read if stamped this step. Each row is still summed in its own order with the values the full list
+    would compute, so the sums are identical, with half the contact evaluations.
+
+    The loops are written out here rather than through helpers taking arrays: inlined into a serial
+    function those cost reference counting on every iteration (a parallel loop body has none).
+    """
+    h = prm[P_DT]
+    hh = 0.5 * h
+    h2 = h * h
+    g = prm[P_G]
+    rot = prm[P_ROT] > 0.5
+    vv = integrator == INTEGRATOR_VELOCITY_VERLET
+    k = prm[P_KP]
+    zeta = prm[P_ZP]
+    mu = prm[P_MUP]
+    vreg = prm[P_VREG]
+    limit = prm[P_LIMIT] > 0.5
+    for i in range(n):
+        if st[i] >= ST_LEFT:
+            continue
+        fx = fy = fz = tx = ty = tz = 0.0
+        o = 0.0
+        ri = rad[i]
+        mi = mass[i]
+        xi = pos[i, 0]
+        yi = pos[i, 1]
+        zi = pos[i, 2]
+        li = lev[i]
+        fall_i = st[i] == ST_FALLING
+        for q in range(nbc[i]):
+            j = nb[i, q]
+            if j < i:
+                if pstamp[i, q] != stamp:
+                    continue
+                a = pbuf[i, q, 0]
+                b = pbuf[i, q, 1]
+                cc = pbuf[i, q, 2]
+                e = pbuf[i, q, 3]
+                f = pbuf[i, q, 4]
+                gg = pbuf[i, q, 5]
+                dl = pbuf[i, q, 6]
+            else:
+                dx = xi - pos[j, 0]
+                dy = yi - pos[j, 1]
+                dz = zi - pos[j, 2]
+                rs = ri + rad[j]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 >= rs * rs or st[j] >= ST_LEFT or (lev[j] != li and not fall_i and st[j] != ST_FALLING):
+                    continue
+                ok, a, b, cc, e, f, gg, dl = pair_law(
+                    dx, dy, dz, d2, rs, mi, mass[j],
+                    veval[i, 0] - veval[j, 0], veval[i, 1] - veval[j, 1], veval[i, 2] - veval[j, 2],
+                    ri * weval[i, 0] + rad[j] * weval[j, 0], ri * weval[i, 1] + rad[j] * weval[j, 1],
+                    ri * weval[i, 2] + rad[j] * weval[j, 2], k, zeta, mu, vreg, limit, rot)
+                if not ok:
+                    continue
+                m = mate[i, q]
+                if m >= 0:
+                    pbuf[j, m, 0] = -a
+                    pbuf[j, m, 1] = -b
+                    pbuf[j, m, 2] = -cc
+                    pbuf[j, m, 3] = e
+                    pbuf[j, m, 4] = f
+                    pbuf[j, m, 5] = gg
+                    pbuf[j, m, 6] = dl
+                    pstamp[j, m] = stamp
+            fx += a
+            fy += b
+            fz += cc
+            tx += ri * e
+            ty += ri * f
+            tz += ri * gg
+            o = max(o, dl / ri)
+        # the closing step of _close_step, written out (see the docstring)
         fx += frc[i, 0]
         fy += frc[i, 1]
         fz += frc[i, 2]
@@ -265,8 +396,24 @@ def _shift_positions(n, pos, prev, xnew, st):
 
 
 @njit(cache=True)
+def _ordered_buffers(nb, nbc, n, serial, pbuf, pstamp):
+    """Mirror slots and pair buffers of pair_force_ordered for a new list (empty when not serial).
+
+    The buffers are kept while the row width is unchanged: a slot counts only with this step's stamp, and
+    stamps grow through a run_chunk call, so entries of an older list are never read.
+    """
+    if not serial:
+        return np.zeros((0, 0), np.int32), pbuf, pstamp
+    w = nb.shape[1]
+    if pbuf.shape[0] != n or pbuf.shape[1] != w:
+        pbuf = np.empty((n, w, 7))
+        pstamp = np.zeros((n, w), np.int64)
+    return mirror_slots(nb, nbc, n), pbuf, pstamp
+
+
+@njit(cache=True)
 def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, inv_i, lev, st, pid,
-              mach, geo, prm, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, stats, nb_width):
+              mach, geo, prm, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, stats, nb_width, serial=False):
     """Advance the first ``len(rad)`` particles by up to ``nsteps`` steps of prm[P_DT] from time t0.
 
     Arrays (N = number of working particles): pos, vel, omg, frc, trq, prev (N, 3) float64 in K_g
@@ -276,6 +423,8 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
     Events (crossings, exits, lost) are appended to ev_* (capacity len(ev_t)); the call returns early
     when fewer than N free slots remain. With velocity Verlet, frc/trq hold the forces of the current
     positions on return (the next call's first half kick uses them); position Verlet recomputes them.
+    serial: True when numba runs on one thread: the pair pass then evaluates each pair once, in a serial
+    sweep (_pass_two_serial); the result is the same to the last bit.
 
     Returns:
         the neighbour-list width to use next time; stats[S_*] are filled.
@@ -298,6 +447,8 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
     wl = np.empty(3)
     ref = pos.copy()
     nb, nbc = build_neighbours(pos, rad, st, n, skin, rmax, nb_width)
+    # serial (numba on one thread): each pair once through the mirror slots, same bits as the parallel loop
+    mate, pbuf, pstamp = _ordered_buffers(nb, nbc, n, serial, np.empty((0, 0, 7)), np.zeros((0, 0), np.int64))
     rebuilds = 1
     cap = ev_t.shape[0]
     done = 0
@@ -328,10 +479,15 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
                     evc[i] = EV_NONE
         if moved > 0:
             nb, nbc = build_neighbours(pos, rad, st, n, skin, rmax, nb.shape[1])
+            mate, pbuf, pstamp = _ordered_buffers(nb, nbc, n, serial, pbuf, pstamp)
             ref[:, :] = pos
             rebuilds += 1
-        _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i, lev,
-                  st, nb, nbc, ovl, prm)
+        if serial:
+            _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass,
+                             inv_i, lev, st, nb, nbc, mate, pbuf, pstamp, s + 1, ovl, prm)
+        else:
+            _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i,
+                      lev, st, nb, nbc, ovl, prm)
         if integrator == INTEGRATOR_POSITION_VERLET:
             _shift_positions(n, pos, prev, xnew, st)
         done += 1

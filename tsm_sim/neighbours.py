@@ -119,6 +119,25 @@ def build_neighbours(pos, rad, st, n, skin, rmax, width):
         width = max(2 * width, need + 8)
 
 
+@njit(cache=True, parallel=True)
+def mirror_slots(nb, nbc, n):
+    """mate[i, q] = the position of i in the row of j = nb[i, q] when j > i, else -1 (int32, nb's shape).
+
+    The list is symmetric for every pair that can touch (|q_i - q_j| < r_i + r_j lies well inside the
+    skin); a pair missing from j's row (a rounding tie at the skin's edge) keeps -1.
+    """
+    mate = np.full((n, nb.shape[1]), -1, dtype=np.int32)
+    for i in prange(n):
+        for q in range(nbc[i]):
+            j = nb[i, q]
+            if j > i:
+                for m in range(nbc[j]):
+                    if nb[j, m] == i:
+                        mate[i, q] = m
+                        break
+    return mate
+
+
 def brute_force_neighbours(pos, rad, st, skin):
     """Reference O(N^2) neighbour sets (for tests): list of sets."""
     n = len(rad)

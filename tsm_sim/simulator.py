@@ -302,7 +302,7 @@ class Simulator:
         self._nb_width = run_chunk(nsteps, self.t, self.integrator, s.pos, s.vel, s.omg, s.frc, s.trq, s.prev,
                                    s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach, self.geo, self.prm,
                                    self._ev_kind, self._ev_pid, self._ev_lev, self._ev_t, self._ev_pos,
-                                   self._ev_n, self._stats, self._nb_width)
+                                   self._ev_n, self._stats, self._nb_width, threads == 1)
         self.kernel_time += time.perf_counter() - t0
         done = int(self._stats[S_STEPS])
         self.rebuilds += int(self._stats[S_REBUILDS])
