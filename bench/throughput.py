@@ -8,7 +8,8 @@ per side (the top layer partly filled) and the box footprint scaled to it, so th
 same. Each N runs in a fresh subprocess, so ``peak_rss_mb`` (getrusage ru_maxrss) is that N's own peak,
 JIT/cache load included. The child first lets the lattice fall for --settle seconds (the bottom layers
 reach the floor and the columns start to compress; not timed), then times --steps steps of
-``Simulator.advance``. ``--threads`` forces the numba thread count for every N (default 1: on a shared
+``Simulator.advance`` in 5 blocks; ``particle_steps_per_s`` is the median block's rate (a block that
+another developer's job slowed down does not count), the blocks and the per-CPU-second rate come beside it. ``--threads`` forces the numba thread count for every N (default 1: on a shared
 2-core machine two threads wait at every step's barriers for a time slice, see
 simulator.PARALLEL_MIN_PARTICLES); the load average is recorded with each row.
 """
@@ -18,6 +19,7 @@ import math
 import os
 import platform
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -26,6 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = [1000, 3500, 10000, 30000, 100000]
 LAYERS = 15
+BLOCKS = 5            # the timed steps run in blocks; the rate is the median block's (robust to a busy moment)
 
 
 def box_for(n, layers=LAYERS):
@@ -58,15 +61,20 @@ def run_child(n, threads, settle, steps):
     sim.advance(settle)
     ps0, st0 = sim.particle_steps, sim.steps
     load = os.getloadavg()[0]
-    t0 = time.perf_counter()
+    blocks = []
     c0 = time.process_time()
-    sim.advance(steps * DT)
-    wall = time.perf_counter() - t0
+    for _ in range(BLOCKS):
+        p0 = sim.particle_steps
+        t0 = time.perf_counter()
+        sim.advance(steps / BLOCKS * DT)
+        blocks.append((sim.particle_steps - p0) / (time.perf_counter() - t0))
     cpu = time.process_time() - c0
     done = sim.steps - st0
     s = sim.state
-    return dict(n=len(s), threads=threads, lattice=list(shape), box_m=list(box), steps=done, wall_s=wall, cpu_s=cpu,
-                particle_steps_per_s=(sim.particle_steps - ps0) / wall, ns_per_particle_step=wall / (done * len(s)) * 1e9,
+    rate = statistics.median(blocks)
+    return dict(n=len(s), threads=threads, lattice=list(shape), box_m=list(box), steps=done, cpu_s=cpu,
+                particle_steps_per_s=rate, particle_steps_per_s_blocks=blocks,
+                particle_steps_per_cpu_s=(sim.particle_steps - ps0) / cpu, ns_per_particle_step=1e9 / rate,
                 peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                 neighbour_builds=sim.rebuilds, lost=sim.counter.lost, bed_top_m=float((s.pos[:, 2] + s.rad).max()),
                 load_before=load, load_after=os.getloadavg()[0], setup_s=setup, jit_s=jit,
@@ -103,8 +111,8 @@ def main(argv=None):
     p.add_argument("--png", default=None, help="plot path (default: the JSON path with .png)")
     p.add_argument("--n", type=int, nargs="+", default=SIZES)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--settle", type=float, default=0.03, help="untimed settling before the timed steps [s]")
-    p.add_argument("--steps", type=int, default=400, help="timed steps per N")
+    p.add_argument("--settle", type=float, default=0.05, help="untimed settling before the timed steps [s]")
+    p.add_argument("--steps", type=int, default=500, help="timed steps per N")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child is not None:
