@@ -35,7 +35,14 @@ P_ROT = 18        # 1: integrate rotation and friction torques
 P_RMAX = 19       # largest particle radius [m] (cell size)
 P_LEVELS = 20     # number of levels M
 P_TUBE = 21       # feed tube height above the lid [m]
-P_SIZE = 22
+P_SHAPE = 22      # vessel shape: 0 cylinder (levels, decks, outlets), 1 box
+P_BOX_HX = 23     # box half width lx / 2 along x' [m]
+P_BOX_HY = 24     # box half width ly / 2 along y' [m]
+P_BOX_H = 25      # box wall height lz [m] (open top)
+P_SIZE = 26
+
+SHAPE_CYLINDER = 0
+SHAPE_BOX = 1
 
 
 @njit(cache=True, inline="always")
@@ -102,9 +109,49 @@ def surface_contact(dx, dy, dz, dist, rad, m, vx, vy, vz, wx, wy, wz, prm):
     return fx, fy, fz, tx, ty, tz, delta / rad
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def box_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, prm):
+    """Contacts of one particle with the box vessel's floor z' = 0 and side walls x' = +-lx/2,
+    y' = +-ly/2 (of height lz; above it the top is open). Arguments and return as machine_contact."""
+    fx = fy = fz = tx = ty = tz = 0.0
+    ovl = 0.0
+    if z < rad:
+        if z <= 0.0:
+            return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_FLOOR, 1.0
+        a, b, c, d, e, f, o = surface_contact(0.0, 0.0, z, z, rad, m, vx, vy, vz, wx, wy, wz, prm)
+        fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+    hx = prm[P_BOX_HX]
+    hy = prm[P_BOX_HY]
+    if z > prm[P_BOX_H]:
+        if abs(x) >= hx or abs(y) >= hy:
+            return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_WALL, 1.0
+        return fx, fy, fz, tx, ty, tz, kk, st, EV_NONE, ovl
+    # side walls: distance of the centre from each plane; (ex, ey) points from the wall into the box
+    if min(x + hx, hx - x, y + hy, hy - y) < rad:
+        for side in range(4):
+            if side == 0:
+                dist, ex, ey = x + hx, 1.0, 0.0
+            elif side == 1:
+                dist, ex, ey = hx - x, -1.0, 0.0
+            elif side == 2:
+                dist, ex, ey = y + hy, 0.0, 1.0
+            else:
+                dist, ex, ey = hy - y, 0.0, -1.0
+            if dist < rad:
+                if dist <= 0.0:
+                    return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_WALL, 1.0
+                a, b, c, d, e, f, o = surface_contact(ex * dist, ey * dist, 0.0, dist, rad, m,
+                                                      vx, vy, vz, wx, wy, wz, prm)
+                fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+    return fx, fy, fz, tx, ty, tz, kk, st, EV_NONE, ovl
+
+
+@njit(cache=True, inline="always")
 def machine_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
-    """All machine contacts of one particle at level kk (0-based), everything in K_l.
+    """All machine contacts of one particle at level kk (0-based), everything in K_l: the box vessel's
+    walls (:func:`box_contact`) when prm[P_SHAPE] is SHAPE_BOX, the cylinder's otherwise.
+
+    Inlined into the integrator's pass (a numba call costs about as much as the box's wall checks).
 
     Args:
         x, y, z: centre [m]; vx..vz: velocity relative to the vessel [m/s]; wx..wz: spin relative to
@@ -112,6 +159,15 @@ def machine_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
     Returns:
         (fx, fy, fz, tx, ty, tz, kk', st', event, max overlap ratio).
     """
+    if prm[P_SHAPE] == SHAPE_BOX:
+        return box_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, prm)
+    return cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm)
+
+
+@njit(cache=True, inline="always")
+def cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
+    """Contacts with the M-level cylindrical vessel: floor or deck, ceiling or lid and feed tube, wall
+    and outlets. Arguments and return as :func:`machine_contact`."""
     fx = fy = fz = tx = ty = tz = 0.0
     ovl = 0.0
     ev = EV_NONE
@@ -269,8 +325,30 @@ def machine_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
 
 
 @njit(cache=True, inline="always")
+def pair_law(dx, dy, dz, d2, rs, mi, mj, vx, vy, vz, ax, ay, az, k, zeta, mu, vreg, limit, rot):
+    """Contact law of a touching pair (d2 < rs^2), scalars only: force on i and torque on i over r_i.
+
+    Args:
+        dx, dy, dz: q_i - q_j [m]; d2: its squared length [m^2]; rs = r_i + r_j [m]; mi, mj [kg];
+        vx, vy, vz: v_i - v_j [m/s]; ax, ay, az: r_i w_i + r_j w_j [m/s]; k, zeta, mu, vreg, limit, rot as
+        apply_contact.
+    Returns:
+        (ok, fx, fy, fz, ex, ey, ez, delta): ok False for coincident centres; the torque on i is r_i e;
+        delta = rs - d [m]. Swapping i and j gives exactly -F and the same e (every operation is mirrored).
+    """
+    d = math.sqrt(d2)
+    if d <= 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    inv = 1.0 / d
+    c = damping_coefficient(zeta, k, mi * mj / (mi + mj))
+    a, b, cc, e, f, g = apply_contact(dx * inv, dy * inv, dz * inv, rs - d, vx, vy, vz, ax, ay, az, 1.0,
+                                      k, c, mu, vreg, limit, rot)
+    return True, a, b, cc, e, f, g, rs - d
+
+
+@njit(cache=True, inline="always")
 def pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm):
-    """Sum of the contact forces and torques of all neighbours on particle i (K_g).
+    """Sum of the contact forces and torques of all neighbours on particle i (K_g), full list.
 
     The pair is evaluated with the same operations from both sides, so F_ij = -F_ji exactly. Two
     particles on different levels do not interact (a deck lies between them) unless one of them is
@@ -287,38 +365,33 @@ def pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm):
     rot = prm[P_ROT] > 0.5
     ri = rad[i]
     mi = mass[i]
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    li = lev[i]
+    fall_i = st[i] == ST_FALLING
     for q in range(nbc[i]):
         j = nb[i, q]
-        if st[j] >= ST_LEFT:
-            continue
-        if lev[j] != lev[i] and st[i] != ST_FALLING and st[j] != ST_FALLING:
-            continue
-        dx = pos[i, 0] - pos[j, 0]
-        dy = pos[i, 1] - pos[j, 1]
-        dz = pos[i, 2] - pos[j, 2]
+        # most list entries are within the skin but not touching: test the distance first
+        dx = xi - pos[j, 0]
+        dy = yi - pos[j, 1]
+        dz = zi - pos[j, 2]
         rs = ri + rad[j]
         d2 = dx * dx + dy * dy + dz * dz
-        if d2 >= rs * rs:
+        if d2 >= rs * rs or st[j] >= ST_LEFT or (lev[j] != li and not fall_i and st[j] != ST_FALLING):
             continue
-        d = math.sqrt(d2)
-        if d <= 0.0:
+        ok, a, b, cc, e, f, g, dl = pair_law(dx, dy, dz, d2, rs, mi, mass[j],
+                                             vel[i, 0] - vel[j, 0], vel[i, 1] - vel[j, 1], vel[i, 2] - vel[j, 2],
+                                             ri * omg[i, 0] + rad[j] * omg[j, 0], ri * omg[i, 1] + rad[j] * omg[j, 1],
+                                             ri * omg[i, 2] + rad[j] * omg[j, 2], k, zeta, mu, vreg, limit, rot)
+        if not ok:
             continue
-        inv = 1.0 / d
-        mj = mass[j]
-        c = damping_coefficient(zeta, k, mi * mj / (mi + mj))
-        # angular term r_i w_i + r_j w_j, passed with lever arm 1
-        ax = ri * omg[i, 0] + rad[j] * omg[j, 0]
-        ay = ri * omg[i, 1] + rad[j] * omg[j, 1]
-        az = ri * omg[i, 2] + rad[j] * omg[j, 2]
-        a, b, cc, e, f, g = apply_contact(dx * inv, dy * inv, dz * inv, rs - d,
-                                          vel[i, 0] - vel[j, 0], vel[i, 1] - vel[j, 1], vel[i, 2] - vel[j, 2],
-                                          ax, ay, az, 1.0, k, c, mu, vreg, limit, rot)
         fx += a
         fy += b
         fz += cc
-        # apply_contact's torque used lever arm 1; the torque on i has lever arm r_i
+        # pair_law's torque used lever arm 1; the torque on i has lever arm r_i
         tx += ri * e
         ty += ri * f
         tz += ri * g
-        ovl = max(ovl, (rs - d) / ri)
+        ovl = max(ovl, dl / ri)
     return fx, fy, fz, tx, ty, tz, ovl

@@ -8,7 +8,9 @@ Each step is two parallel passes over the particles, both race-free (particle i 
    transformed back with A^T. State changes (deck crossing, exit, lost) happen here, flagged per
    particle and collected serially afterwards in event order.
 2. pair contacts from the Verlet list, then the closing kick (velocity Verlet) or the position update
-   x_(n+1) = 2 x_n - x_(n-1) + h^2 a_n (position Verlet).
+   x_(n+1) = 2 x_n - x_(n-1) + h^2 a_n (position Verlet). On one thread this pass is a serial sweep that
+   evaluates each pair once and hands the mirrored result to the partner's row (Newton's third law,
+   _pass_two_serial); each row is still summed in its own order, so both ways give the same bits.
 
 Velocity-dependent forces (damping, friction) need a velocity at the force time. Velocity Verlet uses
 the prediction v_(n+1) ~ v_(n+1/2) + h/2 a_n (second order); position Verlet uses the paper's
@@ -20,10 +22,11 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .forces import (P_DT, P_G, P_RMAX, P_ROT, P_SKIN, machine_contact, pair_force_on)
-from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
+from .forces import (P_DT, P_G, P_KP, P_LIMIT, P_MUP, P_RMAX, P_ROT, P_SKIN, P_VREG, P_ZP, machine_contact,
+                     pair_force_on, pair_law)
+from .geometry import EV_LOST_NAN, EV_NONE, ST_FALLING, ST_LEFT, ST_LOST
 from .kinematics import machine_at
-from .neighbours import build_neighbours
+from .neighbours import build_neighbours, mirror_slots
 
 INTEGRATOR_VELOCITY_VERLET = 0
 INTEGRATOR_POSITION_VERLET = 1
@@ -38,28 +41,56 @@ S_SIZE = 5
 
 
 @njit(cache=True, inline="always")
-def _machine_pass_one(i, pos, vv, ww, rad, mass, lev, st, r, A, rd, Ad, wl, geo, prm):
-    """Transform particle i to K_l, apply machine contacts, return K_g force/torque and new state."""
-    qx = pos[i, 0] - r[0]
-    qy = pos[i, 1] - r[1]
-    qz = pos[i, 2] - r[2]
-    ux = vv[i, 0] - rd[0]
-    uy = vv[i, 1] - rd[1]
-    uz = vv[i, 2] - rd[2]
-    x = A[0, 0] * qx + A[0, 1] * qy + A[0, 2] * qz
-    y = A[1, 0] * qx + A[1, 1] * qy + A[1, 2] * qz
-    z = A[2, 0] * qx + A[2, 1] * qy + A[2, 2] * qz
-    vx = A[0, 0] * ux + A[0, 1] * uy + A[0, 2] * uz + Ad[0, 0] * qx + Ad[0, 1] * qy + Ad[0, 2] * qz
-    vy = A[1, 0] * ux + A[1, 1] * uy + A[1, 2] * uz + Ad[1, 0] * qx + Ad[1, 1] * qy + Ad[1, 2] * qz
-    vz = A[2, 0] * ux + A[2, 1] * uy + A[2, 2] * uz + Ad[2, 0] * qx + Ad[2, 1] * qy + Ad[2, 2] * qz
-    ox = ww[i, 0]
-    oy = ww[i, 1]
-    oz = ww[i, 2]
-    wx = A[0, 0] * ox + A[0, 1] * oy + A[0, 2] * oz - wl[0]
-    wy = A[1, 0] * ox + A[1, 1] * oy + A[1, 2] * oz - wl[1]
-    wz = A[2, 0] * ox + A[2, 1] * oy + A[2, 2] * oz - wl[2]
+def frame_is_still(r, A, rd, Ad, wl):
+    """True when K_l = K_g exactly (A = I; r, dr/dt, dA/dt, w_l = 0): a vessel at rest, untilted."""
+    for a in range(3):
+        if r[a] != 0.0 or rd[a] != 0.0 or wl[a] != 0.0:
+            return False
+        for b in range(3):
+            if A[a, b] != (1.0 if a == b else 0.0) or Ad[a, b] != 0.0:
+                return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _machine_pass_one(i, pos, vv, ww, rad, mass, lev, st, r, A, rd, Ad, wl, still, geo, prm):
+    """Transform particle i to K_l, apply machine contacts, return K_g force/torque and new state.
+
+    ``still`` (frame_is_still) skips the transforms, which are then the identity.
+    """
+    if still:
+        x = pos[i, 0]
+        y = pos[i, 1]
+        z = pos[i, 2]
+        vx = vv[i, 0]
+        vy = vv[i, 1]
+        vz = vv[i, 2]
+        wx = ww[i, 0]
+        wy = ww[i, 1]
+        wz = ww[i, 2]
+    else:
+        qx = pos[i, 0] - r[0]
+        qy = pos[i, 1] - r[1]
+        qz = pos[i, 2] - r[2]
+        ux = vv[i, 0] - rd[0]
+        uy = vv[i, 1] - rd[1]
+        uz = vv[i, 2] - rd[2]
+        x = A[0, 0] * qx + A[0, 1] * qy + A[0, 2] * qz
+        y = A[1, 0] * qx + A[1, 1] * qy + A[1, 2] * qz
+        z = A[2, 0] * qx + A[2, 1] * qy + A[2, 2] * qz
+        vx = A[0, 0] * ux + A[0, 1] * uy + A[0, 2] * uz + Ad[0, 0] * qx + Ad[0, 1] * qy + Ad[0, 2] * qz
+        vy = A[1, 0] * ux + A[1, 1] * uy + A[1, 2] * uz + Ad[1, 0] * qx + Ad[1, 1] * qy + Ad[1, 2] * qz
+        vz = A[2, 0] * ux + A[2, 1] * uy + A[2, 2] * uz + Ad[2, 0] * qx + Ad[2, 1] * qy + Ad[2, 2] * qz
+        ox = ww[i, 0]
+        oy = ww[i, 1]
+        oz = ww[i, 2]
+        wx = A[0, 0] * ox + A[0, 1] * oy + A[0, 2] * oz - wl[0]
+        wy = A[1, 0] * ox + A[1, 1] * oy + A[1, 2] * oz - wl[1]
+        wz = A[2, 0] * ox + A[2, 1] * oy + A[2, 2] * oz - wl[2]
     fx, fy, fz, tx, ty, tz, kk, s, ev, ovl = machine_contact(x, y, z, vx, vy, vz, wx, wy, wz,
                                                              rad[i], mass[i], lev[i], st[i], geo, prm)
+    if still:
+        return fx, fy, fz, tx, ty, tz, kk, s, ev, ovl, x, y, z
     gx = A[0, 0] * fx + A[1, 0] * fy + A[2, 0] * fz
     gy = A[0, 1] * fx + A[1, 1] * fy + A[2, 1] * fz
     gz = A[0, 2] * fx + A[1, 2] * fy + A[2, 2] * fz
@@ -70,53 +101,93 @@ def _machine_pass_one(i, pos, vv, ww, rad, mass, lev, st, r, A, rd, Ad, wl, geo,
 
 
 @njit(cache=True, parallel=True)
-def _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, inv_i, lev, st,
-              ref, evc, evx, ovl, r, A, rd, Ad, wl, geo, prm):
-    """First pass of a step; returns (number of events flagged, number of particles past skin/2)."""
+def _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass, inv_i, lev, st,
+              ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm):
+    """First pass of a step; returns (number of events flagged, number of particles past skin/2).
+
+    imass = 1 / mass (N,) [1/kg]. The arithmetic is written out per component, in the same order as the
+    per-dimension loops it replaced, so results are unchanged to the last bit.
+    """
     h = prm[P_DT]
+    hh = 0.5 * h
     g = prm[P_G]
     rot = prm[P_ROT] > 0.5
+    vv = integrator == INTEGRATOR_VELOCITY_VERLET
     half2 = 0.25 * prm[P_SKIN] * prm[P_SKIN]
     nev = 0
     moved = 0
     for i in prange(n):
         if st[i] >= ST_LEFT:
             continue
-        im = 1.0 / mass[i]
-        if integrator == INTEGRATOR_VELOCITY_VERLET:
-            for d in range(3):
-                a = frc[i, d] * im
-                if d == 2:
-                    a -= g
-                vel[i, d] += 0.5 * h * a
-                pos[i, d] += h * vel[i, d]
-                veval[i, d] = vel[i, d] + 0.5 * h * a
-                if rot:
-                    al = trq[i, d] * inv_i[i]
-                    omg[i, d] += 0.5 * h * al
-                    weval[i, d] = omg[i, d] + 0.5 * h * al
-                else:
-                    weval[i, d] = 0.0
+        if vv:
+            im = imass[i]
+            ax = frc[i, 0] * im
+            ay = frc[i, 1] * im
+            az = frc[i, 2] * im - g
+            ux = vel[i, 0] + hh * ax
+            uy = vel[i, 1] + hh * ay
+            uz = vel[i, 2] + hh * az
+            vel[i, 0] = ux
+            vel[i, 1] = uy
+            vel[i, 2] = uz
+            px = pos[i, 0] + h * ux
+            py = pos[i, 1] + h * uy
+            pz = pos[i, 2] + h * uz
+            pos[i, 0] = px
+            pos[i, 1] = py
+            pos[i, 2] = pz
+            ex = ux + hh * ax
+            ey = uy + hh * ay
+            ez = uz + hh * az
+            if rot:
+                ii = inv_i[i]
+                bx = trq[i, 0] * ii
+                by = trq[i, 1] * ii
+                bz = trq[i, 2] * ii
+                ox = omg[i, 0] + hh * bx
+                oy = omg[i, 1] + hh * by
+                oz = omg[i, 2] + hh * bz
+                omg[i, 0] = ox
+                omg[i, 1] = oy
+                omg[i, 2] = oz
+                wx = ox + hh * bx
+                wy = oy + hh * by
+                wz = oz + hh * bz
+            else:
+                wx = wy = wz = 0.0
         else:
-            for d in range(3):
-                veval[i, d] = (pos[i, d] - prev[i, d]) / h
-                weval[i, d] = omg[i, d] if rot else 0.0
-        dx = pos[i, 0] - ref[i, 0]
-        dy = pos[i, 1] - ref[i, 1]
-        dz = pos[i, 2] - ref[i, 2]
+            px = pos[i, 0]
+            py = pos[i, 1]
+            pz = pos[i, 2]
+            ex = (px - prev[i, 0]) / h
+            ey = (py - prev[i, 1]) / h
+            ez = (pz - prev[i, 2]) / h
+            if rot:
+                wx = omg[i, 0]
+                wy = omg[i, 1]
+                wz = omg[i, 2]
+            else:
+                wx = wy = wz = 0.0
+        veval[i, 0] = ex
+        veval[i, 1] = ey
+        veval[i, 2] = ez
+        weval[i, 0] = wx
+        weval[i, 1] = wy
+        weval[i, 2] = wz
+        dx = px - ref[i, 0]
+        dy = py - ref[i, 1]
+        dz = pz - ref[i, 2]
         if dx * dx + dy * dy + dz * dz > half2:
             moved += 1
-        fin = True
-        for d in range(3):
-            if not (math.isfinite(pos[i, d]) and math.isfinite(veval[i, d]) and math.isfinite(weval[i, d])):
-                fin = False
+        fin = (math.isfinite(px) & math.isfinite(py) & math.isfinite(pz) & math.isfinite(ex) & math.isfinite(ey)
+               & math.isfinite(ez) & math.isfinite(wx) & math.isfinite(wy) & math.isfinite(wz))
         if not fin:
             st[i] = ST_LOST
             evc[i] = EV_LOST_NAN
             nev += 1
             continue
         gx, gy, gz, hx, hy, hz, kk, s, ev, o, x, y, z = _machine_pass_one(
-            i, pos, veval, weval, rad, mass, lev, st, r, A, rd, Ad, wl, geo, prm)
+            i, pos, veval, weval, rad, mass, lev, st, r, A, rd, Ad, wl, still, geo, prm)
         frc[i, 0] = gx
         frc[i, 1] = gy
         frc[i, 2] = gz
@@ -136,36 +207,179 @@ def _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, m
     return nev, moved
 
 
+@njit(cache=True, inline="always")
+def _close_step(i, vv, rot, h, hh, h2, g, fx, fy, fz, tx, ty, tz, o, pos, vel, omg, frc, trq, prev, xnew, imass,
+                inv_i, ovl):
+    """Add the pair sums to particle i's machine force and torque, then kick (VV) or update x (PV)."""
+    fx += frc[i, 0]
+    fy += frc[i, 1]
+    fz += frc[i, 2]
+    tx += trq[i, 0]
+    ty += trq[i, 1]
+    tz += trq[i, 2]
+    frc[i, 0] = fx
+    frc[i, 1] = fy
+    frc[i, 2] = fz
+    trq[i, 0] = tx
+    trq[i, 1] = ty
+    trq[i, 2] = tz
+    if o > ovl[i]:
+        ovl[i] = o
+    im = imass[i]
+    ax = fx * im
+    ay = fy * im
+    az = fz * im - g
+    if vv:
+        vel[i, 0] += hh * ax
+        vel[i, 1] += hh * ay
+        vel[i, 2] += hh * az
+        if rot:
+            ii = inv_i[i]
+            omg[i, 0] += hh * tx * ii
+            omg[i, 1] += hh * ty * ii
+            omg[i, 2] += hh * tz * ii
+    else:
+        for d in range(3):
+            a = ax if d == 0 else (ay if d == 1 else az)
+            xn = 2.0 * pos[i, d] - prev[i, d] + h2 * a
+            xnew[i, d] = xn
+            vel[i, d] = (xn - pos[i, d]) / h
+            if rot:
+                omg[i, d] += h * trq[i, d] * inv_i[i]
+
+
 @njit(cache=True, parallel=True)
-def _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, inv_i, lev, st,
+def _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i, lev, st,
               nb, nbc, ovl, prm):
-    """Second pass: pair forces, then the closing kick or the position-Verlet update."""
+    """Second pass, parallel: pair forces from the full list, then the closing kick or the position-Verlet
+    update (imass = 1 / mass)."""
     h = prm[P_DT]
+    hh = 0.5 * h
+    h2 = h * h
     g = prm[P_G]
     rot = prm[P_ROT] > 0.5
+    vv = integrator == INTEGRATOR_VELOCITY_VERLET
     for i in prange(n):
         if st[i] >= ST_LEFT:
             continue
         fx, fy, fz, tx, ty, tz, o = pair_force_on(i, pos, veval, weval, rad, mass, lev, st, nb, nbc, prm)
-        frc[i, 0] += fx
-        frc[i, 1] += fy
-        frc[i, 2] += fz
-        trq[i, 0] += tx
-        trq[i, 1] += ty
-        trq[i, 2] += tz
+        _close_step(i, vv, rot, h, hh, h2, g, fx, fy, fz, tx, ty, tz, o, pos, vel, omg, frc, trq, prev, xnew,
+                    imass, inv_i, ovl)
+
+
+@njit(cache=True)
+def _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i,
+                     lev, st, nb, nbc, mate, pbuf, pstamp, stamp, ovl, prm):
+    """Second pass on one thread, each pair evaluated once (Newton's third law), bitwise as _pass_two.
+
+    The sweep runs in increasing i. A neighbour j > i is evaluated in i's turn; on contact its mirror
+    (-F, e, overlap; pair_law mirrors exactly) goes to j's slot mate[i, q] (where i sits in j's row) of
+    pbuf (N, width, 7), stamped with ``stamp``. A neighbour j < i was evaluated in j's turn: its slot is
+    read if stamped this step. Each row is still summed in its own order with the values the full list
+    would compute, so the sums are identical, with half the contact evaluations.
+
+    The loops are written out here rather than through helpers taking arrays: inlined into a serial
+    function those cost reference counting on every iteration (a parallel loop body has none).
+    """
+    h = prm[P_DT]
+    hh = 0.5 * h
+    h2 = h * h
+    g = prm[P_G]
+    rot = prm[P_ROT] > 0.5
+    vv = integrator == INTEGRATOR_VELOCITY_VERLET
+    k = prm[P_KP]
+    zeta = prm[P_ZP]
+    mu = prm[P_MUP]
+    vreg = prm[P_VREG]
+    limit = prm[P_LIMIT] > 0.5
+    for i in range(n):
+        if st[i] >= ST_LEFT:
+            continue
+        fx = fy = fz = tx = ty = tz = 0.0
+        o = 0.0
+        ri = rad[i]
+        mi = mass[i]
+        xi = pos[i, 0]
+        yi = pos[i, 1]
+        zi = pos[i, 2]
+        li = lev[i]
+        fall_i = st[i] == ST_FALLING
+        for q in range(nbc[i]):
+            j = nb[i, q]
+            if j < i:
+                if pstamp[i, q] != stamp:
+                    continue
+                a = pbuf[i, q, 0]
+                b = pbuf[i, q, 1]
+                cc = pbuf[i, q, 2]
+                e = pbuf[i, q, 3]
+                f = pbuf[i, q, 4]
+                gg = pbuf[i, q, 5]
+                dl = pbuf[i, q, 6]
+            else:
+                dx = xi - pos[j, 0]
+                dy = yi - pos[j, 1]
+                dz = zi - pos[j, 2]
+                rs = ri + rad[j]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 >= rs * rs or st[j] >= ST_LEFT or (lev[j] != li and not fall_i and st[j] != ST_FALLING):
+                    continue
+                ok, a, b, cc, e, f, gg, dl = pair_law(
+                    dx, dy, dz, d2, rs, mi, mass[j],
+                    veval[i, 0] - veval[j, 0], veval[i, 1] - veval[j, 1], veval[i, 2] - veval[j, 2],
+                    ri * weval[i, 0] + rad[j] * weval[j, 0], ri * weval[i, 1] + rad[j] * weval[j, 1],
+                    ri * weval[i, 2] + rad[j] * weval[j, 2], k, zeta, mu, vreg, limit, rot)
+                if not ok:
+                    continue
+                m = mate[i, q]
+                if m >= 0:
+                    pbuf[j, m, 0] = -a
+                    pbuf[j, m, 1] = -b
+                    pbuf[j, m, 2] = -cc
+                    pbuf[j, m, 3] = e
+                    pbuf[j, m, 4] = f
+                    pbuf[j, m, 5] = gg
+                    pbuf[j, m, 6] = dl
+                    pstamp[j, m] = stamp
+            fx += a
+            fy += b
+            fz += cc
+            tx += ri * e
+            ty += ri * f
+            tz += ri * gg
+            o = max(o, dl / ri)
+        # the closing step of _close_step, written out (see the docstring)
+        fx += frc[i, 0]
+        fy += frc[i, 1]
+        fz += frc[i, 2]
+        tx += trq[i, 0]
+        ty += trq[i, 1]
+        tz += trq[i, 2]
+        frc[i, 0] = fx
+        frc[i, 1] = fy
+        frc[i, 2] = fz
+        trq[i, 0] = tx
+        trq[i, 1] = ty
+        trq[i, 2] = tz
         if o > ovl[i]:
             ovl[i] = o
-        im = 1.0 / mass[i]
-        for d in range(3):
-            a = frc[i, d] * im
-            if d == 2:
-                a -= g
-            if integrator == INTEGRATOR_VELOCITY_VERLET:
-                vel[i, d] += 0.5 * h * a
-                if rot:
-                    omg[i, d] += 0.5 * h * trq[i, d] * inv_i[i]
-            else:
-                xn = 2.0 * pos[i, d] - prev[i, d] + h * h * a
+        im = imass[i]
+        ax = fx * im
+        ay = fy * im
+        az = fz * im - g
+        if vv:
+            vel[i, 0] += hh * ax
+            vel[i, 1] += hh * ay
+            vel[i, 2] += hh * az
+            if rot:
+                ii = inv_i[i]
+                omg[i, 0] += hh * tx * ii
+                omg[i, 1] += hh * ty * ii
+                omg[i, 2] += hh * tz * ii
+        else:
+            for d in range(3):
+                a = ax if d == 0 else (ay if d == 1 else az)
+                xn = 2.0 * pos[i, d] - prev[i, d] + h2 * a
                 xnew[i, d] = xn
                 vel[i, d] = (xn - pos[i, d]) / h
                 if rot:
@@ -183,8 +397,24 @@ def _shift_positions(n, pos, prev, xnew, st):
 
 
 @njit(cache=True)
+def _ordered_buffers(nb, nbc, n, serial, pbuf, pstamp):
+    """Mirror slots and pair buffers of pair_force_ordered for a new list (empty when not serial).
+
+    The buffers are kept while the row width is unchanged: a slot counts only with this step's stamp, and
+    stamps grow through a run_chunk call, so entries of an older list are never read.
+    """
+    if not serial:
+        return np.zeros((0, 0), np.int32), pbuf, pstamp
+    w = nb.shape[1]
+    if pbuf.shape[0] != n or pbuf.shape[1] != w:
+        pbuf = np.empty((n, w, 7))
+        pstamp = np.zeros((n, w), np.int64)
+    return mirror_slots(nb, nbc, n), pbuf, pstamp
+
+
+@njit(cache=True)
 def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, inv_i, lev, st, pid,
-              mach, geo, prm, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, stats, nb_width):
+              mach, geo, prm, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, stats, nb_width, serial=False):
     """Advance the first ``len(rad)`` particles by up to ``nsteps`` steps of prm[P_DT] from time t0.
 
     Arrays (N = number of working particles): pos, vel, omg, frc, trq, prev (N, 3) float64 in K_g
@@ -194,6 +424,8 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
     Events (crossings, exits, lost) are appended to ev_* (capacity len(ev_t)); the call returns early
     when fewer than N free slots remain. With velocity Verlet, frc/trq hold the forces of the current
     positions on return (the next call's first half kick uses them); position Verlet recomputes them.
+    serial: True when numba runs on one thread: the pair pass then evaluates each pair once, in a serial
+    sweep (_pass_two_serial); the result is the same to the last bit.
 
     Returns:
         the neighbour-list width to use next time; stats[S_*] are filled.
@@ -208,6 +440,7 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
     evc = np.zeros(n, dtype=np.int64)
     evx = np.zeros((n, 3))
     ovl = np.zeros(n)
+    imass = 1.0 / mass
     r = np.empty(3)
     A = np.empty((3, 3))
     rd = np.empty(3)
@@ -215,6 +448,8 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
     wl = np.empty(3)
     ref = pos.copy()
     nb, nbc = build_neighbours(pos, rad, st, n, skin, rmax, nb_width)
+    # serial (numba on one thread): each pair once through the mirror slots, same bits as the parallel loop
+    mate, pbuf, pstamp = _ordered_buffers(nb, nbc, n, serial, np.empty((0, 0, 7)), np.zeros((0, 0), np.int64))
     rebuilds = 1
     cap = ev_t.shape[0]
     done = 0
@@ -227,8 +462,9 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
         else:
             tm = t0 + s * h
         machine_at(mach, tm, r, A, rd, Ad, wl)
-        nev, moved = _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass,
-                               inv_i, lev, st, ref, evc, evx, ovl, r, A, rd, Ad, wl, geo, prm)
+        still = frame_is_still(r, A, rd, Ad, wl)
+        nev, moved = _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass,
+                               inv_i, lev, st, ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm)
         if nev > 0:
             for i in range(n):
                 if evc[i] != EV_NONE:
@@ -244,10 +480,15 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
                     evc[i] = EV_NONE
         if moved > 0:
             nb, nbc = build_neighbours(pos, rad, st, n, skin, rmax, nb.shape[1])
+            mate, pbuf, pstamp = _ordered_buffers(nb, nbc, n, serial, pbuf, pstamp)
             ref[:, :] = pos
             rebuilds += 1
-        _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, inv_i, lev, st,
-                  nb, nbc, ovl, prm)
+        if serial:
+            _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass,
+                             inv_i, lev, st, nb, nbc, mate, pbuf, pstamp, s + 1, ovl, prm)
+        else:
+            _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i,
+                      lev, st, nb, nbc, ovl, prm)
         if integrator == INTEGRATOR_POSITION_VERLET:
             _shift_positions(n, pos, prev, xnew, st)
         done += 1

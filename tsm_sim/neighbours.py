@@ -103,16 +103,39 @@ def fill_neighbours(pos, rad, cidx, dims, start, order, n, skin, nb, nbc):
 
 @njit(cache=True)
 def build_neighbours(pos, rad, st, n, skin, rmax, width):
-    """Verlet list for the first n particles: (nb (n, width'), nbc (n,)) with width' >= width."""
+    """Verlet list for the first n particles: (nb (n, width') int32, nbc (n,)) with width' >= width.
+
+    A row holds the neighbour indices of particle i in the order of the cell scan; int32 halves the list's
+    memory traffic in the force loop.
+    """
     cell = 2.0 * rmax + skin
     lo, dims, start, order, cidx = bin_particles(pos, st, n, cell)
     while True:
-        nb = np.empty((n, width), dtype=np.int64)
+        nb = np.empty((n, width), dtype=np.int32)
         nbc = np.zeros(n, dtype=np.int64)
         need = fill_neighbours(pos, rad, cidx, dims, start, order, n, skin, nb, nbc)
         if need <= width:
             return nb, nbc
         width = max(2 * width, need + 8)
+
+
+@njit(cache=True, parallel=True)
+def mirror_slots(nb, nbc, n):
+    """mate[i, q] = the position of i in the row of j = nb[i, q] when j > i, else -1 (int32, nb's shape).
+
+    The list is symmetric for every pair that can touch (|q_i - q_j| < r_i + r_j lies well inside the
+    skin); a pair missing from j's row (a rounding tie at the skin's edge) keeps -1.
+    """
+    mate = np.full((n, nb.shape[1]), -1, dtype=np.int32)
+    for i in prange(n):
+        for q in range(nbc[i]):
+            j = nb[i, q]
+            if j > i:
+                for m in range(nbc[j]):
+                    if nb[j, m] == i:
+                        mate[i, q] = m
+                        break
+    return mate
 
 
 def brute_force_neighbours(pos, rad, st, skin):
