@@ -269,6 +269,9 @@ def main(argv=None):
     p.add_argument("--rest-steps", type=int, default=25000,
                    help="steps of the untimed run to rest that compares the settled beds (0: skip)")
     a = p.parse_args(argv)
+    if shutil.which(a.liggghts) is None:
+        p.error(f"LIGGGHTS binary {a.liggghts!r} not found: install it (Debian: apt-get install -y liggghts) "
+                f"or pass --liggghts PATH")
     jit = warm_up()
     pos = lattice()
     scene = our_scene(pos)
