@@ -358,7 +358,8 @@ def main(argv=None):
 
 def _liggghts_version(binary):
     try:
-        out = subprocess.run([binary, "-h"], capture_output=True, text=True, timeout=30, input="")
+        out = subprocess.run([binary, "-h", "-log", "none"], capture_output=True, text=True, timeout=30, input="",
+                             cwd=tempfile.gettempdir())
     except OSError:
         return None
     m = re.search(r"LIGGGHTS \(Version ([^,)]+)", out.stdout)
