@@ -12,13 +12,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from tsm_sim.cli import _Parser  # bad options: exit 2 with one line
+
 EXIT_BAD_INPUT = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(EXIT_BAD_INPUT)
 
 
 def _window(text):

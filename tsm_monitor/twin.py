@@ -20,18 +20,14 @@ import sys
 import time
 from pathlib import Path
 
+from tsm_sim.cli import _Parser  # bad options: exit 2 with one line
+
 EXIT_BAD_INPUT = 2
 EXIT_FAULT = 3
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "config" / "paper_continuous.yaml"
 START_TIMEOUT_S = 300.0   # the sim node's first start on a fresh clone compiles the kernels
 DRAIN_S = 1.0             # wall time to receive the last messages after the sim node ends [s]
 SETTLE_S = 0.5            # wall time between seeing the sim node's publishers and resuming it [s]
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(EXIT_BAD_INPUT)
 
 
 def _duration(text):
