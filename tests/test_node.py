@@ -353,8 +353,9 @@ class TestPaperNode:
 
     def test_reset_restarts_the_scene(self, paper_node):
         _, c = paper_node
-        c.spin_until(lambda: c.sim_time() > 1.0, 30.0, "one simulated second")
+        c.spin_until(lambda: c.sim_time() > 3.0, 30.0, "three simulated seconds")
         n = len(c.msgs[tm.TOPIC_LEVEL_COUNTS])
+        n_clk = len(c.msgs[tm.TOPIC_CLOCK])
         res = c.call(c.reset, Trigger.Request())
         assert res.success, res.message
 
@@ -363,7 +364,12 @@ class TestPaperNode:
         c.spin_until(lambda: after_reset(), 10.0, "counts after the reset")
         counts = convert.msg_to_counts(c.msgs[tm.TOPIC_LEVEL_COUNTS][after_reset()[0]])
         assert counts[:, [tm.COUNT_SORTED, tm.COUNT_GANGUE, tm.COUNT_PASSED]].sum() == 0
-        c.spin_until(lambda: c.sim_time() < 0.5, 10.0, "the clock to restart")
+        # the clock goes back: /clock keeps only the newest message (depth 1), so a client that lags behind
+        # a real-time node may never see t < 0.5; what it must see is a step backwards after the reset
+        def clock_went_back():
+            t = [convert.to_sec(m.clock) for m in c.msgs[tm.TOPIC_CLOCK][max(n_clk - 1, 0):]]
+            return any(b < a - 1.0 for a, b in zip(t[:-1], t[1:]))
+        c.spin_until(clock_went_back, 10.0, "the clock to restart")
         # the live value survives the reset (parameters are the scene)
         assert c.get(["machine.speed_rpm"]) == [80.0]
 
