@@ -571,7 +571,8 @@ class Family(NamedTuple):
 def _scene_family():
     from . import work_precision_scene as ws
     return Family(lambda quick: ws.scene_family(quick, SCENE_OPTIONS.get("seeds"), SCENE_OPTIONS.get("duration"),
-                                                SCENE_OPTIONS.get("workers")),
+                                                SCENE_OPTIONS.get("workers"), SCENE_OPTIONS.get("only"),
+                                                SCENE_OPTIONS.get("reuse")),
                   ws.print_scene_table, ws.plot_scene)
 
 
@@ -589,9 +590,22 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, help="scene family: seeds per setting (default 5, --quick 3)")
     p.add_argument("--duration", type=float, help="scene family: simulated seconds (default 15, --quick 4)")
     p.add_argument("--workers", type=int, help="scene family: worker processes (default: the CPU count)")
+    p.add_argument("--setting", action="append", metavar="NAME",
+                   help="scene family: run only this setting (repeatable; reduced_hole_bw_B for any b/w B)")
+    p.add_argument("--reuse", action="store_true",
+                   help="scene family: keep the points already in --json (same duration) and run only the "
+                        "missing setting x seed points, e.g. to add seeds")
     a = p.parse_args(argv)
-    SCENE_OPTIONS.update(seeds=a.seeds, duration=a.duration, workers=a.workers)
-    old_json = json.loads(Path(a.json).read_text()) if a.only and Path(a.json).exists() else {}
+    old_json = json.loads(Path(a.json).read_text()) if (a.only or a.reuse) and Path(a.json).exists() else {}
+    if a.setting:
+        from . import work_precision_scene as ws
+        try:
+            for n in a.setting:
+                ws.named_setting(n)
+        except ValueError as exc:
+            p.error(str(exc))
+    SCENE_OPTIONS.update(seeds=a.seeds, duration=a.duration, workers=a.workers, only=a.setting,
+                         reuse=old_json if a.reuse else None)
     jit = warm_up_cases()
     out = dict(benchmark="work_precision", quick=a.quick, warm_up_time=jit,
                machine=dict(cpus=numba.config.NUMBA_NUM_THREADS, python=platform.python_version(),

@@ -49,6 +49,23 @@ def settings(quick):
     return out
 
 
+def named_setting(name):
+    """(name, changes) of a setting by name: a candidate, or reduced_hole_bw_<b/w> for any b/w."""
+    for n, ch in CANDIDATES:
+        if n == name:
+            return n, ch
+    if name.startswith("reduced_hole_bw_"):
+        try:
+            b = float(name.rsplit("_", 1)[1])
+        except ValueError:
+            b = math.nan
+        if 0.0 <= b < 1.0:
+            return name, {"mesh.clearance_ratio": b}
+    allowed = ", ".join(n for n, _ in CANDIDATES)
+    raise ValueError(f"--setting {name!r} is not a setting: one of {allowed}, or reduced_hole_bw_B with "
+                     f"0 <= B < 1")
+
+
 def run_point(name, changes, seed, duration):
     """One run (in a worker process): the observables of the paper scene with ``changes`` at ``duration``."""
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
@@ -100,10 +117,15 @@ def diff_ci(a, b):
     return float(a.mean() - b.mean()), float(t_quantile(int(df)) * se)
 
 
-def run_all(quick, seeds, duration, workers):
-    """Every setting x seed on a process pool; returns the point dicts."""
-    jobs = [(name, ch, seed) for name, ch in settings(quick) for seed in range(1, seeds + 1)]
-    points = []
+def run_all(quick, seeds, duration, workers, only=None, done=()):
+    """Every setting (or the ``only`` list of (name, changes)) x seed on a process pool, except the points
+    in ``done`` (earlier point dicts, kept); returns the point dicts."""
+    have = {(p["setting"], p["seed"]) for p in done}
+    jobs = [(name, ch, seed) for name, ch in (only or settings(quick)) for seed in range(1, seeds + 1)
+            if (name, seed) not in have]
+    points = list(done)
+    if done:
+        print(f"  reusing {len(done)} points, running {len(jobs)}")
     ctx = get_context("spawn")
     os.environ["NUMBA_NUM_THREADS"] = "1"
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
@@ -177,19 +199,28 @@ def calibrate_bw(rows):
                 geometric_ci95=by["geometric_deck"]["c_ci95"])
 
 
-def scene_family(quick, seeds=None, duration=None, workers=None):
-    """Run the scene family; returns the JSON keys ``scene``, ``default`` and ``calibration``."""
+def scene_family(quick, seeds=None, duration=None, workers=None, only=None, reuse=None):
+    """Run the scene family; returns the JSON keys ``scene``, ``default`` and ``calibration``.
+
+    ``only``: setting names to run (default: all); ``reuse``: an earlier result (the JSON) whose points
+    at the same duration are kept and not run again, so seeds can be added to a finished ensemble.
+    """
     seeds = seeds or (3 if quick else 5)
     duration = duration or (4.0 if quick else 15.0)
     workers = workers or (os.cpu_count() or 2)
-    print(f"\nScene level: {len(settings(quick))} settings x {seeds} seeds, {duration:g} s simulated each, "
-          f"{workers} workers")
+    chosen = [named_setting(n) for n in only] if only else None
+    done = []
+    if reuse and reuse.get("scene_config", {}).get("duration") == duration:
+        done = list(reuse.get("scene_points", []))
+    print(f"\nScene level: {len(chosen or settings(quick))} settings x {seeds} seeds, {duration:g} s simulated "
+          f"each, {workers} workers")
     t0 = time.perf_counter()
-    points = run_all(quick, seeds, duration, workers)
+    points = run_all(quick, seeds, duration, workers, chosen, done)
     rows = summarise(points)
     return dict(scene=rows, scene_points=points, default=choose_default(rows), calibration=calibrate_bw(rows),
-                scene_config=dict(seeds=seeds, duration=duration, workers=workers, reference=REFERENCE,
-                                  run_time=time.perf_counter() - t0))
+                scene_config=dict(seeds=max(r["n"] for r in rows), duration=duration, workers=workers,
+                                  reference=REFERENCE, run_time=time.perf_counter() - t0
+                                  + (reuse or {}).get("scene_config", {}).get("run_time", 0.0) * bool(done)))
 
 
 def print_scene_table(result):
@@ -222,7 +253,7 @@ def plot_scene(result, outdir):
     ax.set_xlabel("wall time per run [s]")
     ax.set_ylabel("|c - c_reference| [points], bar: 95 % CI of the difference")
     ax.set_title(f"Paper scene, {result['scene_config']['duration']:g} s: run time against error "
-                 f"({result['scene_config']['seeds']} seeds); green = within seed noise")
+                 f"(up to {result['scene_config']['seeds']} seeds, n per setting in the JSON); green = within seed noise")
     fig.tight_layout()
     path = Path(outdir) / "work_precision_scene.png"
     fig.savefig(path, dpi=110)

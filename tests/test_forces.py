@@ -218,3 +218,40 @@ def test_size_class_and_deck_rule_agree_at_the_boundary(sim):
         below = np.nextafter(w, 0.0)
         assert g.target_level(np.array([below]))[0] == k and reduced_hole_passes(0.0, 0.0, below, sim.geo, k)
     assert g.target_level(np.array([0.013]))[0] == 3          # a literal 0.013 m is the 13 mm class
+
+
+def _rest_on_deck(model, offsets, kk=2, duration=1.0):
+    """Spheres of radius w - 1 mm set down at rest on deck kk of a still machine, one per hole, offset
+    (ox, oy) from the hole centre; returns the level index of each after ``duration`` seconds."""
+    base = Simulator(Scene.from_dict({"feed.mode": "none", "particles.initial": [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01]}))
+    zk, w, p = base.geo[kk, G_Z], base.geo[kk, G_W], base.geo[kk, G_P]
+    r = w - 0.001
+    init = []
+    for i, (ox, oy) in enumerate(offsets):
+        cx = (i % 4 - 2) * 2 * p         # holes two pitches apart, away from the wall: the spheres never meet
+        cy = (3 * (i // 4) - 1) * p
+        init += [cx + ox * w, cy + oy * w, zk + r + 1e-4, 0.0, 0.0, 0.0, r]
+    sim = Simulator(Scene.from_dict({"feed.mode": "none", "mesh.model": model, "particles.initial": init,
+                                     "machine.speed_rpm": 0.0, "machine.alpha_deg": 0.0, "machine.beta_deg": 0.0,
+                                     "machine.eccentricity_m": 0.0}))
+    sim.advance(duration)
+    s = sim.state
+    lev = np.full(len(offsets), -1)     # -1: left the machine
+    lev[s.pid] = s.lev
+    summ = sim.summary(0.0)
+    assert summ["lost"] == 0 and summ["levels"][kk]["left"] == 0
+    return lev
+
+
+def test_geometric_deck_funnels_a_sphere_over_a_hole():
+    """At rest, a sphere smaller than the hole whose centre is anywhere over the hole touches at most the
+    rims, whose normals all point into the hole: it rolls in and passes (the deck funnels). One centred
+    over a bar rests on it. The reduced-hole model (b/w = 0.8) passes only centres within w - b = 0.2 w."""
+    offsets = [(0.0, 0.0), (0.1, 0.1), (0.4, 0.0), (0.6, 0.3), (0.8, 0.0), (0.9, 0.5),   # over the hole
+               (1.2, 0.0), (1.4, 0.3)]                                                  # over a bar
+    over_hole = np.array([max(abs(a), abs(b)) < 1.0 for a, b in offsets])
+    geo = _rest_on_deck("geometric", offsets)
+    assert np.all(geo[over_hole] < 2) and np.all(geo[~over_hole] == 2)
+    red = _rest_on_deck("reduced_hole", offsets)
+    inner = np.array([max(abs(a), abs(b)) < 0.2 for a, b in offsets])
+    assert np.all(red[inner] < 2) and np.all(red[~inner] == 2)
