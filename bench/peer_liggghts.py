@@ -9,8 +9,9 @@ particle-wall, restitution 0.8, Coulomb friction mu = 0.5, time step 2e-5 s, 5,7
 lattice falls onto the floor and the columns compress), Verlet skin 4 mm in both.
 
 Ours runs through the normal engine (Simulator, geometry.shape = box, the same neighbour list, pair
-forces, integrator and time loop as the screening machine; one thread below
-simulator.PARALLEL_MIN_PARTICLES). LIGGGHTS runs ``pair_style gran model hooke/stiffness tangential
+forces, integrator and time loop as the screening machine), on 1 and 2 numba threads in the probe, the
+faster used for the timed repetitions (2 threads: each pair evaluated once in parallel, through the pair
+buffers of integrate._pair_half). LIGGGHTS runs ``pair_style gran model hooke/stiffness tangential
 no_history``, five ``fix wall/gran ... primitive`` planes and ``fix nve/sphere``, on 1 and 2 MPI ranks in a
 probe; the faster rank count is used for the timed repetitions. The two codes alternate in every
 repetition (the machine is shared, so only ratios taken side by side mean much), and the load average is
@@ -120,9 +121,20 @@ def static_column_top(side=SIDE, r=R, density=DENSITY, k=K, g=G):
     return 2 * r * side - sum(n * m * g / k for n in range(1, side + 1))
 
 
-def run_ours(scene, steps=STEPS):
-    """One timed run of our engine; returns a result row."""
+def run_ours(scene, steps=STEPS, threads=1):
+    """One timed run of our engine on ``threads`` numba threads; returns a result row."""
+    from tsm_sim import simulator as simmod
     sim = Simulator(scene)
+    old_min = simmod.PARALLEL_MIN_PARTICLES
+    simmod.PARALLEL_MIN_PARTICLES = 0 if threads > 1 else 10 ** 12
+    sim.max_threads = threads
+    try:
+        return _time_ours(sim, steps, threads)
+    finally:
+        simmod.PARALLEL_MIN_PARTICLES = old_min
+
+
+def _time_ours(sim, steps, threads):
     load = os.getloadavg()[0]
     c0 = time.process_time()
     t0 = time.perf_counter()
@@ -132,16 +144,11 @@ def run_ours(scene, steps=STEPS):
     s = sim.state
     n = len(s)
     return dict(code="ours", wall_s=wall, cpu_s=cpu, steps=sim.steps, n=n,
-                threads=1 if n < _parallel_min() else sim.max_threads,
+                threads=threads,
                 particle_steps_per_s=sim.particle_steps / wall, particle_steps_per_cpu_s=sim.particle_steps / cpu,
                 neighbour_builds=sim.rebuilds, lost=sim.counter.lost,
                 load_before=load, load_after=os.getloadavg()[0],
                 **settle_state(s.pos, s.vel, s.omg, s.rad, s.mass))
-
-
-def _parallel_min():
-    from tsm_sim import simulator
-    return simulator.PARALLEL_MIN_PARTICLES
 
 
 def liggghts_coefficients(r=R, density=DENSITY, k=K, e=E, mu=MU, g=G, v_reg=0.01):
@@ -265,6 +272,7 @@ def main(argv=None):
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "peer_liggghts.json"))
     p.add_argument("--reps", type=int, default=5, help="timed repetitions of each code, alternating")
     p.add_argument("--ranks", type=int, nargs="+", default=[1, 2], help="LIGGGHTS MPI ranks to probe")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="our numba thread counts to probe")
     p.add_argument("--liggghts", default=shutil.which("liggghts") or "liggghts")
     p.add_argument("--rest-steps", type=int, default=25000,
                    help="steps of the untimed run to rest that compares the settled beds (0: skip)")
@@ -294,21 +302,27 @@ def main(argv=None):
             print(f"at rest after {a.rest_steps} steps, {c:8s}: bed top {r['bed_top_m'] * 1e3:.3f} mm, mean z "
                   f"{r['mean_z_m'] * 1e3:.3f} mm, KE {r['ke_j']:.3g} J", flush=True)
         print(f"static column of {SIDE} spheres: top at {rest['static_column_top_m'] * 1e3:.3f} mm", flush=True)
-    run_ours(scene, steps=200)                      # warm caches and the allocator, not timed
+    for th in a.threads:
+        run_ours(scene, steps=200, threads=th)      # warm caches and the allocator, not timed
     setup = {nr: liggghts_setup_cpu(a.liggghts, folders[nr], nr) for nr in a.ranks}
     # probe: each rank count twice, beside our runs, to pick LIGGGHTS' best configuration here
+    # and ours on each thread count, to pick our best configuration the same way
     probe = []
     for _ in range(2):
-        for nr in a.ranks:
+        for k in range(max(len(a.ranks), len(a.threads))):
+            nr, th = a.ranks[k % len(a.ranks)], a.threads[k % len(a.threads)]
             probe.append(run_liggghts(a.liggghts, folders[nr], nr, setup_cpu=setup[nr]))
-            probe.append(run_ours(scene))
-    best = min(a.ranks, key=lambda nr: statistics.median(r["wall_s"] for r in probe if r.get("ranks") == nr))
-    print(f"probe: LIGGGHTS ranks " + ", ".join(
-        f"{nr}: {statistics.median(r['wall_s'] for r in probe if r.get('ranks') == nr):.3f} s" for nr in a.ranks)
-        + f" -> {best} rank(s)", flush=True)
+            probe.append(run_ours(scene, threads=th))
+    med_wall = lambda key, v: statistics.median(r["wall_s"] for r in probe if r.get(key) == v)  # noqa: E731
+    best = min(a.ranks, key=lambda nr: med_wall("ranks", nr))
+    best_th = min(a.threads, key=lambda th: med_wall("threads", th))
+    print(f"probe: LIGGGHTS ranks " + ", ".join(f"{nr}: {med_wall('ranks', nr):.3f} s" for nr in a.ranks)
+          + f" -> {best} rank(s); ours threads " + ", ".join(f"{th}: {med_wall('threads', th):.3f} s"
+                                                          for th in a.threads) + f" -> {best_th}", flush=True)
     runs = []
     for rep in range(a.reps):
-        pair = [run_ours(scene), run_liggghts(a.liggghts, folders[best], best, setup_cpu=setup[best])]
+        pair = [run_ours(scene, threads=best_th),
+                run_liggghts(a.liggghts, folders[best], best, setup_cpu=setup[best])]
         if rep % 2:
             pair.reverse()      # alternate which code goes first
         for r in pair:
@@ -334,7 +348,7 @@ def main(argv=None):
                liggghts_particle_steps_per_cpu_s=med(lig, "particle_steps_per_cpu_s"),
                ratio_cpu=med(ours, "particle_steps_per_cpu_s") / med(lig, "particle_steps_per_cpu_s"),
                liggghts_setup_cpu_s=setup, liggghts_command=" ".join(liggghts_command(a.liggghts, best)),
-               liggghts_ranks=best, ours_threads=ours[0]["threads"],
+               liggghts_ranks=best, ours_threads=best_th,
                settle=settle, rest=rest, liggghts_coefficients=liggghts_coefficients(),
                scene=dict(radius_m=R, density=DENSITY, lattice=[SIDE] * 3, spacing_m=SPACING, offset_m=OFFSET,
                           box_m=list(BOX), stiffness=K, restitution=E, friction=MU, skin_m=SKIN, gravity=G),

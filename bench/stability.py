@@ -36,6 +36,12 @@ BATCH = ROOT / "config" / "paper_batch.yaml"
 # The nozzle is fixed on the shaft axis; large eccentricities and tilts move the paper's 0.1 m inlet off
 # the feed stream (Simulator refuses that), so those cases widen the inlet (and the feed tube with it).
 WIDE_INLET_M = 0.4
+# Relative energy drift allowed in the elastic closed box over 10^6 steps at the automatic step. Velocity
+# Verlet's energy error per contact is a random walk of O((dt/t_c)^2) terms: 5.3e-3 was measured at t_c/20
+# (87 s simulated) and 1.7e-2 at t_c/10 (174 s, twice the contacts at four times the error each), the
+# default since the scene ensembles showed t_c/10 within the seed noise. 2 % is what one collision at
+# e = 0.99 dissipates; the paper scene's e = 0.8 removes 36 % per collision.
+DRIFT_BOUND = 2e-2
 STIFF = {"contact.particle.stiffness": 1e6, "contact.wall.stiffness": 1e6}
 
 
@@ -134,7 +140,7 @@ def elastic_box(steps, samples=200):
     tenth = max(len(e) // 10, 1)
     drift = float(np.percentile(e[-tenth:], 95) - np.percentile(e[:tenth], 95)) if len(e) else math.nan
     s = sim.summary(wall)
-    return dict(case=f"elastic_box_{steps}_steps", ok=fault is None and s["lost"] == 0 and abs(drift) < 1e-2
+    return dict(case=f"elastic_box_{steps}_steps", ok=fault is None and s["lost"] == 0 and abs(drift) < DRIFT_BOUND
                 and s["max_overlap_ratio"] < 0.5, max_overlap_ratio=s["max_overlap_ratio"], lost=s["lost"],
                 nan=bool(fault and fault.info["kind"] == "nan"), fault=None if fault is None else str(fault),
                 fault_kind=None if fault is None else fault.info["kind"], sim_time=s["sim_time"], wall_time=wall,
@@ -213,10 +219,13 @@ def plot(rows, path):
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.stability", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="short runs (1 s simulated, 10^5 box steps)")
-    p.add_argument("--json", default=str(ROOT / "bench" / "results" / "stability.json"))
-    p.add_argument("--plot", default=str(ROOT / "bench" / "results" / "stability.png"))
+    p.add_argument("--json", help="default bench/results/stability.json (--quick: stability_quick.json)")
+    p.add_argument("--plot", help="default bench/results/stability.png (--quick: stability_quick.png)")
     p.add_argument("--cases", nargs="*", help="run only these cases (names or prefixes)")
     args = p.parse_args(argv)
+    stem = "stability_quick" if args.quick else "stability"
+    args.json = args.json or str(ROOT / "bench" / "results" / f"{stem}.json")
+    args.plot = args.plot or str(ROOT / "bench" / "results" / f"{stem}.png")
     jit = warm_up()
     rows = []
     print(f"{'case':<34} {'ok':>3} {'overlap/r':>9} {'lost':>4} {'sim s':>6} {'wall s':>7}  note")

@@ -583,8 +583,9 @@ FAMILIES = {"impact": Family(impact_family, print_impact_table, plot_impact), "s
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.work_precision", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help=f"divisors {QUICK_DIVISORS} instead of {DIVISORS}")
-    p.add_argument("--json", default=str(RESULTS / "work_precision.json"))
-    p.add_argument("--plots", default=str(RESULTS), help="folder for the PNG plots")
+    p.add_argument("--json", help="default bench/results/work_precision.json (--quick: work_precision_quick.json, "
+                                  "so a quick run never replaces the full results)")
+    p.add_argument("--plots", help="folder for the PNG plots (default bench/results, --quick: bench/results/quick)")
     p.add_argument("--only", choices=sorted(FAMILIES), action="append",
                    help="run only this family (impact: closed-form contacts; scene: the paper scene ensembles)")
     p.add_argument("--seeds", type=int, help="scene family: seeds per setting (default 5, --quick 3)")
@@ -596,6 +597,8 @@ def main(argv=None):
                    help="scene family: keep the points already in --json (same duration) and run only the "
                         "missing setting x seed points, e.g. to add seeds")
     a = p.parse_args(argv)
+    a.json = a.json or str(RESULTS / ("work_precision_quick.json" if a.quick else "work_precision.json"))
+    a.plots = a.plots or str(RESULTS / "quick" if a.quick else RESULTS)
     old_json = json.loads(Path(a.json).read_text()) if (a.only or a.reuse) and Path(a.json).exists() else {}
     if a.setting:
         from . import work_precision_scene as ws

@@ -27,25 +27,30 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "config" / "paper_continuous.yaml"
 REFERENCE = "reference_dt_tc_over_50"
-# (name, changes): the candidates; b/w values for the calibration are added by settings()
+BASE = "dt_tc_over_20"   # the base of the other candidates: the model's original default step, t_c/20
+BASE_DIVISOR = {"solver.dt_divisor": 20.0}
+# (name, changes): the candidates, each named by what it changes against the base (the paper scene file
+# at t_c/20); b/w values for the calibration are added by settings(). Every setting names its step, so the
+# ensemble stays comparable when the scene's default step changes (it did: t_c/20 -> t_c/10 from this).
 CANDIDATES = [
     (REFERENCE, {"solver.dt_divisor": 50.0}),
-    ("default", {}),
+    (BASE, dict(BASE_DIVISOR)),
     ("dt_tc_over_10", {"solver.dt_divisor": 10.0}),
-    ("stiffness_x0.3", {"contact.particle.stiffness": 3.0e4, "contact.wall.stiffness": 3.0e4}),
-    ("stiffness_x0.1", {"contact.particle.stiffness": 1.0e4, "contact.wall.stiffness": 1.0e4}),
-    ("position_verlet", {"solver.integrator": "position_verlet"}),
-    ("slip_speed_x10", {"contact.slip_speed": 0.1}),
-    ("geometric_deck", {"mesh.model": "geometric"}),
+    ("stiffness_x0.3", {**BASE_DIVISOR, "contact.particle.stiffness": 3.0e4, "contact.wall.stiffness": 3.0e4}),
+    ("stiffness_x0.1", {**BASE_DIVISOR, "contact.particle.stiffness": 1.0e4, "contact.wall.stiffness": 1.0e4}),
+    ("position_verlet", {**BASE_DIVISOR, "solver.integrator": "position_verlet"}),
+    ("slip_speed_x10", {**BASE_DIVISOR, "contact.slip_speed": 0.1}),
+    ("geometric_deck", {**BASE_DIVISOR, "mesh.model": "geometric"}),
 ]
-BW_VALUES = (0.5, 0.65, 0.9)   # with the default 0.8: the reduced-hole curve c(b/w) for the calibration
+BASE_BW = 0.8                                  # the base's b/w (the paper's b = 0.8 w)
+BW_VALUES = (0.5, 0.65, 0.9, 0.95, 0.99)       # with the base's 0.8: the reduced-hole curve c(b/w)
 
 
 def settings(quick):
     """The (name, changes) list to run."""
     out = list(CANDIDATES)
-    bws = BW_VALUES[::2] if quick else BW_VALUES
-    out += [(f"reduced_hole_bw_{b:g}", {"mesh.clearance_ratio": b}) for b in bws]
+    bws = (BW_VALUES[0], BW_VALUES[-1]) if quick else BW_VALUES
+    out += [(f"reduced_hole_bw_{b:g}", {**BASE_DIVISOR, "mesh.clearance_ratio": b}) for b in bws]
     return out
 
 
@@ -60,7 +65,7 @@ def named_setting(name):
         except ValueError:
             b = math.nan
         if 0.0 <= b < 1.0:
-            return name, {"mesh.clearance_ratio": b}
+            return name, {**BASE_DIVISOR, "mesh.clearance_ratio": b}
     allowed = ", ".join(n for n, _ in CANDIDATES)
     raise ValueError(f"--setting {name!r} is not a setting: one of {allowed}, or reduced_hole_bw_B with "
                      f"0 <= B < 1")
@@ -158,6 +163,8 @@ def summarise(points):
         rows.append(dict(setting=name, n=len(pts), wall_time=float(np.mean([p["wall_time"] for p in pts])),
                          c=m, c_ci95=ci, error=abs(d), difference=d, difference_ci95=dci,
                          within_noise=bool(abs(d) <= dci), c_i_rms_error=float(np.sqrt(np.mean(ci_err ** 2))),
+                         c_i_mean=np.array([p["c_i"] for p in pts]).mean(0).tolist(),
+                         steps=float(np.mean([p["steps"] for p in pts])) if all("steps" in p for p in pts) else None,
                          sorted_rel_error=float(np.abs(srt - srt_ref).sum() / max(srt_ref.sum(), 1.0)),
                          residence=float(np.mean(res)) if res else None,
                          residence_rel_error=(abs(np.mean(res) - np.mean(res_ref)) / np.mean(res_ref)
@@ -171,7 +178,7 @@ def choose_default(rows):
     """The cheapest deck-model-preserving setting whose error is within the seed noise."""
     ok = [r for r in rows if r["within_noise"] and r["faults"] == 0 and r["setting"] != REFERENCE
           and not r["setting"].startswith(("reduced_hole_bw", "geometric"))]
-    return min(ok, key=lambda r: r["wall_time"])["setting"] if ok else "default"
+    return min(ok, key=lambda r: r["wall_time"])["setting"] if ok else BASE
 
 
 def calibrate_bw(rows):
@@ -180,21 +187,34 @@ def calibrate_bw(rows):
     if "geometric_deck" not in by:
         return None
     target = by["geometric_deck"]["c"]
-    pts = [(0.8, by["default"]["c"])] + [(float(n.rsplit("_", 1)[1]), r["c"]) for n, r in by.items()
-                                         if n.startswith("reduced_hole_bw_")]
+    pts = [(BASE_BW, by[BASE]["c"])] + [(float(n.rsplit("_", 1)[1]), r["c"]) for n, r in by.items()
+                                        if n.startswith("reduced_hole_bw_")]
     pts.sort()
     bw, cs = np.array([p[0] for p in pts]), np.array([p[1] for p in pts])
     best = None
+    bracket = None
     for k in range(len(bw) - 1):
         lo, hi = cs[k] - target, cs[k + 1] - target
         if lo == 0 or lo * hi < 0:
             best = bw[k] + (bw[k + 1] - bw[k]) * (-lo) / (hi - lo) if hi != lo else bw[k]
+            bracket = [float(bw[k]), float(bw[k + 1])]
             break
     if best is None:   # no bracket: the b/w run whose c is nearest
         best = float(bw[np.argmin(np.abs(cs - target))])
     fit = float(np.interp(best, bw, cs))
-    speed = by["geometric_deck"]["wall_time"] / by["default"]["wall_time"]
+    speed = by["geometric_deck"]["wall_time"] / by[BASE]["wall_time"]
+    # the residual of an interpolated fit is 0 by construction; what was measured is the bracket, and how
+    # far the per-level efficiencies of the nearest run b/w are from the geometric deck's
+    name_of = {BASE_BW: BASE, **{float(n.rsplit("_", 1)[1]): n for n in by if n.startswith("reduced_hole_bw_")}}
+    near = min(name_of, key=lambda b: abs(b - best))
+    cg = np.array(by["geometric_deck"].get("c_i_mean") or [])
+    cn = np.array(by[name_of[near]].get("c_i_mean") or [])
+    ci_rms = float(np.sqrt(np.mean((cn - cg) ** 2))) if len(cg) and len(cg) == len(cn) else None
     return dict(fitted_bw=float(best), geometric_c=target, reduced_hole_c_at_fit=fit, residual=fit - target,
+                interpolated=bracket is not None, bracket=bracket,
+                bracket_c=[dict(bw=b, c=by[name_of[b]]["c"], c_ci95=by[name_of[b]]["c_ci95"]) for b in bracket]
+                if bracket else None,
+                nearest_run_bw=near, nearest_run_c_i_rms_vs_geometric=ci_rms,
                 curve=[dict(bw=float(b), c=float(c)) for b, c in pts], speed_up=speed,
                 geometric_ci95=by["geometric_deck"]["c_ci95"])
 
@@ -234,9 +254,13 @@ def print_scene_table(result):
     print(f"chosen default: {result['default']}")
     cal = result["calibration"]
     if cal:
+        how = (f"interpolated between the runs at b/w = {cal['bracket'][0]:g} and {cal['bracket'][1]:g}"
+               if cal["interpolated"] else "no bracket: the nearest run")
         print(f"b/w calibration: reduced-hole c matches the geometric deck's {cal['geometric_c']:.1f} % "
-              f"(+-{cal['geometric_ci95']:.1f}) at b/w = {cal['fitted_bw']:.3f} (residual {cal['residual']:+.2f} "
-              f"points); the geometric deck costs {cal['speed_up']:.2f}x the reduced-hole wall time")
+              f"(+-{cal['geometric_ci95']:.1f}) at b/w = {cal['fitted_bw']:.3f} ({how}; residual "
+              f"{cal['residual']:+.2f} points); per-level c_i rms difference at b/w = {cal['nearest_run_bw']:g}: "
+              f"{cal['nearest_run_c_i_rms_vs_geometric'] or float('nan'):.1f} points; the geometric deck costs "
+              f"{cal['speed_up']:.2f}x the reduced-hole wall time")
 
 
 def plot_scene(result, outdir):
@@ -244,16 +268,33 @@ def plot_scene(result, outdir):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     rows = result["scene"]
-    fig, ax = plt.subplots(figsize=(8, 5))
+    cal = result.get("calibration")
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw=dict(width_ratios=[3, 2]))
     for r in rows:
+        if r["setting"].startswith("reduced_hole_bw_"):
+            continue                       # drawn in the right-hand panel
         ax.errorbar(r["wall_time"], r["error"], yerr=r["difference_ci95"], fmt="o",
                     color="tab:green" if r["within_noise"] else "tab:red", capsize=3)
         ax.annotate(r["setting"], (r["wall_time"], r["error"]), fontsize=7, xytext=(4, 3),
                     textcoords="offset points")
     ax.set_xlabel("wall time per run [s]")
     ax.set_ylabel("|c - c_reference| [points], bar: 95 % CI of the difference")
-    ax.set_title(f"Paper scene, {result['scene_config']['duration']:g} s: run time against error "
-                 f"(up to {result['scene_config']['seeds']} seeds, n per setting in the JSON); green = within seed noise")
+    ax.set_title(f"Paper scene, {result['scene_config']['duration']:g} s: run time against error\n"
+                 f"(up to {result['scene_config']['seeds']} seeds; green = within the seed noise)", fontsize=10)
+    if cal:
+        by = {r["setting"]: r for r in rows}
+        pts = sorted((float(n.rsplit("_", 1)[1]), r) for n, r in by.items() if n.startswith("reduced_hole_bw_"))
+        pts = sorted(pts + [(BASE_BW, by[BASE])], key=lambda p: p[0])
+        bx.errorbar([b for b, _ in pts], [r["c"] for _, r in pts], yerr=[r["c_ci95"] for _, r in pts], fmt="o-",
+                    capsize=3, label="reduced hole, c(b/w)")
+        g = by["geometric_deck"]
+        bx.axhspan(g["c"] - g["c_ci95"], g["c"] + g["c_ci95"], color="tab:orange", alpha=0.3,
+                   label=f"geometric deck {g['c']:.1f} +- {g['c_ci95']:.1f} %")
+        bx.axvline(cal["fitted_bw"], color="k", ls=":", label=f"fit b/w = {cal['fitted_bw']:.3f}")
+        bx.set_xlabel("hole clearance b/w")
+        bx.set_ylabel("c at 15 s [%] (95 % CI)")
+        bx.set_title("Calibrating b/w to the geometric deck", fontsize=10)
+        bx.legend(fontsize=8)
     fig.tight_layout()
     path = Path(outdir) / "work_precision_scene.png"
     fig.savefig(path, dpi=110)

@@ -55,7 +55,7 @@ tsm_sim:
     solver:
       integrator: velocity_verlet  # default; position_verlet is the paper's Eq. 22
       dt: 0.0                  # 0 = automatic: t_c / dt_divisor
-      dt_divisor: 20.0
+      dt_divisor: 10.0
       skin_ratio: 0.4          # Verlet skin over the smallest radius
       gravity: 9.81            # [m/s^2]
       duration_s: 15.0         # [paper] c reaches steady state in 10-20 s [s]

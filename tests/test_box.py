@@ -119,7 +119,8 @@ def test_lattice_in_a_box_settles_without_loss():
 
 
 def test_one_and_two_threads_give_identical_states(monkeypatch):
-    """The serial pair pass (each pair once, mirrored) and the parallel full-list pass agree to the bit."""
+    """The serial pair pass (each pair once, mirrored), the parallel halved pass (each pair once, through
+    the pair buffers) and the parallel full-list pass agree to the bit."""
     import numba
 
     from tsm_sim import simulator as simmod
@@ -128,15 +129,18 @@ def test_one_and_two_threads_give_identical_states(monkeypatch):
     pts = [(-0.17 + 0.011 + 0.022 * i, -0.17 + 0.011 + 0.022 * j, 0.011 + 0.022 * k, 0.01 * i, -0.02 * j, 0.0, R)
            for k in range(4) for j in range(5) for i in range(5)]
     states = []
-    for threads in (1, 2):
+    for threads, halved in ((1, True), (2, True), (2, False)):
         monkeypatch.setattr(simmod, "PARALLEL_MIN_PARTICLES", 0 if threads > 1 else 10 ** 9)
         sim = Simulator(box_scene(pts, solver__dt=2e-5))
         sim.max_threads = threads
+        sim.halved_pairs = halved
         sim.advance(0.04)
         states.append((sim.state.pos.copy(), sim.state.vel.copy(), sim.state.omg.copy(), sim.rebuilds))
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    (p1, v1, w1, b1), (p2, v2, w2, b2) = states
-    assert b1 == b2 and np.abs(w1).max() > 0      # contacts with friction happened
-    np.testing.assert_array_equal(p1, p2)
-    np.testing.assert_array_equal(v1, v2)
-    np.testing.assert_array_equal(w1, w2)
+    p1, v1, w1, b1 = states[0]
+    assert np.abs(w1).max() > 0      # contacts with friction happened
+    for p2, v2, w2, b2 in states[1:]:
+        assert b1 == b2
+        np.testing.assert_array_equal(p1, p2)
+        np.testing.assert_array_equal(v1, v2)
+        np.testing.assert_array_equal(w1, w2)

@@ -69,7 +69,7 @@ def test_time_step_auto_and_refused():
     sc = Scene.from_file("config/paper_continuous.yaml")
     sim = Simulator(sc)
     tc = min(sim.contact_times())
-    assert sim.dt == pytest.approx(tc / 20)
+    assert sim.dt == pytest.approx(tc / 10)
     # the lightest (10 mm) pair: m* = m/2, t_c = pi / omega_d
     m = 2500 * 4 / 3 * math.pi * 0.01 ** 3
     z = -math.log(0.8) / math.sqrt(math.pi ** 2 + math.log(0.8) ** 2)

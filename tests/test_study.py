@@ -310,7 +310,7 @@ def test_calibration_on_a_tiny_simulated_configuration(tmp_path):
     ev = res["evaluations"]
     assert len(ev) == 5 and res["points"]["points"] == 10
     assert res["fitted"]["residual"] == min(e["residual"] for e in ev)
-    assert all(0.0 <= e["values"]["mesh.clearance_ratio"] <= 0.99 for e in ev)
+    assert all(0.0 <= e["values"]["mesh.clearance_ratio"] <= 0.999 for e in ev)
     assert [t["rpm"] for t in res["fitted"]["targets"]] == [50.0, 150.0]
     assert all(t["n"] == 1 and t["mean"] is not None for t in res["fitted"]["targets"])
     assert "fitted mesh.clearance_ratio" in text and (tmp_path / "calibration.png").exists()

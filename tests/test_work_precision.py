@@ -133,7 +133,7 @@ def test_scene_statistics_and_the_choice_of_defaults():
     d, dci = ws.diff_ci([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
     assert d == 0.0 and dci == pytest.approx(2.776 * math.sqrt(2 / 3), rel=1e-3)   # Welch df = 4
     pts = []
-    for name, c, wall in ((ws.REFERENCE, [50, 52, 48], 10.0), ("default", [49, 51, 50], 4.0),
+    for name, c, wall in ((ws.REFERENCE, [50, 52, 48], 10.0), (ws.BASE, [49, 51, 50], 4.0),
                           ("cheap_but_off", [30, 31, 29], 1.0), ("geometric_deck", [60, 61, 59], 6.0),
                           ("reduced_hole_bw_0.5", [70, 71, 69], 4.0), ("reduced_hole_bw_0.9", [40, 41, 39], 4.0)):
         for k, ck in enumerate(c):
@@ -141,9 +141,11 @@ def test_scene_statistics_and_the_choice_of_defaults():
                             wall_time=wall, fault=None))
     rows = ws.summarise(pts)
     by = {r["setting"]: r for r in rows}
-    assert by["default"]["within_noise"] and not by["cheap_but_off"]["within_noise"]
-    assert ws.choose_default(rows) == "default"   # the cheaper setting is off by 20 points
+    assert by[ws.BASE]["within_noise"] and not by["cheap_but_off"]["within_noise"]
+    assert ws.choose_default(rows) == ws.BASE   # the cheaper setting is off by 20 points
     cal = ws.calibrate_bw(rows)
     # c(b/w): 0.5 -> 70, 0.8 -> 50, 0.9 -> 40; the geometric deck's 60 is met at b/w = 0.65
     assert cal["fitted_bw"] == pytest.approx(0.65) and cal["residual"] == pytest.approx(0.0, abs=1e-9)
+    assert cal["interpolated"] and cal["bracket"] == [0.5, 0.8] and cal["nearest_run_bw"] in (0.5, 0.8)
+    assert cal["nearest_run_c_i_rms_vs_geometric"] == pytest.approx(10.0)   # c_i = c: |60 - 70| or |60 - 50|
     assert cal["speed_up"] == pytest.approx(1.5)

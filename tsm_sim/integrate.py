@@ -387,6 +387,96 @@ def _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, 
 
 
 @njit(cache=True, parallel=True)
+def _pair_half(n, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, prm):
+    """Parallel pair evaluation, each pair once: row i evaluates its neighbours j > i and writes the result
+    to its own slot (i, q) and the mirror (-F, e, overlap) to j's slot mate[i, q], both stamped. Every slot
+    has exactly one writer (the pair's lower index), so the threads never race; _pass_two_sums adds them up."""
+    k = prm[P_KP]
+    zeta = prm[P_ZP]
+    mu = prm[P_MUP]
+    vreg = prm[P_VREG]
+    limit = prm[P_LIMIT] > 0.5
+    rot = prm[P_ROT] > 0.5
+    for i in prange(n):
+        if st[i] >= ST_LEFT:
+            continue
+        ri = rad[i]
+        mi = mass[i]
+        xi = pos[i, 0]
+        yi = pos[i, 1]
+        zi = pos[i, 2]
+        li = lev[i]
+        fall_i = st[i] == ST_FALLING
+        for q in range(nbc[i]):
+            j = nb[i, q]
+            if j < i:
+                continue
+            dx = xi - pos[j, 0]
+            dy = yi - pos[j, 1]
+            dz = zi - pos[j, 2]
+            rs = ri + rad[j]
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 >= rs * rs or st[j] >= ST_LEFT or (lev[j] != li and not fall_i and st[j] != ST_FALLING):
+                continue
+            ok, a, b, cc, e, f, gg, dl = pair_law(
+                dx, dy, dz, d2, rs, mi, mass[j],
+                veval[i, 0] - veval[j, 0], veval[i, 1] - veval[j, 1], veval[i, 2] - veval[j, 2],
+                ri * weval[i, 0] + rad[j] * weval[j, 0], ri * weval[i, 1] + rad[j] * weval[j, 1],
+                ri * weval[i, 2] + rad[j] * weval[j, 2], k, zeta, mu, vreg, limit, rot)
+            if not ok:
+                continue
+            pbuf[i, q, 0] = a
+            pbuf[i, q, 1] = b
+            pbuf[i, q, 2] = cc
+            pbuf[i, q, 3] = e
+            pbuf[i, q, 4] = f
+            pbuf[i, q, 5] = gg
+            pbuf[i, q, 6] = dl
+            pstamp[i, q] = stamp
+            m = mate[i, q]
+            if m >= 0:
+                pbuf[j, m, 0] = -a
+                pbuf[j, m, 1] = -b
+                pbuf[j, m, 2] = -cc
+                pbuf[j, m, 3] = e
+                pbuf[j, m, 4] = f
+                pbuf[j, m, 5] = gg
+                pbuf[j, m, 6] = dl
+                pstamp[j, m] = stamp
+
+
+@njit(cache=True, parallel=True)
+def _pass_two_sums(n, integrator, pos, vel, omg, frc, trq, prev, xnew, rad, imass, inv_i, st, nbc, pbuf, pstamp,
+                   stamp, ovl, prm):
+    """Second half of the parallel pair pass: each row sums its stamped slots in list order (the same
+    values and order as the full list, so the same bits), then the closing kick or position update."""
+    h = prm[P_DT]
+    hh = 0.5 * h
+    h2 = h * h
+    g = prm[P_G]
+    rot = prm[P_ROT] > 0.5
+    vv = integrator == INTEGRATOR_VELOCITY_VERLET
+    for i in prange(n):
+        if st[i] >= ST_LEFT:
+            continue
+        fx = fy = fz = tx = ty = tz = 0.0
+        o = 0.0
+        ri = rad[i]
+        for q in range(nbc[i]):
+            if pstamp[i, q] != stamp:
+                continue
+            fx += pbuf[i, q, 0]
+            fy += pbuf[i, q, 1]
+            fz += pbuf[i, q, 2]
+            tx += ri * pbuf[i, q, 3]
+            ty += ri * pbuf[i, q, 4]
+            tz += ri * pbuf[i, q, 5]
+            o = max(o, pbuf[i, q, 6] / ri)
+        _close_step(i, vv, rot, h, hh, h2, g, fx, fy, fz, tx, ty, tz, o, pos, vel, omg, frc, trq, prev, xnew,
+                    imass, inv_i, ovl)
+
+
+@njit(cache=True, parallel=True)
 def _shift_positions(n, pos, prev, xnew, st):
     for i in prange(n):
         if st[i] >= ST_LEFT:
@@ -414,7 +504,8 @@ def _ordered_buffers(nb, nbc, n, serial, pbuf, pstamp):
 
 @njit(cache=True)
 def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, inv_i, lev, st, pid,
-              mach, geo, prm, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, stats, nb_width, serial=False):
+              mach, geo, prm, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, stats, nb_width, serial=False,
+              halved=True):
     """Advance the first ``len(rad)`` particles by up to ``nsteps`` steps of prm[P_DT] from time t0.
 
     Arrays (N = number of working particles): pos, vel, omg, frc, trq, prev (N, 3) float64 in K_g
@@ -425,7 +516,9 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
     when fewer than N free slots remain. With velocity Verlet, frc/trq hold the forces of the current
     positions on return (the next call's first half kick uses them); position Verlet recomputes them.
     serial: True when numba runs on one thread: the pair pass then evaluates each pair once, in a serial
-    sweep (_pass_two_serial); the result is the same to the last bit.
+    sweep (_pass_two_serial). Otherwise halved (the default) evaluates each pair once in parallel
+    (_pair_half, then _pass_two_sums adds each row up); halved=False evaluates each pair from both sides
+    (_pass_two, the full list, no pair buffers). All three give the same result to the last bit.
 
     Returns:
         the neighbour-list width to use next time; stats[S_*] are filled.
@@ -449,7 +542,8 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
     ref = pos.copy()
     nb, nbc = build_neighbours(pos, rad, st, n, skin, rmax, nb_width)
     # serial (numba on one thread): each pair once through the mirror slots, same bits as the parallel loop
-    mate, pbuf, pstamp = _ordered_buffers(nb, nbc, n, serial, np.empty((0, 0, 7)), np.zeros((0, 0), np.int64))
+    buffered = serial or halved
+    mate, pbuf, pstamp = _ordered_buffers(nb, nbc, n, buffered, np.empty((0, 0, 7)), np.zeros((0, 0), np.int64))
     rebuilds = 1
     cap = ev_t.shape[0]
     done = 0
@@ -480,12 +574,16 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
                     evc[i] = EV_NONE
         if moved > 0:
             nb, nbc = build_neighbours(pos, rad, st, n, skin, rmax, nb.shape[1])
-            mate, pbuf, pstamp = _ordered_buffers(nb, nbc, n, serial, pbuf, pstamp)
+            mate, pbuf, pstamp = _ordered_buffers(nb, nbc, n, buffered, pbuf, pstamp)
             ref[:, :] = pos
             rebuilds += 1
         if serial:
             _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass,
                              inv_i, lev, st, nb, nbc, mate, pbuf, pstamp, s + 1, ovl, prm)
+        elif halved:
+            _pair_half(n, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, s + 1, prm)
+            _pass_two_sums(n, integrator, pos, vel, omg, frc, trq, prev, xnew, rad, imass, inv_i, st, nbc, pbuf,
+                           pstamp, s + 1, ovl, prm)
         else:
             _pass_two(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i,
                       lev, st, nb, nbc, ovl, prm)

@@ -96,6 +96,9 @@ class Simulator:
         self.series = []
         self.faults = []
         self.max_threads = numba.config.NUMBA_NUM_THREADS
+        # on several threads: evaluate each pair once (True) or from both sides (False, no pair buffers);
+        # the same bits either way, bench.throughput --pairs measures both
+        self.halved_pairs = True
         self._nb_width = 8       # neighbour-list row width, grown by the build as needed
         self._stats = np.zeros(S_SIZE)
         self._ev_n = np.zeros(1, dtype=np.int64)
@@ -354,7 +357,7 @@ class Simulator:
         self._nb_width = run_chunk(nsteps, self.t, self.integrator, s.pos, s.vel, s.omg, s.frc, s.trq, s.prev,
                                    s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach, self.geo, self.prm,
                                    self._ev_kind, self._ev_pid, self._ev_lev, self._ev_t, self._ev_pos,
-                                   self._ev_n, self._stats, self._nb_width, threads == 1)
+                                   self._ev_n, self._stats, self._nb_width, threads == 1, self.halved_pairs)
         self.kernel_time += time.perf_counter() - t0
         self.rebuilds += int(self._stats[S_REBUILDS])
         return int(self._stats[S_STEPS])
