@@ -43,7 +43,8 @@ def run_once(scene, duration, threads):
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.paper_scene", description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=15.0)
-    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--threads", type=int, nargs="+", default=[1],
+                   help="numba thread counts to run (2 is several times slower here, see simulator.PARALLEL_MIN_PARTICLES)")
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "paper_scene.json"))
     a = p.parse_args(argv)
     jit = warm_up()

@@ -47,6 +47,7 @@ import resource
 import shutil
 import statistics
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -132,6 +133,17 @@ def run_ours(scene, steps=STEPS, threads=1):
         return _time_ours(sim, steps, threads)
     finally:
         simmod.PARALLEL_MIN_PARTICLES = old_min
+
+
+def run_ours_subprocess(threads, steps=STEPS):
+    """run_ours in a fresh interpreter (its own numba thread pool); returns its result row."""
+    code = ("import json, sys; from bench.peer_liggghts import lattice, our_scene, run_ours; "
+            "from tsm_sim.simulator import warm_up; warm_up(); scene = our_scene(lattice()); "
+            f"run_ours(scene, steps=200, threads={int(threads)}); "
+            f"print(json.dumps(run_ours(scene, steps={int(steps)}, threads={int(threads)})))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
+                         timeout=600)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def _time_ours(sim, steps, threads):
@@ -302,23 +314,27 @@ def main(argv=None):
             print(f"at rest after {a.rest_steps} steps, {c:8s}: bed top {r['bed_top_m'] * 1e3:.3f} mm, mean z "
                   f"{r['mean_z_m'] * 1e3:.3f} mm, KE {r['ke_j']:.3g} J", flush=True)
         print(f"static column of {SIDE} spheres: top at {rest['static_column_top_m'] * 1e3:.3f} mm", flush=True)
-    for th in a.threads:
-        run_ours(scene, steps=200, threads=th)      # warm caches and the allocator, not timed
+    run_ours(scene, steps=200, threads=1)           # warm caches and the allocator, not timed
     setup = {nr: liggghts_setup_cpu(a.liggghts, folders[nr], nr) for nr in a.ranks}
     # probe: each rank count twice, beside our runs, to pick LIGGGHTS' best configuration here
     # and ours on each thread count, to pick our best configuration the same way
+    # Our thread counts are probed in fresh processes: numba's TBB pool, once it has run two threads,
+    # can slow later one-thread runs of the same process by several times (measured here), so a
+    # two-thread probe in this process would spoil the timed runs that follow.
     probe = []
     for _ in range(2):
         for k in range(max(len(a.ranks), len(a.threads))):
             nr, th = a.ranks[k % len(a.ranks)], a.threads[k % len(a.threads)]
             probe.append(run_liggghts(a.liggghts, folders[nr], nr, setup_cpu=setup[nr]))
-            probe.append(run_ours(scene, threads=th))
+            probe.append(run_ours_subprocess(th))
     med_wall = lambda key, v: statistics.median(r["wall_s"] for r in probe if r.get(key) == v)  # noqa: E731
     best = min(a.ranks, key=lambda nr: med_wall("ranks", nr))
     best_th = min(a.threads, key=lambda th: med_wall("threads", th))
     print(f"probe: LIGGGHTS ranks " + ", ".join(f"{nr}: {med_wall('ranks', nr):.3f} s" for nr in a.ranks)
           + f" -> {best} rank(s); ours threads " + ", ".join(f"{th}: {med_wall('threads', th):.3f} s"
                                                           for th in a.threads) + f" -> {best_th}", flush=True)
+    if best_th != 1:
+        run_ours(scene, steps=200, threads=best_th)
     runs = []
     for rep in range(a.reps):
         pair = [run_ours(scene, threads=best_th),

@@ -19,14 +19,20 @@ def test_tables_put_the_paper_values_beside_the_measured_ones(tmp_path, capsys):
     (d / "results.json").write_text(json.dumps(res))
     (d / "c_t.png").write_bytes(b"png")
     out = tmp_path / "out"
+    doc = tmp_path / "report.md"
+    doc.write_text(f"intro\n{pc.BEGIN}\nold\n{pc.END}\noutro\n")
     assert pc.main(["--studies", str(tmp_path / "studies"), "--out", str(out),
-                    "--json", str(tmp_path / "pc.json")]) == 0
+                    "--json", str(tmp_path / "pc.json"), "--doc", str(doc)]) == 0
     text = (out / "tables.md").read_text()
     assert "| machine.speed_rpm=1.0 | 3 | 30.0 +- 2.0 | 40 |" in text       # the paper's 40 % at 1 rpm
     assert "| machine.speed_rpm=30.0 | 3 | 45.0 +- 2.0 | - |" in text      # no stated value at 30 rpm
     assert "| machine.speed_rpm=50.0 | 3 | 60.0 +- 2.0 | 78 |" in text
     assert "Not run yet: paper-fig12, paper-fig13, paper-fig14, paper-fig16." in text
-    assert (out / "paper-fig11_c_t.png").read_bytes() == b"png"
+    assert (out / "paper-fig11_c_t.png").read_bytes() == b"png" and (out / "paper-fig11_vs_paper.png").exists()
+    report = doc.read_text()
+    assert report.startswith("intro\n") and report.endswith(f"{pc.END}\noutro\n") and "old" not in report
+    assert "| machine.speed_rpm=50.0 | 3 | 60.0 +- 2.0 | 78 |" in report
+    assert "](out/paper-fig11_vs_paper.png)" in report          # image links relative to the report
     data = json.loads((tmp_path / "pc.json").read_text())
     assert [r["paper_c"] for r in data["presets"]["paper-fig11"]["rows"]] == [40.0, None, 78.0]
     capsys.readouterr()

@@ -143,9 +143,10 @@ def test_nan_stops_the_run():
 
 
 def test_runaway_overlap_stops_the_run():
-    # a soft wall (k = 20 N/m) cannot stop a 10 mm glass sphere at 2 m/s within half a radius
+    # a soft wall (k = 20 N/m) cannot stop a 10 mm glass sphere at 2 m/s within half a radius; the step
+    # is t_c/40 so that one step's travel (1.8 mm) is well below the half radius it must be caught at
     sc = still_machine([(0.0, 0.0, 0.10, 0.0, 0.0, -2.0, 0.01)], contact__wall__stiffness=20.0,
-                       contact__particle__stiffness=20.0, solver__gravity=0.0)
+                       contact__particle__stiffness=20.0, solver__gravity=0.0, solver__dt_divisor=40.0)
     sim = Simulator(sc)
     f = _fault(sim, 0.2)
     assert f.info["kind"] == "overlap" and f.info["pid"] == 0 and "of its radius" in f.info["detail"]

@@ -7,6 +7,7 @@ lost particles), drops particles that have left and checks the particle invarian
 Live changes (``set_param``) go through the same Scene validation as the scene file.
 """
 import math
+import os
 import time
 
 import numba
@@ -27,11 +28,14 @@ from .state import ParticleState
 
 FEED_RETRY_S = 1e-3      # a delayed insertion is retried this much later [s]
 MAX_CHUNK_STEPS = 5000   # keeps progress and events responsive
-# Below this many particles the kernels run on one thread: each step crosses two parallel regions, and
-# at the paper scene's ~1,300 particles their barriers eat the gain (bench.paper_scene, 15 s simulated:
-# 38.7 / 41.9 s wall on one thread, 38.1 / 48.0 s on two, in two runs), while on a loaded machine every barrier waits
-# for a time slice and two threads ran 5-15 times slower. Results are identical either way.
-PARALLEL_MIN_PARTICLES = 4000
+# Below this many particles the kernels run on one thread. Each step crosses three parallel regions,
+# and on this 2-core machine their barriers cost more than the second core gives at every size measured
+# (bench.throughput, box scene, M particle-steps/s at N = 1k / 3.5k / 10k / 30k / 100k: one thread
+# 23.6 / 27.1 / 25.6 / 27.2 / 24.2, two threads with numba's default TBB layer 0.34 / 4.1 / 14.6 / 21.0 /
+# 14.4; with NUMBA_THREADING_LAYER=omp two threads only equal one: 19.0 / 23.9 against 18.7 / 24.1 at
+# 3.5k / 100k, load 1.7). So the default is one thread always; on a machine with more cores set
+# TSM_PARALLEL_MIN_PARTICLES (e.g. 20000) after measuring there. Results are identical either way.
+PARALLEL_MIN_PARTICLES = int(os.environ.get("TSM_PARALLEL_MIN_PARTICLES", 10 ** 9))
 
 
 FAULT_OVERLAP_RATIO = 0.5   # an overlap beyond half a radius is a numerical fault, not a contact
