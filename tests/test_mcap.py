@@ -330,7 +330,9 @@ def _recorder_and_publishers(context, path, *topics_args):
 
     proc = start("tsm_monitor.record", "--out", str(path), "--topics", *topics_args)
     node = Node(f"tsm_test_load_{len(topics_args)}", context=context)
-    pubs = [node.create_publisher(PointCloud2, LOAD_TOPIC, QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))]
+    # a reliable keep-last publisher overwrites samples the reader has not acknowledged once its history is
+    # full, whoever the reader is: depth 100 (3.3 s at 30 Hz) so that what is measured is the recorder
+    pubs = [node.create_publisher(PointCloud2, LOAD_TOPIC, QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))]
     if tm.TOPIC_PARTICLES in topics_args:
         pubs.append(node.create_publisher(PointCloud2, tm.TOPIC_PARTICLES, tm.qos_profile(tm.TOPIC_PARTICLES)))
     t_end = time.monotonic() + 60.0

@@ -41,8 +41,10 @@ def spin_until(ex, pred, timeout, what):
 
 def test_monitor_live_against_the_sim_node(tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_DOMAIN_ID=str(DOMAIN_ID))   # other modules set theirs
+    # wall-clock pace: /tsm/level_counts is latched with depth 1, so a node running as fast as possible
+    # can publish faster than this single executor takes them in, and the monitor would see only some
     proc = subprocess.Popen([sys.executable, "-m", "tsm_sim.cli", "node", "--duration", "3.0", "--start-paused",
-                             "--ros-args", "-p", "solver.real_time_factor:=0.0"], env=env,
+                             "--ros-args", "-p", "solver.real_time_factor:=1.0"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=DOMAIN_ID)
