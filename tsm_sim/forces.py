@@ -347,6 +347,29 @@ def pair_law(dx, dy, dz, d2, rs, mi, mj, vx, vy, vz, ax, ay, az, k, zeta, mu, vr
 
 
 @njit(cache=True, inline="always")
+def neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, vel, omg, rad, mass, lev, st, k, zeta, mu,
+                      vreg, limit, rot):
+    """The contact of neighbour j on particle i (centre xi, yi, zi [m], radius ri, mass mi, level li,
+    fall_i: i is passing a deck; vel, omg the velocities the forces are evaluated with), as
+    :func:`pair_law` returns it; ok is False when they do not touch, j has left, or a deck lies between
+    them (different levels and neither is passing a deck).
+
+    Most list entries are within the skin but not touching, so the distance is tested first.
+    """
+    dx = xi - pos[j, 0]
+    dy = yi - pos[j, 1]
+    dz = zi - pos[j, 2]
+    rs = ri + rad[j]
+    d2 = dx * dx + dy * dy + dz * dz
+    if d2 >= rs * rs or st[j] >= ST_LEFT or (lev[j] != li and not fall_i and st[j] != ST_FALLING):
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    return pair_law(dx, dy, dz, d2, rs, mi, mass[j],
+                    vel[i, 0] - vel[j, 0], vel[i, 1] - vel[j, 1], vel[i, 2] - vel[j, 2],
+                    ri * omg[i, 0] + rad[j] * omg[j, 0], ri * omg[i, 1] + rad[j] * omg[j, 1],
+                    ri * omg[i, 2] + rad[j] * omg[j, 2], k, zeta, mu, vreg, limit, rot)
+
+
+@njit(cache=True, inline="always")
 def pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm):
     """Sum of the contact forces and torques of all neighbours on particle i (K_g), full list.
 
@@ -371,19 +394,8 @@ def pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm):
     li = lev[i]
     fall_i = st[i] == ST_FALLING
     for q in range(nbc[i]):
-        j = nb[i, q]
-        # most list entries are within the skin but not touching: test the distance first
-        dx = xi - pos[j, 0]
-        dy = yi - pos[j, 1]
-        dz = zi - pos[j, 2]
-        rs = ri + rad[j]
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 >= rs * rs or st[j] >= ST_LEFT or (lev[j] != li and not fall_i and st[j] != ST_FALLING):
-            continue
-        ok, a, b, cc, e, f, g, dl = pair_law(dx, dy, dz, d2, rs, mi, mass[j],
-                                             vel[i, 0] - vel[j, 0], vel[i, 1] - vel[j, 1], vel[i, 2] - vel[j, 2],
-                                             ri * omg[i, 0] + rad[j] * omg[j, 0], ri * omg[i, 1] + rad[j] * omg[j, 1],
-                                             ri * omg[i, 2] + rad[j] * omg[j, 2], k, zeta, mu, vreg, limit, rot)
+        ok, a, b, cc, e, f, g, dl = neighbour_contact(i, nb[i, q], xi, yi, zi, ri, mi, li, fall_i, pos, vel, omg,
+                                                      rad, mass, lev, st, k, zeta, mu, vreg, limit, rot)
         if not ok:
             continue
         fx += a

@@ -23,7 +23,7 @@ import numpy as np
 from numba import njit, prange
 
 from .forces import (P_DT, P_G, P_KP, P_LIMIT, P_MUP, P_RMAX, P_ROT, P_SKIN, P_VREG, P_ZP, machine_contact,
-                     pair_force_on, pair_law)
+                     neighbour_contact, pair_force_on, pair_law)
 from .geometry import EV_LOST_NAN, EV_NONE, ST_FALLING, ST_LEFT, ST_LOST
 from .kinematics import machine_at
 from .neighbours import build_neighbours, mirror_slots
@@ -411,18 +411,8 @@ def _pair_half(n, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, ps
             j = nb[i, q]
             if j < i:
                 continue
-            dx = xi - pos[j, 0]
-            dy = yi - pos[j, 1]
-            dz = zi - pos[j, 2]
-            rs = ri + rad[j]
-            d2 = dx * dx + dy * dy + dz * dz
-            if d2 >= rs * rs or st[j] >= ST_LEFT or (lev[j] != li and not fall_i and st[j] != ST_FALLING):
-                continue
-            ok, a, b, cc, e, f, gg, dl = pair_law(
-                dx, dy, dz, d2, rs, mi, mass[j],
-                veval[i, 0] - veval[j, 0], veval[i, 1] - veval[j, 1], veval[i, 2] - veval[j, 2],
-                ri * weval[i, 0] + rad[j] * weval[j, 0], ri * weval[i, 1] + rad[j] * weval[j, 1],
-                ri * weval[i, 2] + rad[j] * weval[j, 2], k, zeta, mu, vreg, limit, rot)
+            ok, a, b, cc, e, f, gg, dl = neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, veval, weval,
+                                                           rad, mass, lev, st, k, zeta, mu, vreg, limit, rot)
             if not ok:
                 continue
             pbuf[i, q, 0] = a
