@@ -2,8 +2,8 @@
 
 Recordings are read back with mcap's own readers and mcap-ros2-support's decoder (an implementation
 independent of the recorder). The sim node, tsm-record and tsm-replay run in their own processes (real
-cross-process discovery); every test process gets its own ROS_DOMAIN_ID from its pid (30..119, clear of
-test_node's 120..219) and discovery stays on this host.
+cross-process discovery); every test module gets a ROS_DOMAIN_ID no other process holds (tests/ros_domain.py) and
+discovery stays on this host.
 """
 import json
 import math
@@ -18,7 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-DOMAIN_ID = 30 + os.getpid() % 90
+from tests import ros_domain
+
+DOMAIN_ID = ros_domain.allocate(__name__)
 os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 

@@ -12,7 +12,9 @@ import time
 import numpy as np
 import pytest
 
-DOMAIN_ID = 10 + os.getpid() % 9   # 10..18: test_node uses 120..219, test_node_inprocess 20..119
+from tests import ros_domain
+
+DOMAIN_ID = ros_domain.allocate(__name__)
 os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 rclpy = pytest.importorskip("rclpy")

@@ -1,8 +1,8 @@
 """Tests of the ROS 2 node tsm_sim: the node runs in its own process (real cross-process discovery) and
 is driven from this one through the same services that ``ros2 param set`` and ``ros2 service call`` use.
 
-Every test process gets its own ROS_DOMAIN_ID (from its pid) and discovery stays on this host, so
-parallel runs never hear each other.
+Every test module gets a ROS_DOMAIN_ID no other process holds (tests/ros_domain.py) and discovery stays
+on this host, so parallel runs never hear each other.
 """
 import math
 import os
@@ -15,7 +15,9 @@ import time
 import numpy as np
 import pytest
 
-DOMAIN_ID = 120 + os.getpid() % 100
+from tests import ros_domain
+
+DOMAIN_ID = ros_domain.allocate(__name__)
 os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 

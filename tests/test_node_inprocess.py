@@ -7,7 +7,9 @@ import os
 import numpy as np
 import pytest
 
-DOMAIN_ID = 20 + os.getpid() % 90   # 20..109: test_monitor uses 10..18, test_node 120..219
+from tests import ros_domain
+
+DOMAIN_ID = ros_domain.allocate(__name__)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 rclpy = pytest.importorskip("rclpy")
 

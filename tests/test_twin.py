@@ -9,8 +9,10 @@ from pathlib import Path
 
 import pytest
 
+from tests import ros_domain
+
 ROOT = Path(__file__).resolve().parents[1]
-DOMAIN_ID = 110 + os.getpid() % 9   # 110..118: the other ROS test modules use other ranges
+DOMAIN_ID = ros_domain.allocate(__name__)
 
 
 def test_twin_writes_the_three_files_and_the_table(tmp_path):
