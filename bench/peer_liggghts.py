@@ -9,9 +9,10 @@ particle-wall, restitution 0.8, Coulomb friction mu = 0.5, time step 2e-5 s, 5,7
 lattice falls onto the floor and the columns compress), Verlet skin 4 mm in both.
 
 Ours runs through the normal engine (Simulator, geometry.shape = box, the same neighbour list, pair
-forces, integrator and time loop as the screening machine), on 1 and 2 numba threads in the probe, the
-faster used for the timed repetitions (2 threads: each pair evaluated once in parallel, through the pair
-buffers of integrate._pair_half). LIGGGHTS runs ``pair_style gran model hooke/stiffness tangential
+forces, integrator and time loop as the screening machine). The probe tries 1 and 2 numba threads and a
+team of 2 threads (tsm_sim.team: OS threads that stay in compiled code for the whole call and meet at spin
+barriers; each pair evaluated once), each in a fresh process; the fastest is used for the timed
+repetitions. LIGGGHTS runs ``pair_style gran model hooke/stiffness tangential
 no_history``, five ``fix wall/gran ... primitive`` planes and ``fix nve/sphere``, on 1 and 2 MPI ranks in a
 probe; the faster rank count is used for the timed repetitions. The two codes alternate in every
 repetition (the machine is shared, so only ratios taken side by side mean much), and the load average is
@@ -122,31 +123,38 @@ def static_column_top(side=SIDE, r=R, density=DENSITY, k=K, g=G):
     return 2 * r * side - sum(n * m * g / k for n in range(1, side + 1))
 
 
-def run_ours(scene, steps=STEPS, threads=1):
-    """One timed run of our engine on ``threads`` numba threads; returns a result row."""
+def run_ours(scene, steps=STEPS, threads=1, team=1):
+    """One timed run of our engine on ``threads`` numba threads, or on a thread team of ``team`` > 1
+    (tsm_sim.team, numba on one thread); returns a result row."""
     from tsm_sim import simulator as simmod
     sim = Simulator(scene)
     old_min = simmod.PARALLEL_MIN_PARTICLES
     simmod.PARALLEL_MIN_PARTICLES = 0 if threads > 1 else 10 ** 12
     sim.max_threads = threads
+    sim.team_threads = team
     try:
-        return _time_ours(sim, steps, threads)
+        return _time_ours(sim, steps, threads, team)
     finally:
         simmod.PARALLEL_MIN_PARTICLES = old_min
 
 
-def run_ours_subprocess(threads, steps=STEPS):
+def config_name(threads, team):
+    return f"team={team}" if team > 1 else f"threads={threads}"
+
+
+def run_ours_subprocess(threads, steps=STEPS, team=1):
     """run_ours in a fresh interpreter (its own numba thread pool); returns its result row."""
+    kw = f"threads={int(threads)}, team={int(team)}"
     code = ("import json, sys; from bench.peer_liggghts import lattice, our_scene, run_ours; "
             "from tsm_sim.simulator import warm_up; warm_up(); scene = our_scene(lattice()); "
-            f"run_ours(scene, steps=200, threads={int(threads)}); "
-            f"print(json.dumps(run_ours(scene, steps={int(steps)}, threads={int(threads)})))")
+            f"run_ours(scene, steps=200, {kw}); "
+            f"print(json.dumps(run_ours(scene, steps={int(steps)}, {kw})))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
                          timeout=600)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _time_ours(sim, steps, threads):
+def _time_ours(sim, steps, threads, team=1):
     load = os.getloadavg()[0]
     c0 = time.process_time()
     t0 = time.perf_counter()
@@ -156,7 +164,7 @@ def _time_ours(sim, steps, threads):
     s = sim.state
     n = len(s)
     return dict(code="ours", wall_s=wall, cpu_s=cpu, steps=sim.steps, n=n,
-                threads=threads,
+                threads=threads, team=team, config=config_name(threads, team),
                 particle_steps_per_s=sim.particle_steps / wall, particle_steps_per_cpu_s=sim.particle_steps / cpu,
                 neighbour_builds=sim.rebuilds, lost=sim.counter.lost,
                 load_before=load, load_after=os.getloadavg()[0],
@@ -285,6 +293,8 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=5, help="timed repetitions of each code, alternating")
     p.add_argument("--ranks", type=int, nargs="+", default=[1, 2], help="LIGGGHTS MPI ranks to probe")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="our numba thread counts to probe")
+    p.add_argument("--team", type=int, nargs="*", default=[2],
+                   help="our thread-team sizes to probe (tsm_sim.team; numba itself on one thread)")
     p.add_argument("--liggghts", default=shutil.which("liggghts") or "liggghts")
     p.add_argument("--rest-steps", type=int, default=25000,
                    help="steps of the untimed run to rest that compares the settled beds (0: skip)")
@@ -321,23 +331,25 @@ def main(argv=None):
     # Our thread counts are probed in fresh processes: numba's TBB pool, once it has run two threads,
     # can slow later one-thread runs of the same process by several times (measured here), so a
     # two-thread probe in this process would spoil the timed runs that follow.
+    configs = [(th, 1) for th in a.threads] + [(1, tm) for tm in a.team if tm > 1]
     probe = []
     for _ in range(2):
-        for k in range(max(len(a.ranks), len(a.threads))):
-            nr, th = a.ranks[k % len(a.ranks)], a.threads[k % len(a.threads)]
+        for k in range(max(len(a.ranks), len(configs))):
+            nr, (th, tm) = a.ranks[k % len(a.ranks)], configs[k % len(configs)]
             probe.append(run_liggghts(a.liggghts, folders[nr], nr, setup_cpu=setup[nr]))
-            probe.append(run_ours_subprocess(th))
+            probe.append(run_ours_subprocess(th, team=tm))
     med_wall = lambda key, v: statistics.median(r["wall_s"] for r in probe if r.get(key) == v)  # noqa: E731
     best = min(a.ranks, key=lambda nr: med_wall("ranks", nr))
-    best_th = min(a.threads, key=lambda th: med_wall("threads", th))
+    best_th, best_tm = min(configs, key=lambda c: med_wall("config", config_name(*c)))
     print(f"probe: LIGGGHTS ranks " + ", ".join(f"{nr}: {med_wall('ranks', nr):.3f} s" for nr in a.ranks)
-          + f" -> {best} rank(s); ours threads " + ", ".join(f"{th}: {med_wall('threads', th):.3f} s"
-                                                          for th in a.threads) + f" -> {best_th}", flush=True)
-    if best_th != 1:
-        run_ours(scene, steps=200, threads=best_th)
+          + f" -> {best} rank(s); ours " + ", ".join(f"{config_name(*c)}: {med_wall('config', config_name(*c)):.3f} s"
+                                                     for c in configs)
+          + f" -> {config_name(best_th, best_tm)}", flush=True)
+    if (best_th, best_tm) != (1, 1):
+        run_ours(scene, steps=200, threads=best_th, team=best_tm)
     runs = []
     for rep in range(a.reps):
-        pair = [run_ours(scene, threads=best_th),
+        pair = [run_ours(scene, threads=best_th, team=best_tm),
                 run_liggghts(a.liggghts, folders[best], best, setup_cpu=setup[best])]
         if rep % 2:
             pair.reverse()      # alternate which code goes first
@@ -364,7 +376,11 @@ def main(argv=None):
                liggghts_particle_steps_per_cpu_s=med(lig, "particle_steps_per_cpu_s"),
                ratio_cpu=med(ours, "particle_steps_per_cpu_s") / med(lig, "particle_steps_per_cpu_s"),
                liggghts_setup_cpu_s=setup, liggghts_command=" ".join(liggghts_command(a.liggghts, best)),
-               liggghts_ranks=best, ours_threads=best_th,
+               liggghts_ranks=best, ours_threads=best_th, ours_team=best_tm,
+               ours_config=config_name(best_th, best_tm),
+               probe_median_wall_s={**{f"liggghts ranks={nr}": med_wall("ranks", nr) for nr in a.ranks},
+                                    **{f"ours {config_name(*c)}": med_wall("config", config_name(*c))
+                                       for c in configs}},
                settle=settle, rest=rest, liggghts_coefficients=liggghts_coefficients(),
                scene=dict(radius_m=R, density=DENSITY, lattice=[SIDE] * 3, spacing_m=SPACING, offset_m=OFFSET,
                           box_m=list(BOX), stiffness=K, restitution=E, friction=MU, skin_m=SKIN, gravity=G),

@@ -1,6 +1,6 @@
 """Throughput and peak memory against particle count: the settling box of bench.peer_liggghts, scaled.
 
-    python -m bench.throughput [--json PATH] [--png PATH] [--n 1000 3500 ...] [--threads T] [--steps S]
+    python -m bench.throughput [--json PATH] [--png PATH] [--n 1000 3500 ...] [--threads T] [--team T] [--steps S]
 
 For each N the spheres (r = 10 mm, same contact law, dt = 2e-5 s) start on the simple cubic lattice of
 spacing 22 mm, 15 layers high as in the peer scene, with a square footprint of ceil(sqrt(N / 15)) points
@@ -41,7 +41,7 @@ def box_for(n, layers=LAYERS):
     return (side, side, nz), (length, length, BOX[2])
 
 
-def run_child(n, threads, settle, steps):
+def run_child(n, threads, settle, steps, team=1):
     """Measure one N in this process; returns the row (prints nothing else)."""
     import numba
 
@@ -58,6 +58,7 @@ def run_child(n, threads, settle, steps):
     setup = time.perf_counter() - t0
     simmod.PARALLEL_MIN_PARTICLES = 0 if threads > 1 else 10 ** 12
     sim.max_threads = threads
+    sim.team_threads = team
     sim.advance(settle)
     ps0, st0 = sim.particle_steps, sim.steps
     load = os.getloadavg()[0]
@@ -72,7 +73,7 @@ def run_child(n, threads, settle, steps):
     done = sim.steps - st0
     s = sim.state
     rate = statistics.median(blocks)
-    return dict(n=len(s), threads=threads, lattice=list(shape), box_m=list(box), steps=done, cpu_s=cpu,
+    return dict(n=len(s), threads=threads, team=team, lattice=list(shape), box_m=list(box), steps=done, cpu_s=cpu,
                 particle_steps_per_s=rate, particle_steps_per_s_blocks=blocks,
                 particle_steps_per_cpu_s=(sim.particle_steps - ps0) / cpu, ns_per_particle_step=1e9 / rate,
                 peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -98,8 +99,9 @@ def plot(rows, path):
     ax2.plot(n, [r["peak_rss_mb"] for r in rows], "s--", color="C3", label="peak RSS")
     ax2.set_ylabel("peak RSS [MB]", color="C3")
     ax2.set_ylim(bottom=0)
-    th = rows[0]["threads"]
-    ax.set_title(f"settling box, dt = 2e-5 s, {th} thread{'s' if th > 1 else ''}")
+    th, tm = rows[0]["threads"], rows[0].get("team", 1)
+    who = f"a team of {tm} threads" if tm > 1 else f"{th} thread{'s' if th > 1 else ''}"
+    ax.set_title(f"settling box, dt = 2e-5 s, {who}")
     ax.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -111,17 +113,19 @@ def main(argv=None):
     p.add_argument("--png", default=None, help="plot path (default: the JSON path with .png)")
     p.add_argument("--n", type=int, nargs="+", default=SIZES)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--team", type=int, default=1, help="thread-team size (tsm_sim.team); 1: no team")
     p.add_argument("--settle", type=float, default=0.05, help="untimed settling before the timed steps [s]")
     p.add_argument("--steps", type=int, default=500, help="timed steps per N")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child is not None:
-        print(json.dumps(run_child(a.child, a.threads, a.settle, a.steps)))
+        print(json.dumps(run_child(a.child, a.threads, a.settle, a.steps, a.team)))
         return
     rows = []
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [v for v in [os.environ.get("PYTHONPATH")] if v]))
     for n in a.n:
         cmd = [sys.executable, "-m", "bench.throughput", "--child", str(n), "--threads", str(a.threads),
+               "--team", str(a.team),
                "--settle", str(a.settle), "--steps", str(a.steps)]
         out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
         if out.returncode != 0:

@@ -100,6 +100,107 @@ def _machine_pass_one(i, pos, vv, ww, rad, mass, lev, st, r, A, rd, Ad, wl, stil
     return gx, gy, gz, hx, hy, hz, kk, s, ev, ovl, x, y, z
 
 
+@njit(cache=True, inline="always")
+def _pass_one_at(i, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass, inv_i, lev, st, ref,
+                 evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm):
+    """Pass one for active particle i; returns (1 if it flagged an event, 1 if it moved past skin/2).
+
+    (At most 30 arguments: Python compiles a longer call as f(*args), which numba cannot inline.)
+    """
+    h = prm[P_DT]
+    hh = 0.5 * h
+    g = prm[P_G]
+    rot = prm[P_ROT] > 0.5
+    vv = integrator == INTEGRATOR_VELOCITY_VERLET
+    half2 = 0.25 * prm[P_SKIN] * prm[P_SKIN]
+    moved = 0
+    if vv:
+        im = imass[i]
+        ax = frc[i, 0] * im
+        ay = frc[i, 1] * im
+        az = frc[i, 2] * im - g
+        ux = vel[i, 0] + hh * ax
+        uy = vel[i, 1] + hh * ay
+        uz = vel[i, 2] + hh * az
+        vel[i, 0] = ux
+        vel[i, 1] = uy
+        vel[i, 2] = uz
+        px = pos[i, 0] + h * ux
+        py = pos[i, 1] + h * uy
+        pz = pos[i, 2] + h * uz
+        pos[i, 0] = px
+        pos[i, 1] = py
+        pos[i, 2] = pz
+        ex = ux + hh * ax
+        ey = uy + hh * ay
+        ez = uz + hh * az
+        if rot:
+            ii = inv_i[i]
+            bx = trq[i, 0] * ii
+            by = trq[i, 1] * ii
+            bz = trq[i, 2] * ii
+            ox = omg[i, 0] + hh * bx
+            oy = omg[i, 1] + hh * by
+            oz = omg[i, 2] + hh * bz
+            omg[i, 0] = ox
+            omg[i, 1] = oy
+            omg[i, 2] = oz
+            wx = ox + hh * bx
+            wy = oy + hh * by
+            wz = oz + hh * bz
+        else:
+            wx = wy = wz = 0.0
+    else:
+        px = pos[i, 0]
+        py = pos[i, 1]
+        pz = pos[i, 2]
+        ex = (px - prev[i, 0]) / h
+        ey = (py - prev[i, 1]) / h
+        ez = (pz - prev[i, 2]) / h
+        if rot:
+            wx = omg[i, 0]
+            wy = omg[i, 1]
+            wz = omg[i, 2]
+        else:
+            wx = wy = wz = 0.0
+    veval[i, 0] = ex
+    veval[i, 1] = ey
+    veval[i, 2] = ez
+    weval[i, 0] = wx
+    weval[i, 1] = wy
+    weval[i, 2] = wz
+    dx = px - ref[i, 0]
+    dy = py - ref[i, 1]
+    dz = pz - ref[i, 2]
+    if dx * dx + dy * dy + dz * dz > half2:
+        moved += 1
+    fin = (math.isfinite(px) & math.isfinite(py) & math.isfinite(pz) & math.isfinite(ex) & math.isfinite(ey)
+           & math.isfinite(ez) & math.isfinite(wx) & math.isfinite(wy) & math.isfinite(wz))
+    if not fin:
+        st[i] = ST_LOST
+        evc[i] = EV_LOST_NAN
+        return 1, moved
+    gx, gy, gz, hx, hy, hz, kk, s, ev, o, x, y, z = _machine_pass_one(
+        i, pos, veval, weval, rad, mass, lev, st, r, A, rd, Ad, wl, still, geo, prm)
+    frc[i, 0] = gx
+    frc[i, 1] = gy
+    frc[i, 2] = gz
+    trq[i, 0] = hx
+    trq[i, 1] = hy
+    trq[i, 2] = hz
+    lev[i] = kk
+    st[i] = s
+    if o > ovl[i]:
+        ovl[i] = o
+    if ev != EV_NONE:
+        evc[i] = ev
+        evx[i, 0] = x
+        evx[i, 1] = y
+        evx[i, 2] = z
+        return 1, moved
+    return 0, moved
+
+
 @njit(cache=True, parallel=True)
 def _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass, inv_i, lev, st,
               ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm):
@@ -108,102 +209,15 @@ def _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, m
     imass = 1 / mass (N,) [1/kg]. The arithmetic is written out per component, in the same order as the
     per-dimension loops it replaced, so results are unchanged to the last bit.
     """
-    h = prm[P_DT]
-    hh = 0.5 * h
-    g = prm[P_G]
-    rot = prm[P_ROT] > 0.5
-    vv = integrator == INTEGRATOR_VELOCITY_VERLET
-    half2 = 0.25 * prm[P_SKIN] * prm[P_SKIN]
     nev = 0
     moved = 0
     for i in prange(n):
         if st[i] >= ST_LEFT:
             continue
-        if vv:
-            im = imass[i]
-            ax = frc[i, 0] * im
-            ay = frc[i, 1] * im
-            az = frc[i, 2] * im - g
-            ux = vel[i, 0] + hh * ax
-            uy = vel[i, 1] + hh * ay
-            uz = vel[i, 2] + hh * az
-            vel[i, 0] = ux
-            vel[i, 1] = uy
-            vel[i, 2] = uz
-            px = pos[i, 0] + h * ux
-            py = pos[i, 1] + h * uy
-            pz = pos[i, 2] + h * uz
-            pos[i, 0] = px
-            pos[i, 1] = py
-            pos[i, 2] = pz
-            ex = ux + hh * ax
-            ey = uy + hh * ay
-            ez = uz + hh * az
-            if rot:
-                ii = inv_i[i]
-                bx = trq[i, 0] * ii
-                by = trq[i, 1] * ii
-                bz = trq[i, 2] * ii
-                ox = omg[i, 0] + hh * bx
-                oy = omg[i, 1] + hh * by
-                oz = omg[i, 2] + hh * bz
-                omg[i, 0] = ox
-                omg[i, 1] = oy
-                omg[i, 2] = oz
-                wx = ox + hh * bx
-                wy = oy + hh * by
-                wz = oz + hh * bz
-            else:
-                wx = wy = wz = 0.0
-        else:
-            px = pos[i, 0]
-            py = pos[i, 1]
-            pz = pos[i, 2]
-            ex = (px - prev[i, 0]) / h
-            ey = (py - prev[i, 1]) / h
-            ez = (pz - prev[i, 2]) / h
-            if rot:
-                wx = omg[i, 0]
-                wy = omg[i, 1]
-                wz = omg[i, 2]
-            else:
-                wx = wy = wz = 0.0
-        veval[i, 0] = ex
-        veval[i, 1] = ey
-        veval[i, 2] = ez
-        weval[i, 0] = wx
-        weval[i, 1] = wy
-        weval[i, 2] = wz
-        dx = px - ref[i, 0]
-        dy = py - ref[i, 1]
-        dz = pz - ref[i, 2]
-        if dx * dx + dy * dy + dz * dz > half2:
-            moved += 1
-        fin = (math.isfinite(px) & math.isfinite(py) & math.isfinite(pz) & math.isfinite(ex) & math.isfinite(ey)
-               & math.isfinite(ez) & math.isfinite(wx) & math.isfinite(wy) & math.isfinite(wz))
-        if not fin:
-            st[i] = ST_LOST
-            evc[i] = EV_LOST_NAN
-            nev += 1
-            continue
-        gx, gy, gz, hx, hy, hz, kk, s, ev, o, x, y, z = _machine_pass_one(
-            i, pos, veval, weval, rad, mass, lev, st, r, A, rd, Ad, wl, still, geo, prm)
-        frc[i, 0] = gx
-        frc[i, 1] = gy
-        frc[i, 2] = gz
-        trq[i, 0] = hx
-        trq[i, 1] = hy
-        trq[i, 2] = hz
-        lev[i] = kk
-        st[i] = s
-        if o > ovl[i]:
-            ovl[i] = o
-        if ev != EV_NONE:
-            evc[i] = ev
-            evx[i, 0] = x
-            evx[i, 1] = y
-            evx[i, 2] = z
-            nev += 1
+        a, b = _pass_one_at(i, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass, inv_i, lev,
+                            st, ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm)
+        nev += a
+        moved += b
     return nev, moved
 
 
@@ -386,6 +400,45 @@ def _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, 
                     omg[i, d] += h * trq[i, d] * inv_i[i]
 
 
+@njit(cache=True, inline="always")
+def _pair_half_row(i, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, zeta, mu, vreg,
+                   limit, rot):
+    """Row i of _pair_half: its neighbours j > i, each result to slot (i, q) and the mirror to j's slot."""
+    ri = rad[i]
+    mi = mass[i]
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    li = lev[i]
+    fall_i = st[i] == ST_FALLING
+    for q in range(nbc[i]):
+        j = nb[i, q]
+        if j < i:
+            continue
+        ok, a, b, cc, e, f, gg, dl = neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, veval, weval,
+                                                       rad, mass, lev, st, k, zeta, mu, vreg, limit, rot)
+        if not ok:
+            continue
+        pbuf[i, q, 0] = a
+        pbuf[i, q, 1] = b
+        pbuf[i, q, 2] = cc
+        pbuf[i, q, 3] = e
+        pbuf[i, q, 4] = f
+        pbuf[i, q, 5] = gg
+        pbuf[i, q, 6] = dl
+        pstamp[i, q] = stamp
+        m = mate[i, q]
+        if m >= 0:
+            pbuf[j, m, 0] = -a
+            pbuf[j, m, 1] = -b
+            pbuf[j, m, 2] = -cc
+            pbuf[j, m, 3] = e
+            pbuf[j, m, 4] = f
+            pbuf[j, m, 5] = gg
+            pbuf[j, m, 6] = dl
+            pstamp[j, m] = stamp
+
+
 @njit(cache=True, parallel=True)
 def _pair_half(n, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, prm):
     """Parallel pair evaluation, each pair once: row i evaluates its neighbours j > i and writes the result
@@ -400,39 +453,29 @@ def _pair_half(n, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, ps
     for i in prange(n):
         if st[i] >= ST_LEFT:
             continue
-        ri = rad[i]
-        mi = mass[i]
-        xi = pos[i, 0]
-        yi = pos[i, 1]
-        zi = pos[i, 2]
-        li = lev[i]
-        fall_i = st[i] == ST_FALLING
-        for q in range(nbc[i]):
-            j = nb[i, q]
-            if j < i:
-                continue
-            ok, a, b, cc, e, f, gg, dl = neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, veval, weval,
-                                                           rad, mass, lev, st, k, zeta, mu, vreg, limit, rot)
-            if not ok:
-                continue
-            pbuf[i, q, 0] = a
-            pbuf[i, q, 1] = b
-            pbuf[i, q, 2] = cc
-            pbuf[i, q, 3] = e
-            pbuf[i, q, 4] = f
-            pbuf[i, q, 5] = gg
-            pbuf[i, q, 6] = dl
-            pstamp[i, q] = stamp
-            m = mate[i, q]
-            if m >= 0:
-                pbuf[j, m, 0] = -a
-                pbuf[j, m, 1] = -b
-                pbuf[j, m, 2] = -cc
-                pbuf[j, m, 3] = e
-                pbuf[j, m, 4] = f
-                pbuf[j, m, 5] = gg
-                pbuf[j, m, 6] = dl
-                pstamp[j, m] = stamp
+        _pair_half_row(i, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, zeta, mu,
+                       vreg, limit, rot)
+
+
+@njit(cache=True, inline="always")
+def _sums_row(i, vv, rot, h, hh, h2, g, pos, vel, omg, frc, trq, prev, xnew, rad, imass, inv_i, nbc, pbuf, pstamp,
+              stamp, ovl):
+    """Row i of _pass_two_sums: its stamped slots in list order, then the closing step."""
+    fx = fy = fz = tx = ty = tz = 0.0
+    o = 0.0
+    ri = rad[i]
+    for q in range(nbc[i]):
+        if pstamp[i, q] != stamp:
+            continue
+        fx += pbuf[i, q, 0]
+        fy += pbuf[i, q, 1]
+        fz += pbuf[i, q, 2]
+        tx += ri * pbuf[i, q, 3]
+        ty += ri * pbuf[i, q, 4]
+        tz += ri * pbuf[i, q, 5]
+        o = max(o, pbuf[i, q, 6] / ri)
+    _close_step(i, vv, rot, h, hh, h2, g, fx, fy, fz, tx, ty, tz, o, pos, vel, omg, frc, trq, prev, xnew,
+                imass, inv_i, ovl)
 
 
 @njit(cache=True, parallel=True)
@@ -449,21 +492,8 @@ def _pass_two_sums(n, integrator, pos, vel, omg, frc, trq, prev, xnew, rad, imas
     for i in prange(n):
         if st[i] >= ST_LEFT:
             continue
-        fx = fy = fz = tx = ty = tz = 0.0
-        o = 0.0
-        ri = rad[i]
-        for q in range(nbc[i]):
-            if pstamp[i, q] != stamp:
-                continue
-            fx += pbuf[i, q, 0]
-            fy += pbuf[i, q, 1]
-            fz += pbuf[i, q, 2]
-            tx += ri * pbuf[i, q, 3]
-            ty += ri * pbuf[i, q, 4]
-            tz += ri * pbuf[i, q, 5]
-            o = max(o, pbuf[i, q, 6] / ri)
-        _close_step(i, vv, rot, h, hh, h2, g, fx, fy, fz, tx, ty, tz, o, pos, vel, omg, frc, trq, prev, xnew,
-                    imass, inv_i, ovl)
+        _sums_row(i, vv, rot, h, hh, h2, g, pos, vel, omg, frc, trq, prev, xnew, rad, imass, inv_i, nbc, pbuf,
+                  pstamp, stamp, ovl)
 
 
 @njit(cache=True, parallel=True)

@@ -63,41 +63,59 @@ def bin_particles(pos, st, n, cell):
     return lo, dims, count, order, cidx
 
 
+@njit(cache=True, inline="always")
+def _fill_row(i, pos, rad, cidx, dims, start, order, skin, nb, width):
+    """Row i of the Verlet list (the first ``width`` entries); returns the row's full length."""
+    c = cidx[i]
+    cnt = 0
+    if c >= 0:
+        cx = c % dims[0]
+        cy = (c // dims[0]) % dims[1]
+        cz = c // (dims[0] * dims[1])
+        xi = pos[i, 0]
+        yi = pos[i, 1]
+        zi = pos[i, 2]
+        ri = rad[i] + skin
+        for z in range(max(cz - 1, 0), min(cz + 2, dims[2])):
+            for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
+                for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
+                    cc = (z * dims[1] + y) * dims[0] + x
+                    for k in range(start[cc], start[cc + 1]):
+                        j = order[k]
+                        if j == i:
+                            continue
+                        dx = xi - pos[j, 0]
+                        dy = yi - pos[j, 1]
+                        dz = zi - pos[j, 2]
+                        rc = ri + rad[j]
+                        if dx * dx + dy * dy + dz * dz < rc * rc:
+                            if cnt < width:
+                                nb[i, cnt] = j
+                            cnt += 1
+    return cnt
+
+
 @njit(cache=True, parallel=True)
 def fill_neighbours(pos, rad, cidx, dims, start, order, n, skin, nb, nbc):
     """Row i of ``nb`` gets the neighbours of i; returns the largest row length needed."""
     width = nb.shape[1]
     for i in prange(n):
-        c = cidx[i]
-        cnt = 0
-        if c >= 0:
-            cx = c % dims[0]
-            cy = (c // dims[0]) % dims[1]
-            cz = c // (dims[0] * dims[1])
-            xi = pos[i, 0]
-            yi = pos[i, 1]
-            zi = pos[i, 2]
-            ri = rad[i] + skin
-            for z in range(max(cz - 1, 0), min(cz + 2, dims[2])):
-                for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
-                    for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
-                        cc = (z * dims[1] + y) * dims[0] + x
-                        for k in range(start[cc], start[cc + 1]):
-                            j = order[k]
-                            if j == i:
-                                continue
-                            dx = xi - pos[j, 0]
-                            dy = yi - pos[j, 1]
-                            dz = zi - pos[j, 2]
-                            rc = ri + rad[j]
-                            if dx * dx + dy * dy + dz * dz < rc * rc:
-                                if cnt < width:
-                                    nb[i, cnt] = j
-                                cnt += 1
-        nbc[i] = cnt
+        nbc[i] = _fill_row(i, pos, rad, cidx, dims, start, order, skin, nb, width)
     need = 0
     for i in range(n):
         need = max(need, nbc[i])
+    return need
+
+
+@njit(cache=True)
+def fill_neighbours_serial(pos, rad, cidx, dims, start, order, n, skin, nb, nbc):
+    """fill_neighbours on the calling thread only (the same rows)."""
+    width = nb.shape[1]
+    need = 0
+    for i in range(n):
+        c = _fill_row(i, pos, rad, cidx, dims, start, order, skin, nb, width)
+        nbc[i] = c
+        need = max(need, c)
     return need
 
 
@@ -119,6 +137,18 @@ def build_neighbours(pos, rad, st, n, skin, rmax, width):
         width = max(2 * width, need + 8)
 
 
+@njit(cache=True, inline="always")
+def _mirror_row(i, nb, nbc, mate):
+    for q in range(nbc[i]):
+        mate[i, q] = -1
+        j = nb[i, q]
+        if j > i:
+            for m in range(nbc[j]):
+                if nb[j, m] == i:
+                    mate[i, q] = m
+                    break
+
+
 @njit(cache=True, parallel=True)
 def mirror_slots(nb, nbc, n):
     """mate[i, q] = the position of i in the row of j = nb[i, q] when j > i, else -1 (int32, nb's shape).
@@ -128,14 +158,15 @@ def mirror_slots(nb, nbc, n):
     """
     mate = np.full((n, nb.shape[1]), -1, dtype=np.int32)
     for i in prange(n):
-        for q in range(nbc[i]):
-            j = nb[i, q]
-            if j > i:
-                for m in range(nbc[j]):
-                    if nb[j, m] == i:
-                        mate[i, q] = m
-                        break
+        _mirror_row(i, nb, nbc, mate)
     return mate
+
+
+@njit(cache=True)
+def mirror_slots_into(nb, nbc, n, mate):
+    """mirror_slots into ``mate`` (at least nb's shape) on the calling thread."""
+    for i in range(n):
+        _mirror_row(i, nb, nbc, mate)
 
 
 def brute_force_neighbours(pos, rad, st, skin):

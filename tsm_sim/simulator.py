@@ -36,6 +36,9 @@ MAX_CHUNK_STEPS = 5000   # keeps progress and events responsive
 # 3.5k / 100k, load 1.7). So the default is one thread always; on a machine with more cores set
 # TSM_PARALLEL_MIN_PARTICLES (e.g. 20000) after measuring there. Results are identical either way.
 PARALLEL_MIN_PARTICLES = int(os.environ.get("TSM_PARALLEL_MIN_PARTICLES", 10 ** 9))
+# Threads of the team path (tsm_sim.team: OS threads that stay in compiled code for a whole kernel call and
+# meet at spin barriers, instead of numba's parallel regions); 1 = the one-thread sweep. Same bits either way.
+TEAM_THREADS = int(os.environ.get("TSM_TEAM_THREADS", 1))
 
 
 FAULT_OVERLAP_RATIO = 0.5   # an overlap beyond half a radius is a numerical fault, not a contact
@@ -103,6 +106,8 @@ class Simulator:
         # on several threads: evaluate each pair once (True) or from both sides (False, no pair buffers);
         # the same bits either way, bench.throughput --pairs measures both
         self.halved_pairs = True
+        self.team_threads = TEAM_THREADS
+        self._team = None
         self._nb_width = 8       # neighbour-list row width, grown by the build as needed
         self._stats = np.zeros(S_SIZE)
         self._ev_n = np.zeros(1, dtype=np.int64)
@@ -358,13 +363,33 @@ class Simulator:
         if numba.get_num_threads() != threads:
             numba.set_num_threads(threads)
         t0 = time.perf_counter()
-        self._nb_width = run_chunk(nsteps, self.t, self.integrator, s.pos, s.vel, s.omg, s.frc, s.trq, s.prev,
-                                   s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach, self.geo, self.prm,
-                                   self._ev_kind, self._ev_pid, self._ev_lev, self._ev_t, self._ev_pos,
-                                   self._ev_n, self._stats, self._nb_width, threads == 1, self.halved_pairs)
+        if self.team_threads > 1 and n >= 2 * self.team_threads:
+            self._run_team(nsteps, mach)
+        else:
+            self._nb_width = run_chunk(nsteps, self.t, self.integrator, s.pos, s.vel, s.omg, s.frc, s.trq, s.prev,
+                                       s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach, self.geo, self.prm,
+                                       self._ev_kind, self._ev_pid, self._ev_lev, self._ev_t, self._ev_pos,
+                                       self._ev_n, self._stats, self._nb_width, threads == 1, self.halved_pairs)
         self.kernel_time += time.perf_counter() - t0
         self.rebuilds += int(self._stats[S_REBUILDS])
         return int(self._stats[S_STEPS])
+
+    def _run_team(self, nsteps, mach):
+        """run_chunk on the thread team; a rebuild that outgrows the list width repeats the call wider."""
+        from .team import Team, run_chunk_team
+        if self._team is None or self._team.nthreads != self.team_threads:
+            self._team = Team(self.team_threads)
+        snap = self._save()
+        while True:
+            s = self.state
+            width, ok = run_chunk_team(self._team, nsteps, self.t, self.integrator, s.pos, s.vel, s.omg, s.frc,
+                                       s.trq, s.prev, s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach, self.geo,
+                                       self.prm, self._ev_kind, self._ev_pid, self._ev_lev, self._ev_t,
+                                       self._ev_pos, self._ev_n, self._stats, self._nb_width)
+            self._nb_width = width
+            if ok:
+                return
+            self._restore(snap)
 
     # ------------------------------------------------------------------ faults
     def speed_limit(self):
