@@ -66,9 +66,10 @@ def test_particle_dtype_layout():
 
 def test_layout_labels_and_split_sec():
     assert tm.COUNT_COLUMNS == ("sorted", "gangue", "present", "passed")
-    assert tm.COUNT_DIM_LABELS == ("level", "count")
+    assert tm.COUNT_DIM_LABELS == ("level (1 first)", "sorted,gangue,present,passed")
     assert tm.EFFICIENCY_ROWS == ("cumulative", "window")
     assert tm.efficiency_columns(3) == ("c", "c_1", "c_2", "c_3")
+    assert tm.efficiency_dim_labels(3) == ("cumulative,window", "c,c_1,c_2,c_3")
     assert tm.split_sec(1.5) == (1, 500_000_000)
     assert tm.split_sec(2.9999999999) == (3, 0)
     assert tm.split_sec(-1.7) == (-2, 300_000_000)
@@ -143,7 +144,9 @@ def test_pack_particles_rejects_out_of_range():
 def test_counts_round_trip(rng):
     counts = rng.integers(0, 2**31, size=(4, 4)).astype(np.uint32)
     msg = convert.counts_to_msg(counts)
-    assert [d.label for d in msg.layout.dim] == ["level", "count"]
+    # the labels say what a plain echo shows: rows are levels (level 1 first), columns named in order
+    assert [d.label for d in msg.layout.dim] == ["level (1 first)", "sorted,gangue,present,passed"]
+    assert msg.layout.dim[1].label.split(",") == list(tm.COUNT_COLUMNS)
     assert [(d.size, d.stride) for d in msg.layout.dim] == [(4, 16), (4, 4)]
     back = convert.msg_to_counts(msg)
     assert back.dtype == np.uint32
@@ -154,10 +157,32 @@ def test_counts_round_trip(rng):
         convert.counts_to_msg(np.zeros((3, 3)))
 
 
+def test_counts_decoder_reads_sizes_and_refuses_other_tables():
+    from std_msgs.msg import MultiArrayDimension, UInt32MultiArray
+
+    table = np.arange(8, dtype=np.uint32).reshape(2, 4)
+    msg = convert.counts_to_msg(table, stamp_sec=2.25)
+    assert msg.layout.data_offset == 2 and convert.counts_stamp(msg) == 2.25
+    np.testing.assert_array_equal(convert.msg_to_counts(msg), table)
+    # labels of older recordings ('level' x 'count') decode the same: the decoder reads the sizes
+    msg.layout.dim[0].label, msg.layout.dim[1].label = "level", "count"
+    np.testing.assert_array_equal(convert.msg_to_counts(msg), table)
+    three = UInt32MultiArray()
+    three.layout.dim = [MultiArrayDimension(label="level", size=2, stride=6),
+                        MultiArrayDimension(label="count", size=3, stride=3)]
+    three.data = list(range(6))
+    with pytest.raises(ValueError, match="4 columns"):
+        convert.msg_to_counts(three)
+    short = convert.counts_to_msg(table)
+    short.data = short.data[:5]
+    with pytest.raises(ValueError, match="2 x 4 values"):
+        convert.msg_to_counts(short)
+
+
 def test_efficiency_round_trip():
     ci, ciw = np.array([0.9, 0.5, np.nan]), np.array([1.0, 0.25, 0.0])
     msg = convert.efficiency_to_msg(70.0, ci, 41.6, ciw)
-    assert [d.label for d in msg.layout.dim] == list(tm.EFFICIENCY_DIM_LABELS)
+    assert [d.label for d in msg.layout.dim] == ["cumulative,window", "c,c_1,c_2,c_3"]
     assert [(d.size, d.stride) for d in msg.layout.dim] == [(2, 8), (4, 4)]
     e = convert.msg_to_efficiency(msg)
     assert e["c"] == 70.0 and e["c_window"] == 41.6
@@ -285,7 +310,7 @@ def test_definitions_decode_with_mcap_ros2(rng):
     counts = convert.counts_to_msg(np.arange(12, dtype=np.uint32).reshape(3, 4))
     d2 = _dynamic("std_msgs/msg/UInt32MultiArray", message_definition("std_msgs/msg/UInt32MultiArray"),
                   "generate_dynamic")(serialize_message(counts))
-    assert [x.label for x in d2.layout.dim] == ["level", "count"] and list(d2.data) == list(range(12))
+    assert [x.label for x in d2.layout.dim] == list(tm.COUNT_DIM_LABELS) and list(d2.data) == list(range(12))
 
     markers = convert.machine_markers([0.3, 0.4], [0.0, 0.3], 0.3, 0.05, [0.0, 3.0], 0.1, 0.05)
     d3 = _dynamic("visualization_msgs/msg/MarkerArray",
@@ -308,5 +333,5 @@ def test_clock_and_efficiency_decode_with_mcap_ros2():
     eff = convert.efficiency_to_msg(50.0, [0.5, 1.0], 25.0, [0.25, 0.0])
     d = _dynamic("std_msgs/msg/Float64MultiArray", message_definition("std_msgs/msg/Float64MultiArray"),
                  "generate_dynamic")(serialize_message(eff))
-    assert [x.label for x in d.layout.dim] == ["series", "efficiency"]
+    assert [x.label for x in d.layout.dim] == ["cumulative,window", "c,c_1,c_2"]
     assert list(d.data) == [50.0, 0.5, 1.0, 25.0, 0.25, 0.0]

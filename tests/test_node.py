@@ -391,7 +391,8 @@ class TestPaperNode:
         rc, out, err = cli("param", "describe", "/tsm_sim", "geometry.levels")
         assert "Type: integer" in out and "Read only: true" in out and "Min value: 2" in out
         rc, out, err = cli("topic", "echo", "/tsm/level_counts", "--once")
-        assert rc == 0 and "label: level" in out and "label: count" in out and out.rstrip().endswith("---")
+        assert rc == 0 and out.rstrip().endswith("---")
+        assert "  - label: level (1 first)\n" in out and "  - label: sorted,gangue,present,passed\n" in out
         rc, out, err = cli("service", "call", "/tsm_sim/pause", "false")
         assert rc == 0 and "success=True" in out
 

@@ -12,11 +12,14 @@ Layouts
   ``PARTICLE_DTYPE`` is that layout; point_step = ``PARTICLE_DTYPE.itemsize`` (one pad byte keeps
   every float32 4-byte aligned).
 * ``/tsm/level_counts`` (std_msgs/UInt32MultiArray): a (M, 4) table, row k = level k + 1, columns
-  ``COUNT_COLUMNS`` = sorted, gangue, present, passed; dims labelled ``COUNT_DIM_LABELS``. The type has
-  no header, so the simulated time rides in the layout's padding: data_offset = 2, data[0:2] = (sec,
-  nanosec); the table follows (MultiArrayLayout readers skip the padding).
+  ``COUNT_COLUMNS`` = sorted, gangue, present, passed; dims labelled ``COUNT_DIM_LABELS`` =
+  'level (1 first)' and 'sorted,gangue,present,passed', so a plain ``ros2 topic echo`` names the rows
+  and the columns. The type has no header, so the simulated time rides in the layout's padding:
+  data_offset = 2, data[0:2] = (sec, nanosec); the table follows (MultiArrayLayout readers skip the
+  padding).
 * ``/tsm/efficiency`` (std_msgs/Float64MultiArray): a (2, M + 1) table, rows ``EFFICIENCY_ROWS`` =
-  cumulative, window; columns c, c_1 .. c_M (``efficiency_columns(M)``); dims ``EFFICIENCY_DIM_LABELS``;
+  cumulative, window; columns c, c_1 .. c_M (``efficiency_columns(M)``); dims labelled
+  ``efficiency_dim_labels(M)`` = 'cumulative,window' and 'c,c_1,...,c_M' (the names spelled out);
   data_offset = 1, data[0] = the simulated time [s].
   The monitor publishes c and every c_i in percent (paper Eq. 23-24), NaN where a level has no data.
 """
@@ -193,16 +196,21 @@ def pack_particles(xyz, radius, level, size_class, state) -> np.ndarray:
 # ---------------------------------------------------------------------------- level counts
 COUNT_COLUMNS = ("sorted", "gangue", "present", "passed")
 COUNT_SORTED, COUNT_GANGUE, COUNT_PRESENT, COUNT_PASSED = range(4)
-COUNT_DIM_LABELS = ("level", "count")
+# dim labels: rows are the levels, level 1 first; the column label names the columns in order
+COUNT_DIM_LABELS = ("level (1 first)", ",".join(COUNT_COLUMNS))
 
 # ---------------------------------------------------------------------------- efficiency
 EFFICIENCY_ROWS = ("cumulative", "window")
-EFFICIENCY_DIM_LABELS = ("series", "efficiency")
 
 
 def efficiency_columns(levels: int):
     """('c', 'c_1', ..., 'c_M')."""
     return ("c",) + tuple(f"c_{k}" for k in range(1, levels + 1))
+
+
+def efficiency_dim_labels(levels: int):
+    """Dim labels of the (2, M + 1) efficiency table: ('cumulative,window', 'c,c_1,...,c_M')."""
+    return ",".join(EFFICIENCY_ROWS), ",".join(efficiency_columns(levels))
 
 
 # ---------------------------------------------------------------------------- time

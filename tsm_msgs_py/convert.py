@@ -21,8 +21,8 @@ from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension, UInt
 from visualization_msgs.msg import Marker, MarkerArray
 
 from .contract import (
-    COUNT_COLUMNS, COUNT_DIM_LABELS, EFFICIENCY_DIM_LABELS, FRAME_VESSEL, FRAME_WORLD, PARTICLE_DTYPE,
-    POINTFIELD_TO_NUMPY, pack_particles, particle_fields, split_sec,
+    COUNT_COLUMNS, COUNT_DIM_LABELS, FRAME_VESSEL, FRAME_WORLD, PARTICLE_DTYPE, POINTFIELD_TO_NUMPY,
+    efficiency_dim_labels, pack_particles, particle_fields, split_sec,
 )
 
 
@@ -118,7 +118,7 @@ def _dims(labels, shape):
     return dims
 
 
-def _table(msg, dtype, ncols_default):
+def _table(msg, dtype, ncols_default, what):
     data = np.frombuffer(msg.data, dtype=dtype) if len(msg.data) else np.zeros(0, dtype=dtype)
     data = data[msg.layout.data_offset:]  # offset in elements, as MultiArrayLayout's formula uses it
     dims = msg.layout.dim
@@ -127,11 +127,17 @@ def _table(msg, dtype, ncols_default):
     else:
         cols = ncols_default
         rows = data.size // cols if cols else 0
+    if data.size < rows * cols:
+        raise ValueError(f"{what}: the layout describes {rows} x {cols} values after data_offset "
+                         f"{msg.layout.data_offset} but the message holds {data.size}")
     return data[:rows * cols].reshape(rows, cols)
 
 
 def counts_to_msg(counts, stamp_sec=None) -> UInt32MultiArray:
-    """(M, 4) counts (columns COUNT_COLUMNS, level 1 first) -> std_msgs/UInt32MultiArray, dims labelled.
+    """(M, 4) counts (columns COUNT_COLUMNS, level 1 first) -> std_msgs/UInt32MultiArray.
+
+    The dims are labelled COUNT_DIM_LABELS ('level (1 first)', 'sorted,gangue,present,passed'), so a
+    plain ``ros2 topic echo`` says what the rows and the columns are.
 
     Args:
         counts: the table. stamp_sec: simulated time [s] of the counts, or None. The type has no header,
@@ -152,8 +158,16 @@ def counts_to_msg(counts, stamp_sec=None) -> UInt32MultiArray:
 
 
 def msg_to_counts(msg) -> np.ndarray:
-    """std_msgs/UInt32MultiArray -> (M, 4) uint32 array (a copy)."""
-    return _table(msg, np.uint32, len(COUNT_COLUMNS)).copy()
+    """std_msgs/UInt32MultiArray -> (M, 4) uint32 array (a copy); ValueError if it is not that table.
+
+    The layout's sizes are read, not its labels (recordings made before the labels named the columns
+    decode the same).
+    """
+    t = _table(msg, np.uint32, len(COUNT_COLUMNS), "level_counts")
+    if t.shape[1] != len(COUNT_COLUMNS):
+        raise ValueError(f"level_counts must have {len(COUNT_COLUMNS)} columns ({','.join(COUNT_COLUMNS)}), "
+                         f"the layout gives {t.shape[1]}")
+    return t.copy()
 
 
 def counts_stamp(msg):
@@ -165,6 +179,8 @@ def counts_stamp(msg):
 
 def efficiency_to_msg(c_cum, ci_cum, c_win, ci_win, stamp_sec=None) -> Float64MultiArray:
     """Efficiencies -> std_msgs/Float64MultiArray, rows (cumulative, window) x columns (c, c_1 .. c_M).
+
+    The dims are labelled ``efficiency_dim_labels(M)`` ('cumulative,window', 'c,c_1,...,c_M').
 
     Args:
         c_cum, c_win: overall efficiency c (paper Eq. 24); ci_cum, ci_win: per-level c_i (M,) (Eq. 23).
@@ -179,7 +195,7 @@ def efficiency_to_msg(c_cum, ci_cum, c_win, ci_win, stamp_sec=None) -> Float64Mu
     table[0, 0], table[0, 1:] = c_cum, ci_cum
     table[1, 0], table[1, 1:] = c_win, ci_win
     msg = Float64MultiArray()
-    msg.layout.dim = _dims(EFFICIENCY_DIM_LABELS, table.shape)
+    msg.layout.dim = _dims(efficiency_dim_labels(ci_cum.size), table.shape)
     pad = np.zeros(0) if stamp_sec is None else np.array([float(stamp_sec)])
     msg.layout.data_offset = int(pad.size)
     msg.data = array.array("d", np.concatenate([pad, table.ravel()]).tobytes())
@@ -193,7 +209,7 @@ def efficiency_stamp(msg):
 
 def msg_to_efficiency(msg) -> dict:
     """std_msgs/Float64MultiArray -> dict(c, c_i, c_window, c_i_window, table (2, M+1))."""
-    t = _table(msg, np.float64, 0).copy()
+    t = _table(msg, np.float64, 0, "efficiency").copy()
     if t.shape[0] != 2 or t.shape[1] < 1:
         raise ValueError(f"efficiency table must be (2, M+1), got {t.shape}")
     return dict(c=float(t[0, 0]), c_i=t[0, 1:], c_window=float(t[1, 0]), c_i_window=t[1, 1:], table=t)
