@@ -3,6 +3,7 @@ publication schedule, the skipped cloud and fault handling (the node object is d
 """
 import math
 import os
+import time
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from tsm_msgs_py import contract as tm  # noqa: E402
 from tsm_msgs_py import convert  # noqa: E402
 from tsm_sim import node as tn  # noqa: E402
 from tsm_sim.scene import SPECS, Scene  # noqa: E402
-from tsm_sim.simulator import Simulator  # noqa: E402
+from tsm_sim.simulator import Simulator, warm_up  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -176,9 +177,70 @@ def test_echo_and_describe_text_have_the_ros2_layout():
     from tsm_sim import rostool
     table = np.array([[1, 0, 3, 0], [2, 5, 4, 7]], dtype=np.uint32)
     text = rostool.message_yaml(convert.counts_to_msg(table, stamp_sec=1.5))
-    assert text.split("\n")[:4] == ["layout:", "  dim:", "  - label: level", "    size: 2"]
+    assert text.split("\n")[:8] == ["layout:", "  dim:", "  - label: level (1 first)", "    size: 2", "    stride: 8",
+                                    "  - label: sorted,gangue,present,passed", "    size: 4", "    stride: 4"]
     assert "data_offset: 2" in text and text.split("data:\n")[1].split("\n")[:3] == ["- 1", "- 500000000", "- 1"]
     d = tn.descriptor(SPECS["machine.speed_rpm"])
     assert rostool.descriptor_text(d).split("\n") == [
         "Parameter name: machine.speed_rpm", "  Type: double", f"  Description: {d.description}",
         "  Constraints:", "    Min value: 0.0", "    Max value: 300.0"]
+
+
+def test_read_only_keys_are_the_documented_ones():
+    """README's node section lists these as read-only (a change needs a restart)."""
+    ro = {k for k, spec in SPECS.items() if tn.descriptor(spec).read_only}
+    assert ro == {k for k in SPECS if k.startswith(("geometry.", "particles."))} | {
+        "mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed", "solver.integrator"}
+
+
+def test_pacing_starts_after_the_warm_up(context, monkeypatch):
+    """At real_time_factor 1 the first tick targets about t = 0, not the warm-up's wall time."""
+    ended = {}
+
+    def slow_warm_up(scene=None):   # a cold numba cache: the warm-up takes a while
+        time.sleep(0.6)
+        ended["t"] = time.monotonic()
+        return 0.6
+
+    monkeypatch.setattr(tn, "warm_up", slow_warm_up)
+    node = tn.make_node(Scene.defaults().with_changes({"solver.real_time_factor": 1.0}), context=context,
+                        node_name="tsm_sim_pace")
+    try:
+        w0, t0 = node._anchor
+        assert t0 == 0.0 and w0 >= ended["t"]
+        assert node._target_time(time.monotonic()) < 0.3   # before the fix: >= 0.6, the warm-up caught up
+        _ticks(node, 1)
+        assert 0.0 < node.sim.t < 0.3
+    finally:
+        node.destroy_node()
+    # started paused: the wall time while paused is not caught up after the resume either
+    from std_srvs.srv import SetBool
+    node = tn.make_node(Scene.defaults().with_changes({"solver.real_time_factor": 1.0}), context=context,
+                        node_name="tsm_sim_pace_paused", start_paused=True)
+    try:
+        _ticks(node, 3)
+        time.sleep(0.5)
+        assert node.sim.t == 0.0
+        assert node._on_pause(SetBool.Request(data=False), SetBool.Response()).success
+        assert node._target_time(time.monotonic()) < 0.3
+    finally:
+        node.destroy_node()
+
+
+def test_warm_up_of_the_scene_leaves_other_simulators_alone():
+    """warm_up(scene) runs a throwaway Simulator of the scene: the node's own run is bit for bit the same."""
+    sc = Scene.from_dict({"feed.mode": "none", "machine.speed_rpm": 50.0,
+                          "particles.initial": [0.1, 0.0, 0.07, 0.0, 0.0, 0.0, 0.012,
+                                                0.125, 0.0, 0.07, 0.0, 0.0, 0.0, 0.012,
+                                                -0.2, 0.1, 0.09, 0.3, 0.0, 0.0, 0.016]})
+    a = Simulator(sc)
+    assert warm_up(sc) > 0.0
+    a.advance(0.05)
+    b = Simulator(sc)
+    b.advance(0.05)
+    assert a.t == b.t and a.steps == b.steps
+    np.testing.assert_array_equal(a.snapshot()["position"], b.snapshot()["position"])
+    np.testing.assert_array_equal(a.snapshot()["velocity"], b.snapshot()["velocity"])
+    # a scene that faults at once: the warm-up does not raise, the scene's own run reports it
+    faulty = still_machine([(0.0, 0.805, 0.12, 0.0, 0.0, 0.0, 0.01), (0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01)])
+    assert warm_up(faulty) > 0.0

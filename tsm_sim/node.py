@@ -173,12 +173,14 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
             self.wall_running = 0.0            # wall time spent stepping (not paused) [s]
             self.sim = self._declare_and_build(scene)
             self._create_interfaces()
+            self.jit_time = warm_up(self.sim.scene)   # a throwaway run of this scene: self.sim is untouched
             self._reset_clocks()
-            self.jit_time = warm_up()
             self.get_logger().info(
                 f"ready: {len(SPECS)} parameters, dt = {self.sim.dt * 1e6:.2f} us, JIT/cache load "
                 f"{self.jit_time:.1f} s; real_time_factor = {self._rtf:g} (0 = as fast as possible)")
             self._publish_all(force=True)
+            # pacing starts now: the warm-up and the first publications are not time to catch up
+            self._anchor = (time.monotonic(), self.sim.t)
             self.timer = self.create_timer(TICK_PERIOD_S, self._on_tick)
 
         # -------------------------------------------------------------- set-up

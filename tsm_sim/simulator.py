@@ -602,11 +602,27 @@ def check_feed_reaches_inlet(scene, r_max):
             f"it needs an inlet radius >= {need:.3f} m, or a smaller eccentricity or tilt")
 
 
-def warm_up():
-    """Compile (or load from the numba cache) the kernels on a two-particle scene; returns seconds."""
+WARM_UP_STEPS = 2   # steps of the throwaway simulators of warm_up
+
+
+def warm_up(scene=None):
+    """Compile (or load from the numba cache) the kernels; returns seconds.
+
+    A two-particle scene in contact runs WARM_UP_STEPS steps (every kernel, the pair force included).
+    With ``scene``, a throwaway Simulator of that scene then runs WARM_UP_STEPS steps too, so the
+    particles, settings and thread count it starts with have been through the kernels once. Neither
+    touches any other Simulator (each has its own state and random generator), so results do not
+    depend on whether or when this ran. A fault of the throwaway run is ignored (the scene's own run
+    meets and reports it).
+    """
     t0 = time.perf_counter()
-    scene = Scene.from_dict({"feed.mode": "none", "machine.speed_rpm": 10.0,
-                             "particles.initial": [0.0, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01,
-                                                   0.021, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01]})
-    Simulator(scene).step_chunk(2)
+    tiny = Scene.from_dict({"feed.mode": "none", "machine.speed_rpm": 10.0,
+                            "particles.initial": [0.0, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01,
+                                                  0.021, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01]})
+    Simulator(tiny).step_chunk(WARM_UP_STEPS)
+    if scene is not None:
+        try:
+            Simulator(scene).step_chunk(WARM_UP_STEPS)
+        except SimulationFault:
+            pass   # the scene's own run meets the fault again and reports it where it happens
     return time.perf_counter() - t0
