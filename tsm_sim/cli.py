@@ -2,7 +2,8 @@
 
     tsm-sim run SCENE.yaml [--duration S] [--seed N] [--set key=value ...] [--json PATH]
                            [--states PATH.npz --state-every S] [--plot PATH.png]
-    tsm-sim node [SCENE.yaml] [--duration S] [--seed N] [--ros-args ...]
+    tsm-sim node [SCENE.yaml] [--duration S] [--seed N] [--start-paused] [--json PATH]
+                 [--final-state PATH.npz] [--ros-args ...]
     tsm-sim param set|get|describe|list NODE ..., topic echo TOPIC, service call SERVICE [DATA]
 
 Bad input (scene file, --set values, options) exits with code 2 and one clear line, no traceback.
@@ -82,6 +83,9 @@ def build_parser():
     n.add_argument("--start-paused", action="store_true",
                    help="start paused; resume with the service /tsm_sim/pause (data: false)")
     n.add_argument("--json", metavar="PATH", help="write the run summary (the tsm-sim run --json schema) at exit")
+    n.add_argument("--final-state", metavar="PATH.npz",
+                   help="at exit, write the simulator's particles as /tsm/particles has them (t, position, "
+                        "radius, level, size_class, state) and the /tsm/level_counts table (counts) as npz")
     from .rostool import add_parsers
     add_parsers(sub, _Parser)
     return p
@@ -229,8 +233,9 @@ def cmd_node(args, ros_args):
         if args.seed is not None:
             scene = scene.with_changes({"solver.seed": args.seed})
         _check_writable("--json", args.json)
+        _check_writable("--final-state", args.final_state)
         from .node import run_node
-        return run_node(scene, ros_args, args.duration, args.start_paused, args.json)
+        return run_node(scene, ros_args, args.duration, args.start_paused, args.json, args.final_state)
     except (SceneError, OSError) as exc:
         sys.stderr.write(f"tsm-sim node: error: {exc}\n")
         return EXIT_BAD_INPUT

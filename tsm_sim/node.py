@@ -425,12 +425,30 @@ def write_summary(node, path, wall_time):
         json.dump(summary, fh, indent=1)
 
 
-def run_node(scene, ros_args, duration=None, start_paused=False, json_path=None):
+def write_final_state(node, path):
+    """The simulator's state at the end, as /tsm/particles and /tsm/level_counts carry it, to an .npz.
+
+    Arrays: ``t`` (the simulated time [s]), ``position`` (N, 3) [m, world], ``radius`` (N,) [m] (both
+    float64, the cloud has them as float32), ``level``, ``size_class``, ``state`` (N,) (the cloud's
+    uint8 values) in the cloud's order, and ``counts`` (M, 4) (the level_counts table).
+    """
+    from tsm_msgs_py.contract import pack_particles
+    xyz, rad, lev, cls, state = cloud_arrays(node.sim)
+    pts = pack_particles(xyz, rad, lev, cls, state)   # the cloud's integer fields, checked for uint8
+    with open(path, "wb") as fh:   # a file object: np.savez would append .npz to a bare name
+        np.savez(fh, t=np.float64(node.sim.t), position=np.asarray(xyz, dtype=np.float64),
+                 radius=np.asarray(rad, dtype=np.float64), level=pts["level"], size_class=pts["size_class"],
+                 state=pts["state"], counts=counts_table(node.sim))
+
+
+def run_node(scene, ros_args, duration=None, start_paused=False, json_path=None, final_state_path=None):
     """Run the node until SIGINT/SIGTERM (or ``duration`` simulated seconds); returns the exit code.
 
     Args:
         start_paused: start paused (resume with /tsm_sim/pause false), so that recorders and monitors
             subscribe before the first step. json_path: write the run summary there at the end.
+        final_state_path: write the simulator's particles and counts there at the end
+            (:func:`write_final_state`).
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
@@ -452,6 +470,8 @@ def run_node(scene, ros_args, duration=None, start_paused=False, json_path=None)
         if node is not None:
             if json_path:
                 write_summary(node, json_path, node.wall_running)
+            if final_state_path:
+                write_final_state(node, final_state_path)
             t_end = node.sim.t
             node.destroy_node()
             # the node's logger would try the shut-down /rosout publisher
