@@ -32,7 +32,8 @@ from tsm_msgs_py import contract as tm  # noqa: E402
 from tsm_msgs_py import convert  # noqa: E402
 from tsm_sim.geometry import Geometry  # noqa: E402
 from tsm_sim.kinematics import MachineMotion  # noqa: E402
-from tsm_sim.scene import SPECS, Scene  # noqa: E402
+from tsm_sim.scene import SPECS, Scene, SceneError  # noqa: E402
+from tsm_sim.simulator import Simulator  # noqa: E402
 
 START_TIMEOUT_S = 180.0   # a cold numba cache compiles the kernels in the node process first
 
@@ -180,10 +181,16 @@ BAD = [
 
 
 def _random_bad(rng):
-    """A random refused change: wrong type, out of range, non-finite, read-only or an unknown choice."""
+    """A random change refused by rclpy's descriptor checks: wrong type, out of range, non-finite or
+    read-only (arrays of the right type but a wrong length included: every array key is read-only)."""
     key = rng.choice(sorted(SPECS))
     spec = SPECS[key]
     if spec.read_only:
+        if spec.kind.endswith("_array") and rng.random() < 0.5:
+            n = (spec.max_len or 10) + 1 + rng.randrange(5) if rng.random() < 0.5 else 0
+            if spec.kind == "double_array":
+                return Parameter(key, Parameter.Type.DOUBLE_ARRAY, [0.5] * n)
+            return Parameter(key, Parameter.Type.INTEGER_ARRAY, [3] * n)
         return Parameter(key, Parameter.Type.STRING, "x") if rng.random() < 0.5 else \
             Parameter(key, Parameter.Type.BOOL, True)
     kind = rng.randrange(4)
@@ -196,11 +203,133 @@ def _random_bad(rng):
             return Parameter(key, Parameter.Type.DOUBLE, float(spec.hi) * (1.5 + rng.random()) + 1.0)
         return Parameter(key, Parameter.Type.DOUBLE, float(spec.lo) - 1.0 - rng.random())
     if spec.kind == "string":
-        return Parameter(key, Parameter.Type.STRING, f"no_such_{rng.randrange(100)}") if kind < 2 else \
-            Parameter(key, Parameter.Type.DOUBLE, 1.0)
+        return Parameter(key, Parameter.Type.DOUBLE, 1.0)
     return Parameter(key, Parameter.Type.STRING, "true")   # bool keys: a string is refused
 
 
+# values that pass rclpy's descriptor checks (type, range, writable) for the project's validation to judge:
+# the inlet/feed-stream rule (alpha, beta, eccentricity, nozzle radius), the nozzle inside the feed tube, the
+# nozzle wider than the largest particle, the time step against t_c, and mesh.model's choices
+IN_RANGE = {
+    "machine.alpha_deg": lambda r: r.uniform(0.0, 5.0),
+    "machine.beta_deg": lambda r: r.uniform(0.0, 5.0),
+    "machine.eccentricity_m": lambda r: r.uniform(0.0, 0.3),
+    "feed.nozzle_radius_mm": lambda r: r.uniform(5.0, 500.0),
+    "feed.nozzle_gap_m": lambda r: r.uniform(0.0, 2.0),
+    "solver.dt": lambda r: r.uniform(0.0, 0.01),
+    "mesh.model": lambda r: r.choice(["", "holes", "Geometric", "reduced_hole ", " geometric", "reduced-hole",
+                                      "geometric,reduced_hole", "REDUCED_HOLE", "géométrique", "none"]),
+}
+# pairs that can each be accepted alone and refused together (the inlet/feed-stream rule), sampled in the
+# ranges where each is accepted alone in the paper scene (about one draw in ten is refused together)
+CROSS_PAIRS = [(("machine.eccentricity_m", 0.0, 0.065), ("feed.nozzle_radius_mm", 18.5, 56.5)),
+               (("machine.alpha_deg", 0.0, 4.9), ("machine.beta_deg", 0.0, 2.5)),
+               (("machine.alpha_deg", 0.0, 4.9), ("feed.nozzle_radius_mm", 18.5, 56.5))]
+
+
+def _param(key, value):
+    return Parameter(key, Parameter.Type.STRING if isinstance(value, str) else Parameter.Type.DOUBLE, value)
+
+
+def _refusal(sim, changes):
+    """The reason the project's validation (Simulator.check_changes) gives for changes, None if accepted."""
+    try:
+        sim.check_changes(changes)
+    except SceneError as exc:
+        return str(exc)
+    return None
+
+
+def _project_refused(rng, sim):
+    """A change in range of a writable key that the project's validation refuses: (Parameter, reason)."""
+    for _ in range(5000):
+        key = rng.choice(sorted(IN_RANGE))
+        value = IN_RANGE[key](rng)
+        reason = _refusal(sim, {key: value})
+        if reason is not None:
+            return _param(key, value), reason
+    pytest.fail("no value refused by the project's validation found")
+
+
+def _cross_refused(rng, sim):
+    """Two changes each accepted alone and refused together: ([Parameter, Parameter], reason)."""
+    (ka, lo_a, hi_a), (kb, lo_b, hi_b) = rng.choice(CROSS_PAIRS)
+    for _ in range(5000):
+        a, b = rng.uniform(lo_a, hi_a), rng.uniform(lo_b, hi_b)
+        if _refusal(sim, {ka: a}) is None and _refusal(sim, {kb: b}) is None:
+            reason = _refusal(sim, {ka: a, kb: b})
+            if reason is not None:
+                return [_param(ka, a), _param(kb, b)], reason
+    pytest.fail(f"no {ka}, {kb} pair refused only together found")
+
+
+def _tilt_deg(pose, beta_deg):
+    """alpha [deg] of a vessel pose: R = A^T has R_zz = cos(alpha) cos(beta) at every phase (Eq. 7)."""
+    x, y, _, _ = pose.quat_xyzw
+    return math.degrees(math.acos(min(1.0, (1.0 - 2.0 * (x * x + y * y)) / math.cos(math.radians(beta_deg)))))
+
+
+def _poses_after(c, t, n, timeout=30.0):
+    """At least n poses received from now on and stamped after simulated time t (waits for them)."""
+    n0 = len(c.msgs[tm.TOPIC_MACHINE_POSE])
+
+    def after():
+        return [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE][n0:]
+                if convert.to_sec(m.header.stamp) > t]
+    c.spin_until(lambda: len(after()) >= n, timeout, f"{n} poses after t = {t:.3f} s")
+    return after()
+
+
+def _poses_since_reset(c, n):
+    """Poses from the n-th on after the last step back of their stamps (older in-flight ones skipped)."""
+    ps = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE][max(n - 1, 0):]]
+    back = [i for i in range(1, len(ps)) if ps[i].stamp_sec < ps[i - 1].stamp_sec]
+    return ps[back[-1]:] if back else []
+
+
+def _pause_and_receive(c):
+    """Pause the node (it publishes the state at once); returns (t_pause, the cloud and the counts table
+    stamped at the pause)."""
+    n_cloud, n_counts = len(c.msgs[tm.TOPIC_PARTICLES]), len(c.msgs[tm.TOPIC_LEVEL_COUNTS])
+    res = c.call(c.pause, SetBool.Request(data=True))
+    assert res.success, res.message
+    t_pause = float(res.message.split("t = ")[1].split()[0])
+
+    def at_pause(stamp):
+        return stamp is not None and abs(stamp - t_pause) < 1e-6
+    c.spin_until(lambda: any(at_pause(convert.to_sec(m.header.stamp)) for m in c.msgs[tm.TOPIC_PARTICLES][n_cloud:]),
+                 10.0, "the cloud at the pause")
+    c.spin_until(lambda: any(at_pause(t) for t in c.counts_t[n_counts:]), 10.0, "the counts at the pause")
+    cloud = [m for m in c.msgs[tm.TOPIC_PARTICLES][n_cloud:] if at_pause(convert.to_sec(m.header.stamp))][-1]
+    k = max(i for i, t in enumerate(c.counts_t) if at_pause(t))
+    return t_pause, cloud, convert.msg_to_counts(c.msgs[tm.TOPIC_LEVEL_COUNTS][k])
+
+
+def _counts_after(c, t, timeout=30.0):
+    """The newest level_counts table received from now on and stamped after simulated time t, and its stamp."""
+    n0 = len(c.counts_t)
+
+    def newest():
+        ks = [k for k in range(n0, len(c.counts_t)) if c.counts_t[k] is not None and c.counts_t[k] > t]
+        return ks[-1] if ks else None
+    c.spin_until(lambda: newest() is not None, timeout, f"counts after t = {t:.3f} s")
+    k = newest()
+    return convert.msg_to_counts(c.msgs[tm.TOPIC_LEVEL_COUNTS][k]), c.counts_t[k]
+
+
+def _check_counts(table, t, feed_rate):
+    """The level_counts table is a consistent state: nothing made or lost between the levels."""
+    s, g, present, passed = (table[:, j].astype(np.int64) for j in range(4))
+    assert g[0] == 0 and passed[0] == 0   # level 1: nothing undersize, a solid floor
+    # level k (below the top) gains what fell through the deck above and loses what left or fell on
+    np.testing.assert_array_equal(present[:-1], passed[1:] - passed[:-1] - s[:-1] - g[:-1])
+    fed = int(present.sum() + s.sum() + g.sum())   # in the machine + left
+    assert 0 < fed <= feed_rate * t + 1.0, (fed, feed_rate, t)
+    return fed
+
+
+# keys the tests of TestPaperNode change live (every other parameter keeps its declared value)
+LIVE_KEYS = {"machine.speed_rpm", "machine.alpha_deg", "machine.ramp_time_s"}
 
 
 class TestPaperNode:
@@ -219,18 +348,29 @@ class TestPaperNode:
         assert lv.read_only and lv.integer_range[0].from_value == 2 and lv.integer_range[0].to_value == 10
         assert "reduced_hole" in d["mesh.model"].additional_constraints
         assert d["particles.initial"].type == Parameter.Type.DOUBLE_ARRAY.value
-        assert c.get(["machine.speed_rpm", "solver.real_time_factor", "feed.mode", "particles.initial"]) == \
-            [50.0, 1.0, "continuous", []]
-
+        # every key holds the scene's value (the paper scene, -p solver.real_time_factor:=1.0); the keys
+        # other tests of this class change live are left out, so the order of the tests does not matter
+        keys = sorted(set(SPECS) - LIVE_KEYS)
+        want = dict(Scene.defaults().as_flat_dict(), **{"solver.real_time_factor": 1.0})
+        assert dict(zip(keys, c.get(keys))) == {k: want[k] for k in keys}
+        assert c.get(["feed.mode", "particles.initial"]) == ["continuous", []]
 
     def test_pose_follows_eq6_7_and_a_speed_change(self, paper_node):
         _, c = paper_node
-        sc = Scene.defaults()
-        model = MachineMotion(sc["machine.speed_rpm"], sc["machine.alpha_deg"], sc["machine.beta_deg"],
-                              sc["machine.eccentricity_m"], sc["machine.plate_u_m"], sc["machine.plate_e_m"],
-                              sc["machine.ramp_time_s"], sc["machine.phase0_rad"])
-        before = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE]]
-        assert all(p.frame_id == "world" for p in before)
+        # a known history: 50 rpm from t = 0 (a reset keeps the parameters and restarts the motion)
+        (res,) = c.set(Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, 50.0))
+        assert res.successful, res.reason
+        keys = ["machine.speed_rpm", "machine.alpha_deg", "machine.beta_deg", "machine.eccentricity_m",
+                "machine.plate_u_m", "machine.plate_e_m", "machine.ramp_time_s", "machine.phase0_rad",
+                "machine.speed_ramp_time_s"]
+        model = MachineMotion(*c.get(keys))
+        n = len(c.msgs[tm.TOPIC_MACHINE_POSE])
+        res = c.call(c.reset, Trigger.Request())
+        assert res.success, res.message
+
+        c.spin_until(lambda: len(_poses_since_reset(c, n)) >= 8, 30.0, "poses after the reset")
+        before = _poses_since_reset(c, n)
+        assert before[0].stamp_sec == 0.0 and all(p.frame_id == "world" for p in before)
         for p in before:
             r, q = model.pose(p.stamp_sec)
             np.testing.assert_allclose(p.position, r, atol=1e-9)
@@ -243,12 +383,8 @@ class TestPaperNode:
         (res,) = c.set(Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, 80.0))
         assert res.successful, res.reason
         t_set = c.sim_time()
-        # the drive accelerates over machine.speed_ramp_time_s (0.5 s), then turns at the new speed
-        t_done = t_set + Scene.defaults()["machine.speed_ramp_time_s"] + 0.1
-        c.spin_until(lambda: sum(convert.to_sec(m.header.stamp) > t_done
-                                 for m in c.msgs[tm.TOPIC_MACHINE_POSE]) >= 6, 30.0, "poses after the change")
-        after = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE]
-                 if convert.to_sec(m.header.stamp) > t_done]
+        # the drive accelerates over machine.speed_ramp_time_s, then turns at the new speed
+        after = _poses_after(c, t_set + c.get(["machine.speed_ramp_time_s"])[0] + 0.1, 6)
         np.testing.assert_allclose(_rate_rpm(after), 80.0, rtol=1e-6)
         c.spin_until(lambda: any(p.name == "machine.speed_rpm" for e in c.events[n_events:]
                                  for p in e.changed_parameters), 10.0, "/parameter_events")
@@ -257,6 +393,42 @@ class TestPaperNode:
         assert ev and ev[-1].value.double_value == 80.0
         assert c.get(["machine.speed_rpm"]) == [80.0]
 
+    def test_tilt_ramps_over_the_ramp_time(self, paper_node):
+        """machine.alpha_deg + 3: the published tilt goes linearly from the old to the new value over
+        machine.ramp_time_s (model.md section 2), no jump."""
+        _, c = paper_node
+        ramp = 0.8
+        (res,) = c.set(Parameter("machine.ramp_time_s", Parameter.Type.DOUBLE, ramp))
+        assert res.successful, res.reason
+        a0, beta, rate_hz = c.get(["machine.alpha_deg", "machine.beta_deg", "publish.pose_rate_hz"])
+        # settled at a0 (no ramp of an earlier test still running)
+        settled = _poses_after(c, c.sim_time() + ramp, 3)
+        assert abs(_tilt_deg(settled[-1], beta) - a0) < 1e-9
+        a1 = a0 + 3.0 if a0 + 3.0 <= 5.0 else a0 - 3.0
+        n = len(c.msgs[tm.TOPIC_MACHINE_POSE])
+        (res,) = c.set(Parameter("machine.alpha_deg", Parameter.Type.DOUBLE, a1))
+        assert res.successful, res.reason
+        t_set = c.sim_time()
+        _poses_after(c, t_set + ramp + 0.2, 4)
+        poses = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE][n:]]
+        t = np.array([p.stamp_sec for p in poses])
+        alpha = np.array([_tilt_deg(p, beta) for p in poses])
+        up = np.sign(a1 - a0)
+        assert np.all(up * np.diff(alpha) >= -1e-9)                        # monotone from old to new
+        assert np.all((alpha - a0) * up >= -1e-9) and np.all((a1 - alpha) * up >= -1e-9)
+        assert abs(alpha[-1] - a1) < 1e-9                                   # reached the new value
+        mid = (np.abs(alpha - a0) > 1e-6) & (np.abs(alpha - a1) > 1e-6)
+        assert mid.sum() >= int(0.8 * ramp * rate_hz), alpha                # ~ ramp x rate values in between
+        slope = np.polyfit(t[mid], alpha[mid], 1)[0]
+        np.testing.assert_allclose(slope, (a1 - a0) / ramp, rtol=1e-6)      # linear, over ramp_time_s
+        t_start = t[mid][0] - (alpha[mid][0] - a0) / slope                  # where the line leaves a0
+        first = int(np.argmax(mid))
+        assert first == 0 or t[first - 1] <= t_start + 1e-9                 # at a0 until the ramp began
+        assert t[mid][-1] - t_start <= ramp + 1e-9 and t[~mid][-1] >= t_start + ramp - 1e-9
+        # back to the scene's values for the tests that follow
+        for key, value in (("machine.ramp_time_s", Scene.defaults()["machine.ramp_time_s"]), ("machine.alpha_deg", a0)):
+            (res,) = c.set(Parameter(key, Parameter.Type.DOUBLE, value))
+            assert res.successful, res.reason
 
     @pytest.mark.parametrize("name,ptype,value,words", BAD, ids=[f"{b[0]}={b[2]!r}" for b in BAD])
     def test_bad_values_are_refused_with_a_reason(self, paper_node, name, ptype, value, words):
@@ -268,40 +440,71 @@ class TestPaperNode:
             assert w in res.reason, res.reason
         assert c.get([name]) == before
 
-
     def test_a_thousand_bad_sets_change_nothing(self, paper_node):
+        """1,000 refused sets: caught by rclpy's descriptor checks (type, range, read-only), by the project's
+        validation (cross-field and choice rules, values in range), and atomic sets of a good change with a
+        bad one or of two changes refused only together. Nothing changes: the parameters, the motion the
+        node simulates, the clock, the counts."""
         proc, c = paper_node
         names = sorted(SPECS)
         before = c.get(names)
         assert len(before) == len(names)   # every parameter has a value (none NOT_SET)
-        rng = random.Random(7)
-        bad = [_random_bad(rng) for _ in range(1000)]
-        refused = 0
-        for k in range(0, len(bad), 50):
-            results = c.set(*bad[k:k + 50])
-            refused += sum(not r.successful and len(r.reason) > 0 for r in results)
-        assert refused == 1000
-        assert c.get(names) == before
-        t0 = c.sim_time()
-        c.spin_until(lambda: c.sim_time() > t0 + 0.2, 20.0, "the clock to go on")
-        assert proc.poll() is None
+        current = dict(zip(names, before))
+        speed, alpha, beta, feed_rate = (current[k] for k in ("machine.speed_rpm", "machine.alpha_deg",
+                                                             "machine.beta_deg", "feed.rate"))
+        sim = Simulator(Scene.from_dict(current))   # judges the project's refusals as the node must
+        ramps = max(current["machine.ramp_time_s"], current["machine.speed_ramp_time_s"])
+        steady = _poses_after(c, c.sim_time() + ramps + 0.2, 4)   # no ramp of an earlier change still running
+        np.testing.assert_allclose(_rate_rpm(steady), speed, rtol=1e-6)
+        counts0, t0 = _counts_after(c, -1.0)
+        fed0 = _check_counts(counts0, t0, feed_rate)
 
+        rng = random.Random(7)
+        rclpy_level, project, atomic = [], [], []
+        while len(rclpy_level) + len(project) + len(atomic) < 1000:
+            u = rng.random()
+            if u < 0.47:
+                rclpy_level.append(_random_bad(rng))
+            elif u < 0.90:
+                project.append(_project_refused(rng, sim))
+            elif u < 0.95:   # a good change with a refused one: all refused
+                good = Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, rng.uniform(10.0, 100.0))
+                bad, _ = _project_refused(rng, sim)
+                reason = _refusal(sim, {good.name: good.value, bad.name: bad.value})
+                atomic.append(([good, bad], reason))
+            else:
+                atomic.append(_cross_refused(rng, sim))
+        assert len(project) > 350 and len(atomic) > 60
+        for k in range(0, len(rclpy_level), 50):
+            for r in c.set(*rclpy_level[k:k + 50]):
+                assert not r.successful and r.reason
+        for k in range(0, len(project), 50):
+            batch = project[k:k + 50]
+            for r, (_, reason) in zip(c.set(*[p for p, _ in batch]), batch):
+                assert not r.successful and r.reason == reason   # the project's reason, not rclpy's
+        for params, reason in atomic:
+            r = c.wait(c.params.set_parameters_atomically(params), what="set_parameters_atomically").result
+            assert not r.successful and r.reason == reason
+
+        assert c.get(names) == before
+        # the simulation is the same: rotation rate and tilt, a clock that goes on, consistent counts
+        t_sets = c.sim_time()
+        after = _poses_after(c, t_sets, 6)
+        np.testing.assert_allclose(_rate_rpm(after), speed, rtol=1e-6)
+        assert all(abs(_tilt_deg(p, beta) - alpha) < 1e-9 for p in after)
+        c.spin_until(lambda: c.sim_time() > t_sets + 0.2, 20.0, "the clock to go on")
+        counts1, t1 = _counts_after(c, t_sets)
+        assert t1 > t0 and _check_counts(counts1, t1, feed_rate) >= fed0
+        cumulative = [tm.COUNT_SORTED, tm.COUNT_GANGUE, tm.COUNT_PASSED]
+        assert np.all(counts1[:, cumulative] >= counts0[:, cumulative])
+        assert proc.poll() is None
 
     def test_cloud_and_counts_match_the_paused_state(self, paper_node):
         _, c = paper_node
+        assert c.call(c.pause, SetBool.Request(data=False)).success   # running, whatever came before
         c.spin_until(lambda: c.msgs[tm.TOPIC_PARTICLES] and c.msgs[tm.TOPIC_PARTICLES][-1].width > 10, 60.0,
                      "a cloud with particles")
-        n_cloud, n_counts = len(c.msgs[tm.TOPIC_PARTICLES]), len(c.msgs[tm.TOPIC_LEVEL_COUNTS])
-        res = c.call(c.pause, SetBool.Request(data=True))
-        assert res.success, res.message
-        t_pause = float(res.message.split("t = ")[1].split()[0])
-        c.spin_until(lambda: any(abs(convert.to_sec(m.header.stamp) - t_pause) < 1e-6
-                                 for m in c.msgs[tm.TOPIC_PARTICLES][n_cloud:]), 10.0, "the cloud at the pause")
-        c.spin_until(lambda: any(t is not None and abs(t - t_pause) < 1e-6
-                                 for t in c.counts_t[n_counts:]), 10.0, "the counts at the pause")
-        cloud = [m for m in c.msgs[tm.TOPIC_PARTICLES][n_cloud:] if abs(convert.to_sec(m.header.stamp) - t_pause) < 1e-6][-1]
-        k = max(i for i, t in enumerate(c.counts_t) if t is not None and abs(t - t_pause) < 1e-6)
-        counts = convert.msg_to_counts(c.msgs[tm.TOPIC_LEVEL_COUNTS][k])
+        t_pause, cloud, counts = _pause_and_receive(c)
         pose = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE]
                 if abs(convert.to_sec(m.header.stamp) - t_pause) < 1e-6][-1]
         pts = convert.cloud_to_particles(cloud)
@@ -355,9 +558,16 @@ class TestPaperNode:
 
     def test_reset_restarts_the_scene(self, paper_node):
         _, c = paper_node
-        c.spin_until(lambda: c.sim_time() > 3.0, 30.0, "three simulated seconds")
+        (res,) = c.set(Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, 65.0))
+        assert res.successful, res.reason
+
+        def counted():   # something has left or fallen through a deck since the start
+            return bool(c.msgs[tm.TOPIC_LEVEL_COUNTS]) and convert.msg_to_counts(c.msgs[tm.TOPIC_LEVEL_COUNTS][-1])[
+                :, [tm.COUNT_SORTED, tm.COUNT_GANGUE, tm.COUNT_PASSED]].sum() > 0
+        c.spin_until(lambda: c.sim_time() > 3.0 and counted(), 60.0, "three simulated seconds and counts")
         n = len(c.msgs[tm.TOPIC_LEVEL_COUNTS])
         n_clk = len(c.msgs[tm.TOPIC_CLOCK])
+        n_pose = len(c.msgs[tm.TOPIC_MACHINE_POSE])
         res = c.call(c.reset, Trigger.Request())
         assert res.success, res.message
 
@@ -372,8 +582,10 @@ class TestPaperNode:
             t = [convert.to_sec(m.clock) for m in c.msgs[tm.TOPIC_CLOCK][max(n_clk - 1, 0):]]
             return any(b < a - 1.0 for a, b in zip(t[:-1], t[1:]))
         c.spin_until(clock_went_back, 10.0, "the clock to restart")
-        # the live value survives the reset (parameters are the scene)
-        assert c.get(["machine.speed_rpm"]) == [80.0]
+        # the live value survives the reset (parameters are the scene): the restarted motion turns at it
+        assert c.get(["machine.speed_rpm"]) == [65.0]
+        c.spin_until(lambda: len(_poses_since_reset(c, n_pose)) >= 5, 30.0, "poses after the reset")
+        np.testing.assert_allclose(_rate_rpm(_poses_since_reset(c, n_pose)), 65.0, rtol=1e-6)
 
     def test_command_line_verbs_speak_like_ros2(self, paper_node):
         """tsm-sim param/topic/service: the services ros2 param set etc. call, with their output."""
@@ -429,12 +641,66 @@ def test_resting_spheres_cloud_is_the_static_solution(context, tmp_path):
     assert rc == 0 and "shutting down" in out, out
 
 
+# ----------------------------------------------------------------------------- the simulator's own state
+def test_decoded_cloud_and_counts_are_the_simulator_state(context, tmp_path):
+    """A subscriber decodes /tsm/particles and /tsm/level_counts through tsm_msgs_py; the node, paused and
+    then stopped, writes its simulator's state (--final-state): the two are the same, float32 for float32."""
+    out = tmp_path / "final_state"   # no .npz suffix: the file is written under exactly this name
+    proc = start_node("--final-state", str(out), "--ros-args", "-r", "__ns:=/final")
+    c = make_client(context, "tsm_test_final", ns="/final")
+    try:
+        c.spin_until(lambda: proc.poll() is not None or (c.msgs[tm.TOPIC_PARTICLES]
+                                                         and c.msgs[tm.TOPIC_PARTICLES][-1].width > 40),
+                     START_TIMEOUT_S, "a cloud of more than 40 particles")
+        assert proc.poll() is None, stop_node(proc)[1]
+        t_pause, cloud, counts = _pause_and_receive(c)
+    finally:
+        c.node.destroy_node()
+        rc, log = stop_node(proc)   # SIGINT while paused: the state is still the one at the pause
+    assert rc == 0 and "shutting down" in log, log
+    with np.load(out) as f:
+        d = dict(f)
+    assert abs(float(d["t"]) - t_pause) < 1e-9
+    pts = convert.cloud_to_particles(cloud)
+    assert pts.shape[0] == d["position"].shape[0] == cloud.width > 40
+    xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1)
+    np.testing.assert_array_equal(xyz, d["position"].astype(np.float32))
+    np.testing.assert_array_equal(pts["radius"], d["radius"].astype(np.float32))
+    for name in ("level", "size_class", "state"):
+        assert d[name].dtype == np.uint8
+        np.testing.assert_array_equal(pts[name], d[name])
+    assert d["counts"].dtype == np.uint32
+    np.testing.assert_array_equal(counts, d["counts"])
+
+
+def test_params_file_sets_parameters_at_start(context, tmp_path):
+    """--ros-args --params-file FILE (the ROS 2 params-file format, the node's full name as the key)."""
+    pf = tmp_path / "params.yaml"
+    pf.write_text("/pf/tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: 65.0\n"
+                  "    publish.pose_rate_hz: 50.0\n")
+    proc = start_node("--ros-args", "--params-file", str(pf), "-r", "__ns:=/pf")
+    c = make_client(context, "tsm_test_params_file", ns="/pf")
+    try:
+        c.spin_until(lambda: proc.poll() is not None or len(c.msgs[tm.TOPIC_MACHINE_POSE]) >= 6,
+                     START_TIMEOUT_S, "poses")
+        assert proc.poll() is None, stop_node(proc)[1]
+        assert c.get(["machine.speed_rpm", "publish.pose_rate_hz", "machine.alpha_deg"]) == [65.0, 50.0, 1.0]
+        poses = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE]]
+        np.testing.assert_allclose(np.diff([p.stamp_sec for p in poses]), 1 / 50, atol=1e-4)
+        np.testing.assert_allclose(_rate_rpm(poses), 65.0, rtol=1e-6)   # the simulation runs at it
+    finally:
+        c.node.destroy_node()
+        rc, out = stop_node(proc)
+    assert rc == 0, out
+
+
 # ----------------------------------------------------------------------------- command line
 def test_node_bad_input_exits_2_without_traceback(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("tsm_sim:\n  ros__parameters:\n    machine: {speed_rpm: 80}\n")
     for args in ([str(bad)], ["--ros-args", "-p", "machine.speed_rpm:=80"],
-                 ["--ros-args", "-p", "machine.speed_rpm:=900.0"], [str(tmp_path / "missing.yaml")]):
+                 ["--ros-args", "-p", "machine.speed_rpm:=900.0"], [str(tmp_path / "missing.yaml")],
+                 ["--final-state", str(tmp_path / "missing" / "state.npz")]):
         proc = start_node(*args)
         out, _ = proc.communicate(timeout=60)
         assert proc.returncode == 2, out
