@@ -100,6 +100,29 @@ def _futex(typingctx, arr, idx, op, val):
     return sig, codegen
 
 
+@intrinsic
+def _unowned(typingctx, arr):
+    """The same array without its memory-info pointer, so numba's reference counting skips it.
+
+    numba counts references to an array with atomic increments on its memory-info block, and inlined
+    helpers taking arrays leave some of those in the per-row loops. Two threads doing that on the same
+    arrays bounce the block's cache line between the cores on every row (measured: the team ran 20x
+    slower than one thread). A null meminfo turns each count into a null test. Only for arguments: the
+    caller keeps the arrays alive for the whole call.
+    """
+    sig = arr(arr)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        src = context.make_array(aryty)(context, builder, value=args[0])
+        dst = context.make_array(aryty)(context, builder)
+        for name in ("parent", "nitems", "itemsize", "data", "shape", "strides"):
+            setattr(dst, name, getattr(src, name))
+        dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
+        return dst._getvalue()
+    return sig, codegen
+
+
 @njit(cache=True, nogil=True, inline="always")
 def team_barrier(ctl, nthreads, spins):
     """Wait until all ``nthreads`` threads have called this (a counter and a generation).
@@ -152,6 +175,41 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
                 inv_i, lev, st, pid, mach, geo, prm, veval, weval, xnew, evc, evx, ovl, ref, nb, nbc, mate, pbuf,
                 pstamp, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, ctl, spins):
     """Thread ``tid``'s share of run_chunk_team: rows [lo, hi) for up to nsteps steps (see the module)."""
+    pos = _unowned(pos)
+    vel = _unowned(vel)
+    omg = _unowned(omg)
+    frc = _unowned(frc)
+    trq = _unowned(trq)
+    prev = _unowned(prev)
+    rad = _unowned(rad)
+    mass = _unowned(mass)
+    imass = _unowned(imass)
+    inv_i = _unowned(inv_i)
+    lev = _unowned(lev)
+    st = _unowned(st)
+    pid = _unowned(pid)
+    mach = _unowned(mach)
+    geo = _unowned(geo)
+    prm = _unowned(prm)
+    veval = _unowned(veval)
+    weval = _unowned(weval)
+    xnew = _unowned(xnew)
+    evc = _unowned(evc)
+    evx = _unowned(evx)
+    ovl = _unowned(ovl)
+    ref = _unowned(ref)
+    nb = _unowned(nb)
+    nbc = _unowned(nbc)
+    mate = _unowned(mate)
+    pbuf = _unowned(pbuf)
+    pstamp = _unowned(pstamp)
+    ev_kind = _unowned(ev_kind)
+    ev_pid = _unowned(ev_pid)
+    ev_lev = _unowned(ev_lev)
+    ev_t = _unowned(ev_t)
+    ev_pos = _unowned(ev_pos)
+    ev_n = _unowned(ev_n)
+    ctl = _unowned(ctl)
     n = rad.shape[0]
     h = prm[P_DT]
     hh = 0.5 * h
