@@ -54,18 +54,18 @@ def test_team_with_exits_and_crossings_matches_one_thread():
 
 
 def test_a_list_that_outgrows_its_width_repeats_the_call(monkeypatch):
-    """A rebuild needing more than the call's width aborts it; the simulator restores and repeats it wider."""
+    """A call that reports too small a list (the state then mid-step) is restored and repeated."""
     real = tt.run_chunk_team
     calls = []
 
     def narrow_first(team, *args):
-        *head, nb_width = args
+        *head, nb_width, cells = args
         calls.append(nb_width)
-        if len(calls) == 1:   # a width below the first build's need: its own build widens, so shrink later
-            width, ok = real(team, *head, nb_width)
+        if len(calls) == 1:
+            width, cells, ok = real(team, *head, nb_width, cells)
             assert ok
-            return 1, False   # as if a rebuild had overflowed, state mid-call
-        return real(team, *head, nb_width)
+            return 1, cells, False   # as if a rebuild had overflowed, after the state moved on
+        return real(team, *head, nb_width, cells)
 
     monkeypatch.setattr(tt, "run_chunk_team", narrow_first)
     scene = box_lattice()
@@ -75,24 +75,26 @@ def test_a_list_that_outgrows_its_width_repeats_the_call(monkeypatch):
     assert_same(one, two)
 
 
-def test_rebuild_reports_the_width_it_needs():
+def test_rebuilds_grow_a_small_list_and_cell_grid():
+    """The team's own overflow checks: a list width or a cell grid below what a rebuild needs aborts the
+    call with the sizes needed; the simulator then repeats it, with the same bits as one thread."""
     scene = box_lattice()
     sim = Simulator(scene)
     s = sim.state
-    n = len(s)
-    skin, rmax = sim.prm[tt.P_SKIN], sim.prm[tt.P_RMAX]
-    full, fullc = build_neighbours(s.pos, s.rad, s.st, n, skin, rmax, 64)
-    need = int(fullc.max())
-    nb = np.zeros((n, need - 1), np.int32)
-    nbc = np.zeros(n, np.int64)
-    mate = np.zeros((n, need - 1), np.int32)
-    assert tt._rebuild_into(s.pos, s.rad, s.st, n, skin, rmax, nb, nbc, mate) == need
-    nb = np.zeros((n, need), np.int32)
-    mate = np.zeros((n, need), np.int32)
-    assert tt._rebuild_into(s.pos, s.rad, s.st, n, skin, rmax, nb, nbc, mate) == need
-    np.testing.assert_array_equal(nbc, fullc)
-    for i in range(n):
-        np.testing.assert_array_equal(nb[i, :nbc[i]], full[i, :nbc[i]])
+    args = (tt.Team(2), 2000, 0.0, sim.integrator, s.pos.copy(), s.vel.copy(), s.omg.copy(), s.frc.copy(),
+            s.trq.copy(), s.prev.copy(), s.rad, s.mass, s.inv_i, s.lev.copy(), s.st.copy(), s.pid, sim.motion.packed(),
+            sim.geo, sim.prm, sim._ev_kind, sim._ev_pid, sim._ev_lev, sim._ev_t, sim._ev_pos, sim._ev_n, sim._stats)
+    width, cells, ok = tt.run_chunk_team(*args, 8, 1)
+    assert not ok and cells > 1
+    width, cells2, ok = tt.run_chunk_team(*args, 8, cells)
+    assert ok and cells2 == cells
+    one = run(scene, 0.02, 1)
+    two = Simulator(scene)
+    two.team_threads = 2
+    two._team_cells = 1
+    two.advance(0.02)
+    assert two._team_cells > 1
+    assert_same(one, two)
 
 
 def test_team_size_is_checked():

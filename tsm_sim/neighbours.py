@@ -15,35 +15,49 @@ from numba import njit, prange
 from .geometry import ST_LEFT
 
 
-@njit(cache=True)
-def bin_particles(pos, st, n, cell):
-    """Counting sort of the active particles into cells of edge ``cell`` [m].
-
-    Returns:
-        (lo (3,), dims (3,), start (ncell+1,), order (n_active,), cidx (n,)) with cidx = -1 for inactive.
-    """
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
+@njit(cache=True, inline="always")
+def _cell_grid(pos, st, n, cell, lo, dims):
+    """Fill lo (3,) with the active particles' lowest corner and dims (3,) with the cell counts per axis;
+    returns the number of cells."""
+    hi0 = hi1 = hi2 = -np.inf
+    lo[0] = lo[1] = lo[2] = np.inf
     for i in range(n):
         if st[i] >= ST_LEFT:
             continue
-        for d in range(3):
-            v = pos[i, d]
-            if v < lo[d]:
-                lo[d] = v
-            if v > hi[d]:
-                hi[d] = v
-    dims = np.ones(3, dtype=np.int64)
+        v = pos[i, 0]
+        if v < lo[0]:
+            lo[0] = v
+        if v > hi0:
+            hi0 = v
+        v = pos[i, 1]
+        if v < lo[1]:
+            lo[1] = v
+        if v > hi1:
+            hi1 = v
+        v = pos[i, 2]
+        if v < lo[2]:
+            lo[2] = v
+        if v > hi2:
+            hi2 = v
     for d in range(3):
-        if hi[d] >= lo[d]:
-            dims[d] = max(1, int((hi[d] - lo[d]) / cell) + 1)
+        hd = hi0 if d == 0 else (hi1 if d == 1 else hi2)
+        if hd >= lo[d]:
+            dims[d] = max(1, int((hd - lo[d]) / cell) + 1)
         else:
+            dims[d] = 1
             lo[d] = 0.0
-    ncell = dims[0] * dims[1] * dims[2]
-    cidx = np.full(n, -1, dtype=np.int64)
-    count = np.zeros(ncell + 1, dtype=np.int64)
+    return dims[0] * dims[1] * dims[2]
+
+
+@njit(cache=True, inline="always")
+def _sort_cells(pos, st, n, cell, lo, dims, ncell, count, order, cidx, fill):
+    """Counting sort into the grid of _cell_grid: count[:ncell + 1] = cell starts, order = particles by
+    cell, cidx = cell of each particle (-1 inactive); fill (>= ncell) is scratch."""
+    for c in range(ncell + 1):
+        count[c] = 0
     for i in range(n):
         if st[i] >= ST_LEFT:
+            cidx[i] = -1
             continue
         cx = min(int((pos[i, 0] - lo[0]) / cell), dims[0] - 1)
         cy = min(int((pos[i, 1] - lo[1]) / cell), dims[1] - 1)
@@ -53,14 +67,42 @@ def bin_particles(pos, st, n, cell):
         count[c + 1] += 1
     for c in range(ncell):
         count[c + 1] += count[c]
-    order = np.empty(count[ncell], dtype=np.int64)
-    fill = count[:ncell].copy()
+    for c in range(ncell):
+        fill[c] = count[c]
     for i in range(n):
         c = cidx[i]
         if c >= 0:
             order[fill[c]] = i
             fill[c] += 1
-    return lo, dims, count, order, cidx
+
+
+@njit(cache=True)
+def bin_particles(pos, st, n, cell):
+    """Counting sort of the active particles into cells of edge ``cell`` [m].
+
+    Returns:
+        (lo (3,), dims (3,), start (ncell+1,), order (n_active,), cidx (n,)) with cidx = -1 for inactive.
+    """
+    lo = np.empty(3)
+    dims = np.ones(3, dtype=np.int64)
+    ncell = _cell_grid(pos, st, n, cell, lo, dims)
+    cidx = np.full(n, -1, dtype=np.int64)
+    count = np.zeros(ncell + 1, dtype=np.int64)
+    order = np.empty(n, dtype=np.int64)
+    fill = np.empty(ncell, dtype=np.int64)
+    _sort_cells(pos, st, n, cell, lo, dims, ncell, count, order, cidx, fill)
+    return lo, dims, count, order[:count[ncell]], cidx
+
+
+@njit(cache=True)
+def bin_particles_into(pos, st, n, cell, lo, dims, count, order, cidx, fill):
+    """bin_particles into given arrays (count and fill of capacity len(fill) cells, order and cidx (n,));
+    returns the number of cells, or minus it when the capacity is too small (nothing sorted then)."""
+    ncell = _cell_grid(pos, st, n, cell, lo, dims)
+    if ncell > fill.shape[0] or ncell + 1 > count.shape[0]:
+        return -ncell
+    _sort_cells(pos, st, n, cell, lo, dims, ncell, count, order, cidx, fill)
+    return ncell
 
 
 @njit(cache=True, inline="always")

@@ -108,6 +108,7 @@ class Simulator:
         self.halved_pairs = True
         self.team_threads = TEAM_THREADS
         self._team = None
+        self._team_cells = 0     # cell-grid capacity of the team's rebuilds, grown as needed
         self._nb_width = 8       # neighbour-list row width, grown by the build as needed
         self._stats = np.zeros(S_SIZE)
         self._ev_n = np.zeros(1, dtype=np.int64)
@@ -375,18 +376,21 @@ class Simulator:
         return int(self._stats[S_STEPS])
 
     def _run_team(self, nsteps, mach):
-        """run_chunk on the thread team; a rebuild that outgrows the list width repeats the call wider."""
+        """run_chunk on the thread team; a rebuild that outgrows the list width or the cell grid repeats the
+        call with more room."""
         from .team import Team, run_chunk_team
         if self._team is None or self._team.nthreads != self.team_threads:
             self._team = Team(self.team_threads)
         snap = self._save()
         while True:
             s = self.state
-            width, ok = run_chunk_team(self._team, nsteps, self.t, self.integrator, s.pos, s.vel, s.omg, s.frc,
-                                       s.trq, s.prev, s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach, self.geo,
-                                       self.prm, self._ev_kind, self._ev_pid, self._ev_lev, self._ev_t,
-                                       self._ev_pos, self._ev_n, self._stats, self._nb_width)
+            width, cells, ok = run_chunk_team(self._team, nsteps, self.t, self.integrator, s.pos, s.vel, s.omg,
+                                              s.frc, s.trq, s.prev, s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach,
+                                              self.geo, self.prm, self._ev_kind, self._ev_pid, self._ev_lev,
+                                              self._ev_t, self._ev_pos, self._ev_n, self._stats, self._nb_width,
+                                              self._team_cells)
             self._nb_width = width
+            self._team_cells = cells
             if ok:
                 return
             self._restore(snap)

@@ -31,7 +31,7 @@ from .geometry import EV_NONE, ST_LEFT
 from .integrate import (INTEGRATOR_POSITION_VERLET, INTEGRATOR_VELOCITY_VERLET, _pair_half_row, _pass_one_at,
                         _sums_row, frame_is_still)
 from .kinematics import machine_at
-from .neighbours import _fill_row, _mirror_row, bin_particles
+from .neighbours import _fill_row, _mirror_row, bin_particles_into
 
 # shared control block ``ctl`` (int64): the barrier and the per-thread reductions
 C_COUNT = 0       # threads arrived at the barrier
@@ -41,6 +41,7 @@ C_NEED = 3        # the row width the overflowing build needed
 C_DONE = 4        # steps done (written by thread 0)
 C_REBUILDS = 5    # neighbour-list builds (thread 0)
 C_SLEEPERS = 6    # threads asleep on the barrier's futex
+C_NEED_CELLS = 7  # the cell count the overflowing binning needed
 C_THREAD = 8      # per thread t: slots C_THREAD + 2 t (events flagged), + 2 t + 1 (rows past skin / 2)
 CTL_SIZE = C_THREAD + 2 * 64
 SPINS = 20000     # barrier reads before a waiting thread starts yielding its core (about 10-20 us)
@@ -155,25 +156,10 @@ def team_barrier(ctl, nthreads, spins):
 
 
 @njit(cache=True, nogil=True)
-def _rebuild_into(pos, rad, st, n, skin, rmax, nb, nbc, mate):
-    """Thread 0's rebuild of the shared list (rows as neighbours.build_neighbours); returns the width needed."""
-    lo, dims, start, order, cidx = bin_particles(pos, st, n, 2.0 * rmax + skin)
-    width = nb.shape[1]
-    need = 0
-    for i in range(n):
-        c = _fill_row(i, pos, rad, cidx, dims, start, order, skin, nb, width)
-        nbc[i] = c
-        need = max(need, c)
-    if need <= width:
-        for i in range(n):
-            _mirror_row(i, nb, nbc, mate)
-    return need
-
-
-@njit(cache=True, nogil=True)
 def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, imass,
                 inv_i, lev, st, pid, mach, geo, prm, veval, weval, xnew, evc, evx, ovl, ref, nb, nbc, mate, pbuf,
-                pstamp, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, ctl, spins):
+                pstamp, clo, cdims, cstart, corder, cidx, cfill, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, ctl,
+                spins):
     """Thread ``tid``'s share of run_chunk_team: rows [lo, hi) for up to nsteps steps (see the module)."""
     pos = _unowned(pos)
     vel = _unowned(vel)
@@ -210,6 +196,12 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
     ev_pos = _unowned(ev_pos)
     ev_n = _unowned(ev_n)
     ctl = _unowned(ctl)
+    clo = _unowned(clo)
+    cdims = _unowned(cdims)
+    cstart = _unowned(cstart)
+    corder = _unowned(corder)
+    cidx = _unowned(cidx)
+    cfill = _unowned(cfill)
     n = rad.shape[0]
     h = prm[P_DT]
     hh = 0.5 * h
@@ -224,6 +216,8 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
     limit = prm[P_LIMIT] > 0.5
     skin = prm[P_SKIN]
     rmax = prm[P_RMAX]
+    cell = 2.0 * rmax + skin
+    width = nb.shape[1]
     r = np.empty(3)
     A = np.empty((3, 3))
     rd = np.empty(3)
@@ -270,16 +264,37 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
                             ev_n[0] = q + 1
                             evc[i] = EV_NONE
                 if moved > 0:
-                    need = _rebuild_into(pos, rad, st, n, skin, rmax, nb, nbc, mate)
-                    ctl[C_REBUILDS] += 1
-                    if need > nb.shape[1]:
-                        ctl[C_NEED] = need
+                    nc = bin_particles_into(pos, st, n, cell, clo, cdims, cstart, corder, cidx, cfill)
+                    if nc < 0:
+                        ctl[C_NEED_CELLS] = -nc
                         ctl[C_ABORT] = 1
-                    else:
-                        ref[:, :] = pos
             team_barrier(ctl, nthreads, spins)
             if ctl[C_ABORT] != 0:
                 break
+            if moved > 0:
+                # every thread fills and mirrors its own rows of the new list
+                need = 0
+                for i in range(lo, hi):
+                    c = _fill_row(i, pos, rad, cidx, cdims, cstart, corder, skin, nb, width)
+                    nbc[i] = c
+                    need = max(need, c)
+                ctl[mine] = need
+                team_barrier(ctl, nthreads, spins)
+                need = 0
+                for t in range(nthreads):
+                    need = max(need, ctl[C_THREAD + 2 * t])
+                if need > width:      # every thread sees the same need and leaves
+                    if tid == 0:
+                        ctl[C_NEED] = need
+                        ctl[C_ABORT] = 1
+                    break
+                for i in range(lo, hi):
+                    _mirror_row(i, nb, nbc, mate)
+                    ref[i, 0] = pos[i, 0]
+                    ref[i, 1] = pos[i, 1]
+                    ref[i, 2] = pos[i, 2]
+                if tid == 0:
+                    ctl[C_REBUILDS] += 1
         stamp = s + 1
         for i in range(lo, hi):
             if st[i] >= ST_LEFT:
@@ -328,12 +343,15 @@ def split_rows(n, nthreads):
 
 
 def run_chunk_team(team, nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, inv_i, lev, st, pid,
-                   mach, geo, prm, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, stats, nb_width):
+                   mach, geo, prm, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, stats, nb_width, cells=0):
     """integrate.run_chunk on a team of threads (same arguments, same results to the last bit).
 
+    cells: capacity of the shared cell grid (0: four times the grid of the current positions).
+
     Returns:
-        (width, ok): the neighbour-list width for the next call and False when a rebuild needed a wider
-        list than ``nb_width`` (the state is then mid-step: restore it and call again with ``width``).
+        (width, cells, ok): the neighbour-list width and cell capacity for the next call, and False when a
+        rebuild needed more than ``nb_width`` or ``cells`` (the state is then mid-step: restore it and
+        call again with the returned sizes).
     """
     from .integrate import S_MAX_OVERLAP, S_MAX_OVERLAP_AT, S_PAIR_SLOTS, S_REBUILDS, S_STEPS
     from .neighbours import build_neighbours, mirror_slots
@@ -352,16 +370,28 @@ def run_chunk_team(team, nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, 
     pbuf = np.empty((n, width, 7))
     pstamp = np.zeros((n, width), np.int64)
     ctl = np.zeros(CTL_SIZE, np.int64)
+    clo = np.empty(3)
+    cdims = np.ones(3, np.int64)
+    if cells <= 0:
+        cells = 4 * max(1, -bin_particles_into(pos, st, n, 2.0 * prm[P_RMAX] + skin, clo, cdims,
+                                               np.empty(0, np.int64), np.empty(n, np.int64),
+                                               np.empty(n, np.int64), np.empty(0, np.int64)))
+    cstart = np.zeros(cells + 1, np.int64)
+    cfill = np.empty(cells, np.int64)
+    corder = np.empty(n, np.int64)
+    cidx = np.empty(n, np.int64)
     args = (nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 1.0 / mass, inv_i, lev, st, pid,
-            mach, geo, prm, veval, weval, xnew, evc, evx, ovl, ref, nb, nbc, mate, pbuf, pstamp, ev_kind, ev_pid,
-            ev_lev, ev_t, ev_pos, ev_n, ctl, team.spins)
+            mach, geo, prm, veval, weval, xnew, evc, evx, ovl, ref, nb, nbc, mate, pbuf, pstamp, clo, cdims,
+            cstart, corder, cidx, cfill, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, ctl, team.spins)
     team.run(split_rows(n, team.nthreads), args)
     if ctl[C_ABORT]:
-        return max(2 * width, int(ctl[C_NEED]) + 8), False
+        if ctl[C_NEED_CELLS] > cells:
+            return width, 2 * int(ctl[C_NEED_CELLS]), False
+        return max(2 * width, int(ctl[C_NEED]) + 8), cells, False
     imo = int(np.argmax(ovl)) if n else -1
     stats[S_STEPS] = ctl[C_DONE]
     stats[S_REBUILDS] = 1 + ctl[C_REBUILDS]
     stats[S_MAX_OVERLAP] = ovl[imo] if n and ovl[imo] > 0.0 else 0.0
     stats[S_PAIR_SLOTS] = int(nbc.sum())
     stats[S_MAX_OVERLAP_AT] = imo if n and ovl[imo] > 0.0 else -1
-    return width, True
+    return width, cells, True
