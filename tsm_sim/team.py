@@ -44,7 +44,7 @@ C_SLEEPERS = 6    # threads asleep on the barrier's futex
 C_NEED_CELLS = 7  # the cell count the overflowing binning needed
 C_THREAD = 8      # per thread t: slots C_THREAD + 2 t (events flagged), + 2 t + 1 (rows past skin / 2)
 CTL_SIZE = C_THREAD + 2 * 64
-SPINS = 20000     # barrier reads before a waiting thread starts yielding its core (about 10-20 us)
+SPINS = int(__import__("os").environ.get("TSM_TEAM_SPINS", 20000))  # barrier reads before a waiting thread sleeps
 
 
 @intrinsic
@@ -218,11 +218,13 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
     rmax = prm[P_RMAX]
     cell = 2.0 * rmax + skin
     width = nb.shape[1]
-    r = np.empty(3)
-    A = np.empty((3, 3))
-    rd = np.empty(3)
-    Ad = np.empty((3, 3))
-    wl = np.empty(3)
+    # the machine frame of each step, thread-local; unowned too (the owner, frame, is used at the end)
+    frame = np.empty((5, 3, 3))
+    r = _unowned(frame[0, 0])
+    A = _unowned(frame[1])
+    rd = _unowned(frame[2, 0])
+    Ad = _unowned(frame[3])
+    wl = _unowned(frame[4, 0])
     cap = ev_t.shape[0]
     mine = C_THREAD + 2 * tid
     for s in range(nsteps):
@@ -314,6 +316,7 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
         if tid == 0:
             ctl[C_DONE] = s + 1
     team_barrier(ctl, nthreads, spins)
+    frame[0, 0, 0] = 0.0   # keeps the owner of r, A, rd, Ad, wl alive to here
 
 
 class Team:
