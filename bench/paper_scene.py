@@ -1,10 +1,11 @@
 """Wall time of the paper's continuous scene, JIT excluded and reported apart.
 
-    python -m bench.paper_scene [--duration S] [--threads N ...] [--json PATH]
+    python -m bench.paper_scene [--duration S] [--threads N ...] [--team T ...] [--json PATH]
 
 Runs config/paper_continuous.yaml for the given simulated time once per thread count (1 and 2 by default,
 forcing the count for the whole run) and reports wall time, real-time factor, steps and particle-steps per
-second, plus the efficiency so runs can be compared. The figures in README come from this script.
+second, plus the efficiency so runs can be compared; ``--team`` adds runs on a thread team of that size
+(tsm_sim.team). The figures in README come from this script.
 """
 import argparse
 import json
@@ -21,20 +22,21 @@ from tsm_sim.simulator import Simulator, warm_up
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_once(scene, duration, threads):
-    """One run with ``threads`` numba threads throughout; returns a result row."""
+def run_once(scene, duration, threads, team=1):
+    """One run with ``threads`` numba threads throughout (or a thread team of ``team`` > 1); returns a row."""
     old = simmod.PARALLEL_MIN_PARTICLES
     simmod.PARALLEL_MIN_PARTICLES = 0 if threads > 1 else 10 ** 12
     try:
         sim = Simulator(scene)
         sim.max_threads = threads
+        sim.team_threads = team
         t0 = time.perf_counter()
         sim.advance(duration)
         wall = time.perf_counter() - t0
     finally:
         simmod.PARALLEL_MIN_PARTICLES = old
     s = sim.summary(wall)
-    return dict(threads=threads, sim_time=s["sim_time"], wall_time=wall, real_time_factor=s["sim_time"] / wall,
+    return dict(threads=threads, team=team, sim_time=s["sim_time"], wall_time=wall, real_time_factor=s["sim_time"] / wall,
                 steps=s["steps"], particle_steps=s["particle_steps"], particle_steps_per_s=s["particle_steps"] / wall,
                 neighbour_builds=s["neighbour_builds"], efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"],
                 in_machine=s["in_machine"], max_overlap_ratio=s["max_overlap_ratio"])
@@ -45,15 +47,17 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=15.0)
     p.add_argument("--threads", type=int, nargs="+", default=[1],
                    help="numba thread counts to run (2 is several times slower here, see simulator.PARALLEL_MIN_PARTICLES)")
+    p.add_argument("--team", type=int, nargs="*", default=[], help="thread-team sizes to run as well")
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "paper_scene.json"))
     a = p.parse_args(argv)
     jit = warm_up()
     scene = Scene.from_file(ROOT / "config" / "paper_continuous.yaml")
     rows = []
-    for th in a.threads:
-        row = run_once(scene, a.duration, th)
+    for th, tm in [(th, 1) for th in a.threads] + [(1, tm) for tm in a.team]:
+        row = run_once(scene, a.duration, th, tm)
         rows.append(row)
-        print(f"threads {th}: {row['sim_time']:.2f} s simulated in {row['wall_time']:.1f} s wall "
+        who = f"team {tm}" if tm > 1 else f"threads {th}"
+        print(f"{who}: {row['sim_time']:.2f} s simulated in {row['wall_time']:.1f} s wall "
               f"(real-time factor {row['real_time_factor']:.3f}), {row['steps']} steps, "
               f"{row['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, c = {row['efficiency']:.1f} %, "
               f"fed {row['fed']}, lost {row['lost']}", flush=True)

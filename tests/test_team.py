@@ -22,6 +22,7 @@ def box_lattice(nx=5, ny=5, nz=4, **changes):
 def run(scene, duration, threads):
     sim = Simulator(scene)
     sim.team_threads = threads
+    sim.team_min_particles = 0    # the team even for these small scenes
     sim.advance(duration)
     return sim
 
@@ -91,6 +92,7 @@ def test_rebuilds_grow_a_small_list_and_cell_grid():
     one = run(scene, 0.02, 1)
     two = Simulator(scene)
     two.team_threads = 2
+    two.team_min_particles = 0
     two._team_cells = 1
     two.advance(0.02)
     assert two._team_cells > 1

@@ -39,6 +39,9 @@ PARALLEL_MIN_PARTICLES = int(os.environ.get("TSM_PARALLEL_MIN_PARTICLES", 10 ** 
 # Threads of the team path (tsm_sim.team: OS threads that stay in compiled code for a whole kernel call and
 # meet at spin barriers, instead of numba's parallel regions); 1 = the one-thread sweep. Same bits either way.
 TEAM_THREADS = int(os.environ.get("TSM_TEAM_THREADS", 1))
+# Fewer working particles than this run on the one-thread sweep even with a team: a step's share per
+# thread must outweigh its barriers (about 1 us each on free cores).
+TEAM_MIN_PARTICLES = int(os.environ.get("TSM_TEAM_MIN_PARTICLES", 1000))
 
 
 FAULT_OVERLAP_RATIO = 0.5   # an overlap beyond half a radius is a numerical fault, not a contact
@@ -107,6 +110,7 @@ class Simulator:
         # the same bits either way, bench.throughput --pairs measures both
         self.halved_pairs = True
         self.team_threads = TEAM_THREADS
+        self.team_min_particles = TEAM_MIN_PARTICLES
         self._team = None
         self._team_cells = 0     # cell-grid capacity of the team's rebuilds, grown as needed
         self._nb_width = 8       # neighbour-list row width, grown by the build as needed
@@ -364,7 +368,7 @@ class Simulator:
         if numba.get_num_threads() != threads:
             numba.set_num_threads(threads)
         t0 = time.perf_counter()
-        if self.team_threads > 1 and n >= 2 * self.team_threads:
+        if self.team_threads > 1 and n >= max(2 * self.team_threads, self.team_min_particles):
             self._run_team(nsteps, mach)
         else:
             self._nb_width = run_chunk(nsteps, self.t, self.integrator, s.pos, s.vel, s.omg, s.frc, s.trq, s.prev,
