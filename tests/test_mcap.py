@@ -45,19 +45,26 @@ ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 180.0        # a cold numba cache compiles the kernels in the node process first
 LOAD_POINTS, LOAD_RATE_HZ, LOAD_S = 3500, 30.0, 3.0
 LOAD_TOPIC = "/tsm_test/particles"
+SETTLE_S = 1.0                 # after both sides matched, before the load (see _recorder_and_publishers)
 QOS_KEYS = ["history", "depth", "reliability", "durability", "deadline", "lifespan", "liveliness",
             "liveliness_lease_duration", "avoid_ros_namespace_conventions"]
 
 
-def env():
-    return dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+def env(domain_id=DOMAIN_ID):
+    return dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                 PYTHONUNBUFFERED="1", PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
 
 
-def start(module, *args):
-    """``python -m module args`` in its own process, output to a pipe read when it ends."""
-    return subprocess.Popen([sys.executable, "-m", module, *args], env=env(), cwd=ROOT, stdout=subprocess.PIPE,
+def start(module, *args, log=None, domain_id=DOMAIN_ID):
+    """``python -m module args`` in its own process, output to a pipe read when it ends, or to the file
+    ``log`` (readable while it runs)."""
+    out = open(log, "w") if log else subprocess.PIPE
+    proc = subprocess.Popen([sys.executable, "-m", module, *args], env=env(domain_id), cwd=ROOT, stdout=out,
                             stderr=subprocess.STDOUT, text=True)
+    proc.log = log
+    if log:
+        out.close()   # the child has its own copy
+    return proc
 
 
 def stop(proc, sig=signal.SIGINT, timeout=30.0):
@@ -69,8 +76,8 @@ def stop(proc, sig=signal.SIGINT, timeout=30.0):
     except subprocess.TimeoutExpired:
         proc.kill()
         out, _ = proc.communicate()
-        pytest.fail(f"{proc.args} did not stop on {sig!r}:\n{out}")
-    return proc.returncode, out
+        pytest.fail(f"{proc.args} did not stop on {sig!r}:\n{out or Path(proc.log).read_text()}")
+    return proc.returncode, (Path(proc.log).read_text() if proc.log else out)
 
 
 @pytest.fixture(scope="module")
@@ -307,9 +314,11 @@ def test_report_reads_a_file_cut_short(sim_recording, tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- tsm-record under load, signals
-def publish_clouds(pubs, points, rate_hz, seconds, seed=0):
+def publish_clouds(pubs, points, rate_hz, seconds, seed=0, after=None):
     """Publish a fresh random cloud of ``points`` points (contract layout) on every publisher at rate_hz.
 
+    Args:
+        after: called with k after message k went out on every publisher (a signal in flight).
     Returns:
         (messages per publisher, achieved rate [Hz]); message k is stamped k / rate_hz [s].
     """
@@ -322,59 +331,146 @@ def publish_clouds(pubs, points, rate_hz, seconds, seed=0):
                                            rng.integers(1, 6, points), 0)
         for p in pubs:
             p.publish(cloud)
+        if after is not None:
+            after(k)
         time.sleep(max(0.0, t0 + (k + 1) / rate_hz - time.monotonic()))
     return n, n / (time.monotonic() - t0)
 
 
-def _recorder_and_publishers(context, path, *topics_args):
-    """tsm-record on the load topics and this process's publishers of them, matched."""
+def _load_qos(topic):
+    """The contract's QoS of the cloud (keep last 5, volatile): best effort on /tsm/particles as the sim
+    node offers it, reliable on the test topic (nothing widened: depth 5 is 0.17 s at 30 Hz)."""
+    q = tm.qos_profile(tm.TOPIC_PARTICLES)
+    if topic != tm.TOPIC_PARTICLES:
+        q.reliability = ReliabilityPolicy.RELIABLE
+    return q
+
+
+@pytest.fixture
+def own_domain(request):
+    """(context, domain id) of a domain of this test alone: our publishers can match no subscription of
+    an earlier test's recorder that discovery has not yet seen leave (it would count as the match
+    awaited, and the first clouds would go to it instead of this test's recorder)."""
+    dom = ros_domain.allocate(request.node.nodeid)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=dom)
+    yield ctx, dom
+    ctx.try_shutdown()
+
+
+def _recorder_and_publishers(own_domain, path, *topics):
+    """tsm-record on the load topics and this process's publishers of them, matched on both sides:
+    our publishers see its subscriptions, and it printed that its subscriptions matched ours (best
+    effort has no repair: a sample sent before the reader knows the writer is dropped by the reader);
+    then SETTLE_S more. Measured here: clouds sent at once after the match, within the recorder
+    process's first second, never reached its middleware in about 1 run of 4 (its reception stamps:
+    nothing for 0.25-0.33 s, then the last 3-5 together; the first 5-7 of each topic gone, the
+    reliable ones too, as the keep-last-5 publisher no longer had them to resend), while the recorder
+    was idle and spinning. With SETTLE_S, or with the recorder up for 1.5 s before the publishers
+    appear, none in 36 runs."""
     from sensor_msgs.msg import PointCloud2
 
-    proc = start("tsm_monitor.record", "--out", str(path), "--topics", *topics_args)
-    node = Node(f"tsm_test_load_{len(topics_args)}", context=context)
-    # a reliable keep-last publisher overwrites samples the reader has not acknowledged once its history is
-    # full, whoever the reader is: depth 100 (3.3 s at 30 Hz) so that what is measured is the recorder
-    pubs = [node.create_publisher(PointCloud2, LOAD_TOPIC, QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))]
-    if tm.TOPIC_PARTICLES in topics_args:
-        pubs.append(node.create_publisher(PointCloud2, tm.TOPIC_PARTICLES, tm.qos_profile(tm.TOPIC_PARTICLES)))
+    context, dom = own_domain
+    args = [t if t == tm.TOPIC_PARTICLES else f"{t}:sensor_msgs/msg/PointCloud2" for t in topics]
+    proc = start("tsm_monitor.record", "--out", str(path), "--topics", *args, log=path.with_suffix(".log"),
+                 domain_id=dom)
+    node = Node(f"tsm_test_load_{len(topics)}", context=context)
+    pubs = [node.create_publisher(PointCloud2, t, _load_qos(t)) for t in topics]
     t_end = time.monotonic() + 60.0
-    while not all(p.get_subscription_count() for p in pubs):
+    while not (all(p.get_subscription_count() for p in pubs) and
+               all(f"matched 1 publisher(s): {t}" in Path(proc.log).read_text() for t in topics)):
         assert proc.poll() is None and time.monotonic() < t_end, stop(proc)[1]
         time.sleep(0.02)
-    time.sleep(0.2)   # matched on our side; give the recorder's side the same moment
+    time.sleep(SETTLE_S)
     return proc, node, pubs
 
 
-def test_record_under_load_drops_nothing_and_sigint_leaves_an_indexed_file(context, tmp_path):
-    """3,500-point clouds at 30 Hz on a reliable test topic and the contract's best-effort particles topic."""
+def _recorded_clouds(path):
+    """topic -> [(sequence, publish_time, width, data bytes)] by mcap-ros2-support's decoder."""
+    out = defaultdict(list)
+    for ch, m, d in decoded(path):
+        out[ch.topic].append((m.sequence, m.publish_time, d.width, len(d.data)))
+    return out
+
+
+def _assert_prefix(rec, topic, n):
+    """The first n publications of the topic, in order, each a full cloud (sequence numbers from 1)."""
+    assert [r[0] for r in rec] == list(range(1, n + 1)), (topic, [r[0] for r in rec])
+    assert [r[1] for r in rec] == [round(k / LOAD_RATE_HZ * 1e9) for k in range(n)], topic
+    assert all(r[2] == LOAD_POINTS and r[3] == LOAD_POINTS * tm.POINT_STEP for r in rec), topic
+
+
+def _assert_finished(path):
+    """A finished file: footer, summary with statistics, every chunk indexed, every message decodes."""
+    assert path.read_bytes()[-8:] == b"\x89MCAP0\r\n"
+    with open(path, "rb") as f:
+        summary = SeekingReader(f).get_summary()
+    assert summary is not None and summary.statistics is not None and summary.chunk_indexes
+    assert all(ci.message_index_offsets for ci in summary.chunk_indexes)
+    contents = mcap_io.scan(path)
+    assert contents.indexed and not contents.truncated
+    assert len(decoded(path)) == summary.statistics.message_count
+    return {ch.topic: summary.statistics.channel_message_counts[cid] for cid, ch in summary.channels.items()}, summary
+
+
+LOAD_TOPICS = (LOAD_TOPIC, tm.TOPIC_PARTICLES)
+
+
+def test_record_under_load_drops_nothing_and_sigint_leaves_an_indexed_file(own_domain, tmp_path):
+    """3,500-point clouds at 30 Hz on a reliable test topic and the contract's best-effort particles
+    topic, both with the contract's keep-last-5 history: every message of each recorded."""
     path = tmp_path / "load.mcap"
-    proc, node, (rel, best) = _recorder_and_publishers(
-        context, path, f"{LOAD_TOPIC}:sensor_msgs/msg/PointCloud2", tm.TOPIC_PARTICLES)
+    proc, node, pubs = _recorder_and_publishers(own_domain, path, *LOAD_TOPICS)
     try:
-        n, rate = publish_clouds([rel, best], LOAD_POINTS, LOAD_RATE_HZ, LOAD_S)
-        rel.wait_for_all_acked(Duration(seconds=5.0))
+        n, rate = publish_clouds(pubs, LOAD_POINTS, LOAD_RATE_HZ, LOAD_S)
+        pubs[0].wait_for_all_acked(Duration(seconds=5.0))
         time.sleep(0.3)   # best effort has no acknowledgements
         rc, out = stop(proc, signal.SIGINT)
     finally:
         node.destroy_node()
     assert rc == 0 and "Traceback" not in out, out
-    with open(path, "rb") as f:
-        summary = SeekingReader(f).get_summary()
-    got = {ch.topic: summary.statistics.channel_message_counts[cid] for cid, ch in summary.channels.items()}
+    got, summary = _assert_finished(path)
     print(f"load: {n} clouds of {LOAD_POINTS} points per topic at {rate:.1f} Hz; recorded {got}; "
           f"{path.stat().st_size / 1e6:.1f} MB in {summary.statistics.chunk_count} chunks")
-    assert got[LOAD_TOPIC] == n
-    # best effort may lose on the way (the transport's right; 0 lost in every run here)
-    assert got[tm.TOPIC_PARTICLES] >= 0.95 * n
-    msgs = [(m, d) for ch, m, d in decoded(path) if ch.topic == LOAD_TOPIC]
-    assert [m.sequence for m, _ in msgs] == list(range(1, n + 1))
-    assert [m.publish_time for m, _ in msgs] == [round(k / LOAD_RATE_HZ * 1e9) for k in range(n)]
-    assert all(d.width == LOAD_POINTS and len(d.data) == LOAD_POINTS * tm.POINT_STEP for _, d in msgs)
+    assert got == {t: n for t in LOAD_TOPICS}, out
+    assert "lost 0" in out, out
+    rec = _recorded_clouds(path)
+    for topic in LOAD_TOPICS:
+        _assert_prefix(rec[topic], topic, n)
 
 
-def test_sigkill_leaves_a_file_whose_complete_chunks_read(context, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_under_load_leaves_a_finished_file_with_a_prefix_of_each_topic(own_domain, tmp_path, sig):
+    """The signal comes after 2 s of clouds at 30 Hz while publishing goes on for 1 s more: the file is
+    finished (indexed, summary, every message decodes) and holds, per topic, the publications from the
+    first on without a gap up to about the signal, none of the ones a while after it."""
+    path = tmp_path / f"signal_{sig.name}.mcap"
+    proc, node, pubs = _recorder_and_publishers(own_domain, path, *LOAD_TOPICS)
+    k_sig = int(2.0 * LOAD_RATE_HZ)   # messages 0 .. k_sig - 1 were out when the signal was sent
+
+    def signal_at(k):
+        if k == k_sig - 1:
+            proc.send_signal(sig)
+    try:
+        n, _ = publish_clouds(pubs, LOAD_POINTS, LOAD_RATE_HZ, 3.0, after=signal_at)
+        rc, out = stop(proc, sig)
+    finally:
+        node.destroy_node()
+    assert rc == 0 and "Traceback" not in out, out
+    got, _ = _assert_finished(path)
+    rec = _recorded_clouds(path)
+    print(f"{sig.name} after {k_sig} of {n} clouds per topic: recorded {got}")
+    assert set(got) == set(LOAD_TOPICS)
+    for topic in LOAD_TOPICS:
+        _assert_prefix(rec[topic], topic, got[topic])
+        # everything out 0.5 s before the signal is in; what went out 0.5 s after it is not (the
+        # recorder's cut-off is when its handler ran, up to one 50 ms executor wait after delivery)
+        assert k_sig - LOAD_RATE_HZ * 0.5 <= got[topic] <= k_sig + LOAD_RATE_HZ * 0.5 < n, (topic, got)
+
+
+def test_sigkill_leaves_a_file_whose_complete_chunks_read(own_domain, tmp_path):
     path = tmp_path / "killed.mcap"
-    proc, node, (rel,) = _recorder_and_publishers(context, path, f"{LOAD_TOPIC}:sensor_msgs/msg/PointCloud2")
+    proc, node, (rel,) = _recorder_and_publishers(own_domain, path, LOAD_TOPIC)
     try:
         n, _ = publish_clouds([rel], LOAD_POINTS, LOAD_RATE_HZ, 2.5)
         time.sleep(0.1)
@@ -391,7 +487,7 @@ def test_sigkill_leaves_a_file_whose_complete_chunks_read(context, tmp_path):
         except Exception as exc:         # the cut: end of file inside the last record
             print(f"stream reader stopped at the cut: {type(exc).__name__}")
     n_read = sum(type(r).__name__ == "Message" for r in stream)
-    flushed = n - LOAD_RATE_HZ * (record.FLUSH_S + 0.5) - 3   # a chunk is closed every FLUSH_S; 3 late matches
+    flushed = n - LOAD_RATE_HZ * (record.FLUSH_S + 0.5)   # a chunk is closed every FLUSH_S
     print(f"SIGKILL: {n} published, {n_read} in complete chunks, {path.stat().st_size / 1e6:.1f} MB")
     assert flushed <= n_read <= n
     # the same messages through the decoder and through the project's reader (replay, report)
@@ -402,11 +498,8 @@ def test_sigkill_leaves_a_file_whose_complete_chunks_read(context, tmp_path):
                 dec.append((m.publish_time, d.width))
         except Exception:
             pass
-    # a contiguous run of what was published: nothing missing inside; under load the recorder's
-    # subscription may match a publication or two after the publisher saw it (volatile: those are gone)
-    k0 = round(dec[0][0] * LOAD_RATE_HZ / 1e9) if dec else 0
-    assert k0 <= 3
-    assert dec == [(round(k / LOAD_RATE_HZ * 1e9), LOAD_POINTS) for k in range(k0, k0 + n_read)]
+    # the first n_read of what was published: both sides matched before the first, nothing missing inside
+    assert dec == [(round(k / LOAD_RATE_HZ * 1e9), LOAD_POINTS) for k in range(n_read)]
     contents = mcap_io.scan(path)
     assert contents.truncated and not contents.indexed and contents.counts == {LOAD_TOPIC: n_read}
 

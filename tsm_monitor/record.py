@@ -11,6 +11,14 @@ publish_time is the simulated time the message is about: the contract's stamps (
 field of /clock, the counts/efficiency padding), for other topics (/parameter_events, /diagnostics,
 whose stamps are their node's own clock) the latest /clock seen, else the reception time.
 
+No message lost: every subscription has a history of ``RECORD_DEPTH`` (1000; the contract's depth
+where that is larger) with the contract's reliability and durability, so a recorder busy writing a chunk
+or starved of CPU has 30 s of a 30 Hz topic to catch up before the middleware would drop anything on
+its side; the middleware's own message-lost events are counted per topic (``lost``) and printed at the
+end. Per topic the file holds every message from the first one heard: a gap could only come from the
+transport (best effort) or from a publisher whose keep-last history overwrote a sample before the
+recorder acknowledged it (reliable), and ``lost`` reports either.
+
 Crash safety: every chunk goes to the OS as soon as it is complete (no user-space buffer) and the chunk
 in progress is closed every ``flush_s`` wall seconds, so a recorder killed with SIGKILL leaves a file
 whose complete chunks read with a streaming reader (the footer and indexes are missing):
@@ -23,7 +31,8 @@ Command line::
                [--ros-args ...]
 
 stops on SIGINT/SIGTERM (or after S wall seconds), writes what the middleware had already received
-(:func:`drain`) and finishes the file (summary and indexes).
+when the signal came and nothing received later (:meth:`McapRecorder.stop_at`, :func:`drain`), so per
+topic the file is a contiguous run of what was published, and finishes it (summary and indexes).
 """
 from __future__ import annotations
 
@@ -44,7 +53,7 @@ from . import mcap_io
 
 CHUNK_SIZE = 1024 * 1024     # bytes of uncompressed records per chunk (mcap's default)
 FLUSH_S = 1.0                # wall seconds between forced chunk ends: at most this much is lost on SIGKILL
-RECORD_DEPTH = 200           # history depth of the recorder's subscriptions (backlog it can absorb)
+RECORD_DEPTH = 1000          # history depth of the recorder's subscriptions (backlog it can absorb)
 EXTRA_TOPICS = {
     # not in the contract, recorded when something publishes them; stamps are not simulated time
     "/parameter_events": tm.TopicSpec("/parameter_events", "rcl_interfaces/msg/ParameterEvent", tm.RELIABLE,
@@ -195,24 +204,37 @@ class McapRecorder:
         depth: history depth of the subscriptions. callback_group: for the subscriptions and the timer.
     Attributes:
         counts: topic -> messages written. path: the file.
+        matched: topic -> publishers matched now (the middleware's matched events).
+        lost: topic -> messages the middleware reports lost before they reached the subscription.
+        late: topic -> messages received after :meth:`stop_at`'s time (not written).
     The callbacks take a lock, so a MultiThreadedExecutor may run them in parallel. To stop without
-    losing what was already received, run :func:`drain` on the node's executor before :meth:`close`.
+    losing what was already received, call :meth:`stop_at` and run :func:`drain` on the node's
+    executor before :meth:`close`.
     """
 
     def __init__(self, node, path, topics=None, compression="zstd", chunk_size=CHUNK_SIZE, flush_s=FLUSH_S,
                  depth=RECORD_DEPTH, callback_group=None):
         from mcap.writer import Writer
         from rclpy.clock import Clock, ClockType
+        from tsm_msgs_py.definitions import message_definition
 
         self.node, self.path, self.compression = node, str(path), compression.lower()
         codec = compression_type(self.compression)
         self.topics = [resolve_topic(t) for t in (default_topics() if topics is None else topics)
                        if not (t in EXTRA_TOPICS and not _importable(EXTRA_TOPICS[t].type))]
+        if int(depth) < 1:
+            raise ValueError(f"depth = {depth!r}: the history depth must be an integer >= 1")
         self.counts: Dict[str, int] = {t.spec.name: 0 for t in self.topics}
+        self.matched: Dict[str, int] = {t.spec.name: 0 for t in self.topics}
+        self.lost: Dict[str, int] = {t.spec.name: 0 for t in self.topics}
+        self.late: Dict[str, int] = {t.spec.name: 0 for t in self.topics}
+        self._cutoff_ns: Optional[int] = None
         self._lock = threading.Lock()
         self._closed, self._pending, self._clock_ns = False, False, None
         self._schemas: Dict[str, int] = {}
         self._channels: Dict[str, int] = {}
+        # the work of a topic's first message done now, so that no callback is slower than the others
+        self._definitions = {t.spec.type: message_definition(t.spec.type).encode("utf-8") for t in self.topics}
         self._file = _WriteThrough(self.path)
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=codec)
         self._writer.start(profile=mcap_io.PROFILE, library=_library())
@@ -228,10 +250,30 @@ class McapRecorder:
         self.close()
 
     def _subscribe(self, topic: _Topic, depth, group):
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
         spec = topic.spec
+        events = SubscriptionEventCallbacks(
+            matched=lambda st: self._on_matched(spec.name, st),
+            message_lost=lambda st: self._on_lost(spec.name, st))
         return self.node.create_subscription(spec.msg_class(), spec.name,
                                              lambda data, info: self._on_message(topic, data, info),
-                                             subscription_qos(spec, depth), callback_group=group, raw=True)
+                                             subscription_qos(spec, depth), callback_group=group,
+                                             event_callbacks=events, raw=True)
+
+    def _on_matched(self, name, status):
+        self.matched[name] = int(status.current_count)
+
+    def _on_lost(self, name, status):
+        self.lost[name] = int(status.total_count)
+
+    def stop_at(self, t_ns: Optional[int] = None):
+        """Write from now on only messages the middleware received at or before ``t_ns`` [ns, wall clock;
+        default now]: what was in flight when a stop was asked for still goes in (:func:`drain`), what
+        publishers send afterwards does not. Per topic, once one message is past the time every later
+        one is too, so the file stays a contiguous run of each topic's publications."""
+        with self._lock:
+            self._cutoff_ns = time.time_ns() if t_ns is None else int(t_ns)
 
     def _stamp(self, topic: _Topic, data: bytes) -> Optional[int]:
         """Simulated stamp [ns] of a message of a topic whose stamps are simulated time, else None."""
@@ -250,6 +292,9 @@ class McapRecorder:
         with self._lock:
             if self._closed:
                 return
+            if self._cutoff_ns is not None and (log_ns > self._cutoff_ns or self.late[name]):
+                self.late[name] += 1
+                return
             if name == tm.TOPIC_CLOCK and stamp is not None:
                 self._clock_ns = stamp
             if stamp is None:
@@ -262,13 +307,13 @@ class McapRecorder:
 
     def _register(self, topic: _Topic) -> int:
         """Schema (once per type) and channel of a topic, at its first message (its publisher is known)."""
-        from tsm_msgs_py.definitions import message_definition, schema_name
+        from tsm_msgs_py.definitions import schema_name
 
         spec = topic.spec
         sid = self._schemas.get(spec.type)
         if sid is None:
             sid = self._writer.register_schema(schema_name(spec.type), mcap_io.SCHEMA_ENCODING,
-                                               message_definition(spec.type).encode("utf-8"))
+                                               self._definitions[spec.type])
             self._schemas[spec.type] = sid
         meta = {mcap_io.QOS_KEY: mcap_io.qos_yaml(offered_profiles(self.node, spec))}
         cid = self._writer.register_channel(spec.name, mcap_io.MESSAGE_ENCODING, sid, meta)
@@ -302,11 +347,13 @@ class McapRecorder:
         return dict(self.counts)
 
     def summary_lines(self):
-        """Human-readable lines: file, size, compression, then messages per topic."""
+        """Human-readable lines: file, size, compression, then messages per topic (and any the
+        middleware reported lost)."""
         size = os.path.getsize(self.path) if os.path.exists(self.path) else 0
         lines = [f"{self.path}: {sum(self.counts.values())} messages, {size / 1e6:.2f} MB, "
-                 f"compression {self.compression}"]
-        lines += [f"  {n:>7}  {topic}" for topic, n in self.counts.items()]
+                 f"compression {self.compression}, lost {sum(self.lost.values())}"]
+        lines += [f"  {n:>7}  {topic}" + (f"  ({self.lost[topic]} lost on the way)" if self.lost[topic] else "")
+                  for topic, n in self.counts.items()]
         return lines
 
 
@@ -333,7 +380,8 @@ def build_parser():
     p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
     p.add_argument("--compression", default="zstd", choices=("zstd", "lz4", "none"))
     p.add_argument("--chunk-size", type=int, default=CHUNK_SIZE, metavar="BYTES")
-    p.add_argument("--depth", type=int, default=RECORD_DEPTH, help="history depth of the subscriptions")
+    p.add_argument("--depth", type=int, default=RECORD_DEPTH,
+                   help=f"history depth of the subscriptions (default {RECORD_DEPTH}, at least the contract's)")
     return p
 
 
@@ -351,9 +399,12 @@ class _StopFlag:
 
     def __init__(self):
         self.signal = None
+        self.time_ns = None   # wall clock [ns] when the handler ran (the recorder's cut-off)
         self._old = {sig: signal.signal(sig, self._handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _handler(self, signum, frame):
+        if self.signal is None:
+            self.time_ns = time.time_ns()
         self.signal = signum
 
     def restore(self):
@@ -362,18 +413,27 @@ class _StopFlag:
             signal.signal(sig, handler)
 
 
-def _spin(executor, stop: _StopFlag, duration):
-    """Spin until a signal arrived or ``duration`` wall seconds passed."""
+def _spin(executor, stop: _StopFlag, duration, recorder=None):
+    """Spin until a signal arrived or ``duration`` wall seconds passed; with a recorder, print each
+    change of the number of publishers matched on a topic (one line, 'matched N publisher(s): T')."""
     t_end = math.inf if duration is None else time.monotonic() + duration
+    seen = {}
     while stop.signal is None and time.monotonic() < t_end:
         executor.spin_once(timeout_sec=0.05)
+        if recorder is not None and recorder.matched != seen:
+            for topic, n in recorder.matched.items():
+                if seen.get(topic, 0) != n:
+                    print(f"matched {n} publisher(s): {topic}", flush=True)
+            seen = dict(recorder.matched)
 
 
 def drain(executor, recorder, quiet_s=0.2, max_s=2.0):
-    """Run the callbacks of messages already received until none came for quiet_s (at most max_s) [s].
+    """Run the callbacks of messages already received until none was written for quiet_s (at most
+    max_s) [s].
 
     Without this, messages a reliable publisher saw acknowledged just before the stop would be in the
-    subscriptions' queues but never written.
+    subscriptions' queues but never written. With publishers still running, call
+    :meth:`McapRecorder.stop_at` first: then only what arrived before the stop counts.
     """
     t_end = time.monotonic() + max_s
     last, t_last = sum(recorder.counts.values()), time.monotonic()
@@ -399,6 +459,8 @@ def main(argv=None) -> int:
         for t in args.topics or ():
             resolve_topic(t)   # unknown names and bad types fail here, before the file exists
         compression_type(args.compression)
+        if args.depth < 1:
+            raise ValueError(f"--depth {args.depth}: the history depth must be an integer >= 1")
         if os.path.dirname(out) and not os.path.isdir(os.path.dirname(out)):
             raise ValueError(f"no such directory: {os.path.dirname(out)}")
     except (KeyError, ValueError, ImportError) as exc:
@@ -413,7 +475,8 @@ def main(argv=None) -> int:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         print(f"recording {len(recorder.topics)} topics to {out}", flush=True)
-        _spin(executor, stop, args.duration)
+        _spin(executor, stop, args.duration, recorder)
+        recorder.stop_at(stop.time_ns)   # the signal's time, or now (--duration)
         drain(executor, recorder)
     finally:
         recorder.close()
