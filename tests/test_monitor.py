@@ -27,7 +27,7 @@ from std_srvs.srv import SetBool  # noqa: E402
 
 from tsm_monitor.efficiency import level_efficiency  # noqa: E402
 from tsm_monitor.node import make_monitor  # noqa: E402
-from tsm_monitor.rerun_log import RerunLog  # noqa: E402
+from tsm_monitor.rerun_log import RerunLog, class_labels  # noqa: E402
 from tsm_msgs_py import contract as tm  # noqa: E402
 from tsm_msgs_py import convert  # noqa: E402
 
@@ -113,3 +113,121 @@ def test_monitor_live_against_the_sim_node(tmp_path):
     rerun = shutil.which("rerun") or os.path.join(os.path.dirname(sys.executable), "rerun")
     r = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
+    # the class labels, relabelled from the sim node's particles.radii_mm and mesh.half_width_mm
+    rows, labels = _rrd_contents(rrd)
+    assert labels == rlog.labels == class_labels(5, mon.params["particles.radii_mm"], mon.params["mesh.half_width_mm"])
+    assert labels[4] == "class 5: r >= 17 mm (package 18 mm), kept by level 5"
+    assert rows["/plots/c/cumulative"] == len(mon.tracker.points)
+
+
+# ----------------------------------------------------------------------------- rerun sinks and labels (no ROS)
+def _rerun_exe():
+    return shutil.which("rerun") or os.path.join(os.path.dirname(sys.executable), "rerun")
+
+
+def _free_port():
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rrd_contents(rrd):
+    """(entity path -> rows of temporal data, the class labels of /world's AnnotationContext) of an .rrd,
+    by rerun's own reader (rerun.chunk.RrdReader)."""
+    from rerun.chunk import RrdReader
+    rows, labels = {}, None
+    for chunk in RrdReader(str(rrd)).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+        elif chunk.entity_path == "/world":
+            batch = chunk.to_record_batch()
+            for name in batch.schema.names:
+                if name.startswith("AnnotationContext"):
+                    labels = [c["class_description"]["info"]["label"] for c in batch.column(name).to_pylist()[-1][0]]
+    return rows, labels
+
+
+def test_rerun_serve_and_rrd_together_both_get_everything(tmp_path):
+    """--serve with --rrd: one set_sinks call with both (serve_grpc after set_sinks would replace the file
+    sink, leaving the .rrd without data). A `rerun --save` client of the server saves what it streamed;
+    it equals the .rrd, and both hold every point logged."""
+    import signal
+    from tsm_monitor.efficiency import EfficiencyTracker
+    a, b = tmp_path / "file.rrd", tmp_path / "served.rrd"
+    port = _free_port()
+    rlog = RerunLog(rrd=a, serve=True, serve_port=port, levels=2, radii_mm=[10.0, 12.0], half_width_mm=[11.0])
+    assert rlog.url.endswith(f":{port}/proxy")
+    client = subprocess.Popen([_rerun_exe(), "--port", str(_free_port()), "--save", str(b),
+                               f"rerun+http://127.0.0.1:{port}/proxy"], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    try:
+        tracker, n = EfficiencyTracker(window_s=1.0), 20
+        for k in range(n):
+            counts = np.array([[k, 1, 0, 0], [k, k, 0, 0]])
+            rlog.log_efficiency(tracker.add(0.1 * k, counts), counts)
+            time.sleep(0.02)
+        rlog.close()
+        last, t_last, t_end = -1, time.monotonic(), time.monotonic() + 30.0
+        while time.monotonic() - t_last < 1.0 and time.monotonic() < t_end:   # until the saved file stops growing
+            size = b.stat().st_size if b.exists() else 0
+            if size != last:
+                last, t_last = size, time.monotonic()
+            time.sleep(0.1)
+    finally:
+        client.send_signal(signal.SIGINT)
+        out = client.communicate(timeout=30)[0]
+    assert b.exists(), out
+    r = subprocess.run([_rerun_exe(), "rrd", "verify", str(a)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    # (the client's file has no footer: it was stopped with SIGINT, the server's stream ends with this process)
+    for path in (a, b):
+        rows, labels = _rrd_contents(path)
+        assert rows["/plots/c/cumulative"] == rows["/plots/c/window"] == n, (path, rows)
+        assert rows["/plots/counts/level_2/sorted"] == rows["/plots/c_i/level_1"] == n, (path, rows)
+        # the class labels carry the sizes
+        assert labels == ["class 1: r < 11 mm (package 10 mm), kept by level 1",
+                          "class 2: r >= 11 mm (package 12 mm), kept by level 2"], (path, labels)
+    r = subprocess.run([_rerun_exe(), "rrd", "compare", str(a), str(b)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_class_labels_name_the_radii_each_level_keeps():
+    from tsm_sim.geometry import Geometry
+    from tsm_sim.scene import Scene
+
+    scene = Scene.from_file(os.path.join(os.path.dirname(__file__), "..", "config", "paper_continuous.yaml"))
+    radii, w = scene["particles.radii_mm"], scene["mesh.half_width_mm"]
+    labels = class_labels(scene["geometry.levels"], radii, w)
+    assert labels == ["class 1: r < 11 mm (package 10 mm), kept by level 1",
+                      "class 2: 11 <= r < 13 mm (package 12 mm), kept by level 2",
+                      "class 3: 13 <= r < 15 mm (package 14 mm), kept by level 3",
+                      "class 4: 15 <= r < 17 mm (package 16 mm), kept by level 4",
+                      "class 5: r >= 17 mm (package 18 mm), kept by level 5"]
+    # the classes are the simulator's (Geometry.target_level), also for radii between the package's
+    geo = Geometry.from_scene(scene)
+    probe = [9.0, 11.0, 12.9, 13.0, 16.99, 17.0, 30.0]
+    got = class_labels(scene["geometry.levels"], probe, w)
+    for r, k in zip(probe, geo.target_level(np.array(probe) / 1000.0)):
+        assert f"{r:g}" in got[k - 1].split("package ")[1], (r, k, got)
+    assert class_labels(3, [10.0, 30.0], [11.0, 13.0])[1] == "class 2: 11 <= r < 13 mm (none in the package), kept by level 2"
+    assert class_labels(2) == ["class 1, kept by level 1", "class 2, kept by level 2"]
+    with pytest.raises(ValueError, match=r"half_width_mm has 2 values; 5 levels need 4"):
+        class_labels(5, radii, [11.0, 13.0])
+    with pytest.raises(ValueError, match=r"half_width_mm = \[13.0, 11.0\]: the half-widths must increase"):
+        class_labels(3, radii, [13.0, 11.0])
+    with pytest.raises(ValueError, match=r"serve_port = 0: a TCP port 1..65535"):
+        RerunLog(serve=True, serve_port=0)
+
+
+def test_monitor_cli_bad_ports_and_windows_exit_2_with_one_line(capsys):
+    from tsm_monitor import cli
+    for argv, words in ((["--serve-port", "0"], ["--serve-port", "'0'", "1..65535"]),
+                        (["--serve-port", "http"], ["--serve-port", "'http'", "integer"]),
+                        (["--window", "-1"], ["--window", "'-1'", "> 0 s"])):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(argv)
+        assert exc.value.code == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+        assert all(w in err for w in words), err

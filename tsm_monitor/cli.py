@@ -1,11 +1,12 @@
 """``tsm-monitor``: the monitor node, and the offline report of a recording.
 
-    tsm-monitor [--window S] [--viewer] [--serve] [--rrd PATH] [--mcap PATH] [--no-particles]
-                [--sim-node NAME] [--ros-args ...]
+    tsm-monitor [--window S] [--viewer] [--serve] [--serve-port P] [--rrd PATH] [--mcap PATH]
+                [--no-particles] [--sim-node NAME] [--levels M] [--ros-args ...]
     tsm-monitor report FILE.mcap [--json PATH] [--plots DIR] [--window S]
 
 The node runs until SIGINT/SIGTERM, then closes the .rrd and .mcap files and prints the efficiency
-table. Bad options exit with code 2 and one line.
+table. --viewer, --serve and --rrd combine (one rerun recording, all three sinks). The report's
+--window has the monitor's default (DEFAULT_WINDOW_S). Bad options exit with code 2 and one line.
 """
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ import argparse
 import sys
 
 from tsm_sim.cli import _Parser  # bad options: exit 2 with one line
+
+from .efficiency import DEFAULT_WINDOW_S
 
 EXIT_BAD_INPUT = 2
 
@@ -27,16 +30,32 @@ def _window(text):
     return v
 
 
+def _port(text):
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: a TCP port 1..65535 is required")
+    return v
+
+
 def build_parser():
     p = _Parser(prog="tsm-monitor", description="Efficiency of the running twin: topics, rerun, MCAP.")
-    p.add_argument("--window", type=_window, default=5.0, help="sliding window of the windowed efficiency [s]")
-    p.add_argument("--viewer", action="store_true", help="spawn (or connect to) a local rerun viewer")
-    p.add_argument("--serve", action="store_true", help="serve the rerun stream over gRPC for a remote viewer")
+    p.add_argument("--window", type=_window, default=DEFAULT_WINDOW_S,
+                   help=f"sliding window of the windowed efficiency [s] (default {DEFAULT_WINDOW_S:g})")
+    p.add_argument("--viewer", action="store_true",
+                   help="spawn (or connect to) a local rerun viewer (port 9876, 9877 beside --serve)")
+    p.add_argument("--serve", action="store_true",
+                   help="host the rerun stream over gRPC for remote viewers (prints the URL)")
+    p.add_argument("--serve-port", type=_port, default=9876, metavar="P", help="port of --serve (default 9876)")
     p.add_argument("--rrd", metavar="PATH", help="write the rerun recording to this .rrd file")
     p.add_argument("--mcap", metavar="PATH", help="record the twin's topics to this MCAP file (rosbag2 style)")
     p.add_argument("--no-particles", action="store_true", help="do not log the particle cloud to rerun")
     p.add_argument("--sim-node", default="/tsm_sim", help="fully qualified name of the sim node (default /tsm_sim)")
-    p.add_argument("--levels", type=int, default=5, help="number of levels, for the rerun labels (default 5)")
+    p.add_argument("--levels", type=int, default=5,
+                   help="number of levels, for the rerun plots and labels until the sim node's parameters "
+                        "are read (default 5)")
     return p
 
 
@@ -56,7 +75,8 @@ def run_monitor(args, ros_args):
     try:
         if args.rrd or args.viewer or args.serve:
             from .rerun_log import RerunLog
-            rlog = RerunLog(rrd=args.rrd, viewer=args.viewer, serve=args.serve, levels=args.levels)
+            rlog = RerunLog(rrd=args.rrd, viewer=args.viewer, serve=args.serve, levels=args.levels,
+                            serve_port=args.serve_port)
             if rlog.url:
                 print(f"rerun: connect a viewer to {rlog.url}", flush=True)
         node = make_monitor(window_s=args.window, sim_node=args.sim_node, rerun_log=rlog,
@@ -74,6 +94,7 @@ def run_monitor(args, ros_args):
         if recorder is not None:
             from .record import drain
             if ex is not None and rclpy.ok():
+                recorder.stop_at(stop.time_ns)   # what arrived before the signal, not what the sim sends on
                 drain(ex, recorder)
             recorder.close()
         if rlog is not None:

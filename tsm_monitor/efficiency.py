@@ -22,6 +22,7 @@ import numpy as np
 # columns of the level_counts table (tsm_msgs_py.contract.COUNT_COLUMNS)
 SORTED, GANGUE, PRESENT, PASSED = range(4)
 STEADY_BAND_PCT = 2.0    # c within this many percentage points counts as steady
+DEFAULT_WINDOW_S = 5.0   # the window W of the monitor and of the offline report unless told otherwise [s]
 
 
 def level_efficiency(sorted_counts, gangue_counts):
@@ -61,7 +62,7 @@ class EfficiencyTracker:
     Args:
         window_s: sliding window W [s] of the windowed values.
     """
-    window_s: float = 5.0
+    window_s: float = DEFAULT_WINDOW_S
     times: list = field(default_factory=list)
     tables: list = field(default_factory=list)
     points: list = field(default_factory=list)

@@ -11,9 +11,10 @@ from __future__ import annotations
 import math
 import time
 
-from .efficiency import EfficiencyTracker
+from .efficiency import DEFAULT_WINDOW_S, EfficiencyTracker
 
 STALE_AFTER_S = 3.0      # no counts for this long [s wall]: the diagnostics say STALE
+CLASS_KEYS = ("particles.radii_mm", "mesh.half_width_mm", "geometry.levels")   # what the rerun labels show
 
 
 def _param_value(v):
@@ -23,7 +24,7 @@ def _param_value(v):
     return list(out) if hasattr(out, "__len__") and not isinstance(out, str) else out
 
 
-def make_monitor(context=None, window_s=5.0, sim_node="/tsm_sim", rerun_log=None, particles=True,
+def make_monitor(context=None, window_s=DEFAULT_WINDOW_S, sim_node="/tsm_sim", rerun_log=None, particles=True,
                  node_name="tsm_monitor"):
     """Build the monitor node (rclpy imported here so the efficiency maths needs no ROS)."""
     from diagnostic_msgs.msg import DiagnosticArray
@@ -114,6 +115,8 @@ def make_monitor(context=None, window_s=5.0, sim_node="/tsm_sim", rerun_log=None
                 self.get_logger().info(f"t = {self.sim_time:.3f} s: {p.name} {old!r} -> {new!r}")
                 if self.rerun is not None:
                     self.rerun.log_change(self.sim_time, p.name, old, new)
+                    if p.name in CLASS_KEYS:
+                        self._relabel()
 
         # ------------------------------------------------------------------ the sim node's parameters
         def _on_timer(self):
@@ -139,6 +142,17 @@ def make_monitor(context=None, window_s=5.0, sim_node="/tsm_sim", rerun_log=None
             for n, v in zip(req[2], fut.result().values):
                 self.params.setdefault(n, _param_value(v))
             self._param_request = ("done", fut)
+            self._relabel()
+
+        def _relabel(self):
+            """The rerun class labels from the sim node's package radii and hole half-widths."""
+            if self.rerun is None:
+                return
+            try:
+                self.rerun.set_classes(self.params.get("particles.radii_mm"), self.params.get("mesh.half_width_mm"),
+                                       self.params.get("geometry.levels"))
+            except ValueError as exc:
+                self.get_logger().warn(f"rerun class labels without radii: {exc}")
 
         # ------------------------------------------------------------------ diagnostics
         def _diagnostics(self, p, counts):

@@ -21,9 +21,7 @@ import numpy as np
 from tsm_msgs_py import contract as tm
 
 from . import mcap_io
-from .efficiency import EfficiencyTracker, format_table
-
-DEFAULT_WINDOW_S = 5.0
+from .efficiency import DEFAULT_WINDOW_S, EfficiencyTracker, format_table
 
 
 class ReportError(Exception):
@@ -154,7 +152,9 @@ def build_parser(prog="tsm-monitor report"):
     p.add_argument("--json", metavar="PATH", help="write the report as JSON")
     p.add_argument("--plots", metavar="DIR", help="write PNG plots of c(t), c_i(t) and the counts here")
     p.add_argument("--window", type=float, default=DEFAULT_WINDOW_S, metavar="S",
-                   help=f"window of the windowed efficiency [simulated s] (default {DEFAULT_WINDOW_S:g})")
+                   help=f"window of the windowed efficiency [simulated s] (default {DEFAULT_WINDOW_S:g}, "
+                        f"tsm-monitor's default; give the monitor's --window, or the scene's solver.window_s "
+                        f"for a tsm-twin run, to get its numbers)")
     p.add_argument("--topic", default=tm.TOPIC_LEVEL_COUNTS, help="the level counts topic")
     return p
 

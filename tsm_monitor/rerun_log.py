@@ -2,7 +2,8 @@
 
 Entities (timeline ``sim_time``, simulated seconds):
 
-    /world/particles         Points3D coloured by size class (an AnnotationContext labels the classes)
+    /world/particles         Points3D coloured by size class (an AnnotationContext labels the classes
+                             with their radii: see :func:`class_labels`)
     /world/machine/...       the vessel walls, decks, outlets and inlet, from /tsm/machine_markers
                              (already placed at the machine pose, so they move with it)
     /world/pose              the vessel frame's origin and axes (Eq. 6-7)
@@ -11,20 +12,63 @@ Entities (timeline ``sim_time``, simulated seconds):
     /log/params              one text entry per parameter change (what, from, to, when)
 
 The default blueprint puts the 3D view beside the efficiency plots, the layout an operator tunes with.
+
+Sinks (one ``set_sinks`` call, since each call replaces the sinks before it): an .rrd file
+(``FileSink``), a gRPC server remote viewers connect to (``GrpcServerSink``, port ``serve_port``,
+default rerun's 9876), and a local viewer spawned (or found) on ``viewer_port`` and fed as a client
+(``GrpcSink``); any combination. With both a server and a local viewer on 9876 the viewer moves to 9877.
 """
 from __future__ import annotations
 
 import math
+import socket
 
 import numpy as np
 
 APP_ID = "tsm_twin"
 TIMELINE = "sim_time"
+SERVE_PORT = 9876    # gRPC port of --serve (rerun's default)
+VIEWER_PORT = 9876   # port of the local viewer of --viewer (rerun's default)
 CLASS_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
                 (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
 
 
-def blueprint(levels):
+def class_labels(levels, radii_mm=None, half_width_mm=None):
+    """Labels of the size classes 1..M, with the radii each stands for.
+
+    Class k is the level that should keep a particle (Geometry.target_level, model.md section 4):
+    level k >= 2 keeps w_k <= r < w_(k+1), level 1 r < w_2, with the hole half-widths w_2 .. w_M
+    (``half_width_mm``, mesh.half_width_mm, level 2 first). ``radii_mm`` (particles.radii_mm, the
+    package) adds the package radii that fall into each class; without the half-widths a label says
+    only which level keeps the class (which radii those are depends on the holes).
+
+    Returns:
+        M strings, e.g. 'class 2: 11 <= r < 13 mm (package 12 mm), kept by level 2'.
+    """
+    w = [float(x) for x in (half_width_mm or [])]
+    if w and len(w) != levels - 1:
+        raise ValueError(f"half_width_mm has {len(w)} values; {levels} levels need {levels - 1} (w_2 .. w_M)")
+    if w and any(b <= a for a, b in zip(w, w[1:])):
+        raise ValueError(f"half_width_mm = {w}: the half-widths must increase from level 2 up")
+    cls = np.searchsorted(w, np.asarray(radii_mm or [], dtype=np.float64), side="right") + 1 if w else None
+    out = []
+    for k in range(1, levels + 1):
+        text = f"class {k}"
+        if w:
+            if k == 1:
+                text += f": r < {w[0]:g} mm"
+            elif k == levels:
+                text += f": r >= {w[-1]:g} mm"
+            else:
+                text += f": {w[k - 2]:g} <= r < {w[k - 1]:g} mm"
+            mine = [f"{float(r):g}" for r, c in zip(radii_mm or [], cls) if c == k]
+            if radii_mm:
+                text += f" (package {', '.join(mine)} mm)" if mine else " (none in the package)"
+        out.append(text + f", kept by level {k}")
+    return out
+
+
+def blueprint():
     """The default layout: 3D view left, c / c_i / counts plots and the change log right."""
     import rerun.blueprint as rrb
     return rrb.Blueprint(
@@ -45,39 +89,70 @@ class RerunLog:
 
     Args:
         rrd: path of an .rrd file to write, or None.
-        viewer: spawn (or connect to) a local viewer.
-        serve: serve over gRPC for a remote viewer (the URL is in ``self.url``).
-        levels: number of levels M (for the blueprint and the class labels).
-        radii_mm: radius of each size class [mm] (for the labels), or None.
+        viewer: spawn (or connect to) a local viewer on ``viewer_port``.
+        serve: host a gRPC server on ``serve_port`` for remote viewers (its URL is in ``self.url``).
+        levels: number of levels M (the class labels).
+        radii_mm, half_width_mm: the package radii and the hole half-widths w_2 .. w_M [mm], for the
+            class labels (:func:`class_labels`); :meth:`set_classes` changes them later.
+        serve_port, viewer_port: ports [1, 65535]; viewer_port None = VIEWER_PORT, or the next one
+            when the server has it.
+    Raises:
+        ValueError: a port out of range, or both on one port.
     """
 
-    def __init__(self, rrd=None, viewer=False, serve=False, levels=5, radii_mm=None):
+    def __init__(self, rrd=None, viewer=False, serve=False, levels=5, radii_mm=None, half_width_mm=None,
+                 serve_port=SERVE_PORT, viewer_port=None):
         import rerun as rr
         self.rr = rr
         self.levels = levels
+        if viewer_port is None:
+            viewer_port = VIEWER_PORT + 1 if serve and serve_port == VIEWER_PORT else VIEWER_PORT
+        for name, port in (("serve_port", serve_port), ("viewer_port", viewer_port)):
+            if not (isinstance(port, int) and 1 <= port <= 65535):
+                raise ValueError(f"{name} = {port!r}: a TCP port 1..65535 is required")
+        if serve and viewer and serve_port == viewer_port:
+            raise ValueError(f"serve_port = viewer_port = {serve_port}: the server and the local viewer "
+                             f"need two ports")
         self.rec = rr.RecordingStream(APP_ID)
-        bp = blueprint(levels)
         sinks = []
         self.url = None
         if rrd:
             sinks.append(rr.FileSink(str(rrd)))
-        if viewer:
-            rr.spawn(connect=False, hide_welcome_screen=True)
-            sinks.append(rr.GrpcSink())
-        if sinks:
-            self.rec.set_sinks(*sinks, default_blueprint=bp)
         if serve:
-            self.url = self.rec.serve_grpc(default_blueprint=bp)
+            server = rr.GrpcServerSink(port=serve_port)   # all interfaces: remote viewers connect
+            sinks.append(server)
+            self.url = server.uri.replace("0.0.0.0", socket.gethostname())
+        if viewer:
+            rr.spawn(port=viewer_port, connect=False, hide_welcome_screen=True)
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{viewer_port}/proxy"))
+        self.sink_kinds = [type(x).__name__ for x in sinks]
+        if sinks:
+            self.rec.set_sinks(*sinks, default_blueprint=blueprint())
         self._last_c = 0.0
-        self._static(levels, radii_mm)
+        self._static(levels)
+        self.set_classes(radii_mm, half_width_mm)
 
-    def _static(self, levels, radii_mm):
+    def set_classes(self, radii_mm=None, half_width_mm=None, levels=None):
+        """(Re)label the size classes with their radii (:func:`class_labels`); static, so the latest
+        labels hold for the whole recording. ``levels``: the machine's M, when it differs from the one
+        given at the start (the plots' styles are then logged for the new levels too).
+
+        Raises:
+            ValueError: half-widths that do not fit the levels (nothing changes).
+        """
         rr = self.rr
-        labels = []
-        for k in range(1, levels + 1):
-            txt = f"class {k}: kept by level {k}"
-            labels.append(rr.AnnotationInfo(id=k, label=txt, color=CLASS_COLORS[(k - 1) % len(CLASS_COLORS)]))
-        self.rec.log("/world", rr.AnnotationContext(labels), static=True)
+        levels = self.levels if levels is None else int(levels)
+        labels = class_labels(levels, radii_mm, half_width_mm)
+        if levels != self.levels:
+            self.levels = levels
+            self._static(levels)
+        self.labels = labels
+        infos = [rr.AnnotationInfo(id=k, label=txt, color=CLASS_COLORS[(k - 1) % len(CLASS_COLORS)])
+                 for k, txt in enumerate(labels, start=1)]
+        self.rec.log("/world", rr.AnnotationContext(infos), static=True)
+
+    def _static(self, levels):
+        rr = self.rr
         self.rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for k in range(1, levels + 1):
             col = CLASS_COLORS[(k - 1) % len(CLASS_COLORS)]
