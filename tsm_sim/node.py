@@ -231,6 +231,7 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
                                                  self._on_pause)
             self.clouds_built = 0
             self.clouds_skipped = 0
+            self.published = {}   # topic -> messages published (the run summary's "published")
 
         def _reset_clocks(self):
             sc, t = self.sim.scene, self.sim.t
@@ -381,9 +382,14 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
                     f"left {row['left']}, lost {row['lost']}")
 
         # -------------------------------------------------------------- publishing
+        def _send(self, pub, msg):
+            """Publish and count it: ``published`` (topic -> messages) goes into the run summary."""
+            pub.publish(msg)
+            self.published[pub.topic_name] = self.published.get(pub.topic_name, 0) + 1
+
         def _publish_clock(self):
             from tsm_msgs_py.convert import clock_msg
-            self.pub_clock.publish(clock_msg(self.sim.t))
+            self._send(self.pub_clock, clock_msg(self.sim.t))
 
         def _publish_all(self, force=False):
             """Publish every topic whose time has come (all of them when force)."""
@@ -398,17 +404,17 @@ def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_pau
                     self._last_pub[k] = t
             if due["publish.pose_rate_hz"]:
                 pos, quat = sim.motion.pose(t)
-                self.pub_pose.publish(pose_to_msg(t, pos, quat))
+                self._send(self.pub_pose, pose_to_msg(t, pos, quat))
             if due["publish.counts_rate_hz"]:
-                self.pub_counts.publish(counts_to_msg(counts_table(sim), stamp_sec=t))
+                self._send(self.pub_counts, counts_to_msg(counts_table(sim), stamp_sec=t))
             if due["publish.particles_rate_hz"]:
                 if self.pub_particles.get_subscription_count() > 0:
-                    self.pub_particles.publish(particles_to_cloud(t, *cloud_arrays(sim)))
+                    self._send(self.pub_particles, particles_to_cloud(t, *cloud_arrays(sim)))
                     self.clouds_built += 1
                 else:
                     self.clouds_skipped += 1
             if due["publish.markers_rate_hz"] and (force or self._sched["publish.markers_rate_hz"].rate > 0):
-                self.pub_markers.publish(markers_at(sim, t))
+                self._send(self.pub_markers, markers_at(sim, t))
 
     return TsmSimNode()
 
@@ -419,6 +425,7 @@ def write_summary(node, path, wall_time):
     summary = node.sim.summary(wall_time)
     summary["jit_time"] = node.jit_time
     summary["fault"] = node.fault
+    summary["published"] = dict(node.published)   # topic -> messages this node published
     with open(path, "w") as fh:
         json.dump(summary, fh, indent=1)
 
