@@ -49,6 +49,7 @@ def make_monitor(context=None, window_s=DEFAULT_WINDOW_S, sim_node="/tsm_sim", r
             self.pub_eff = self.create_publisher(tm.TOPICS[tm.TOPIC_EFFICIENCY].msg_class(), tm.TOPIC_EFFICIENCY,
                                                  tm.qos_profile(tm.TOPIC_EFFICIENCY))
             self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+            self.published = {}   # topic -> messages this node published
             self._sub(tm.TOPIC_LEVEL_COUNTS, self._on_counts)
             self._sub(tm.TOPIC_CLOCK, self._on_clock)
             if rerun_log is not None:
@@ -69,6 +70,10 @@ def make_monitor(context=None, window_s=DEFAULT_WINDOW_S, sim_node="/tsm_sim", r
             depth = 5 if topic == tm.TOPIC_PARTICLES else 100
             self.create_subscription(spec.msg_class(), topic, cb, subscription_qos(spec, depth))
 
+        def _send(self, pub, msg):
+            pub.publish(msg)
+            self.published[pub.topic_name] = self.published.get(pub.topic_name, 0) + 1
+
         # ------------------------------------------------------------------ inputs
         def _on_clock(self, msg):
             from tsm_msgs_py.convert import to_sec
@@ -82,8 +87,8 @@ def make_monitor(context=None, window_s=DEFAULT_WINDOW_S, sim_node="/tsm_sim", r
             p = self.tracker.add(t, counts)
             self.last_counts = counts
             self._last_counts_wall = time.monotonic()
-            self.pub_eff.publish(efficiency_to_msg(p.c, p.c_i, p.c_window, p.c_i_window, stamp_sec=t))
-            self.pub_diag.publish(self._diagnostics(p, counts))
+            self._send(self.pub_eff, efficiency_to_msg(p.c, p.c_i, p.c_window, p.c_i_window, stamp_sec=t))
+            self._send(self.pub_diag, self._diagnostics(p, counts))
             if self.rerun is not None:
                 self.rerun.log_efficiency(p, counts)
 
@@ -123,7 +128,7 @@ def make_monitor(context=None, window_s=DEFAULT_WINDOW_S, sim_node="/tsm_sim", r
             """Fetch the sim node's parameters once (the 'from' of later changes); STALE diagnostics."""
             self._fetch_params()
             if self._last_counts_wall is not None and time.monotonic() - self._last_counts_wall > STALE_AFTER_S:
-                self.pub_diag.publish(self._stale())
+                self._send(self.pub_diag, self._stale())
 
         def _fetch_params(self):
             """list_parameters, then get_parameters, polled from the timer (no nested callbacks)."""

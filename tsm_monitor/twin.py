@@ -6,8 +6,17 @@ The sim node runs in its own process (``tsm-sim node --start-paused``, as fast a
 a core to itself; this process runs the monitor node, the MCAP recorder and the rerun log. Once the
 recorder's subscriptions have matched the sim node's publishers the run is resumed, so the file starts
 at t = 0. At the end DIR holds ``run.mcap`` (the topics, rosbag2 style), ``run.rrd`` (rerun) and
-``summary.json`` (the ``tsm-sim run --json`` schema, plus a ``monitor`` section), and the efficiency
-table is printed. Exit codes: 0, 2 for bad input, 3 if the simulation hit a numerical fault.
+``summary.json`` (the ``tsm-sim run --json`` schema with the sim node's ``published`` messages per
+topic, plus a ``monitor`` section: efficiency, the window, the monitor's own ``published``, the
+recorder's ``recorded`` and ``lost`` per topic), and the efficiency table is printed.
+
+Ctrl-C / SIGTERM during the run stops the sim node, which writes its summary; the files are finished
+as at the end (exit 0). During the start-up (before the run was resumed) it stops the sim node and
+exits 128 + the signal's number (130 for Ctrl-C).
+
+Exit codes: 0; 1 the sim node did not come up (it exited, or did not offer its topics and pause
+service within START_TIMEOUT_S, or refused to resume); 2 bad input; 3 the simulation hit a numerical
+fault; 130 / 143 interrupted by SIGINT / SIGTERM during the start-up.
 """
 from __future__ import annotations
 
@@ -15,6 +24,7 @@ import argparse
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -22,8 +32,10 @@ from pathlib import Path
 
 from tsm_sim.cli import _Parser  # bad options: exit 2 with one line
 
+EXIT_START_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_FAULT = 3
+EXIT_SIGNAL_BASE = 128    # + the signal's number: interrupted during the start-up
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "config" / "paper_continuous.yaml"
 START_TIMEOUT_S = 300.0   # the sim node's first start on a fresh clone compiles the kernels
 DRAIN_S = 1.0             # wall time to receive the last messages after the sim node ends [s]
@@ -41,7 +53,10 @@ def _duration(text):
 
 
 def build_parser():
-    p = _Parser(prog="tsm-twin", description="Run the digital twin: sim node + monitor, record, report.")
+    p = _Parser(prog="tsm-twin", description="Run the digital twin: sim node + monitor, record, report.",
+                epilog="Exit codes: 0 done (also after Ctrl-C during the run: the files are finished); 1 the sim "
+                       "node did not come up; 2 bad input; 3 numerical fault in the simulation; 130 / 143 "
+                       "Ctrl-C / SIGTERM during the start-up.")
     p.add_argument("scene", nargs="?", default=str(DEFAULT_SCENE), help="scene file (default: the paper's)")
     p.add_argument("--duration", type=_duration, help="simulated seconds (default: solver.duration_s)")
     p.add_argument("--out", default="run", help="output directory (default ./run)")
@@ -59,25 +74,46 @@ def _sim_command(args, duration, summary_path):
     return cmd + ["--ros-args", "-p", "solver.real_time_factor:=0.0"]
 
 
-def _wait_and_resume(node, ex, proc):
-    """Wait for the sim node's publishers and pause service, then resume it; False if it died."""
+SIM_TOPICS = ("/clock", "/tsm/level_counts", "/tsm/machine_pose", "/tsm/particles", "/tsm/machine_markers")
+
+
+def _wait_and_resume(node, ex, proc, recorder, stop):
+    """Wait until the recorder's subscriptions matched the sim node's publishers, its pause service is
+    up and its first /clock arrived, then resume it.
+
+    Returns:
+        'resumed', 'stopped' (a signal came), 'exited' (the sim node's process ended), 'timeout' or
+        'refused' (the resume was answered with success = false).
+    """
     from std_srvs.srv import SetBool
     from tsm_msgs_py import contract as tm
     client = node.create_client(SetBool, tm.SERVICE_PAUSE)
     t_end = time.monotonic() + START_TIMEOUT_S
-    topics = (tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_POSE, tm.TOPIC_PARTICLES, tm.TOPIC_MACHINE_MARKERS)
-    while time.monotonic() < t_end and proc.poll() is None:
+
+    def interrupted():
+        return "stopped" if stop.signal is not None else "exited" if proc.poll() is not None else None
+
+    while time.monotonic() < t_end:
+        if interrupted():
+            return interrupted()
         ex.spin_once(timeout_sec=0.1)
-        if client.service_is_ready() and all(node.count_publishers(t) > 0 for t in topics):
-            # we see its publishers; give its side of the discovery a moment to see our subscriptions
+        if client.service_is_ready() and recorder.counts[tm.TOPIC_CLOCK] > 0 and all(
+                recorder.matched.get(t, 0) > 0 and node.count_publishers(t) > 0 for t in SIM_TOPICS):
+            # our subscriptions matched its publishers and its timer ticks (a /clock came: its constructor
+            # is done); give its side of the discovery a moment to match ours
+            print(f"tsm-twin: the sim node is up and matched; resuming it in {SETTLE_S:g} s", flush=True)
             t_settle = time.monotonic() + SETTLE_S
-            while time.monotonic() < t_settle:
+            while time.monotonic() < t_settle and not interrupted():
                 ex.spin_once(timeout_sec=0.05)
+            if interrupted():
+                return interrupted()
             fut = client.call_async(SetBool.Request(data=False))
-            while not fut.done() and proc.poll() is None:
+            while not fut.done() and not interrupted():
                 ex.spin_once(timeout_sec=0.1)
-            return fut.done() and fut.result().success
-    return False
+            if not fut.done():
+                return interrupted()
+            return "resumed" if fut.result().success else "refused"
+    return "timeout"
 
 
 def _progress(duration):
@@ -125,19 +161,32 @@ def run_twin(args):
     from .record import _StopFlag
     stop = _StopFlag()   # Ctrl-C / SIGTERM: stop the sim node, then drain and close the files
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    rlog = RerunLog(rrd=paths["rrd"], viewer=args.viewer, levels=scene["geometry.levels"])
+    rlog = RerunLog(rrd=paths["rrd"], viewer=args.viewer, levels=scene["geometry.levels"],
+                    radii_mm=scene["particles.radii_mm"], half_width_mm=scene["mesh.half_width_mm"])
     node = make_monitor(window_s=scene["solver.window_s"], rerun_log=rlog)
     recorder = McapRecorder(node, str(paths["mcap"]))
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     proc = subprocess.Popen(_sim_command(args, duration, paths["summary"]), env=dict(os.environ))
+    print(f"tsm-twin: starting the sim node (pid {proc.pid}), {duration:g} s of {args.scene}", flush=True)
     bar = _progress(duration)
     t_wall = time.perf_counter()
+    early = None   # the exit code when the run never started
     try:
-        if not _wait_and_resume(node, ex, proc):
-            sys.stderr.write("tsm-twin: error: the sim node did not come up (see its messages above)\n")
-            proc.terminate()
-            return EXIT_FAULT
+        status = _wait_and_resume(node, ex, proc, recorder, stop)
+        if status == "stopped":
+            sys.stderr.write(f"tsm-twin: {signal.Signals(stop.signal).name} during the start-up: stopped\n")
+            early = EXIT_SIGNAL_BASE + stop.signal
+        elif status != "resumed":
+            why = {"exited": f"its process exited with code {proc.returncode}",
+                   "timeout": f"no topics and pause service within {START_TIMEOUT_S:g} s",
+                   "refused": "it refused to resume"}[status]
+            sys.stderr.write(f"tsm-twin: error: the sim node did not come up: {why} (see its messages above)\n")
+            early = EXIT_START_FAILED
+        if early is not None:
+            if proc.poll() is None:
+                proc.terminate()
+            return early
         while proc.poll() is None:
             if stop.signal is not None:
                 proc.terminate()   # the node writes its summary on SIGTERM
@@ -159,7 +208,11 @@ def run_twin(args):
         if bar is not None:
             bar.close()
         if proc.poll() is None:
-            proc.wait(timeout=30)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:   # still in its start-up (e.g. compiling): it cannot answer
+                proc.kill()
+                proc.wait()
         recorder.close()
         rlog.close()
         table = format_table(node.tracker)
@@ -167,6 +220,8 @@ def run_twin(args):
                        efficiency_window=node.tracker.points[-1].c_window if node.tracker.points else None,
                        steady_since=node.tracker.steady_since(), changes=node.changes,
                        counts_messages=len(node.tracker.points), wall_time=time.perf_counter() - t_wall,
+                       window_s=node.tracker.window_s, published=dict(node.published),
+                       recorded=dict(recorder.counts), lost=dict(recorder.lost),
                        files={k: str(v) for k, v in paths.items()})
         node.destroy_node()
         rclpy.try_shutdown()
