@@ -367,7 +367,7 @@ def _recorder_and_publishers(own_domain, path, *topics):
     nothing for 0.25-0.33 s, then the last 3-5 together; the first 5-7 of each topic gone, the
     reliable ones too, as the keep-last-5 publisher no longer had them to resend), while the recorder
     was idle and spinning. With SETTLE_S, or with the recorder up for 1.5 s before the publishers
-    appear, none in 60 test runs."""
+    appear, none in 80 test runs."""
     from sensor_msgs.msg import PointCloud2
 
     context, dom = own_domain
