@@ -11,9 +11,10 @@ from __future__ import annotations
 import math
 import time
 
-from .efficiency import EfficiencyTracker
+from .efficiency import DEFAULT_WINDOW_S, EfficiencyTracker
 
 STALE_AFTER_S = 3.0      # no counts for this long [s wall]: the diagnostics say STALE
+CLASS_KEYS = ("particles.radii_mm", "mesh.half_width_mm", "geometry.levels")   # what the rerun labels show
 
 
 def _param_value(v):
@@ -23,7 +24,7 @@ def _param_value(v):
     return list(out) if hasattr(out, "__len__") and not isinstance(out, str) else out
 
 
-def make_monitor(context=None, window_s=5.0, sim_node="/tsm_sim", rerun_log=None, particles=True,
+def make_monitor(context=None, window_s=DEFAULT_WINDOW_S, sim_node="/tsm_sim", rerun_log=None, particles=True,
                  node_name="tsm_monitor"):
     """Build the monitor node (rclpy imported here so the efficiency maths needs no ROS)."""
     from diagnostic_msgs.msg import DiagnosticArray
@@ -48,6 +49,7 @@ def make_monitor(context=None, window_s=5.0, sim_node="/tsm_sim", rerun_log=None
             self.pub_eff = self.create_publisher(tm.TOPICS[tm.TOPIC_EFFICIENCY].msg_class(), tm.TOPIC_EFFICIENCY,
                                                  tm.qos_profile(tm.TOPIC_EFFICIENCY))
             self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+            self.published = {}   # topic -> messages this node published
             self._sub(tm.TOPIC_LEVEL_COUNTS, self._on_counts)
             self._sub(tm.TOPIC_CLOCK, self._on_clock)
             if rerun_log is not None:
@@ -68,6 +70,10 @@ def make_monitor(context=None, window_s=5.0, sim_node="/tsm_sim", rerun_log=None
             depth = 5 if topic == tm.TOPIC_PARTICLES else 100
             self.create_subscription(spec.msg_class(), topic, cb, subscription_qos(spec, depth))
 
+        def _send(self, pub, msg):
+            pub.publish(msg)
+            self.published[pub.topic_name] = self.published.get(pub.topic_name, 0) + 1
+
         # ------------------------------------------------------------------ inputs
         def _on_clock(self, msg):
             from tsm_msgs_py.convert import to_sec
@@ -81,8 +87,8 @@ def make_monitor(context=None, window_s=5.0, sim_node="/tsm_sim", rerun_log=None
             p = self.tracker.add(t, counts)
             self.last_counts = counts
             self._last_counts_wall = time.monotonic()
-            self.pub_eff.publish(efficiency_to_msg(p.c, p.c_i, p.c_window, p.c_i_window, stamp_sec=t))
-            self.pub_diag.publish(self._diagnostics(p, counts))
+            self._send(self.pub_eff, efficiency_to_msg(p.c, p.c_i, p.c_window, p.c_i_window, stamp_sec=t))
+            self._send(self.pub_diag, self._diagnostics(p, counts))
             if self.rerun is not None:
                 self.rerun.log_efficiency(p, counts)
 
@@ -114,13 +120,15 @@ def make_monitor(context=None, window_s=5.0, sim_node="/tsm_sim", rerun_log=None
                 self.get_logger().info(f"t = {self.sim_time:.3f} s: {p.name} {old!r} -> {new!r}")
                 if self.rerun is not None:
                     self.rerun.log_change(self.sim_time, p.name, old, new)
+                    if p.name in CLASS_KEYS:
+                        self._relabel()
 
         # ------------------------------------------------------------------ the sim node's parameters
         def _on_timer(self):
             """Fetch the sim node's parameters once (the 'from' of later changes); STALE diagnostics."""
             self._fetch_params()
             if self._last_counts_wall is not None and time.monotonic() - self._last_counts_wall > STALE_AFTER_S:
-                self.pub_diag.publish(self._stale())
+                self._send(self.pub_diag, self._stale())
 
         def _fetch_params(self):
             """list_parameters, then get_parameters, polled from the timer (no nested callbacks)."""
@@ -139,6 +147,17 @@ def make_monitor(context=None, window_s=5.0, sim_node="/tsm_sim", rerun_log=None
             for n, v in zip(req[2], fut.result().values):
                 self.params.setdefault(n, _param_value(v))
             self._param_request = ("done", fut)
+            self._relabel()
+
+        def _relabel(self):
+            """The rerun class labels from the sim node's package radii and hole half-widths."""
+            if self.rerun is None:
+                return
+            try:
+                self.rerun.set_classes(self.params.get("particles.radii_mm"), self.params.get("mesh.half_width_mm"),
+                                       self.params.get("geometry.levels"))
+            except ValueError as exc:
+                self.get_logger().warn(f"rerun class labels without radii: {exc}")
 
         # ------------------------------------------------------------------ diagnostics
         def _diagnostics(self, p, counts):
