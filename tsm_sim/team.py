@@ -44,7 +44,7 @@ C_SLEEPERS = 6    # threads asleep on the barrier's futex
 C_NEED_CELLS = 7  # the cell count the overflowing binning needed
 C_THREAD = 8      # per thread t: slots C_THREAD + 2 t (events flagged), + 2 t + 1 (rows past skin / 2)
 CTL_SIZE = C_THREAD + 2 * 64
-SPINS = int(__import__("os").environ.get("TSM_TEAM_SPINS", 20000))  # barrier reads before a waiting thread sleeps
+SPINS = int(__import__("os").environ.get("TSM_TEAM_SPINS", 100000))  # PAUSEd reads before a waiting thread sleeps (~2-5 ms)
 
 
 @intrinsic
@@ -124,6 +124,19 @@ def _unowned(typingctx, arr):
     return sig, codegen
 
 
+@intrinsic
+def _cpu_relax(typingctx):
+    """The x86 PAUSE instruction: a spin-wait hint (frees the core's pipeline for a sibling thread and
+    leaves the spin loop without a memory-order flush when the awaited store lands)."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        fn = builder.module.declare_intrinsic("llvm.x86.sse2.pause", fnty=ir.FunctionType(ir.VoidType(), []))
+        builder.call(fn, [])
+        return context.get_dummy_value()
+    return sig, codegen
+
+
 @njit(cache=True, nogil=True, inline="always")
 def team_barrier(ctl, nthreads, spins):
     """Wait until all ``nthreads`` threads have called this (a counter and a generation).
@@ -146,6 +159,7 @@ def team_barrier(ctl, nthreads, spins):
     else:
         k = 0
         while _atomic_load(ctl, C_GEN) == gen:
+            _cpu_relax()
             k += 1
             if k > spins:
                 _atomic_add(ctl, C_SLEEPERS, 1)
