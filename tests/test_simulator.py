@@ -191,3 +191,19 @@ def test_batch_and_stepped_scenes_run():
     st = Simulator(Scene.from_file("config/stepped.yaml"))
     st.advance(0.3)
     assert 40 <= st.fed <= 44 and st.counter.lost == 0
+
+
+def test_rotation_skipped_without_friction_changes_nothing():
+    """With both friction coefficients 0 the torques vanish, so skipping rotation (P_ROT = 0, the
+    default then) gives the same bits as integrating it (what bench.skips times)."""
+    from tsm_sim.forces import P_ROT
+    sc = Scene.from_file("config/paper_batch.yaml").with_changes({"contact.particle.friction": 0.0,
+                                                                    "contact.wall.friction": 0.0})
+    a = Simulator(sc)
+    b = Simulator(sc)
+    assert a.prm[P_ROT] == 0.0
+    b.prm[P_ROT] = 1.0
+    for s in (a, b):
+        s.advance(0.02)
+    assert np.array_equal(a.state.pos, b.state.pos) and np.array_equal(a.state.vel, b.state.vel)
+    assert not np.any(b.state.omg)

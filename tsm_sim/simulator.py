@@ -109,6 +109,8 @@ class Simulator:
         # on several threads: evaluate each pair once (True) or from both sides (False, no pair buffers);
         # the same bits either way, bench.throughput --pairs measures both
         self.halved_pairs = True
+        # drop particles that left from the working arrays after each chunk (bench.skips turns it off)
+        self.compact_left = True
         self.team_threads = TEAM_THREADS
         self.team_min_particles = TEAM_MIN_PARTICLES
         self._team = None
@@ -353,7 +355,7 @@ class Simulator:
         self.steps += done
         self.particle_steps += done * len(self.state)
         self.max_overlap_ratio = max(self.max_overlap_ratio, float(self._stats[S_MAX_OVERLAP]))
-        if self._drain_events():
+        if self._drain_events() and self.compact_left:
             self.state.compact()
         return done
 
