@@ -522,6 +522,24 @@ def _ordered_buffers(nb, nbc, n, serial, pbuf, pstamp):
     return mirror_slots(nb, nbc, n), pbuf, pstamp
 
 
+@njit(cache=True, inline="always")
+def collect_events(n, tm, evc, evx, pid, lev, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n):
+    """Append the events flagged in pass one (evc[i] != EV_NONE) to ev_* in row order, at time tm, and
+    clear the flags."""
+    for i in range(n):
+        if evc[i] != EV_NONE:
+            k = ev_n[0]
+            ev_kind[k] = evc[i]
+            ev_pid[k] = pid[i]
+            ev_lev[k] = lev[i]
+            ev_t[k] = tm
+            ev_pos[k, 0] = evx[i, 0]
+            ev_pos[k, 1] = evx[i, 1]
+            ev_pos[k, 2] = evx[i, 2]
+            ev_n[0] = k + 1
+            evc[i] = EV_NONE
+
+
 @njit(cache=True)
 def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, inv_i, lev, st, pid,
               mach, geo, prm, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, stats, nb_width, serial=False,
@@ -580,18 +598,7 @@ def run_chunk(nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 
         nev, moved = _pass_one(n, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass,
                                inv_i, lev, st, ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm)
         if nev > 0:
-            for i in range(n):
-                if evc[i] != EV_NONE:
-                    k = ev_n[0]
-                    ev_kind[k] = evc[i]
-                    ev_pid[k] = pid[i]
-                    ev_lev[k] = lev[i]
-                    ev_t[k] = tm
-                    ev_pos[k, 0] = evx[i, 0]
-                    ev_pos[k, 1] = evx[i, 1]
-                    ev_pos[k, 2] = evx[i, 2]
-                    ev_n[0] = k + 1
-                    evc[i] = EV_NONE
+            collect_events(n, tm, evc, evx, pid, lev, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n)
         if moved > 0:
             nb, nbc = build_neighbours(pos, rad, st, n, skin, rmax, nb.shape[1])
             mate, pbuf, pstamp = _ordered_buffers(nb, nbc, n, buffered, pbuf, pstamp)

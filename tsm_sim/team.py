@@ -27,9 +27,9 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from .forces import P_DT, P_G, P_KP, P_LIMIT, P_MUP, P_RMAX, P_ROT, P_SKIN, P_VREG, P_ZP
-from .geometry import EV_NONE, ST_LEFT
+from .geometry import ST_LEFT
 from .integrate import (INTEGRATOR_POSITION_VERLET, INTEGRATOR_VELOCITY_VERLET, _pair_half_row, _pass_one_at,
-                        _sums_row, frame_is_still)
+                        _sums_row, collect_events, frame_is_still)
 from .kinematics import machine_at
 from .neighbours import _fill_row, _mirror_row, bin_particles_into
 
@@ -267,18 +267,7 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
         if nev > 0 or moved > 0:
             if tid == 0:
                 if nev > 0:
-                    for i in range(n):
-                        if evc[i] != EV_NONE:
-                            q = ev_n[0]
-                            ev_kind[q] = evc[i]
-                            ev_pid[q] = pid[i]
-                            ev_lev[q] = lev[i]
-                            ev_t[q] = tm
-                            ev_pos[q, 0] = evx[i, 0]
-                            ev_pos[q, 1] = evx[i, 1]
-                            ev_pos[q, 2] = evx[i, 2]
-                            ev_n[0] = q + 1
-                            evc[i] = EV_NONE
+                    collect_events(n, tm, evc, evx, pid, lev, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n)
                 if moved > 0:
                     nc = bin_particles_into(pos, st, n, cell, clo, cdims, cstart, corder, cidx, cfill)
                     if nc < 0:
