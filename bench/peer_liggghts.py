@@ -1,6 +1,7 @@
 """Peer comparison with LIGGGHTS 3.8.0 on a box of settling spheres, both codes with the same contact law.
 
-    python -m bench.peer_liggghts [--json PATH] [--reps N] [--ranks 1 2] [--liggghts BIN]
+    python -m bench.peer_liggghts [--json PATH] [--png PATH] [--reps N] [--ranks 1 2] [--threads 1 2] [--team 2]
+                                  [--liggghts BIN]
 
 The scene: 3,375 glass spheres (r = 10 mm, 2500 kg/m^3) on a 15 x 15 x 15 simple cubic lattice of
 spacing 22 mm starting 11 mm from the corner, in a 0.34 x 0.34 x 1.2 m box with walls on all sides but
@@ -290,6 +291,7 @@ def run_liggghts(binary, folder, ranks, steps=STEPS, setup_cpu=0.0):
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.peer_liggghts", description=__doc__.splitlines()[0])
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "peer_liggghts.json"))
+    p.add_argument("--png", default=None, help="plot (default: the JSON path with .png)")
     p.add_argument("--reps", type=int, default=5, help="timed repetitions of each code, alternating")
     p.add_argument("--ranks", type=int, nargs="+", default=[1, 2], help="LIGGGHTS MPI ranks to probe")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="our numba thread counts to probe")
@@ -398,8 +400,42 @@ def main(argv=None):
               f"KE {s['ke_j']:.5g} J, rotational KE {s['ke_rot_j']:.3g} J")
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(out, indent=1))
+    png = a.png or str(Path(a.json).with_suffix(".png"))
+    plot(out, png)
     shutil.rmtree(work, ignore_errors=True)
-    print(f"wrote {a.json}")
+    print(f"wrote {a.json} and {png}")
+
+
+def plot(out, path):
+    """PNG: the probe's median loop time per configuration, and each timed pair's rates with the ratio."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    probe = out.get("probe_median_wall_s", {})
+    names = list(probe)
+    a1.barh(names, [probe[k] for k in names], color=["C1" if k.startswith("liggghts") else "C0" for k in names])
+    for k, name in enumerate(names):
+        a1.text(probe[name], k, f" {probe[name]:.2f} s", va="center", fontsize=8)
+    a1.invert_yaxis()
+    a1.set_xlabel("probe: median loop wall time [s]")
+    a1.set_xlim(0, max(probe.values(), default=1.0) * 1.25)
+    runs = out["runs"]
+    reps = sorted({r["rep"] for r in runs})
+    ours = [next(r for r in runs if r["rep"] == k and r["code"] == "ours")["particle_steps_per_s"] / 1e6 for k in reps]
+    lig = [next(r for r in runs if r["rep"] == k and r["code"] == "liggghts")["particle_steps_per_s"] / 1e6
+           for k in reps]
+    a2.plot(reps, ours, "o-", color="C0", label=f"ours ({out.get('ours_config', 'threads=1')})")
+    a2.plot(reps, lig, "s-", color="C1", label=f"LIGGGHTS ({out['liggghts_ranks']} rank(s))")
+    a2.set_xlabel("repetition (the two codes alternate)")
+    a2.set_ylabel("M particle-steps / s")
+    a2.set_ylim(bottom=0)
+    a2.legend(loc="lower right")
+    a2.set_title(f"median ratio {out['ratio']:.2f} (target 2.0); per CPU second {out['ratio_cpu']:.2f}", fontsize=10)
+    fig.suptitle(f"box scene, {out['n_particles']} spheres, {out['steps']} steps")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _liggghts_version(binary):
