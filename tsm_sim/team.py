@@ -17,7 +17,6 @@ size gives the same bits as the one-thread serial sweep. Arrays shared between t
 by the caller; the neighbour list has a fixed width per call, and a rebuild that needs more aborts the
 call (the caller restores its snapshot and repeats with a wider list).
 """
-import math
 import threading
 
 import numpy as np
@@ -31,7 +30,7 @@ from .geometry import ST_LEFT
 from .integrate import (INTEGRATOR_POSITION_VERLET, INTEGRATOR_VELOCITY_VERLET, _pair_half_row, _pass_one_at,
                         _sums_row, collect_events, frame_is_still)
 from .kinematics import machine_at
-from .neighbours import _fill_row, _mirror_row, bin_particles_into
+from .neighbours import _cell_grid, _fill_row, _mirror_row, bin_particles_into
 
 # shared control block ``ctl`` (int64): the barrier and the per-thread reductions
 C_COUNT = 0       # threads arrived at the barrier
@@ -379,9 +378,7 @@ def run_chunk_team(team, nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, 
     clo = np.empty(3)
     cdims = np.ones(3, np.int64)
     if cells <= 0:
-        cells = 4 * max(1, -bin_particles_into(pos, st, n, 2.0 * prm[P_RMAX] + skin, clo, cdims,
-                                               np.empty(0, np.int64), np.empty(n, np.int64),
-                                               np.empty(n, np.int64), np.empty(0, np.int64)))
+        cells = 4 * max(1, _cell_grid(pos, st, n, 2.0 * prm[P_RMAX] + skin, clo, cdims))
     cstart = np.zeros(cells + 1, np.int64)
     cfill = np.empty(cells, np.int64)
     corder = np.empty(n, np.int64)
