@@ -401,9 +401,79 @@ def _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, 
 
 
 @njit(cache=True, inline="always")
-def _pair_half_row(i, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, zeta, mu, vreg,
-                   limit, rot):
-    """Row i of _pair_half: its neighbours j > i, each result to slot (i, q) and the mirror to j's slot."""
+def _sweep_row(i, hi, vv, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i, lev, st, nb,
+               nbc, mate, pbuf, pstamp, stamp, ovl, prm):
+    """Row i of the one-writer sweep over a block of rows ending at hi, then its closing step (_close_step).
+
+    A neighbour i < j < hi is evaluated here (neighbour_contact) and its mirror goes to j's slot
+    mate[i, q]; any other neighbour (below i, or outside [lo, hi)) is read from i's own slot when stamped
+    this step: j < i wrote it in its own turn, a neighbour of another block was evaluated beforehand
+    (the thread team's cross phase). With hi = n this is _pass_two_serial's row, so the sums have
+    the same values in the same order. Returns the new x of position Verlet through xnew only.
+    """
+    h = prm[P_DT]
+    hh = 0.5 * h
+    h2 = h * h
+    g = prm[P_G]
+    rot = prm[P_ROT] > 0.5
+    k = prm[P_KP]
+    zeta = prm[P_ZP]
+    mu = prm[P_MUP]
+    vreg = prm[P_VREG]
+    limit = prm[P_LIMIT] > 0.5
+    fx = fy = fz = tx = ty = tz = 0.0
+    o = 0.0
+    ri = rad[i]
+    mi = mass[i]
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    li = lev[i]
+    fall_i = st[i] == ST_FALLING
+    span = np.uint64(hi - i - 1)
+    for q in range(nbc[i]):
+        j = nb[i, q]
+        if np.uint64(j - i - 1) >= span:     # j < i or j >= hi in one unsigned test (measured 7 % faster)
+            if pstamp[i, q] != stamp:
+                continue
+            a = pbuf[i, q, 0]
+            b = pbuf[i, q, 1]
+            cc = pbuf[i, q, 2]
+            e = pbuf[i, q, 3]
+            f = pbuf[i, q, 4]
+            gg = pbuf[i, q, 5]
+            dl = pbuf[i, q, 6]
+        else:
+            ok, a, b, cc, e, f, gg, dl = neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, veval, weval,
+                                                           rad, mass, lev, st, k, zeta, mu, vreg, limit, rot)
+            if not ok:
+                continue
+            m = mate[i, q]
+            if m >= 0:
+                pbuf[j, m, 0] = -a
+                pbuf[j, m, 1] = -b
+                pbuf[j, m, 2] = -cc
+                pbuf[j, m, 3] = e
+                pbuf[j, m, 4] = f
+                pbuf[j, m, 5] = gg
+                pbuf[j, m, 6] = dl
+                pstamp[j, m] = stamp
+        fx += a
+        fy += b
+        fz += cc
+        tx += ri * e
+        ty += ri * f
+        tz += ri * gg
+        o = max(o, dl / ri)
+    _close_step(i, vv, rot, h, hh, h2, g, fx, fy, fz, tx, ty, tz, o, pos, vel, omg, frc, trq, prev, xnew, imass,
+                inv_i, ovl)
+
+
+@njit(cache=True, inline="always")
+def _pair_half_row(i, jlo, jhi, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, zeta,
+                   mu, vreg, limit, rot):
+    """Row i of _pair_half: its neighbours jlo <= j < jhi (jlo > i), each result to slot (i, q) and the mirror
+    to j's slot."""
     ri = rad[i]
     mi = mass[i]
     xi = pos[i, 0]
@@ -413,7 +483,7 @@ def _pair_half_row(i, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf
     fall_i = st[i] == ST_FALLING
     for q in range(nbc[i]):
         j = nb[i, q]
-        if j < i:
+        if j < jlo or j >= jhi:
             continue
         ok, a, b, cc, e, f, gg, dl = neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, veval, weval,
                                                        rad, mass, lev, st, k, zeta, mu, vreg, limit, rot)
@@ -453,8 +523,8 @@ def _pair_half(n, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, ps
     for i in prange(n):
         if st[i] >= ST_LEFT:
             continue
-        _pair_half_row(i, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, zeta, mu,
-                       vreg, limit, rot)
+        _pair_half_row(i, i + 1, n, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k,
+                       zeta, mu, vreg, limit, rot)
 
 
 @njit(cache=True, inline="always")

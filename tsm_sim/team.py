@@ -1,21 +1,30 @@
-"""A team of OS threads that runs the whole time loop of a kernel call, with spin barriers between phases.
+"""A team of OS threads that runs the whole time loop of a kernel call: one barrier per step.
 
 numba's parallel loops open and close a parallel region for every pass: three per step, each ending on
 the threading layer's barrier. On this 2-core VM those regions cost more than the second core gives
 (simulator.PARALLEL_MIN_PARTICLES). Here each thread instead enters compiled code once per call of
-:func:`run_chunk_team` and stays there for every step of it (``nogil``): thread t owns the working rows
-[lo_t, hi_t) and meets the others at a spin barrier (atomic counter and generation, about 1 us) where a
-phase needs the rows of another thread:
+:func:`run_chunk_team` and stays there for every step of it (``nogil``). Thread t owns a block of rows
+[lo_t, hi_t) and runs, each step:
 
-    pass one (kick, drift, machine contacts of own rows)           barrier
-    thread 0: events in row order; neighbour-list rebuild if due     barrier (only when it did either)
-    pair pass, each pair once (_pair_half_row, own rows i < j)      barrier
-    each own row sums its pair slots, closing kick (_sums_row)      (next step's pass one touches own rows)
+    pass one of its rows (kick, drift, machine contacts)                        barrier
+    thread 0: events in row order; neighbour-list rebuild if due       (barriers only when it did either)
+    cross phase: the pairs of a lower block's row i with a neighbour j in this block, evaluated from i's
+        side (slot (i, q) and the mirror in j's row), then a flag
+    sweep of its rows in increasing order (integrate._sweep_row, the one-thread sweep restricted to
+        the block), with the closing kick; before its first row that has a neighbour in a higher block
+        it waits for the flags of the higher blocks (they wrote that row's slots and read its data)
 
-The per-row arithmetic is that of integrate._pass_one / _pair_half / _pass_two_sums, so a team of any
-size gives the same bits as the one-thread serial sweep. Arrays shared between the threads are allocated
-by the caller; the neighbour list has a fixed width per call, and a rebuild that needs more aborts the
-call (the caller restores its snapshot and repeats with a wider list).
+There is no barrier between the sweep and the next step's pass one: after its flags, no other thread
+reads or writes this block's rows until the next barrier. Rows sorted in space (the box scene's
+lattice) have few cross pairs; rows in insertion order (the screening machine's feed) have many, and
+the cross phase then takes a larger share of the step.
+
+The blocks are re-balanced every step from the threads' measured busy cycles (_balance; every thread
+computes the same bounds from the same shared numbers). Who owns a row never changes the result: every
+pair slot has one writer, every row sums its contacts in list order, so a team of any size gives the
+same bits as the one-thread serial sweep (integrate._pass_two_serial). Arrays shared between the threads
+are allocated by the caller; the neighbour list has a fixed width per call, and a rebuild that needs
+more aborts the call (the caller restores its snapshot and repeats with a wider list).
 """
 import threading
 
@@ -25,10 +34,10 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from .forces import P_DT, P_G, P_KP, P_LIMIT, P_MUP, P_RMAX, P_ROT, P_SKIN, P_VREG, P_ZP
+from .forces import P_DT, P_KP, P_LIMIT, P_MUP, P_RMAX, P_ROT, P_SKIN, P_VREG, P_ZP
 from .geometry import ST_LEFT
-from .integrate import (INTEGRATOR_POSITION_VERLET, INTEGRATOR_VELOCITY_VERLET, _pair_half_row, _pass_one_at,
-                        _sums_row, collect_events, frame_is_still)
+from .integrate import (INTEGRATOR_VELOCITY_VERLET, _pair_half_row, _pass_one_at, _sweep_row, collect_events,
+                        frame_is_still)
 from .kinematics import machine_at
 from .neighbours import _cell_grid, _fill_row, _mirror_row, bin_particles_into
 
@@ -41,8 +50,13 @@ C_DONE = 4        # steps done (written by thread 0)
 C_REBUILDS = 5    # neighbour-list builds (thread 0)
 C_SLEEPERS = 6    # threads asleep on the barrier's futex
 C_NEED_CELLS = 7  # the cell count the overflowing binning needed
-C_THREAD = 8      # per thread t: slots C_THREAD + 2 t (events flagged), + 2 t + 1 (rows past skin / 2)
-CTL_SIZE = C_THREAD + 2 * 64
+C_FLAG_SLEEPERS = 9   # threads asleep on a cross-phase flag's futex
+MAX_THREADS = 64
+C_THREAD = 16     # per thread t and step parity p: C_THREAD + 4 t + 2 p (events flagged), + 1 (rows past skin / 2)
+C_BUSY = C_THREAD + 4 * MAX_THREADS    # per thread t and parity p: C_BUSY + 2 t + p, busy cycles of the last step
+C_NEEDS = C_BUSY + 2 * MAX_THREADS     # per thread: the longest row of its share of a rebuild
+C_CROSS = C_NEEDS + MAX_THREADS        # per thread: the stamp of the step whose cross phase it has done
+CTL_SIZE = C_CROSS + MAX_THREADS
 SPINS = int(__import__("os").environ.get("TSM_TEAM_SPINS", 100000))  # PAUSEd reads before a waiting thread sleeps (~2-5 ms)
 
 
@@ -136,6 +150,96 @@ def _cpu_relax(typingctx):
     return sig, codegen
 
 
+@intrinsic
+def _atomic_store(typingctx, arr, idx, val):
+    """arr[idx] = val atomically (an exchange, sequentially consistent). arr: int64 array."""
+    sig = types.int64(arr, types.intp, types.int64)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        return builder.atomic_rmw("xchg", ptr, args[2], "seq_cst")
+    return sig, codegen
+
+
+@intrinsic
+def _rdtsc(typingctx):
+    """The CPU's time-stamp counter (cycles at a constant rate): the team's busy time per thread."""
+    sig = types.int64()
+
+    def codegen(context, builder, signature, args):
+        fn = builder.module.declare_intrinsic("llvm.readcyclecounter", fnty=ir.FunctionType(ir.IntType(64), []))
+        return builder.call(fn, [])
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _raise_flag(ctl, idx, val):
+    """ctl[idx] = val, waking any thread asleep in _wait_flag (the same ordering as team_barrier)."""
+    _atomic_store(ctl, idx, val)
+    if _atomic_load(ctl, C_FLAG_SLEEPERS) > 0:
+        _futex(ctl, idx, FUTEX_WAKE_PRIVATE, MAX_THREADS)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _wait_flag(ctl, idx, val, spins):
+    """Wait until ctl[idx] == val: ``spins`` PAUSEd reads, then a futex sleep."""
+    k = 0
+    while True:
+        cur = _atomic_load(ctl, idx)
+        if cur == val:
+            return
+        _cpu_relax()
+        k += 1
+        if k > spins:
+            _atomic_add(ctl, C_FLAG_SLEEPERS, 1)
+            cur = _atomic_load(ctl, idx)
+            while cur != val:
+                _futex(ctl, idx, FUTEX_WAIT_PRIVATE, cur)
+                cur = _atomic_load(ctl, idx)
+            _atomic_add(ctl, C_FLAG_SLEEPERS, -1)
+            return
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _row_max(i, nb, nbc):
+    """The largest neighbour index in row i (-1 for an empty row)."""
+    m = -1
+    for q in range(min(nbc[i], nb.shape[1])):
+        m = max(m, nb[i, q])
+    return m
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _balance(bnd, rate, ctl, par, nthreads, n):
+    """Move the block bounds bnd toward equal busy times (each thread computes the same bounds).
+
+    rate[t] is a running mean of thread t's rows per busy cycle; the new shares are proportional to it.
+    A bound moves at most n / 64 rows per step, and a block keeps at least n / (4 nthreads) rows, so a
+    thread stalled once (an interrupt, a time slice lost) shifts little work. Which thread owns a row never
+    changes the result: every slot has one writer and every row sums in its own order.
+    """
+    total = 0.0
+    for t in range(nthreads):
+        rows = bnd[t + 1] - bnd[t]
+        cyc = max(ctl[C_BUSY + 2 * t + par], 1)
+        inst = rows / cyc
+        rate[t] = inst if rate[t] == 0.0 else 0.875 * rate[t] + 0.125 * inst
+        total += rate[t]
+    if total <= 0.0:
+        return
+    lim = max(1, n // 64)
+    least = n // (4 * nthreads)
+    acc = 0.0
+    for t in range(1, nthreads):
+        acc += rate[t - 1]
+        want = int(n * acc / total + 0.5)
+        want = min(max(want, bnd[t] - lim), bnd[t] + lim)
+        want = min(max(want, bnd[t - 1] + least), n - (nthreads - t) * least)
+        bnd[t] = want
+
+
 @njit(cache=True, nogil=True, inline="always")
 def team_barrier(ctl, nthreads, spins):
     """Wait until all ``nthreads`` threads have called this (a counter and a generation).
@@ -169,11 +273,82 @@ def team_barrier(ctl, nthreads, spins):
 
 
 @njit(cache=True, nogil=True)
-def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, imass,
-                inv_i, lev, st, pid, mach, geo, prm, veval, weval, xnew, evc, evx, ovl, ref, nb, nbc, mate, pbuf,
-                pstamp, clo, cdims, cstart, corder, cidx, cfill, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, ctl,
-                spins):
-    """Thread ``tid``'s share of run_chunk_team: rows [lo, hi) for up to nsteps steps (see the module)."""
+def _block_pass_one(lo, hi, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass, inv_i, lev, st,
+                    ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm):
+    """Pass one of rows [lo, hi) (integrate._pass_one_at); returns (events flagged, rows past skin / 2).
+
+    The team's phases are separate functions, not inlined into the worker: one function holding every
+    phase was compiled about 20 % slower per row. Each phase unowns its array arguments itself: the null
+    memory-info pointer must be visible to the compiler for it to drop the reference counts of the
+    inlined row helpers (unowned only by the caller, they stay as calls and the phase ran 6x slower).
+    """
+    pos = _unowned(pos); vel = _unowned(vel); omg = _unowned(omg); frc = _unowned(frc); trq = _unowned(trq)
+    prev = _unowned(prev); veval = _unowned(veval); weval = _unowned(weval); rad = _unowned(rad)
+    mass = _unowned(mass); imass = _unowned(imass); inv_i = _unowned(inv_i); lev = _unowned(lev); st = _unowned(st)
+    ref = _unowned(ref); evc = _unowned(evc); evx = _unowned(evx); ovl = _unowned(ovl); r = _unowned(r)
+    A = _unowned(A); rd = _unowned(rd); Ad = _unowned(Ad); wl = _unowned(wl); geo = _unowned(geo)
+    prm = _unowned(prm)
+    nev = 0
+    moved = 0
+    for i in range(lo, hi):
+        if st[i] >= ST_LEFT:
+            continue
+        a, b = _pass_one_at(i, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass, inv_i, lev,
+                            st, ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm)
+        nev += a
+        moved += b
+    return nev, moved
+
+
+@njit(cache=True, nogil=True)
+def _block_cross(lo, hi, pos, veval, weval, rad, mass, lev, st, nb, nbc, nbmax, mate, pbuf, pstamp, stamp, prm):
+    """The cross phase of the block [lo, hi): each pair of a lower row i < lo with a neighbour j in the block,
+    evaluated from i's side as the one-thread sweep does (slot (i, q) and the mirror in j's row)."""
+    pos = _unowned(pos); veval = _unowned(veval); weval = _unowned(weval); rad = _unowned(rad)
+    mass = _unowned(mass); lev = _unowned(lev); st = _unowned(st); nb = _unowned(nb); nbc = _unowned(nbc)
+    nbmax = _unowned(nbmax); mate = _unowned(mate); pbuf = _unowned(pbuf); pstamp = _unowned(pstamp)
+    prm = _unowned(prm)
+    k = prm[P_KP]
+    zeta = prm[P_ZP]
+    mu = prm[P_MUP]
+    vreg = prm[P_VREG]
+    limit = prm[P_LIMIT] > 0.5
+    rot = prm[P_ROT] > 0.5
+    for i in range(lo):
+        if nbmax[i] < lo or st[i] >= ST_LEFT:
+            continue
+        _pair_half_row(i, lo, hi, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, zeta,
+                       mu, vreg, limit, rot)
+
+
+@njit(cache=True, nogil=True)
+def _block_sweep(start, stop, hi, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass,
+                 inv_i, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, ovl, prm):
+    """The sweep (integrate._sweep_row) of rows [start, stop) of the block ending at hi, with the position
+    Verlet shift of each row after its closing step."""
+    pos = _unowned(pos); vel = _unowned(vel); omg = _unowned(omg); frc = _unowned(frc); trq = _unowned(trq)
+    prev = _unowned(prev); xnew = _unowned(xnew); veval = _unowned(veval); weval = _unowned(weval)
+    rad = _unowned(rad); mass = _unowned(mass); imass = _unowned(imass); inv_i = _unowned(inv_i)
+    lev = _unowned(lev); st = _unowned(st); nb = _unowned(nb); nbc = _unowned(nbc); mate = _unowned(mate)
+    pbuf = _unowned(pbuf); pstamp = _unowned(pstamp); ovl = _unowned(ovl); prm = _unowned(prm)
+    vv = integrator == INTEGRATOR_VELOCITY_VERLET
+    for i in range(start, stop):
+        if st[i] >= ST_LEFT:
+            continue
+        _sweep_row(i, hi, vv, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i, lev, st, nb,
+                   nbc, mate, pbuf, pstamp, stamp, ovl, prm)
+        if not vv:
+            for d in range(3):
+                prev[i, d] = pos[i, d]
+                pos[i, d] = xnew[i, d]
+
+
+@njit(cache=True, nogil=True)
+def team_worker(tid, nthreads, nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, imass,
+                inv_i, lev, st, pid, mach, geo, prm, veval, weval, xnew, evc, evx, ovl, ref, nb, nbc, nbmax, mate,
+                pbuf, pstamp, clo, cdims, cstart, corder, cidx, cfill, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, share,
+                share_rate, ctl, spins):
+    """Thread ``tid``'s share of run_chunk_team for up to nsteps steps (see the module)."""
     pos = _unowned(pos)
     vel = _unowned(vel)
     omg = _unowned(omg)
@@ -199,6 +374,7 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
     ref = _unowned(ref)
     nb = _unowned(nb)
     nbc = _unowned(nbc)
+    nbmax = _unowned(nbmax)
     mate = _unowned(mate)
     pbuf = _unowned(pbuf)
     pstamp = _unowned(pstamp)
@@ -209,6 +385,8 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
     ev_pos = _unowned(ev_pos)
     ev_n = _unowned(ev_n)
     ctl = _unowned(ctl)
+    share = _unowned(share)
+    share_rate = _unowned(share_rate)
     clo = _unowned(clo)
     cdims = _unowned(cdims)
     cstart = _unowned(cstart)
@@ -217,16 +395,7 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
     cfill = _unowned(cfill)
     n = rad.shape[0]
     h = prm[P_DT]
-    hh = 0.5 * h
-    h2 = h * h
-    g = prm[P_G]
-    rot = prm[P_ROT] > 0.5
     vv = integrator == INTEGRATOR_VELOCITY_VERLET
-    k = prm[P_KP]
-    zeta = prm[P_ZP]
-    mu = prm[P_MUP]
-    vreg = prm[P_VREG]
-    limit = prm[P_LIMIT] > 0.5
     skin = prm[P_SKIN]
     rmax = prm[P_RMAX]
     cell = 2.0 * rmax + skin
@@ -239,30 +408,43 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
     Ad = _unowned(frame[3])
     wl = _unowned(frame[4, 0])
     cap = ev_t.shape[0]
-    mine = C_THREAD + 2 * tid
+    # the row blocks of this step (every thread computes the same ones from the same shared timings)
+    # (they start from the last call's when it had the same rows: share[nthreads] == n)
+    bnd = np.empty(nthreads + 1, np.int64)
+    rate = np.zeros(nthreads)
+    again = share[nthreads] == n
+    for t in range(nthreads + 1):
+        bnd[t] = share[t] if again else n * t // nthreads
+    for t in range(nthreads):
+        rate[t] = share_rate[t] if again else 0.0
+    lo = bnd[tid]
+    hi = bnd[tid + 1]
+    busy = 0
     for s in range(nsteps):
         if ev_n[0] + n > cap:     # ev_n changes only in thread 0's serial phase, between two barriers
             break
+        par = s & 1               # this step's reduction slots (a fast thread may write the next step's
+        mine = C_THREAD + 4 * tid + 2 * par   # before a slow one has read these)
         tm = t0 + (s + 1) * h if vv else t0 + s * h
         machine_at(mach, tm, r, A, rd, Ad, wl)
         still = frame_is_still(r, A, rd, Ad, wl)
-        nev = 0
-        moved = 0
-        for i in range(lo, hi):
-            if st[i] >= ST_LEFT:
-                continue
-            a, b = _pass_one_at(i, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass, imass,
-                                inv_i, lev, st, ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm)
-            nev += a
-            moved += b
+        c0 = _rdtsc()
+        nev, moved = _block_pass_one(lo, hi, integrator, pos, vel, omg, frc, trq, prev, veval, weval, rad, mass,
+                                     imass, inv_i, lev, st, ref, evc, evx, ovl, r, A, rd, Ad, wl, still, geo, prm)
+        busy += _rdtsc() - c0
         ctl[mine] = nev
         ctl[mine + 1] = moved
+        ctl[C_BUSY + 2 * tid + par] = busy
         team_barrier(ctl, nthreads, spins)
         nev = 0
         moved = 0
         for t in range(nthreads):
-            nev += ctl[C_THREAD + 2 * t]
-            moved += ctl[C_THREAD + 2 * t + 1]
+            nev += ctl[C_THREAD + 4 * t + 2 * par]
+            moved += ctl[C_THREAD + 4 * t + 2 * par + 1]
+        if nthreads > 1:
+            _balance(bnd, rate, ctl, par, nthreads, n)
+            lo = bnd[tid]
+            hi = bnd[tid + 1]
         if nev > 0 or moved > 0:
             if tid == 0:
                 if nev > 0:
@@ -282,11 +464,12 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
                     c = _fill_row(i, pos, rad, cidx, cdims, cstart, corder, skin, nb, width)
                     nbc[i] = c
                     need = max(need, c)
-                ctl[mine] = need
+                    nbmax[i] = _row_max(i, nb, nbc)
+                ctl[C_NEEDS + tid] = need
                 team_barrier(ctl, nthreads, spins)
                 need = 0
                 for t in range(nthreads):
-                    need = max(need, ctl[C_THREAD + 2 * t])
+                    need = max(need, ctl[C_NEEDS + t])
                 if need > width:      # every thread sees the same need and leaves
                     if tid == 0:
                         ctl[C_NEED] = need
@@ -299,26 +482,49 @@ def team_worker(tid, nthreads, lo, hi, nsteps, t0, integrator, pos, vel, omg, fr
                     ref[i, 2] = pos[i, 2]
                 if tid == 0:
                     ctl[C_REBUILDS] += 1
+                team_barrier(ctl, nthreads, spins)   # the cross phase reads other blocks' mirror slots
         stamp = s + 1
-        for i in range(lo, hi):
-            if st[i] >= ST_LEFT:
-                continue
-            _pair_half_row(i, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, zeta,
-                           mu, vreg, limit, rot)
-        team_barrier(ctl, nthreads, spins)
-        for i in range(lo, hi):
-            if st[i] >= ST_LEFT:
-                continue
-            _sums_row(i, vv, rot, h, hh, h2, g, pos, vel, omg, frc, trq, prev, xnew, rad, imass, inv_i, nbc, pbuf,
-                      pstamp, stamp, ovl)
-            if integrator == INTEGRATOR_POSITION_VERLET:
-                for d in range(3):
-                    prev[i, d] = pos[i, d]
-                    pos[i, d] = xnew[i, d]
+        c0 = _rdtsc()
+        # cross phase: the pairs of a lower block's row i with a neighbour j in this block, evaluated from
+        # i's side as the one-thread sweep does (slot (i, q) and the mirror in j's row); then the flag
+        if tid > 0:
+            _block_cross(lo, hi, pos, veval, weval, rad, mass, lev, st, nb, nbc, nbmax, mate, pbuf, pstamp, stamp, prm)
+            _raise_flag(ctl, C_CROSS + tid, stamp)
+        # the sweep of this block's rows; before the first row with a neighbour in a higher block, the
+        # higher blocks' cross phases must be done (they wrote its slots and read its rows)
+        w = hi
+        if tid < nthreads - 1:
+            for i in range(lo, hi):
+                if nbmax[i] >= hi:
+                    w = i
+                    break
+        _block_sweep(lo, w, hi, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i,
+                     lev, st, nb, nbc, mate, pbuf, pstamp, stamp, ovl, prm)
+        c1 = _rdtsc()
+        for t in range(tid + 1, nthreads):
+            _wait_flag(ctl, C_CROSS + t, stamp, spins)
+        c0 += _rdtsc() - c1
+        _block_sweep(w, hi, hi, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i,
+                     lev, st, nb, nbc, mate, pbuf, pstamp, stamp, ovl, prm)
+        busy = _rdtsc() - c0
         if tid == 0:
             ctl[C_DONE] = s + 1
     team_barrier(ctl, nthreads, spins)
+    if tid == 0:     # the bounds for the next call (the others have read them at this call's start)
+        for t in range(nthreads + 1):
+            share[t] = bnd[t]
+        for t in range(nthreads):
+            share_rate[t] = rate[t]
     frame[0, 0, 0] = 0.0   # keeps the owner of r, A, rd, Ad, wl alive to here
+
+
+@njit(cache=True)
+def row_maxima(nb, nbc, n):
+    """The largest neighbour index of each row (-1 for an empty row), (n,) int64."""
+    out = np.empty(n, np.int64)
+    for i in range(n):
+        out[i] = _row_max(i, nb, nbc)
+    return out
 
 
 class Team:
@@ -327,24 +533,22 @@ class Team:
     def __init__(self, nthreads, spins=SPINS):
         self.nthreads = int(nthreads)
         self.spins = int(spins)
-        if self.nthreads < 1:
-            raise ValueError(f"team threads: {nthreads!r} is not allowed; use 1 or more")
+        if not 1 <= self.nthreads <= MAX_THREADS:
+            raise ValueError(f"team threads: {nthreads!r} is not allowed; use 1 to {MAX_THREADS}")
+        # the row blocks and per-thread rates a call ends with, for the next call (share[nthreads]: its rows)
+        self.share = np.full(self.nthreads + 1, -1, np.int64)
+        self.share_rate = np.zeros(self.nthreads)
 
-    def run(self, bounds, args):
+    def run(self, args):
         ctl = args[-2]
         ctl[:] = 0
-        threads = [threading.Thread(target=team_worker, args=(t, self.nthreads, bounds[t], bounds[t + 1]) + args,
-                                    daemon=True) for t in range(1, self.nthreads)]
+        threads = [threading.Thread(target=team_worker, args=(t, self.nthreads) + args, daemon=True)
+                   for t in range(1, self.nthreads)]
         for th in threads:
             th.start()
-        team_worker(0, self.nthreads, bounds[0], bounds[1], *args)
+        team_worker(0, self.nthreads, *args)
         for th in threads:
             th.join()
-
-
-def split_rows(n, nthreads):
-    """Row bounds [0, b1, ..., n] of nearly equal shares."""
-    return [n * t // nthreads for t in range(nthreads + 1)]
 
 
 def run_chunk_team(team, nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, inv_i, lev, st, pid,
@@ -365,6 +569,7 @@ def run_chunk_team(team, nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, 
     nb, nbc = build_neighbours(pos, rad, st, n, skin, prm[P_RMAX], nb_width)
     width = nb.shape[1]
     mate = mirror_slots(nb, nbc, n)
+    nbmax = row_maxima(nb, nbc, n)
     veval = np.empty((n, 3))
     weval = np.empty((n, 3))
     xnew = np.empty((n, 3))
@@ -384,9 +589,10 @@ def run_chunk_team(team, nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, 
     corder = np.empty(n, np.int64)
     cidx = np.empty(n, np.int64)
     args = (nsteps, t0, integrator, pos, vel, omg, frc, trq, prev, rad, mass, 1.0 / mass, inv_i, lev, st, pid,
-            mach, geo, prm, veval, weval, xnew, evc, evx, ovl, ref, nb, nbc, mate, pbuf, pstamp, clo, cdims,
-            cstart, corder, cidx, cfill, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, ctl, team.spins)
-    team.run(split_rows(n, team.nthreads), args)
+            mach, geo, prm, veval, weval, xnew, evc, evx, ovl, ref, nb, nbc, nbmax, mate, pbuf, pstamp, clo,
+            cdims, cstart, corder, cidx, cfill, ev_kind, ev_pid, ev_lev, ev_t, ev_pos, ev_n, team.share, team.share_rate,
+            ctl, team.spins)
+    team.run(args)
     if ctl[C_ABORT]:
         if ctl[C_NEED_CELLS] > cells:
             return width, 2 * int(ctl[C_NEED_CELLS]), False
