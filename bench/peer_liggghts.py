@@ -343,7 +343,7 @@ def main(argv=None):
     med_wall = lambda key, v: statistics.median(r["wall_s"] for r in probe if r.get(key) == v)  # noqa: E731
     best = min(a.ranks, key=lambda nr: med_wall("ranks", nr))
     best_th, best_tm = min(configs, key=lambda c: med_wall("config", config_name(*c)))
-    print(f"probe: LIGGGHTS ranks " + ", ".join(f"{nr}: {med_wall('ranks', nr):.3f} s" for nr in a.ranks)
+    print("probe: LIGGGHTS ranks " + ", ".join(f"{nr}: {med_wall('ranks', nr):.3f} s" for nr in a.ranks)
           + f" -> {best} rank(s); ours " + ", ".join(f"{config_name(*c)}: {med_wall('config', config_name(*c)):.3f} s"
                                                      for c in configs)
           + f" -> {config_name(best_th, best_tm)}", flush=True)

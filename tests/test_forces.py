@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from tsm_sim.forces import P_SIZE, machine_contact
+from tsm_sim.forces import machine_contact
 from tsm_sim.geometry import (EV_CROSS, EV_EXIT, EV_LOST_WALL, EV_NONE, G_P, G_W, G_WR, G_Z, ST_FALLING,
                               ST_LEFT, ST_LOST, ST_NORMAL, Geometry, mesh_nearest_solid, reduced_hole_passes)
 from tsm_sim.integrate import pair_forces

@@ -2,7 +2,6 @@
 counts it was computed from, /diagnostics has one status per level, parameter changes are marked with
 their old and new values, and the rerun recording verifies.
 """
-import math
 import os
 import shutil
 import subprocess
@@ -54,7 +53,7 @@ def test_monitor_live_against_the_sim_node(tmp_path):
     rlog = RerunLog(rrd=rrd, levels=5)
     mon = make_monitor(context=ctx, rerun_log=rlog)
     probe = rclpy.node.Node("tsm_test_probe", context=ctx)
-    eff, diags, counts = [], [], []
+    eff, diags = [], []
     probe.create_subscription(tm.TOPICS[tm.TOPIC_EFFICIENCY].msg_class(), tm.TOPIC_EFFICIENCY, eff.append,
                               tm.qos_profile(tm.TOPIC_EFFICIENCY))
     probe.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 50)

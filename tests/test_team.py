@@ -5,7 +5,6 @@ import pytest
 
 from conftest import still_machine
 from tsm_sim import team as tt
-from tsm_sim.neighbours import build_neighbours
 from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator
 

@@ -7,7 +7,6 @@ its own (parallel, race-free: particle i writes only row i) and keeps every acti
 run in parallel without atomics. It stays valid while no particle has moved more than skin / 2 since the
 build (the caller checks the displacement each step).
 """
-import math
 
 import numpy as np
 from numba import njit, prange
