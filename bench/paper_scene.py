@@ -1,11 +1,13 @@
 """Wall time of the paper's continuous scene, JIT excluded and reported apart.
 
-    python -m bench.paper_scene [--duration S] [--threads N ...] [--team T ...] [--json PATH]
+    python -m bench.paper_scene [--duration S] [--threads N ...] [--team T ...] [--json PATH] [--png PATH]
 
 Runs config/paper_continuous.yaml for the given simulated time once per thread count (1 and 2 by default,
 forcing the count for the whole run) and reports wall time, real-time factor, steps and particle-steps per
 second, plus the efficiency so runs can be compared; ``--team`` adds runs on a thread team of that size
-(tsm_sim.team). The figures in README come from this script.
+(tsm_sim.team). The figures in README come from this script. The PNG (default: the JSON path with .png)
+shows simulated against wall time for each run, with the issue's target (15 s in at most 60 s) and
+real time.
 """
 import argparse
 import json
@@ -30,8 +32,9 @@ def run_once(scene, duration, threads, team=1):
         sim = Simulator(scene)
         sim.max_threads = threads
         sim.team_threads = team
+        trace = [(0.0, sim.t)]
         t0 = time.perf_counter()
-        sim.advance(duration)
+        sim.advance(duration, on_report=lambda row: trace.append((time.perf_counter() - t0, sim.t)))
         wall = time.perf_counter() - t0
     finally:
         simmod.PARALLEL_MIN_PARTICLES = old
@@ -39,7 +42,34 @@ def run_once(scene, duration, threads, team=1):
     return dict(threads=threads, team=team, sim_time=s["sim_time"], wall_time=wall, real_time_factor=s["sim_time"] / wall,
                 steps=s["steps"], particle_steps=s["particle_steps"], particle_steps_per_s=s["particle_steps"] / wall,
                 neighbour_builds=s["neighbour_builds"], efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"],
-                in_machine=s["in_machine"], max_overlap_ratio=s["max_overlap_ratio"])
+                in_machine=s["in_machine"], max_overlap_ratio=s["max_overlap_ratio"],
+                trace_wall_s=[w for w, _ in trace], trace_sim_s=[t for _, t in trace])
+
+
+def plot(out, path, target_wall=60.0):
+    """PNG: simulated time against wall time, one line per run, with the target and real time."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.4), constrained_layout=True)
+    top = max(max(r["wall_time"] for r in out["rows"]), target_wall) * 1.05
+    for k, r in enumerate(out["rows"]):
+        who = f"team of {r['team']}" if r["team"] > 1 else f"{r['threads']} thread" + ("s" if r["threads"] > 1 else "")
+        ax.plot(r["trace_wall_s"], r["trace_sim_s"], "-", color=f"C{k}",
+                label=f"{who}: {r['wall_time']:.1f} s, c = {r['efficiency']:.1f} %")
+    d = out["duration"]
+    ax.plot([0, target_wall], [0, d], ":", color="k", label=f"target: {d:g} s in {target_wall:g} s")
+    ax.plot([0, min(d, top)], [0, min(d, top)], "--", color="0.6", label="real time")
+    ax.set_xlim(0, top)
+    ax.set_ylim(0, d * 1.05)
+    ax.set_xlabel("wall time [s] (JIT excluded)")
+    ax.set_ylabel("simulated time [s]")
+    ax.set_title("paper's continuous scene (config/paper_continuous.yaml)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None):
@@ -49,6 +79,7 @@ def main(argv=None):
                    help="numba thread counts to run (2 is several times slower here, see simulator.PARALLEL_MIN_PARTICLES)")
     p.add_argument("--team", type=int, nargs="*", default=[], help="thread-team sizes to run as well")
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "paper_scene.json"))
+    p.add_argument("--png", default=None, help="plot (default: the JSON path with .png)")
     a = p.parse_args(argv)
     jit = warm_up()
     scene = Scene.from_file(ROOT / "config" / "paper_continuous.yaml")
@@ -66,7 +97,9 @@ def main(argv=None):
                             numba=numba.__version__), rows=rows)
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(out, indent=1))
-    print(f"JIT/cache load {jit:.1f} s; wrote {a.json}")
+    png = a.png or str(Path(a.json).with_suffix(".png"))
+    plot(out, png)
+    print(f"JIT/cache load {jit:.1f} s; wrote {a.json} and {png}")
 
 
 if __name__ == "__main__":
