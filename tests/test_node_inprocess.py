@@ -244,3 +244,29 @@ def test_warm_up_of_the_scene_leaves_other_simulators_alone():
     # a scene that faults at once: the warm-up does not raise, the scene's own run reports it
     faulty = still_machine([(0.0, 0.805, 0.12, 0.0, 0.0, 0.0, 0.01), (0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01)])
     assert warm_up(faulty) > 0.0
+
+
+def test_a_stop_during_start_up_is_a_clean_exit(monkeypatch):
+    """SIGINT/SIGTERM while the node is being built shut the context down (rclpy's signal handlers), and
+    building the rest of the node then fails: run_node returns 0 instead of a traceback. An error with
+    the context still up is raised."""
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN_ID))
+    real = tn.make_node
+    calls = []
+
+    def interrupted(*args, **kw):
+        calls.append(1)
+        rclpy.shutdown()          # what rclpy's handler does on the signal
+        return real(*args, **kw)
+
+    monkeypatch.setattr(tn, "make_node", interrupted)
+    assert tn.run_node(Scene.defaults(), []) == 0
+    assert calls and not rclpy.ok()
+
+    def broken(*args, **kw):
+        raise ValueError("not a stop")
+
+    monkeypatch.setattr(tn, "make_node", broken)
+    with pytest.raises(ValueError, match="not a stop"):
+        tn.run_node(Scene.defaults(), [])
+    assert not rclpy.ok()         # run_node shut its context down on the way out

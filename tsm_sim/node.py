@@ -473,6 +473,13 @@ def run_node(scene, ros_args, duration=None, start_paused=False, json_path=None,
         return 0
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT/SIGTERM during start-up shut the context down while the node was being built (creating
+        # a publisher then fails): a stop, not an error
+        rclpy.logging.get_logger("tsm_sim.shutdown").info("stopped during start-up")
+        return 0
     finally:
         if node is not None:
             if json_path:
