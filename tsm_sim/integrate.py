@@ -293,7 +293,10 @@ def _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, 
     would compute, so the sums are identical, with half the contact evaluations.
 
     The loops are written out here rather than through helpers taking arrays: inlined into a serial
-    function those cost reference counting on every iteration (a parallel loop body has none).
+    function those cost reference counting on every iteration (a parallel loop body has none). The same
+    row, restricted to a block, is _sweep_row (the thread team's); this sweep written as a loop over it
+    with unowned arrays gave the same bits but ran about 5 % slower (box scene, one thread, measured
+    side by side).
     """
     h = prm[P_DT]
     hh = 0.5 * h
@@ -401,6 +404,20 @@ def _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, 
 
 
 @njit(cache=True, inline="always")
+def _put_slot(pbuf, pstamp, j, m, a, b, cc, e, f, gg, dl, stamp):
+    """Pair slot (j, m) = (a, b, cc, e, f, gg, dl), stamped with this step's ``stamp`` (for the row helpers
+    of the parallel passes and the team; the serial sweep writes its slots out, see _pass_two_serial)."""
+    pbuf[j, m, 0] = a
+    pbuf[j, m, 1] = b
+    pbuf[j, m, 2] = cc
+    pbuf[j, m, 3] = e
+    pbuf[j, m, 4] = f
+    pbuf[j, m, 5] = gg
+    pbuf[j, m, 6] = dl
+    pstamp[j, m] = stamp
+
+
+@njit(cache=True, inline="always")
 def _sweep_row(i, hi, vv, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad, mass, imass, inv_i, lev, st, nb,
                nbc, mate, pbuf, pstamp, stamp, ovl, prm):
     """Row i of the one-writer sweep over a block of rows ending at hi, then its closing step (_close_step).
@@ -450,14 +467,7 @@ def _sweep_row(i, hi, vv, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad
                 continue
             m = mate[i, q]
             if m >= 0:
-                pbuf[j, m, 0] = -a
-                pbuf[j, m, 1] = -b
-                pbuf[j, m, 2] = -cc
-                pbuf[j, m, 3] = e
-                pbuf[j, m, 4] = f
-                pbuf[j, m, 5] = gg
-                pbuf[j, m, 6] = dl
-                pstamp[j, m] = stamp
+                _put_slot(pbuf, pstamp, j, m, -a, -b, -cc, e, f, gg, dl, stamp)
         fx += a
         fy += b
         fz += cc
@@ -489,24 +499,10 @@ def _pair_half_row(i, jlo, jhi, pos, veval, weval, rad, mass, lev, st, nb, nbc, 
                                                        rad, mass, lev, st, k, zeta, mu, vreg, limit, rot)
         if not ok:
             continue
-        pbuf[i, q, 0] = a
-        pbuf[i, q, 1] = b
-        pbuf[i, q, 2] = cc
-        pbuf[i, q, 3] = e
-        pbuf[i, q, 4] = f
-        pbuf[i, q, 5] = gg
-        pbuf[i, q, 6] = dl
-        pstamp[i, q] = stamp
+        _put_slot(pbuf, pstamp, i, q, a, b, cc, e, f, gg, dl, stamp)
         m = mate[i, q]
         if m >= 0:
-            pbuf[j, m, 0] = -a
-            pbuf[j, m, 1] = -b
-            pbuf[j, m, 2] = -cc
-            pbuf[j, m, 3] = e
-            pbuf[j, m, 4] = f
-            pbuf[j, m, 5] = gg
-            pbuf[j, m, 6] = dl
-            pstamp[j, m] = stamp
+            _put_slot(pbuf, pstamp, j, m, -a, -b, -cc, e, f, gg, dl, stamp)
 
 
 @njit(cache=True, parallel=True)
