@@ -58,7 +58,7 @@ import numba
 import numpy as np
 
 from tsm_sim.contact import clipped_restitution, contact_time, zeta_from_restitution
-from tsm_sim.forces import P_DT, P_G
+from tsm_sim.forces import P_DT, P_G, P_HEDGE
 from tsm_sim.scene import Scene, SceneError
 from tsm_sim.simulator import Simulator, warm_up
 
@@ -80,6 +80,9 @@ IMPACT_SPEED = 1.0                    # normal approach speed [m/s]
 TANGENTIAL_SPEED = 4.0                # tangential speed of the oblique impact [m/s]
 ROLL_SPEED = 1.0                      # launch speed of the sliding sphere [m/s]
 DEFAULTS = Scene.defaults()
+# the contact law of every impact scene: the default discrete law, or the continuous-time one for the
+# "before" curves (family impact_continuous; tsm_sim.contact)
+LAW = {"contact.exact_restitution": True}
 
 
 # ----------------------------------------------------------------------------- closed forms
@@ -142,7 +145,7 @@ def still_scene(initial, changes):
     """
     flat = {"feed.mode": "none", "machine.speed_rpm": 0.0, "machine.alpha_deg": 0.0,
             "machine.beta_deg": 0.0, "machine.eccentricity_m": 0.0,
-            "particles.initial": [float(v) for p in initial for v in p]}
+            "particles.initial": [float(v) for p in initial for v in p], **LAW}
     flat.update(changes)
     return flat
 
@@ -168,6 +171,8 @@ def make_simulator(flat, divisor):
         refusal = str(exc)
     sim.dt = dt
     sim.prm[P_DT] = dt
+    if sim.prm[P_HEDGE] > 0.0:
+        sim.prm[P_HEDGE] = dt
     sim.state.reset_prev(dt, sim.prm[P_G])
     return sim, refusal
 
@@ -477,6 +482,20 @@ def impact_family(quick=False):
     return dict(impact=rows, impact_order=fit_orders(rows))
 
 
+def impact_continuous_family(quick=False):
+    """The impact family again with the continuous-time contact law (contact.exact_restitution false):
+    the restitution error the discrete law removes. Keys impact_continuous and impact_continuous_order."""
+    LAW["contact.exact_restitution"] = False
+    try:
+        r = impact_family(quick)
+    finally:
+        LAW["contact.exact_restitution"] = True
+    return dict(impact_continuous=r["impact"], impact_continuous_order=r["impact_order"])
+
+
+_LAST = {}   # the impact family's result of this run, for the before/after plot
+
+
 # ----------------------------------------------------------------------------- output
 
 def _fmt(x):
@@ -504,6 +523,41 @@ def print_impact_table(result):
         for integ in INTEGRATORS:
             by = {r["dt_divisor"]: r for r in rows if r["case"] == case and r["integrator"] == integ}
             print(f"{case:<25} {integ:<16} " + " ".join(f"{by[d]['wall_time'] * 1e3:9.2f}" for d in divs))
+
+
+def print_continuous_table(result):
+    print("\n--- the same impacts with the continuous-time law (contact.exact_restitution false) ---")
+    print_impact_table({"impact": result["impact_continuous"]})
+
+
+def plot_before_after(result, outdir):
+    """work_precision_restitution_before_after.png: the worst restitution error against dt, the continuous-time
+    law (before) and the discrete law (after), per case and integrator."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    after = _LAST.get("impact")
+    if after is None:
+        return []
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), constrained_layout=True)
+    for ax, case in zip(axes, ("particle_particle_normal", "particle_wall_normal")):
+        for rows, style, law in ((result["impact_continuous"], "--", "continuous-time law"),
+                                 (after["impact"], "-", "discrete law")):
+            for k, integ in enumerate(INTEGRATORS):
+                ser = [r for r in rows if r["case"] == case and r["observable"] == "restitution"
+                       and r["integrator"] == integ]
+                ax.loglog([r["dt"] for r in ser], [max(r["error"], 1e-16) for r in ser], style, marker="o", ms=4,
+                          color=f"C{k}", label=f"{integ}, {law}")
+        ax.axhline(5e-3, color="k", lw=0.8, ls=":", label="0.5 %")
+        ax.set(title=f"{case.replace('_', ' ')}: restitution", xlabel="time step dt [s]",
+               ylabel="relative error (worst sample)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    path = str(Path(outdir) / "work_precision_restitution_before_after.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [path]
 
 
 def _plot_case(ax, rows, case, xkey, xlabel):
@@ -577,7 +631,9 @@ def _scene_family():
 
 
 SCENE_OPTIONS = {}
-FAMILIES = {"impact": Family(impact_family, print_impact_table, plot_impact), "scene": None}
+FAMILIES = {"impact": Family(impact_family, print_impact_table, plot_impact),
+            "impact_continuous": Family(impact_continuous_family, print_continuous_table, plot_before_after),
+            "scene": None}
 
 
 def main(argv=None):
@@ -624,6 +680,8 @@ def main(argv=None):
         result = family.run(a.quick)
         out.update(result)
         family.report(result)
+        if name == "impact":
+            _LAST["impact"] = result
         plots += family.plot(result, a.plots)
     out["run_time"] = time.perf_counter() - t0
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)

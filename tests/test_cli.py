@@ -189,7 +189,8 @@ def test_smoke_json(two_spheres_run):
     assert summary["sim_time"] == pytest.approx(0.2, abs=1e-3)
     assert summary["steps"] > 0
     assert summary["particle_steps"] == 2 * summary["steps"]      # two particles all along
-    assert summary["efficiency"] == 0.0                            # nothing left: no data
+    assert summary["efficiency"] == 20.0                           # nothing left: c_1 = 100 % alone (Eq. 24)
+    assert summary["motion"] == "spinning" and summary["counting"] == "outlets"
     assert summary["wall_time"] >= 0
     params = summary["parameters"]
     assert params["machine.speed_rpm"] == 0.0 and params["feed.mode"] == "none"

@@ -135,3 +135,70 @@ def test_no_rotation_without_friction():
     sim = Simulator(sc)
     sim.advance(0.01)
     assert np.all(sim.state.omg == 0.0)
+
+
+# ----------------------------------------------------------------------------- restitution at the step used
+
+DEFAULT_STEP = dict(solver__gravity=0.0, contact__particle__friction=0.0, contact__wall__friction=0.0)
+OFFSETS = (0.0, 0.13, 0.29, 0.5, 0.71, 0.88)   # where in a step the contact starts, as a fraction of a step
+
+
+def _pair_at(offset, integrator, exact):
+    """Two equal spheres head on at 0.5 m/s each, the gap closing after 3 + offset steps of t_c / 10."""
+    tc = contact_time(1e5, _m(R) / 2, 0.8)
+    gap = (3.0 + offset) * tc / 10 * 1.0
+    x0 = R + 0.5 * gap
+    return still_machine([(-x0, 0, Z_MID, 0.5, 0, 0, R), (x0, 0, Z_MID, -0.5, 0, 0, R)],
+                         solver__integrator=integrator, contact__exact_restitution=exact, **DEFAULT_STEP)
+
+
+K_FLOOR = 2e5 / 1.05 ** 2    # the floor contact lasts 10.5 steps of the pair's t_c / 10: its end is off the grid
+
+
+def _floor_at(offset, integrator, exact):
+    """A sphere onto level 1's floor at 0.5 m/s, touching it after 3 + offset steps."""
+    tc = contact_time(1e5, _m(R) / 2, 0.8)     # the shortest contact (a pair) sets the step
+    z0 = 0.05 + R + (3.0 + offset) * tc / 10 * 0.5
+    return still_machine([(0.1, 0.1, z0, 0, 0, -0.5, R)], solver__integrator=integrator,
+                         contact__exact_restitution=exact, contact__wall__stiffness=K_FLOOR, **DEFAULT_STEP)
+
+
+IMPACTS = {
+    "pair": (_pair_at, _pair_gap, _pair_vn),
+    "floor": (_floor_at, lambda s: s.state.pos[0, 2] - 0.05 - R, lambda s: float(s.state.vel[0, 2])),
+}
+
+
+@pytest.mark.parametrize("integrator", ["velocity_verlet", "position_verlet"])
+@pytest.mark.parametrize("case", IMPACTS)
+def test_restitution_is_exact_at_the_default_step(case, integrator):
+    """At the automatic step t_c / 10 an impact returns the set e within 0.5 %, wherever in a step it
+    starts; the continuous-time law is off by more than 1 % for some start (docs/model.md section 5)."""
+    make, gap_fn, vn_fn = IMPACTS[case]
+    exact, plain = [], []
+    for offset in OFFSETS:
+        sim = Simulator(make(offset, integrator, True))
+        assert sim.dt == pytest.approx(sim.t_contact / 10)
+        exact.append(_impact(sim, gap_fn, vn_fn)[1])
+        plain.append(_impact(Simulator(make(offset, integrator, False)), gap_fn, vn_fn)[1])
+    err = np.abs(np.array(exact) / 0.8 - 1.0)
+    assert err.max() < 0.005, exact
+    assert np.abs(np.array(plain) / 0.8 - 1.0).max() > 0.01, plain
+
+
+@pytest.mark.parametrize("integrator", [0, 1])
+@pytest.mark.parametrize("limit", [False, True])
+@pytest.mark.parametrize("e", [0.3, 0.8, 0.95])
+def test_discrete_damping_law_returns_e_on_average(integrator, limit, e):
+    """The fitted damping polynomial makes the one-dimensional impact of the integrator return the
+    continuous restitution on average over where the contact starts in a step, at every allowed step."""
+    from tsm_sim.contact import discrete_damping_law, impact_1d
+    law = discrete_damping_law(e, integrator, limit)
+    z = zeta_from_restitution(e)
+    assert law[0] == z
+    target = clipped_restitution(e)[0] if limit else e
+    for divisor in (10.0, 13.0, 25.0, 60.0):
+        x = math.pi / (divisor * math.sqrt(1 - z * z))
+        zd = law[0] + x * (law[1] + x * (law[2] + x * (law[3] + x * law[4])))
+        mean = np.mean([impact_1d(zd, x, p, integrator, limit) for p in np.linspace(0.01, 0.99, 50)])
+        assert mean == pytest.approx(target, rel=2e-3 if e > 0.5 else 5e-3)

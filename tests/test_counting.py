@@ -28,17 +28,19 @@ def test_efficiency_hand_computed():
 
 
 def test_efficiency_level_without_data_counts_as_zero():
+    """A level i >= 2 with nothing counted yet is c_i = 0; level 1 is c_1 = 1 by Eq. 24 (g_1 = 0)."""
     c, ci, has = efficiency([0, 2, 0], [0, 0, 0])
-    np.testing.assert_array_equal(ci, [0.0, 1.0, 0.0])
-    np.testing.assert_array_equal(has, [False, True, False])
-    assert c == pytest.approx(100.0 / 3)
+    np.testing.assert_array_equal(ci, [1.0, 1.0, 0.0])
+    np.testing.assert_array_equal(has, [True, True, False])
+    assert c == pytest.approx(200.0 / 3)
 
 
 def test_efficiency_nothing_left():
+    """Eq. 24: c = (100 / M) (1 + sum_{i >= 2} c_i) is 100 / M before anything has left."""
     c, ci, has = efficiency([0] * 5, [0] * 5)
-    assert c == 0.0
-    assert not np.any(has)
-    np.testing.assert_array_equal(ci, np.zeros(5))
+    assert c == pytest.approx(20.0)
+    np.testing.assert_array_equal(has, [True, False, False, False, False])
+    np.testing.assert_array_equal(ci, [1.0, 0.0, 0.0, 0.0, 0.0])
     assert not np.any(np.isnan(ci))
 
 
@@ -48,6 +50,31 @@ def test_efficiency_g1_zero_gives_level1_one():
     np.testing.assert_allclose(ci, [1.0, 0.0])
     np.testing.assert_array_equal(has, [True, True])
     assert c == pytest.approx(50.0)
+
+
+def test_level1_counts_100_percent_before_its_first_exit():
+    """The 20-point jump of c when level 1's first particle leaves is gone (Eq. 24)."""
+    before = efficiency([0, 3, 2, 1, 1], [0, 1, 2, 3, 3])[0]
+    after = efficiency([1, 3, 2, 1, 1], [0, 1, 2, 3, 3])[0]
+    assert before == after == pytest.approx(20.0 * (1 + 0.75 + 0.5 + 0.25 + 0.25))
+
+
+def test_level_content_reading():
+    from tsm_sim.counting import level_content
+    # particles by 0-based level and target level: level 1 holds a 1 (sorted); level 2 a 2 (sorted) and a 1
+    # (undersized: gangue); level 3 a 3 and a 4 (both oversized for its deck: sorted)
+    s, g = level_content([0, 1, 1, 2, 2], [1, 2, 1, 3, 4], 5)
+    np.testing.assert_array_equal(s, [1, 1, 2, 0, 0])
+    np.testing.assert_array_equal(g, [0, 1, 0, 0, 0])
+    c = Counter(5)
+    c.record_exit(1.0, 2, 1)     # gangue out of level 2
+    c.record_exit(2.0, 3, 3)     # sorted out of level 3
+    cs, ci, _ = c.efficiency(present=(s, g))
+    np.testing.assert_allclose(ci, [1.0, 1 / 3, 1.0, 0.0, 0.0])
+    assert cs == pytest.approx(20.0 * (1 + 1 / 3 + 1))
+    # windowed: the exits of the window only, the content as it is now
+    _, ciw, _ = c.efficiency(2.5, 1.0, present=(s, g))
+    np.testing.assert_allclose(ciw, [1.0, 0.5, 1.0, 0.0, 0.0])
 
 
 def test_efficiency_perfect_and_all_gangue():
@@ -120,7 +147,7 @@ def test_counter_empty():
     assert s.shape == g.shape == over.shape == cross.shape == (4,)
     assert s.sum() + g.sum() + over.sum() + cross.sum() == 0
     cc, ci, has = c.efficiency(1.0, 0.5)
-    assert cc == 0.0 and not has.any()
+    assert cc == pytest.approx(25.0) and has.tolist() == [True, False, False, False]   # Eq. 24: c_1 = 1
 
 
 def test_oversize_counted_apart():
@@ -133,9 +160,9 @@ def test_oversize_counted_apart():
     np.testing.assert_array_equal(s, [0, 1, 0, 0, 0])
     np.testing.assert_array_equal(g, [0, 0, 0, 0, 0])
     cc, ci, has = c.efficiency()
-    # oversize is neither sorted nor gangue: level 1 has no data, level 2 is clean
-    np.testing.assert_array_equal(has, [False, True, False, False, False])
-    np.testing.assert_allclose(ci, [0, 1, 0, 0, 0])
+    # oversize is neither sorted nor gangue: level 1 is 100 % by Eq. 24, level 2 is clean
+    np.testing.assert_array_equal(has, [True, True, False, False, False])
+    np.testing.assert_allclose(ci, [1, 1, 0, 0, 0])
     assert c.left == 3             # but it did leave the machine
 
 

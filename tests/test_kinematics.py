@@ -19,8 +19,9 @@ if str(_REPO) not in sys.path:
 from tsm_sim import kinematics as km  # noqa: E402
 from tsm_sim.kinematics import (  # noqa: E402
     MACH_SIZE,
+    MOTIONS,
     MachineMotion,
-    frame_derivs,
+    frame_at,
     machine_at,
     ramp,
     to_vessel,
@@ -56,18 +57,35 @@ def A_ref(phi, alpha, beta):
     ])
 
 
-def eval_derivs(phi, alpha, beta, eps, u, e):
-    out = dict(
-        r=np.zeros(3), A=np.zeros((3, 3)),
-        dr_dphi=np.zeros(3), dA_dphi=np.zeros((3, 3)),
-        dr_dalpha=np.zeros(3), dA_dalpha=np.zeros((3, 3)),
-        dr_dbeta=np.zeros(3), dA_dbeta=np.zeros((3, 3)),
-        dr_deps=np.zeros(3),
-    )
-    frame_derivs(phi, alpha, beta, eps, u, e, out["r"], out["A"],
-                 out["dr_dphi"], out["dA_dphi"], out["dr_dalpha"],
-                 out["dA_dalpha"], out["dr_dbeta"], out["dA_dbeta"],
-                 out["dr_deps"])
+def P_ref(phi):
+    """Rotation about z by phi as Eq. 7 uses it (model.md section 2b)."""
+    c, s = math.cos(phi), math.sin(phi)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def A_tumbling_ref(phi, alpha, beta):
+    """The tumbling form P(phi)^T A_Eq7: the vessel does not turn about its own axis."""
+    return P_ref(phi).T @ A_ref(phi, alpha, beta)
+
+
+def frame(phi, alpha, beta, eps, u, e, rates=(0.0, 0.0, 0.0, 0.0), spin=1.0):
+    """frame_at with the rates (phi, alpha, beta, eps) given; returns (r, A, r_dot, A_dot, omega_l)."""
+    out = [np.full(3, np.nan), np.full((3, 3), np.nan), np.full(3, np.nan), np.full((3, 3), np.nan),
+           np.full(3, np.nan)]
+    om, ad, bd, epsd = rates
+    frame_at(phi, om, alpha, ad, beta, bd, eps, epsd, u, e, spin, *out)
+    return out
+
+
+def eval_derivs(phi, alpha, beta, eps, u, e, spin=1.0):
+    """r, A and the partial derivatives by phi, alpha, beta and eps, each as frame_at's total derivative
+    with that one rate set to 1."""
+    out = {}
+    for var, rates in (("phi", (1, 0, 0, 0)), ("alpha", (0, 1, 0, 0)), ("beta", (0, 0, 1, 0)),
+                       ("eps", (0, 0, 0, 1))):
+        r, A, rd, Ad, _ = frame(phi, alpha, beta, eps, u, e, rates, spin)
+        out["r"], out["A"] = r, A
+        out["dr_d" + var], out["dA_d" + var] = rd, Ad
     return out
 
 
@@ -129,39 +147,49 @@ def test_reference_vectors():
                    A_dot=omega * d["dA_dphi"])
         for k in want:
             np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-12,
-                                       err_msg=f"frame_derivs {k} {case}")
+                                       err_msg=f"frame_at {k} {case}")
 
-        # Same through the packed kernel (constant alpha/beta/eps, no ramps).
-        m = MachineMotion(case["speed_rpm"], case["alpha_deg"], case["beta_deg"],
-                          eps, u, e, ramp_time_s=0.5, phase0_rad=phi - omega * 2.0)
-        r, A, rd, Ad, _ = m.frame(2.0)
-        for k, v in (("r", r), ("A", A), ("r_dot", rd), ("A_dot", Ad)):
-            np.testing.assert_allclose(v, want[k], rtol=0, atol=1e-12,
-                                       err_msg=f"machine_at {k} {case}")
+        # Same through the packed kernel (constant alpha/beta/eps, no ramps), both motions.
+        for motion in MOTIONS:
+            m = MachineMotion(case["speed_rpm"], case["alpha_deg"], case["beta_deg"],
+                              eps, u, e, ramp_time_s=0.5, phase0_rad=phi - omega * 2.0, motion=motion)
+            r, A, rd, Ad, _ = m.frame(2.0)
+            tumbling = motion == "tumbling"
+            for k, v in (("r", r), ("A", A), ("r_dot", rd), ("A_dot", Ad)):
+                key = k + "_tumbling" if tumbling and k.startswith("A") else k
+                np.testing.assert_allclose(v, np.array(case[key]), rtol=0, atol=1e-12,
+                                           err_msg=f"machine_at {motion} {k} {case}")
 
 
 # ---------------------------------------------------------------------------
 # Eq. 6-7 and partial derivatives
 # ---------------------------------------------------------------------------
+SPIN = {"spinning": 1.0, "tumbling": 0.0}
+A_FORMS = {"spinning": A_ref, "tumbling": A_tumbling_ref}
+
+
 @pytest.mark.parametrize("p", PARAM_SETS)
-def test_frame_matches_equations(p):
-    d = eval_derivs(**p)
+@pytest.mark.parametrize("motion", SPIN)
+def test_frame_matches_equations(p, motion):
+    d = eval_derivs(**p, spin=SPIN[motion])
     np.testing.assert_allclose(d["r"], r_ref(**p), rtol=0, atol=1e-14)
-    np.testing.assert_allclose(d["A"], A_ref(p["phi"], p["alpha"], p["beta"]),
+    np.testing.assert_allclose(d["A"], A_FORMS[motion](p["phi"], p["alpha"], p["beta"]),
                                rtol=0, atol=1e-14)
 
 
 @pytest.mark.parametrize("p", PARAM_SETS)
 @pytest.mark.parametrize("var", ["phi", "alpha", "beta", "eps"])
-def test_partials_finite_differences(p, var):
+@pytest.mark.parametrize("motion", SPIN)
+def test_partials_finite_differences(p, var, motion):
     h = 1e-6
-    d = eval_derivs(**p)
+    d = eval_derivs(**p, spin=SPIN[motion])
+    A_of = A_FORMS[motion]
     hi, lo = dict(p), dict(p)
     hi[var] += h
     lo[var] -= h
     dr_fd = (r_ref(**hi) - r_ref(**lo)) / (2 * h)
-    dA_fd = (A_ref(hi["phi"], hi["alpha"], hi["beta"])
-             - A_ref(lo["phi"], lo["alpha"], lo["beta"])) / (2 * h)
+    dA_fd = (A_of(hi["phi"], hi["alpha"], hi["beta"])
+             - A_of(lo["phi"], lo["alpha"], lo["beta"])) / (2 * h)
     np.testing.assert_allclose(d["dr_d" + var], dr_fd, rtol=0, atol=1e-8)
     if var == "eps":
         np.testing.assert_array_equal(dA_fd, 0.0)
@@ -169,25 +197,57 @@ def test_partials_finite_differences(p, var):
         np.testing.assert_allclose(d["dA_d" + var], dA_fd, rtol=0, atol=1e-8)
 
 
-def test_partials_overwrite_outputs():
+def test_frame_overwrites_outputs():
     p = PARAM_SETS[-1]
-    out = {k: np.full(v.shape, 7.0) for k, v in eval_derivs(**p).items()}
-    frame_derivs(p["phi"], p["alpha"], p["beta"], p["eps"], p["u"], p["e"],
-                 *[out[k] for k in ("r", "A", "dr_dphi", "dA_dphi", "dr_dalpha",
-                                    "dA_dalpha", "dr_dbeta", "dA_dbeta",
-                                    "dr_deps")])
-    ref = eval_derivs(**p)
-    for k in out:
-        np.testing.assert_array_equal(out[k], ref[k])
+    rates = (0.3, -0.2, 0.1, 0.05)
+    out = [np.full(3, 7.0), np.full((3, 3), 7.0), np.full(3, 7.0), np.full((3, 3), 7.0), np.full(3, 7.0)]
+    frame_at(p["phi"], rates[0], p["alpha"], rates[1], p["beta"], rates[2], p["eps"], rates[3], p["u"], p["e"],
+             0.0, *out)
+    for got, want in zip(out, frame(**p, rates=rates, spin=0.0)):
+        np.testing.assert_array_equal(got, want)
 
 
-def test_A_orthonormal():
+@pytest.mark.parametrize("motion", SPIN)
+def test_A_orthonormal(motion):
     rng = np.random.default_rng(7)
     for _ in range(50):
         p = random_params(rng, 89.0)
-        A = eval_derivs(**p)["A"]
+        A = eval_derivs(**p, spin=SPIN[motion])["A"]
         np.testing.assert_allclose(A @ A.T, np.eye(3), rtol=0, atol=1e-14)
         assert abs(np.linalg.det(A) - 1.0) < 1e-13
+
+
+@pytest.mark.parametrize("p", PARAM_SETS)
+def test_both_motions_share_the_axis_and_the_orbit(p):
+    """Only the turn about the vessel axis differs: r, the axis A^T z (A's last row) and its rate agree."""
+    sp = frame(**p, rates=(0.7, 0.0, 0.0, 0.0), spin=1.0)
+    tu = frame(**p, rates=(0.7, 0.0, 0.0, 0.0), spin=0.0)
+    np.testing.assert_array_equal(sp[0], tu[0])
+    np.testing.assert_array_equal(sp[2], tu[2])
+    np.testing.assert_allclose(sp[1][2], tu[1][2], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(sp[3][2], tu[3][2], rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("p", PARAM_SETS)
+def test_angular_velocity_of_each_motion(p):
+    """At constant tilt, spinning turns the body about the shaft: omega = omega_s z (in K_g); tumbling
+    only precesses the axis: omega = omega_s (z - A^T z), so about its own axis it turns by
+    -omega_s (1 - cos tilt), and not at all when untilted."""
+    om = 2.3
+    z = np.array([0.0, 0.0, 1.0])
+    for spin, want_g in ((1.0, lambda A: om * z), (0.0, lambda A: om * (z - A.T @ z))):
+        r, A, rd, Ad, wl = frame(**p, rates=(om, 0.0, 0.0, 0.0), spin=spin)
+        np.testing.assert_allclose(A.T @ wl, want_g(A), rtol=0, atol=1e-12)
+    cos_tilt = A[2, 2]
+    assert wl[2] == pytest.approx(-om * (1.0 - cos_tilt), abs=1e-12)
+    # untilted, the tumbling vessel only translates: A = I, no rotation, its origin on a circle of radius eps
+    flat = dict(p, alpha=0.0, beta=0.0)
+    r, A, rd, Ad, wl = frame(**flat, rates=(om, 0.0, 0.0, 0.0), spin=0.0)
+    np.testing.assert_allclose(A, np.eye(3), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(Ad, 0.0, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(wl, 0.0, rtol=0, atol=1e-15)
+    assert math.hypot(r[0], r[1]) == pytest.approx(flat["eps"], abs=1e-15)
+    assert np.linalg.norm(rd) == pytest.approx(om * flat["eps"], abs=1e-14)
 
 
 # ---------------------------------------------------------------------------
@@ -214,7 +274,7 @@ def test_ramp():
 # Packed layout
 # ---------------------------------------------------------------------------
 def test_packed_layout():
-    names = ["MACH_PHI0", "MACH_OMEGA", "MACH_T0", "MACH_U", "MACH_E", "MACH_OMEGA1", "MACH_OMEGA_T"]
+    names = ["MACH_PHI0", "MACH_OMEGA", "MACH_T0", "MACH_U", "MACH_E", "MACH_OMEGA1", "MACH_OMEGA_T", "MACH_SPIN"]
     for q in ("ALPHA", "BETA", "EPS"):
         names += [f"MACH_{q}_{f}" for f in ("V0", "V1", "T0", "T")]
     idx = [getattr(km, n) for n in names]
@@ -234,14 +294,14 @@ def test_packed_layout():
 # ---------------------------------------------------------------------------
 # Total time derivatives during ramps, omega_l
 # ---------------------------------------------------------------------------
-def ramping_machine(large=False):
+def ramping_machine(large=False, motion="spinning"):
     if large:
-        m = MachineMotion(120.0, 20.0, -10.0, 0.05, 0.2, 0.12, 1.0, phase0_rad=0.4)
+        m = MachineMotion(120.0, 20.0, -10.0, 0.05, 0.2, 0.12, 1.0, phase0_rad=0.4, motion=motion)
         m.set_alpha_deg(35.0, 0.2)
         m.set_beta_deg(25.0, 0.25)
         m.set_eccentricity_m(0.25, 0.1)
     else:
-        m = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, phase0_rad=0.1)
+        m = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, phase0_rad=0.1, motion=motion)
         m.set_alpha_deg(2.0, 0.1)
         m.set_beta_deg(-1.5, 0.15)
         m.set_eccentricity_m(0.02, 0.05)
@@ -249,8 +309,9 @@ def ramping_machine(large=False):
 
 
 @pytest.mark.parametrize("large", [False, True])
-def test_total_derivatives_during_ramp(large):
-    m = ramping_machine(large)
+@pytest.mark.parametrize("motion", SPIN)
+def test_total_derivatives_during_ramp(large, motion):
+    m = ramping_machine(large, motion)
     mach = m.packed()
     h = 1e-6
     for t in (0.27, 0.33, 0.41):
@@ -262,9 +323,9 @@ def test_total_derivatives_during_ramp(large):
         r_m, A_m, *_ = eval_machine(mach, t - h)
         np.testing.assert_allclose(rd, (r_p - r_m) / (2 * h), rtol=0, atol=1e-8)
         np.testing.assert_allclose(Ad, (A_p - A_m) / (2 * h), rtol=0, atol=1e-8)
-        # consistency with the chain rule over frame_derivs
+        # consistency with the chain rule over the partial derivatives
         d = eval_derivs(vals["phi"], vals["alpha"], vals["beta"], vals["eps"],
-                        m.u_m, m.e_m)
+                        m.u_m, m.e_m, spin=SPIN[motion])
         np.testing.assert_allclose(r, d["r"], rtol=0, atol=1e-14)
         np.testing.assert_allclose(A, d["A"], rtol=0, atol=1e-14)
         rd_chain = (vals["omega"] * d["dr_dphi"] + vals["alpha_rate"] * d["dr_dalpha"]
@@ -276,8 +337,9 @@ def test_total_derivatives_during_ramp(large):
 
 
 @pytest.mark.parametrize("large", [False, True])
-def test_omega_l_vessel_fixed_point(large):
-    m = ramping_machine(large)
+@pytest.mark.parametrize("motion", SPIN)
+def test_omega_l_vessel_fixed_point(large, motion):
+    m = ramping_machine(large, motion)
     mach = m.packed()
     h = 1e-6
     rng = np.random.default_rng(3)
@@ -301,9 +363,14 @@ def test_omega_l_vessel_fixed_point(large):
             ql2, vl = to_vessel(q_g, v_an, r, A, rd, Ad)
             np.testing.assert_allclose(ql2, q_l, rtol=0, atol=1e-14)
             np.testing.assert_allclose(vl, 0.0, rtol=0, atol=1e-12)
-    # the spin about the shaft dominates: |omega_l| ~ omega
-    _, _, _, _, om = eval_machine(mach, 3.0)
-    assert np.linalg.norm(om) == pytest.approx(m.values(3.0)["omega"], rel=0.5)
+    # after the ramps: spinning turns at the shaft speed, tumbling at omega |z - A^T z| = omega 2 sin(tilt / 2)
+    _, A, _, _, om = eval_machine(mach, 3.0)
+    omega = m.values(3.0)["omega"]
+    if motion == "spinning":
+        assert np.linalg.norm(om) == pytest.approx(omega, rel=1e-12)
+    else:
+        tilt = math.acos(A[2, 2])
+        assert np.linalg.norm(om) == pytest.approx(omega * 2.0 * math.sin(tilt / 2.0), rel=1e-9)
 
 
 def test_to_vessel_formula():
@@ -434,9 +501,10 @@ def test_retarget_mid_ramp_is_continuous():
         m.set_ramp_time_s(-1.0)
 
 
-def test_pose_quaternion():
+@pytest.mark.parametrize("motion", SPIN)
+def test_pose_quaternion(motion):
     for large in (False, True):
-        m = ramping_machine(large)
+        m = ramping_machine(large, motion)
         for t in (0.0, 0.3, 1.1, 7.3, 12.9):
             pos, q = m.pose(t)
             r, A, *_ = m.frame(t)
@@ -466,3 +534,15 @@ def test_quaternion_all_branches():
             want = np.append(axis * math.sin(ang / 2), math.cos(ang / 2))
             # q and -q are the same rotation
             assert min(np.abs(q - want).max(), np.abs(q + want).max()) < 1e-12
+
+
+def test_motion_choice():
+    assert MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5).motion == "spinning"
+    tu = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, motion="tumbling")
+    assert tu.motion == "tumbling" and tu.packed()[km.MACH_SPIN] == 0.0
+    with pytest.raises(ValueError, match="motion = 'wobbling' is not allowed: choose one of tumbling, spinning"):
+        MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, motion="wobbling")
+    # over a revolution the tumbling vessel's outlets keep their direction: x' stays within the tilt of x
+    for t in np.linspace(0.0, 1.2, 7):
+        _, A, *_ = tu.frame(t)
+        assert A[0, 0] > math.cos(math.radians(1.3))

@@ -43,19 +43,25 @@ def test_reset_starts_a_new_series_and_steady_state():
     tr = EfficiencyTracker(window_s=1.0)
     for k, s in enumerate([0, 1, 2, 6, 8, 10, 12]):   # c cumulative: level 1 sorted only -> 100 after k=1
         tr.add(0.1 * k, table([[s, 0, 0, 0], [s, s, 0, 0]]))
-    # level 1 100 %, level 2 50 % once data arrive: c = 75 from t = 0.1 on, 0 at t = 0
+    # level 1 100 % (by Eq. 24, from the start), level 2 50 % once data arrive: c = 75 from t = 0.1 on, 50 at
+    # t = 0
+    assert tr.points[0].c == 50.0
     assert tr.steady_since() == pytest.approx(0.1)
     assert "efficiency c = 75.0 %" in format_table(tr)
     tr.add(0.0, table([[0, 0, 0, 0], [0, 0, 0, 0]]))
-    assert len(tr.points) == 1 and tr.points[0].c == 0.0
+    assert len(tr.points) == 1 and tr.points[0].c == 50.0
 
 
 def test_windowed_c_answers_a_change_within_the_window_while_cumulative_lags():
-    """The sorting rates change at t0 = 10 s; counts every 0.1 s, window W = 2 s.
+    """The sorting rates change at t0 = 10 s; counts every 0.1 s, window W = 2 s; three levels.
 
-    Every 0.1 s before t0: level 1 +1 sorted +1 gangue (c_1 = 50 %), level 2 +3 sorted +1 gangue (75 %):
-    c = 62.5 %. After t0: level 1 +3 / +1 (75 %), level 2 +1 / +0 (100 %): c = 87.5 %.
+    Level 1 is 100 % by Eq. 24 throughout. Every 0.1 s before t0: level 2 +1 sorted +1 gangue (c_2 = 50 %),
+    level 3 +3 sorted +1 gangue (75 %): c = (100 + 50 + 75) / 3 = 75 %. After t0: level 2 +3 / +1 (75 %),
+    level 3 +1 / +0 (100 %): c = 91.67 %.
     """
+    def eq24(c2, c3):
+        return (100.0 + c2 + c3) / 3.0
+
     t0, w, dt = 10.0, 2.0, 0.1
     tr = EfficiencyTracker(window_s=w)
     s1 = g1 = s2 = g2 = 0
@@ -66,22 +72,22 @@ def test_windowed_c_answers_a_change_within_the_window_while_cumulative_lags():
             before = t <= t0 + 1e-9
             s1, g1 = s1 + (1 if before else 3), g1 + 1
             s2, g2 = s2 + (3 if before else 1), g2 + (1 if before else 0)
-        pts[k] = tr.add(t, table([[s1, g1, 0, 0], [s2, g2, 0, 0]]))
+        pts[k] = tr.add(t, table([[k, 0, 0, 0], [s1, g1, 0, 0], [s2, g2, 0, 0]]))
     k0, kw = round(t0 / dt), round((t0 + w) / dt)
-    assert pts[k0].c_window == pytest.approx(62.5) and pts[k0].c == pytest.approx(62.5)
+    assert pts[k0].c_window == pytest.approx(eq24(50, 75)) and pts[k0].c == pytest.approx(eq24(50, 75))
     # half a window after t0: 10 old and 10 new increments in the window
-    # level 1: (10 + 30) / (40 + 20) = 66.67 %, level 2: (30 + 10) / (40 + 10) = 80 % -> c = 73.33 %
-    assert pts[k0 + 10].c_window == pytest.approx((200 / 3 + 80) / 2)
+    # level 2: (10 + 30) / (40 + 20) = 66.67 %, level 3: (30 + 10) / (40 + 10) = 80 %
+    assert pts[k0 + 10].c_window == pytest.approx(eq24(200 / 3, 80))
     # the windowed c reaches the new value exactly one window after t0, not before, and stays there
-    first = min(k for k in pts if abs(pts[k].c_window - 87.5) < 1e-9)
+    new = eq24(75, 100)
+    first = min(k for k in pts if abs(pts[k].c_window - new) < 1e-9)
     assert first == kw
-    assert all(pts[k].c_window == pytest.approx(87.5) for k in range(kw, 201))
-    # the cumulative c lags: at t0 + W, level 1 (100 + 60) / (200 + 80) = 57.14 %, level 2 (300 + 20) / 420 =
-    # 76.19 % -> c = 66.67 %; at 20 s (five windows on) (400 / 600 + 400 / 500) / 2 = 73.33 %
-    assert pts[kw].c == pytest.approx((160 / 280 + 320 / 420) * 50)
-    assert pts[kw].c == pytest.approx(200 / 3)
-    assert pts[200].c == pytest.approx((400 / 600 + 400 / 500) * 50) == pytest.approx(220 / 3)
-    assert pts[200].c < 87.5 - 14
+    assert all(pts[k].c_window == pytest.approx(new) for k in range(kw, 201))
+    # the cumulative c lags: at t0 + W, level 2 (100 + 60) / (200 + 80) = 57.14 %, level 3 (300 + 20) / 420 =
+    # 76.19 %; at 20 s (five windows on) 400 / 600 and 400 / 500
+    assert pts[kw].c == pytest.approx(eq24(100 * 160 / 280, 100 * 320 / 420))
+    assert pts[200].c == pytest.approx(eq24(100 * 400 / 600, 100 * 400 / 500))
+    assert pts[200].c < new - 9
 
 
 def test_the_report_and_the_monitor_default_to_the_same_window():

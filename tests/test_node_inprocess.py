@@ -190,7 +190,7 @@ def test_read_only_keys_are_the_documented_ones():
     """README's node section lists these as read-only (a change needs a restart)."""
     ro = {k for k, spec in SPECS.items() if tn.descriptor(spec).read_only}
     assert ro == {k for k in SPECS if k.startswith(("geometry.", "particles."))} | {
-        "mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed", "solver.integrator"}
+        "mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed", "solver.integrator", "machine.motion"}
 
 
 def test_pacing_starts_after_the_warm_up(context, monkeypatch):

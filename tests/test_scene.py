@@ -22,6 +22,7 @@ TABLE = {
     "machine.ramp_time_s": ("double", 0.5, 0.0, 10.0),
     "machine.speed_ramp_time_s": ("double", 0.5, 0.0, 60.0),
     "machine.phase0_rad": ("double", 0.0, -6.2832, 6.2832),
+    "machine.motion": ("string", "spinning", None, None),
     "geometry.levels": ("integer", 5, 2, 10),
     "geometry.radius_m": ("double_array", [0.8], 0.1, 3.0),
     "geometry.base_height_m": ("double", 0.05, 0.0, 1.0),
@@ -55,6 +56,8 @@ TABLE = {
     "contact.wall.friction": ("double", 0.3, 0.0, 2.0),
     "contact.slip_speed": ("double", 0.01, 1e-6, 1.0),
     "contact.limit_force": ("bool", False, None, None),
+    "contact.auto_stiffness": ("bool", True, None, None),
+    "contact.exact_restitution": ("bool", True, None, None),
     "solver.integrator": ("string", "velocity_verlet", None, None),
     "solver.dt": ("double", 0.0, 0.0, 0.01),
     "solver.dt_divisor": ("double", 10.0, 10.0, 1000.0),
@@ -63,6 +66,7 @@ TABLE = {
     "solver.duration_s": ("double", 15.0, 0.0, 1e6),
     "solver.report_interval_s": ("double", 0.1, 0.001, 100.0),
     "solver.window_s": ("double", 5.0, 0.1, 1000.0),
+    "solver.counting": ("string", "outlets", None, None),
     "solver.seed": ("integer", 1, 0, 2**31 - 1),
     "solver.real_time_factor": ("double", 0.0, 0.0, 100.0),
     "publish.pose_rate_hz": ("double", 30.0, 0.0, 1000.0),
@@ -105,7 +109,7 @@ def test_read_only_keys():
     ro = {k for k, s in SPECS.items() if s.read_only}
     expected = {k for k in SPECS if k.startswith(("geometry.", "particles."))}
     expected |= {"mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed",
-                 "solver.integrator"}
+                 "solver.integrator", "machine.motion"}
     assert ro == expected
 
 

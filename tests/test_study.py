@@ -140,15 +140,16 @@ def test_every_preset_point_validates():
     for name, preset in study.PRESETS.items():
         s = study.build_study(name, [], [], None, None)
         sizes[name] = len(s.cases)
-        assert s.seeds == [1, 2, 3] and s.duration == 15.0
+        assert s.seeds == [1, 2, 3, 4, 5] and s.duration == 15.0
         for p in s.points():
             Scene(p.scene)   # every point's full scene is valid as stored
             for k, v in preset.fixed.items():
                 assert p.scene[k] == v
     assert sizes == {"paper-fig11": 9, "paper-fig12": 7, "paper-fig13": 5, "paper-fig14": 4, "paper-fig16": 6}
     fig11 = study.build_study("paper-fig11", [], [], 2, 1.0)
-    assert all(p.scene["contact.particle.stiffness"] == 1.0e6 == p.scene["contact.wall.stiffness"]
-               for p in fig11.points())
+    # the default scene at every speed: no preset fixes a stiffness (contact.auto_stiffness adapts it)
+    assert all(p.scene["contact.particle.stiffness"] == 1.0e5 == p.scene["contact.wall.stiffness"]
+               and p.scene["contact.auto_stiffness"] for p in fig11.points())
     assert [c["machine.speed_rpm"] for c in fig11.cases] == [1.0, 30.0, 40.0, 50.0, 70.0, 100.0, 150.0, 200.0,
                                                             250.0]
     fig12 = study.build_study("paper-fig12", [], [], 1, 1.0)

@@ -84,12 +84,43 @@ def _orders(case, integrator, observable, divisors=(20, 40, 80)):
     return wp.fit_order(dts, [r["error"] for r in rows]), wp.fit_order(dts, [r["error_aligned"] for r in rows])
 
 
-def test_observed_orders_of_the_normal_impact():
+@pytest.fixture
+def continuous_law():
+    wp.LAW["contact.exact_restitution"] = False
+    yield
+    wp.LAW["contact.exact_restitution"] = True
+
+
+def test_observed_orders_of_the_normal_impact_with_the_continuous_law(continuous_law):
     worst, aligned = _orders("particle_wall_normal", VV, "restitution")
     assert aligned == pytest.approx(2.0, abs=0.15)      # t_c / dt an integer: the entry and exit errors cancel
     assert worst == pytest.approx(1.0, abs=0.2)         # otherwise the dashpot's force jump is O(dt)
     assert _orders("particle_wall_normal", VV, "duration")[0] == pytest.approx(2.0, abs=0.15)
     assert _orders("particle_wall_normal", PV, "restitution")[0] == pytest.approx(1.0, abs=0.2)
+
+
+@pytest.mark.parametrize("integrator", wp.INTEGRATORS)
+@pytest.mark.parametrize("case", ["particle_particle_normal", "particle_wall_normal"])
+def test_restitution_within_half_a_percent_at_the_default_step(case, integrator):
+    """The discrete law (tsm_sim.contact): at t_c / 10, over every sample (f, p) of where the contact starts
+    and ends in a step, the restitution is within 0.5 %; the continuous-time law misses that."""
+    rows = [r for r in wp.measure(case, integrator, 10) if r["observable"] == "restitution"]
+    assert rows[0]["error"] < 5e-3
+    wp.LAW["contact.exact_restitution"] = False
+    try:
+        plain = [r for r in wp.measure(case, integrator, 10) if r["observable"] == "restitution"]
+    finally:
+        wp.LAW["contact.exact_restitution"] = True
+    assert plain[0]["error"] > 1e-2
+
+
+def test_observed_orders_of_the_normal_impact():
+    """With the edge terms the dashpot's jump no longer costs O(dt): the worst sample converges at
+    about second order too."""
+    for integ in wp.INTEGRATORS:
+        worst, aligned = _orders("particle_wall_normal", integ, "restitution")
+        assert worst > 1.5 and aligned > 1.5
+    assert _orders("particle_wall_normal", VV, "duration")[0] == pytest.approx(2.0, abs=0.15)
 
 
 def test_divisor_below_the_guard_is_refused_and_flagged():

@@ -4,7 +4,10 @@ The monitor, the offline MCAP report and the tests all use this one module, so t
 recorded efficiency are the same numbers.
 
     c_i = s_i / (s_i + g_i)          level i, from the particles that left through its outlets (Eq. 23)
-    c   = (100 / M) sum_i c_i  [%]   (Eq. 24); a level with no data yet counts as c_i = 0 in the sum
+    c   = (100 / M) (1 + sum_{i>=2} c_i)  [%]   (Eq. 24: g_1 = 0, so c_1 = 100 % by definition); a level
+                                     i >= 2 with no data yet counts as c_i = 0 in the sum
+
+The formula is tsm_sim.counting.efficiency's; this module gives it in percent with NaN for no data.
 
 Cumulative values use all counts since t = 0 (the paper's curves). Windowed values use the counts of
 the last W seconds, the difference of two cumulative tables, so they answer a parameter change within
@@ -18,6 +21,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from tsm_sim.counting import efficiency
 
 # columns of the level_counts table (tsm_msgs_py.contract.COUNT_COLUMNS)
 SORTED, GANGUE, PRESENT, PASSED = range(4)
@@ -33,14 +38,10 @@ def level_efficiency(sorted_counts, gangue_counts):
     Returns:
         (c [%], c_i (M,) [%] with NaN where a level has no data, has_data (M,) bool).
     """
-    s = np.asarray(sorted_counts, dtype=np.float64)
-    g = np.asarray(gangue_counts, dtype=np.float64)
-    tot = s + g
-    has = tot > 0
-    ci = np.full(s.shape, np.nan)
-    np.divide(100.0 * s, tot, out=ci, where=has)
-    c = float(np.where(has, ci, 0.0).sum() / len(s)) if len(s) else 0.0
-    return c, ci, has
+    if len(sorted_counts) == 0:
+        return 0.0, np.zeros(0), np.zeros(0, bool)
+    c, frac, has = efficiency(sorted_counts, gangue_counts)
+    return float(c), np.where(has, 100.0 * frac, np.nan), has
 
 
 @dataclass

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Callable
 
 from .scene import SPECS, Scene, SceneError, validate_value
-from .study import (EXIT_BAD_INPUT, EXIT_FAULT, STIFF, Point, PointStore, RunnerHandle, StudyError,
+from .study import (EXIT_BAD_INPUT, EXIT_FAULT, Point, PointStore, RunnerHandle, StudyError,
                     _jsonable, _overrides, check_scheduler, execute, mean_ci, point_key, seed_list,
                     validate_cases)
 
@@ -281,7 +281,7 @@ def build_calibration(args: argparse.Namespace) -> dict:
             raise StudyError(f"--set {key}: it is set by the calibration, do not give it")
     if args.scene is not None and not os.path.exists(args.scene):
         raise StudyError(f"{args.scene}: no such scene file")
-    fixed = user if args.scene else {**STIFF, **user}
+    fixed = user
     scene = Scene.from_file(args.scene, fixed) if args.scene else Scene(fixed)
     space = [(args.param, *parse_bounds(args.bounds, args.param))]
     if args.also_friction:

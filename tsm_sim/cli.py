@@ -208,7 +208,7 @@ def cmd_run(args):
         sys.stderr.write(f"tsm-sim: error: cannot write the output: {exc}\n")
         return EXIT_BAD_INPUT
     if not args.quiet:
-        print(f"Tumbler screening machine: {args.scene}")
+        print(f"Tumbler screening machine: {args.scene} ({summary['motion']} vessel)")
         print(efficiency_table(summary))
     if fault is not None:
         try:

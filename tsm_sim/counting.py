@@ -1,11 +1,20 @@
-"""Counting and efficiency (model.md section 7; paper Eq. 23-24).
+"""Counting and efficiency (docs/model.md section 7; paper Eq. 23-24).
 
-At level i: s_i = particles that left through level i's outlets and belong to level i (sorted),
-g_i = undersized particles that left there (gangue; g_1 = 0 by construction). An oversized particle
-leaving below its level (only possible through a numerical fault) is counted apart as ``oversize``.
-c_i = s_i / (s_i + g_i), 0 while nothing has left level i (reported as no data);
-c = (100 / M) sum_i c_i [%]. Reported from cumulative counts (the paper's curves) and over a sliding
-window of the last W seconds (what an operator needs after changing a setting).
+c_i = s_i / (s_i + g_i) at level i (Eq. 23) and c = (100 / M) (1 + sum_{i >= 2} c_i) [%] (Eq. 24): the
+lowest level has no gangue by construction (g_1 = 0), so c_1 = 100 % by definition, whether or not a
+particle has reached it yet. A level i >= 2 with nothing counted yet has c_i = 0 (reported as no data).
+
+The paper does not say which particles s_i and g_i count, so both readings are computed:
+
+* ``outlets``: the particles that left through level i's outlets, sorted when level i is their target
+  level, gangue when they are undersized for it (what the machine delivers at its chutes);
+* ``levels``: the particles that ended up at level i: those in it now plus those that left through its
+  outlets, sorted when oversized for its deck (they cannot pass it), gangue when undersized.
+
+An oversized particle leaving below its level (only possible through a numerical fault) is counted
+apart as ``oversize``. Values are cumulative (the paper's curves) and over a sliding window of the last
+W seconds (what an operator needs after changing a setting; for ``levels`` the particles present now plus
+those that left within the window).
 """
 from dataclasses import dataclass, field
 
@@ -16,20 +25,42 @@ class InvariantError(RuntimeError):
     """fed != in machine + left + lost: particles were created or destroyed."""
 
 
+COUNTING = ("outlets", "levels")
+
+
 def efficiency(sorted_counts, gangue_counts):
-    """Paper Eq. 23-24.
+    """Paper Eq. 23-24, with c_1 = 1 by definition (g_1 = 0).
 
     Args:
         sorted_counts, gangue_counts: per level, level 1 first.
     Returns:
-        (c [%], c_i (M,) as fractions, has_data (M,) bool).
+        (c [%], c_i (M,) as fractions, has_data (M,) bool); level 1 always has data.
     """
     s = np.asarray(sorted_counts, dtype=np.float64)
     g = np.asarray(gangue_counts, dtype=np.float64)
     tot = s + g
     has = tot > 0
     ci = np.divide(s, tot, out=np.zeros_like(s), where=has)
-    return 100.0 * ci.sum() / len(s), ci, has
+    if len(s):
+        ci[0] = 1.0
+        has[0] = True
+    return 100.0 * ci.sum() / max(len(s), 1), ci, has
+
+
+def level_content(lev, cls, levels):
+    """Sorted and gangue counts (M,) of the particles in each level now (the ``levels`` reading).
+
+    Args:
+        lev: 0-based level of each particle in the machine; cls: its target level (1-based);
+        levels: M.
+    Returns:
+        (sorted, gangue): oversized for the level's deck (target level >= the level), undersized.
+    """
+    lev = np.asarray(lev, dtype=np.int64)
+    cls = np.asarray(cls, dtype=np.int64)
+    here = lev + 1
+    return (np.bincount(lev[cls >= here], minlength=levels)[:levels],
+            np.bincount(lev[cls < here], minlength=levels)[:levels])
 
 
 @dataclass
@@ -81,10 +112,16 @@ class Counter:
         cross = np.bincount(np.asarray(self.cross_level, dtype=np.int64)[csel] - 1, minlength=m)
         return sorted_, gangue, over, cross
 
-    def efficiency(self, t_now=np.inf, window=None):
-        """(c [%], c_i, has_data): cumulative, or over (t_now - window, t_now] when window is given."""
+    def efficiency(self, t_now=np.inf, window=None, present=None):
+        """(c [%], c_i, has_data): cumulative, or over (t_now - window, t_now] when window is given.
+
+        present: None for the ``outlets`` reading; for ``levels``, the (sorted, gangue) of
+        :func:`level_content`, added to the exits (oversize exits count as sorted there).
+        """
         t_from = -np.inf if window is None else t_now - window
-        s, g, _, _ = self.counts(t_from, t_now)
+        s, g, over, _ = self.counts(t_from, t_now)
+        if present is not None:
+            s, g = s + over + present[0], g + present[1]
         return efficiency(s, g)
 
 

@@ -7,7 +7,7 @@ import math
 
 from numba import njit
 
-from .contact import damping_coefficient, friction_scale, normal_force
+from .contact import damping_law_coefficient, friction_scale, normal_force
 from .geometry import (EV_CROSS, EV_EXIT, EV_LOST_CEILING, EV_LOST_DECK, EV_LOST_FLOOR, EV_LOST_LID,
                        EV_LOST_WALL, EV_NONE, G_R, G_W, G_Z, ST_FALLING, ST_LEFT, ST_LOST, ST_NORMAL,
                        hole_at, reduced_hole_passes)
@@ -39,14 +39,35 @@ P_SHAPE = 22      # vessel shape: 0 cylinder (levels, decks, outlets), 1 box
 P_BOX_HX = 23     # box half width lx / 2 along x' [m]
 P_BOX_HY = 24     # box half width ly / 2 along y' [m]
 P_BOX_H = 25      # box wall height lz [m] (open top)
-P_SIZE = 26
+P_ZP1 = 26        # particle damping polynomial z1..z4 (tsm_sim.contact.discrete_damping_law)
+P_ZP2 = 27
+P_ZP3 = 28
+P_ZP4 = 29
+P_ZW1 = 30        # wall damping polynomial z1..z4
+P_ZW2 = 31
+P_ZW3 = 32
+P_ZW4 = 33
+P_HEDGE = 34      # step of the edge terms and of the damping polynomial's x [s]; 0: the continuous-time law
+P_SIZE = 35
 
 SHAPE_CYLINDER = 0
 SHAPE_BOX = 1
 
 
 @njit(cache=True, inline="always")
-def apply_contact(nx, ny, nz, delta, vx, vy, vz, wx, wy, wz, rad, k, c, mu, vreg, limit, rot):
+def particle_law(prm):
+    """The particle-particle damping law (zeta, z1, z2, z3, z4, h_edge) of tsm_sim.contact."""
+    return (prm[P_ZP], prm[P_ZP1], prm[P_ZP2], prm[P_ZP3], prm[P_ZP4], prm[P_HEDGE])
+
+
+@njit(cache=True, inline="always")
+def wall_law(prm):
+    """The particle-wall damping law (zeta, z1, z2, z3, z4, h_edge) of tsm_sim.contact."""
+    return (prm[P_ZW], prm[P_ZW1], prm[P_ZW2], prm[P_ZW3], prm[P_ZW4], prm[P_HEDGE])
+
+
+@njit(cache=True, inline="always")
+def apply_contact(nx, ny, nz, delta, vx, vy, vz, wx, wy, wz, rad, k, c, h_edge, mu, vreg, limit, rot):
     """Force and torque on a sphere from one contact.
 
     Args:
@@ -54,7 +75,8 @@ def apply_contact(nx, ny, nz, delta, vx, vy, vz, wx, wy, wz, rad, k, c, mu, vreg
         delta: overlap [m]; vx..vz: velocity of the sphere's centre relative to the other body's
         contact point [m/s]; wx..wz: the sphere's angular velocity relative to the other body [rad/s]
         (for pairs: r_i w_i + r_j w_j divided by r_i, see pair_force_on).
-        rad: lever arm from centre to contact point [m]; k [N/m], c [N s/m], mu, vreg [m/s].
+        rad: lever arm from centre to contact point [m]; k [N/m], c [N s/m]; h_edge: the step of the
+        edge terms [s] (tsm_sim.contact.normal_force, 0 for none); mu, vreg [m/s].
         limit: clip the normal force at zero; rot: apply friction.
     Returns:
         (fx, fy, fz, tx, ty, tz) [N, N m].
@@ -64,7 +86,7 @@ def apply_contact(nx, ny, nz, delta, vx, vy, vz, wx, wy, wz, rad, k, c, mu, vreg
     cvy = vy - rad * (wz * nx - wx * nz)
     cvz = vz - rad * (wx * ny - wy * nx)
     vn = cvx * nx + cvy * ny + cvz * nz
-    fn = normal_force(delta, vn, k, c, limit)
+    fn = normal_force(delta, vn, k, c, h_edge, limit)
     fx = fn * nx
     fy = fn * ny
     fz = fn * nz
@@ -101,10 +123,10 @@ def surface_contact(dx, dy, dz, dist, rad, m, vx, vy, vz, wx, wy, wz, prm):
         dist = 1e-300
     inv = 1.0 / dist
     k = prm[P_KW]
-    c = damping_coefficient(prm[P_ZW], k, m)
+    c = damping_law_coefficient(wall_law(prm), k, m)
     delta = rad - dist
     fx, fy, fz, tx, ty, tz = apply_contact(dx * inv, dy * inv, dz * inv, delta, vx, vy, vz, wx, wy, wz,
-                                           rad, k, c, prm[P_MUW], prm[P_VREG], prm[P_LIMIT] > 0.5,
+                                           rad, k, c, prm[P_HEDGE], prm[P_MUW], prm[P_VREG], prm[P_LIMIT] > 0.5,
                                            prm[P_ROT] > 0.5)
     return fx, fy, fz, tx, ty, tz, delta / rad
 
@@ -325,13 +347,13 @@ def cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
 
 
 @njit(cache=True, inline="always")
-def pair_law(dx, dy, dz, d2, rs, mi, mj, vx, vy, vz, ax, ay, az, k, zeta, mu, vreg, limit, rot):
+def pair_law(dx, dy, dz, d2, rs, mi, mj, vx, vy, vz, ax, ay, az, k, law, mu, vreg, limit, rot):
     """Contact law of a touching pair (d2 < rs^2), scalars only: force on i and torque on i over r_i.
 
     Args:
         dx, dy, dz: q_i - q_j [m]; d2: its squared length [m^2]; rs = r_i + r_j [m]; mi, mj [kg];
-        vx, vy, vz: v_i - v_j [m/s]; ax, ay, az: r_i w_i + r_j w_j [m/s]; k, zeta, mu, vreg, limit, rot as
-        apply_contact.
+        vx, vy, vz: v_i - v_j [m/s]; ax, ay, az: r_i w_i + r_j w_j [m/s]; k, mu, vreg, limit, rot as
+        apply_contact; law: the damping law of :func:`particle_law`.
     Returns:
         (ok, fx, fy, fz, ex, ey, ez, delta): ok False for coincident centres; the torque on i is r_i e;
         delta = rs - d [m]. Swapping i and j gives exactly -F and the same e (every operation is mirrored).
@@ -340,14 +362,14 @@ def pair_law(dx, dy, dz, d2, rs, mi, mj, vx, vy, vz, ax, ay, az, k, zeta, mu, vr
     if d <= 0.0:
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     inv = 1.0 / d
-    c = damping_coefficient(zeta, k, mi * mj / (mi + mj))
+    c = damping_law_coefficient(law, k, mi * mj / (mi + mj))
     a, b, cc, e, f, g = apply_contact(dx * inv, dy * inv, dz * inv, rs - d, vx, vy, vz, ax, ay, az, 1.0,
-                                      k, c, mu, vreg, limit, rot)
+                                      k, c, law[5], mu, vreg, limit, rot)
     return True, a, b, cc, e, f, g, rs - d
 
 
 @njit(cache=True, inline="always")
-def neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, vel, omg, rad, mass, lev, st, k, zeta, mu,
+def neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, vel, omg, rad, mass, lev, st, k, law, mu,
                       vreg, limit, rot):
     """The contact of neighbour j on particle i (centre xi, yi, zi [m], radius ri, mass mi, level li,
     fall_i: i is passing a deck; vel, omg the velocities the forces are evaluated with), as
@@ -366,7 +388,7 @@ def neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, vel, omg, rad, 
     return pair_law(dx, dy, dz, d2, rs, mi, mass[j],
                     vel[i, 0] - vel[j, 0], vel[i, 1] - vel[j, 1], vel[i, 2] - vel[j, 2],
                     ri * omg[i, 0] + rad[j] * omg[j, 0], ri * omg[i, 1] + rad[j] * omg[j, 1],
-                    ri * omg[i, 2] + rad[j] * omg[j, 2], k, zeta, mu, vreg, limit, rot)
+                    ri * omg[i, 2] + rad[j] * omg[j, 2], k, law, mu, vreg, limit, rot)
 
 
 @njit(cache=True, inline="always")
@@ -381,7 +403,7 @@ def pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm):
     fx = fy = fz = tx = ty = tz = 0.0
     ovl = 0.0
     k = prm[P_KP]
-    zeta = prm[P_ZP]
+    law = particle_law(prm)
     mu = prm[P_MUP]
     vreg = prm[P_VREG]
     limit = prm[P_LIMIT] > 0.5
@@ -395,7 +417,7 @@ def pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm):
     fall_i = st[i] == ST_FALLING
     for q in range(nbc[i]):
         ok, a, b, cc, e, f, g, dl = neighbour_contact(i, nb[i, q], xi, yi, zi, ri, mi, li, fall_i, pos, vel, omg,
-                                                      rad, mass, lev, st, k, zeta, mu, vreg, limit, rot)
+                                                      rad, mass, lev, st, k, law, mu, vreg, limit, rot)
         if not ok:
             continue
         fx += a

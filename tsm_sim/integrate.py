@@ -22,8 +22,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .forces import (P_DT, P_G, P_KP, P_LIMIT, P_MUP, P_RMAX, P_ROT, P_SKIN, P_VREG, P_ZP, machine_contact,
-                     neighbour_contact, pair_force_on, pair_law)
+from .forces import (P_DT, P_G, P_KP, P_LIMIT, P_MUP, P_RMAX, P_ROT, P_SKIN, P_VREG, machine_contact,
+                     neighbour_contact, pair_force_on, pair_law, particle_law)
 from .geometry import EV_LOST_NAN, EV_NONE, ST_FALLING, ST_LEFT, ST_LOST
 from .kinematics import machine_at
 from .neighbours import build_neighbours, mirror_slots
@@ -305,7 +305,7 @@ def _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, 
     rot = prm[P_ROT] > 0.5
     vv = integrator == INTEGRATOR_VELOCITY_VERLET
     k = prm[P_KP]
-    zeta = prm[P_ZP]
+    law = particle_law(prm)
     mu = prm[P_MUP]
     vreg = prm[P_VREG]
     limit = prm[P_LIMIT] > 0.5
@@ -345,7 +345,7 @@ def _pass_two_serial(n, integrator, pos, vel, omg, frc, trq, prev, xnew, veval, 
                     dx, dy, dz, d2, rs, mi, mass[j],
                     veval[i, 0] - veval[j, 0], veval[i, 1] - veval[j, 1], veval[i, 2] - veval[j, 2],
                     ri * weval[i, 0] + rad[j] * weval[j, 0], ri * weval[i, 1] + rad[j] * weval[j, 1],
-                    ri * weval[i, 2] + rad[j] * weval[j, 2], k, zeta, mu, vreg, limit, rot)
+                    ri * weval[i, 2] + rad[j] * weval[j, 2], k, law, mu, vreg, limit, rot)
                 if not ok:
                     continue
                 m = mate[i, q]
@@ -434,7 +434,7 @@ def _sweep_row(i, hi, vv, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad
     g = prm[P_G]
     rot = prm[P_ROT] > 0.5
     k = prm[P_KP]
-    zeta = prm[P_ZP]
+    law = particle_law(prm)
     mu = prm[P_MUP]
     vreg = prm[P_VREG]
     limit = prm[P_LIMIT] > 0.5
@@ -462,7 +462,7 @@ def _sweep_row(i, hi, vv, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad
             dl = pbuf[i, q, 6]
         else:
             ok, a, b, cc, e, f, gg, dl = neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, veval, weval,
-                                                           rad, mass, lev, st, k, zeta, mu, vreg, limit, rot)
+                                                           rad, mass, lev, st, k, law, mu, vreg, limit, rot)
             if not ok:
                 continue
             m = mate[i, q]
@@ -480,7 +480,7 @@ def _sweep_row(i, hi, vv, pos, vel, omg, frc, trq, prev, xnew, veval, weval, rad
 
 
 @njit(cache=True, inline="always")
-def _pair_half_row(i, jlo, jhi, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, zeta,
+def _pair_half_row(i, jlo, jhi, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, law,
                    mu, vreg, limit, rot):
     """Row i of _pair_half: its neighbours jlo <= j < jhi (jlo > i), each result to slot (i, q) and the mirror
     to j's slot."""
@@ -496,7 +496,7 @@ def _pair_half_row(i, jlo, jhi, pos, veval, weval, rad, mass, lev, st, nb, nbc, 
         if j < jlo or j >= jhi:
             continue
         ok, a, b, cc, e, f, gg, dl = neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, veval, weval,
-                                                       rad, mass, lev, st, k, zeta, mu, vreg, limit, rot)
+                                                       rad, mass, lev, st, k, law, mu, vreg, limit, rot)
         if not ok:
             continue
         _put_slot(pbuf, pstamp, i, q, a, b, cc, e, f, gg, dl, stamp)
@@ -511,7 +511,7 @@ def _pair_half(n, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, ps
     to its own slot (i, q) and the mirror (-F, e, overlap) to j's slot mate[i, q], both stamped. Every slot
     has exactly one writer (the pair's lower index), so the threads never race; _pass_two_sums adds them up."""
     k = prm[P_KP]
-    zeta = prm[P_ZP]
+    law = particle_law(prm)
     mu = prm[P_MUP]
     vreg = prm[P_VREG]
     limit = prm[P_LIMIT] > 0.5
@@ -520,7 +520,7 @@ def _pair_half(n, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, ps
         if st[i] >= ST_LEFT:
             continue
         _pair_half_row(i, i + 1, n, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k,
-                       zeta, mu, vreg, limit, rot)
+                       law, mu, vreg, limit, rot)
 
 
 @njit(cache=True, inline="always")

@@ -1,20 +1,23 @@
-"""Kinematics of the tumbler screening machine vessel (paper Eq. 6-12).
+"""Kinematics of the tumbler screening machine vessel (paper Eq. 6-12; docs/model.md section 2).
 
 Reference: Alkhaldi & Eberhard, "Particle screening phenomena in an oblique
 multi-level tumbling reservoir: a numerical study using discrete element
-simulation", Granular Matter 9:415-429 (2007), Eq. 6-12; design notes:
-``shared/design/model.md`` section 2.
+simulation", Granular Matter 9:415-429 (2007), Eq. 6-12.
 
 Frames
 ------
 * ``K_g`` {O; x, y, z}: inertial frame, z up.
 * ``K_l`` {O'; x', y', z'}: vessel frame, origin at the base of the auxiliary
-  shaft on the inclined plate, rotating with the vessel.
+  shaft on the inclined plate, moving with the vessel.
 
 Quantities (all SI: m, rad, s)
 ------------------------------
 * ``r`` (3,): translation O -> O' expressed in K_g (Eq. 6).
-* ``A`` (3, 3): rotation K_g -> K_l (Eq. 7), i.e. ``q_l = A (q_g - r)``.
+* ``A`` (3, 3): rotation K_g -> K_l, i.e. ``q_l = A (q_g - r)``. Eq. 7 as written is
+  ``A_Eq7 = T(alpha, beta) P(phi)`` with P(phi) the rotation about z by phi: the vessel turns about its
+  own axis with the shaft (``machine.motion = spinning``). A tumbler's body does not: its axis precesses
+  with the shaft while its centre orbits on the eccentricity, ``A = P(phi)^T A_Eq7``
+  (``machine.motion = tumbling``; docs/model.md section 2b). Both share r and the axis ``A^T z``.
 * Particle position/velocity in the vessel frame (Eq. 8-10)::
 
       q_l = A (q_g - r)
@@ -22,19 +25,21 @@ Quantities (all SI: m, rad, s)
 
   ``v_l`` is the particle velocity relative to the vessel, in K_l components.
 * ``r_dot``, ``A_dot``: time derivatives (Eq. 11-12). The paper writes
-  ``phi = omega t``; here the phase is integrated from the speed,
-  ``phi(t) = PHI0 + OMEGA (t - T0)``, and alpha, beta, eps may be ramped
-  linearly in time (live tuning), so the *total* derivatives are used::
+  ``phi = omega t``; here the phase is integrated from the speed
+  (:func:`phase_at`), and alpha, beta, eps may be ramped linearly in time
+  (live tuning), so the *total* derivatives are used::
 
       r_dot = omega dr/dphi + alpha_dot dr/dalpha + beta_dot dr/dbeta
               + eps_dot dr/deps
       A_dot = omega dA/dphi + alpha_dot dA/dalpha + beta_dot dA/dbeta
 
-  (A does not depend on eps.)
+  (A does not depend on eps.) :func:`frame_at` is the one place that evaluates them.
 * Angular velocity of the vessel in K_l components: with the skew matrix
   ``S = -A_dot A^T`` (so that ``A_dot = -S A``),
   ``omega_l = (S[2,1], S[0,2], S[1,0])``; a vessel-fixed point ``q_l`` has
-  the inertial velocity ``r_dot + A^T (omega_l x q_l)``.
+  the inertial velocity ``r_dot + A^T (omega_l x q_l)``. Tumbling at constant
+  tilt, ``omega = omega_shaft (z - A^T z)``: about its own axis the body turns
+  only by ``-omega_shaft (1 - cos tilt)``, the precession's share.
 
 Numba kernels (``@njit(cache=True)``) contain no physical constants; unit
 conversions (deg -> rad, rpm -> rad/s) happen only in the Python class
@@ -47,7 +52,8 @@ import numpy as np
 from numba import njit
 
 __all__ = [
-    "frame_derivs",
+    "frame_at",
+    "MOTIONS",
     "ramp",
     "machine_at",
     "to_vessel",
@@ -72,6 +78,7 @@ __all__ = [
     "MACH_EPS_T",
     "MACH_OMEGA1",
     "MACH_OMEGA_T",
+    "MACH_SPIN",
     "MACH_SIZE",
 ]
 
@@ -107,39 +114,41 @@ MACH_EPS_T = 16
 #: OMEGA1 at T0 + OMEGA_T and the phase is its exact integral (OMEGA_T = 0: a step at T0)
 MACH_OMEGA1 = 17
 MACH_OMEGA_T = 18
+#: the vessel's own turn about its axis per turn of the shaft: 1 = spinning (Eq. 7 as written),
+#: 0 = tumbling (docs/model.md section 2b); a factor of the phase, not a switch
+MACH_SPIN = 19
 #: length of the packed array
-MACH_SIZE = 19
+MACH_SIZE = 20
 
 
 # ---------------------------------------------------------------------------
-# Eq. 6-7 and partial derivatives
+# Eq. 6-7 and their time derivatives: the one evaluation of the vessel frame
 # ---------------------------------------------------------------------------
 @njit(cache=True)
-def frame_derivs(phi, alpha, beta, eps, u, e, r, A, dr_dphi, dA_dphi,
-                 dr_dalpha, dA_dalpha, dr_dbeta, dA_dbeta, dr_deps):
-    """Evaluate Eq. 6 (r), Eq. 7 (A) and their analytic partial derivatives.
+def frame_at(phi, om, alpha, ad, beta, bd, eps, epsd, u, e, spin, r, A, r_dot, A_dot, omega_l):
+    """The vessel frame from the kinematic values and their rates (Eq. 6-7, 11-12, docs/model.md 2).
 
-    All output arrays are preallocated float64 arrays and are overwritten.
+    r is Eq. 6. The rotation is ``A = P((1 - spin) phi)^T A_Eq7``, with A_Eq7 = T(alpha, beta) P(phi)
+    (Eq. 7 as written) and P(x) the rotation about z by x: ``spin = 1`` is Eq. 7 itself (the vessel
+    turns about its own axis with the shaft), ``spin = 0`` the tumbling form
+    ``P(phi)^T T(alpha, beta) P(phi)`` (the axis precesses, the body does not turn about it). The
+    derivatives are total: ``r_dot = om dr/dphi + ad dr/dalpha + bd dr/dbeta + epsd dr/deps``, and
+    likewise A_dot, so a partial derivative is the call with that one rate set to 1 and the rest 0.
+    Every caller (the kernels, the inlet check, the pose, the tests) evaluates the frame here.
+    Allocation-free.
 
     Args:
-        phi: rotation phase [rad].
-        alpha: plate inclination angle alpha [rad].
-        beta: plate inclination angle beta [rad].
-        eps: shaft eccentricity [m].
-        u: plate dimension u [m].
-        e: plate dimension e [m].
-        r: out (3,), translation O -> O' in K_g [m] (Eq. 6).
-        A: out (3, 3), rotation K_g -> K_l [-] (Eq. 7).
-        dr_dphi: out (3,), dr/dphi [m/rad].
-        dA_dphi: out (3, 3), dA/dphi [1/rad].
-        dr_dalpha: out (3,), dr/dalpha [m/rad].
-        dA_dalpha: out (3, 3), dA/dalpha [1/rad].
-        dr_dbeta: out (3,), dr/dbeta [m/rad].
-        dA_dbeta: out (3, 3), dA/dbeta [1/rad].
-        dr_deps: out (3,), dr/deps [-] (A does not depend on eps).
-
-    Returns:
-        None (results are written into the output arrays).
+        phi: rotation phase [rad]; om: its rate, the shaft speed [rad/s].
+        alpha, beta: plate tilts [rad]; ad, bd: their rates [rad/s].
+        eps: shaft eccentricity [m]; epsd: its rate [m/s].
+        u, e: plate dimensions [m].
+        spin: the vessel's own turn per shaft turn (1: Eq. 7 as written, 0: tumbling) [-].
+        r: out (3,), translation O -> O' in K_g [m].
+        A: out (3, 3), rotation K_g -> K_l [-].
+        r_dot: out (3,), dr/dt [m/s].
+        A_dot: out (3, 3), dA/dt [1/s].
+        omega_l: out (3,), vessel angular velocity in K_l components [rad/s], from
+            ``S = -A_dot A^T``: ``(S[2,1], S[0,2], S[1,0])``.
     """
     c = math.cos(phi)
     s = math.sin(phi)
@@ -148,67 +157,67 @@ def frame_derivs(phi, alpha, beta, eps, u, e, r, A, dr_dphi, dA_dphi,
     cb = math.cos(beta)
     sb = math.sin(beta)
 
-    # r_x = u c (1 - cb) + s G,  r_y = u s (1 - cb) - c G,
-    # G = e - eps - e ca + u sa sb
+    # --- r (Eq. 6): r_x = u c (1 - cb) + s G, r_y = u s (1 - cb) - c G, G = e - eps - e ca + u sa sb
     g = e - eps - e * ca + u * sa * sb
     omc = 1.0 - cb
     r[0] = u * c * omc + s * g
     r[1] = u * s * omc - c * g
     r[2] = u * sb * ca + e * sa
+    g_dot = ad * (e * sa + u * ca * sb) + bd * (u * sa * cb) - epsd
+    omc_dot = bd * sb
+    r_dot[0] = om * (-u * s * omc + c * g) + u * c * omc_dot + s * g_dot
+    r_dot[1] = om * (u * c * omc + s * g) + u * s * omc_dot - c * g_dot
+    r_dot[2] = ad * (-u * sb * sa + e * ca) + bd * (u * cb * ca)
 
-    dr_dphi[0] = -u * s * omc + c * g
-    dr_dphi[1] = u * c * omc + s * g
-    dr_dphi[2] = 0.0
+    # --- A_Eq7 (Eq. 7) and its total derivative (Eq. 12 with the tilt rates)
+    a00 = c * cb - s * sa * sb
+    a01 = s * cb + c * sa * sb
+    a02 = -ca * sb
+    a10 = -s * ca
+    a11 = c * ca
+    a12 = sa
+    a20 = c * sb + s * sa * cb
+    a21 = s * sb - c * sa * cb
+    a22 = ca * cb
+    d00 = -om * a01 + ad * (-s * ca * sb) + bd * (-c * sb - s * sa * cb)
+    d01 = om * a00 + ad * (c * ca * sb) + bd * (-s * sb + c * sa * cb)
+    d02 = ad * (sa * sb) + bd * (-ca * cb)
+    d10 = -om * a11 + ad * (s * sa)
+    d11 = om * a10 + ad * (-c * sa)
+    d12 = ad * ca
+    d20 = -om * a21 + ad * (s * ca * cb) + bd * a00
+    d21 = om * a20 + ad * (-c * ca * cb) + bd * a01
+    d22 = ad * (-sa * cb) + bd * (-ca * sb)
 
-    g_a = e * sa + u * ca * sb
-    dr_dalpha[0] = s * g_a
-    dr_dalpha[1] = -c * g_a
-    dr_dalpha[2] = -u * sb * sa + e * ca
+    # --- A = Q^T A_Eq7 with Q = P(x), x = (1 - spin) phi: rows 0 and 1 turned back by x, row 2 kept
+    x = (1.0 - spin) * phi
+    xd = (1.0 - spin) * om
+    cq = math.cos(x)
+    sq = math.sin(x)
+    A[0, 0] = cq * a00 - sq * a10
+    A[0, 1] = cq * a01 - sq * a11
+    A[0, 2] = cq * a02 - sq * a12
+    A[1, 0] = sq * a00 + cq * a10
+    A[1, 1] = sq * a01 + cq * a11
+    A[1, 2] = sq * a02 + cq * a12
+    A[2, 0] = a20
+    A[2, 1] = a21
+    A[2, 2] = a22
+    # d(Q^T)/dt = xd [[-sq, -cq, 0], [cq, -sq, 0], [0, 0, 0]]
+    A_dot[0, 0] = cq * d00 - sq * d10 - xd * (sq * a00 + cq * a10)
+    A_dot[0, 1] = cq * d01 - sq * d11 - xd * (sq * a01 + cq * a11)
+    A_dot[0, 2] = cq * d02 - sq * d12 - xd * (sq * a02 + cq * a12)
+    A_dot[1, 0] = sq * d00 + cq * d10 + xd * (cq * a00 - sq * a10)
+    A_dot[1, 1] = sq * d01 + cq * d11 + xd * (cq * a01 - sq * a11)
+    A_dot[1, 2] = sq * d02 + cq * d12 + xd * (cq * a02 - sq * a12)
+    A_dot[2, 0] = d20
+    A_dot[2, 1] = d21
+    A_dot[2, 2] = d22
 
-    g_b = u * sa * cb
-    dr_dbeta[0] = u * c * sb + s * g_b
-    dr_dbeta[1] = u * s * sb - c * g_b
-    dr_dbeta[2] = u * cb * ca
-
-    dr_deps[0] = -s
-    dr_deps[1] = c
-    dr_deps[2] = 0.0
-
-    A[0, 0] = c * cb - s * sa * sb
-    A[0, 1] = s * cb + c * sa * sb
-    A[0, 2] = -ca * sb
-    A[1, 0] = -s * ca
-    A[1, 1] = c * ca
-    A[1, 2] = sa
-    A[2, 0] = c * sb + s * sa * cb
-    A[2, 1] = s * sb - c * sa * cb
-    A[2, 2] = ca * cb
-
-    # d/dphi: column 0 -> -column 1, column 1 -> column 0, column 2 -> 0
-    for i in range(3):
-        dA_dphi[i, 0] = -A[i, 1]
-        dA_dphi[i, 1] = A[i, 0]
-        dA_dphi[i, 2] = 0.0
-
-    dA_dalpha[0, 0] = -s * ca * sb
-    dA_dalpha[0, 1] = c * ca * sb
-    dA_dalpha[0, 2] = sa * sb
-    dA_dalpha[1, 0] = s * sa
-    dA_dalpha[1, 1] = -c * sa
-    dA_dalpha[1, 2] = ca
-    dA_dalpha[2, 0] = s * ca * cb
-    dA_dalpha[2, 1] = -c * ca * cb
-    dA_dalpha[2, 2] = -sa * cb
-
-    dA_dbeta[0, 0] = -c * sb - s * sa * cb
-    dA_dbeta[0, 1] = -s * sb + c * sa * cb
-    dA_dbeta[0, 2] = -ca * cb
-    dA_dbeta[1, 0] = 0.0
-    dA_dbeta[1, 1] = 0.0
-    dA_dbeta[1, 2] = 0.0
-    dA_dbeta[2, 0] = c * cb - s * sa * sb
-    dA_dbeta[2, 1] = s * cb + c * sa * sb
-    dA_dbeta[2, 2] = -ca * sb
+    # --- omega_l from S = -A_dot A^T
+    omega_l[0] = -(A_dot[2, 0] * A[1, 0] + A_dot[2, 1] * A[1, 1] + A_dot[2, 2] * A[1, 2])   # S[2,1]
+    omega_l[1] = -(A_dot[0, 0] * A[2, 0] + A_dot[0, 1] * A[2, 1] + A_dot[0, 2] * A[2, 2])   # S[0,2]
+    omega_l[2] = -(A_dot[1, 0] * A[0, 0] + A_dot[1, 1] * A[0, 1] + A_dot[1, 2] * A[0, 2])   # S[1,0]
 
 
 # ---------------------------------------------------------------------------
@@ -248,7 +257,7 @@ def ramp(t, v0, v1, t0, T):
 # Frame at time t from the packed machine state
 # ---------------------------------------------------------------------------
 @njit(cache=True, inline="always")
-def spin(t, phi0, om0, om1, t0, T):
+def phase_at(t, phi0, om0, om1, t0, T):
     """Phase and speed of a linear speed ramp from ``om0`` at ``t0`` to ``om1`` at ``t0 + T``.
 
     The phase is the exact integral of the speed, so it is continuous and smooth through the ramp.
@@ -271,101 +280,23 @@ def spin(t, phi0, om0, om1, t0, T):
 
 @njit(cache=True)
 def machine_at(mach, t, r, A, r_dot, A_dot, omega_l):
-    """Evaluate the vessel frame at simulated time ``t``.
+    """Evaluate the vessel frame at simulated time ``t`` from the packed machine state.
 
-    Uses the packed machine state (layout ``MACH_*``): phase and speed from :func:`spin`
-    (a speed ramp integrated exactly), ramped alpha, beta, eps with their rates,
-    Eq. 6-7 for ``r`` and ``A`` and the total time derivatives (Eq. 11-12
-    generalised to ramps). Allocation-free (scalar locals only).
+    Phase and speed come from :func:`phase_at` (a speed ramp integrated exactly), alpha, beta and eps from
+    their ramps with their rates; :func:`frame_at` then gives Eq. 6-7 and the total derivatives for the
+    motion in ``mach[MACH_SPIN]``. Allocation-free.
 
     Args:
-        mach: (MACH_SIZE,) float64 packed machine state (SI units).
+        mach: (MACH_SIZE,) float64 packed machine state (SI units, layout ``MACH_*``).
         t: simulated time [s].
-        r: out (3,), translation O -> O' in K_g [m].
-        A: out (3, 3), rotation K_g -> K_l [-].
-        r_dot: out (3,), total time derivative of r [m/s].
-        A_dot: out (3, 3), total time derivative of A [1/s].
-        omega_l: out (3,), vessel angular velocity in K_l components [rad/s],
-            from ``S = -A_dot A^T``: ``(S[2,1], S[0,2], S[1,0])``.
-
-    Returns:
-        None (results are written into the output arrays).
+        r, A, r_dot, A_dot, omega_l: out, as :func:`frame_at`.
     """
-    phi, om = spin(t, mach[MACH_PHI0], mach[MACH_OMEGA], mach[MACH_OMEGA1], mach[MACH_T0], mach[MACH_OMEGA_T])
-    u = mach[MACH_U]
-    e = mach[MACH_E]
-    alpha, ad = ramp(t, mach[MACH_ALPHA_V0], mach[MACH_ALPHA_V1],
-                     mach[MACH_ALPHA_T0], mach[MACH_ALPHA_T])
-    beta, bd = ramp(t, mach[MACH_BETA_V0], mach[MACH_BETA_V1],
-                    mach[MACH_BETA_T0], mach[MACH_BETA_T])
-    eps, epsd = ramp(t, mach[MACH_EPS_V0], mach[MACH_EPS_V1],
-                     mach[MACH_EPS_T0], mach[MACH_EPS_T])
-
-    c = math.cos(phi)
-    s = math.sin(phi)
-    ca = math.cos(alpha)
-    sa = math.sin(alpha)
-    cb = math.cos(beta)
-    sb = math.sin(beta)
-
-    # --- r (Eq. 6) and its total derivative
-    g = e - eps - e * ca + u * sa * sb
-    omc = 1.0 - cb
-    r[0] = u * c * omc + s * g
-    r[1] = u * s * omc - c * g
-    r[2] = u * sb * ca + e * sa
-
-    # dG/dt = alpha_dot dG/dalpha + beta_dot dG/dbeta + eps_dot dG/deps
-    g_dot = ad * (e * sa + u * ca * sb) + bd * (u * sa * cb) - epsd
-    omc_dot = bd * sb
-    r_dot[0] = om * (-u * s * omc + c * g) + u * c * omc_dot + s * g_dot
-    r_dot[1] = om * (u * c * omc + s * g) + u * s * omc_dot - c * g_dot
-    r_dot[2] = ad * (-u * sb * sa + e * ca) + bd * (u * cb * ca)
-
-    # --- A (Eq. 7)
-    a00 = c * cb - s * sa * sb
-    a01 = s * cb + c * sa * sb
-    a02 = -ca * sb
-    a10 = -s * ca
-    a11 = c * ca
-    a12 = sa
-    a20 = c * sb + s * sa * cb
-    a21 = s * sb - c * sa * cb
-    a22 = ca * cb
-    A[0, 0] = a00
-    A[0, 1] = a01
-    A[0, 2] = a02
-    A[1, 0] = a10
-    A[1, 1] = a11
-    A[1, 2] = a12
-    A[2, 0] = a20
-    A[2, 1] = a21
-    A[2, 2] = a22
-
-    # --- total derivative of A
-    d00 = -om * a01 + ad * (-s * ca * sb) + bd * (-c * sb - s * sa * cb)
-    d01 = om * a00 + ad * (c * ca * sb) + bd * (-s * sb + c * sa * cb)
-    d02 = ad * (sa * sb) + bd * (-ca * cb)
-    d10 = -om * a11 + ad * (s * sa)
-    d11 = om * a10 + ad * (-c * sa)
-    d12 = ad * ca
-    d20 = -om * a21 + ad * (s * ca * cb) + bd * a00
-    d21 = om * a20 + ad * (-c * ca * cb) + bd * a01
-    d22 = ad * (-sa * cb) + bd * (-ca * sb)
-    A_dot[0, 0] = d00
-    A_dot[0, 1] = d01
-    A_dot[0, 2] = d02
-    A_dot[1, 0] = d10
-    A_dot[1, 1] = d11
-    A_dot[1, 2] = d12
-    A_dot[2, 0] = d20
-    A_dot[2, 1] = d21
-    A_dot[2, 2] = d22
-
-    # --- omega_l from S = -A_dot A^T
-    omega_l[0] = -(d20 * a10 + d21 * a11 + d22 * a12)   # S[2,1]
-    omega_l[1] = -(d00 * a20 + d01 * a21 + d02 * a22)   # S[0,2]
-    omega_l[2] = -(d10 * a00 + d11 * a01 + d12 * a02)   # S[1,0]
+    phi, om = phase_at(t, mach[MACH_PHI0], mach[MACH_OMEGA], mach[MACH_OMEGA1], mach[MACH_T0], mach[MACH_OMEGA_T])
+    alpha, ad = ramp(t, mach[MACH_ALPHA_V0], mach[MACH_ALPHA_V1], mach[MACH_ALPHA_T0], mach[MACH_ALPHA_T])
+    beta, bd = ramp(t, mach[MACH_BETA_V0], mach[MACH_BETA_V1], mach[MACH_BETA_T0], mach[MACH_BETA_T])
+    eps, epsd = ramp(t, mach[MACH_EPS_V0], mach[MACH_EPS_V1], mach[MACH_EPS_T0], mach[MACH_EPS_T])
+    frame_at(phi, om, alpha, ad, beta, bd, eps, epsd, mach[MACH_U], mach[MACH_E], mach[MACH_SPIN],
+             r, A, r_dot, A_dot, omega_l)
 
 
 # ---------------------------------------------------------------------------
@@ -464,6 +395,9 @@ def _rotation_to_quaternion(R):
 # Live machine settings
 # ---------------------------------------------------------------------------
 _RPM_TO_RAD_S = 2.0 * math.pi / 60.0
+#: ``machine.motion`` -> the vessel's own turn per shaft turn (MACH_SPIN): Eq. 7 as written turns the
+#: body with the shaft, a tumbler's body does not turn (docs/model.md section 2b)
+MOTIONS = {"tumbling": 0.0, "spinning": 1.0}
 
 
 class MachineMotion:
@@ -484,11 +418,18 @@ class MachineMotion:
         e_m: plate dimension e [m].
         ramp_time_s: duration of alpha/beta/eps ramps [s] (0 = step).
         phase0_rad: phase at t = 0 [rad].
+        speed_ramp_time_s: duration of speed changes [s] (0 = step).
+        motion: ``tumbling`` (the body does not turn about its own axis) or ``spinning`` (Eq. 7 as
+            written, the body turns with the shaft); see :data:`MOTIONS`.
     """
 
     def __init__(self, speed_rpm, alpha_deg, beta_deg, eccentricity_m, u_m,
-                 e_m, ramp_time_s, phase0_rad=0.0, speed_ramp_time_s=0.0):
+                 e_m, ramp_time_s, phase0_rad=0.0, speed_ramp_time_s=0.0, motion="spinning"):
+        if motion not in MOTIONS:
+            raise ValueError(f"motion = {motion!r} is not allowed: choose one of {', '.join(MOTIONS)}")
+        self.motion = motion
         self._m = np.zeros(MACH_SIZE, dtype=np.float64)
+        self._m[MACH_SPIN] = MOTIONS[motion]
         self._m[MACH_PHI0] = self._finite(phase0_rad, "phase0_rad")
         self._m[MACH_OMEGA] = self._finite(speed_rpm, "speed_rpm") * _RPM_TO_RAD_S
         self._m[MACH_OMEGA1] = self._m[MACH_OMEGA]
@@ -550,7 +491,7 @@ class MachineMotion:
 
     def _spin(self, t):
         m = self._m
-        phi, om = spin(float(t), m[MACH_PHI0], m[MACH_OMEGA], m[MACH_OMEGA1], m[MACH_T0], m[MACH_OMEGA_T])
+        phi, om = phase_at(float(t), m[MACH_PHI0], m[MACH_OMEGA], m[MACH_OMEGA1], m[MACH_T0], m[MACH_OMEGA_T])
         return float(phi), float(om)
 
     def set_alpha_deg(self, value, t):
@@ -573,6 +514,12 @@ class MachineMotion:
         self._ramp_time = T
 
     # -- queries --------------------------------------------------------
+    def ramps_end(self):
+        """Time [s] at which every speed, tilt and eccentricity ramp started so far has ended."""
+        m = self._m
+        return float(max(m[MACH_T0] + m[MACH_OMEGA_T], *(m[b + 2] + m[b + 3]
+                                                       for b in (MACH_ALPHA_V0, MACH_BETA_V0, MACH_EPS_V0))))
+
     def phase(self, t):
         """Rotation phase phi(t) [rad] (not wrapped)."""
         return self._spin(t)[0]

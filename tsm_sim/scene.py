@@ -38,7 +38,7 @@ _NODE_ALIASES = ("tsm_sim", "/tsm_sim", "/**")
 KINDS = ("double", "integer", "bool", "string", "double_array", "integer_array")
 # Parameters that need a restart of the simulator (geometry, package, RNG, integrator).
 _READ_ONLY_EXTRA = ("mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed",
-                    "solver.integrator")
+                    "solver.integrator", "machine.motion")
 
 
 class SceneError(ValueError):
@@ -121,6 +121,11 @@ def _build_specs() -> list[ParamSpec]:
         _d("machine.speed_ramp_time_s", 0.5, 0.0, 60.0, "s",
            "duration of a speed change [s], the drive accelerating linearly; 0 = a step in speed"),
         _d("machine.phase0_rad", 0.0, -6.2832, 6.2832, "rad", "initial rotation phase phi [rad]"),
+        ParamSpec("machine.motion", "string", "spinning",
+                  "vessel motion (no unit): tumbling (the axis precesses with the shaft and the centre orbits "
+                  "on the eccentricity, the body does not turn about its own axis) or spinning (paper Eq. 7 "
+                  "as written: the body also turns about its axis with the shaft)",
+                  choices=("tumbling", "spinning")),
         _i("geometry.levels", 5, 2, 10, "", "number of levels M (count)"),
         ParamSpec("geometry.radius_m", "double_array", [0.8],
                   "vessel radius [m]: one value (uniform) or one per level, level 1 first (stepped)",
@@ -182,6 +187,14 @@ def _build_specs() -> list[ParamSpec]:
            "Coulomb regularisation speed [m/s]: friction grows linearly below it"),
         ParamSpec("contact.limit_force", "bool", False,
                   "clip the normal force [N] at zero (no attraction at the end of a contact)"),
+        ParamSpec("contact.auto_stiffness", "bool", True,
+                  "raise the stiffness [N/m] to what the operating point's fastest impact needs, so that no "
+                  "overlap nears the fault limit, and derive the automatic step from it; the set stiffness "
+                  "is the least used (docs/model.md section 5)"),
+        ParamSpec("contact.exact_restitution", "bool", True,
+                  "damping computed for the time step and integrator in use, so that a simulated impact "
+                  "returns the set restitution (dimensionless) at any allowed step; false: the "
+                  "continuous-time law, whose restitution is off by up to several % at t_c/10"),
         ParamSpec("solver.integrator", "string", "velocity_verlet",
                   "time integrator (no unit): velocity_verlet or position_verlet (paper Eq. 22)",
                   choices=("velocity_verlet", "position_verlet")),
@@ -194,6 +207,11 @@ def _build_specs() -> list[ParamSpec]:
         _d("solver.duration_s", 15.0, 0.0, 1e6, "s", "default simulated duration of a run [s]"),
         _d("solver.report_interval_s", 0.1, 0.001, 100.0, "s", "interval between reports [s]"),
         _d("solver.window_s", 5.0, 0.1, 1000.0, "s", "sliding window of the windowed efficiency [s]"),
+        ParamSpec("solver.counting", "string", "outlets",
+                  "which particles the efficiency counts at level i (no unit): outlets (those that left "
+                  "through its outlets) or levels (those in it now plus those that left through its outlets); "
+                  "both are in the run summary",
+                  choices=("outlets", "levels")),
         _i("solver.seed", 1, 0, 2**31 - 1, "", "random seed (no unit)"),
         _d("solver.real_time_factor", 0.0, 0.0, 100.0, "",
            "simulated over wall-clock time (dimensionless): 1.0 = wall clock, 0 = as fast as possible"),

@@ -13,16 +13,17 @@ import time
 import numba
 import numpy as np
 
-from .contact import contact_time, zeta_from_restitution
-from .counting import Counter, check_invariant
+from .contact import INTEGRATOR_PV, INTEGRATOR_VV, contact_time, discrete_damping_law
+from .counting import COUNTING, Counter, check_invariant, level_content
 from .feed import ContinuousFeeder, FeedError, batch_positions, beverloo_rate, package_radii
-from .forces import (P_BOX_H, P_BOX_HX, P_BOX_HY, P_DT, P_G, P_GEOM, P_H, P_INLET, P_KP, P_KW, P_LEVELS,
+from .forces import (P_BOX_H, P_BOX_HX, P_BOX_HY, P_DT, P_G, P_GEOM, P_H, P_HEDGE, P_INLET, P_KP, P_KW, P_LEVELS,
                      P_LIMIT, P_MUP, P_MUW, P_OUTH, P_OUTHALF, P_OUTN, P_RMAX, P_ROT, P_SHAPE, P_SIZE, P_SKIN,
-                     P_TUBE, P_VREG, P_ZP, P_ZTOP, P_ZW, SHAPE_BOX, SHAPE_CYLINDER)
+                     P_TUBE, P_VREG, P_ZP, P_ZP1, P_ZTOP, P_ZW, P_ZW1, SHAPE_BOX, SHAPE_CYLINDER)
 from .geometry import (EV_CROSS, EV_EXIT, EV_LOST_NAN, LOST_REASONS, ST_FALLING, ST_LEFT, Geometry)
 from .integrate import (INTEGRATOR_POSITION_VERLET, INTEGRATOR_VELOCITY_VERLET, S_MAX_OVERLAP,
                         S_MAX_OVERLAP_AT, S_REBUILDS, S_SIZE, S_STEPS, run_chunk)
-from .kinematics import MachineMotion
+from .kinematics import MOTIONS, MachineMotion, frame_at
+from .operating import impact_speed, stiffness_floor
 from .scene import Scene, SceneError
 from .state import ParticleState
 
@@ -72,6 +73,18 @@ ADVICE = {
 }
 
 
+_LAWS = {}
+
+
+def _damping_law(e, integrator, limit, exact):
+    """(zeta, z1, z2, z3, z4) of the damping law for restitution e (tsm_sim.contact), memoised."""
+    key = (e, integrator, limit, exact)
+    if key not in _LAWS:
+        law = discrete_damping_law(e, integrator, limit)
+        _LAWS[key] = law if exact else (law[0], 0.0, 0.0, 0.0, 0.0)
+    return _LAWS[key]
+
+
 class Simulator:
     """One run of a scene.
 
@@ -89,7 +102,7 @@ class Simulator:
                                     scene["machine.beta_deg"], scene["machine.eccentricity_m"],
                                     scene["machine.plate_u_m"], scene["machine.plate_e_m"],
                                     scene["machine.ramp_time_s"], scene["machine.phase0_rad"],
-                                    scene["machine.speed_ramp_time_s"])
+                                    scene["machine.speed_ramp_time_s"], scene["machine.motion"])
         self.rng = np.random.default_rng(scene["solver.seed"])
         self.state = ParticleState()
         self.counter = Counter(self.geometry.levels)
@@ -129,6 +142,7 @@ class Simulator:
         self.r_max = float(all_r.max())
         self.prm = np.zeros(P_SIZE)
         self.geo = self.geometry.table()
+        self._stiffness_hold = None   # (until [s], particle, wall stiffness [N/m]) kept through a ramp
         self._apply_contact_and_solver(scene)
         check_feed_reaches_inlet(scene, self.r_max)
         self.feeder = None
@@ -164,12 +178,27 @@ class Simulator:
         except FeedError as exc:
             raise SceneError(str(exc)) from None
 
+    def stiffness(self, scene=None):
+        """(particle, wall) stiffness [N/m] the contacts use: the scene's, raised with
+        ``contact.auto_stiffness`` to what the operating point's fastest impact needs (tsm_sim.operating).
+        While a live change of the motion ramps, the stiffness of the setting before it is kept too."""
+        scene = scene or self.scene
+        kp, kw = scene["contact.particle.stiffness"], scene["contact.wall.stiffness"]
+        if scene["contact.auto_stiffness"]:
+            v = impact_speed(scene, self.geometry.z_top, float(np.max(self.geometry.radius)))
+            fp, fw = stiffness_floor(scene, v, self.r_max)
+            kp, kw = max(kp, fp), max(kw, fw)
+            if self._stiffness_hold is not None and self.t < self._stiffness_hold[0]:
+                kp, kw = max(kp, self._stiffness_hold[1]), max(kw, self._stiffness_hold[2])
+        return kp, kw
+
     def contact_times(self, scene=None):
         """Contact times [s] of the lightest particle-particle and particle-wall pairs."""
         scene = scene or self.scene
+        kp, kw = self.stiffness(scene)
         m_min = scene["particles.density"] * 4.0 / 3.0 * math.pi * self.r_min ** 3
-        tpp = contact_time(scene["contact.particle.stiffness"], m_min / 2, scene["contact.particle.restitution"])
-        tpw = contact_time(scene["contact.wall.stiffness"], m_min, scene["contact.wall.restitution"])
+        tpp = contact_time(kp, m_min / 2, scene["contact.particle.restitution"])
+        tpw = contact_time(kw, m_min, scene["contact.wall.restitution"])
         return tpp, tpw
 
     def _time_step(self, scene):
@@ -191,12 +220,16 @@ class Simulator:
         old_dt = p[P_DT]
         p[P_DT] = dt
         p[P_G] = scene["solver.gravity"]
-        p[P_KP] = scene["contact.particle.stiffness"]
-        p[P_ZP] = zeta_from_restitution(scene["contact.particle.restitution"])
+        p[P_KP], p[P_KW] = self.stiffness(scene)
         p[P_MUP] = scene["contact.particle.friction"]
-        p[P_KW] = scene["contact.wall.stiffness"]
-        p[P_ZW] = zeta_from_restitution(scene["contact.wall.restitution"])
         p[P_MUW] = scene["contact.wall.friction"]
+        exact = scene["contact.exact_restitution"]
+        integrator = (INTEGRATOR_PV if scene["solver.integrator"] == "position_verlet" else INTEGRATOR_VV)
+        for base, base1, key in ((P_ZP, P_ZP1, "contact.particle.restitution"), (P_ZW, P_ZW1, "contact.wall.restitution")):
+            law = _damping_law(scene[key], integrator, scene["contact.limit_force"], exact)
+            p[base] = law[0]
+            p[base1:base1 + 4] = law[1:]
+        p[P_HEDGE] = dt if exact else 0.0
         p[P_VREG] = scene["contact.slip_speed"]
         p[P_LIMIT] = 1.0 if scene["contact.limit_force"] else 0.0
         p[P_SKIN] = scene["solver.skin_ratio"] * self.r_min
@@ -274,16 +307,33 @@ class Simulator:
         s = self.state
         return np.bincount(s.lev[s.st < ST_LEFT], minlength=self.geometry.levels)
 
+    def level_content(self):
+        """(sorted, gangue) (M,) of the particles in each level now (tsm_sim.counting.level_content)."""
+        s = self.state
+        act = s.st < ST_LEFT
+        return level_content(s.lev[act], s.cls[act], self.geometry.levels)
+
+    def efficiency(self, counting=None, window=None):
+        """(c [%], c_i, has_data) now, cumulative or over the last ``window`` seconds, on the reading
+        ``counting`` (``outlets`` or ``levels``, tsm_sim.counting; default: the scene's solver.counting)."""
+        counting = counting or self.scene["solver.counting"]
+        present = self.level_content() if counting == "levels" else None
+        return self.counter.efficiency(self.t, window, present)
+
     def report(self):
         """Check the invariant and append a row to the time series; returns the row."""
         check_invariant(self.fed, self.in_machine, self.counter.left, self.counter.lost)
         win = self.scene["solver.window_s"]
-        c, ci, has = self.counter.efficiency(self.t)
-        cw, ciw, hasw = self.counter.efficiency(self.t, win)
+        c, ci, has = self.efficiency()
+        cw, ciw, hasw = self.efficiency(window=win)
         s, g, over, cross = self.counter.counts()
+        ls, lg = self.level_content()
+        other = {k: self.efficiency(k)[0] for k in COUNTING}
         row = dict(t=self.t, efficiency=c, efficiency_window=cw, c_i=ci.tolist(), c_i_window=ciw.tolist(),
+                   efficiency_outlets=other["outlets"], efficiency_levels=other["levels"],
                    sorted=s.tolist(), gangue=g.tolist(), crossings=cross.tolist(),
-                   present=self.present_per_level().tolist(), fed=self.fed, in_machine=self.in_machine,
+                   present=self.present_per_level().tolist(), present_sorted=ls.tolist(),
+                   present_gangue=lg.tolist(), fed=self.fed, in_machine=self.in_machine,
                    left=self.counter.left, lost=self.counter.lost, delayed=self.delayed)
         self.series.append(row)
         dt_rep = self.scene["solver.report_interval_s"]
@@ -310,6 +360,8 @@ class Simulator:
 
     def _next_stop(self, t_end):
         stops = [t_end, self._next_report]
+        if self._stiffness_hold is not None:
+            stops.append(max(self._stiffness_hold[0], self.t + self.dt))
         f = self.feeder
         if f is not None and not f.exhausted:
             stops.append(max(f.next_due_time(), self._next_feed_try))
@@ -505,6 +557,7 @@ class Simulator:
             t_stop = self._next_stop(t_end)
             n = int(math.ceil((t_stop - self.t) / self.dt - 1e-9))
             self.step_chunk(min(max(n, 1), MAX_CHUNK_STEPS))
+            self._release_stiffness_hold()
             if self.t >= self._next_report - 0.5 * self.dt:
                 row = self.report()
                 if on_report is not None:
@@ -541,6 +594,10 @@ class Simulator:
         self.scene = new
         v = new[key]
         m = self.motion
+        if key.startswith("machine."):
+            # the stiffness of the setting before the change holds until its ramps have ended
+            held = self._stiffness_hold[1:] if self._stiffness_hold is not None else (0.0, 0.0)
+            kp, kw = max(self.prm[P_KP], held[0]), max(self.prm[P_KW], held[1])
         if key == "machine.speed_rpm":
             m.set_speed_rpm(v, self.t)
         elif key == "machine.alpha_deg":
@@ -562,8 +619,16 @@ class Simulator:
             self.feeder.nozzle_z = self.geometry.z_top + v
         elif key == "feed.nozzle_radius_mm" and self.feeder:
             self.feeder.nozzle_radius = v / 1000.0
+        if key.startswith("machine.") and m.ramps_end() > self.t:
+            self._stiffness_hold = (m.ramps_end(), kp, kw)
         self._apply_contact_and_solver(new)
         return new
+
+    def _release_stiffness_hold(self):
+        """Once the ramps of a live change have ended, the stiffness follows the new setting alone."""
+        if self._stiffness_hold is not None and self.t >= self._stiffness_hold[0] - 0.5 * self.dt:
+            self._stiffness_hold = None
+            self._apply_contact_and_solver(self.scene)
 
     # ------------------------------------------------------------------ output
     def snapshot(self):
@@ -575,25 +640,34 @@ class Simulator:
 
     def summary(self, wall_time=None):
         """The run summary (the ``tsm-sim run --json`` schema of architecture.md)."""
-        c, ci, has = self.counter.efficiency(self.t)
-        cw, ciw, hasw = self.counter.efficiency(self.t, self.scene["solver.window_s"])
+        c, ci, has = self.efficiency()
+        cw, ciw, hasw = self.efficiency(window=self.scene["solver.window_s"])
+        by = {k: self.efficiency(k) for k in COUNTING}
         s, g, over, cross = self.counter.counts()
         present = self.present_per_level()
+        ls, lg = self.level_content()
         levels = []
         for k in range(self.geometry.levels):
             levels.append(dict(level=k + 1, sorted=int(s[k]), gangue=int(g[k]), oversize=int(over[k]),
                                left=int(s[k] + g[k] + over[k]), efficiency=float(100.0 * ci[k]),
                                has_data=bool(has[k]), efficiency_window=float(100.0 * ciw[k]),
-                               present=int(present[k]), deck_crossings=int(cross[k]) if k > 0 else 0))
+                               efficiency_outlets=float(100.0 * by["outlets"][1][k]),
+                               efficiency_levels=float(100.0 * by["levels"][1][k]),
+                               present=int(present[k]), present_sorted=int(ls[k]), present_gangue=int(lg[k]),
+                               deck_crossings=int(cross[k]) if k > 0 else 0))
         wall = self.kernel_time if wall_time is None else wall_time
-        return dict(efficiency=float(c), efficiency_window=float(cw), window_s=self.scene["solver.window_s"],
+        return dict(motion=self.motion.motion, counting=self.scene["solver.counting"], efficiency=float(c),
+                    efficiency_window=float(cw), efficiency_outlets=float(by["outlets"][0]),
+                    efficiency_levels=float(by["levels"][0]), window_s=self.scene["solver.window_s"],
                     levels=levels, fed=self.fed, in_machine=self.in_machine, left=self.counter.left,
                     lost=self.counter.lost, lost_events=self.counter.lost_events, delayed=self.delayed,
                     sim_time=self.t, wall_time=wall, kernel_time=self.kernel_time, steps=self.steps,
                     particle_steps=self.particle_steps,
                     particle_steps_per_s=self.particle_steps / wall if wall > 0 else 0.0,
                     mean_residence_time=float(np.mean(self.residence)) if self.residence else None,
-                    dt=self.dt, contact_time=self.t_contact, neighbour_builds=self.rebuilds,
+                    dt=self.dt, contact_time=self.t_contact, stiffness=dict(particle=float(self.prm[P_KP]),
+                                                                            wall=float(self.prm[P_KW])),
+                    neighbour_builds=self.rebuilds,
                     max_overlap_ratio=self.max_overlap_ratio, seed=self.scene["solver.seed"],
                     faults=self.faults,
                     parameters=self.scene.as_flat_dict(), series=self.series)
@@ -601,18 +675,17 @@ class Simulator:
 
 def inlet_excursion(scene, samples=72):
     """Largest horizontal distance [m] of the inlet centre (the lid's centre) from the shaft axis over a
-    revolution, for the scene's alpha, beta and eccentricity (Eq. 6-7; the nozzle is fixed on that axis)."""
-    from .kinematics import frame_derivs
-    r, A = np.empty(3), np.empty((3, 3))
-    scratch = [np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)),
-               np.empty(3)]
+    revolution, for the scene's alpha, beta, eccentricity and motion (Eq. 6-7 through
+    :func:`tsm_sim.kinematics.frame_at`; the nozzle is fixed on that axis)."""
+    r, A, rd, Ad, wl = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3)
     g = Geometry.from_scene(scene)
     lid = np.array([0.0, 0.0, g.z_top])
+    alpha, beta = math.radians(scene["machine.alpha_deg"]), math.radians(scene["machine.beta_deg"])
     out = 0.0
     for phi in np.linspace(0.0, 2.0 * math.pi, samples, endpoint=False):
-        frame_derivs(phi, math.radians(scene["machine.alpha_deg"]), math.radians(scene["machine.beta_deg"]),
-                     scene["machine.eccentricity_m"], scene["machine.plate_u_m"], scene["machine.plate_e_m"],
-                     r, A, *scratch)
+        frame_at(phi, 0.0, alpha, 0.0, beta, 0.0, scene["machine.eccentricity_m"], 0.0,
+                 scene["machine.plate_u_m"], scene["machine.plate_e_m"], MOTIONS[scene["machine.motion"]],
+                 r, A, rd, Ad, wl)
         c = r + A.T @ lid
         out = max(out, math.hypot(c[0], c[1]))
     return out

@@ -47,11 +47,11 @@ from .scene import SPECS, Scene, SceneError, parse_set_argument, validate_value
 
 EXIT_BAD_INPUT = 2
 EXIT_FAULT = 3
-POINT_SCHEMA = 1          # bump when a point file's meaning changes: old files are then rerun
+POINT_SCHEMA = 2          # bump when a point file's meaning changes: old files are then rerun
 CONFIDENCE = 0.95
 SCHEDULER_PROTOCOLS = ("tcp", "tls", "inproc", "ucx", "ws", "wss")
-SERIES_KEYS = ("t", "efficiency", "efficiency_window", "c_i", "sorted", "gangue", "fed", "left",
-               "in_machine")
+SERIES_KEYS = ("t", "efficiency", "efficiency_window", "efficiency_outlets", "efficiency_levels", "c_i", "sorted",
+               "gangue", "present", "present_sorted", "present_gangue", "crossings", "fed", "left", "in_machine")
 
 
 class StudyError(ValueError):
@@ -265,18 +265,15 @@ class Preset:
     sweeps: tuple
     extra_cases: tuple = ()
     notes: tuple = ()
-    seeds: int = 3
+    seeds: int = 5
     duration: float = 15.0
 
 
-STIFF = {"contact.particle.stiffness": 1.0e6, "contact.wall.stiffness": 1.0e6}
 PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("paper-fig11", "Figs. 11-12", "efficiency against machine speed (continuous, 147/s)",
-           dict(STIFF), (("machine.speed_rpm", [1.0, 30.0, 40.0, 50.0, 70.0, 100.0, 150.0, 200.0, 250.0]),),
-           notes=("contact.particle.stiffness and contact.wall.stiffness are 1.0e6 N/m at every speed, so "
-                  "all points share one model: the default 1e5 N/m lets particles thrown at the wall above "
-                  "about 200 rpm overlap beyond half a radius (README, stability); the automatic step is "
-                  "then sqrt(10) times shorter, so each point costs about 3 times a default run",
+           {}, (("machine.speed_rpm", [1.0, 30.0, 40.0, 50.0, 70.0, 100.0, 150.0, 200.0, 250.0]),),
+           notes=("the default scene at every speed: contact.auto_stiffness raises the stiffness where a "
+                  "speed's fastest impacts need it (tsm_sim.operating), and the step follows it",
                   "paper: c = 40 % at 1 rpm, about 78 % at 50, 72 % at 150, 58 % at 250 rpm")),
     Preset("paper-fig12", "Figs. 13-14", "efficiency against feed nozzle radius, continuous and batch",
            {"feed.rate_from_nozzle": True, "geometry.inlet_radius_m": 0.3},
@@ -432,7 +429,9 @@ def run_point(scene_flat: dict, seed: int, duration: float) -> dict:
     if fault is None and s["lost"]:
         fault = f"{s['lost']} particles lost (numerical fault): {s['lost_events'][0]}"
     digest = hashlib.sha1(b"".join(a.tobytes() for a in (sim.state.pos, sim.state.vel, sim.state.pid)))
-    return dict(efficiency=s["efficiency"], levels=s["levels"], series=_series(s["series"]), fed=s["fed"],
+    return dict(efficiency=s["efficiency"], efficiency_outlets=s["efficiency_outlets"],
+                efficiency_levels=s["efficiency_levels"], motion=s["motion"], counting=s["counting"],
+                levels=s["levels"], series=_series(s["series"]), fed=s["fed"],
                 in_machine=s["in_machine"], left=s["left"], lost=s["lost"], sim_time=s["sim_time"],
                 wall_time=wall, jit_time=jit, steps=s["steps"], state_sha1=digest.hexdigest(),
                 fault=fault, fault_info=info, worker=f"{socket.gethostname()}:{os.getpid()}")
@@ -682,22 +681,28 @@ def aggregate(study: Study, records: list[dict | None]) -> list[dict]:
         rows.append(dict(case=i, label=case_label(params), params=params, n=len(ok),
                          faults=len(recs) - len(ok), seeds=[r["seed"] for r in ok],
                          c=mean_ci(r["efficiency"] for r in ok),
+                         c_outlets=mean_ci(r["efficiency_outlets"] for r in ok),
+                         c_levels=mean_ci(r["efficiency_levels"] for r in ok),
                          c_i=[mean_ci(r["levels"][k]["efficiency"] for r in ok) for k in range(m)],
-                         sorted_level1=mean_ci(r["levels"][0]["sorted"] for r in ok)))
+                         sorted_level1=mean_ci(r["levels"][0]["sorted"] for r in ok),
+                         sorted_level1_levels=mean_ci(r["levels"][0]["sorted"] + r["levels"][0]["present_sorted"]
+                                                      for r in ok)))
     return rows
 
 
 def write_csv(path: Path, study: Study, rows: list[dict]) -> None:
-    """summary.csv: one line per case, its parameters, then mean / std / ci95 of c, each c_i, s_1."""
+    """summary.csv: one line per case, its parameters, then mean / std / ci95 of c, each c_i, s_1, c on both
+    readings of tsm_sim.counting and s_1 on the levels reading."""
     keys = list(dict.fromkeys(k for c in study.cases for k in c))
     m = max((len(r["c_i"]) for r in rows), default=0)
-    stats = ["c"] + [f"c{k + 1}" for k in range(m)] + ["sorted_level1"]
+    stats = ["c"] + [f"c{k + 1}" for k in range(m)] + ["sorted_level1", "c_outlets", "c_levels",
+                                                        "sorted_level1_levels"]
     header = ["case", "label", *keys, "n", "faults"] + [f"{s}_{q}" for s in stats for q in ("mean", "std", "ci95")]
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(header)
         for r in rows:
-            cells = [r["c"], *r["c_i"], r["sorted_level1"]]
+            cells = [r["c"], *r["c_i"], r["sorted_level1"], r["c_outlets"], r["c_levels"], r["sorted_level1_levels"]]
             w.writerow([r["case"], r["label"], *(_fmt_cell(r["params"].get(k, "")) for k in keys), r["n"],
                         r["faults"], *(_fmt_cell(c[q]) for c in cells for q in ("mean", "std", "ci95"))])
 
@@ -748,7 +753,7 @@ def build_parser():
                    help="swept key and its values (YAML, typed like --set); several --sweep make a grid")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fixed override of the scene")
     p.add_argument("--seeds", type=_count, help="seeds per grid point: solver.seed .. solver.seed+N-1 "
-                   "(default 1; presets 3)")
+                   "(default 1; presets 5)")
     p.add_argument("--duration", type=_positive, help="simulated seconds per point "
                    "(default solver.duration_s; presets 15)")
     p.add_argument("--out", metavar="DIR", help="output folder (default studies/NAME); rerun to resume")

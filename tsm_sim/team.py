@@ -34,7 +34,7 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from .forces import P_DT, P_KP, P_LIMIT, P_MUP, P_RMAX, P_ROT, P_SKIN, P_VREG, P_ZP
+from .forces import P_DT, P_KP, P_LIMIT, P_MUP, P_RMAX, P_ROT, P_SKIN, P_VREG, particle_law
 from .geometry import ST_LEFT
 from .integrate import (INTEGRATOR_VELOCITY_VERLET, _pair_half_row, _pass_one_at, _sweep_row, collect_events,
                         frame_is_still)
@@ -309,7 +309,7 @@ def _block_cross(lo, hi, pos, veval, weval, rad, mass, lev, st, nb, nbc, nbmax, 
     nbmax = _unowned(nbmax); mate = _unowned(mate); pbuf = _unowned(pbuf); pstamp = _unowned(pstamp)
     prm = _unowned(prm)
     k = prm[P_KP]
-    zeta = prm[P_ZP]
+    law = particle_law(prm)
     mu = prm[P_MUP]
     vreg = prm[P_VREG]
     limit = prm[P_LIMIT] > 0.5
@@ -317,7 +317,7 @@ def _block_cross(lo, hi, pos, veval, weval, rad, mass, lev, st, nb, nbc, nbmax, 
     for i in range(lo):
         if nbmax[i] < lo or st[i] >= ST_LEFT:
             continue
-        _pair_half_row(i, lo, hi, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, zeta,
+        _pair_half_row(i, lo, hi, pos, veval, weval, rad, mass, lev, st, nb, nbc, mate, pbuf, pstamp, stamp, k, law,
                        mu, vreg, limit, rot)
 
 
