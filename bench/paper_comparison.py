@@ -10,7 +10,7 @@ into the report ``--doc`` between its table markers, plots ours beside the paper
 copies each study's PNG plots to ``OUT/<preset>_*.png`` and writes the numbers as JSON (default
 ``bench/results/paper_comparison.json``). Presets that have not been run are listed as missing.
 
-The paper's values are the ones its text states (Alkhaldi & Eberhard 2007, section 5; model.md section
+The paper's values are the ones its text states (Alkhaldi & Eberhard 2007, section 5; docs/model.md section
 8); the figures' curves are not digitised, so points without a stated value show "-".
 """
 from __future__ import annotations

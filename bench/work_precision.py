@@ -4,7 +4,7 @@
 
 Impact family: deterministic single contacts run through the real code path (Scene -> Simulator ->
 advance), for time steps dt = t_c / divisor with t_c the contact time of the contact under test, for both
-integrators (``solver.integrator``). The closed forms are those of the linear spring-dashpot of model.md
+integrators (``solver.integrator``). The closed forms are those of the linear spring-dashpot of docs/model.md
 section 5 (paper Eq. 4-5, 17-20), for a contact of stiffness k, restitution e and effective mass m*:
 
     zeta = -ln(e) / sqrt(pi^2 + ln(e)^2),   omega_0 = sqrt(k / m*),   omega_d = omega_0 sqrt(1 - zeta^2)
@@ -38,7 +38,7 @@ steps detuned to dt = t_c / (divisor + f) and contacts that start a fraction p o
 (after 3 + p free-flight steps). The row's ``error`` is the worst of them, ``error_aligned`` that of the
 first sample (f = 0: t_c / dt an integer, p = 0.3).
 
-The simulator refuses dt > t_c / 10 (model.md section 6). Divisors below 10 are run with the guard
+The simulator refuses dt > t_c / 10 (docs/model.md section 6). Divisors below 10 are run with the guard
 bypassed after construction (:func:`make_simulator`), flagged ``refused_by_simulator`` and left out of
 the fitted orders. Wall time is that of ``Simulator.advance`` (construction and JIT excluded; see
 :func:`timed_run`).
@@ -88,7 +88,7 @@ LAW = {"contact.exact_restitution": True}
 # ----------------------------------------------------------------------------- closed forms
 
 def normal_closed_form(k, m_eff, e, v_n):
-    """Closed form of an unclipped linear spring-dashpot impact (model.md section 5).
+    """Closed form of an unclipped linear spring-dashpot impact (docs/model.md section 5).
 
     Args:
         k: stiffness [N/m]; m_eff: effective mass m* [kg]; e: restitution; v_n: approach speed [m/s].

@@ -1,4 +1,4 @@
-"""Analytic two-body impacts and sliding-to-rolling (model.md section 5; paper Eq. 2-5, 17-21)."""
+"""Analytic two-body impacts and sliding-to-rolling (docs/model.md section 5; paper Eq. 2-5, 17-21)."""
 import math
 
 import numpy as np

@@ -1,5 +1,5 @@
-"""Tests of tsm_sim.counting (paper Eq. 23-24, model.md section 7) and the size class -> level mapping
-of tsm_sim.geometry (model.md section 4)."""
+"""Tests of tsm_sim.counting (paper Eq. 23-24, docs/model.md section 7) and the size class -> level mapping
+of tsm_sim.geometry (docs/model.md section 4)."""
 
 import sys
 from pathlib import Path

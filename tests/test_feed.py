@@ -1,5 +1,5 @@
 """Tests of tsm_sim.feed: the paper's package, Beverloo scaling, continuous feeder, batch fill;
-and a short continuous run of the paper's scene through the Simulator (model.md section 4)."""
+and a short continuous run of the paper's scene through the Simulator (docs/model.md section 4)."""
 
 import math
 import sys
@@ -412,7 +412,7 @@ def paper_run(one_thread):
 def test_simulator_feeds_at_the_papers_rate(paper_run):
     """147/s for 0.3 s: 44 due. The nozzle disc is crowded by the stream itself (particles 13.5 mm apart
     at 2 m/s), so an insertion may wait a few ms: fed trails due by at most a few particles, and only
-    when insertions were delayed (model.md section 4: it waits, it never creates an overlap)."""
+    when insertions were delayed (docs/model.md section 4: it waits, it never creates an overlap)."""
     sim = paper_run
     due = sim.feeder.due(sim.t + 1e-12)
     assert sim.t == pytest.approx(0.3, abs=2 * sim.dt)

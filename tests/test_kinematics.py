@@ -28,12 +28,12 @@ from tsm_sim.kinematics import (  # noqa: E402
     vessel_point_velocity,
 )
 
-VECTORS = _REPO / "tests" / "data" / "kinematics_vectors.json"   # a copy of shared/data/, so CI has it
+VECTORS = _REPO / "tests" / "data" / "kinematics_vectors.json"   # independent values, checked by finite differences
 RPM = 2.0 * math.pi / 60.0
 
 
 # ---------------------------------------------------------------------------
-# Independent literal transcription of Eq. 6-7 (model.md section 2)
+# Independent literal transcription of Eq. 6-7 (docs/model.md section 2)
 # ---------------------------------------------------------------------------
 def r_ref(phi, alpha, beta, eps, u, e):
     c, s = math.cos(phi), math.sin(phi)
@@ -58,7 +58,7 @@ def A_ref(phi, alpha, beta):
 
 
 def P_ref(phi):
-    """Rotation about z by phi as Eq. 7 uses it (model.md section 2b)."""
+    """Rotation about z by phi as Eq. 7 uses it (docs/model.md section 2a)."""
     c, s = math.cos(phi), math.sin(phi)
     return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 

@@ -395,7 +395,7 @@ class TestPaperNode:
 
     def test_tilt_ramps_over_the_ramp_time(self, paper_node):
         """machine.alpha_deg + 3: the published tilt goes linearly from the old to the new value over
-        machine.ramp_time_s (model.md section 2), no jump."""
+        machine.ramp_time_s (docs/model.md section 2), no jump."""
         _, c = paper_node
         ramp = 0.8
         (res,) = c.set(Parameter("machine.ramp_time_s", Parameter.Type.DOUBLE, ramp))

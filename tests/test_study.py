@@ -302,6 +302,19 @@ def test_two_coordinates_by_coordinate_descent():
                                                           "contact.wall.friction": 0.5}
 
 
+def test_the_default_targets_are_every_point_the_paper_states():
+    pts = calibrate.parse_targets([], [])
+    assert [c for _, c in pts] == [40.0, 78.0, 72.0, 58.0, 76.0, 57.5, 57.5]
+    assert pts[4][0] == {"machine.alpha_deg": 0.0, "geometry.inlet_radius_m": 0.12}
+    assert pts[6][0]["machine.eccentricity_m"] == 0.3
+    over, c = calibrate.parse_point("machine.beta_deg=1.0,geometry.inlet_radius_m=0.12:71.5")
+    assert over == {"machine.beta_deg": 1.0, "geometry.inlet_radius_m": 0.12} and c == 71.5
+    # speeds and points together, speeds first (sorted)
+    both = calibrate.parse_targets(["150.0=72.0", "1.0=40.0"], ["machine.alpha_deg=0.0:76.0"])
+    assert [o for o, _ in both] == [{"machine.speed_rpm": 1.0}, {"machine.speed_rpm": 150.0},
+                                    {"machine.alpha_deg": 0.0}]
+
+
 def test_calibration_on_a_tiny_simulated_configuration(tmp_path):
     argv = ["--target", "50.0=78.0", "--target", "150.0=72.0", "--seeds", "1", "--duration", "0.3",
             "--grid", "3", "--iterations", "2", "--workers", "2", "--quiet", "--out", str(tmp_path)]
@@ -330,6 +343,14 @@ def test_calibration_on_a_tiny_simulated_configuration(tmp_path):
     (["--param", "mesh.clearence_ratio"], ["unknown key", "mesh.clearance_ratio"]),
     (["--bounds", "0.5,1.5"], ["bounds", "0.99"]),
     (["--set", "mesh.clearance_ratio=0.5"], ["set by the calibration"]),
+    (["--point", "machine.alpha_deg=0.0"], ["--point", "KEY=V"]),
+    (["--point", "machine.alpha_deg=0.0:140.0"], ["0 .. 100"]),
+    (["--point", "machine.alfa_deg=0.0:70.0"], ["unknown key", "machine.alpha_deg"]),
+    (["--point", "machine.alpha_deg=0.0:70.0", "--point", "machine.alpha_deg=0.0:60.0"], ["twice"]),
+    (["--param", "mesh.clearance_ratio", "--param", "contact.wall.friction", "--param", "feed.drop_height_m",
+      "--param", "machine.plate_u_m"], ["at most 3"]),
+    (["--param", "machine.eccentricity_m"], ["a target point sets it"]),
+    (["--param", "mesh.clearance_ratio", "--bounds", "0.1,0.9", "--bounds", "0.1,0.9"], ["--bounds", "2 times"]),
 ])
 def test_calibrate_bad_input_exits_2(capsys, tmp_path, args, needles):
     _bad(capsys, [*args, "--out", str(tmp_path)], calibrate.main, *needles)

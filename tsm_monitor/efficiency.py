@@ -1,4 +1,4 @@
-"""Screening efficiency from the level counts (paper Eq. 23-24; model.md section 7), ROS-free.
+"""Screening efficiency from the level counts (paper Eq. 23-24; docs/model.md section 7), ROS-free.
 
 The monitor, the offline MCAP report and the tests all use this one module, so the live and the
 recorded efficiency are the same numbers.

@@ -36,7 +36,7 @@ CLASS_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (1
 def class_labels(levels, radii_mm=None, half_width_mm=None):
     """Labels of the size classes 1..M, with the radii each stands for.
 
-    Class k is the level that should keep a particle (Geometry.target_level, model.md section 4):
+    Class k is the level that should keep a particle (Geometry.target_level, docs/model.md section 4):
     level k >= 2 keeps w_k <= r < w_(k+1), level 1 r < w_2, with the hole half-widths w_2 .. w_M
     (``half_width_mm``, mesh.half_width_mm, level 2 first). ``radii_mm`` (particles.radii_mm, the
     package) adds the package radii that fall into each class; without the half-widths a label says

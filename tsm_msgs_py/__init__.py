@@ -1,4 +1,4 @@
-"""tsm_msgs_py: the message contract of the twin over standard ROS 2 types (see architecture.md).
+"""tsm_msgs_py: the message contract of the twin over standard ROS 2 types (see docs/architecture.md).
 
 Topic names, types, QoS, frame ids and array layouts live in :mod:`tsm_msgs_py.contract` (ROS-free) and
 are re-exported here; :mod:`tsm_msgs_py.convert` turns numpy arrays into messages and back (needs the

@@ -1,4 +1,4 @@
-"""The message contract of the twin: topics, types, QoS, frames and array layouts (architecture.md).
+"""The message contract of the twin: topics, types, QoS, frames and array layouts (docs/architecture.md).
 
 Everything here is plain Python + numpy so the ROS-free simulator core, the recorder and users' scripts
 can import it without rclpy; only :func:`qos_profile` and :meth:`TopicSpec.msg_class` import ROS, inside

@@ -1,27 +1,31 @@
-"""``tsm-calibrate``: fit a model parameter so that the simulated efficiency c matches the paper's speed curve.
+"""``tsm-calibrate``: fit up to three model parameters so that the simulated efficiency c matches the paper.
 
-    tsm-calibrate [SCENE.yaml] [--target RPM=C ...] [--seeds N] [--duration S] [--out DIR]
-                  [--param mesh.clearance_ratio] [--bounds LO,HI] [--also-friction]
-                  [--friction-bounds LO,HI] [--grid N] [--iterations K] [--rounds R] [--set KEY=VALUE ...]
-                  [--scheduler ADDRESS] [--workers N] [--quiet]
+    tsm-calibrate [SCENE.yaml] [--point KEY=V[,KEY=V]:C ...] [--target RPM=C ...] [--seeds N]
+                  [--duration S] [--out DIR] [--param mesh.clearance_ratio [--param KEY ...]]
+                  [--bounds LO,HI ...] [--also-friction] [--friction-bounds LO,HI] [--grid N]
+                  [--iterations K] [--rounds R] [--set KEY=VALUE ...] [--scheduler ADDRESS] [--workers N]
+                  [--quiet]
 
-The default parameter is the reduced-hole clearance ratio b/w (``mesh.clearance_ratio``, paper Eq. 14-16),
-the default targets the paper's c = 40 / 78 / 72 / 58 % at 1 / 50 / 150 / 250 rpm (Fig. 12; model.md
-section 8). Without a scene file the scene is the paper's continuous one with the ``paper-fig11`` preset's
-contact stiffness of 1.0e6 N/m (the default 1e5 faults above about 200 rpm), so a fitted value belongs to
-the model of that preset.
+The first parameter is by default the reduced-hole clearance ratio b/w (``mesh.clearance_ratio``, paper
+Eq. 14-16), the paper's own calibration knob; ``--param`` may name it and up to two more (or
+``--also-friction``: the particle and wall friction coefficients as one value). Without targets the
+targets are every operating point whose efficiency the paper states (``PAPER_POINTS``; docs/model.md
+section 9): 40 / 78 / 72 / 58 % at 1 / 50 / 150 / 250 rpm, 76 % at alpha = 0, and about 57.5 % at
+eccentricities of 0 and 300 mm. ``--target RPM=C`` gives a speed, ``--point KEY=V,...:C`` any operating
+point (its keys are overrides of the scene, e.g. ``machine.alpha_deg=0.0,geometry.inlet_radius_m=0.12:76``).
+The scene is the default one (or SCENE.yaml).
 
 Objective: the RMS over the targets of (seed-mean simulated c - target c) [percentage points]. Each
 evaluation is a small study (targets x seeds) through the same point runner and point store as
 ``tsm-study`` (``DIR/points``), so a rerun resumes and repeated values cost nothing; a faulted point makes
-its evaluation's residual infinite. Search, bounded to the parameter's allowed range (or ``--bounds``): an
-even grid of ``--grid`` values including both bounds, then ``--iterations`` golden-section steps inside
-the bracket around the best grid value; with ``--also-friction`` the particle and wall friction
-coefficients (set together, one value) are a second coordinate, searched the same way in turn
-(``--rounds`` passes of coordinate descent). The result is the evaluated value with the smallest residual.
+its evaluation's residual infinite. Search, bounded to each parameter's allowed range (or ``--bounds``,
+one per parameter in order): an even grid of ``--grid`` values including both bounds, then
+``--iterations`` golden-section steps inside the bracket around the best grid value, one coordinate at a
+time (``--rounds`` passes of coordinate descent). The result is the evaluated point with the smallest
+residual.
 
-Writes ``DIR/calibration.json`` and ``DIR/calibration.png`` (targets against the fitted curve; residual
-against the parameter). Bad input exits 2 with one line; faulted points make the exit code 3.
+Writes ``DIR/calibration.json`` and ``DIR/calibration.png`` (targets against the fitted values; residual
+against the first parameter). Bad input exits 2 with one line; faulted points make the exit code 3.
 """
 from __future__ import annotations
 
@@ -40,6 +44,15 @@ from .study import (EXIT_BAD_INPUT, EXIT_FAULT, Point, PointStore, RunnerHandle,
                     validate_cases)
 
 PAPER_TARGETS = ((1.0, 40.0), (50.0, 78.0), (150.0, 72.0), (250.0, 58.0))
+# every operating point whose c the paper states (its section 5; docs/model.md section 9): overrides, c [%].
+# The paper's 78.2 % at alpha = 1, beta = 0.65 deg and about 80 % at 40 mm are its 50 rpm point (the
+# default scene); the inlet radii are those of the paper-fig14 and paper-fig16 presets.
+PAPER_POINTS = tuple(({"machine.speed_rpm": rpm}, c) for rpm, c in PAPER_TARGETS) + (
+    ({"machine.alpha_deg": 0.0, "geometry.inlet_radius_m": 0.12}, 76.0),
+    ({"machine.eccentricity_m": 0.0, "geometry.inlet_radius_m": 0.4}, 57.5),
+    ({"machine.eccentricity_m": 0.3, "geometry.inlet_radius_m": 0.4}, 57.5),
+)
+MAX_PARAMS = 3          # the fitted coordinates: b/w and at most two more
 FRICTION = "friction"   # the combined coordinate of --also-friction
 FRICTION_KEYS = ("contact.particle.friction", "contact.wall.friction")
 INVPHI = (math.sqrt(5.0) - 1.0) / 2.0
@@ -153,11 +166,16 @@ def scene_changes(values: dict) -> dict:
     return out
 
 
+def point_label(params: dict) -> str:
+    """A target point's label: its overrides as key=value, comma-separated."""
+    return ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items())
+
+
 class SimObjective:
-    """c at the target speeds from simulations, against the targets (RMS residual in percentage points).
+    """c at the target points from simulations, against the targets (RMS residual in percentage points).
 
     Args:
-        base: flat base scene; targets: [(rpm, c %)]; seeds: seed list; duration: simulated [s];
+        base: flat base scene; targets: [(overrides, c %)]; seeds: seed list; duration: simulated [s];
         store: PointStore; runner: RunnerHandle; on_point: called with each finished record.
     """
 
@@ -169,8 +187,8 @@ class SimObjective:
     def points(self, values: dict) -> list[Point]:
         """targets x seeds points at the coordinates ``values``."""
         out = []
-        for i, (rpm, _) in enumerate(self.targets):
-            params = {"machine.speed_rpm": rpm, **scene_changes(values)}
+        for i, (over, _) in enumerate(self.targets):
+            params = {**over, **scene_changes(values)}
             for seed in self.seeds:
                 flat = {**self.base, **params, "solver.seed": seed}
                 out.append(Point(i, params, seed, self.duration, flat, point_key(flat, seed, self.duration)))
@@ -186,13 +204,16 @@ class SimObjective:
         pts = self.points(values)
         self.counts["points"] += len(pts)
         records, errors = execute(pts, self.store, self.runner.get, self._done)
-        per_target, faults = [], [dict(seed=p.seed, rpm=p.params["machine.speed_rpm"], fault=msg)
+        per_target, faults = [], [dict(seed=p.seed, point=point_label(self.targets[p.case][0]), fault=msg)
                                   for p, msg in errors]
-        for i, (rpm, target) in enumerate(self.targets):
+        for i, (over, target) in enumerate(self.targets):
             recs = [r for r in records if r is not None and r["case"] == i]
-            faults += [dict(seed=r["seed"], rpm=rpm, fault=r["fault"], key=r["key"]) for r in recs if r["fault"]]
+            label = point_label(over)
+            faults += [dict(seed=r["seed"], point=label, fault=r["fault"], key=r["key"]) for r in recs if r["fault"]]
             ok = [r["efficiency"] for r in recs if not r["fault"]]
-            per_target.append(dict(rpm=rpm, target=target, per_seed=ok, **mean_ci(ok)))
+            per_target.append(dict(point=label, params=over, rpm=over.get("machine.speed_rpm",
+                                                                            self.base["machine.speed_rpm"]),
+                                   target=target, per_seed=ok, **mean_ci(ok)))
         bad = faults or any(t["mean"] is None for t in per_target)
         residual = math.inf if bad else math.sqrt(sum((t["mean"] - t["target"]) ** 2 for t in per_target)
                                                   / len(per_target))
@@ -223,14 +244,44 @@ def parse_target(text: str) -> tuple[float, float]:
     return rpm, c
 
 
-def parse_targets(texts: list[str]) -> list[tuple[float, float]]:
-    """All --target arguments (the paper's four by default), sorted by speed; a speed given twice is refused."""
-    targets = [parse_target(t) for t in texts] if texts else list(PAPER_TARGETS)
-    speeds = [r for r, _ in targets]
-    for r in speeds:
-        if speeds.count(r) > 1:
+def parse_point(text: str) -> tuple[dict, float]:
+    """``KEY=V[,KEY=V...]:C``: scene overrides (validated like --set) and an efficiency in 0..100 %.
+
+    Raises:
+        StudyError: one line naming the argument and what is allowed.
+    """
+    keys, sep, c_s = text.rpartition(":")
+    try:
+        c = float(c_s)
+    except ValueError:
+        c = math.nan
+    if not sep or not keys or not math.isfinite(c):
+        raise StudyError(f"--point {text!r}: write KEY=V[,KEY=V...]:C, e.g. machine.alpha_deg=0.0:76.0")
+    if not 0.0 <= c <= 100.0:
+        raise StudyError(f"--point {text!r}: the efficiency C = {c:g} is out of range: allowed 0 .. 100 %")
+    try:
+        over = _overrides(keys.split(","))
+    except (SceneError, StudyError) as exc:
+        raise StudyError(f"--point {text!r}: {exc}") from None
+    return over, c
+
+
+def parse_targets(texts: list[str], points: list[str] = ()) -> list[tuple[dict, float]]:
+    """All --target (speeds) and --point arguments as [(overrides, c)], the paper's stated points when
+    none is given; a speed or a point given twice is refused."""
+    speeds = [parse_target(t) for t in texts]
+    rpms = [r for r, _ in speeds]
+    for r in rpms:
+        if rpms.count(r) > 1:
             raise StudyError(f"--target: the speed {r:g} rpm is given twice")
-    return sorted(targets)
+    targets = [({"machine.speed_rpm": r}, c) for r, c in sorted(speeds)] + [parse_point(p) for p in points]
+    if not targets:
+        return [(dict(o), c) for o, c in PAPER_POINTS]
+    seen = [tuple(sorted(o.items())) for o, _ in targets]
+    for k in seen:
+        if seen.count(k) > 1:
+            raise StudyError(f"--point {point_label(dict(k))}: the point is given twice")
+    return targets
 
 
 def parse_bounds(text: str | None, key: str) -> tuple[float, float]:
@@ -247,17 +298,23 @@ def parse_bounds(text: str | None, key: str) -> tuple[float, float]:
     return lo, hi
 
 
-def check_param(key: str, also_friction: bool) -> None:
-    """The fitted parameter must be a double scene parameter other than the speed (StudyError)."""
-    spec = SPECS.get(key)
-    if spec is None:
-        validate_value(key, 0.0)   # raises the scene's "unknown key ... (did you mean ...)" error
-    if spec.kind != "double":
-        raise StudyError(f"--param {key} is a parameter of type {spec.kind}: a double parameter is required")
-    if key == "machine.speed_rpm":
-        raise StudyError("--param machine.speed_rpm: the speed is the targets' axis, it cannot be fitted")
-    if also_friction and key in FRICTION_KEYS:
-        raise StudyError(f"--param {key} with --also-friction: the friction is already the second coordinate")
+def check_params(keys: list[str], also_friction: bool, targets: list[tuple[dict, float]]) -> None:
+    """The fitted parameters: double scene parameters, none the targets set, at most MAX_PARAMS (StudyError)."""
+    if len(keys) + also_friction > MAX_PARAMS:
+        raise StudyError(f"--param {' '.join(keys)}{' with --also-friction' if also_friction else ''}: at most "
+                         f"{MAX_PARAMS} parameters are fitted at once")
+    for key in keys:
+        if keys.count(key) > 1:
+            raise StudyError(f"--param {key} is given twice")
+        spec = SPECS.get(key)
+        if spec is None:
+            validate_value(key, 0.0)   # raises the scene's "unknown key ... (did you mean ...)" error
+        if spec.kind != "double":
+            raise StudyError(f"--param {key} is a parameter of type {spec.kind}: a double parameter is required")
+        if any(key in over for over, _ in targets):
+            raise StudyError(f"--param {key}: a target point sets it, so it cannot be fitted")
+        if also_friction and key in FRICTION_KEYS:
+            raise StudyError(f"--param {key} with --also-friction: the friction is already a coordinate")
 
 
 # ----------------------------------------------------------------------------- building and running
@@ -266,27 +323,35 @@ def build_calibration(args: argparse.Namespace) -> dict:
     """Resolve and validate the command line (nothing is run).
 
     Returns:
-        dict: ``base`` (flat scene), ``scene_file``, ``fixed``, ``targets`` [(rpm, c)], ``space``
+        dict: ``base`` (flat scene), ``scene_file``, ``fixed``, ``targets`` [(overrides, c)], ``space``
         [(name, lo, hi)], ``start``, ``seeds``, ``duration`` [s], ``grid``, ``iterations``, ``rounds``.
 
     Raises:
-        SceneError, StudyError: bad input, one line; every target speed at every corner of the search
+        SceneError, StudyError: bad input, one line; every target point at every corner of the search
             space is built as a Simulator first, so a value the search may reach cannot fail later.
     """
-    check_param(args.param, args.also_friction)
-    targets = parse_targets(args.target)
+    params = args.param or ["mesh.clearance_ratio"]
+    targets = parse_targets(args.target, args.point)
+    check_params(params, args.also_friction, targets)
+    if args.bounds and len(args.bounds) > len(params):
+        raise StudyError(f"--bounds is given {len(args.bounds)} times for {len(params)} --param")
     user = _overrides(args.set)
-    for key in ("machine.speed_rpm", args.param, *(FRICTION_KEYS if args.also_friction else ())):
+    for key in (*params, *(FRICTION_KEYS if args.also_friction else ())):
         if key in user:
             raise StudyError(f"--set {key}: it is set by the calibration, do not give it")
+    for over, _ in targets:
+        for key in over:
+            if key in user:
+                raise StudyError(f"--set {key}: a target point sets it, do not give it")
     if args.scene is not None and not os.path.exists(args.scene):
         raise StudyError(f"{args.scene}: no such scene file")
     fixed = user
     scene = Scene.from_file(args.scene, fixed) if args.scene else Scene(fixed)
-    space = [(args.param, *parse_bounds(args.bounds, args.param))]
+    bounds = list(args.bounds or []) + [None] * len(params)
+    space = [(key, *parse_bounds(b, key)) for key, b in zip(params, bounds)]
     if args.also_friction:
         space.append((FRICTION, *parse_bounds(args.friction_bounds, FRICTION_KEYS[0])))
-    start = {args.param: scene[args.param], FRICTION: scene[FRICTION_KEYS[0]]}
+    start = {**{key: scene[key] for key in params}, FRICTION: scene[FRICTION_KEYS[0]]}
     cal = dict(base=scene.as_flat_dict(), scene_file=args.scene, fixed=fixed, targets=targets, space=space,
                start=start, seeds=seed_list(scene, args.seeds),
                duration=float(args.duration if args.duration is not None else scene["solver.duration_s"]),
@@ -294,19 +359,9 @@ def build_calibration(args: argparse.Namespace) -> dict:
     corners = [{}]
     for name, lo, hi in space:
         corners = [{**c, name: v} for c in corners for v in (lo, hi)]
-    validate_cases(cal["base"], [{"machine.speed_rpm": rpm, **scene_changes(c)} for rpm, _ in targets
-                                 for c in corners], cal["seeds"][0])
+    validate_cases(cal["base"], [{**over, **scene_changes(c)} for over, _ in targets for c in corners],
+                   cal["seeds"][0])
     return cal
-
-
-def _stiffness_warning(cal: dict) -> str | None:
-    """A warning when targets above 200 rpm meet a contact stiffness below 1e6 N/m (README, stability)."""
-    fast = [r for r, _ in cal["targets"] if r > 200.0]
-    k = min(cal["base"]["contact.particle.stiffness"], cal["base"]["contact.wall.stiffness"])
-    if fast and k < 1.0e6:
-        return (f"tsm-calibrate: warning: target speeds above 200 rpm ({', '.join(f'{r:g}' for r in fast)}) "
-                f"with contact stiffness {k:g} N/m: such runs may fault; contact.*.stiffness 1.0e6 is advised")
-    return None
 
 
 def run_calibration(cal: dict, out: Path, scheduler: str | None, workers: int | None, quiet: bool,
@@ -328,9 +383,12 @@ def run_calibration(cal: dict, out: Path, scheduler: str | None, workers: int | 
     finally:
         if bar is not None:
             bar.close()
-    result = dict(param=cal["space"][0][0], also_friction=len(cal["space"]) > 1,
+    result = dict(param=cal["space"][0][0], params=[n for n, _, _ in cal["space"]],
+                  also_friction=any(n == FRICTION for n, _, _ in cal["space"]),
                   space=[dict(name=n, lo=lo, hi=hi) for n, lo, hi in cal["space"]],
-                  targets=[dict(rpm=r, c=c) for r, c in cal["targets"]], seeds=cal["seeds"],
+                  targets=[dict(point=point_label(o), params=o,
+                                rpm=o.get("machine.speed_rpm", cal["base"]["machine.speed_rpm"]), c=c)
+                           for o, c in cal["targets"]], seeds=cal["seeds"],
                   duration=cal["duration"], scene_file=cal["scene_file"], fixed=cal["fixed"],
                   search=dict(grid=cal["grid"], iterations=cal["iterations"], rounds=cal["rounds"]),
                   fitted=found["best"], evaluations=found["evaluations"], points=dict(sim.counts),
@@ -357,11 +415,12 @@ def print_result(result: dict, out: Path) -> None:
         print(f"fitted {label} = {v:g} (bounds {lo_hi[name][0]:g} .. {lo_hi[name][1]:g})")
     print(f"residual (RMS over {len(result['targets'])} targets) = {best['residual']:.3f} percentage points")
     if "targets" in best:
-        print(f"{'rpm':>7} {'target c':>9} {'simulated':>10} {'95% CI':>8} {'seeds':>5}")
+        width = max(len(t["point"]) for t in best["targets"])
+        print(f"{'point':<{width}} {'target c':>9} {'simulated':>10} {'95% CI':>8} {'seeds':>5}")
         for t in best["targets"]:
             mean = f"{t['mean']:10.2f}" if t["mean"] is not None else f"{'-':>10}"
             ci = f"+-{t['ci95']:6.2f}" if t["ci95"] is not None else f"{'-':>8}"
-            print(f"{t['rpm']:7g} {t['target']:9.1f} {mean} {ci} {t['n']:>5}")
+            print(f"{t['point']:<{width}} {t['target']:9.1f} {mean} {ci} {t['n']:>5}")
     pts = result["points"]
     print(f"{len(result['evaluations'])} evaluations ({pts['points']} points: {pts['run']} run, "
           f"{pts['resumed']} from {out / 'points'}), {result['wall_time']:.1f} s wall; written: "
@@ -375,14 +434,17 @@ def plot_calibration(path: Path, result: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 5), constrained_layout=True)
     tg = result["targets"]
-    a1.plot([t["rpm"] for t in tg], [t["c"] for t in tg], "ks--", label="target (paper)")
-    fitted = [t for t in result["fitted"].get("targets", []) if t["mean"] is not None]
+    x = list(range(len(tg)))
+    a1.plot(x, [t["c"] for t in tg], "ks", label="target (paper)")
+    fitted = [(i, t) for i, t in enumerate(result["fitted"].get("targets", [])) if t["mean"] is not None]
     if fitted:
-        a1.errorbar([t["rpm"] for t in fitted], [t["mean"] for t in fitted], fmt="o-", capsize=4,
-                    yerr=[t["ci95"] or 0.0 for t in fitted], label="simulated at the fitted value")
-    a1.set(xlabel="machine speed [rpm]", ylabel="efficiency c [%]", title="target and fitted curve")
+        a1.errorbar([i for i, _ in fitted], [t["mean"] for _, t in fitted], fmt="o", capsize=4,
+                    yerr=[t["ci95"] or 0.0 for _, t in fitted], label="simulated at the fitted values")
+    a1.set_xticks(x, [t["point"].replace("machine.", "").replace(", geometry.inlet_radius_m", "\ninlet")
+                      for t in tg], fontsize=6, rotation=30, ha="right")
+    a1.set(ylabel="efficiency c [%]", title="targets and the fitted values' efficiency")
     name = result["param"]
     ev = [e for e in result["evaluations"] if math.isfinite(e["residual"])]
     x = [e["values"][name] for e in ev]
@@ -409,13 +471,18 @@ def build_parser():
     """The tsm-calibrate argument parser (bad options exit 2 with one line)."""
     from .cli import _Parser, _positive
     from .study import _count
-    p = _Parser(prog="tsm-calibrate", description="Fit a model parameter (default mesh.clearance_ratio) so "
-                "that the simulated c at target speeds matches a target curve (default: the paper's).")
-    p.add_argument("scene", nargs="?", help="scene file (default: the paper scene with contact stiffness 1e6)")
+    p = _Parser(prog="tsm-calibrate", description="Fit up to three model parameters (default "
+                "mesh.clearance_ratio) so that the simulated c at target points matches the targets (default: "
+                "every point whose c the paper states).")
+    p.add_argument("scene", nargs="?", help="scene file (default: the default scene)")
     p.add_argument("--target", action="append", default=[], metavar="RPM=C",
-                   help="target efficiency C [%%] at speed RPM (default: 1=40 50=78 150=72 250=58)")
-    p.add_argument("--param", default="mesh.clearance_ratio", help="the fitted parameter (a double)")
-    p.add_argument("--bounds", metavar="LO,HI", help="search range (default: the parameter's allowed range)")
+                   help="target efficiency C [%%] at speed RPM")
+    p.add_argument("--point", action="append", default=[], metavar="KEY=V[,KEY=V]:C",
+                   help="target efficiency C [%%] at the operating point given by these scene overrides")
+    p.add_argument("--param", action="append", metavar="KEY",
+                   help="a fitted parameter (a double; repeatable, up to 3; default mesh.clearance_ratio)")
+    p.add_argument("--bounds", action="append", metavar="LO,HI",
+                   help="search range of the --param of the same position (default: its allowed range)")
     p.add_argument("--also-friction", action="store_true",
                    help="fit contact.particle.friction and contact.wall.friction (one value) too")
     p.add_argument("--friction-bounds", metavar="LO,HI", help="friction search range (default 0 .. 2)")
@@ -442,9 +509,6 @@ def main(argv: list[str] | None = None) -> int:
         cal = build_calibration(args)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        warning = _stiffness_warning(cal)
-        if warning:
-            sys.stderr.write(warning + "\n")
         result = run_calibration(cal, out, args.scheduler, args.workers, args.quiet)
     except (SceneError, StudyError, OSError) as exc:
         sys.stderr.write(f"tsm-calibrate: error: {' '.join(str(exc).split())}\n")
@@ -455,7 +519,7 @@ def main(argv: list[str] | None = None) -> int:
     print_result(result, out)
     faults = [f for e in result["evaluations"] for f in e.get("faults", [])]
     for f in faults:
-        sys.stderr.write(f"tsm-calibrate: fault at {f['rpm']:g} rpm, seed {f['seed']}: {f['fault']}\n")
+        sys.stderr.write(f"tsm-calibrate: fault at {f['point']}, seed {f['seed']}: {f['fault']}\n")
     return EXIT_FAULT if faults else 0
 
 

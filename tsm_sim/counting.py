@@ -126,7 +126,7 @@ class Counter:
 
 
 def check_invariant(fed, in_machine, left, lost):
-    """fed = in machine + left + lost (model.md section 7); raises InvariantError otherwise."""
+    """fed = in machine + left + lost (docs/model.md section 7); raises InvariantError otherwise."""
     if fed != in_machine + left + lost:
         raise InvariantError(f"particle count invariant broken: fed {fed} != in machine {in_machine} "
                              f"+ left {left} + lost {lost}")

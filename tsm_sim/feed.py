@@ -1,4 +1,4 @@
-"""Feed (model.md section 4): the paper's particle package, continuous feed from a nozzle, batch fill.
+"""Feed (docs/model.md section 4): the paper's particle package, continuous feed from a nozzle, batch fill.
 
 * Package: the radii of all particles, each size class repeated by its count (paper: 3,483 spheres),
   shuffled once with the scene's seed, so the proportions fed are exact whatever the run length.

@@ -1,4 +1,4 @@
-"""Vessel geometry and machine contacts in the vessel frame K_l (model.md section 3; paper Eq. 13-21).
+"""Vessel geometry and machine contacts in the vessel frame K_l (docs/model.md section 3; paper Eq. 13-21).
 
 Levels are numbered from the bottom, level 1 first; arrays here are 0-based (``kk = level - 1``).
 Level k spans z' in [z_k, z_k + H]. Its floor is the solid floor (level 1) or a square-mesh deck; its
@@ -154,7 +154,7 @@ class Geometry:
         return geo
 
     def target_level(self, radius):
-        """Size class -> level that should keep it (1-based; model.md section 4).
+        """Size class -> level that should keep it (1-based; docs/model.md section 4).
 
         Level k >= 2 keeps w_k <= r < w_(k+1) (w_(M+1) = infinity); level 1 gets r < w_2.
         """

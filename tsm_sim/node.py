@@ -1,4 +1,4 @@
-"""The ROS 2 node ``tsm_sim`` (architecture.md): a thin rclpy shell around the Simulator.
+"""The ROS 2 node ``tsm_sim`` (docs/architecture.md): a thin rclpy shell around the Simulator.
 
 It declares every scene key as a parameter (same dotted name, a ParameterDescriptor with the unit, the
 range and ``read_only`` where a change needs a restart), steps the Simulator from a wall-clock timer and
@@ -8,7 +8,7 @@ counts, the particle cloud (only built while someone subscribes) and the machine
 
 Live changes go through ``Simulator.check_changes`` (the scene loader's validation plus the time-step
 and feed checks): a bad value is refused with the reason and nothing changes. Accepted values are applied
-before the next tick; the Simulator ramps alpha, beta and the eccentricity (model.md section 2).
+before the next tick; the Simulator ramps alpha, beta and the eccentricity (docs/model.md section 2).
 
 Pacing: ``solver.real_time_factor`` f > 0 keeps simulated time = f x wall time (behind when the machine
 cannot keep up, reported); f = 0 runs as fast as possible. A tick simulates for at most TICK_BUDGET_S of

@@ -1,4 +1,4 @@
-"""Scene: the validated parameter set of one simulation (model.md sections 2-8).
+"""Scene: the validated parameter set of one simulation (docs/model.md sections 2-9).
 
 A scene file is a ROS 2 parameter file::
 
@@ -567,7 +567,7 @@ class Scene:
     # construction
     @classmethod
     def defaults(cls) -> "Scene":
-        """The paper's continuous-screening scene (model.md section 8)."""
+        """The paper's continuous-screening scene (docs/model.md section 9)."""
         return cls()
 
     @classmethod

@@ -639,7 +639,7 @@ class Simulator:
                     angular_velocity=s.omg[act].copy(), level=s.lev[act] + 1, falling=s.st[act] == ST_FALLING)
 
     def summary(self, wall_time=None):
-        """The run summary (the ``tsm-sim run --json`` schema of architecture.md)."""
+        """The run summary (the ``tsm-sim run --json`` schema of docs/architecture.md)."""
         c, ci, has = self.efficiency()
         cw, ciw, hasw = self.efficiency(window=self.scene["solver.window_s"])
         by = {k: self.efficiency(k) for k in COUNTING}
@@ -694,7 +694,7 @@ def inlet_excursion(scene, samples=72):
 def check_feed_reaches_inlet(scene, r_max):
     """Refuse a continuous feed whose stream misses the inlet as the vessel gyrates (SceneError).
 
-    The nozzle is fixed in K_g on the shaft axis (model.md section 4) while the inlet moves with the
+    The nozzle is fixed in K_g on the shaft axis (docs/model.md section 4) while the inlet moves with the
     vessel: the stream disc (nozzle radius + largest particle) must stay inside the inlet at every phase.
     """
     if scene["feed.mode"] != "continuous":

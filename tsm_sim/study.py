@@ -18,7 +18,7 @@ Seeds: N seeds are ``solver.seed`` .. ``solver.seed + N - 1`` of the scene (afte
 with the shipped scenes (``solver.seed: 1``). The simulation is deterministic for a given scene, seed and
 duration, so the same point gives the same result on the process pool and on a Dask cluster.
 
-Presets (``PRESETS``) are the paper's studies (Alkhaldi & Eberhard 2007 Figs. 11-16; model.md section 8).
+Presets (``PRESETS``) are the paper's studies (Alkhaldi & Eberhard 2007 Figs. 11-16; docs/model.md section 9).
 
 Bad input (key, value, option) exits with code 2 and one line, before any run; a point that ends in a
 numerical fault (SimulationFault, or lost particles) is stored with its message, not retried on resume
@@ -256,7 +256,7 @@ def validate_cases(base: dict, cases: list[dict], seed: int) -> None:
 
 @dataclass(frozen=True)
 class Preset:
-    """A study of the paper (model.md section 8): fixed overrides, sweeps, extra cases, defaults."""
+    """A study of the paper (docs/model.md section 9): fixed overrides, sweeps, extra cases, defaults."""
 
     name: str
     figure: str
@@ -298,7 +298,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            (("machine.eccentricity_m", [0.0, 0.03, 0.05, 0.1, 0.15, 0.3]),),
            notes=("geometry.inlet_radius_m is 0.4 m for every point: at 0.3 m eccentricity the inlet "
                   "moves 0.28 m off the fixed nozzle's axis (README, stability)",
-                  "beta is the model's 0.65 deg as in model.md section 8; the paper's Fig. 16 caption "
+                  "beta is the model's 0.65 deg as in docs/model.md section 9; the paper's Fig. 16 caption "
                   "says beta = 1 deg (add --set machine.beta_deg=1.0 for that)",
                   "paper: 0 and 300 mm give about 55-60 %, about 40 mm about 80 %; see sorted_level1 "
                   "in summary.csv for Fig. 16a")),
