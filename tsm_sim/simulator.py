@@ -208,8 +208,12 @@ class Simulator:
         if dt == 0.0:
             return tc / scene["solver.dt_divisor"], tc
         if dt > tc / 10.0:
+            kp, kw = self.stiffness(scene)
+            raised = ((kp, kw) != (scene["contact.particle.stiffness"], scene["contact.wall.stiffness"]))
+            why = (f"stiffness {kp:.4g} / {kw:.4g} N/m (particle / wall), raised by contact.auto_stiffness for "
+                   f"this operating point's impacts" if raised else "contact.*.stiffness")
             raise SceneError(f"solver.dt = {dt:g} s is too large: the lightest contact lasts t_c = {tc:.4g} s "
-                             f"(contact.*.stiffness, particles.density, smallest radius {self.r_min * 1e3:g} mm) "
+                             f"({why}, particles.density, smallest radius {self.r_min * 1e3:g} mm) "
                              f"and the step may be at most t_c/10 = {tc / 10:.4g} s; use 0 for automatic "
                              f"(t_c/solver.dt_divisor)")
         return dt, tc
