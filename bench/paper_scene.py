@@ -1,73 +1,102 @@
-"""Wall time of the paper's continuous scene, JIT excluded and reported apart.
+"""Wall time of the paper's continuous scene against real time, beside a baseline engine in the same run.
 
-    python -m bench.paper_scene [--duration S] [--threads N ...] [--team T ...] [--json PATH] [--png PATH]
+    python -m bench.paper_scene [--duration S] [--team T ...] [--baseline DIR] [--rounds R] [--json PATH]
+                                [--png PATH]
 
-Runs config/paper_continuous.yaml for the given simulated time once per thread count (1 and 2 by default,
-forcing the count for the whole run) and reports wall time, real-time factor, steps and particle-steps per
-second, plus the efficiency so runs can be compared; ``--team`` adds runs on a thread team of that size
-(tsm_sim.team). The figures in README come from this script. The PNG (default: the JSON path with .png)
-shows simulated against wall time for each run, with the issue's target (15 s in at most 60 s) and
-real time.
+Runs config/paper_continuous.yaml (the default scene) for the given simulated time on one thread, and on
+a thread team of each ``--team`` size (tsm_sim.team), and reports wall time, real-time factor (simulated
+over wall time; the target is >= 1), steps, particle-steps per second and the efficiency. ``--baseline DIR``
+names a checkout of another version of this project (e.g. ``git worktree add DIR <commit>``): the same
+scene file runs through its code in a child process, alternating with ours ``--rounds`` times, so both are
+measured on the same machine at the same time (this machine is shared: compare the ratio). JIT and cache
+loads are excluded and reported apart. The PNG (default: the JSON path with .png) shows simulated against
+wall time for each run, with real time.
 """
 import argparse
 import json
+import os
 import platform
+import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numba
 
-from tsm_sim import simulator as simmod
 from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator, warm_up
 
 ROOT = Path(__file__).resolve().parents[1]
+SCENE = ROOT / "config" / "paper_continuous.yaml"
+# the child of --baseline: the baseline's code on this scene file (its own warm-up first), one JSON line out
+CHILD = """
+import json, sys, time
+from tsm_sim.scene import Scene
+from tsm_sim.simulator import Simulator, warm_up
+jit = warm_up()
+sim = Simulator(Scene.from_file(sys.argv[1]))
+t0 = time.perf_counter()
+sim.advance(float(sys.argv[2]))
+wall = time.perf_counter() - t0
+s = sim.summary(wall)
+print(json.dumps(dict(wall_time=wall, sim_time=s["sim_time"], steps=s["steps"], particle_steps=s["particle_steps"],
+                      efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"], in_machine=s["in_machine"], jit_time=jit)))
+"""
 
 
-def run_once(scene, duration, threads, team=1):
-    """One run with ``threads`` numba threads throughout (or a thread team of ``team`` > 1); returns a row."""
-    old = simmod.PARALLEL_MIN_PARTICLES
-    simmod.PARALLEL_MIN_PARTICLES = 0 if threads > 1 else 10 ** 12
-    try:
-        sim = Simulator(scene)
-        sim.max_threads = threads
-        sim.team_threads = team
-        trace = [(0.0, sim.t)]
-        t0 = time.perf_counter()
-        sim.advance(duration, on_report=lambda row: trace.append((time.perf_counter() - t0, sim.t)))
-        wall = time.perf_counter() - t0
-    finally:
-        simmod.PARALLEL_MIN_PARTICLES = old
+def run_once(scene, duration, team=1):
+    """One run of our engine on one thread (team 1) or on a thread team; returns a row."""
+    sim = Simulator(scene)
+    sim.engine.threads = team
+    trace = [(0.0, sim.t)]
+    t0 = time.perf_counter()
+    sim.advance(duration, on_report=lambda row: trace.append((time.perf_counter() - t0, sim.t)))
+    wall = time.perf_counter() - t0
     s = sim.summary(wall)
-    return dict(threads=threads, team=team, sim_time=s["sim_time"], wall_time=wall, real_time_factor=s["sim_time"] / wall,
-                steps=s["steps"], particle_steps=s["particle_steps"], particle_steps_per_s=s["particle_steps"] / wall,
-                neighbour_builds=s["neighbour_builds"], efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"],
-                in_machine=s["in_machine"], max_overlap_ratio=s["max_overlap_ratio"],
+    return dict(engine="this", team=team, sim_time=s["sim_time"], wall_time=wall,
+                real_time_factor=s["sim_time"] / wall, steps=s["steps"], particle_steps=s["particle_steps"],
+                particle_steps_per_s=s["particle_steps"] / wall, neighbour_builds=s["neighbour_builds"],
+                efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"], in_machine=s["in_machine"],
+                max_overlap_ratio=s["max_overlap_ratio"], motion=s["motion"],
                 trace_wall_s=[w for w, _ in trace], trace_sim_s=[t for _, t in trace])
 
 
-def plot(out, path, target_wall=60.0):
-    """PNG: simulated time against wall time, one line per run, with the target and real time."""
+def run_baseline(directory, duration):
+    """The same scene through the code of ``directory`` in a child process; returns a row."""
+    env = dict(os.environ, PYTHONPATH=str(Path(directory).resolve()))
+    out = subprocess.run([sys.executable, "-c", CHILD, str(SCENE), str(duration)], env=env, check=True,
+                         capture_output=True, text=True, cwd=str(directory)).stdout.strip().splitlines()[-1]
+    r = json.loads(out)
+    r.update(engine="baseline", team=1, real_time_factor=r["sim_time"] / r["wall_time"],
+             particle_steps_per_s=r["particle_steps"] / r["wall_time"])
+    return r
+
+
+def plot(out, path):
+    """PNG: simulated time against wall time, one line per run of ours, with real time; the baseline's
+    medians as points."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.4), constrained_layout=True)
-    top = max(max(r["wall_time"] for r in out["rows"]), target_wall) * 1.05
-    for k, r in enumerate(out["rows"]):
-        who = f"team of {r['team']}" if r["team"] > 1 else f"{r['threads']} thread" + ("s" if r["threads"] > 1 else "")
-        ax.plot(r["trace_wall_s"], r["trace_sim_s"], "-", color=f"C{k}",
-                label=f"{who}: {r['wall_time']:.1f} s, c = {r['efficiency']:.1f} %")
+    fig, ax = plt.subplots(figsize=(6.8, 4.6), constrained_layout=True)
+    rows = out["rows"]
+    top = max(r["wall_time"] for r in rows) * 1.05
+    for k, r in enumerate(r for r in rows if r["engine"] == "this"):
+        who = f"team of {r['team']}" if r["team"] > 1 else "one thread"
+        ax.plot(r["trace_wall_s"], r["trace_sim_s"], "-", color=f"C{k}", lw=1,
+                label=f"this engine, {who}: {r['wall_time']:.1f} s (RTF {r['real_time_factor']:.2f})")
+    for r in (r for r in rows if r["engine"] == "baseline"):
+        ax.plot([r["wall_time"]], [r["sim_time"]], "kx", ms=8)
+    if any(r["engine"] == "baseline" for r in rows):
+        ax.plot([], [], "kx", label=f"baseline engine: {out['baseline_median_wall_s']:.1f} s (median)")
     d = out["duration"]
-    ax.plot([0, target_wall], [0, d], ":", color="k", label=f"target: {d:g} s in {target_wall:g} s")
-    ax.plot([0, min(d, top)], [0, min(d, top)], "--", color="0.6", label="real time")
-    ax.set_xlim(0, top)
-    ax.set_ylim(0, d * 1.05)
-    ax.set_xlabel("wall time [s] (JIT excluded)")
-    ax.set_ylabel("simulated time [s]")
-    ax.set_title("paper's continuous scene (config/paper_continuous.yaml)")
+    ax.plot([0, min(d, top)], [0, min(d, top)], "--", color="0.4", label="real time")
+    ax.set(xlim=(0, top), ylim=(0, d * 1.05), xlabel="wall time [s] (JIT excluded)", ylabel="simulated time [s]",
+           title="the default scene (config/paper_continuous.yaml)")
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="lower right", fontsize=7)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -75,31 +104,45 @@ def plot(out, path, target_wall=60.0):
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.paper_scene", description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=15.0)
-    p.add_argument("--threads", type=int, nargs="+", default=[1],
-                   help="numba thread counts to run (2 is several times slower here, see simulator.PARALLEL_MIN_PARTICLES)")
     p.add_argument("--team", type=int, nargs="*", default=[], help="thread-team sizes to run as well")
+    p.add_argument("--baseline", help="a checkout of another version to run side by side")
+    p.add_argument("--rounds", type=int, default=1, help="alternations of ours and the baseline")
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "paper_scene.json"))
     p.add_argument("--png", default=None, help="plot (default: the JSON path with .png)")
     a = p.parse_args(argv)
     jit = warm_up()
-    scene = Scene.from_file(ROOT / "config" / "paper_continuous.yaml")
+    scene = Scene.from_file(SCENE)
     rows = []
-    for th, tm in [(th, 1) for th in a.threads] + [(1, tm) for tm in a.team]:
-        row = run_once(scene, a.duration, th, tm)
-        rows.append(row)
-        who = f"team {tm}" if tm > 1 else f"threads {th}"
-        print(f"{who}: {row['sim_time']:.2f} s simulated in {row['wall_time']:.1f} s wall "
-              f"(real-time factor {row['real_time_factor']:.3f}), {row['steps']} steps, "
-              f"{row['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, c = {row['efficiency']:.1f} %, "
-              f"fed {row['fed']}, lost {row['lost']}", flush=True)
+    for _ in range(max(a.rounds, 1)):
+        for tm in [1] + list(a.team):
+            row = run_once(scene, a.duration, tm)
+            rows.append(row)
+            print(f"this engine, {'team ' + str(tm) if tm > 1 else 'one thread'}: {row['sim_time']:.2f} s simulated in "
+                  f"{row['wall_time']:.1f} s wall (real-time factor {row['real_time_factor']:.3f}), {row['steps']} steps, "
+                  f"{row['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, c = {row['efficiency']:.1f} %, "
+                  f"fed {row['fed']}, in machine {row['in_machine']}, lost {row['lost']}", flush=True)
+        if a.baseline:
+            row = run_baseline(a.baseline, a.duration)
+            rows.append(row)
+            print(f"baseline ({a.baseline}): {row['sim_time']:.2f} s simulated in {row['wall_time']:.1f} s wall "
+                  f"(real-time factor {row['real_time_factor']:.3f}), c = {row['efficiency']:.1f} %, "
+                  f"in machine {row['in_machine']}", flush=True)
+    ours = [r["wall_time"] for r in rows if r["engine"] == "this" and r["team"] == 1]
+    base = [r["wall_time"] for r in rows if r["engine"] == "baseline"]
     out = dict(benchmark="paper_scene", scene="config/paper_continuous.yaml", duration=a.duration, jit_time=jit,
-               machine=dict(cpus=numba.config.NUMBA_NUM_THREADS, python=platform.python_version(),
-                            numba=numba.__version__), rows=rows)
+               machine=dict(cpus=os.cpu_count(), load=os.getloadavg()[0], python=platform.python_version(),
+                            numba=numba.__version__), baseline=a.baseline, rows=rows,
+               median_wall_s=statistics.median(ours), real_time_factor=a.duration / statistics.median(ours))
+    if base:
+        out.update(baseline_median_wall_s=statistics.median(base),
+                   speedup_over_baseline=statistics.median(base) / statistics.median(ours))
+        print(f"median: this engine {out['median_wall_s']:.1f} s, baseline {out['baseline_median_wall_s']:.1f} s: "
+              f"{out['speedup_over_baseline']:.2f}x")
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(out, indent=1))
     png = a.png or str(Path(a.json).with_suffix(".png"))
     plot(out, png)
-    print(f"JIT/cache load {jit:.1f} s; wrote {a.json} and {png}")
+    print(f"JIT/cache load {jit:.1f} s; real-time factor {out['real_time_factor']:.3f}; wrote {a.json} and {png}")
 
 
 if __name__ == "__main__":

@@ -127,16 +127,9 @@ def static_column_top(side=SIDE, r=R, density=DENSITY, k=K, g=G):
 def run_ours(scene, steps=STEPS, threads=1, team=1):
     """One timed run of our engine on ``threads`` numba threads, or on a thread team of ``team`` > 1
     (tsm_sim.team, numba on one thread); returns a result row."""
-    from tsm_sim import simulator as simmod
     sim = Simulator(scene)
-    old_min = simmod.PARALLEL_MIN_PARTICLES
-    simmod.PARALLEL_MIN_PARTICLES = 0 if threads > 1 else 10 ** 12
-    sim.max_threads = threads
-    sim.team_threads = team
-    try:
-        return _time_ours(sim, steps, threads, team)
-    finally:
-        simmod.PARALLEL_MIN_PARTICLES = old_min
+    sim.engine.threads = team
+    return _time_ours(sim, steps, threads, team)
 
 
 def config_name(threads, team):

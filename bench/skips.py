@@ -11,7 +11,7 @@ Runs config/paper_continuous.yaml (one thread, --duration simulated seconds, 15 
 * ``skin r x``: the Verlet skin (``solver.skin_ratio``, default 0.4 r_min) at other values, down to a
   rebuild nearly every step: where reusing the list pays;
 * ``frictionless``, ``frictionless, rotation forced``: both friction coefficients 0, so rotation and
-  torques are skipped (prm P_ROT = 0), against the same scene integrating them anyway (results equal);
+  torques are skipped (contact.rot False), against the same scene integrating them anyway (results equal);
 * recording: the cost of what ``tsm-sim run --states`` (a snapshot every 0.1 s) and the node's
   ``/tsm/particles`` (cloud arrays and PointCloud2 at 10 Hz) would add, timed on the baseline run's
   final state; nothing is built when nobody asks (no ``--states``, no subscriber).
@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 
-from tsm_sim.forces import P_ROT
 from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator, warm_up
 
@@ -110,7 +109,7 @@ def main(argv=None):
     rec = recording_costs(sim, a.duration)
 
     def no_compaction(s):
-        s.compact_left = False
+        s.state.compact = lambda: 0      # particles that left stay in the working arrays
     rows.append(run(scene, a.duration, "no compaction", no_compaction)[0])
     r0 = scene["solver.skin_ratio"]
     for sk in SKINS:
@@ -119,7 +118,7 @@ def main(argv=None):
     fr, sim_a = run(slick, a.duration, "frictionless")
 
     def force_rotation(s):
-        s.prm[P_ROT] = 1.0
+        s.contact = s.contact._replace(rot=True)
     fr_rot, sim_b = run(slick, a.duration, "frictionless, rotation forced", force_rotation)
     same = bool(np.array_equal(sim_a.state.pos, sim_b.state.pos) and np.array_equal(sim_a.state.vel, sim_b.state.vel))
     fr["same_result_as_rotation_forced"] = fr_rot["same_result_as_skipped"] = same

@@ -43,10 +43,8 @@ def box_for(n, layers=LAYERS):
 
 def run_child(n, threads, settle, steps, team=1):
     """Measure one N in this process; returns the row (prints nothing else)."""
-    import numba
 
     from bench.peer_liggghts import DT, lattice, our_scene
-    from tsm_sim import simulator as simmod
     from tsm_sim.simulator import Simulator, warm_up
 
     jit = warm_up()
@@ -56,9 +54,7 @@ def run_child(n, threads, settle, steps, team=1):
     scene = our_scene(pos, box=box)
     sim = Simulator(scene)
     setup = time.perf_counter() - t0
-    simmod.PARALLEL_MIN_PARTICLES = 0 if threads > 1 else 10 ** 12
-    sim.max_threads = threads
-    sim.team_threads = team
+    sim.engine.threads = team
     sim.advance(settle)
     ps0, st0 = sim.particle_steps, sim.steps
     load = os.getloadavg()[0]
@@ -79,7 +75,7 @@ def run_child(n, threads, settle, steps, team=1):
                 peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                 neighbour_builds=sim.rebuilds, lost=sim.counter.lost, bed_top_m=float((s.pos[:, 2] + s.rad).max()),
                 load_before=load, load_after=os.getloadavg()[0], setup_s=setup, jit_s=jit,
-                numba_threads=numba.get_num_threads())
+                team_threads=sim.engine.threads)
 
 
 def plot(rows, path):

@@ -58,7 +58,6 @@ import numba
 import numpy as np
 
 from tsm_sim.contact import clipped_restitution, contact_time, zeta_from_restitution
-from tsm_sim.forces import P_DT, P_G, P_HEDGE
 from tsm_sim.scene import Scene, SceneError
 from tsm_sim.simulator import Simulator, warm_up
 
@@ -157,7 +156,8 @@ def make_simulator(flat, divisor):
         flat: flat scene dict; divisor: t_c / dt (non-integer allowed).
     Returns:
         (simulator, refusal): refusal is None, or the simulator's message for a divisor below the guard;
-        the step is then forced after construction (sim.dt, prm[P_DT], position-Verlet history), the
+        the step is then forced after construction (sim.dt, the solver and contact bundles, position-Verlet
+        history), the
         same assignments Simulator._apply_contact_and_solver makes.
     """
     if divisor >= GUARD_DIVISOR:
@@ -170,10 +170,11 @@ def make_simulator(flat, divisor):
     except SceneError as exc:
         refusal = str(exc)
     sim.dt = dt
-    sim.prm[P_DT] = dt
-    if sim.prm[P_HEDGE] > 0.0:
-        sim.prm[P_HEDGE] = dt
-    sim.state.reset_prev(dt, sim.prm[P_G])
+    sim.solver = sim.solver._replace(dt=dt)
+    c = sim.contact
+    if c.law_p[5] > 0.0:     # the discrete law's step
+        sim.contact = c._replace(law_p=c.law_p[:5] + (dt,), law_w=c.law_w[:5] + (dt,))
+    sim.state.reset_prev(dt, sim.solver.g)
     return sim, refusal
 
 

@@ -73,7 +73,6 @@ def named_setting(name):
 
 def run_point(name, changes, seed, duration):
     """One run (in a worker process): the observables of the paper scene with ``changes`` at ``duration``."""
-    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     from tsm_sim.scene import Scene
     from tsm_sim.simulator import SimulationFault, Simulator
     scene = Scene.from_file(PAPER).with_changes({**changes, "solver.seed": int(seed)})
@@ -132,7 +131,6 @@ def run_all(quick, seeds, duration, workers, only=None, done=()):
     if done:
         print(f"  reusing {len(done)} points, running {len(jobs)}")
     ctx = get_context("spawn")
-    os.environ["NUMBA_NUM_THREADS"] = "1"
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         futs = [pool.submit(run_point, n, ch, s, duration) for n, ch, s in jobs]
         for k, f in enumerate(as_completed(futs)):

@@ -10,7 +10,6 @@ import pytest
 from bench import peer_liggghts as pl
 from bench.throughput import box_for
 from tsm_sim.contact import damping_coefficient, zeta_from_restitution
-from tsm_sim.forces import P_KP, P_KW, P_MUP, P_MUW, P_SKIN, P_ZP, P_ZW
 from tsm_sim.simulator import Simulator
 
 
@@ -25,10 +24,10 @@ def test_lattice_matches_the_brief():
 
 def test_our_scene_uses_the_shared_law():
     sim = Simulator(pl.our_scene(pl.lattice((3, 3, 2))))
-    p = sim.prm
-    assert p[P_KP] == p[P_KW] == pl.K and p[P_MUP] == p[P_MUW] == pl.MU
-    assert p[P_ZP] == p[P_ZW] == zeta_from_restitution(pl.E)
-    assert p[P_SKIN] == pytest.approx(pl.SKIN) and sim.dt == pl.DT
+    c = sim.contact
+    assert c.kp == c.kw == pl.K and c.mup == c.muw == pl.MU
+    assert c.law_p[0] == c.law_w[0] == zeta_from_restitution(pl.E)
+    assert sim.solver.skin == pytest.approx(pl.SKIN) and sim.dt == pl.DT
     assert sim.geometry.box == pl.BOX
     # the lattice is shifted into the centred box
     assert sim.state.pos[:, 0].min() == pytest.approx(-0.17 + 0.011)

@@ -6,7 +6,8 @@ import pytest
 
 from conftest import still_machine
 from tsm_sim.contact import clipped_restitution, contact_time
-from tsm_sim.forces import P_BOX_H, P_BOX_HX, P_BOX_HY, P_SHAPE, SHAPE_BOX, machine_contact
+from tsm_sim.bundles import SHAPE_BOX
+from tsm_sim.forces import machine_contact
 from tsm_sim.geometry import EV_LOST_FLOOR, EV_LOST_WALL, EV_NONE, ST_LOST, ST_NORMAL
 from tsm_sim.scene import Scene, SceneError
 from tsm_sim.simulator import Simulator
@@ -31,14 +32,13 @@ def box():
 
 
 def _mc(sim, x, y, z, r=R, v=(0.0, 0.0, 0.0)):
-    out = machine_contact(x, y, z, v[0], v[1], v[2], 0.0, 0.0, 0.0, r, _m(r), 0, ST_NORMAL, sim.geo, sim.prm)
+    out = machine_contact((x, y, z), tuple(v), (0.0, 0.0, 0.0), r, _m(r), 0, ST_NORMAL, sim.vessel, sim.contact)
     return np.array(out[:3]), out[7], out[8]
 
 
 def test_box_parameters_and_geometry(box):
-    p = box.prm
-    assert p[P_SHAPE] == SHAPE_BOX
-    assert (p[P_BOX_HX], p[P_BOX_HY], p[P_BOX_H]) == (0.17, 0.17, 1.2)
+    assert box.vessel.shape == SHAPE_BOX
+    assert box.vessel.box == (0.17, 0.17, 1.2)
     g = box.geometry
     assert g.levels == 1 and g.shape == "box" and g.box == (0.34, 0.34, 1.2)
     assert box.counter.levels == 1 and box.present_per_level().tolist() == [1]
@@ -118,25 +118,18 @@ def test_lattice_in_a_box_settles_without_loss():
     assert z.max() == pytest.approx(5 * R, abs=2e-3) and np.abs(sim.state.vel).max() < 0.05
 
 
-def test_one_and_two_threads_give_identical_states(monkeypatch):
-    """The serial pair pass (each pair once, mirrored), the parallel halved pass (each pair once, through
-    the pair buffers) and the parallel full-list pass agree to the bit."""
-    import numba
-
-    from tsm_sim import simulator as simmod
-    if numba.config.NUMBA_NUM_THREADS < 2:
-        pytest.skip("needs two numba threads")
+def test_one_and_two_threads_give_identical_states():
+    """The one-thread pair pass and the thread team (two and three threads, each pair's force added to
+    both particles in the same order) agree to the bit."""
     pts = [(-0.17 + 0.011 + 0.022 * i, -0.17 + 0.011 + 0.022 * j, 0.011 + 0.022 * k, 0.01 * i, -0.02 * j, 0.0, R)
            for k in range(4) for j in range(5) for i in range(5)]
     states = []
-    for threads, halved in ((1, True), (2, True), (2, False)):
-        monkeypatch.setattr(simmod, "PARALLEL_MIN_PARTICLES", 0 if threads > 1 else 10 ** 9)
+    for threads in (1, 2, 3):
         sim = Simulator(box_scene(pts, solver__dt=2e-5))
-        sim.max_threads = threads
-        sim.halved_pairs = halved
+        sim.engine.threads = threads
+        sim.engine.team_min_particles = 0
         sim.advance(0.04)
         states.append((sim.state.pos.copy(), sim.state.vel.copy(), sim.state.omg.copy(), sim.rebuilds))
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     p1, v1, w1, b1 = states[0]
     assert np.abs(w1).max() > 0      # contacts with friction happened
     for p2, v2, w2, b2 in states[1:]:

@@ -391,18 +391,7 @@ def test_batch_positions_exactly_fitting_count():
 # ----------------------------------------------------------------------------- Simulator, paper scene
 
 @pytest.fixture(scope="module")
-def one_thread():
-    """A few dozen particles: run the kernels on one thread (numba's per-step thread barriers would
-    dominate, and stall for a time slice each on a busy machine)."""
-    import numba
-    old = numba.get_num_threads()
-    numba.set_num_threads(1)
-    yield
-    numba.set_num_threads(old)
-
-
-@pytest.fixture(scope="module")
-def paper_run(one_thread):
+def paper_run():
     from tsm_sim.simulator import Simulator
     sim = Simulator(Scene.from_file(ROOT / "config" / "paper_continuous.yaml"))
     sim.advance(0.3)
@@ -424,7 +413,7 @@ def test_simulator_feeds_at_the_papers_rate(paper_run):
     assert sim.summary()["delayed"] == sim.delayed == sim.feeder.delayed
 
 
-def test_simulator_feed_lag_stays_small_and_catches_up(one_thread):
+def test_simulator_feed_lag_stays_small_and_catches_up():
     from tsm_sim.simulator import Simulator
     sim = Simulator(Scene.from_file(ROOT / "config" / "paper_continuous.yaml"))
     lags = []

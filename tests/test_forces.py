@@ -26,7 +26,7 @@ def geo_sim():
 
 def _mc(sim, x, y, z, r, kk, st=ST_NORMAL, v=(0.0, 0.0, 0.0)):
     m = 2500 * 4 / 3 * math.pi * r ** 3
-    out = machine_contact(x, y, z, v[0], v[1], v[2], 0.0, 0.0, 0.0, r, m, kk, st, sim.geo, sim.prm)
+    out = machine_contact((x, y, z), tuple(v), (0.0, 0.0, 0.0), r, m, kk, st, sim.vessel, sim.contact)
     return np.array(out[:3]), out[6], out[7], out[8]
 
 
@@ -39,7 +39,7 @@ def test_newton_third_law(rng, sim):
     mass = 2500 * 4 / 3 * np.pi * rad ** 3
     lev = np.zeros(n, dtype=np.int64)
     st = np.zeros(n, dtype=np.int64)
-    frc, trq = pair_forces(pos, vel, omg, rad, mass, lev, st, sim.prm)
+    frc, trq = pair_forces(pos, vel, omg, rad, mass, lev, st, sim.contact, sim.solver)
     scale = np.abs(frc).max()
     assert scale > 1.0                      # there are contacts
     assert np.abs(frc.sum(axis=0)).max() < 1e-12 * scale * n
@@ -52,9 +52,10 @@ def test_different_levels_do_not_interact_unless_falling(sim):
     rad = np.array([0.01, 0.01])
     z = np.zeros((2, 3))
     mass = np.full(2, 0.01)
-    f_same, _ = pair_forces(pos, z, z, rad, mass, np.array([2, 2]), np.array([0, 0]), sim.prm)
-    f_diff, _ = pair_forces(pos, z, z, rad, mass, np.array([2, 1]), np.array([0, 0]), sim.prm)
-    f_fall, _ = pair_forces(pos, z, z, rad, mass, np.array([2, 1]), np.array([ST_FALLING, 0]), sim.prm)
+    args = (sim.contact, sim.solver)
+    f_same, _ = pair_forces(pos, z, z, rad, mass, np.array([2, 2]), np.array([0, 0]), *args)
+    f_diff, _ = pair_forces(pos, z, z, rad, mass, np.array([2, 1]), np.array([0, 0]), *args)
+    f_fall, _ = pair_forces(pos, z, z, rad, mass, np.array([2, 1]), np.array([ST_FALLING, 0]), *args)
     assert f_same[1, 0] > 0 and np.all(f_diff == 0) and f_fall[1, 0] == f_same[1, 0]
 
 

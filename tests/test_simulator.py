@@ -49,15 +49,10 @@ def test_deterministic_same_seed():
 def test_two_threads_give_the_same_result_as_one(monkeypatch):
     """The kernels write per particle only (no reductions across particles in the forces), so the
     thread count does not change a single bit; the chunking (report and feed times) is the same."""
-    import numba
-    from tsm_sim import simulator as simmod
-    if numba.config.NUMBA_NUM_THREADS < 2:
-        pytest.skip("numba has one thread here")
     runs = []
     for threads in (1, 2):
-        monkeypatch.setattr(simmod, "PARALLEL_MIN_PARTICLES", 0 if threads == 2 else 10 ** 9)
         sim = Simulator(Scene.from_file("config/paper_batch.yaml"))
-        sim.max_threads = threads
+        sim.engine.threads = threads
         sim.advance(0.01)
         runs.append(sim)
     a, b = runs
@@ -194,15 +189,14 @@ def test_batch_and_stepped_scenes_run():
 
 
 def test_rotation_skipped_without_friction_changes_nothing():
-    """With both friction coefficients 0 the torques vanish, so skipping rotation (P_ROT = 0, the
+    """With both friction coefficients 0 the torques vanish, so skipping rotation (contact.rot False, the
     default then) gives the same bits as integrating it (what bench.skips times)."""
-    from tsm_sim.forces import P_ROT
     sc = Scene.from_file("config/paper_batch.yaml").with_changes({"contact.particle.friction": 0.0,
                                                                     "contact.wall.friction": 0.0})
     a = Simulator(sc)
     b = Simulator(sc)
-    assert a.prm[P_ROT] == 0.0
-    b.prm[P_ROT] = 1.0
+    assert a.contact.rot is False
+    b.contact = b.contact._replace(rot=True)
     for s in (a, b):
         s.advance(0.02)
     assert np.array_equal(a.state.pos, b.state.pos) and np.array_equal(a.state.vel, b.state.vel)

@@ -18,10 +18,14 @@ def box_lattice(nx=5, ny=5, nz=4, **changes):
                          **changes)
 
 
-def run(scene, duration, threads):
+def run(scene, duration, threads, width=None, cells=None):
     sim = Simulator(scene)
-    sim.team_threads = threads
-    sim.team_min_particles = 0    # the team even for these small scenes
+    sim.engine.threads = threads
+    sim.engine.team_min_particles = 0    # the team even for these small scenes
+    if width is not None:
+        sim.engine.width = width
+    if cells is not None:
+        sim.engine.cells = cells
     sim.advance(duration)
     return sim
 
@@ -54,48 +58,51 @@ def test_team_with_exits_and_crossings_matches_one_thread():
 
 
 def test_a_list_that_outgrows_its_width_repeats_the_call(monkeypatch):
-    """A call that reports too small a list (the state then mid-step) is restored and repeated."""
-    real = tt.run_chunk_team
+    """A call whose build needs a wider list stops mid-step; the engine restores the state and repeats
+    it with the width needed, with the same bits as a run that never ran short."""
+    from tsm_sim import engine as eng
     calls = []
+    real = eng.run_chunk
 
-    def narrow_first(team, *args):
-        *head, nb_width, cells = args
-        calls.append(nb_width)
-        if len(calls) == 1:
-            width, cells, ok = real(team, *head, nb_width, cells)
-            assert ok
-            return 1, cells, False   # as if a rebuild had overflowed, after the state moved on
-        return real(team, *head, nb_width, cells)
+    def counting(*args):
+        calls.append(args[-1].nb.shape[1])
+        return real(*args)
 
-    monkeypatch.setattr(tt, "run_chunk_team", narrow_first)
+    monkeypatch.setattr(eng, "run_chunk", counting)
     scene = box_lattice()
     one = run(scene, 0.02, 1)
-    two = run(scene, 0.02, 2)
-    assert len(calls) >= 2 and calls[1] == 1
-    assert_same(one, two)
+    calls.clear()
+    narrow = run(scene, 0.02, 1, width=1)
+    assert calls[0] == 1 and calls[1] > 1
+    assert_same(one, narrow)
 
 
 def test_rebuilds_grow_a_small_list_and_cell_grid():
-    """The team's own overflow checks: a list width or a cell grid below what a rebuild needs aborts the
-    call with the sizes needed; the simulator then repeats it, with the same bits as one thread."""
+    """The team's own overflow checks: a list width or a cell grid below what a build needs stops the
+    call with the sizes needed; the engine repeats it, with the same bits as one thread."""
     scene = box_lattice()
-    sim = Simulator(scene)
-    s = sim.state
-    args = (tt.Team(2), 2000, 0.0, sim.integrator, s.pos.copy(), s.vel.copy(), s.omg.copy(), s.frc.copy(),
-            s.trq.copy(), s.prev.copy(), s.rad, s.mass, s.inv_i, s.lev.copy(), s.st.copy(), s.pid, sim.motion.packed(),
-            sim.geo, sim.prm, sim._ev_kind, sim._ev_pid, sim._ev_lev, sim._ev_t, sim._ev_pos, sim._ev_n, sim._stats)
-    width, cells, ok = tt.run_chunk_team(*args, 8, 1)
-    assert not ok and cells > 1
-    width, cells2, ok = tt.run_chunk_team(*args, 8, cells)
-    assert ok and cells2 == cells
     one = run(scene, 0.02, 1)
-    two = Simulator(scene)
-    two.team_threads = 2
-    two.team_min_particles = 0
-    two._team_cells = 1
-    two.advance(0.02)
-    assert two._team_cells > 1
-    assert_same(one, two)
+    for width, cells in ((1, None), (None, 1)):
+        two = run(scene, 0.02, 2, width=width, cells=cells)
+        assert two.engine.width > 1 and two.engine.cells > 1
+        assert_same(one, two)
+
+
+def test_the_portable_fallback_gives_the_same_bits(tmp_path):
+    """Without the x86-64 Linux intrinsics (TSM_TEAM_PORTABLE=1: no PAUSE, no futex sleep) the team
+    still runs and gives the bits of one thread (a child process: the choice is made at import)."""
+    import os
+    import subprocess
+    import sys
+    code = ("import numpy as np, sys; sys.path.insert(0, 'tests'); from test_team import box_lattice, run; "
+            "from tsm_sim import lowlevel; assert not lowlevel.NATIVE; s = run(box_lattice(), 0.02, 2); "
+            "np.save(sys.argv[1], np.concatenate([s.state.pos, s.state.vel, s.state.omg]))")
+    env = dict(os.environ, TSM_TEAM_PORTABLE="1")
+    out = tmp_path / "portable.npy"
+    subprocess.run([sys.executable, "-c", code, str(out)], check=True, env=env, timeout=900,
+                   cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    one = run(box_lattice(), 0.02, 1)
+    np.testing.assert_array_equal(np.load(out), np.concatenate([one.state.pos, one.state.vel, one.state.omg]))
 
 
 def test_team_size_is_checked():

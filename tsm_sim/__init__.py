@@ -9,7 +9,8 @@ import shutil
 from pathlib import Path
 
 __version__ = "0.1.0"
-_KERNEL_MODULES = ("contact", "geometry", "forces", "neighbours", "integrate", "kinematics")
+_KERNEL_MODULES = ("lowlevel", "bundles", "contact", "geometry", "forces", "neighbours", "integrate", "kinematics",
+                   "team")
 
 
 def _numba_cache_dir():
@@ -22,13 +23,15 @@ def _numba_cache_dir():
     if os.environ.get("NUMBA_CACHE_DIR"):
         return
     here = Path(__file__).resolve().parent
-    digest = hashlib.sha1(b"".join((here / f"{m}.py").read_bytes() for m in _KERNEL_MODULES)).hexdigest()[:12]
+    sources = b"".join((here / f"{m}.py").read_bytes() for m in _KERNEL_MODULES)
+    # the portable team fallback (tsm_sim.lowlevel) compiles other code from the same sources: its own folder
+    folders = {mode: f"numba-{hashlib.sha1(sources + mode).hexdigest()[:12]}" for mode in (b"", b"portable")}
     root = here / "__pycache__"
-    target = root / f"numba-{digest}"
+    target = root / folders[b"portable" if os.environ.get("TSM_TEAM_PORTABLE", "") == "1" else b""]
     try:
         target.mkdir(parents=True, exist_ok=True)
         for old in root.glob("numba-*"):
-            if old != target:
+            if old.name not in folders.values():
                 shutil.rmtree(old, ignore_errors=True)
     except OSError:
         return  # read-only install: numba falls back to its own locations

@@ -1,104 +1,57 @@
 """Forces on one particle: pair contacts in K_g, machine contacts in K_l (paper Eq. 2-5, 17-21).
 
-Both loops call the same contact law (tsm_sim.contact) through :func:`apply_contact`. Every physical
-value comes in through the parameter vector ``prm`` (indices P_* below) or the geometry table.
+Both call the same contact law (tsm_sim.contact) through :func:`apply_contact`. Every physical value comes
+in through the bundles of tsm_sim.bundles (Contact, Vessel) or the geometry table; a particle's
+position, velocity and spin travel as 3-tuples, which cost nothing once inlined.
 """
 import math
 
 from numba import njit
 
+from .bundles import SHAPE_BOX
 from .contact import damping_law_coefficient, friction_scale, normal_force
 from .geometry import (EV_CROSS, EV_EXIT, EV_LOST_CEILING, EV_LOST_DECK, EV_LOST_FLOOR, EV_LOST_LID,
                        EV_LOST_WALL, EV_NONE, G_R, G_W, G_Z, ST_FALLING, ST_LEFT, ST_LOST, ST_NORMAL,
                        hole_at, reduced_hole_passes)
 
-# indices into the parameter vector prm (float64)
-P_DT = 0          # time step [s]
-P_G = 1           # gravity magnitude [m/s^2], acting along -z of K_g
-P_KP = 2          # particle stiffness [N/m]
-P_ZP = 3          # particle damping ratio zeta (from restitution)
-P_MUP = 4         # particle friction coefficient
-P_KW = 5          # wall stiffness [N/m]
-P_ZW = 6          # wall damping ratio
-P_MUW = 7         # wall friction coefficient
-P_VREG = 8        # Coulomb regularisation speed [m/s]
-P_LIMIT = 9       # 1: clip normal force at zero
-P_SKIN = 10       # Verlet skin [m]
-P_H = 11          # level height [m]
-P_ZTOP = 12       # lid height [m]
-P_INLET = 13      # inlet radius [m]
-P_OUTH = 14       # outlet height [m]
-P_OUTN = 15       # outlets per level
-P_OUTHALF = 16    # outlet half angular width [rad]
-P_GEOM = 17       # 1: geometric mesh, 0: reduced hole
-P_ROT = 18        # 1: integrate rotation and friction torques
-P_RMAX = 19       # largest particle radius [m] (cell size)
-P_LEVELS = 20     # number of levels M
-P_TUBE = 21       # feed tube height above the lid [m]
-P_SHAPE = 22      # vessel shape: 0 cylinder (levels, decks, outlets), 1 box
-P_BOX_HX = 23     # box half width lx / 2 along x' [m]
-P_BOX_HY = 24     # box half width ly / 2 along y' [m]
-P_BOX_H = 25      # box wall height lz [m] (open top)
-P_ZP1 = 26        # particle damping polynomial z1..z4 (tsm_sim.contact.discrete_damping_law)
-P_ZP2 = 27
-P_ZP3 = 28
-P_ZP4 = 29
-P_ZW1 = 30        # wall damping polynomial z1..z4
-P_ZW2 = 31
-P_ZW3 = 32
-P_ZW4 = 33
-P_HEDGE = 34      # step of the edge terms and of the damping polynomial's x [s]; 0: the continuous-time law
-P_SIZE = 35
-
-SHAPE_CYLINDER = 0
-SHAPE_BOX = 1
+ZERO6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @njit(cache=True, inline="always")
-def particle_law(prm):
-    """The particle-particle damping law (zeta, z1, z2, z3, z4, h_edge) of tsm_sim.contact."""
-    return (prm[P_ZP], prm[P_ZP1], prm[P_ZP2], prm[P_ZP3], prm[P_ZP4], prm[P_HEDGE])
-
-
-@njit(cache=True, inline="always")
-def wall_law(prm):
-    """The particle-wall damping law (zeta, z1, z2, z3, z4, h_edge) of tsm_sim.contact."""
-    return (prm[P_ZW], prm[P_ZW1], prm[P_ZW2], prm[P_ZW3], prm[P_ZW4], prm[P_HEDGE])
-
-
-@njit(cache=True, inline="always")
-def apply_contact(nx, ny, nz, delta, vx, vy, vz, wx, wy, wz, rad, k, c, h_edge, mu, vreg, limit, rot):
+def apply_contact(n, delta, v, w, rad, law, contact):
     """Force and torque on a sphere from one contact.
 
     Args:
-        nx, ny, nz: unit normal from the other body to the sphere's centre.
-        delta: overlap [m]; vx..vz: velocity of the sphere's centre relative to the other body's
-        contact point [m/s]; wx..wz: the sphere's angular velocity relative to the other body [rad/s]
-        (for pairs: r_i w_i + r_j w_j divided by r_i, see pair_force_on).
-        rad: lever arm from centre to contact point [m]; k [N/m], c [N s/m]; h_edge: the step of the
-        edge terms [s] (tsm_sim.contact.normal_force, 0 for none); mu, vreg [m/s].
-        limit: clip the normal force at zero; rot: apply friction.
+        n: unit normal (3-tuple) from the other body to the sphere's centre; delta: overlap [m].
+        v: velocity of the sphere's centre relative to the other body's contact point [m/s]; w: the
+        sphere's angular velocity relative to the other body [rad/s] (for pairs: r_i w_i + r_j w_j
+        over r_i, see pair_law). rad: lever arm from centre to contact point [m].
+        law: (k [N/m], c [N s/m], mu, h_edge [s]); contact: the Contact bundle (vreg, limit, rot).
     Returns:
         (fx, fy, fz, tx, ty, tz) [N, N m].
     """
+    nx, ny, nz = n
+    vx, vy, vz = v
+    wx, wy, wz = w
+    k, c, mu, h_edge = law
     # contact point velocity: v + w x (-rad n)
     cvx = vx - rad * (wy * nz - wz * ny)
     cvy = vy - rad * (wz * nx - wx * nz)
     cvz = vz - rad * (wx * ny - wy * nx)
     vn = cvx * nx + cvy * ny + cvz * nz
-    fn = normal_force(delta, vn, k, c, h_edge, limit)
+    fn = normal_force(delta, vn, k, c, h_edge, contact.limit)
     fx = fn * nx
     fy = fn * ny
     fz = fn * nz
     tx = 0.0
     ty = 0.0
     tz = 0.0
-    if rot and mu > 0.0:
+    if contact.rot and mu > 0.0:
         tvx = cvx - vn * nx
         tvy = cvy - vn * ny
         tvz = cvz - vn * nz
         vt = math.sqrt(tvx * tvx + tvy * tvy + tvz * tvz)
-        s = friction_scale(vt, fn, mu, vreg)
+        s = friction_scale(vt, fn, mu, contact.vreg)
         ftx = -s * tvx
         fty = -s * tvy
         ftz = -s * tvz
@@ -112,42 +65,49 @@ def apply_contact(nx, ny, nz, delta, vx, vy, vz, wx, wy, wz, rad, k, c, h_edge, 
     return fx, fy, fz, tx, ty, tz
 
 
-@njit(cache=True, inline="always")
-def surface_contact(dx, dy, dz, dist, rad, m, vx, vy, vz, wx, wy, wz, prm):
+@njit(cache=True)
+def surface_contact(d, dist, rad, m, v, w, contact):
     """Wall-law contact of a sphere with a surface point at distance ``dist`` < rad.
 
-    (dx, dy, dz) is the vector from the surface point to the centre, in K_l.
+    d: the vector (3-tuple) from the surface point to the centre, in K_l.
     Returns (fx, fy, fz, tx, ty, tz, overlap ratio).
+
+    A called function, not inlined: the machine contacts call it from about fifteen places, and an
+    inlined copy at each would be compiled (type-inferred and optimised) fifteen times.
     """
     if dist <= 0.0:
         dist = 1e-300
     inv = 1.0 / dist
-    k = prm[P_KW]
-    c = damping_law_coefficient(wall_law(prm), k, m)
+    k = contact.kw
+    c = damping_law_coefficient(contact.law_w, k, m)
     delta = rad - dist
-    fx, fy, fz, tx, ty, tz = apply_contact(dx * inv, dy * inv, dz * inv, delta, vx, vy, vz, wx, wy, wz,
-                                           rad, k, c, prm[P_HEDGE], prm[P_MUW], prm[P_VREG], prm[P_LIMIT] > 0.5,
-                                           prm[P_ROT] > 0.5)
+    fx, fy, fz, tx, ty, tz = apply_contact((d[0] * inv, d[1] * inv, d[2] * inv), delta, v, w, rad,
+                                           (k, c, contact.muw, contact.law_w[5]), contact)
     return fx, fy, fz, tx, ty, tz, delta / rad
 
 
 @njit(cache=True, inline="always")
-def box_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, prm):
+def _add(acc, f):
+    """acc (fx, fy, fz, tx, ty, tz, overlap) plus one surface contact's force, torque and overlap."""
+    return (acc[0] + f[0], acc[1] + f[1], acc[2] + f[2], acc[3] + f[3], acc[4] + f[4], acc[5] + f[5],
+            max(acc[6], f[6]))
+
+
+@njit(cache=True)
+def box_contact(q, v, w, rad, m, kk, st, vessel, contact):
     """Contacts of one particle with the box vessel's floor z' = 0 and side walls x' = +-lx/2,
     y' = +-ly/2 (of height lz; above it the top is open). Arguments and return as machine_contact."""
-    fx = fy = fz = tx = ty = tz = 0.0
-    ovl = 0.0
+    x, y, z = q
+    acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     if z < rad:
         if z <= 0.0:
-            return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_FLOOR, 1.0
-        a, b, c, d, e, f, o = surface_contact(0.0, 0.0, z, z, rad, m, vx, vy, vz, wx, wy, wz, prm)
-        fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
-    hx = prm[P_BOX_HX]
-    hy = prm[P_BOX_HY]
-    if z > prm[P_BOX_H]:
+            return ZERO6 + (kk, ST_LOST, EV_LOST_FLOOR, 1.0)
+        acc = _add(acc, surface_contact((0.0, 0.0, z), z, rad, m, v, w, contact))
+    hx, hy, hz = vessel.box
+    if z > hz:
         if abs(x) >= hx or abs(y) >= hy:
-            return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_WALL, 1.0
-        return fx, fy, fz, tx, ty, tz, kk, st, EV_NONE, ovl
+            return ZERO6 + (kk, ST_LOST, EV_LOST_WALL, 1.0)
+        return acc[:6] + (kk, st, EV_NONE, acc[6])
     # side walls: distance of the centre from each plane; (ex, ey) points from the wall into the box
     if min(x + hx, hx - x, y + hy, hy - y) < rad:
         for side in range(4):
@@ -161,79 +121,67 @@ def box_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, prm):
                 dist, ex, ey = hy - y, 0.0, -1.0
             if dist < rad:
                 if dist <= 0.0:
-                    return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_WALL, 1.0
-                a, b, c, d, e, f, o = surface_contact(ex * dist, ey * dist, 0.0, dist, rad, m,
-                                                      vx, vy, vz, wx, wy, wz, prm)
-                fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
-    return fx, fy, fz, tx, ty, tz, kk, st, EV_NONE, ovl
+                    return ZERO6 + (kk, ST_LOST, EV_LOST_WALL, 1.0)
+                acc = _add(acc, surface_contact((ex * dist, ey * dist, 0.0), dist, rad, m, v, w, contact))
+    return acc[:6] + (kk, st, EV_NONE, acc[6])
 
 
 @njit(cache=True, inline="always")
-def machine_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
+def machine_contact(q, v, w, rad, m, kk, st, vessel, contact):
     """All machine contacts of one particle at level kk (0-based), everything in K_l: the box vessel's
-    walls (:func:`box_contact`) when prm[P_SHAPE] is SHAPE_BOX, the cylinder's otherwise.
-
-    Inlined into the integrator's pass (a numba call costs about as much as the box's wall checks).
+    walls (:func:`box_contact`) for SHAPE_BOX, the cylinder's (:func:`cylinder_contact`) otherwise.
 
     Args:
-        x, y, z: centre [m]; vx..vz: velocity relative to the vessel [m/s]; wx..wz: spin relative to
-        the vessel [rad/s]; rad [m], m [kg]; kk: level index; st: state (ST_*); geo, prm: tables.
+        q: centre [m]; v: velocity relative to the vessel [m/s]; w: spin relative to the vessel [rad/s]
+        (3-tuples); rad [m], m [kg]; kk: level index; st: state (ST_*); vessel, contact: bundles.
     Returns:
         (fx, fy, fz, tx, ty, tz, kk', st', event, max overlap ratio).
     """
-    if prm[P_SHAPE] == SHAPE_BOX:
-        return box_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, prm)
-    return cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm)
+    if vessel.shape == SHAPE_BOX:
+        return box_contact(q, v, w, rad, m, kk, st, vessel, contact)
+    return cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact)
 
 
-@njit(cache=True, inline="always")
-def cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
-    """Contacts with the M-level cylindrical vessel: floor or deck, ceiling or lid and feed tube, wall
-    and outlets. Arguments and return as :func:`machine_contact`."""
-    fx = fy = fz = tx = ty = tz = 0.0
-    ovl = 0.0
+@njit(cache=True)
+def _deck(q, v, w, rad, m, kk, st, vessel, contact):
+    """The floor or deck under a particle at level kk: (acc, kk', st', event, lost) with acc the
+    force, torque and overlap so far; lost is the loss event or EV_NONE."""
+    x, y, z = q
+    acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     ev = EV_NONE
-    M = int(prm[P_LEVELS])
-    zk = geo[kk, G_Z]
-    dz = z - zk
-    # --- floor or deck below --------------------------------------------------------------------
+    geo = vessel.geo
+    dz = z - geo[kk, G_Z]
     if kk == 0:
         if dz < rad:
             if dz <= 0.0:
-                return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_FLOOR, 1.0
-            a, b, c, d, e, f, o = surface_contact(0.0, 0.0, dz, dz, rad, m, vx, vy, vz, wx, wy, wz, prm)
-            fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
-    elif prm[P_GEOM] > 0.5:
+                return acc, kk, ST_LOST, EV_NONE, EV_LOST_FLOOR
+            acc = _add(acc, surface_contact((0.0, 0.0, dz), dz, rad, m, v, w, contact))
+    elif vessel.geometric:
         if dz < -rad:
             kk -= 1
             st = ST_NORMAL
             ev = EV_CROSS
-            zk = geo[kk, G_Z]
-            dz = z - zk
         elif abs(dz) < rad:
             ok, hx, hy = hole_at(x, y, geo, kk)
-            w = geo[kk, G_W]
-            if ok and abs(hx) < w and abs(hy) < w:
+            hw = geo[kk, G_W]
+            if ok and abs(hx) < hw and abs(hy) < hw:
                 st = ST_FALLING   # in the hole: may touch particles on both sides of the deck
                 # rim: the four edges of the hole, foot of the perpendicular on each
                 for side in range(4):
                     if side == 0:
-                        ex, ey = hx - w, 0.0
+                        ex, ey = hx - hw, 0.0
                     elif side == 1:
-                        ex, ey = hx + w, 0.0
+                        ex, ey = hx + hw, 0.0
                     elif side == 2:
-                        ex, ey = 0.0, hy - w
+                        ex, ey = 0.0, hy - hw
                     else:
-                        ex, ey = 0.0, hy + w
+                        ex, ey = 0.0, hy + hw
                     d2 = ex * ex + ey * ey + dz * dz
                     if d2 < rad * rad:
-                        a, b, c, d, e, f, o = surface_contact(ex, ey, dz, math.sqrt(d2), rad, m,
-                                                              vx, vy, vz, wx, wy, wz, prm)
-                        fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+                        acc = _add(acc, surface_contact((ex, ey, dz), math.sqrt(d2), rad, m, v, w, contact))
             else:
                 st = ST_NORMAL
-                a, b, c, d, e, f, o = surface_contact(0.0, 0.0, dz, abs(dz), rad, m, vx, vy, vz, wx, wy, wz, prm)
-                fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+                acc = _add(acc, surface_contact((0.0, 0.0, dz), abs(dz), rad, m, v, w, contact))
         else:
             st = ST_NORMAL
     else:
@@ -242,38 +190,46 @@ def cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
                 kk -= 1
                 st = ST_NORMAL
                 ev = EV_CROSS
-                zk = geo[kk, G_Z]
-                dz = z - zk
             elif dz > rad:
                 st = ST_NORMAL
         elif dz < rad:
-            passes = reduced_hole_passes(x, y, rad, geo, kk)
-            if passes:
+            if reduced_hole_passes(x, y, rad, geo, kk):
                 st = ST_FALLING
             elif dz <= 0.0:
-                return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_DECK, 1.0
+                return acc, kk, ST_LOST, EV_NONE, EV_LOST_DECK
             else:
-                a, b, c, d, e, f, o = surface_contact(0.0, 0.0, dz, dz, rad, m, vx, vy, vz, wx, wy, wz, prm)
-                fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+                acc = _add(acc, surface_contact((0.0, 0.0, dz), dz, rad, m, v, w, contact))
+    return acc, kk, st, ev, EV_NONE
+
+
+@njit(cache=True)
+def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
+    """Contacts with the M-level cylindrical vessel: floor or deck, ceiling or lid and feed tube, wall
+    and outlets. Arguments and return as :func:`machine_contact`."""
+    x, y, z = q
+    acc, kk, st, ev, lost = _deck(q, v, w, rad, m, kk, st, vessel, contact)
+    if lost != EV_NONE:
+        return ZERO6 + (kk, ST_LOST, lost, 1.0)
+    geo = vessel.geo
+    zk = geo[kk, G_Z]
     rho2 = x * x + y * y
     R = geo[kk, G_R]
     if st == ST_FALLING:
         # passing between two levels: the wall of both, solid (a particle in a deck cannot exit)
         R = min(R, geo[kk - 1, G_R])
     # --- ceiling or lid ----------------------------------------------------------------------------
-    if kk < M - 1:
-        dzc = zk + prm[P_H] - z
+    if kk < vessel.levels - 1:
+        dzc = zk + vessel.h - z
         if dzc < rad:
             if dzc <= 0.0:
-                return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_CEILING, 1.0
-            a, b, c, d, e, f, o = surface_contact(0.0, 0.0, -dzc, dzc, rad, m, vx, vy, vz, wx, wy, wz, prm)
-            fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+                return ZERO6 + (kk, ST_LOST, EV_LOST_CEILING, 1.0)
+            acc = _add(acc, surface_contact((0.0, 0.0, -dzc), dzc, rad, m, v, w, contact))
     else:
-        dzl = z - prm[P_ZTOP]
+        dzl = z - vessel.z_top
         if dzl > 0.0 and rho2 > R * R:
-            return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_LID, 0.0
-        inlet = prm[P_INLET]
-        tube = prm[P_TUBE]
+            return ZERO6 + (kk, ST_LOST, EV_LOST_LID, 0.0)
+        inlet = vessel.inlet
+        tube = vessel.tube
         if dzl > 0.0 and dzl < tube:
             # feed tube: a thin cylinder of radius inlet standing on the lid, contact from either side,
             # closed by a cap at its top (the feed hopper's outlet, above the nozzle)
@@ -281,44 +237,38 @@ def cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
             dr = rho - inlet
             if abs(dr) < rad and rho > 0.0:
                 s = dr / rho
-                a, b, c, d, e, f, o = surface_contact(s * x, s * y, 0.0, abs(dr), rad, m,
-                                                      vx, vy, vz, wx, wy, wz, prm)
-                fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+                acc = _add(acc, surface_contact((s * x, s * y, 0.0), abs(dr), rad, m, v, w, contact))
             dcap = tube - dzl
             if dcap < rad and dr < 0.0:
-                a, b, c, d, e, f, o = surface_contact(0.0, 0.0, -dcap, dcap, rad, m, vx, vy, vz, wx, wy, wz, prm)
-                fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+                acc = _add(acc, surface_contact((0.0, 0.0, -dcap), dcap, rad, m, v, w, contact))
         elif tube > 0.0 and dzl >= tube and rho2 < inlet * inlet:
-            return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_CEILING, 1.0
+            return ZERO6 + (kk, ST_LOST, EV_LOST_CEILING, 1.0)
         if abs(dzl) < rad:
             if rho2 >= inlet * inlet:
-                a, b, c, d, e, f, o = surface_contact(0.0, 0.0, dzl, abs(dzl), rad, m, vx, vy, vz, wx, wy, wz, prm)
-                fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
-            elif dzl <= 0.0 or prm[P_TUBE] <= 0.0:
+                acc = _add(acc, surface_contact((0.0, 0.0, dzl), abs(dzl), rad, m, v, w, contact))
+            elif dzl <= 0.0 or tube <= 0.0:
                 # rim of the inlet (above the lid the tube wall is nearer)
                 rho = math.sqrt(rho2)
                 dr = inlet - rho
                 d2 = dr * dr + dzl * dzl
                 if d2 < rad * rad and rho > 0.0:
                     s = -dr / rho
-                    a, b, c, d, e, f, o = surface_contact(s * x, s * y, dzl, math.sqrt(d2), rad, m,
-                                                          vx, vy, vz, wx, wy, wz, prm)
-                    fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+                    acc = _add(acc, surface_contact((s * x, s * y, dzl), math.sqrt(d2), rad, m, v, w, contact))
         if dzl > rad:
-            return fx, fy, fz, tx, ty, tz, kk, st, ev, ovl
+            return acc[:6] + (kk, st, ev, acc[6])
     # --- cylindrical wall with outlets --------------------------------------------------------------
     rr = R - rad
     if rho2 > rr * rr:
         rho = math.sqrt(rho2)
         zrel = z - zk
-        nout = prm[P_OUTN]
-        half = prm[P_OUTHALF]
+        nout = vessel.out_n
+        half = vessel.out_half
         a_out = math.atan2(y, x) * nout / (2.0 * math.pi)
         j_out = math.floor(a_out + 0.5)
         dphi = (a_out - j_out) * 2.0 * math.pi / nout
-        if zrel < prm[P_OUTH] and abs(dphi) < half and st != ST_FALLING:
+        if zrel < vessel.out_h and abs(dphi) < half and st != ST_FALLING:
             if rho >= R:
-                return fx, fy, fz, tx, ty, tz, kk, ST_LEFT, EV_EXIT, ovl
+                return acc[:6] + (kk, ST_LEFT, EV_EXIT, acc[6])
             # the opening's two vertical edges and its top edge: the wall never appears under a particle
             for sgn in (-1.0, 1.0):
                 pe = j_out * 2.0 * math.pi / nout + sgn * half
@@ -326,106 +276,62 @@ def cylinder_contact(x, y, z, vx, vy, vz, wx, wy, wz, rad, m, kk, st, geo, prm):
                 ddy = y - R * math.sin(pe)
                 d2 = ddx * ddx + ddy * ddy
                 if d2 < rad * rad:
-                    a, b, c, d, e, f, o = surface_contact(ddx, ddy, 0.0, math.sqrt(d2), rad, m,
-                                                          vx, vy, vz, wx, wy, wz, prm)
-                    fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
-            dzt = zrel - prm[P_OUTH]
+                    acc = _add(acc, surface_contact((ddx, ddy, 0.0), math.sqrt(d2), rad, m, v, w, contact))
+            dzt = zrel - vessel.out_h
             if -dzt < rad:
                 s = (rho - R) / rho
                 d2 = (R - rho) * (R - rho) + dzt * dzt
                 if d2 < rad * rad:
-                    a, b, c, d, e, f, o = surface_contact(s * x, s * y, dzt, math.sqrt(d2), rad, m,
-                                                          vx, vy, vz, wx, wy, wz, prm)
-                    fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
+                    acc = _add(acc, surface_contact((s * x, s * y, dzt), math.sqrt(d2), rad, m, v, w, contact))
         elif rho >= R:
-            return fx, fy, fz, tx, ty, tz, kk, ST_LOST, EV_LOST_WALL, 1.0
+            return ZERO6 + (kk, ST_LOST, EV_LOST_WALL, 1.0)
         else:
             s = (rho - R) / rho
-            a, b, c, d, e, f, o = surface_contact(s * x, s * y, 0.0, R - rho, rad, m, vx, vy, vz, wx, wy, wz, prm)
-            fx += a; fy += b; fz += c; tx += d; ty += e; tz += f; ovl = max(ovl, o)
-    return fx, fy, fz, tx, ty, tz, kk, st, ev, ovl
+            acc = _add(acc, surface_contact((s * x, s * y, 0.0), R - rho, rad, m, v, w, contact))
+    return acc[:6] + (kk, st, ev, acc[6])
 
 
 @njit(cache=True, inline="always")
-def pair_law(dx, dy, dz, d2, rs, mi, mj, vx, vy, vz, ax, ay, az, k, law, mu, vreg, limit, rot):
-    """Contact law of a touching pair (d2 < rs^2), scalars only: force on i and torque on i over r_i.
+def pair_law(d, d2, rs, mi, mj, dv, a, contact):
+    """Contact law of a touching pair (d2 < rs^2): force on i and torque on i over r_i.
 
     Args:
-        dx, dy, dz: q_i - q_j [m]; d2: its squared length [m^2]; rs = r_i + r_j [m]; mi, mj [kg];
-        vx, vy, vz: v_i - v_j [m/s]; ax, ay, az: r_i w_i + r_j w_j [m/s]; k, mu, vreg, limit, rot as
-        apply_contact; law: the damping law of :func:`particle_law`.
+        d: q_i - q_j [m] (3-tuple); d2: its squared length [m^2]; rs = r_i + r_j [m]; mi, mj [kg];
+        dv: v_i - v_j [m/s]; a: r_i w_i + r_j w_j [m/s]; contact: the Contact bundle.
     Returns:
-        (ok, fx, fy, fz, ex, ey, ez, delta): ok False for coincident centres; the torque on i is r_i e;
-        delta = rs - d [m]. Swapping i and j gives exactly -F and the same e (every operation is mirrored).
+        (ok, fx, fy, fz, ex, ey, ez, delta): ok False for coincident centres; the torque on i is r_i e and
+        on j r_j e; delta = rs - |d| [m]. Swapping i and j gives exactly -F and the same e (every
+        operation is mirrored).
     """
-    d = math.sqrt(d2)
-    if d <= 0.0:
+    dist = math.sqrt(d2)
+    if dist <= 0.0:
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    inv = 1.0 / d
-    c = damping_law_coefficient(law, k, mi * mj / (mi + mj))
-    a, b, cc, e, f, g = apply_contact(dx * inv, dy * inv, dz * inv, rs - d, vx, vy, vz, ax, ay, az, 1.0,
-                                      k, c, law[5], mu, vreg, limit, rot)
-    return True, a, b, cc, e, f, g, rs - d
+    inv = 1.0 / dist
+    k = contact.kp
+    c = damping_law_coefficient(contact.law_p, k, mi * mj / (mi + mj))
+    fx, fy, fz, ex, ey, ez = apply_contact((d[0] * inv, d[1] * inv, d[2] * inv), rs - dist, dv, a, 1.0,
+                                           (k, c, contact.mup, contact.law_p[5]), contact)
+    return True, fx, fy, fz, ex, ey, ez, rs - dist
 
 
 @njit(cache=True, inline="always")
-def neighbour_contact(i, j, xi, yi, zi, ri, mi, li, fall_i, pos, vel, omg, rad, mass, lev, st, k, law, mu,
-                      vreg, limit, rot):
-    """The contact of neighbour j on particle i (centre xi, yi, zi [m], radius ri, mass mi, level li,
-    fall_i: i is passing a deck; vel, omg the velocities the forces are evaluated with), as
-    :func:`pair_law` returns it; ok is False when they do not touch, j has left, or a deck lies between
-    them (different levels and neither is passing a deck).
-
-    Most list entries are within the skin but not touching, so the distance is tested first.
-    """
-    dx = xi - pos[j, 0]
-    dy = yi - pos[j, 1]
-    dz = zi - pos[j, 2]
-    rs = ri + rad[j]
+def pair_contact(i, j, p, veval, weval, contact):
+    """The contact of row j on row i as :func:`pair_law` returns it (p: Particles; veval, weval: the
+    velocities the forces are evaluated with). ok is False when they do not touch, j has left, or a deck
+    lies between them (different levels and neither is passing a deck). Most list entries are within the
+    skin but not touching, so the distance is tested first."""
+    pos = p.pos
+    dx = pos[i, 0] - pos[j, 0]
+    dy = pos[i, 1] - pos[j, 1]
+    dz = pos[i, 2] - pos[j, 2]
+    ri = p.rad[i]
+    rj = p.rad[j]
+    rs = ri + rj
     d2 = dx * dx + dy * dy + dz * dz
-    if d2 >= rs * rs or st[j] >= ST_LEFT or (lev[j] != li and not fall_i and st[j] != ST_FALLING):
+    st = p.st
+    if d2 >= rs * rs or st[j] >= ST_LEFT or (p.lev[j] != p.lev[i] and st[i] != ST_FALLING and st[j] != ST_FALLING):
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    return pair_law(dx, dy, dz, d2, rs, mi, mass[j],
-                    vel[i, 0] - vel[j, 0], vel[i, 1] - vel[j, 1], vel[i, 2] - vel[j, 2],
-                    ri * omg[i, 0] + rad[j] * omg[j, 0], ri * omg[i, 1] + rad[j] * omg[j, 1],
-                    ri * omg[i, 2] + rad[j] * omg[j, 2], k, law, mu, vreg, limit, rot)
-
-
-@njit(cache=True, inline="always")
-def pair_force_on(i, pos, vel, omg, rad, mass, lev, st, nb, nbc, prm):
-    """Sum of the contact forces and torques of all neighbours on particle i (K_g), full list.
-
-    The pair is evaluated with the same operations from both sides, so F_ij = -F_ji exactly. Two
-    particles on different levels do not interact (a deck lies between them) unless one of them is
-    passing through the deck (state FALLING).
-    Returns (fx, fy, fz, tx, ty, tz, max overlap ratio).
-    """
-    fx = fy = fz = tx = ty = tz = 0.0
-    ovl = 0.0
-    k = prm[P_KP]
-    law = particle_law(prm)
-    mu = prm[P_MUP]
-    vreg = prm[P_VREG]
-    limit = prm[P_LIMIT] > 0.5
-    rot = prm[P_ROT] > 0.5
-    ri = rad[i]
-    mi = mass[i]
-    xi = pos[i, 0]
-    yi = pos[i, 1]
-    zi = pos[i, 2]
-    li = lev[i]
-    fall_i = st[i] == ST_FALLING
-    for q in range(nbc[i]):
-        ok, a, b, cc, e, f, g, dl = neighbour_contact(i, nb[i, q], xi, yi, zi, ri, mi, li, fall_i, pos, vel, omg,
-                                                      rad, mass, lev, st, k, law, mu, vreg, limit, rot)
-        if not ok:
-            continue
-        fx += a
-        fy += b
-        fz += cc
-        # pair_law's torque used lever arm 1; the torque on i has lever arm r_i
-        tx += ri * e
-        ty += ri * f
-        tz += ri * g
-        ovl = max(ovl, dl / ri)
-    return fx, fy, fz, tx, ty, tz, ovl
+    return pair_law((dx, dy, dz), d2, rs, p.mass[i], p.mass[j],
+                    (veval[i, 0] - veval[j, 0], veval[i, 1] - veval[j, 1], veval[i, 2] - veval[j, 2]),
+                    (ri * weval[i, 0] + rj * weval[j, 0], ri * weval[i, 1] + rj * weval[j, 1],
+                     ri * weval[i, 2] + rj * weval[j, 2]), contact)

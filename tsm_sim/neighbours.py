@@ -1,21 +1,25 @@
-"""Neighbour search: a cell list feeding a Verlet list with a skin, O(N) and parallel over particles.
+"""Neighbour search: rows sorted in space, then a half Verlet list (j > i) with a skin; O(N).
 
-Particles are binned into cubic cells of edge >= 2 r_max + skin over the bounding box of the active
-particles (counting sort, serial: a few ns per particle). Each particle then scans the 27 cells around
-its own (parallel, race-free: particle i writes only row i) and keeps every active j != i with
-|q_i - q_j| < r_i + r_j + skin. The list is full (each pair appears in both rows) so the force loop can
-run in parallel without atomics. It stays valid while no particle has moved more than skin / 2 since the
-build (the caller checks the displacement each step).
+At a build, the active particles are binned into cubic cells of edge >= 2 r_max + skin over their
+bounding box (a counting sort), and the rows of every particle array are permuted into cell order
+(:func:`sort_rows`; particles that have left go last). Sorted rows make the pairs of a row close in
+memory, and make a block of consecutive rows a compact region of space, so that the thread team
+(tsm_sim.team) has few pairs across its blocks. Row i then scans its own cell from row i + 1 on and the
+neighbouring cells of higher index (a lower cell holds only lower rows), and keeps each active j > i
+with |q_i - q_j| < r_i + r_j + skin (:func:`fill_half_row`). The list is half: each pair
+once, its force added to both particles (Newton's third law, tsm_sim.integrate). It stays valid while
+no particle has moved more than skin / 2 since the build (the caller checks the displacement each step).
 """
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
+from .bundles import Particles, unowned_particles, unowned_work
 from .geometry import ST_LEFT
 
 
 @njit(cache=True, inline="always")
-def _cell_grid(pos, st, n, cell, lo, dims):
+def cell_grid(pos, st, n, cell, lo, dims):
     """Fill lo (3,) with the active particles' lowest corner and dims (3,) with the cell counts per axis;
     returns the number of cells."""
     hi0 = hi1 = hi2 = -np.inf
@@ -49,9 +53,37 @@ def _cell_grid(pos, st, n, cell, lo, dims):
 
 
 @njit(cache=True, inline="always")
-def _sort_cells(pos, st, n, cell, lo, dims, ncell, count, order, cidx, fill):
-    """Counting sort into the grid of _cell_grid: count[:ncell + 1] = cell starts, order = particles by
-    cell, cidx = cell of each particle (-1 inactive); fill (>= ncell) is scratch."""
+def _permute3(a, order, n, tmp):
+    for k in range(n):
+        j = order[k]
+        tmp[k, 0] = a[j, 0]
+        tmp[k, 1] = a[j, 1]
+        tmp[k, 2] = a[j, 2]
+    for k in range(n):
+        a[k, 0] = tmp[k, 0]
+        a[k, 1] = tmp[k, 1]
+        a[k, 2] = tmp[k, 2]
+
+
+@njit(cache=True, inline="always")
+def _permute1(a, order, n, tmp):
+    for k in range(n):
+        tmp[k] = a[order[k]]
+    for k in range(n):
+        a[k] = tmp[k]
+
+
+@njit(cache=True)
+def sort_rows(p, w, n, cell, lo, dims, ncell):
+    """Counting sort of the rows into cell order (particles that have left go last), applied to every
+    array of the Particles bundle ``p`` and to the per-row arrays of ``w`` that live across a build (the
+    overlap record and the velocities the forces see), in place.
+
+    Afterwards w.cstart[c] .. w.cstart[c + 1] are the rows of cell c and w.cidx[i] is the cell of row i
+    (-1 for a particle that has left). Needs ncell <= len(w.cfill).
+    """
+    pos, st = p.pos, p.st
+    count, fill, cidx, order = w.cstart, w.cfill, w.cidx, w.corder
     for c in range(ncell + 1):
         count[c] = 0
     for i in range(n):
@@ -68,146 +100,121 @@ def _sort_cells(pos, st, n, cell, lo, dims, ncell, count, order, cidx, fill):
         count[c + 1] += count[c]
     for c in range(ncell):
         fill[c] = count[c]
+    gone = count[ncell]
     for i in range(n):
         c = cidx[i]
         if c >= 0:
             order[fill[c]] = i
             fill[c] += 1
-
-
-@njit(cache=True)
-def bin_particles(pos, st, n, cell):
-    """Counting sort of the active particles into cells of edge ``cell`` [m].
-
-    Returns:
-        (lo (3,), dims (3,), start (ncell+1,), order (n_active,), cidx (n,)) with cidx = -1 for inactive.
-    """
-    lo = np.empty(3)
-    dims = np.ones(3, dtype=np.int64)
-    ncell = _cell_grid(pos, st, n, cell, lo, dims)
-    cidx = np.full(n, -1, dtype=np.int64)
-    count = np.zeros(ncell + 1, dtype=np.int64)
-    order = np.empty(n, dtype=np.int64)
-    fill = np.empty(ncell, dtype=np.int64)
-    _sort_cells(pos, st, n, cell, lo, dims, ncell, count, order, cidx, fill)
-    return lo, dims, count, order[:count[ncell]], cidx
-
-
-@njit(cache=True)
-def bin_particles_into(pos, st, n, cell, lo, dims, count, order, cidx, fill):
-    """bin_particles into given arrays (count and fill of capacity len(fill) cells, order and cidx (n,));
-    returns the number of cells, or minus it when the capacity is too small (nothing sorted then)."""
-    ncell = _cell_grid(pos, st, n, cell, lo, dims)
-    if ncell > fill.shape[0] or ncell + 1 > count.shape[0]:
-        return -ncell
-    _sort_cells(pos, st, n, cell, lo, dims, ncell, count, order, cidx, fill)
-    return ncell
+        else:
+            order[gone] = i
+            gone += 1
+    t3, t1, ti = w.swap3, w.swap1, w.swapi
+    for a in (p.pos, p.vel, p.omg, p.frc, p.trq, p.prev, w.veval, w.weval):
+        _permute3(a, order, n, t3)
+    for a in (p.rad, p.mass, p.imass, p.inv_i, w.ovl):
+        _permute1(a, order, n, t1)
+    for a in (p.lev, p.st, p.pid, p.cls):
+        _permute1(a, order, n, ti)
+    # the cell of each sorted row
+    for c in range(ncell):
+        for k in range(count[c], count[c + 1]):
+            cidx[k] = c
+    for k in range(count[ncell], n):
+        cidx[k] = -1
 
 
 @njit(cache=True, inline="always")
-def _fill_row(i, pos, rad, cidx, dims, start, order, skin, nb, width):
-    """Row i of the Verlet list (the first ``width`` entries); returns the row's full length."""
+def fill_half_row(i, pos, rad, cidx, dims, cstart, skin, nb, width):
+    """Row i of the half list (neighbours j > i, the first ``width`` of them into nb[i]) over rows sorted
+    by :func:`sort_rows`; returns (the row's full length, its largest j or -1)."""
     c = cidx[i]
     cnt = 0
-    if c >= 0:
-        cx = c % dims[0]
-        cy = (c // dims[0]) % dims[1]
-        cz = c // (dims[0] * dims[1])
-        xi = pos[i, 0]
-        yi = pos[i, 1]
-        zi = pos[i, 2]
-        ri = rad[i] + skin
-        for z in range(max(cz - 1, 0), min(cz + 2, dims[2])):
-            for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
-                for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
-                    cc = (z * dims[1] + y) * dims[0] + x
-                    for k in range(start[cc], start[cc + 1]):
-                        j = order[k]
-                        if j == i:
-                            continue
-                        dx = xi - pos[j, 0]
-                        dy = yi - pos[j, 1]
-                        dz = zi - pos[j, 2]
-                        rc = ri + rad[j]
-                        if dx * dx + dy * dy + dz * dz < rc * rc:
-                            if cnt < width:
-                                nb[i, cnt] = j
-                            cnt += 1
-    return cnt
-
-
-@njit(cache=True, parallel=True)
-def fill_neighbours(pos, rad, cidx, dims, start, order, n, skin, nb, nbc):
-    """Row i of ``nb`` gets the neighbours of i; returns the largest row length needed."""
-    width = nb.shape[1]
-    for i in prange(n):
-        nbc[i] = _fill_row(i, pos, rad, cidx, dims, start, order, skin, nb, width)
-    need = 0
-    for i in range(n):
-        need = max(need, nbc[i])
-    return need
+    jmax = -1
+    if c < 0:
+        return cnt, jmax
+    cx = c % dims[0]
+    cy = (c // dims[0]) % dims[1]
+    cz = c // (dims[0] * dims[1])
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    ri = rad[i] + skin
+    for z in range(max(cz - 1, 0), min(cz + 2, dims[2])):
+        for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
+            for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
+                cc = (z * dims[1] + y) * dims[0] + x
+                if cc < c:
+                    continue        # a lower cell holds only rows below i
+                for j in range(max(cstart[cc], i + 1), cstart[cc + 1]):
+                    dx = xi - pos[j, 0]
+                    dy = yi - pos[j, 1]
+                    dz = zi - pos[j, 2]
+                    rc = ri + rad[j]
+                    if dx * dx + dy * dy + dz * dz < rc * rc:
+                        if cnt < width:
+                            nb[i, cnt] = j
+                        cnt += 1
+                        if j > jmax:
+                            jmax = j
+    return cnt, jmax
 
 
 @njit(cache=True)
-def fill_neighbours_serial(pos, rad, cidx, dims, start, order, n, skin, nb, nbc):
-    """fill_neighbours on the calling thread only (the same rows)."""
+def fill_rows(lo, hi, p, w, dims, skin):
+    """Rows [lo, hi) of the half list into w.nb, w.nbc, w.nbmax; returns the longest row's length."""
+    p, w = unowned_particles(p), unowned_work(w)
+    nb = w.nb
     width = nb.shape[1]
     need = 0
-    for i in range(n):
-        c = _fill_row(i, pos, rad, cidx, dims, start, order, skin, nb, width)
-        nbc[i] = c
-        need = max(need, c)
+    for i in range(lo, hi):
+        cnt, jmax = fill_half_row(i, p.pos, p.rad, w.cidx, dims, w.cstart, skin, nb, width)
+        w.nbc[i] = cnt
+        w.nbmax[i] = jmax
+        need = max(need, cnt)
     return need
 
 
-@njit(cache=True)
+# ----------------------------------------------------------------------------- for tests and benchmarks
+
 def build_neighbours(pos, rad, st, n, skin, rmax, width):
-    """Verlet list for the first n particles: (nb (n, width') int32, nbc (n,)) with width' >= width.
+    """The full neighbour list of the first n particles in their given order, from the kernels' own
+    sort and half list (each half entry mirrored): (nb (n, width') int32, nbc (n,)), for tests.
 
-    A row holds the neighbour indices of particle i in the order of the cell scan; int32 halves the list's
-    memory traffic in the force loop.
+    The arrays given are not changed (the sort runs on copies).
     """
+    from .bundles import new_work
+    pos, rad, st = np.array(pos[:n], dtype=np.float64), np.array(rad[:n], dtype=np.float64), np.array(st[:n])
+    z3 = np.zeros((n, 3))
+    z1 = np.zeros(n)
+    p = Particles(pos, z3.copy(), z3.copy(), z3.copy(), z3.copy(), z3.copy(), rad, z1.copy(), z1.copy(), z1.copy(),
+                  np.zeros(n, np.int64), st, np.arange(n, dtype=np.int64), np.zeros(n, np.int64))
     cell = 2.0 * rmax + skin
-    lo, dims, start, order, cidx = bin_particles(pos, st, n, cell)
+    lo, dims = np.empty(3), np.ones(3, np.int64)
+    ncell = cell_grid(pos, st, n, cell, lo, dims) if n else 1
+    width = max(int(width), 1)
     while True:
-        nb = np.empty((n, width), dtype=np.int32)
-        nbc = np.zeros(n, dtype=np.int64)
-        need = fill_neighbours(pos, rad, cidx, dims, start, order, n, skin, nb, nbc)
+        w = new_work(n, width, ncell)
+        if n:
+            sort_rows(p, w, n, cell, lo, dims, ncell)
+        need = fill_rows(0, n, p, w, dims, skin) if n else 0
         if need <= width:
-            return nb, nbc
-        width = max(2 * width, need + 8)
-
-
-@njit(cache=True, inline="always")
-def _mirror_row(i, nb, nbc, mate):
-    for q in range(nbc[i]):
-        mate[i, q] = -1
-        j = nb[i, q]
-        if j > i:
-            for m in range(nbc[j]):
-                if nb[j, m] == i:
-                    mate[i, q] = m
-                    break
-
-
-@njit(cache=True, parallel=True)
-def mirror_slots(nb, nbc, n):
-    """mate[i, q] = the position of i in the row of j = nb[i, q] when j > i, else -1 (int32, nb's shape).
-
-    The list is symmetric for every pair that can touch (|q_i - q_j| < r_i + r_j lies well inside the
-    skin); a pair missing from j's row (a rounding tie at the skin's edge) keeps -1.
-    """
-    mate = np.full((n, nb.shape[1]), -1, dtype=np.int32)
-    for i in prange(n):
-        _mirror_row(i, nb, nbc, mate)
-    return mate
-
-
-@njit(cache=True)
-def mirror_slots_into(nb, nbc, n, mate):
-    """mirror_slots into ``mate`` (at least nb's shape) on the calling thread."""
+            break
+        width = need
+    rows = [[] for _ in range(n)]
     for i in range(n):
-        _mirror_row(i, nb, nbc, mate)
+        for q in range(w.nbc[i]):
+            j = int(w.nb[i, q])
+            a, b = int(p.pid[i]), int(p.pid[j])
+            rows[a].append(b)
+            rows[b].append(a)
+    full = max([len(r) for r in rows] + [1])
+    nb = np.zeros((n, full), np.int32)
+    nbc = np.zeros(n, np.int64)
+    for i, r in enumerate(rows):
+        nb[i, :len(r)] = r
+        nbc[i] = len(r)
+    return nb, nbc
 
 
 def brute_force_neighbours(pos, rad, st, skin):

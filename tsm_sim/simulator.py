@@ -7,70 +7,28 @@ lost particles), drops particles that have left and checks the particle invarian
 Live changes (``set_param``) go through the same Scene validation as the scene file.
 """
 import math
-import os
 import time
 
-import numba
 import numpy as np
 
-from .contact import INTEGRATOR_PV, INTEGRATOR_VV, contact_time, discrete_damping_law
+from .bundles import POSITION_VERLET, SHAPE_BOX, SHAPE_CYLINDER, VELOCITY_VERLET, Contact, Solver, Vessel
+from .contact import contact_time, discrete_damping_law
 from .counting import COUNTING, Counter, check_invariant, level_content
+from .engine import Engine
+from . import faults
+from .faults import ADVICE, FAULT_OVERLAP_RATIO, FAULT_SPEED_FACTOR, SimulationFault
 from .feed import ContinuousFeeder, FeedError, batch_positions, beverloo_rate, package_radii
-from .forces import (P_BOX_H, P_BOX_HX, P_BOX_HY, P_DT, P_G, P_GEOM, P_H, P_HEDGE, P_INLET, P_KP, P_KW, P_LEVELS,
-                     P_LIMIT, P_MUP, P_MUW, P_OUTH, P_OUTHALF, P_OUTN, P_RMAX, P_ROT, P_SHAPE, P_SIZE, P_SKIN,
-                     P_TUBE, P_VREG, P_ZP, P_ZP1, P_ZTOP, P_ZW, P_ZW1, SHAPE_BOX, SHAPE_CYLINDER)
-from .geometry import (EV_CROSS, EV_EXIT, EV_LOST_NAN, LOST_REASONS, ST_FALLING, ST_LEFT, Geometry)
-from .integrate import (INTEGRATOR_POSITION_VERLET, INTEGRATOR_VELOCITY_VERLET, S_MAX_OVERLAP,
-                        S_MAX_OVERLAP_AT, S_REBUILDS, S_SIZE, S_STEPS, run_chunk)
+from .geometry import EV_CROSS, EV_EXIT, LOST_REASONS, ST_FALLING, ST_LEFT, Geometry
 from .kinematics import MOTIONS, MachineMotion, frame_at
 from .operating import impact_speed, stiffness_floor
 from .scene import Scene, SceneError
 from .state import ParticleState
 
+__all__ = ["Simulator", "SimulationFault", "ADVICE", "FAULT_OVERLAP_RATIO", "FAULT_SPEED_FACTOR", "LIVE",
+           "warm_up", "inlet_excursion", "check_feed_reaches_inlet"]
+
 FEED_RETRY_S = 1e-3      # a delayed insertion is retried this much later [s]
 MAX_CHUNK_STEPS = 5000   # keeps progress and events responsive
-# Below this many particles the kernels run on one thread. Each step crosses three parallel regions,
-# and on this 2-core machine their barriers cost more than the second core gives at every size measured
-# (bench.throughput, box scene, M particle-steps/s at N = 1k / 3.5k / 10k / 30k / 100k: one thread
-# 23.6 / 27.1 / 25.6 / 27.2 / 24.2, two threads with numba's default TBB layer 0.34 / 4.1 / 14.6 / 21.0 /
-# 14.4; with NUMBA_THREADING_LAYER=omp two threads only equal one: 19.0 / 23.9 against 18.7 / 24.1 at
-# 3.5k / 100k, load 1.7). So the default is one thread always; on a machine with more cores set
-# TSM_PARALLEL_MIN_PARTICLES (e.g. 20000) after measuring there. Results are identical either way.
-PARALLEL_MIN_PARTICLES = int(os.environ.get("TSM_PARALLEL_MIN_PARTICLES", 10 ** 9))
-# Threads of the team path (tsm_sim.team: OS threads that stay in compiled code for a whole kernel call and
-# meet at spin barriers, instead of numba's parallel regions); 1 = the one-thread sweep. Same bits either way.
-TEAM_THREADS = int(os.environ.get("TSM_TEAM_THREADS", 1))
-# Fewer working particles than this run on the one-thread sweep even with a team: a step's share per
-# thread must outweigh its barriers (about 1 us each on free cores).
-TEAM_MIN_PARTICLES = int(os.environ.get("TSM_TEAM_MIN_PARTICLES", 1000))
-
-
-FAULT_OVERLAP_RATIO = 0.5   # an overlap beyond half a radius is a numerical fault, not a contact
-FAULT_SPEED_FACTOR = 5.0    # a particle faster than this many times what gravity and the machine give
-
-
-class SimulationFault(RuntimeError):
-    """A numerical fault the run cannot continue from.
-
-    Attributes:
-        info: dict with ``kind`` (escape, nan, overlap, speed), ``pid``, ``t`` [s], ``position`` (K_g) [m],
-            ``level`` (1-based) and ``advice`` (what to change).
-        last_good: the Simulator's state before the failing stretch (``Simulator.snapshot()`` plus the
-            per-particle arrays), already restored into the Simulator, so nothing is lost.
-    """
-
-    def __init__(self, message, info, last_good):
-        super().__init__(message)
-        self.info = info
-        self.last_good = last_good
-
-
-ADVICE = {
-    "escape": "reduce solver.dt (or raise solver.dt_divisor) or raise contact.wall.stiffness",
-    "nan": "reduce solver.dt (or raise solver.dt_divisor); check particles.initial for overlapping spheres",
-    "overlap": "raise contact.*.stiffness, or reduce feed.rate / feed.drop_height_m, or reduce solver.dt",
-    "speed": "reduce solver.dt (or raise solver.dt_divisor); check particles.initial for overlapping spheres",
-}
 
 
 _LAWS = {}
@@ -111,27 +69,13 @@ class Simulator:
         self.particle_steps = 0
         self.rebuilds = 0
         self.max_overlap_ratio = 0.0
-        self.kernel_time = 0.0
         self.pid_radius = []
         self.pid_cls = []
         self.pid_t0 = []      # time each particle entered [s]
         self.residence = []   # time in the machine of each particle that left [s]
         self.series = []
         self.faults = []
-        self.max_threads = numba.config.NUMBA_NUM_THREADS
-        # on several threads: evaluate each pair once (True) or from both sides (False, no pair buffers);
-        # the same bits either way, bench.throughput --pairs measures both
-        self.halved_pairs = True
-        # drop particles that left from the working arrays after each chunk (bench.skips turns it off)
-        self.compact_left = True
-        self.team_threads = TEAM_THREADS
-        self.team_min_particles = TEAM_MIN_PARTICLES
-        self._team = None
-        self._team_cells = 0     # cell-grid capacity of the team's rebuilds, grown as needed
-        self._nb_width = 8       # neighbour-list row width, grown by the build as needed
-        self._stats = np.zeros(S_SIZE)
-        self._ev_n = np.zeros(1, dtype=np.int64)
-        self._alloc_events(4096)
+        self.engine = Engine()
         init = np.asarray(scene["particles.initial"], dtype=np.float64).reshape(-1, 7)
         self.package = (package_radii(np.asarray(scene["particles.radii_mm"]) / 1000.0, scene["particles.counts"],
                                       self.rng) if scene["feed.mode"] != "none" else np.zeros(0))
@@ -140,8 +84,8 @@ class Simulator:
             raise SceneError("the scene has no particles: feed.mode = none and particles.initial = []")
         self.r_min = float(all_r.min())
         self.r_max = float(all_r.max())
-        self.prm = np.zeros(P_SIZE)
-        self.geo = self.geometry.table()
+        self.solver = None
+        self._set_vessel()
         self._stiffness_hold = None   # (until [s], particle, wall stiffness [N/m]) kept through a ramp
         self._apply_contact_and_solver(scene)
         check_feed_reaches_inlet(scene, self.r_max)
@@ -162,12 +106,24 @@ class Simulator:
         self.report()
 
     # ------------------------------------------------------------------ set-up
-    def _alloc_events(self, cap):
-        self._ev_kind = np.zeros(cap, dtype=np.int64)
-        self._ev_pid = np.zeros(cap, dtype=np.int64)
-        self._ev_lev = np.zeros(cap, dtype=np.int64)
-        self._ev_t = np.zeros(cap)
-        self._ev_pos = np.zeros((cap, 3))
+    def _set_vessel(self):
+        """The Vessel bundle of the current geometry (and ``geo``, its per-level table)."""
+        g, sc = self.geometry, self.scene
+        self.geo = g.table()
+        box = (0.5 * g.box[0], 0.5 * g.box[1], g.box[2]) if g.shape == "box" else (0.0, 0.0, 0.0)
+        self.vessel = Vessel(SHAPE_BOX if g.shape == "box" else SHAPE_CYLINDER, int(g.levels), self.geo, float(g.H),
+                             float(g.z_top), float(g.inlet_radius), float(sc["geometry.inlet_tube_height_m"]),
+                             float(g.outlet_height), int(g.outlets), float(g.outlet_half_width),
+                             sc["mesh.model"] == "geometric", box)
+
+    @property
+    def kernel_time(self):
+        """Wall time spent in kernel calls [s]."""
+        return self.engine.kernel_time
+
+    @property
+    def integrator(self):
+        return self.solver.integrator
 
     def _feed_rate(self, scene):
         if not scene["feed.rate_from_nozzle"]:
@@ -219,47 +175,25 @@ class Simulator:
         return dt, tc
 
     def _apply_contact_and_solver(self, scene):
+        """The Contact and Solver bundles of ``scene`` (the step, the stiffness, the damping laws)."""
         dt, tc = self._time_step(scene)
-        p = self.prm
-        old_dt = p[P_DT]
-        p[P_DT] = dt
-        p[P_G] = scene["solver.gravity"]
-        p[P_KP], p[P_KW] = self.stiffness(scene)
-        p[P_MUP] = scene["contact.particle.friction"]
-        p[P_MUW] = scene["contact.wall.friction"]
+        old_dt = self.solver.dt if self.solver is not None else 0.0
+        integrator = POSITION_VERLET if scene["solver.integrator"] == "position_verlet" else VELOCITY_VERLET
         exact = scene["contact.exact_restitution"]
-        integrator = (INTEGRATOR_PV if scene["solver.integrator"] == "position_verlet" else INTEGRATOR_VV)
-        for base, base1, key in ((P_ZP, P_ZP1, "contact.particle.restitution"), (P_ZW, P_ZW1, "contact.wall.restitution")):
-            law = _damping_law(scene[key], integrator, scene["contact.limit_force"], exact)
-            p[base] = law[0]
-            p[base1:base1 + 4] = law[1:]
-        p[P_HEDGE] = dt if exact else 0.0
-        p[P_VREG] = scene["contact.slip_speed"]
-        p[P_LIMIT] = 1.0 if scene["contact.limit_force"] else 0.0
-        p[P_SKIN] = scene["solver.skin_ratio"] * self.r_min
-        g = self.geometry
-        p[P_H] = g.H
-        p[P_ZTOP] = g.z_top
-        p[P_INLET] = g.inlet_radius
-        p[P_TUBE] = scene["geometry.inlet_tube_height_m"]
-        p[P_OUTH] = g.outlet_height
-        p[P_OUTN] = g.outlets
-        p[P_OUTHALF] = g.outlet_half_width
-        p[P_GEOM] = 1.0 if scene["mesh.model"] == "geometric" else 0.0
-        p[P_ROT] = 1.0 if (p[P_MUP] > 0.0 or p[P_MUW] > 0.0) else 0.0
-        p[P_RMAX] = self.r_max
-        p[P_LEVELS] = g.levels
-        p[P_SHAPE] = SHAPE_BOX if g.shape == "box" else SHAPE_CYLINDER
-        if g.shape == "box":
-            p[P_BOX_HX] = 0.5 * g.box[0]
-            p[P_BOX_HY] = 0.5 * g.box[1]
-            p[P_BOX_H] = g.box[2]
+        h_edge = dt if exact else 0.0
+        laws = [_damping_law(scene[f"contact.{who}.restitution"], integrator, scene["contact.limit_force"], exact)
+                + (h_edge,) for who in ("particle", "wall")]
+        kp, kw = self.stiffness(scene)
+        mup, muw = scene["contact.particle.friction"], scene["contact.wall.friction"]
+        self.contact = Contact(float(kp), laws[0], float(mup), float(kw), laws[1], float(muw),
+                               float(scene["contact.slip_speed"]), bool(scene["contact.limit_force"]),
+                               bool(mup > 0.0 or muw > 0.0))
+        self.solver = Solver(float(dt), float(scene["solver.gravity"]), float(scene["solver.skin_ratio"] * self.r_min),
+                             float(self.r_max), integrator)
         self.dt = dt
         self.t_contact = tc
-        self.integrator = (INTEGRATOR_POSITION_VERLET if scene["solver.integrator"] == "position_verlet"
-                           else INTEGRATOR_VELOCITY_VERLET)
         if old_dt and old_dt != dt:
-            self.state.reset_prev(dt, p[P_G])
+            self.state.reset_prev(dt, self.solver.g)
 
     def _new_pids(self, radii):
         radii = np.asarray(radii, dtype=np.float64).reshape(-1)
@@ -279,7 +213,7 @@ class Simulator:
         ql = (init[:, :3] - r) @ A.T
         pid, cls = self._new_pids(init[:, 6])
         self.state.append(init[:, :3], init[:, 3:6], init[:, 6], self.scene["particles.density"],
-                          self._level_of(ql[:, 2]), cls, pid, self.dt, self.prm[P_G])
+                          self._level_of(ql[:, 2]), cls, pid, self.dt, self.solver.g)
 
     def _add_batch(self):
         g = self.geometry
@@ -291,7 +225,7 @@ class Simulator:
         qg = r + ql @ A          # A^T q_l, row-wise
         vg = rd + ql @ Ad        # d/dt (A^T) q_l: at rest relative to the vessel
         pid, cls = self._new_pids(self.package)
-        self.state.append(qg, vg, self.package, self.scene["particles.density"], g.levels - 1, cls, pid, self.dt, self.prm[P_G])
+        self.state.append(qg, vg, self.package, self.scene["particles.density"], g.levels - 1, cls, pid, self.dt, self.solver.g)
 
     # ------------------------------------------------------------------ counts
     @property
@@ -359,7 +293,7 @@ class Simulator:
             v = np.array([n[1] for n in new])
             r = np.array([n[2] for n in new])
             pid, cls = self._new_pids(r)
-            s.append(p, v, r, self.scene["particles.density"], self.geometry.levels - 1, cls, pid, self.dt, self.prm[P_G])
+            s.append(p, v, r, self.scene["particles.density"], self.geometry.levels - 1, cls, pid, self.dt, self.solver.g)
         self._next_feed_try = self.t + FEED_RETRY_S if f.due(self.t + 1e-12) > f.fed else 0.0
 
     def _next_stop(self, t_end):
@@ -372,12 +306,13 @@ class Simulator:
         return min(stops)
 
     def _drain_events(self):
-        n = int(self._ev_n[0])
+        ev = self.engine.events
+        n = int(ev.n[0])
         for k in range(n):
-            kind = int(self._ev_kind[k])
-            pid = int(self._ev_pid[k])
-            lev = int(self._ev_lev[k]) + 1
-            t = float(self._ev_t[k])
+            kind = int(ev.kind[k])
+            pid = int(ev.pid[k])
+            lev = int(ev.lev[k]) + 1
+            t = float(ev.t[k])
             if kind == EV_EXIT:
                 self.counter.record_exit(t, lev, self.pid_cls[pid])
                 self.residence.append(t - self.pid_t0[pid])
@@ -385,173 +320,52 @@ class Simulator:
                 self.counter.record_cross(t, lev + 1)
             else:
                 self.counter.record_lost(dict(pid=pid, t=t, level=lev, reason=LOST_REASONS.get(kind, "unknown"),
-                                              position_vessel=self._ev_pos[k].tolist(),
+                                              position_vessel=ev.pos[k].tolist(),
                                               radius=self.pid_radius[pid]))
-        self._ev_n[0] = 0
+        ev.n[0] = 0
         return n
 
     def step_chunk(self, nsteps):
         """Run the kernel for up to nsteps steps from the current time; returns the steps done.
 
-        Raises SimulationFault (with the state rolled back to before this chunk) on a numerical fault:
-        a particle leaving the vessel other than through an outlet, NaN/inf, an overlap beyond
-        FAULT_OVERLAP_RATIO of a radius, or a speed beyond :meth:`speed_limit`.
+        Raises SimulationFault (with the state rolled back to before this chunk) on a numerical fault
+        (tsm_sim.faults): a particle leaving the vessel other than through an outlet, NaN/inf, an overlap
+        beyond FAULT_OVERLAP_RATIO of a radius, or a speed beyond :meth:`speed_limit`.
         """
         if len(self.state) == 0:
             self.t += nsteps * self.dt
             self.steps += nsteps
             return nsteps
-        good = self._save()
-        done = self._run_kernel(nsteps)
-        fault = self._fault_in_chunk()
+        good = faults.save(self)
+        done = self._run_kernel(nsteps, good)
+        fault = faults.find(self)
         if fault is not None:
-            self._restore(good)
-            self._raise_fault(fault, done, good)
+            faults.restore(self, good)
+            faults.raise_fault(self, fault, done, good)
         self.t += done * self.dt
         self.steps += done
         self.particle_steps += done * len(self.state)
-        self.max_overlap_ratio = max(self.max_overlap_ratio, float(self._stats[S_MAX_OVERLAP]))
-        if self._drain_events() and self.compact_left:
+        self.max_overlap_ratio = max(self.max_overlap_ratio, float(self.engine.counters[0]["max_overlap"]))
+        if self._drain_events():
             self.state.compact()
         return done
 
-    def _run_kernel(self, nsteps):
-        """One run_chunk call from self.t (time and counters not advanced); returns the steps done."""
-        s = self.state
-        n = len(s)
-        if len(self._ev_t) < 2 * n + 64:
-            self._alloc_events(4 * n + 64)
-        mach = self.motion.packed()
-        threads = 1 if n < PARALLEL_MIN_PARTICLES else self.max_threads
-        if numba.get_num_threads() != threads:
-            numba.set_num_threads(threads)
-        t0 = time.perf_counter()
-        if self.team_threads > 1 and n >= max(2 * self.team_threads, self.team_min_particles):
-            self._run_team(nsteps, mach)
-        else:
-            self._nb_width = run_chunk(nsteps, self.t, self.integrator, s.pos, s.vel, s.omg, s.frc, s.trq, s.prev,
-                                       s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach, self.geo, self.prm,
-                                       self._ev_kind, self._ev_pid, self._ev_lev, self._ev_t, self._ev_pos,
-                                       self._ev_n, self._stats, self._nb_width, threads == 1, self.halved_pairs)
-        self.kernel_time += time.perf_counter() - t0
-        self.rebuilds += int(self._stats[S_REBUILDS])
-        return int(self._stats[S_STEPS])
+    def _run_kernel(self, nsteps, good=None):
+        """One engine call from self.t (time and counters not advanced); returns the steps done."""
+        good = good or faults.save(self)
+        c = self.engine.run(self.state, nsteps, self.t, self.motion.packed(), self.vessel, self.contact,
+                            self.solver, lambda: faults.restore(self, good))
+        self.rebuilds += int(c["rebuilds"])
+        return int(c["steps"])
 
-    def _run_team(self, nsteps, mach):
-        """run_chunk on the thread team; a rebuild that outgrows the list width or the cell grid repeats the
-        call with more room."""
-        from .team import Team, run_chunk_team
-        if self._team is None or self._team.nthreads != self.team_threads:
-            self._team = Team(self.team_threads)
-        snap = self._save()
-        while True:
-            s = self.state
-            width, cells, ok = run_chunk_team(self._team, nsteps, self.t, self.integrator, s.pos, s.vel, s.omg,
-                                              s.frc, s.trq, s.prev, s.rad, s.mass, s.inv_i, s.lev, s.st, s.pid, mach,
-                                              self.geo, self.prm, self._ev_kind, self._ev_pid, self._ev_lev,
-                                              self._ev_t, self._ev_pos, self._ev_n, self._stats, self._nb_width,
-                                              self._team_cells)
-            self._nb_width = width
-            self._team_cells = cells
-            if ok:
-                return
-            self._restore(snap)
-
-    # ------------------------------------------------------------------ faults
+    # ------------------------------------------------------------------ faults (tsm_sim.faults)
     def speed_limit(self):
-        """Fastest plausible particle speed [m/s] x FAULT_SPEED_FACTOR: free fall from the nozzle through
-        the whole machine, plus the fastest wall (rotation at the largest radius, the eccentric orbit)."""
-        g = self.geometry
-        sc = self.scene
-        fall = math.sqrt(2.0 * sc["solver.gravity"] * (g.z_top + sc["geometry.inlet_tube_height_m"]
-                                                        + sc["feed.nozzle_gap_m"] + sc["feed.drop_height_m"]
-                                                        + abs(float(g.z[0]))))
-        omega = abs(self.motion.values(self.t)["omega"])
-        wall = omega * (float(np.max(g.radius)) + 2.0 * sc["machine.eccentricity_m"]
-                        + sc["machine.plate_u_m"] + sc["machine.plate_e_m"])
-        return FAULT_SPEED_FACTOR * (fall + wall + 1.0)
-
-    def _save(self):
-        from dataclasses import fields
-        s = self.state
-        return dict(t=self.t, arrays={f.name: getattr(s, f.name).copy() for f in fields(s)})
-
-    def _restore(self, good):
-        for name, arr in good["arrays"].items():
-            setattr(self.state, name, arr.copy())
-        self.t = good["t"]
-        self._ev_n[0] = 0   # the failed stretch's events (exits, crossings) never happened
-
-    def _fault_in_chunk(self):
-        """The first fault of the last kernel call as (kind, source, index, value), or None.
-
-        source "event": index into the kernel's event buffer (escape, NaN seen by the kernel);
-        source "particle": index into the working arrays (NaN velocity, overlap, speed).
-        """
-        for k in range(int(self._ev_n[0])):
-            kind = int(self._ev_kind[k])
-            if kind not in (EV_EXIT, EV_CROSS):
-                return ("nan" if kind == EV_LOST_NAN else "escape", "event", k, None)
-        s = self.state
-        v2 = np.einsum("ij,ij->i", s.vel, s.vel)
-        if not np.all(np.isfinite(v2)):
-            return ("nan", "particle", int(np.nonzero(~np.isfinite(v2))[0][0]), None)
-        if float(self._stats[S_MAX_OVERLAP]) > FAULT_OVERLAP_RATIO:
-            return ("overlap", "particle", int(self._stats[S_MAX_OVERLAP_AT]), float(self._stats[S_MAX_OVERLAP]))
-        vmax = self.speed_limit()
-        i = int(np.argmax(v2))
-        if v2[i] > vmax * vmax:
-            return ("speed", "particle", i, math.sqrt(v2[i]))
-        return None
-
-    def _locate(self, fault, done):
-        """Replay the failed stretch one step at a time from the restored state, to the first step
-        showing a fault; returns its description (see :meth:`_describe`). The state is restored after."""
-        good = self._save()
-        try:
-            for _ in range(max(done, 1)):
-                self._run_kernel(1)
-                self.t += self.dt
-                f = self._fault_in_chunk()
-                if f is not None:
-                    return self._describe(f)
-            return self._describe(fault)
-        finally:
-            self._restore(good)
-
-    def _describe(self, f):
-        """(kind, pid, t [s], level, position [m], frame, detail) of a fault found after a kernel call."""
-        kind, source, k, val = f
-        if source == "event":
-            return (kind, int(self._ev_pid[k]), float(self._ev_t[k]), int(self._ev_lev[k]) + 1,
-                    self._ev_pos[k].tolist(), "vessel frame", LOST_REASONS.get(int(self._ev_kind[k]), "escaped"))
-        s = self.state
-        i = min(k, len(s) - 1)
-        detail = {"nan": "has a NaN/inf velocity",
-                  "overlap": f"overlaps by {val or 0:.0%} of its radius (limit {FAULT_OVERLAP_RATIO:.0%})",
-                  "speed": f"moves at {val or 0:.3g} m/s, above the {self.speed_limit():.3g} m/s that gravity "
-                           f"and the machine can give"}[kind]
-        return kind, int(s.pid[i]), self.t, int(s.lev[i]) + 1, s.pos[i].tolist(), "inertial frame", detail
-
-    def _raise_fault(self, fault, done, good):
-        """Describe the fault (located to its step when the chunk was longer than one) and raise it."""
-        kind, pid, t, lev, where, frame, detail = self._locate(fault, done)
-        self._ev_n[0] = 0
-        info = dict(kind=kind, pid=pid, t=t, position=[float(v) for v in where], frame=frame, level=lev,
-                    radius=float(self.pid_radius[pid]), detail=detail, advice=ADVICE[kind],
-                    t_last_good=float(good["t"]))
-        msg = (f"numerical fault at t = {t:.5f} s: particle {pid} (r = {info['radius'] * 1e3:g} mm, level {lev}) "
-               f"{detail}, at {np.round(where, 4).tolist()} m ({frame}); {ADVICE[kind]}. The run stopped at the "
-               f"last good state, t = {good['t']:.5f} s")
-        self.faults.append(info)
-        raise SimulationFault(msg, info, self.last_good_state())
+        """Fastest plausible particle speed [m/s] (tsm_sim.faults.speed_limit)."""
+        return faults.speed_limit(self)
 
     def last_good_state(self):
-        """The current state (after a fault: the restored last good state) as arrays by particle."""
-        s = self.state
-        return dict(t=self.t, pid=s.pid.copy(), position=s.pos.copy(), velocity=s.vel.copy(),
-                    angular_velocity=s.omg.copy(), radius=s.rad.copy(), level=s.lev + 1,
-                    target_level=s.cls.copy(), state=s.st.copy(), fed=self.fed, left=self.counter.left)
+        """The current state as arrays by particle (tsm_sim.faults.last_good_state)."""
+        return faults.last_good_state(self)
 
     def advance(self, duration, on_report=None):
         """Advance by ``duration`` simulated seconds; ``on_report(row)`` is called at every report."""
@@ -589,44 +403,35 @@ class Simulator:
     def set_param(self, key, value):
         """Validate and apply a live parameter change at the current time; returns the new Scene.
 
-        Raises SceneError (nothing changed) as :meth:`check_changes` does.
+        Every key takes effect through the contact and solver bundles, rebuilt from the new scene; the keys
+        of :data:`LIVE` also act on a part of the simulator, by its entry. Raises SceneError (nothing
+        changed) as :meth:`check_changes` does.
         """
         new = self.check_changes({key: value})
-        if key == "feed.rate" or key.startswith("feed.nozzle_radius") or key == "feed.rate_from_nozzle":
-            if self.feeder:
-                self.feeder.set_rate(self._feed_rate(new), self.t)
+        old_k = (self.contact.kp, self.contact.kw)
         self.scene = new
-        v = new[key]
-        m = self.motion
-        if key.startswith("machine."):
+        act = LIVE.get(key)
+        if act is not None:
+            act(self, new[key])
+        if key.startswith("machine.") and self.motion.ramps_end() > self.t:
             # the stiffness of the setting before the change holds until its ramps have ended
             held = self._stiffness_hold[1:] if self._stiffness_hold is not None else (0.0, 0.0)
-            kp, kw = max(self.prm[P_KP], held[0]), max(self.prm[P_KW], held[1])
-        if key == "machine.speed_rpm":
-            m.set_speed_rpm(v, self.t)
-        elif key == "machine.alpha_deg":
-            m.set_alpha_deg(v, self.t)
-        elif key == "machine.beta_deg":
-            m.set_beta_deg(v, self.t)
-        elif key == "machine.eccentricity_m":
-            m.set_eccentricity_m(v, self.t)
-        elif key == "machine.ramp_time_s":
-            m.set_ramp_time_s(v)
-        elif key == "machine.speed_ramp_time_s":
-            m.set_speed_ramp_time_s(v)
-        elif key == "mesh.clearance_ratio" or key == "mesh.model":
-            self.geometry = Geometry.from_scene(new)
-            self.geo = self.geometry.table()
-        elif key == "feed.drop_height_m" and self.feeder:
-            self.feeder.speed = math.sqrt(2 * new["solver.gravity"] * v)
-        elif key == "feed.nozzle_gap_m" and self.feeder:
-            self.feeder.nozzle_z = self.geometry.z_top + v
-        elif key == "feed.nozzle_radius_mm" and self.feeder:
-            self.feeder.nozzle_radius = v / 1000.0
-        if key.startswith("machine.") and m.ramps_end() > self.t:
-            self._stiffness_hold = (m.ramps_end(), kp, kw)
+            self._stiffness_hold = (self.motion.ramps_end(), max(old_k[0], held[0]), max(old_k[1], held[1]))
         self._apply_contact_and_solver(new)
         return new
+
+    def _set_feed_rate(self, _value):
+        if self.feeder:
+            self.feeder.set_rate(self._feed_rate(self.scene), self.t)
+
+    def _set_feeder(self, **attrs):
+        if self.feeder:
+            for name, v in attrs.items():
+                setattr(self.feeder, name, v)
+
+    def _set_mesh(self, _value):
+        self.geometry = Geometry.from_scene(self.scene)
+        self._set_vessel()
 
     def _release_stiffness_hold(self):
         """Once the ramps of a live change have ended, the stiffness follows the new setting alone."""
@@ -669,12 +474,31 @@ class Simulator:
                     particle_steps=self.particle_steps,
                     particle_steps_per_s=self.particle_steps / wall if wall > 0 else 0.0,
                     mean_residence_time=float(np.mean(self.residence)) if self.residence else None,
-                    dt=self.dt, contact_time=self.t_contact, stiffness=dict(particle=float(self.prm[P_KP]),
-                                                                            wall=float(self.prm[P_KW])),
+                    dt=self.dt, contact_time=self.t_contact, stiffness=dict(particle=self.contact.kp,
+                                                                            wall=self.contact.kw),
                     neighbour_builds=self.rebuilds,
                     max_overlap_ratio=self.max_overlap_ratio, seed=self.scene["solver.seed"],
                     faults=self.faults,
                     parameters=self.scene.as_flat_dict(), series=self.series)
+
+
+# Live changes that act on a part of the simulator besides the contact and solver bundles: key -> action
+# (simulator, new value). Machine changes start ramps at the current time (tsm_sim.kinematics).
+LIVE = {
+    "machine.speed_rpm": lambda sim, v: sim.motion.set_speed_rpm(v, sim.t),
+    "machine.alpha_deg": lambda sim, v: sim.motion.set_alpha_deg(v, sim.t),
+    "machine.beta_deg": lambda sim, v: sim.motion.set_beta_deg(v, sim.t),
+    "machine.eccentricity_m": lambda sim, v: sim.motion.set_eccentricity_m(v, sim.t),
+    "machine.ramp_time_s": lambda sim, v: sim.motion.set_ramp_time_s(v),
+    "machine.speed_ramp_time_s": lambda sim, v: sim.motion.set_speed_ramp_time_s(v),
+    "mesh.clearance_ratio": Simulator._set_mesh,
+    "mesh.model": Simulator._set_mesh,
+    "feed.rate": Simulator._set_feed_rate,
+    "feed.rate_from_nozzle": Simulator._set_feed_rate,
+    "feed.nozzle_radius_mm": lambda sim, v: (sim._set_feed_rate(v), sim._set_feeder(nozzle_radius=v / 1000.0)),
+    "feed.drop_height_m": lambda sim, v: sim._set_feeder(speed=math.sqrt(2 * sim.scene["solver.gravity"] * v)),
+    "feed.nozzle_gap_m": lambda sim, v: sim._set_feeder(nozzle_z=sim.geometry.z_top + v),
+}
 
 
 def inlet_excursion(scene, samples=72):

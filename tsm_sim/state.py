@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from .bundles import Particles
 from .geometry import ST_LEFT, ST_NORMAL
 
 
@@ -18,7 +19,8 @@ class ParticleState:
         pos (N, 3) [m]; vel (N, 3) [m/s]; omg (N, 3) angular velocity [rad/s];
         frc (N, 3) [N] and trq (N, 3) [N m] at the current positions (velocity Verlet);
         prev (N, 3) [m]: position one step earlier (position Verlet);
-        rad (N,) [m]; mass (N,) [kg]; inv_i (N,) 1/I with I = 2/5 m r^2 [1/(kg m^2)];
+        rad (N,) [m]; mass (N,) [kg]; imass (N,) 1/mass [1/kg]; inv_i (N,) 1/I with I = 2/5 m r^2
+        [1/(kg m^2)];
         lev (N,) level index, 0-based; st (N,) state (tsm_sim.geometry.ST_*); pid (N,) particle id;
         cls (N,) target level, 1-based (size class).
     """
@@ -30,6 +32,7 @@ class ParticleState:
     prev: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
     mass: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    imass: np.ndarray = field(default_factory=lambda: np.zeros(0))
     inv_i: np.ndarray = field(default_factory=lambda: np.zeros(0))
     lev: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     st: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
@@ -38,6 +41,11 @@ class ParticleState:
 
     def __len__(self):
         return len(self.rad)
+
+    def particles(self):
+        """The kernels' Particles bundle over these arrays (the same arrays: the kernels change them)."""
+        return Particles(self.pos, self.vel, self.omg, self.frc, self.trq, self.prev, self.rad, self.mass,
+                         self.imass, self.inv_i, self.lev, self.st, self.pid, self.cls)
 
     def append(self, pos, vel, rad, density, level, cls, pid, dt, gravity):
         """Add particles at rest in spin. pos, vel (k, 3); rad (k,) [m]; density [kg/m^3];
@@ -49,7 +57,8 @@ class ParticleState:
         mass = density * 4.0 / 3.0 * np.pi * rad ** 3
         k = len(rad)
         new = dict(pos=pos, vel=vel, omg=np.zeros((k, 3)), frc=np.zeros((k, 3)), trq=np.zeros((k, 3)),
-                   prev=self._history(pos, vel, dt, gravity), rad=rad, mass=mass, inv_i=1.0 / (0.4 * mass * rad ** 2),
+                   prev=self._history(pos, vel, dt, gravity), rad=rad, mass=mass, imass=1.0 / mass,
+                   inv_i=1.0 / (0.4 * mass * rad ** 2),
                    lev=np.broadcast_to(np.asarray(level, dtype=np.int64), (k,)).copy(),
                    st=np.full(k, ST_NORMAL, dtype=np.int64),
                    pid=np.asarray(pid, dtype=np.int64).reshape(-1),

@@ -373,19 +373,14 @@ _WORKER = {"ready": False}
 
 
 def _prepare_worker() -> float:
-    """Once per worker process: one numba thread and the kernels compiled (or loaded from the cache).
+    """Once per worker process: the kernels compiled (or loaded from the cache). Points run side by side,
+    one per core, each on one thread (the engine's default).
 
     Returns:
         the warm-up time [s] (0 after the first call in this process).
     """
     if _WORKER["ready"]:
         return 0.0
-    os.environ["NUMBA_NUM_THREADS"] = "1"
-    import numba
-    # Points run side by side, one per core: threads inside a point would only compete with them.
-    # The Simulator takes numba.config.NUMBA_NUM_THREADS as its thread ceiling.
-    numba.config.NUMBA_NUM_THREADS = 1
-    numba.set_num_threads(1)
     from .simulator import warm_up
     jit = warm_up()
     _WORKER["ready"] = True

@@ -1,0 +1,82 @@
+"""Cold and warm start: compiling the kernels on an empty numba cache, loading them from a warm one.
+
+    python -m bench.cold_start [--repeats N] [--json PATH] [--png PATH]
+
+Each measurement is a fresh Python process (as a new clone's first ``tsm-sim`` or node start is):
+* cold: an empty numba cache (NUMBA_CACHE_DIR a new folder): the process imports the simulator and
+  runs warm_up (every kernel of the one-thread engine compiled, a two-particle scene stepped) and, in a
+  second cold process, the thread team too (a team of two stepping the paper scene);
+* warm: the same process start with that cache now filled: the kernels are only loaded;
+* warm scene: the warm start plus a Simulator of the default scene built and stepped twice, what the node
+  does before it publishes (tsm_sim.simulator.warm_up(scene)).
+Times are wall-clock from the process start (interpreter and imports included). The targets: a cold
+compile in at most 30 s, a warm node ready in at most 1 s. Writes bench/results/cold_start.json and .png.
+"""
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ENGINE = ("import time; t0 = time.perf_counter(); from tsm_sim.simulator import warm_up; warm_up(); "
+          "print(time.perf_counter() - t0)")
+TEAM = ("import time; t0 = time.perf_counter(); from tsm_sim.scene import Scene; "
+        "from tsm_sim.simulator import Simulator; s = Simulator(Scene.defaults().with_changes("
+        "{'feed.mode': 'batch'})); s.engine.threads = 2; s.step_chunk(2); print(time.perf_counter() - t0)")
+SCENE = ("import time; t0 = time.perf_counter(); from tsm_sim.scene import Scene; "
+         "from tsm_sim.simulator import warm_up; warm_up(Scene.defaults()); print(time.perf_counter() - t0)")
+
+
+def timed(code, cache):
+    """Wall time [s] of a fresh interpreter running ``code`` with NUMBA_CACHE_DIR = cache, and the
+    time the code itself reports (imports and kernels, the interpreter's start excluded)."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True,
+                         cwd=str(ROOT)).stdout.strip().splitlines()[-1]
+    return time.perf_counter() - t0, float(out)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m bench.cold_start", description=__doc__.splitlines()[0])
+    p.add_argument("--repeats", type=int, default=3, help="warm starts measured (median)")
+    p.add_argument("--json", default=str(ROOT / "bench" / "results" / "cold_start.json"))
+    p.add_argument("--png", default=None)
+    a = p.parse_args(argv)
+    rows = {}
+    with tempfile.TemporaryDirectory() as cache:
+        rows["cold_engine"] = timed(ENGINE, cache)
+        rows["cold_team"] = timed(TEAM, cache)
+        warm = [timed(ENGINE, cache) for _ in range(a.repeats)]
+        scene = [timed(SCENE, cache) for _ in range(a.repeats)]
+    rows["warm_engine"] = tuple(statistics.median(v) for v in zip(*warm))
+    rows["warm_scene"] = tuple(statistics.median(v) for v in zip(*scene))
+    out = dict(benchmark="cold_start", load=os.getloadavg()[0], cpus=os.cpu_count(),
+               rows={k: dict(process_s=v[0], code_s=v[1]) for k, v in rows.items()},
+               targets=dict(cold_compile_s=30.0, warm_node_ready_s=1.0))
+    for k, v in rows.items():
+        print(f"{k:12s} {v[0]:7.2f} s from the process start ({v[1]:.2f} s in imports and kernels)")
+    Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.json).write_text(json.dumps(out, indent=1))
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.5, 3.6), constrained_layout=True)
+    names = list(rows)
+    ax.barh(names, [rows[k][0] for k in names], color=["C3", "C3", "C0", "C0"])
+    ax.axvline(30.0, color="C3", ls=":", label="cold target 30 s")
+    ax.axvline(1.0, color="C0", ls=":", label="warm target 1 s")
+    ax.set(xscale="log", xlabel="wall time from the process start [s]", title="kernel compile and cache load")
+    ax.legend(fontsize=8)
+    png = a.png or str(Path(a.json).with_suffix(".png"))
+    fig.savefig(png, dpi=110)
+    print(f"wrote {a.json} and {png}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,86 @@
+"""The engine: runs the compiled time loop for a simulator, on one thread or on the thread team.
+
+It owns what the kernels need between calls: the event log, the counters, the capacity of the half list
+and of the cell grid, and the team. A call whose build needs more room than it was given stops mid-step;
+the engine then has the caller restore its state and repeats the call with more room (:meth:`Engine.run`).
+"""
+import os
+import time
+
+import numpy as np
+
+from .bundles import Events, new_counters, new_work
+from .integrate import run_chunk
+
+# Threads of the team (tsm_sim.team: OS threads that stay in compiled code for a whole kernel call);
+# 1 = the one-thread loop. Same bits either way.
+TEAM_THREADS = int(os.environ.get("TSM_TEAM_THREADS", 1))
+# Fewer working particles than this run on one thread even with a team: a step's share per thread must
+# outweigh its barriers (about 1 us each on free cores).
+TEAM_MIN_PARTICLES = int(os.environ.get("TSM_TEAM_MIN_PARTICLES", 1000))
+
+
+def new_events(cap):
+    return Events(np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros(cap),
+                  np.zeros((cap, 3)), np.zeros(1, np.int64))
+
+
+class Engine:
+    """Runs kernel calls for one simulator.
+
+    Args:
+        threads: team size (1: the one-thread loop); team_min_particles: fewer rows than this run on one
+            thread.
+    Attributes:
+        events: the event log (tsm_sim.bundles.Events) of the last call, drained by the caller;
+        counters: the COUNTERS record of the last call; kernel_time: wall time in kernel calls [s].
+    """
+
+    def __init__(self, threads=TEAM_THREADS, team_min_particles=TEAM_MIN_PARTICLES):
+        self.threads = int(threads)
+        self.team_min_particles = int(team_min_particles)
+        self.width = 16
+        self.cells = 64
+        self.events = new_events(4096)
+        self.counters = new_counters()
+        self.kernel_time = 0.0
+        self._team = None
+
+    def _ensure_events(self, n):
+        if len(self.events.t) < 2 * n + 64:
+            self.events = new_events(4 * n + 64)
+
+    def uses_team(self, n):
+        return self.threads > 1 and n >= max(2 * self.threads, self.team_min_particles)
+
+    def run(self, state, nsteps, t0, mach, vessel, contact, solver, restore):
+        """Advance ``state`` (tsm_sim.state.ParticleState) by up to nsteps steps from t0; returns the counters.
+
+        restore: called to put the state back as it was before the call when a build needs more room
+        than the call had (the call is then repeated with the room it needed).
+        """
+        n = len(state)
+        self._ensure_events(n)
+        t_start = time.perf_counter()
+        while True:
+            p = state.particles()
+            w = new_work(n, self.width, self.cells)
+            if self.uses_team(n):
+                from .team import Team, run_chunk_team
+                if self._team is None or self._team.nthreads != self.threads:
+                    self._team = Team(self.threads)
+                run_chunk_team(self._team, nsteps, t0, p, mach, vessel, contact, solver, self.events,
+                               self.counters, w)
+            else:
+                run_chunk(nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w)
+            c = self.counters[0]
+            if c["need_width"] == 0 and c["need_cells"] == 0:
+                break
+            if c["need_width"]:
+                self.width = max(2 * self.width, int(c["need_width"]) + 8)
+            if c["need_cells"]:
+                self.cells = max(2 * self.cells, 2 * int(c["need_cells"]))
+            self.events.n[0] = 0
+            restore()
+        self.kernel_time += time.perf_counter() - t_start
+        return self.counters[0]
