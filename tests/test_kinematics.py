@@ -18,7 +18,6 @@ if str(_REPO) not in sys.path:
 
 from tsm_sim import kinematics as km  # noqa: E402
 from tsm_sim.kinematics import (  # noqa: E402
-    MACH_SIZE,
     MOTIONS,
     MachineMotion,
     frame_at,
@@ -273,22 +272,19 @@ def test_ramp():
 # ---------------------------------------------------------------------------
 # Packed layout
 # ---------------------------------------------------------------------------
-def test_packed_layout():
-    names = ["MACH_PHI0", "MACH_OMEGA", "MACH_T0", "MACH_U", "MACH_E", "MACH_OMEGA1", "MACH_OMEGA_T", "MACH_SPIN"]
-    for q in ("ALPHA", "BETA", "EPS"):
-        names += [f"MACH_{q}_{f}" for f in ("V0", "V1", "T0", "T")]
-    idx = [getattr(km, n) for n in names]
-    assert all(isinstance(i, int) for i in idx)
-    assert sorted(idx) == list(range(MACH_SIZE))
+def test_packed_motion():
     m = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, phase0_rad=0.2)
     pk = m.packed()
-    assert pk.dtype == np.float64 and pk.shape == (MACH_SIZE,)
-    assert pk[km.MACH_OMEGA] == pytest.approx(50.0 * RPM)
-    assert pk[km.MACH_PHI0] == pytest.approx(0.2)
-    assert pk[km.MACH_U] == 0.15 and pk[km.MACH_E] == 0.10
-    assert pk[km.MACH_ALPHA_V1] == pytest.approx(math.radians(1.0))
-    assert pk[km.MACH_BETA_V1] == pytest.approx(math.radians(0.65))
-    assert pk[km.MACH_EPS_V1] == 0.04
+    assert isinstance(pk, km.Motion) and isinstance(pk.alpha, km.Ramp)
+    assert pk.omega0 == pk.omega1 == pytest.approx(50.0 * RPM)
+    assert pk.phi0 == pytest.approx(0.2)
+    assert pk.u == 0.15 and pk.e == 0.10
+    assert pk.alpha.v1 == pytest.approx(math.radians(1.0))
+    assert pk.beta.v1 == pytest.approx(math.radians(0.65))
+    assert pk.eps.v1 == 0.04
+    m.set_alpha_deg(2.0, 1.0)
+    assert m.packed().alpha == km.Ramp(math.radians(1.0), math.radians(2.0), 1.0, 0.5)
+    assert pk.alpha.v1 == pytest.approx(math.radians(1.0))      # the earlier Motion is unchanged
 
 
 # ---------------------------------------------------------------------------
@@ -539,7 +535,7 @@ def test_quaternion_all_branches():
 def test_motion_choice():
     assert MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5).motion == "spinning"
     tu = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, motion="tumbling")
-    assert tu.motion == "tumbling" and tu.packed()[km.MACH_SPIN] == 0.0
+    assert tu.motion == "tumbling" and tu.packed().spin == 0.0
     with pytest.raises(ValueError, match="motion = 'wobbling' is not allowed: choose one of tumbling, spinning"):
         MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, motion="wobbling")
     # over a revolution the tumbling vessel's outlets keep their direction: x' stays within the tilt of x

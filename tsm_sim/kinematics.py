@@ -47,6 +47,7 @@ conversions (deg -> rad, rpm -> rad/s) happen only in the Python class
 """
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -59,66 +60,40 @@ __all__ = [
     "to_vessel",
     "vessel_point_velocity",
     "MachineMotion",
-    "MACH_PHI0",
-    "MACH_OMEGA",
-    "MACH_T0",
-    "MACH_U",
-    "MACH_E",
-    "MACH_ALPHA_V0",
-    "MACH_ALPHA_V1",
-    "MACH_ALPHA_T0",
-    "MACH_ALPHA_T",
-    "MACH_BETA_V0",
-    "MACH_BETA_V1",
-    "MACH_BETA_T0",
-    "MACH_BETA_T",
-    "MACH_EPS_V0",
-    "MACH_EPS_V1",
-    "MACH_EPS_T0",
-    "MACH_EPS_T",
-    "MACH_OMEGA1",
-    "MACH_OMEGA_T",
-    "MACH_SPIN",
-    "MACH_SIZE",
+    "Motion",
+    "Ramp",
 ]
 
 # ---------------------------------------------------------------------------
-# Packed machine-state layout (float64 array of length MACH_SIZE)
+# The machine state the kernels take
 # ---------------------------------------------------------------------------
-#: phase anchor phi(T0) [rad]
-MACH_PHI0 = 0
-#: rotation speed omega [rad/s]
-MACH_OMEGA = 1
-#: phase anchor time [s]; phi(t) = PHI0 + OMEGA * (t - T0)
-MACH_T0 = 2
-#: plate dimension u [m]
-MACH_U = 3
-#: plate dimension e [m]
-MACH_E = 4
-#: alpha ramp: start value [rad], end value [rad], start time [s], duration [s]
-MACH_ALPHA_V0 = 5
-MACH_ALPHA_V1 = 6
-MACH_ALPHA_T0 = 7
-MACH_ALPHA_T = 8
-#: beta ramp: start value [rad], end value [rad], start time [s], duration [s]
-MACH_BETA_V0 = 9
-MACH_BETA_V1 = 10
-MACH_BETA_T0 = 11
-MACH_BETA_T = 12
-#: eps ramp: start value [m], end value [m], start time [s], duration [s]
-MACH_EPS_V0 = 13
-MACH_EPS_V1 = 14
-MACH_EPS_T0 = 15
-MACH_EPS_T = 16
-#: speed ramp: target speed [rad/s] and duration [s]; the speed goes linearly from OMEGA at T0 to
-#: OMEGA1 at T0 + OMEGA_T and the phase is its exact integral (OMEGA_T = 0: a step at T0)
-MACH_OMEGA1 = 17
-MACH_OMEGA_T = 18
-#: the vessel's own turn about its axis per turn of the shaft: 1 = spinning (Eq. 7 as written),
-#: 0 = tumbling (docs/model.md section 2b); a factor of the phase, not a switch
-MACH_SPIN = 19
-#: length of the packed array
-MACH_SIZE = 20
+class Ramp(NamedTuple):
+    """A linear ramp from v0 at t0 to v1 at t0 + T (T = 0: a step at t0); units of the quantity, [s]."""
+    v0: float
+    v1: float
+    t0: float
+    T: float
+
+
+class Motion(NamedTuple):
+    """The vessel's motion as machine_at evaluates it (SI units).
+
+    The speed ramps linearly from omega0 at t0 to omega1 at t0 + omega_ramp, the phase is its exact
+    integral from phi0 at t0 (:func:`phase_at`); alpha, beta [rad] and eps [m] follow their ramps; u, e:
+    plate dimensions [m]; spin: the vessel's own turn about its axis per turn of the shaft, 1 for
+    spinning (Eq. 7 as written) and 0 for tumbling (:data:`MOTIONS`), a factor of the phase, not a switch.
+    """
+    phi0: float
+    omega0: float
+    omega1: float
+    t0: float
+    omega_ramp: float
+    u: float
+    e: float
+    spin: float
+    alpha: Ramp
+    beta: Ramp
+    eps: Ramp
 
 
 # ---------------------------------------------------------------------------
@@ -279,24 +254,21 @@ def phase_at(t, phi0, om0, om1, t0, T):
 
 
 @njit(cache=True)
-def machine_at(mach, t, r, A, r_dot, A_dot, omega_l):
-    """Evaluate the vessel frame at simulated time ``t`` from the packed machine state.
+def machine_at(m, t, r, A, r_dot, A_dot, omega_l):
+    """Evaluate the vessel frame at simulated time ``t`` from the Motion ``m``.
 
     Phase and speed come from :func:`phase_at` (a speed ramp integrated exactly), alpha, beta and eps from
     their ramps with their rates; :func:`frame_at` then gives Eq. 6-7 and the total derivatives for the
-    motion in ``mach[MACH_SPIN]``. Allocation-free.
+    motion's spin. Allocation-free.
 
     Args:
-        mach: (MACH_SIZE,) float64 packed machine state (SI units, layout ``MACH_*``).
-        t: simulated time [s].
-        r, A, r_dot, A_dot, omega_l: out, as :func:`frame_at`.
+        m: the Motion; t: simulated time [s]; r, A, r_dot, A_dot, omega_l: out, as :func:`frame_at`.
     """
-    phi, om = phase_at(t, mach[MACH_PHI0], mach[MACH_OMEGA], mach[MACH_OMEGA1], mach[MACH_T0], mach[MACH_OMEGA_T])
-    alpha, ad = ramp(t, mach[MACH_ALPHA_V0], mach[MACH_ALPHA_V1], mach[MACH_ALPHA_T0], mach[MACH_ALPHA_T])
-    beta, bd = ramp(t, mach[MACH_BETA_V0], mach[MACH_BETA_V1], mach[MACH_BETA_T0], mach[MACH_BETA_T])
-    eps, epsd = ramp(t, mach[MACH_EPS_V0], mach[MACH_EPS_V1], mach[MACH_EPS_T0], mach[MACH_EPS_T])
-    frame_at(phi, om, alpha, ad, beta, bd, eps, epsd, mach[MACH_U], mach[MACH_E], mach[MACH_SPIN],
-             r, A, r_dot, A_dot, omega_l)
+    phi, om = phase_at(t, m.phi0, m.omega0, m.omega1, m.t0, m.omega_ramp)
+    alpha, ad = ramp(t, m.alpha.v0, m.alpha.v1, m.alpha.t0, m.alpha.T)
+    beta, bd = ramp(t, m.beta.v0, m.beta.v1, m.beta.t0, m.beta.T)
+    eps, epsd = ramp(t, m.eps.v0, m.eps.v1, m.eps.t0, m.eps.T)
+    frame_at(phi, om, alpha, ad, beta, bd, eps, epsd, m.u, m.e, m.spin, r, A, r_dot, A_dot, omega_l)
 
 
 # ---------------------------------------------------------------------------
@@ -395,7 +367,7 @@ def _rotation_to_quaternion(R):
 # Live machine settings
 # ---------------------------------------------------------------------------
 _RPM_TO_RAD_S = 2.0 * math.pi / 60.0
-#: ``machine.motion`` -> the vessel's own turn per shaft turn (MACH_SPIN): Eq. 7 as written turns the
+#: ``machine.motion`` -> the vessel's own turn per shaft turn (Motion.spin): Eq. 7 as written turns the
 #: body with the shaft, a tumbler's body does not turn (docs/model.md section 2b)
 MOTIONS = {"tumbling": 0.0, "spinning": 1.0}
 
@@ -428,26 +400,17 @@ class MachineMotion:
         if motion not in MOTIONS:
             raise ValueError(f"motion = {motion!r} is not allowed: choose one of {', '.join(MOTIONS)}")
         self.motion = motion
-        self._m = np.zeros(MACH_SIZE, dtype=np.float64)
-        self._m[MACH_SPIN] = MOTIONS[motion]
-        self._m[MACH_PHI0] = self._finite(phase0_rad, "phase0_rad")
-        self._m[MACH_OMEGA] = self._finite(speed_rpm, "speed_rpm") * _RPM_TO_RAD_S
-        self._m[MACH_OMEGA1] = self._m[MACH_OMEGA]
-        self._m[MACH_T0] = 0.0
         self._speed_ramp = 0.0
         self.set_speed_ramp_time_s(speed_ramp_time_s)
-        self._m[MACH_U] = self._finite(u_m, "u_m")
-        self._m[MACH_E] = self._finite(e_m, "e_m")
         self._ramp_time = 0.0
         self.set_ramp_time_s(ramp_time_s)
+        om = self._finite(speed_rpm, "speed_rpm") * _RPM_TO_RAD_S
         a = math.radians(self._finite(alpha_deg, "alpha_deg"))
         b = math.radians(self._finite(beta_deg, "beta_deg"))
         ep = self._finite(eccentricity_m, "eccentricity_m")
-        for base, v in ((MACH_ALPHA_V0, a), (MACH_BETA_V0, b), (MACH_EPS_V0, ep)):
-            self._m[base] = v        # V0
-            self._m[base + 1] = v    # V1
-            self._m[base + 2] = 0.0  # T0
-            self._m[base + 3] = 0.0  # T (step; V0 == V1 so it is constant)
+        self._m = Motion(self._finite(phase0_rad, "phase0_rad"), om, om, 0.0, 0.0, self._finite(u_m, "u_m"),
+                         self._finite(e_m, "e_m"), MOTIONS[motion], Ramp(a, a, 0.0, 0.0), Ramp(b, b, 0.0, 0.0),
+                         Ramp(ep, ep, 0.0, 0.0))
 
     # -- helpers --------------------------------------------------------
     @staticmethod
@@ -457,17 +420,14 @@ class MachineMotion:
             raise ValueError(f"{name} must be finite, got {x!r}")
         return x
 
-    def _ramp_value(self, base, t):
-        m = self._m
-        return ramp(float(t), m[base], m[base + 1], m[base + 2], m[base + 3])
+    def _ramp_value(self, name, t):
+        q = getattr(self._m, name)
+        return ramp(float(t), q.v0, q.v1, q.t0, q.T)
 
-    def _start_ramp(self, base, target, t):
+    def _start_ramp(self, name, target, t):
         t = self._finite(t, "t")
-        current, _ = self._ramp_value(base, t)
-        self._m[base] = current
-        self._m[base + 1] = target
-        self._m[base + 2] = t
-        self._m[base + 3] = self._ramp_time
+        current, _ = self._ramp_value(name, t)
+        self._m = self._m._replace(**{name: Ramp(float(current), float(target), t, self._ramp_time)})
 
     # -- setters --------------------------------------------------------
     def set_speed_rpm(self, rpm, t):
@@ -476,11 +436,7 @@ class MachineMotion:
         rpm = self._finite(rpm, "rpm")
         t = self._finite(t, "t")
         phi, om = self._spin(t)
-        self._m[MACH_PHI0] = phi
-        self._m[MACH_T0] = t
-        self._m[MACH_OMEGA] = om
-        self._m[MACH_OMEGA1] = rpm * _RPM_TO_RAD_S
-        self._m[MACH_OMEGA_T] = self._speed_ramp
+        self._m = self._m._replace(phi0=phi, t0=t, omega0=om, omega1=rpm * _RPM_TO_RAD_S, omega_ramp=self._speed_ramp)
 
     def set_speed_ramp_time_s(self, T):
         """Set the duration [s] of speed changes started from now on (0 = a step in speed)."""
@@ -491,20 +447,20 @@ class MachineMotion:
 
     def _spin(self, t):
         m = self._m
-        phi, om = phase_at(float(t), m[MACH_PHI0], m[MACH_OMEGA], m[MACH_OMEGA1], m[MACH_T0], m[MACH_OMEGA_T])
+        phi, om = phase_at(float(t), m.phi0, m.omega0, m.omega1, m.t0, m.omega_ramp)
         return float(phi), float(om)
 
     def set_alpha_deg(self, value, t):
         """Ramp alpha to ``value`` [deg] starting at time ``t`` [s] from its current value."""
-        self._start_ramp(MACH_ALPHA_V0, math.radians(self._finite(value, "alpha_deg")), t)
+        self._start_ramp("alpha", math.radians(self._finite(value, "alpha_deg")), t)
 
     def set_beta_deg(self, value, t):
         """Ramp beta to ``value`` [deg] starting at time ``t`` [s] from its current value."""
-        self._start_ramp(MACH_BETA_V0, math.radians(self._finite(value, "beta_deg")), t)
+        self._start_ramp("beta", math.radians(self._finite(value, "beta_deg")), t)
 
     def set_eccentricity_m(self, value, t):
         """Ramp eps to ``value`` [m] starting at time ``t`` [s] from its current value."""
-        self._start_ramp(MACH_EPS_V0, self._finite(value, "eccentricity_m"), t)
+        self._start_ramp("eps", self._finite(value, "eccentricity_m"), t)
 
     def set_ramp_time_s(self, T):
         """Set the duration [s] of ramps started from now on (running ramps are unchanged)."""
@@ -517,8 +473,7 @@ class MachineMotion:
     def ramps_end(self):
         """Time [s] at which every speed, tilt and eccentricity ramp started so far has ended."""
         m = self._m
-        return float(max(m[MACH_T0] + m[MACH_OMEGA_T], *(m[b + 2] + m[b + 3]
-                                                       for b in (MACH_ALPHA_V0, MACH_BETA_V0, MACH_EPS_V0))))
+        return float(max(m.t0 + m.omega_ramp, *(q.t0 + q.T for q in (m.alpha, m.beta, m.eps))))
 
     def phase(self, t):
         """Rotation phase phi(t) [rad] (not wrapped)."""
@@ -532,9 +487,9 @@ class MachineMotion:
             [rad], ``eps`` [m] and ``alpha_rate``, ``beta_rate`` [rad/s],
             ``eps_rate`` [m/s].
         """
-        a, ad = self._ramp_value(MACH_ALPHA_V0, t)
-        b, bd = self._ramp_value(MACH_BETA_V0, t)
-        ep, epd = self._ramp_value(MACH_EPS_V0, t)
+        a, ad = self._ramp_value("alpha", t)
+        b, bd = self._ramp_value("beta", t)
+        ep, epd = self._ramp_value("eps", t)
         return {
             "phi": self.phase(t),
             "omega": self._spin(t)[1],
@@ -556,8 +511,8 @@ class MachineMotion:
         return r, A, r_dot, A_dot, omega_l
 
     def packed(self):
-        """Copy of the packed float64 state array (length MACH_SIZE) for the kernels."""
-        return self._m.copy()
+        """The Motion for the kernels (immutable: a later change makes a new one)."""
+        return self._m
 
     def pose(self, t):
         """Vessel pose in K_g at time ``t`` [s].
@@ -573,22 +528,22 @@ class MachineMotion:
     @property
     def speed_rpm(self):
         """Target speed [rpm] (reached at the end of a speed ramp)."""
-        return float(self._m[MACH_OMEGA1]) / _RPM_TO_RAD_S
+        return float(self._m.omega1) / _RPM_TO_RAD_S
 
     @property
     def alpha_deg(self):
         """Target alpha [deg]."""
-        return math.degrees(self._m[MACH_ALPHA_V1])
+        return math.degrees(self._m.alpha.v1)
 
     @property
     def beta_deg(self):
         """Target beta [deg]."""
-        return math.degrees(self._m[MACH_BETA_V1])
+        return math.degrees(self._m.beta.v1)
 
     @property
     def eccentricity_m(self):
         """Target eccentricity eps [m]."""
-        return float(self._m[MACH_EPS_V1])
+        return float(self._m.eps.v1)
 
     @property
     def ramp_time_s(self):
@@ -598,9 +553,9 @@ class MachineMotion:
     @property
     def u_m(self):
         """Plate dimension u [m]."""
-        return float(self._m[MACH_U])
+        return float(self._m.u)
 
     @property
     def e_m(self):
         """Plate dimension e [m]."""
-        return float(self._m[MACH_E])
+        return float(self._m.e)

@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from .counting import InvariantError
-from .geometry import ST_FALLING, ST_LEFT
+from .geometry import ST_FALLING
 from .scene import SPECS, SceneError
 from .simulator import SimulationFault, Simulator, warm_up
 
@@ -110,7 +110,7 @@ def cloud_arrays(sim):
     from tsm_msgs_py.contract import STATE_FALLING, STATE_IN_MACHINE
 
     s = sim.state
-    act = s.st < ST_LEFT
+    act = sim.rows_in_machine()          # in particle-id order, stable from one message to the next
     cls = np.asarray(sim.pid_cls, dtype=np.int64)[s.pid[act]]
     state = np.where(s.st[act] == ST_FALLING, STATE_FALLING, STATE_IN_MACHINE)
     return s.pos[act], s.rad[act], s.lev[act] + 1, cls, state

@@ -440,10 +440,21 @@ class Simulator:
             self._apply_contact_and_solver(self.scene)
 
     # ------------------------------------------------------------------ output
-    def snapshot(self):
-        """Current state by particle id: dict with t, pid, position, velocity, angular_velocity (K_g)."""
+    def rows_in_machine(self):
+        """Rows of the particles in the machine, in particle-id order (the order they were fed in).
+
+        The kernels keep the rows sorted in space (tsm_sim.neighbours), so their order changes at every
+        neighbour-list build; published clouds and snapshots use this stable order instead.
+        """
         s = self.state
-        act = s.st < ST_LEFT
+        act = np.nonzero(s.st < ST_LEFT)[0]
+        return act[np.argsort(s.pid[act], kind="stable")]
+
+    def snapshot(self):
+        """Current state by particle id (ascending): dict with t, pid, position, velocity, angular_velocity
+        (K_g), level, falling."""
+        s = self.state
+        act = self.rows_in_machine()
         return dict(t=self.t, pid=s.pid[act].copy(), position=s.pos[act].copy(), velocity=s.vel[act].copy(),
                     angular_velocity=s.omg[act].copy(), level=s.lev[act] + 1, falling=s.st[act] == ST_FALLING)
 

@@ -162,7 +162,6 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
     integrate.run_chunk, crew: the Crew)."""
     p, w, ev, vessel = unowned_particles(p), unowned_work(w), unowned_events(ev), unowned_vessel(vessel)
     ctl, share, rate_kept = unowned(crew.ctl), unowned(crew.share), unowned(crew.rate)
-    mach = unowned(mach)
     nthreads = crew.nthreads
     spins = crew.spins
     n = p.rad.shape[0]
