@@ -10,8 +10,9 @@ particle-wall, restitution 0.8, Coulomb friction mu = 0.5, time step 2e-5 s, 5,7
 lattice falls onto the floor and the columns compress), Verlet skin 4 mm in both.
 
 Ours runs through the normal engine (Simulator, geometry.shape = box, the same neighbour list, pair
-forces, integrator and time loop as the screening machine). The probe tries 1 and 2 numba threads and a
-team of 2 threads (tsm_sim.team: OS threads that stay in compiled code for the whole call and meet at spin
+forces, integrator and time loop as the screening machine), with the continuous-time damping law and the
+stiffness as set (contact.exact_restitution and contact.auto_stiffness off), LIGGGHTS' law. The probe tries
+one thread and a team of 2 threads (tsm_sim.team: OS threads that stay in compiled code for the whole call and meet at spin
 barriers; each pair evaluated once), each in a fresh process; the fastest is used for the timed
 repetitions. LIGGGHTS runs ``pair_style gran model hooke/stiffness tangential
 no_history``, five ``fix wall/gran ... primitive`` planes and ``fix nve/sphere``, on 1 and 2 MPI ranks in a
@@ -103,7 +104,9 @@ def our_scene(pos, box=BOX, dt=DT):
             "machine.speed_rpm": 0.0, "machine.alpha_deg": 0.0, "machine.beta_deg": 0.0,
             "machine.eccentricity_m": 0.0, "particles.density": DENSITY,
             "particles.initial": init.ravel().tolist(), "solver.dt": dt, "solver.gravity": G,
-            "solver.skin_ratio": SKIN / R, "solver.report_interval_s": 100.0, "contact.slip_speed": 0.01}
+            "solver.skin_ratio": SKIN / R, "solver.report_interval_s": 100.0, "contact.slip_speed": 0.01,
+            # LIGGGHTS' law exactly: the continuous-time damping and the stiffness as set
+            "contact.exact_restitution": False, "contact.auto_stiffness": False}
     for who in ("particle", "wall"):
         flat.update({f"contact.{who}.stiffness": K, f"contact.{who}.restitution": E,
                      f"contact.{who}.friction": MU})
@@ -287,7 +290,7 @@ def main(argv=None):
     p.add_argument("--png", default=None, help="plot (default: the JSON path with .png)")
     p.add_argument("--reps", type=int, default=5, help="timed repetitions of each code, alternating")
     p.add_argument("--ranks", type=int, nargs="+", default=[1, 2], help="LIGGGHTS MPI ranks to probe")
-    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="our numba thread counts to probe")
+    p.add_argument("--threads", type=int, nargs="+", default=[1], help="(kept for old command lines: one thread)")
     p.add_argument("--team", type=int, nargs="*", default=[2],
                    help="our thread-team sizes to probe (tsm_sim.team; numba itself on one thread)")
     p.add_argument("--liggghts", default=shutil.which("liggghts") or "liggghts")

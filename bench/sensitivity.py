@@ -8,8 +8,9 @@ speed, on the default scene (every other value as the scene has it): particle an
 friction, the plate dimensions u and e, the outlets' height and width, the feed's drop height, the level
 height and the contact stiffness (particle and wall together, before contact.auto_stiffness). The runs go
 through tsm-study's point runner and store (``OUT/points``: a rerun resumes). For every parameter and
-speed the tornado shows the change of the mean c from the baseline's (percentage points, with the 95 %
-half-width of the difference of the two means) on both counting readings.
+speed the tornado shows the change of the mean c (the levels reading, the default) from the baseline's
+(percentage points, with the 95 % half-width of the difference of the two means); the JSON has the outlets
+reading's changes too.
 
 Writes ``OUT/sensitivity.json`` and ``OUT/sensitivity.png``, and copies both to bench/results/.
 """
@@ -87,14 +88,14 @@ def tornado(study, labels, rows, scene):
         entry = next((e for e in out if e["speed_rpm"] == rpm and e["parameter"] == name), None)
         if entry is None:
             default = scene[STIFFNESS_KEYS[0]] if name == "stiffness" else scene[name]
-            entry = dict(speed_rpm=rpm, parameter=name, default=default, baseline=base[rpm]["c"]["mean"],
-                         baseline_levels=base[rpm]["c_levels"]["mean"])
+            entry = dict(speed_rpm=rpm, parameter=name, default=default, baseline=base[rpm]["c_levels"]["mean"],
+                         baseline_outlets=base[rpm]["c_outlets"]["mean"])
             out.append(entry)
         lo_hi = dict(PARAMETERS_BY_NAME[name])
-        entry[which] = dict(value=lo_hi[which], c=row["c"], c_levels=row["c_levels"], n=row["n"],
+        entry[which] = dict(value=lo_hi[which], c_levels=row["c_levels"], c_outlets=row["c_outlets"], n=row["n"],
                             faults=row["faults"])
-        entry[f"delta_{which}"], entry[f"delta_{which}_ci95"] = _diff(row["c"], base[rpm]["c"])
-        entry[f"delta_levels_{which}"], _ = _diff(row["c_levels"], base[rpm]["c_levels"])
+        entry[f"delta_{which}"], entry[f"delta_{which}_ci95"] = _diff(row["c_levels"], base[rpm]["c_levels"])
+        entry[f"delta_outlets_{which}"], _ = _diff(row["c_outlets"], base[rpm]["c_outlets"])
     for e in out:
         e["swing"] = max(abs(e.get("delta_low") or 0.0), abs(e.get("delta_high") or 0.0))
     return out

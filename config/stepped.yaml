@@ -14,7 +14,7 @@ tsm_sim:
       ramp_time_s: 0.5         # alpha/beta/eccentricity changes ramp over this time [s]
       speed_ramp_time_s: 0.5   # a speed change accelerates the drive linearly over this time [s]
       phase0_rad: 0.0          # initial phase [rad]
-      motion: spinning         # tumbling: the body does not turn about its own axis; spinning: Eq. 7 as written
+      motion: tumbling         # the body does not turn about its own axis (spinning: Eq. 7 as written)
     geometry:
       levels: 5                # [paper] M = 5 levels (an integer parameter)
       radius_m: [0.8, 0.75, 0.7, 0.65, 0.6]   # stepped: one radius per level [m], level 1 first
@@ -64,7 +64,7 @@ tsm_sim:
       duration_s: 15.0         # [paper] c reaches steady state in 10-20 s [s]
       report_interval_s: 0.1   # [s]
       window_s: 5.0            # sliding window for the windowed efficiency [s]
-      counting: outlets        # efficiency from the particles that left through each level's outlets (or: levels)
+      counting: levels         # c counts the particles in each level plus those that left it (or: outlets)
       seed: 1
       real_time_factor: 0.0    # 0 = as fast as possible (headless); 1.0 = wall clock
     publish:                   # the node's topics (tsm-sim node); rates per simulated second

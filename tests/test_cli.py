@@ -190,7 +190,7 @@ def test_smoke_json(two_spheres_run):
     assert summary["steps"] > 0
     assert summary["particle_steps"] == 2 * summary["steps"]      # two particles all along
     assert summary["efficiency"] == 20.0                           # nothing left: c_1 = 100 % alone (Eq. 24)
-    assert summary["motion"] == "spinning" and summary["counting"] == "outlets"
+    assert summary["motion"] == "tumbling" and summary["counting"] == "levels"
     assert summary["wall_time"] >= 0
     params = summary["parameters"]
     assert params["machine.speed_rpm"] == 0.0 and params["feed.mode"] == "none"

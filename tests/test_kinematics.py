@@ -533,7 +533,7 @@ def test_quaternion_all_branches():
 
 
 def test_motion_choice():
-    assert MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5).motion == "spinning"
+    assert MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5).motion == "tumbling"
     tu = MachineMotion(50.0, 1.0, 0.65, 0.04, 0.15, 0.10, 0.5, motion="tumbling")
     assert tu.motion == "tumbling" and tu.packed().spin == 0.0
     with pytest.raises(ValueError, match="motion = 'wobbling' is not allowed: choose one of tumbling, spinning"):

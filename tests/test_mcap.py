@@ -150,7 +150,7 @@ def test_stamps_come_straight_from_the_cdr_bytes():
     ns = 12_345_678_901
     pose = convert.pose_to_msg(t, [0, 0, 0], [0, 0, 0, 1])
     cloud = convert.particles_to_cloud(t, np.zeros((3, 3)), 0.01, 1, 1, 0)
-    counts = convert.counts_to_msg(np.zeros((5, 4), dtype=np.uint32), stamp_sec=t)
+    counts = convert.counts_to_msg(np.zeros((5, 6), dtype=np.uint32), stamp_sec=t)
     markers = convert.machine_markers([0.8] * 2, [0.05, 0.25], 0.2, 0.1, [0.0], 0.1, 0.06, stamp_sec=t)
     cases = [(pose, "geometry_msgs/msg/PoseStamped"), (cloud, "sensor_msgs/msg/PointCloud2"),
              (Clock(clock=convert.stamp(t)), "rosgraph_msgs/msg/Clock"),
@@ -159,7 +159,7 @@ def test_stamps_come_straight_from_the_cdr_bytes():
         assert mcap_io.stamp_reader(type_name)(serialize_message(msg)) == ns, type_name
     assert mcap_io.stamp_reader("visualization_msgs/msg/MarkerArray")(serialize_message(MarkerArray())) is None
     assert mcap_io.stamp_reader("std_msgs/msg/UInt32MultiArray")(serialize_message(convert.counts_to_msg(
-        np.zeros((5, 4), dtype=np.uint32)))) is None       # counts without a stamp
+        np.zeros((5, 6), dtype=np.uint32)))) is None       # counts without a stamp
     assert mcap_io.stamp_reader("std_msgs/msg/String") is None
 
 
@@ -291,7 +291,8 @@ def test_report_equals_the_live_efficiency_point_by_point(sim_recording, tmp_pat
     assert data["steady_since"] == live.steady_since() and data["window_s"] == 1.0 and data["complete"]
     assert [lv["level"] for lv in data["levels"]] == list(range(1, len(last) + 1))
     for k, lv in enumerate(data["levels"]):
-        assert [lv["sorted"], lv["gangue"], lv["present"], lv["passed"]] == last[k].tolist()
+        assert [lv["sorted"], lv["gangue"], lv["present"], lv["passed"], lv["present_sorted"],
+                lv["present_gangue"]] == last[k].tolist()
         assert lv["efficiency"] == (None if math.isnan(p.c_i[k]) else p.c_i[k])
         assert lv["sift_rate"] == p.sift_rate[k]
     assert data["messages"] == {t: n for t, n in sorted(sim_recording["counts"].items()) if n}

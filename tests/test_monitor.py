@@ -86,14 +86,16 @@ def test_monitor_live_against_the_sim_node(tmp_path):
         out = proc.communicate(timeout=30)[0]
         rlog.close()
     assert proc.returncode == 0, out
-    # every efficiency message is Eq. 23-24 of the counts table the monitor received at that time
+    # every efficiency message is Eq. 23-24 of the counts table the monitor received at that time, on the
+    # sim node's reading (the levels reading of the default scene: the exits plus the particles in a level)
     assert len(eff) >= 20 and len(mon.tracker.points) >= 20
+    assert mon.tracker.counting == "levels"
     by_t = {round(p.t, 9): (p, tab) for p, tab in zip(mon.tracker.points, mon.tracker.tables)}
     for msg in eff:
         t = convert.efficiency_stamp(msg)
         p, tab = by_t[round(t, 9)]
         e = convert.msg_to_efficiency(msg)
-        c, ci, has = level_efficiency(tab[:, 0], tab[:, 1])
+        c, ci, has = level_efficiency(tab[:, 0] + tab[:, 4], tab[:, 1] + tab[:, 5])
         assert e["c"] == pytest.approx(c) and np.allclose(e["c_i"][has], ci[has])
         assert np.all(np.isnan(e["c_i"][~has]))
     final = mon.tracker.points[-1]

@@ -90,6 +90,28 @@ def test_windowed_c_answers_a_change_within_the_window_while_cumulative_lags():
     assert pts[200].c < new - 9
 
 
+def test_the_levels_reading_adds_the_particles_in_each_level():
+    """levels: c counts the exits of a level plus the particles in it now; windowed, the exits of the window
+    plus those in it now. outlets: the exits only. A four-column table is read on the exits."""
+    # level 1: 2 exits; level 2: exits 3 sorted 1 gangue, in it now 5 oversized 5 undersized
+    t1 = table([[2, 0, 4, 0, 4, 0], [3, 1, 10, 7, 5, 5]])
+    lv = EfficiencyTracker(window_s=1.0, counting="levels")
+    out = EfficiencyTracker(window_s=1.0, counting="outlets")
+    for tr in (lv, out):
+        tr.add(0.0, table([[0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0]]))
+        tr.add(2.0, t1)
+    assert lv.points[-1].c_i[1] == pytest.approx(100 * 8 / 14) and out.points[-1].c_i[1] == pytest.approx(75.0)
+    assert lv.points[-1].c == pytest.approx((100 + 100 * 8 / 14) / 2)
+    # one second later: one more gangue exit from level 2, the same particles in it
+    t2 = t1.copy()
+    t2[1, 1] += 1
+    lv.add(3.0, t2)
+    assert lv.points[-1].c_i_window[1] == pytest.approx(100 * 5 / 11)   # window (2, 3]: 0 + 5 sorted, 1 + 5 gangue
+    old = EfficiencyTracker(window_s=1.0, counting="levels")
+    old.add(1.0, t1[:, :4])
+    assert old.points[-1].c_i[1] == pytest.approx(75.0)
+
+
 def test_the_report_and_the_monitor_default_to_the_same_window():
     from tsm_monitor import cli, report
     from tsm_monitor.efficiency import DEFAULT_WINDOW_S

@@ -65,8 +65,8 @@ def test_particle_dtype_layout():
 
 
 def test_layout_labels_and_split_sec():
-    assert tm.COUNT_COLUMNS == ("sorted", "gangue", "present", "passed")
-    assert tm.COUNT_DIM_LABELS == ("level (1 first)", "sorted,gangue,present,passed")
+    assert tm.COUNT_COLUMNS == ("sorted", "gangue", "present", "passed", "present_sorted", "present_gangue")
+    assert tm.COUNT_DIM_LABELS == ("level (1 first)", "sorted,gangue,present,passed,present_sorted,present_gangue")
     assert tm.EFFICIENCY_ROWS == ("cumulative", "window")
     assert tm.efficiency_columns(3) == ("c", "c_1", "c_2", "c_3")
     assert tm.efficiency_dim_labels(3) == ("cumulative,window", "c,c_1,c_2,c_3")
@@ -142,17 +142,19 @@ def test_pack_particles_rejects_out_of_range():
 
 
 def test_counts_round_trip(rng):
-    counts = rng.integers(0, 2**31, size=(4, 4)).astype(np.uint32)
+    counts = rng.integers(0, 2**31, size=(4, 6)).astype(np.uint32)
     msg = convert.counts_to_msg(counts)
     # the labels say what a plain echo shows: rows are levels (level 1 first), columns named in order
-    assert [d.label for d in msg.layout.dim] == ["level (1 first)", "sorted,gangue,present,passed"]
+    assert [d.label for d in msg.layout.dim] == ["level (1 first)",
+                                                 "sorted,gangue,present,passed,present_sorted,present_gangue"]
     assert msg.layout.dim[1].label.split(",") == list(tm.COUNT_COLUMNS)
-    assert [(d.size, d.stride) for d in msg.layout.dim] == [(4, 16), (4, 4)]
+    assert [(d.size, d.stride) for d in msg.layout.dim] == [(4, 24), (6, 6)]
     back = convert.msg_to_counts(msg)
     assert back.dtype == np.uint32
     np.testing.assert_array_equal(back, counts)
-    t = tm.pack_counts([1, 2], [3, 4], [5, 6], [7, 8])
+    t = tm.pack_counts([1, 2], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12])
     np.testing.assert_array_equal(convert.msg_to_counts(convert.counts_to_msg(t))[:, tm.COUNT_PASSED], [7, 8])
+    np.testing.assert_array_equal(convert.msg_to_counts(convert.counts_to_msg(t))[:, tm.COUNT_PRESENT_GANGUE], [11, 12])
     with pytest.raises(ValueError):
         convert.counts_to_msg(np.zeros((3, 3)))
 
@@ -160,7 +162,7 @@ def test_counts_round_trip(rng):
 def test_counts_decoder_reads_sizes_and_refuses_other_tables():
     from std_msgs.msg import MultiArrayDimension, UInt32MultiArray
 
-    table = np.arange(8, dtype=np.uint32).reshape(2, 4)
+    table = np.arange(12, dtype=np.uint32).reshape(2, 6)
     msg = convert.counts_to_msg(table, stamp_sec=2.25)
     assert msg.layout.data_offset == 2 and convert.counts_stamp(msg) == 2.25
     np.testing.assert_array_equal(convert.msg_to_counts(msg), table)
@@ -171,12 +173,18 @@ def test_counts_decoder_reads_sizes_and_refuses_other_tables():
     three.layout.dim = [MultiArrayDimension(label="level", size=2, stride=6),
                         MultiArrayDimension(label="count", size=3, stride=3)]
     three.data = list(range(6))
-    with pytest.raises(ValueError, match="4 columns"):
+    with pytest.raises(ValueError, match="6 columns"):
         convert.msg_to_counts(three)
     short = convert.counts_to_msg(table)
     short.data = short.data[:5]
-    with pytest.raises(ValueError, match="2 x 4 values"):
+    with pytest.raises(ValueError, match="2 x 6 values"):
         convert.msg_to_counts(short)
+    # a recording made before the present_sorted and present_gangue columns: four columns, read as they are
+    four = UInt32MultiArray()
+    four.layout.dim = [MultiArrayDimension(label="level", size=2, stride=8),
+                       MultiArrayDimension(label="count", size=4, stride=4)]
+    four.data = list(range(8))
+    np.testing.assert_array_equal(convert.msg_to_counts(four), np.arange(8).reshape(2, 4))
 
 
 def test_efficiency_round_trip():
@@ -307,10 +315,10 @@ def test_definitions_decode_with_mcap_ros2(rng):
         [(f.name, f.offset, f.datatype) for f in cloud.fields]
     assert bytes(dec.data) == bytes(cloud.data)
 
-    counts = convert.counts_to_msg(np.arange(12, dtype=np.uint32).reshape(3, 4))
+    counts = convert.counts_to_msg(np.arange(18, dtype=np.uint32).reshape(3, 6))
     d2 = _dynamic("std_msgs/msg/UInt32MultiArray", message_definition("std_msgs/msg/UInt32MultiArray"),
                   "generate_dynamic")(serialize_message(counts))
-    assert [x.label for x in d2.layout.dim] == list(tm.COUNT_DIM_LABELS) and list(d2.data) == list(range(12))
+    assert [x.label for x in d2.layout.dim] == list(tm.COUNT_DIM_LABELS) and list(d2.data) == list(range(18))
 
     markers = convert.machine_markers([0.3, 0.4], [0.0, 0.3], 0.3, 0.05, [0.0, 3.0], 0.1, 0.05)
     d3 = _dynamic("visualization_msgs/msg/MarkerArray",

@@ -153,13 +153,20 @@ def paper_node(context):
 
 
 # ----------------------------------------------------------------------------- parameters
+def _axis_azimuth(q):
+    """Azimuth [rad] of the vessel's axis R z, R the rotation of the unit quaternion q = (x, y, z, w)."""
+    x, y, z, w = q
+    return math.atan2(2 * (y * z + x * w), 2 * (x * z - y * w))
+
+
 def _rate_rpm(poses):
-    """Rotation rate [rpm] from consecutive vessel orientations: the angle of q2 q1^-1 over the time."""
+    """Shaft speed [rpm] from consecutive vessel poses: the vessel's axis precesses with the shaft (its
+    azimuth is the phase plus a constant, Eq. 7, for the tumbling and the spinning motion alike)."""
     rates = []
     for a, b in zip(poses[:-1], poses[1:]):
         dt = b.stamp_sec - a.stamp_sec
-        ang = 2.0 * math.acos(min(1.0, abs(float(np.dot(a.quat_xyzw, b.quat_xyzw)))))
-        rates.append(ang / dt * 60.0 / (2 * math.pi))
+        d = (_axis_azimuth(b.quat_xyzw) - _axis_azimuth(a.quat_xyzw) + math.pi) % (2 * math.pi) - math.pi
+        rates.append(d / dt * 60.0 / (2 * math.pi))
     return np.array(rates)
 
 
@@ -362,7 +369,7 @@ class TestPaperNode:
         assert res.successful, res.reason
         keys = ["machine.speed_rpm", "machine.alpha_deg", "machine.beta_deg", "machine.eccentricity_m",
                 "machine.plate_u_m", "machine.plate_e_m", "machine.ramp_time_s", "machine.phase0_rad",
-                "machine.speed_ramp_time_s"]
+                "machine.speed_ramp_time_s", "machine.motion"]
         model = MachineMotion(*c.get(keys))
         n = len(c.msgs[tm.TOPIC_MACHINE_POSE])
         res = c.call(c.reset, Trigger.Request())
@@ -604,7 +611,7 @@ class TestPaperNode:
         assert "Type: integer" in out and "Read only: true" in out and "Min value: 2" in out
         rc, out, err = cli("topic", "echo", "/tsm/level_counts", "--once")
         assert rc == 0 and out.rstrip().endswith("---")
-        assert "  - label: level (1 first)\n" in out and "  - label: sorted,gangue,present,passed\n" in out
+        assert "  - label: level (1 first)\n" in out and "  - label: sorted,gangue,present,passed,present_sorted,present_gangue\n" in out
         rc, out, err = cli("service", "call", "/tsm_sim/pause", "false")
         assert rc == 0 and "success=True" in out
 

@@ -175,10 +175,11 @@ def test_live_change_is_validated_then_applied(context):
 
 def test_echo_and_describe_text_have_the_ros2_layout():
     from tsm_sim import rostool
-    table = np.array([[1, 0, 3, 0], [2, 5, 4, 7]], dtype=np.uint32)
+    table = np.array([[1, 0, 3, 0, 3, 0], [2, 5, 4, 7, 1, 3]], dtype=np.uint32)
     text = rostool.message_yaml(convert.counts_to_msg(table, stamp_sec=1.5))
-    assert text.split("\n")[:8] == ["layout:", "  dim:", "  - label: level (1 first)", "    size: 2", "    stride: 8",
-                                    "  - label: sorted,gangue,present,passed", "    size: 4", "    stride: 4"]
+    assert text.split("\n")[:8] == ["layout:", "  dim:", "  - label: level (1 first)", "    size: 2", "    stride: 12",
+                                    "  - label: sorted,gangue,present,passed,present_sorted,present_gangue",
+                                    "    size: 6", "    stride: 6"]
     assert "data_offset: 2" in text and text.split("data:\n")[1].split("\n")[:3] == ["- 1", "- 500000000", "- 1"]
     d = tn.descriptor(SPECS["machine.speed_rpm"])
     assert rostool.descriptor_text(d).split("\n") == [

@@ -12,7 +12,7 @@ def _ci(mean, half):
 
 def _results(values):
     grid = [dict(case=i, label=f"machine.speed_rpm={v}", params={"machine.speed_rpm": v}, n=3, faults=0,
-                 c=_ci(c, 2.0), c_levels=_ci(c + 10.0, 1.0), c_i=[_ci(c, 1.0)] * 5, sorted_level1=_ci(7.0, 1.0),
+                 c=_ci(c + 10.0, 1.0), c_outlets=_ci(c, 2.0), c_levels=_ci(c + 10.0, 1.0), c_i=[_ci(c, 1.0)] * 5, sorted_level1=_ci(7.0, 1.0),
                  sorted_level1_levels=_ci(70.0, 5.0))
             for i, (v, c) in enumerate(values)]
     return dict(study=dict(name="paper-fig11", title="paper-fig11 (Figs. 11-12): speed", duration=15.0), grid=grid,

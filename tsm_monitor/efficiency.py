@@ -25,7 +25,9 @@ import numpy as np
 from tsm_sim.counting import efficiency
 
 # columns of the level_counts table (tsm_msgs_py.contract.COUNT_COLUMNS)
-SORTED, GANGUE, PRESENT, PASSED = range(4)
+SORTED, GANGUE, PRESENT, PASSED, PRESENT_SORTED, PRESENT_GANGUE = range(6)
+COUNTING = ("levels", "outlets")   # the readings of tsm_sim.counting
+DEFAULT_COUNTING = "levels"
 STEADY_BAND_PCT = 2.0    # c within this many percentage points counts as steady
 DEFAULT_WINDOW_S = 5.0   # the window W of the monitor and of the offline report unless told otherwise [s]
 
@@ -62,8 +64,13 @@ class EfficiencyTracker:
 
     Args:
         window_s: sliding window W [s] of the windowed values.
+        counting: the reading of tsm_sim.counting: ``levels`` (the exits of a level plus the particles in
+            it now; windowed: the exits of the window plus those in it now) or ``outlets`` (the exits
+            only). A table without the present_sorted and present_gangue columns (older recordings) is
+            read on ``outlets``.
     """
     window_s: float = DEFAULT_WINDOW_S
+    counting: str = DEFAULT_COUNTING
     times: list = field(default_factory=list)
     tables: list = field(default_factory=list)
     points: list = field(default_factory=list)
@@ -87,10 +94,13 @@ class EfficiencyTracker:
             self.points.pop()
         self.times.append(float(t))
         self.tables.append(counts)
-        c, ci, has = level_efficiency(counts[:, SORTED], counts[:, GANGUE])
+        here = np.zeros((len(counts), 2), np.int64)
+        if self.counting == "levels" and counts.shape[1] > PRESENT_GANGUE:
+            here = counts[:, [PRESENT_SORTED, PRESENT_GANGUE]]
+        c, ci, has = level_efficiency(counts[:, SORTED] + here[:, 0], counts[:, GANGUE] + here[:, 1])
         old = self._table_at(t - self.window_s)
-        d = counts - old
-        cw, ciw, _ = level_efficiency(d[:, SORTED], d[:, GANGUE])
+        d = counts[:, :PASSED + 1] - old[:, :PASSED + 1]
+        cw, ciw, _ = level_efficiency(d[:, SORTED] + here[:, 0], d[:, GANGUE] + here[:, 1])
         span = t - self._time_at(t - self.window_s)
         rate = d[:, PASSED] / span if span > 0 else np.zeros(len(counts))
         p = EfficiencyPoint(float(t), c, ci, cw, ciw, rate.astype(np.float64), has)
@@ -148,7 +158,7 @@ def format_table(tracker):
                      f"{r['passed']:>7} {r['sift_rate']:>7.1f}")
     steady = tracker.steady_since()
     lines.append(f"efficiency c = {p.c:.1f} % cumulative, {p.c_window:.1f} % over the last "
-                 f"{tracker.window_s:g} s, at t = {p.t:.2f} s"
+                 f"{tracker.window_s:g} s ({tracker.counting} reading), at t = {p.t:.2f} s"
                  + (f"; steady (within {STEADY_BAND_PCT:g} points) since t = {steady:.1f} s"
                     if not math.isnan(steady) else ""))
     return "\n".join(lines)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 
-from .efficiency import DEFAULT_WINDOW_S, EfficiencyTracker
+from .efficiency import COUNTING, DEFAULT_WINDOW_S, EfficiencyTracker
 
 STALE_AFTER_S = 3.0      # no counts for this long [s wall]: the diagnostics say STALE
 CLASS_KEYS = ("particles.radii_mm", "mesh.half_width_mm", "geometry.levels")   # what the rerun labels show
@@ -115,6 +115,8 @@ def make_monitor(context=None, window_s=DEFAULT_WINDOW_S, sim_node="/tsm_sim", r
                 new = _param_value(p.value)
                 old = self.params.get(p.name)
                 self.params[p.name] = new
+                if p.name == "solver.counting" and new in COUNTING:
+                    self.tracker.counting = new
                 change = dict(t=self.sim_time, name=p.name, old=old, new=new, wall=time.time())
                 self.changes.append(change)
                 self.get_logger().info(f"t = {self.sim_time:.3f} s: {p.name} {old!r} -> {new!r}")
@@ -146,6 +148,8 @@ def make_monitor(context=None, window_s=DEFAULT_WINDOW_S, sim_node="/tsm_sim", r
                 return
             for n, v in zip(req[2], fut.result().values):
                 self.params.setdefault(n, _param_value(v))
+            if self.params.get("solver.counting") in COUNTING:
+                self.tracker.counting = self.params["solver.counting"]   # the sim node's reading
             self._param_request = ("done", fut)
             self._relabel()
 

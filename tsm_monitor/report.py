@@ -21,18 +21,19 @@ import numpy as np
 from tsm_msgs_py import contract as tm
 
 from . import mcap_io
-from .efficiency import DEFAULT_WINDOW_S, EfficiencyTracker, format_table
+from .efficiency import COUNTING, DEFAULT_COUNTING, DEFAULT_WINDOW_S, EfficiencyTracker, format_table
 
 
 class ReportError(Exception):
     """Bad input for the report (one line for the user)."""
 
 
-def read_tracker(path, topic=tm.TOPIC_LEVEL_COUNTS, window_s=DEFAULT_WINDOW_S):
+def read_tracker(path, topic=tm.TOPIC_LEVEL_COUNTS, window_s=DEFAULT_WINDOW_S, counting=DEFAULT_COUNTING):
     """Feed the counts recorded on ``topic`` into an EfficiencyTracker, in file (= arrival) order.
 
     Args:
         path: the .mcap file. topic: the level_counts topic. window_s: window W [s] of the windowed c.
+        counting: the reading (tsm_monitor.efficiency.EfficiencyTracker).
     Returns:
         (tracker, contents): the tracker after the last table; mcap_io.McapContents (message counts).
     Raises:
@@ -45,7 +46,7 @@ def read_tracker(path, topic=tm.TOPIC_LEVEL_COUNTS, window_s=DEFAULT_WINDOW_S):
 
     try:
         contents = mcap_io.scan(path)
-        tracker = EfficiencyTracker(window_s=window_s)
+        tracker = EfficiencyTracker(window_s=window_s, counting=counting)
         for _, _, msg in mcap_io.iter_messages(path, topics=[topic]):
             m = deserialize_message(bytes(msg.data), UInt32MultiArray)
             t = counts_stamp(m)
@@ -72,12 +73,15 @@ def summary(tracker, contents, path) -> dict:
         levels.append(dict(level=k + 1, sorted=int(last[k, tm.COUNT_SORTED]), gangue=int(last[k, tm.COUNT_GANGUE]),
                            efficiency=_num(p.c_i[k]), efficiency_window=_num(p.c_i_window[k]),
                            present=int(last[k, tm.COUNT_PRESENT]), passed=int(last[k, tm.COUNT_PASSED]),
-                           sift_rate=_num(p.sift_rate[k])))
+                           sift_rate=_num(p.sift_rate[k]),
+                           **({} if last.shape[1] <= tm.COUNT_PRESENT_GANGUE else dict(
+                               present_sorted=int(last[k, tm.COUNT_PRESENT_SORTED]),
+                               present_gangue=int(last[k, tm.COUNT_PRESENT_GANGUE])))))
     pts = tracker.points
     series = dict(t=[q.t for q in pts], c=[_num(q.c) for q in pts], c_window=[_num(q.c_window) for q in pts],
                   c_i=[[_num(v) for v in q.c_i] for q in pts],
                   c_i_window=[[_num(v) for v in q.c_i_window] for q in pts])
-    return dict(file=str(path), efficiency=_num(p.c), efficiency_window=_num(p.c_window),
+    return dict(file=str(path), counting=tracker.counting, efficiency=_num(p.c), efficiency_window=_num(p.c_window),
                 window_s=tracker.window_s, sim_time=p.t, steady_since=_num(tracker.steady_since()),
                 levels=levels, series=series, messages=dict(sorted(contents.counts.items())),
                 complete=not contents.truncated)
@@ -156,6 +160,9 @@ def build_parser(prog="tsm-monitor report"):
                         f"tsm-monitor's default; give the monitor's --window, or the scene's solver.window_s "
                         f"for a tsm-twin run, to get its numbers)")
     p.add_argument("--topic", default=tm.TOPIC_LEVEL_COUNTS, help="the level counts topic")
+    p.add_argument("--counting", choices=COUNTING, default=DEFAULT_COUNTING,
+                   help=f"which particles c counts at a level (tsm_sim.counting; default {DEFAULT_COUNTING}, the "
+                        f"scene's default solver.counting)")
     return p
 
 
@@ -165,7 +172,7 @@ def main(argv=None) -> int:
     try:
         if not (args.window > 0 and math.isfinite(args.window)):
             raise ReportError(f"--window must be a positive number of seconds, got {args.window:g}")
-        tracker, contents = read_tracker(args.file, args.topic, args.window)
+        tracker, contents = read_tracker(args.file, args.topic, args.window, args.counting)
         if args.json:
             with open(args.json, "w") as fh:
                 json.dump(summary(tracker, contents, args.file), fh, indent=1, allow_nan=False)

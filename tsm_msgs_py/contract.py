@@ -11,10 +11,12 @@ Layouts
   size_class (uint8, the 1-based level that should keep the particle) and state (uint8, STATE_*).
   ``PARTICLE_DTYPE`` is that layout; point_step = ``PARTICLE_DTYPE.itemsize`` (one pad byte keeps
   every float32 4-byte aligned).
-* ``/tsm/level_counts`` (std_msgs/UInt32MultiArray): a (M, 4) table, row k = level k + 1, columns
-  ``COUNT_COLUMNS`` = sorted, gangue, present, passed; dims labelled ``COUNT_DIM_LABELS`` =
-  'level (1 first)' and 'sorted,gangue,present,passed', so a plain ``ros2 topic echo`` names the rows
-  and the columns. The type has no header, so the simulated time rides in the layout's padding:
+* ``/tsm/level_counts`` (std_msgs/UInt32MultiArray): a (M, 6) table, row k = level k + 1, columns
+  ``COUNT_COLUMNS`` = sorted, gangue (the particles that left through the level's outlets: its target
+  level, undersized for it), present (in the level now), passed (through its deck), present_sorted,
+  present_gangue (in the level now: oversized for its deck, undersized); dims labelled
+  ``COUNT_DIM_LABELS`` = 'level (1 first)' and the column names, so a plain ``ros2 topic echo`` names the
+  rows and the columns. Recordings made before the last two columns have four (``COUNT_COLUMNS_V1``). The type has no header, so the simulated time rides in the layout's padding:
   data_offset = 2, data[0:2] = (sec, nanosec); the table follows (MultiArrayLayout readers skip the
   padding).
 * ``/tsm/efficiency`` (std_msgs/Float64MultiArray): a (2, M + 1) table, rows ``EFFICIENCY_ROWS`` =
@@ -194,8 +196,10 @@ def pack_particles(xyz, radius, level, size_class, state) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- level counts
-COUNT_COLUMNS = ("sorted", "gangue", "present", "passed")
-COUNT_SORTED, COUNT_GANGUE, COUNT_PRESENT, COUNT_PASSED = range(4)
+COUNT_COLUMNS = ("sorted", "gangue", "present", "passed", "present_sorted", "present_gangue")
+COUNT_SORTED, COUNT_GANGUE, COUNT_PRESENT, COUNT_PASSED, COUNT_PRESENT_SORTED, COUNT_PRESENT_GANGUE = range(6)
+# recordings made before the present_sorted and present_gangue columns have the first four only
+COUNT_COLUMNS_V1 = COUNT_COLUMNS[:4]
 # dim labels: rows are the levels, level 1 first; the column label names the columns in order
 COUNT_DIM_LABELS = ("level (1 first)", ",".join(COUNT_COLUMNS))
 
@@ -221,9 +225,10 @@ def split_sec(sec: float):
     return int(s), int(ns)
 
 
-def pack_counts(sorted_counts, gangue, present, passed) -> np.ndarray:
-    """The (M, 4) uint32 level_counts table from four per-level arrays (level 1 first)."""
-    cols = [np.asarray(a).reshape(-1) for a in (sorted_counts, gangue, present, passed)]
+def pack_counts(sorted_counts, gangue, present, passed, present_sorted, present_gangue) -> np.ndarray:
+    """The (M, 6) uint32 level_counts table from six per-level arrays (level 1 first; COUNT_COLUMNS)."""
+    cols = [np.asarray(a).reshape(-1) for a in (sorted_counts, gangue, present, passed, present_sorted,
+                                                present_gangue)]
     if any(c.shape != cols[0].shape for c in cols) or any(c.size and c.min() < 0 for c in cols):
-        raise ValueError("counts must be four non-negative arrays of the same length")
+        raise ValueError("counts must be six non-negative arrays of the same length")
     return np.stack(cols, axis=1).astype(np.uint32)

@@ -21,7 +21,7 @@ from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension, UInt
 from visualization_msgs.msg import Marker, MarkerArray
 
 from .contract import (
-    COUNT_COLUMNS, COUNT_DIM_LABELS, FRAME_VESSEL, FRAME_WORLD, PARTICLE_DTYPE, POINTFIELD_TO_NUMPY,
+    COUNT_COLUMNS, COUNT_COLUMNS_V1, COUNT_DIM_LABELS, FRAME_VESSEL, FRAME_WORLD, PARTICLE_DTYPE, POINTFIELD_TO_NUMPY,
     efficiency_dim_labels, pack_particles, particle_fields, split_sec,
 )
 
@@ -134,10 +134,10 @@ def _table(msg, dtype, ncols_default, what):
 
 
 def counts_to_msg(counts, stamp_sec=None) -> UInt32MultiArray:
-    """(M, 4) counts (columns COUNT_COLUMNS, level 1 first) -> std_msgs/UInt32MultiArray.
+    """(M, 6) counts (columns COUNT_COLUMNS, level 1 first) -> std_msgs/UInt32MultiArray.
 
-    The dims are labelled COUNT_DIM_LABELS ('level (1 first)', 'sorted,gangue,present,passed'), so a
-    plain ``ros2 topic echo`` says what the rows and the columns are.
+    The dims are labelled COUNT_DIM_LABELS ('level (1 first)' and the column names), so a plain
+    ``ros2 topic echo`` says what the rows and the columns are.
 
     Args:
         counts: the table. stamp_sec: simulated time [s] of the counts, or None. The type has no header,
@@ -158,15 +158,16 @@ def counts_to_msg(counts, stamp_sec=None) -> UInt32MultiArray:
 
 
 def msg_to_counts(msg) -> np.ndarray:
-    """std_msgs/UInt32MultiArray -> (M, 4) uint32 array (a copy); ValueError if it is not that table.
+    """std_msgs/UInt32MultiArray -> (M, 6) or, from recordings made before the present_sorted and
+    present_gangue columns, (M, 4) uint32 array (a copy); ValueError if it is not such a table.
 
     The layout's sizes are read, not its labels (recordings made before the labels named the columns
     decode the same).
     """
     t = _table(msg, np.uint32, len(COUNT_COLUMNS), "level_counts")
-    if t.shape[1] != len(COUNT_COLUMNS):
-        raise ValueError(f"level_counts must have {len(COUNT_COLUMNS)} columns ({','.join(COUNT_COLUMNS)}), "
-                         f"the layout gives {t.shape[1]}")
+    if t.shape[1] not in (len(COUNT_COLUMNS), len(COUNT_COLUMNS_V1)):
+        raise ValueError(f"level_counts must have {len(COUNT_COLUMNS)} columns ({','.join(COUNT_COLUMNS)}) or "
+                         f"the older {len(COUNT_COLUMNS_V1)}, the layout gives {t.shape[1]}")
     return t.copy()
 
 

@@ -99,8 +99,10 @@ def efficiency_table(summary):
         ci = f"{lv['efficiency']:8.1f}" if lv["has_data"] else f"{'no data':>8}"
         lines.append(f"{lv['level']:>5} {lv['sorted']:>7} {lv['gangue']:>7} {ci} {lv['efficiency_window']:7.1f} "
                      f"{lv['present']:>8} {lv['deck_crossings']:>8}")
+    other = "outlets" if summary["counting"] == "levels" else "levels"
     lines.append(f"efficiency c = {summary['efficiency']:.1f} % cumulative, "
-                 f"{summary['efficiency_window']:.1f} % over the last {summary['window_s']:g} s")
+                 f"{summary['efficiency_window']:.1f} % over the last {summary['window_s']:g} s "
+                 f"({summary['counting']} reading; {summary['efficiency_' + other]:.1f} % on the {other} reading)")
     lines.append(f"fed {summary['fed']} = in machine {summary['in_machine']} + left {summary['left']} "
                  f"+ lost {summary['lost']}; delayed insertions {summary['delayed']}")
     lines.append(f"{summary['sim_time']:.2f} s simulated in {summary['wall_time']:.1f} s wall "

@@ -396,7 +396,7 @@ class MachineMotion:
     """
 
     def __init__(self, speed_rpm, alpha_deg, beta_deg, eccentricity_m, u_m,
-                 e_m, ramp_time_s, phase0_rad=0.0, speed_ramp_time_s=0.0, motion="spinning"):
+                 e_m, ramp_time_s, phase0_rad=0.0, speed_ramp_time_s=0.0, motion="tumbling"):
         if motion not in MOTIONS:
             raise ValueError(f"motion = {motion!r} is not allowed: choose one of {', '.join(MOTIONS)}")
         self.motion = motion

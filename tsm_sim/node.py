@@ -117,13 +117,15 @@ def cloud_arrays(sim):
 
 
 def counts_table(sim):
-    """The (M, 4) level_counts table: sorted, gangue, present, passed (through the level's deck)."""
+    """The (M, 6) level_counts table: sorted, gangue (left through the level's outlets), present, passed
+    (through the level's deck), present_sorted, present_gangue (in the level now; tsm_msgs_py.contract)."""
     from tsm_msgs_py.contract import pack_counts
 
     s, g, _, cross = sim.counter.counts()
     passed = np.array(cross)
     passed[0] = 0   # level 1 has a solid floor
-    return pack_counts(s, g, sim.present_per_level(), passed)
+    ps, pg = sim.level_content()
+    return pack_counts(s, g, sim.present_per_level(), passed, ps, pg)
 
 
 def markers_at(sim, t):

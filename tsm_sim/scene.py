@@ -121,7 +121,7 @@ def _build_specs() -> list[ParamSpec]:
         _d("machine.speed_ramp_time_s", 0.5, 0.0, 60.0, "s",
            "duration of a speed change [s], the drive accelerating linearly; 0 = a step in speed"),
         _d("machine.phase0_rad", 0.0, -6.2832, 6.2832, "rad", "initial rotation phase phi [rad]"),
-        ParamSpec("machine.motion", "string", "spinning",
+        ParamSpec("machine.motion", "string", "tumbling",
                   "vessel motion (no unit): tumbling (the axis precesses with the shaft and the centre orbits "
                   "on the eccentricity, the body does not turn about its own axis) or spinning (paper Eq. 7 "
                   "as written: the body also turns about its axis with the shaft)",
@@ -207,7 +207,7 @@ def _build_specs() -> list[ParamSpec]:
         _d("solver.duration_s", 15.0, 0.0, 1e6, "s", "default simulated duration of a run [s]"),
         _d("solver.report_interval_s", 0.1, 0.001, 100.0, "s", "interval between reports [s]"),
         _d("solver.window_s", 5.0, 0.1, 1000.0, "s", "sliding window of the windowed efficiency [s]"),
-        ParamSpec("solver.counting", "string", "outlets",
+        ParamSpec("solver.counting", "string", "levels",
                   "which particles the efficiency counts at level i (no unit): outlets (those that left "
                   "through its outlets) or levels (those in it now plus those that left through its outlets); "
                   "both are in the run summary",
