@@ -253,6 +253,20 @@ def _close_row(i, fx, fy, fz, tx, ty, tz, p, w, solver, rot):
                 omg[i, d] += h * trq[i, d] * p.inv_i[i]
 
 
+@njit(cache=True, inline="always")
+def _add_to_row(j, a, b, c, e, f, g, dl, frc, trq, rad, ovl):
+    """Row j's share of a pair evaluated in row i's turn: -F, the torque r_j e, the overlap over r_j."""
+    rj = rad[j]
+    frc[j, 0] -= a
+    frc[j, 1] -= b
+    frc[j, 2] -= c
+    trq[j, 0] += rj * e
+    trq[j, 1] += rj * f
+    trq[j, 2] += rj * g
+    if dl / rj > ovl[j]:
+        ovl[j] = dl / rj
+
+
 @njit(cache=True)
 def pair_rows(lo, hi, p, w, contact, solver):
     """The pair pass over rows [lo, hi): each half-list pair (i, j) once, its force summed into row i
@@ -281,15 +295,7 @@ def pair_rows(lo, hi, p, w, contact, solver):
             tz += ri * g
             o = max(o, dl / ri)
             if j < hi:
-                rj = rad[j]
-                frc[j, 0] -= a
-                frc[j, 1] -= b
-                frc[j, 2] -= c
-                trq[j, 0] += rj * e
-                trq[j, 1] += rj * f
-                trq[j, 2] += rj * g
-                if dl / rj > ovl[j]:
-                    ovl[j] = dl / rj
+                _add_to_row(j, a, b, c, e, f, g, dl, frc, trq, rad, ovl)
         if o > ovl[i]:
             ovl[i] = o
         _close_row(i, fx, fy, fz, tx, ty, tz, p, w, solver, rot)
@@ -311,17 +317,8 @@ def cross_rows(lo, hi, p, w, contact):
             if j < lo or j >= hi:
                 continue
             ok, a, b, c, e, f, g, dl = pair_contact(i, j, p, w.veval, w.weval, contact)
-            if not ok:
-                continue
-            rj = rad[j]
-            frc[j, 0] -= a
-            frc[j, 1] -= b
-            frc[j, 2] -= c
-            trq[j, 0] += rj * e
-            trq[j, 1] += rj * f
-            trq[j, 2] += rj * g
-            if dl / rj > ovl[j]:
-                ovl[j] = dl / rj
+            if ok:
+                _add_to_row(j, a, b, c, e, f, g, dl, frc, trq, rad, ovl)
 
 
 @njit(cache=True)

@@ -157,6 +157,21 @@ def _build(tid, crew, s, p, w, n, solver, dims, counters):
 
 
 @njit(cache=True, nogil=True)
+def _pair_phase(lo, hi, p, w, contact, solver, crew):
+    """The pair pass of the block [lo, hi) (cross phase, then its rows), the step's closing barrier, and
+    position Verlet's shift of its rows (after the barrier: other blocks read these positions before it).
+    Returns the busy cycles of the pair pass."""
+    c0 = cycles()
+    cross_rows(lo, hi, p, w, contact)
+    pair_rows(lo, hi, p, w, contact, solver)
+    busy = cycles() - c0
+    team_barrier(crew.ctl, crew.nthreads, crew.spins)
+    if solver.integrator != VELOCITY_VERLET:
+        shift_rows(lo, hi, p, w)
+    return busy
+
+
+@njit(cache=True, nogil=True)
 def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, counters):
     """Thread ``tid``'s share of run_chunk_team for up to nsteps steps (the module docstring; arguments as
     integrate.run_chunk, crew: the Crew)."""
@@ -194,13 +209,7 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
             rebuilds += 1
             build = False
             if s > 0:
-                c0 = cycles()
-                cross_rows(lo, hi, p, w, contact)
-                pair_rows(lo, hi, p, w, contact, solver)
-                busy += cycles() - c0
-                team_barrier(ctl, nthreads, spins)
-                if not vv:
-                    shift_rows(lo, hi, p, w)
+                busy += _pair_phase(lo, hi, p, w, contact, solver, crew)
                 done += 1
         if s == nsteps or ev.n[0] + n > cap:    # ev.n changes only in thread 0's event phase, between barriers
             break
@@ -230,13 +239,7 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
             _balance(bnd, rate, ctl, par, nthreads, n)
             lo = bnd[tid]
             hi = bnd[tid + 1]
-        c0 = cycles()
-        cross_rows(lo, hi, p, w, contact)
-        pair_rows(lo, hi, p, w, contact, solver)
-        busy += cycles() - c0
-        team_barrier(ctl, nthreads, spins)
-        if not vv:
-            shift_rows(lo, hi, p, w)
+        busy += _pair_phase(lo, hi, p, w, contact, solver, crew)
         done += 1
     team_barrier(ctl, nthreads, spins)
     if tid == 0:
