@@ -139,6 +139,8 @@ class EfficiencyTracker:
         for k in reversed(range(len(last))):
             rows.append(dict(level=k + 1, sorted=int(last[k, SORTED]), gangue=int(last[k, GANGUE]),
                              present=int(last[k, PRESENT]), passed=int(last[k, PASSED]),
+                             present_sorted=int(last[k, PRESENT_SORTED]) if last.shape[1] > PRESENT_GANGUE else 0,
+                             present_gangue=int(last[k, PRESENT_GANGUE]) if last.shape[1] > PRESENT_GANGUE else 0,
                              c_i=float(p.c_i[k]), c_i_window=float(p.c_i_window[k]),
                              sift_rate=float(p.sift_rate[k])))
         return rows
@@ -149,13 +151,14 @@ def format_table(tracker):
     if not tracker.points:
         return "no level counts received"
     p = tracker.points[-1]
-    lines = [f"{'level':>5} {'sorted':>7} {'gangue':>7} {'c_i [%]':>8} {'window':>7} {'present':>8} "
+    lines = [f"{'':>5} {'left (outlets)':>15} {'in the level':>15}",
+             f"{'level':>5} {'sorted':>7} {'gangue':>7} {'sorted':>7} {'gangue':>7} {'c_i [%]':>8} {'window':>7} "
              f"{'passed':>7} {'sift/s':>7}"]
     for r in tracker.table_rows():
         ci = "no data" if math.isnan(r["c_i"]) else f"{r['c_i']:.1f}"
         cw = "-" if math.isnan(r["c_i_window"]) else f"{r['c_i_window']:.1f}"
-        lines.append(f"{r['level']:>5} {r['sorted']:>7} {r['gangue']:>7} {ci:>8} {cw:>7} {r['present']:>8} "
-                     f"{r['passed']:>7} {r['sift_rate']:>7.1f}")
+        lines.append(f"{r['level']:>5} {r['sorted']:>7} {r['gangue']:>7} {r['present_sorted']:>7} "
+                     f"{r['present_gangue']:>7} {ci:>8} {cw:>7} {r['passed']:>7} {r['sift_rate']:>7.1f}")
     steady = tracker.steady_since()
     lines.append(f"efficiency c = {p.c:.1f} % cumulative, {p.c_window:.1f} % over the last "
                  f"{tracker.window_s:g} s ({tracker.counting} reading), at t = {p.t:.2f} s"

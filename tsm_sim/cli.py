@@ -92,13 +92,16 @@ def build_parser():
 
 
 def efficiency_table(summary):
-    """The efficiency table as text (top level first, like the machine)."""
-    lines = [f"{'level':>5} {'sorted':>7} {'gangue':>7} {'c_i [%]':>8} {'window':>7} {'present':>8} "
+    """The efficiency table as text (top level first, like the machine): per level the particles that left
+    through its outlets and those in it now, each sorted (its target level) or gangue (undersized), c_i on
+    the summary's reading (tsm_sim.counting), windowed c_i, and the particles that fell through its deck."""
+    lines = [f"{'':>5} {'left (outlets)':>15} {'in the level':>15}",
+             f"{'level':>5} {'sorted':>7} {'gangue':>7} {'sorted':>7} {'gangue':>7} {'c_i [%]':>8} {'window':>7} "
              f"{'crossed':>8}"]
     for lv in reversed(summary["levels"]):
         ci = f"{lv['efficiency']:8.1f}" if lv["has_data"] else f"{'no data':>8}"
-        lines.append(f"{lv['level']:>5} {lv['sorted']:>7} {lv['gangue']:>7} {ci} {lv['efficiency_window']:7.1f} "
-                     f"{lv['present']:>8} {lv['deck_crossings']:>8}")
+        lines.append(f"{lv['level']:>5} {lv['sorted']:>7} {lv['gangue']:>7} {lv['present_sorted']:>7} "
+                     f"{lv['present_gangue']:>7} {ci} {lv['efficiency_window']:7.1f} {lv['deck_crossings']:>8}")
     other = "outlets" if summary["counting"] == "levels" else "levels"
     lines.append(f"efficiency c = {summary['efficiency']:.1f} % cumulative, "
                  f"{summary['efficiency_window']:.1f} % over the last {summary['window_s']:g} s "
