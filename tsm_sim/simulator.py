@@ -1,10 +1,11 @@
-"""The Simulator: a scene's machine, particles, feed and counters, advanced by the numba kernels.
+"""The Simulator: a scene's machine, particles, feed and counters, advanced by the engine.
 
-Data flow: Scene (validated) -> Simulator (state arrays, kernels) -> reports and snapshots. The Python
-loop only schedules: it runs the compiled kernel for as many steps as fit before the next feed time,
-report time or snapshot, then inserts due particles, drains the kernel's events (deck crossings, exits,
-lost particles), drops particles that have left and checks the particle invariant at every report.
-Live changes (``set_param``) go through the same Scene validation as the scene file.
+Data flow: Scene (validated) -> Simulator (state arrays, the kernels' bundles) -> reports and snapshots.
+The Python loop only schedules: it has the engine (tsm_sim.engine) run the compiled time loop for as many
+steps as fit before the next feed time, report time or snapshot, then inserts due particles, drains the
+events (deck crossings, exits, lost particles), drops particles that have left, checks for numerical
+faults (tsm_sim.faults) after every call and the particle invariant at every report. Live changes
+(``set_param``) go through the same Scene validation as the scene file and act through :data:`LIVE`.
 """
 import math
 import time
