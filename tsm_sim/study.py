@@ -786,16 +786,20 @@ def _reporter(total: int, quiet: bool):
 
 
 def print_table(study: Study, rows: list[dict], out: Path, files: list[str]) -> None:
-    """The result table on stdout: one line per case with c mean and its 95 % CI."""
+    """The result table on stdout: one line per case with c (the scene's reading) and its 95 % CI, c on the
+    outlets and the levels readings, and the particles sorted at level 1 on both (tsm_sim.counting)."""
     width = max([len(r["label"]) for r in rows] + [4])
-    print(f"{'case':<{width}}  {'seeds':>5}  {'c [%]':>7}  {'95% CI':>8}  {'s_1':>7}")
+    print(f"{'case':<{width}}  {'seeds':>5}  {'c [%]':>7}  {'95% CI':>8}  {'outlets':>7}  {'levels':>7}  "
+          f"{'s_1 outlets':>11}  {'s_1 levels':>10}")
+
+    def f(ci, w, d=2):
+        return f"{ci['mean']:{w}.{d}f}" if ci and ci["mean"] is not None else f"{'-':>{w}}"
     for r in rows:
         c = r["c"]
-        mean = f"{c['mean']:7.2f}" if c["mean"] is not None else f"{'-':>7}"
         ci = f"+-{c['ci95']:6.2f}" if c["ci95"] is not None else f"{'-':>8}"
-        s1 = f"{r['sorted_level1']['mean']:7.1f}" if r["n"] else f"{'-':>7}"
-        print(f"{r['label']:<{width}}  {r['n']:>5}  {mean}  {ci}  {s1}" + (f"  ({r['faults']} faulted)"
-                                                                         if r["faults"] else ""))
+        print(f"{r['label']:<{width}}  {r['n']:>5}  {f(c, 7)}  {ci}  {f(r.get('c_outlets'), 7, 1)}  "
+              f"{f(r.get('c_levels'), 7, 1)}  {f(r['sorted_level1'], 11, 1)}  {f(r.get('sorted_level1_levels'), 10, 1)}"
+              + (f"  ({r['faults']} faulted)" if r["faults"] else ""))
     print("written: " + ", ".join(str(out / f) for f in files))
 
 
