@@ -73,7 +73,9 @@ def surface_contact(d, dist, rad, m, v, w, contact):
     Returns (fx, fy, fz, tx, ty, tz, overlap ratio).
 
     A called function, not inlined: the machine contacts call it from about fifteen places, and an
-    inlined copy at each would be compiled (type-inferred and optimised) fifteen times.
+    inlined copy at each would be compiled (type-inferred and optimised) fifteen times. The paths most
+    particles take (the deck or floor, the ceiling, the wall) are inlined into the pass; the rare ones
+    (the geometric deck, the lid and feed tube, an outlet's edges) are called functions too.
     """
     if dist <= 0.0:
         dist = 1e-300
@@ -87,13 +89,20 @@ def surface_contact(d, dist, rad, m, v, w, contact):
 
 
 @njit(cache=True, inline="always")
+def _merge(acc, b):
+    """Two sums of contacts: forces and torques added, the larger overlap."""
+    return (acc[0] + b[0], acc[1] + b[1], acc[2] + b[2], acc[3] + b[3], acc[4] + b[4], acc[5] + b[5],
+            max(acc[6], b[6]))
+
+
+@njit(cache=True, inline="always")
 def _add(acc, f):
     """acc (fx, fy, fz, tx, ty, tz, overlap) plus one surface contact's force, torque and overlap."""
     return (acc[0] + f[0], acc[1] + f[1], acc[2] + f[2], acc[3] + f[3], acc[4] + f[4], acc[5] + f[5],
             max(acc[6], f[6]))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def box_contact(q, v, w, rad, m, kk, st, vessel, contact):
     """Contacts of one particle with the box vessel's floor z' = 0 and side walls x' = +-lx/2,
     y' = +-ly/2 (of height lz; above it the top is open). Arguments and return as machine_contact."""
@@ -143,6 +152,45 @@ def machine_contact(q, v, w, rad, m, kk, st, vessel, contact):
 
 
 @njit(cache=True)
+def _geometric_deck(q, v, w, rad, m, kk, st, vessel, contact):
+    """The geometric deck under a particle at level kk >= 1 (tsm_sim.geometry): (acc, kk', st', event).
+    Called, not inlined, like the other paths most particles never take: it is compiled once."""
+    x, y, z = q
+    acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    ev = EV_NONE
+    geo = vessel.geo
+    dz = z - geo[kk, G_Z]
+    if dz < -rad:
+        kk -= 1
+        st = ST_NORMAL
+        ev = EV_CROSS
+    elif abs(dz) < rad:
+        ok, hx, hy = hole_at(x, y, geo, kk)
+        hw = geo[kk, G_W]
+        if ok and abs(hx) < hw and abs(hy) < hw:
+            st = ST_FALLING   # in the hole: may touch particles on both sides of the deck
+            # rim: the four edges of the hole, foot of the perpendicular on each
+            for side in range(4):
+                if side == 0:
+                    ex, ey = hx - hw, 0.0
+                elif side == 1:
+                    ex, ey = hx + hw, 0.0
+                elif side == 2:
+                    ex, ey = 0.0, hy - hw
+                else:
+                    ex, ey = 0.0, hy + hw
+                d2 = ex * ex + ey * ey + dz * dz
+                if d2 < rad * rad:
+                    acc = _add(acc, surface_contact((ex, ey, dz), math.sqrt(d2), rad, m, v, w, contact))
+        else:
+            st = ST_NORMAL
+            acc = _add(acc, surface_contact((0.0, 0.0, dz), abs(dz), rad, m, v, w, contact))
+    else:
+        st = ST_NORMAL
+    return acc, kk, st, ev
+
+
+@njit(cache=True, inline="always")
 def _deck(q, v, w, rad, m, kk, st, vessel, contact):
     """The floor or deck under a particle at level kk: (acc, kk', st', event, lost) with acc the
     force, torque and overlap so far; lost is the loss event or EV_NONE."""
@@ -157,33 +205,7 @@ def _deck(q, v, w, rad, m, kk, st, vessel, contact):
                 return acc, kk, ST_LOST, EV_NONE, EV_LOST_FLOOR
             acc = _add(acc, surface_contact((0.0, 0.0, dz), dz, rad, m, v, w, contact))
     elif vessel.geometric:
-        if dz < -rad:
-            kk -= 1
-            st = ST_NORMAL
-            ev = EV_CROSS
-        elif abs(dz) < rad:
-            ok, hx, hy = hole_at(x, y, geo, kk)
-            hw = geo[kk, G_W]
-            if ok and abs(hx) < hw and abs(hy) < hw:
-                st = ST_FALLING   # in the hole: may touch particles on both sides of the deck
-                # rim: the four edges of the hole, foot of the perpendicular on each
-                for side in range(4):
-                    if side == 0:
-                        ex, ey = hx - hw, 0.0
-                    elif side == 1:
-                        ex, ey = hx + hw, 0.0
-                    elif side == 2:
-                        ex, ey = 0.0, hy - hw
-                    else:
-                        ex, ey = 0.0, hy + hw
-                    d2 = ex * ex + ey * ey + dz * dz
-                    if d2 < rad * rad:
-                        acc = _add(acc, surface_contact((ex, ey, dz), math.sqrt(d2), rad, m, v, w, contact))
-            else:
-                st = ST_NORMAL
-                acc = _add(acc, surface_contact((0.0, 0.0, dz), abs(dz), rad, m, v, w, contact))
-        else:
-            st = ST_NORMAL
+        acc, kk, st, ev = _geometric_deck(q, v, w, rad, m, kk, st, vessel, contact)
     else:
         if st == ST_FALLING:
             if dz < -rad:
@@ -203,6 +225,71 @@ def _deck(q, v, w, rad, m, kk, st, vessel, contact):
 
 
 @njit(cache=True)
+def _lid(q, v, w, rad, m, R, vessel, contact):
+    """The lid, its inlet's rim and the capped feed tube over a particle of the top level (wall radius R):
+    (acc, loss event or EV_NONE, above) with above True when the particle is clear above the lid (no wall
+    contact then). Called, not inlined (only the top level's particles come here)."""
+    x, y, z = q
+    acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    rho2 = x * x + y * y
+    dzl = z - vessel.z_top
+    if dzl > 0.0 and rho2 > R * R:
+        return acc, EV_LOST_LID, False
+    inlet = vessel.inlet
+    tube = vessel.tube
+    if dzl > 0.0 and dzl < tube:
+        # feed tube: a thin cylinder of radius inlet standing on the lid, contact from either side,
+        # closed by a cap at its top (the feed hopper's outlet, above the nozzle)
+        rho = math.sqrt(rho2)
+        dr = rho - inlet
+        if abs(dr) < rad and rho > 0.0:
+            s = dr / rho
+            acc = _add(acc, surface_contact((s * x, s * y, 0.0), abs(dr), rad, m, v, w, contact))
+        dcap = tube - dzl
+        if dcap < rad and dr < 0.0:
+            acc = _add(acc, surface_contact((0.0, 0.0, -dcap), dcap, rad, m, v, w, contact))
+    elif tube > 0.0 and dzl >= tube and rho2 < inlet * inlet:
+        return acc, EV_LOST_CEILING, False
+    if abs(dzl) < rad:
+        if rho2 >= inlet * inlet:
+            acc = _add(acc, surface_contact((0.0, 0.0, dzl), abs(dzl), rad, m, v, w, contact))
+        elif dzl <= 0.0 or tube <= 0.0:
+            # rim of the inlet (above the lid the tube wall is nearer)
+            rho = math.sqrt(rho2)
+            dr = inlet - rho
+            d2 = dr * dr + dzl * dzl
+            if d2 < rad * rad and rho > 0.0:
+                s = -dr / rho
+                acc = _add(acc, surface_contact((s * x, s * y, dzl), math.sqrt(d2), rad, m, v, w, contact))
+    return acc, EV_NONE, dzl > rad
+
+
+@njit(cache=True)
+def _outlet_edges(q, v, w, rad, m, R, j_out, zrel, vessel, contact):
+    """An outlet's two vertical edges and its top edge near a particle inside the opening's angular window
+    (the wall never appears under a particle): their force, torque and overlap. Called, not inlined."""
+    x, y, z = q
+    acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    nout = vessel.out_n
+    half = vessel.out_half
+    for sgn in (-1.0, 1.0):
+        pe = j_out * 2.0 * math.pi / nout + sgn * half
+        ddx = x - R * math.cos(pe)
+        ddy = y - R * math.sin(pe)
+        d2 = ddx * ddx + ddy * ddy
+        if d2 < rad * rad:
+            acc = _add(acc, surface_contact((ddx, ddy, 0.0), math.sqrt(d2), rad, m, v, w, contact))
+    dzt = zrel - vessel.out_h
+    if -dzt < rad:
+        rho = math.sqrt(x * x + y * y)
+        s = (rho - R) / rho
+        d2 = (R - rho) * (R - rho) + dzt * dzt
+        if d2 < rad * rad:
+            acc = _add(acc, surface_contact((s * x, s * y, dzt), math.sqrt(d2), rad, m, v, w, contact))
+    return acc
+
+
+@njit(cache=True, inline="always")
 def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
     """Contacts with the M-level cylindrical vessel: floor or deck, ceiling or lid and feed tube, wall
     and outlets. Arguments and return as :func:`machine_contact`."""
@@ -225,36 +312,11 @@ def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
                 return ZERO6 + (kk, ST_LOST, EV_LOST_CEILING, 1.0)
             acc = _add(acc, surface_contact((0.0, 0.0, -dzc), dzc, rad, m, v, w, contact))
     else:
-        dzl = z - vessel.z_top
-        if dzl > 0.0 and rho2 > R * R:
-            return ZERO6 + (kk, ST_LOST, EV_LOST_LID, 0.0)
-        inlet = vessel.inlet
-        tube = vessel.tube
-        if dzl > 0.0 and dzl < tube:
-            # feed tube: a thin cylinder of radius inlet standing on the lid, contact from either side,
-            # closed by a cap at its top (the feed hopper's outlet, above the nozzle)
-            rho = math.sqrt(rho2)
-            dr = rho - inlet
-            if abs(dr) < rad and rho > 0.0:
-                s = dr / rho
-                acc = _add(acc, surface_contact((s * x, s * y, 0.0), abs(dr), rad, m, v, w, contact))
-            dcap = tube - dzl
-            if dcap < rad and dr < 0.0:
-                acc = _add(acc, surface_contact((0.0, 0.0, -dcap), dcap, rad, m, v, w, contact))
-        elif tube > 0.0 and dzl >= tube and rho2 < inlet * inlet:
-            return ZERO6 + (kk, ST_LOST, EV_LOST_CEILING, 1.0)
-        if abs(dzl) < rad:
-            if rho2 >= inlet * inlet:
-                acc = _add(acc, surface_contact((0.0, 0.0, dzl), abs(dzl), rad, m, v, w, contact))
-            elif dzl <= 0.0 or tube <= 0.0:
-                # rim of the inlet (above the lid the tube wall is nearer)
-                rho = math.sqrt(rho2)
-                dr = inlet - rho
-                d2 = dr * dr + dzl * dzl
-                if d2 < rad * rad and rho > 0.0:
-                    s = -dr / rho
-                    acc = _add(acc, surface_contact((s * x, s * y, dzl), math.sqrt(d2), rad, m, v, w, contact))
-        if dzl > rad:
+        lid, lost, above = _lid(q, v, w, rad, m, R, vessel, contact)
+        if lost != EV_NONE:
+            return ZERO6 + (kk, ST_LOST, lost, 0.0 if lost == EV_LOST_LID else 1.0)
+        acc = _merge(acc, lid)
+        if above:
             return acc[:6] + (kk, st, ev, acc[6])
     # --- cylindrical wall with outlets --------------------------------------------------------------
     rr = R - rad
@@ -269,20 +331,7 @@ def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
         if zrel < vessel.out_h and abs(dphi) < half and st != ST_FALLING:
             if rho >= R:
                 return acc[:6] + (kk, ST_LEFT, EV_EXIT, acc[6])
-            # the opening's two vertical edges and its top edge: the wall never appears under a particle
-            for sgn in (-1.0, 1.0):
-                pe = j_out * 2.0 * math.pi / nout + sgn * half
-                ddx = x - R * math.cos(pe)
-                ddy = y - R * math.sin(pe)
-                d2 = ddx * ddx + ddy * ddy
-                if d2 < rad * rad:
-                    acc = _add(acc, surface_contact((ddx, ddy, 0.0), math.sqrt(d2), rad, m, v, w, contact))
-            dzt = zrel - vessel.out_h
-            if -dzt < rad:
-                s = (rho - R) / rho
-                d2 = (R - rho) * (R - rho) + dzt * dzt
-                if d2 < rad * rad:
-                    acc = _add(acc, surface_contact((s * x, s * y, dzt), math.sqrt(d2), rad, m, v, w, contact))
+            acc = _merge(acc, _outlet_edges(q, v, w, rad, m, R, j_out, zrel, vessel, contact))
         elif rho >= R:
             return ZERO6 + (kk, ST_LOST, EV_LOST_WALL, 1.0)
         else:

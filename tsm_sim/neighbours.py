@@ -53,23 +53,24 @@ def cell_grid(pos, st, n, cell, lo, dims):
 
 
 @njit(cache=True, inline="always")
-def _permute3(a, order, n, tmp):
-    for k in range(n):
+def _permute3(a, order, lo, hi, tmp):
+    """Rows [lo, hi) of a take the rows order[lo:hi] of a (a permutation of [lo, hi))."""
+    for k in range(lo, hi):
         j = order[k]
         tmp[k, 0] = a[j, 0]
         tmp[k, 1] = a[j, 1]
         tmp[k, 2] = a[j, 2]
-    for k in range(n):
+    for k in range(lo, hi):
         a[k, 0] = tmp[k, 0]
         a[k, 1] = tmp[k, 1]
         a[k, 2] = tmp[k, 2]
 
 
 @njit(cache=True, inline="always")
-def _permute1(a, order, n, tmp):
-    for k in range(n):
+def _permute1(a, order, lo, hi, tmp):
+    for k in range(lo, hi):
         tmp[k] = a[order[k]]
-    for k in range(n):
+    for k in range(lo, hi):
         a[k] = tmp[k]
 
 
@@ -109,13 +110,22 @@ def sort_rows(p, w, n, cell, lo, dims, ncell):
         else:
             order[gone] = i
             gone += 1
+    # rows that keep their place are not moved: between two builds few particles change cell, so the
+    # permutation is the identity outside a short range [lo, hi) (new particles join the top's cells,
+    # which come last in cell order)
+    first = 0
+    while first < n and order[first] == first:
+        first += 1
+    last = n
+    while last > first and order[last - 1] == last - 1:
+        last -= 1
     t3, t1, ti = w.swap3, w.swap1, w.swapi
     for a in (p.pos, p.vel, p.omg, p.frc, p.trq, p.prev, w.veval, w.weval):
-        _permute3(a, order, n, t3)
+        _permute3(a, order, first, last, t3)
     for a in (p.rad, p.mass, p.imass, p.inv_i, w.ovl):
-        _permute1(a, order, n, t1)
+        _permute1(a, order, first, last, t1)
     for a in (p.lev, p.st, p.pid, p.cls):
-        _permute1(a, order, n, ti)
+        _permute1(a, order, first, last, ti)
     # the cell of each sorted row
     for c in range(ncell):
         for k in range(count[c], count[c + 1]):

@@ -1,0 +1,133 @@
+"""Where a step of the paper scene spends its time: the engine's phases timed one by one.
+
+    python -m bench.phases [--at S] [--reps N] [--json PATH]
+
+Runs the default scene to ``--at`` simulated seconds (10 by default: about 1,300 particles in the
+machine), then times each phase of a step (tsm_sim.integrate) on that state, one thread, ``--reps`` calls
+each after a warm call: pass one (kick, drift, the machine contacts in the vessel frame), the pair pass
+(the half list, each pair once, the closing kick), a neighbour-list build (the spatial sort and the
+half-list fill), the frame evaluation (Eq. 6-7) and the event collection. Each call starts from the same
+copy of the state. Reports nanoseconds per particle per call and the share of a step with the measured
+build frequency; writes bench/results/phases.json.
+"""
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from numba import njit
+
+from tsm_sim.bundles import Frame, new_work
+from tsm_sim.integrate import pair_rows, pass_one, sort_for_build
+from tsm_sim.kinematics import machine_at
+from tsm_sim.neighbours import fill_rows
+from tsm_sim.scene import Scene
+from tsm_sim.simulator import Simulator, warm_up
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _copy(p):
+    return type(p)(*(a.copy() for a in p))
+
+
+@njit(cache=True)
+def _rep_frame(reps, mach, t, f):
+    for k in range(reps):
+        machine_at(mach, t + 1e-9 * k, f.r, f.A, f.rd, f.Ad, f.wl)
+
+
+@njit(cache=True)
+def _rep_pass_one(reps, n, p, w, f, vessel, contact, solver):
+    for _ in range(reps):
+        pass_one(0, n, p, w, f, vessel, contact, solver)
+
+
+@njit(cache=True)
+def _rep_pairs(reps, n, p, w, contact, solver):
+    for _ in range(reps):
+        pair_rows(0, n, p, w, contact, solver)
+
+
+@njit(cache=True)
+def _rep_sort(reps, n, p, w, solver, dims):
+    for _ in range(reps):
+        sort_for_build(p, w, n, solver, dims)
+
+
+@njit(cache=True)
+def _rep_fill(reps, n, p, w, dims, skin):
+    for _ in range(reps):
+        fill_rows(0, n, p, w, dims, skin)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m bench.phases", description=__doc__.splitlines()[0])
+    ap.add_argument("--at", type=float, default=10.0)
+    ap.add_argument("--reps", type=int, default=200)
+    ap.add_argument("--json", default=str(ROOT / "bench" / "results" / "phases.json"))
+    a = ap.parse_args(argv)
+    warm_up()
+    sim = Simulator(Scene.defaults())
+    sim.advance(a.at)
+    steps0, builds0 = sim.steps, sim.rebuilds
+    sim.advance(0.5)      # the build frequency at this state
+    per_build = (sim.steps - steps0) / max(sim.rebuilds - builds0, 1)
+    base = sim.state.particles()
+    n = len(base.rad)
+    w0 = new_work(n, 64, 1 << 16)
+    f = Frame(np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3))
+    dims = np.ones(3, np.int64)
+    mach = sim.motion.packed()
+    t = sim.t
+
+    def prepared():
+        p, w = _copy(base), type(w0)(*(x.copy() for x in w0))
+        machine_at(mach, t, f.r, f.A, f.rd, f.Ad, f.wl)
+        w.ref[:] = p.pos
+        sort_for_build(p, w, n, sim.solver, dims)
+        fill_rows(0, n, p, w, dims, sim.solver.skin)
+        pass_one(0, n, p, w, f, sim.vessel, sim.contact, sim.solver)
+        return p, w
+
+    k = a.reps
+    phases = {
+        "frame (Eq. 6-7)": lambda p, w: _rep_frame(k, mach, t, f),
+        "pass one (kick, drift, machine contacts)": lambda p, w: _rep_pass_one(k, n, p, w, f, sim.vessel,
+                                                                               sim.contact, sim.solver),
+        "pair pass (half list, closing kick)": lambda p, w: _rep_pairs(k, n, p, w, sim.contact, sim.solver),
+        "build: spatial sort": lambda p, w: _rep_sort(k, n, p, w, sim.solver, dims),
+        "build: half-list fill": lambda p, w: _rep_fill(k, n, p, w, dims, sim.solver.skin),
+    }
+    rows = {}
+    for name, fn in phases.items():
+        fn(*prepared())                 # compile or load
+        best = []
+        for _ in range(3):
+            p, w = prepared()
+            t0 = time.perf_counter()
+            fn(p, w)
+            best.append((time.perf_counter() - t0) / k)
+        rows[name] = min(best)
+    step = (rows["frame (Eq. 6-7)"] + rows["pass one (kick, drift, machine contacts)"]
+            + rows["pair pass (half list, closing kick)"]
+            + (rows["build: spatial sort"] + rows["build: half-list fill"]) / per_build)
+    out = dict(benchmark="phases", at_s=a.at, particles=n, steps_per_build=per_build, load=os.getloadavg()[0],
+               seconds_per_call=rows, step_s=step,
+               share={k: (v / per_build if k.startswith("build") else v) / step for k, v in rows.items()})
+    print(f"{n} particles at t = {a.at:g} s, a build every {per_build:.1f} steps; one thread, {a.reps} calls in a "
+          f"row, best of 3:")
+    for k, v in rows.items():
+        amort = v / per_build if k.startswith("build") else v
+        print(f"  {k:42s} {v * 1e6:8.1f} us  {v / n * 1e9:7.1f} ns/particle  {100 * amort / step:5.1f} % of a step")
+    print(f"  a step: {step * 1e6:.1f} us = {step / n * 1e9:.1f} ns per particle")
+    Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.json).write_text(json.dumps(out, indent=1))
+    print(f"wrote {a.json}")
+
+
+if __name__ == "__main__":
+    main()
