@@ -244,6 +244,66 @@ def test_crowded_nozzle_never_overlaps_and_catches_up():
     assert f.delayed >= 1
 
 
+def _reference_insert(f, rng, t, pos, rad):
+    """The feeder's rule written one try at a time: each try draws its two uniforms from rng, the first
+    try that overlaps nothing is taken, a particle none of whose tries fits waits (and those behind it)."""
+    out = []
+    fed = f.fed
+    while fed < f.due(t):
+        r = f.radii[fed]
+        placed = None
+        for k in range(feed_module.INSERT_TRIES):
+            lift = (k * feed_module.QUEUE_LEVELS // feed_module.INSERT_TRIES) * QUEUE_DEPTH * r / (
+                feed_module.QUEUE_LEVELS - 1)
+            rr = max(f.nozzle_radius - r, 0.0) * math.sqrt(rng.random())
+            a = 2.0 * math.pi * rng.random()
+            c = np.array([rr * math.cos(a), rr * math.sin(a), f.nozzle_z + lift])
+            if len(rad) == 0 or np.all(np.sum((pos - c) ** 2, axis=1) >= (rad + r) ** 2):
+                placed = c
+                break
+        if placed is None:
+            break
+        out.append((placed, r))
+        pos = np.vstack([pos, placed[None, :]])
+        rad = np.append(rad, r)
+        fed += 1
+    return out
+
+
+def test_candidate_search_equals_one_try_at_a_time():
+    """The feeder tests its tries together; the positions it takes, and what it draws from the random
+    stream, are those of the rule applied one try at a time (bit for bit)."""
+    R, z = 0.03, 1.0
+    crowd = np.random.default_rng(3)
+    f = _feeder(n=200, rate=500.0, radius=R, z=z, seed=9)
+    ref_rng = np.random.default_rng(9 + 100)             # the generator _feeder gives the feeder
+    t, placed_any, waited = 0.0, 0, 0
+    for step in range(40):
+        t += 0.01
+        n_crowd = int(crowd.integers(0, 14))
+        ex_r = crowd.choice(PAPER_RADII, n_crowd)
+        ex_p = np.column_stack([crowd.uniform(-0.04, 0.04, n_crowd), crowd.uniform(-0.04, 0.04, n_crowd),
+                                z + crowd.uniform(-0.03, 0.1, n_crowd)])
+        fed0 = f.fed
+        want = _reference_insert(f, ref_rng, t, ex_p, ex_r)
+        got = f.insert(t, ex_p, ex_r)
+        assert len(got) == len(want) == f.fed - fed0
+        for (gp, gv, gr), (wp, wr) in zip(got, want):
+            assert gr == wr
+            np.testing.assert_array_equal(gp, wp)
+        placed_any += len(got)
+        waited += f.fed < f.due(t)
+        # the two streams stand at the same draw
+        assert f.candidate(0.01)[0] == _reference_insert_draw(ref_rng, f, 0.01)
+    assert placed_any > 20 and waited > 5          # both branches exercised
+
+
+def _reference_insert_draw(rng, f, r):
+    rr = max(f.nozzle_radius - r, 0.0) * math.sqrt(rng.random())
+    a = 2.0 * math.pi * rng.random()
+    return rr * math.cos(a)
+
+
 def test_crowd_above_and_below_the_exit_never_overlapped():
     """Particles may sit above the nozzle exit too (queued in the nozzle, or bounced up the feed tube)."""
     R, z = 0.03, 1.0

@@ -20,6 +20,10 @@ TEAM_THREADS = int(os.environ.get("TSM_TEAM_THREADS", 1))
 TEAM_MIN_PARTICLES = int(os.environ.get("TSM_TEAM_MIN_PARTICLES", 1000))
 
 
+# the Work arrays sized by the cell grid, not by the rows
+CELL_ARRAYS = ("cstart", "cfill")
+
+
 def new_events(cap):
     return Events(np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros(cap),
                   np.zeros((cap, 3)), np.zeros(1, np.int64))
@@ -45,6 +49,21 @@ class Engine:
         self.counters = new_counters()
         self.kernel_time = 0.0
         self._team = None
+        self._work = None           # scratch kept from call to call (rows, width, cells, Work)
+
+    def _scratch(self, n):
+        """Scratch for n rows: the kept one's first n rows while it is large enough and its list width
+        and grid match, else a new one with room for 25 % more rows (the feed adds rows call by call).
+        Every kernel call writes what it reads of it first (the call starts with a build)."""
+        kept = self._work
+        if kept is None or kept[0] < n or kept[1] != self.width or kept[2] != self.cells:
+            rows = max(n + n // 4, 64)
+            kept = (rows, self.width, self.cells, new_work(rows, self.width, self.cells))
+            self._work = kept
+        w = kept[3]
+        if kept[0] == n:
+            return w
+        return type(w)(*(a if name in CELL_ARRAYS else a[:n] for name, a in zip(w._fields, w)))
 
     def _ensure_events(self, n):
         if len(self.events.t) < 2 * n + 64:
@@ -64,7 +83,7 @@ class Engine:
         t_start = time.perf_counter()
         while True:
             p = state.particles()
-            w = new_work(n, self.width, self.cells)
+            w = self._scratch(n)
             if self.uses_team(n):
                 from .team import Team, run_chunk_team
                 if self._team is None or self._team.nthreads != self.threads:

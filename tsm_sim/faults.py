@@ -40,14 +40,21 @@ class SimulationFault(RuntimeError):
         self.last_good = last_good
 
 
+def _fall_speed(sim):
+    """Speed [m/s] of a free fall from the nozzle's drop height to the floor of the lowest level."""
+    g = sim.geometry
+    sc = sim.scene
+    return math.sqrt(2.0 * sc["solver.gravity"] * (g.z_top + sc["geometry.inlet_tube_height_m"]
+                                                   + sc["feed.nozzle_gap_m"] + sc["feed.drop_height_m"]
+                                                   + abs(float(g.z[0]))))
+
+
 def speed_limit(sim):
     """Fastest plausible particle speed [m/s] x FAULT_SPEED_FACTOR: free fall from the nozzle through
     the whole machine, plus the fastest wall (rotation at the largest radius, the eccentric orbit)."""
     g = sim.geometry
     sc = sim.scene
-    fall = math.sqrt(2.0 * sc["solver.gravity"] * (g.z_top + sc["geometry.inlet_tube_height_m"]
-                                                    + sc["feed.nozzle_gap_m"] + sc["feed.drop_height_m"]
-                                                    + abs(float(g.z[0]))))
+    fall = _fall_speed(sim)
     omega = abs(sim.motion.values(sim.t)["omega"])
     wall = omega * (float(np.max(g.radius)) + 2.0 * sc["machine.eccentricity_m"]
                     + sc["machine.plate_u_m"] + sc["machine.plate_e_m"])
@@ -86,10 +93,12 @@ def find(sim):
     c = sim.engine.counters[0]
     if float(c["max_overlap"]) > FAULT_OVERLAP_RATIO:
         return ("overlap", "particle", int(c["max_overlap_at"]), float(c["max_overlap"]))
-    vmax = speed_limit(sim)
     i = int(np.argmax(v2)) if len(v2) else 0
-    if len(v2) and v2[i] > vmax * vmax:
-        return ("speed", "particle", i, math.sqrt(v2[i]))
+    # the machine's share of the limit is only evaluated for a speed above its gravity share
+    if len(v2) and v2[i] > (FAULT_SPEED_FACTOR * (_fall_speed(sim) + 1.0)) ** 2:
+        vmax = speed_limit(sim)
+        if v2[i] > vmax * vmax:
+            return ("speed", "particle", i, math.sqrt(v2[i]))
     return None
 
 

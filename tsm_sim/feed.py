@@ -22,6 +22,9 @@ PAPER_NOZZLE_RADIUS = 0.030  # m
 INSERT_TRIES = 32            # random positions tried per insertion before it waits
 QUEUE_LEVELS = 8             # heights tried, from the nozzle exit up to QUEUE_DEPTH r into the nozzle
 QUEUE_DEPTH = 8.0
+# candidate k's height step above the nozzle exit (of QUEUE_LEVELS - 1 up to QUEUE_DEPTH r)
+LIFT_STEP = np.arange(INSERT_TRIES) * QUEUE_LEVELS // INSERT_TRIES
+UNIFORM_BLOCK = 4096         # uniforms drawn from the generator at a time
 
 
 class FeedError(ValueError):
@@ -71,6 +74,8 @@ class ContinuousFeeder:
         self._waiting = False
         self._t_anchor = 0.0   # rate changes re-anchor the schedule
         self._n_anchor = 0
+        self._u = np.empty(0)  # uniforms drawn ahead from rng, used in order (the same stream as one by one)
+        self._u_at = 0
 
     @property
     def exhausted(self):
@@ -93,15 +98,54 @@ class ContinuousFeeder:
         self._t_anchor = t
         self.rate = rate
 
-    def candidate(self, r, lift=0.0):
-        """A random start position [m] for a particle of radius r in the nozzle disc, ``lift`` [m]
+    def _uniforms(self, n):
+        """The next n uniforms of the feed's random stream, not yet consumed (:meth:`_consume`)."""
+        if self._u_at + n > len(self._u):
+            self._u = np.concatenate([self._u[self._u_at:], self.rng.random(max(n, UNIFORM_BLOCK))])
+            self._u_at = 0
+        return self._u[self._u_at:self._u_at + n]
+
+    def _consume(self, n):
+        self._u_at += n
+
+    def _position(self, r, u_radius, u_angle, lift):
+        """Start position [m] of a particle of radius r in the nozzle disc from two uniforms, ``lift`` [m]
         above the nozzle exit (still inside the nozzle: it queues behind the particle below)."""
-        rr = max(self.nozzle_radius - r, 0.0) * math.sqrt(self.rng.random())
-        a = 2.0 * math.pi * self.rng.random()
+        rr = max(self.nozzle_radius - r, 0.0) * math.sqrt(u_radius)
+        a = 2.0 * math.pi * u_angle
         return np.array([rr * math.cos(a), rr * math.sin(a), self.nozzle_z + lift])
+
+    def candidate(self, r, lift=0.0):
+        """A random start position [m] for a particle of radius r (:meth:`_position`), consumed."""
+        u = self._uniforms(2)
+        self._consume(2)
+        return self._position(r, u[0], u[1], lift)
+
+    def _first_fit(self, r, near_p, near_r):
+        """Index of the first of the INSERT_TRIES candidates of a particle of radius r that overlaps none
+        of ``near_p``, ``near_r``, and its position; (None, None) when none fits. Uses (but does not
+        consume) the next 2 INSERT_TRIES uniforms: candidate k takes the pair 2k, 2k + 1."""
+        u = self._uniforms(2 * INSERT_TRIES).reshape(INSERT_TRIES, 2)
+        lift = LIFT_STEP * QUEUE_DEPTH * r / (QUEUE_LEVELS - 1)
+        if len(near_r) == 0:
+            return 0, self._position(r, u[0, 0], u[0, 1], lift[0])
+        rr = max(self.nozzle_radius - r, 0.0) * np.sqrt(u[:, 0])
+        a = 2.0 * np.pi * u[:, 1]
+        c = np.column_stack([rr * np.cos(a), rr * np.sin(a), self.nozzle_z + lift])
+        d2 = np.sum((near_p[None, :, :] - c[:, None, :]) ** 2, axis=2)
+        fits = np.all(d2 >= (near_r + r) ** 2, axis=1)
+        if not fits.any():
+            return None, None
+        k = int(np.argmax(fits))
+        # the position from the scalar formula (the vectorised cosines may differ in the last bit)
+        return k, self._position(r, u[k, 0], u[k, 1], lift[k])
 
     def insert(self, t, pos, rad):
         """Place the particles due at time t that fit without overlap.
+
+        Each particle tries INSERT_TRIES random positions in the nozzle, at QUEUE_LEVELS heights from the
+        nozzle exit up, and takes the first that overlaps nothing; when none fits it waits (a delayed
+        insertion) and the later ones wait behind it.
 
         Args:
             t: time [s]; pos (N, 3), rad (N,): particles present [m].
@@ -113,21 +157,17 @@ class ContinuousFeeder:
         others_r = rad
         while self.fed < self.due(t):
             r = self.radii[self.fed]
-            placed = None
             top = QUEUE_DEPTH * r
             dz = others_p[:, 2] - self.nozzle_z
             near = (dz > -(others_r + r)) & (dz < top + others_r + r)
-            np_, nr = others_p[near], others_r[near]
-            for k in range(INSERT_TRIES):
-                c = self.candidate(r, lift=(k * QUEUE_LEVELS // INSERT_TRIES) * QUEUE_DEPTH * r / (QUEUE_LEVELS - 1))
-                if len(nr) == 0 or np.all(np.sum((np_ - c) ** 2, axis=1) >= (nr + r) ** 2):
-                    placed = c
-                    break
+            k, placed = self._first_fit(r, others_p[near], others_r[near])
             if placed is None:
+                self._consume(2 * INSERT_TRIES)
                 if not self._waiting:
                     self.delayed += 1
                     self._waiting = True
                 break
+            self._consume(2 * (k + 1))
             self._waiting = False
             v = np.array([0.0, 0.0, -self.speed])
             out.append((placed, v, r))

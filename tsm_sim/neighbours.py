@@ -85,8 +85,7 @@ def sort_rows(p, w, n, cell, lo, dims, ncell):
     """
     pos, st = p.pos, p.st
     count, fill, cidx, order = w.cstart, w.cfill, w.cidx, w.corder
-    for c in range(ncell + 1):
-        count[c] = 0
+    count[:ncell + 1] = 0
     for i in range(n):
         if st[i] >= ST_LEFT:
             cidx[i] = -1
@@ -99,8 +98,7 @@ def sort_rows(p, w, n, cell, lo, dims, ncell):
         count[c + 1] += 1
     for c in range(ncell):
         count[c + 1] += count[c]
-    for c in range(ncell):
-        fill[c] = count[c]
+    fill[:ncell] = count[:ncell]
     gone = count[ncell]
     for i in range(n):
         c = cidx[i]
@@ -126,12 +124,8 @@ def sort_rows(p, w, n, cell, lo, dims, ncell):
         _permute1(a, order, first, last, t1)
     for a in (p.lev, p.st, p.pid, p.cls):
         _permute1(a, order, first, last, ti)
-    # the cell of each sorted row
-    for c in range(ncell):
-        for k in range(count[c], count[c + 1]):
-            cidx[k] = c
-    for k in range(count[ncell], n):
-        cidx[k] = -1
+    # the cell of each sorted row (from the rows' old cells: O(rows), not O(cells))
+    _permute1(cidx, order, first, last, ti)
 
 
 @njit(cache=True, inline="always")
