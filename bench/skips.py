@@ -8,7 +8,7 @@ Runs config/paper_continuous.yaml (one thread, --duration simulated seconds, 15 
 * ``baseline``: every skip on (the defaults);
 * ``no compaction``: particles that left stay in the working arrays (the kernels still skip them, one
   state test per row per pass), instead of being dropped after the chunk in which they leave;
-* ``skin r x``: the Verlet skin (``solver.skin_ratio``, default 0.4 r_min) at other values, down to a
+* ``skin r x``: the Verlet skin (``solver.skin_ratio``, default 1.6 r_min) at other values, down to a
   rebuild nearly every step: where reusing the list pays;
 * ``frictionless``, ``frictionless, rotation forced``: both friction coefficients 0, so rotation and
   torques are skipped (contact.rot False), against the same scene integrating them anyway (results equal);
@@ -32,7 +32,7 @@ from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator, warm_up
 
 ROOT = Path(__file__).resolve().parents[1]
-SKINS = (0.05, 0.1, 0.2, 0.8, 1.6)
+SKINS = (0.05, 0.2, 0.4, 0.8, 2.4)
 
 
 def run(scene, duration, label, setup=None):

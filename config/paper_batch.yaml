@@ -60,7 +60,7 @@ tsm_sim:
       integrator: velocity_verlet  # default; position_verlet is the paper's Eq. 22
       dt: 0.0                  # 0 = automatic: t_c / dt_divisor
       dt_divisor: 10.0
-      skin_ratio: 0.4          # Verlet skin over the smallest radius
+      skin_ratio: 1.6          # Verlet skin over the smallest radius (rebuilds every ~27 steps)
       gravity: 9.81            # [m/s^2]
       duration_s: 15.0         # [paper] c reaches steady state in 10-20 s [s]
       report_interval_s: 0.1   # [s]

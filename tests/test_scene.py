@@ -61,7 +61,7 @@ TABLE = {
     "solver.integrator": ("string", "velocity_verlet", None, None),
     "solver.dt": ("double", 0.0, 0.0, 0.01),
     "solver.dt_divisor": ("double", 10.0, 10.0, 1000.0),
-    "solver.skin_ratio": ("double", 0.4, 0.01, 5.0),
+    "solver.skin_ratio": ("double", 1.6, 0.01, 5.0),
     "solver.gravity": ("double", 9.81, 0.0, 100.0),
     "solver.duration_s": ("double", 15.0, 0.0, 1e6),
     "solver.report_interval_s": ("double", 0.1, 0.001, 100.0),

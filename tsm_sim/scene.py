@@ -201,7 +201,7 @@ def _build_specs() -> list[ParamSpec]:
         _d("solver.dt", 0.0, 0.0, 0.01, "s", "time step [s], 0 = automatic (t_c / solver.dt_divisor)"),
         _d("solver.dt_divisor", 10.0, 10.0, 1000.0, "",
            "automatic time step = t_c / dt_divisor (dimensionless)"),
-        _d("solver.skin_ratio", 0.4, 0.01, 5.0, "",
+        _d("solver.skin_ratio", 1.6, 0.01, 5.0, "",
            "Verlet skin as a fraction of the smallest radius (dimensionless)"),
         _d("solver.gravity", 9.81, 0.0, 100.0, "m/s^2", "gravitational acceleration [m/s^2]"),
         _d("solver.duration_s", 15.0, 0.0, 1e6, "s", "default simulated duration of a run [s]"),
