@@ -20,6 +20,7 @@ from tsm_sim import kinematics as km  # noqa: E402
 from tsm_sim.kinematics import (  # noqa: E402
     MOTIONS,
     MachineMotion,
+    Pose,
     frame_at,
     machine_at,
     ramp,
@@ -72,7 +73,7 @@ def frame(phi, alpha, beta, eps, u, e, rates=(0.0, 0.0, 0.0, 0.0), spin=1.0):
     out = [np.full(3, np.nan), np.full((3, 3), np.nan), np.full(3, np.nan), np.full((3, 3), np.nan),
            np.full(3, np.nan)]
     om, ad, bd, epsd = rates
-    frame_at(phi, om, alpha, ad, beta, bd, eps, epsd, u, e, spin, *out)
+    frame_at(Pose(phi, om, alpha, ad, beta, bd, eps, epsd), u, e, spin, *out)
     return out
 
 
@@ -200,7 +201,7 @@ def test_frame_overwrites_outputs():
     p = PARAM_SETS[-1]
     rates = (0.3, -0.2, 0.1, 0.05)
     out = [np.full(3, 7.0), np.full((3, 3), 7.0), np.full(3, 7.0), np.full((3, 3), 7.0), np.full(3, 7.0)]
-    frame_at(p["phi"], rates[0], p["alpha"], rates[1], p["beta"], rates[2], p["eps"], rates[3], p["u"], p["e"],
+    frame_at(Pose(p["phi"], rates[0], p["alpha"], rates[1], p["beta"], rates[2], p["eps"], rates[3]), p["u"], p["e"],
              0.0, *out)
     for got, want in zip(out, frame(**p, rates=rates, spin=0.0)):
         np.testing.assert_array_equal(got, want)

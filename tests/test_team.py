@@ -14,8 +14,9 @@ R = 0.01
 def box_lattice(nx=5, ny=5, nz=4, **changes):
     pts = [(-0.17 + 0.011 + 0.022 * i, -0.17 + 0.011 + 0.022 * j, 0.011 + 0.022 * k, 0.01 * i, -0.02 * j, 0.0, R)
            for k in range(nz) for j in range(ny) for i in range(nx)]
+    # a small skin, so that the list is rebuilt within the short runs
     return still_machine(pts, geometry__shape="box", geometry__box_m=[0.34, 0.34, 1.2], solver__dt=2e-5,
-                         **changes)
+                         solver__skin_ratio=0.4, **changes)
 
 
 def run(scene, duration, threads, width=None, cells=None):

@@ -210,10 +210,12 @@ def pass_one(lo, hi, p, w, f, vessel, contact, solver):
 
 
 @njit(cache=True, inline="always")
-def _close_row(i, fx, fy, fz, tx, ty, tz, p, w, solver, rot):
-    """Row i's pair sum added to its force and torque, then its closing kick (velocity Verlet) or its
-    next position into w.xnew (position Verlet)."""
+def _close_row(i, force, torque, p, w, solver, rot):
+    """Row i's pair sums (force, torque: 3-tuples) added to its force and torque, then its closing kick
+    (velocity Verlet) or its next position into w.xnew (position Verlet)."""
     frc, trq, vel, omg = p.frc, p.trq, p.vel, p.omg
+    fx, fy, fz = force
+    tx, ty, tz = torque
     fx += frc[i, 0]
     fy += frc[i, 1]
     fz += frc[i, 2]
@@ -254,15 +256,16 @@ def _close_row(i, fx, fy, fz, tx, ty, tz, p, w, solver, rot):
 
 
 @njit(cache=True, inline="always")
-def _add_to_row(j, a, b, c, e, f, g, dl, frc, trq, rad, ovl):
-    """Row j's share of a pair evaluated in row i's turn: -F, the torque r_j e, the overlap over r_j."""
-    rj = rad[j]
-    frc[j, 0] -= a
-    frc[j, 1] -= b
-    frc[j, 2] -= c
-    trq[j, 0] += rj * e
-    trq[j, 1] += rj * f
-    trq[j, 2] += rj * g
+def _add_to_row(j, force, torque, dl, p, ovl):
+    """Row j's share of a pair evaluated in row i's turn: -F, the torque r_j e (torque = e, the pair's
+    torque over its radius), the overlap dl over r_j."""
+    frc, trq, rj = p.frc, p.trq, p.rad[j]
+    frc[j, 0] -= force[0]
+    frc[j, 1] -= force[1]
+    frc[j, 2] -= force[2]
+    trq[j, 0] += rj * torque[0]
+    trq[j, 1] += rj * torque[1]
+    trq[j, 2] += rj * torque[2]
     if dl / rj > ovl[j]:
         ovl[j] = dl / rj
 
@@ -273,7 +276,7 @@ def pair_rows(lo, hi, p, w, contact, solver):
     and, for j < hi, added straight to row j (a j >= hi is another block's: tsm_sim.team's cross phase
     adds it there); then row i's closing step. Rows below lo must be done already."""
     p, w = unowned_particles(p), unowned_work(w)
-    frc, trq, rad, ovl = p.frc, p.trq, p.rad, w.ovl
+    rad, ovl = p.rad, w.ovl
     nb, nbc = w.nb, w.nbc
     rot = contact.rot
     for i in range(lo, hi):
@@ -295,10 +298,10 @@ def pair_rows(lo, hi, p, w, contact, solver):
             tz += ri * g
             o = max(o, dl / ri)
             if j < hi:
-                _add_to_row(j, a, b, c, e, f, g, dl, frc, trq, rad, ovl)
+                _add_to_row(j, (a, b, c), (e, f, g), dl, p, ovl)
         if o > ovl[i]:
             ovl[i] = o
-        _close_row(i, fx, fy, fz, tx, ty, tz, p, w, solver, rot)
+        _close_row(i, (fx, fy, fz), (tx, ty, tz), p, w, solver, rot)
 
 
 @njit(cache=True)
@@ -307,7 +310,7 @@ def cross_rows(lo, hi, p, w, contact):
     with a j in the block, their force added to row j as :func:`pair_rows` adds it in row i's turn (row
     i's own sum is its block's)."""
     p, w = unowned_particles(p), unowned_work(w)
-    frc, trq, rad, ovl = p.frc, p.trq, p.rad, w.ovl
+    ovl = w.ovl
     nb, nbc, nbmax = w.nb, w.nbc, w.nbmax
     for i in range(lo):
         if nbmax[i] < lo or p.st[i] >= ST_LEFT:
@@ -318,7 +321,7 @@ def cross_rows(lo, hi, p, w, contact):
                 continue
             ok, a, b, c, e, f, g, dl = pair_contact(i, j, p, w.veval, w.weval, contact)
             if ok:
-                _add_to_row(j, a, b, c, e, f, g, dl, frc, trq, rad, ovl)
+                _add_to_row(j, (a, b, c), (e, f, g), dl, p, ovl)
 
 
 @njit(cache=True)

@@ -75,6 +75,19 @@ class Ramp(NamedTuple):
     T: float
 
 
+class Pose(NamedTuple):
+    """The kinematic values at one time and their rates: phi [rad] and om = dphi/dt [rad/s]; alpha, beta
+    [rad] and ad, bd [rad/s]; eps [m] and epsd [m/s]."""
+    phi: float
+    om: float
+    alpha: float
+    ad: float
+    beta: float
+    bd: float
+    eps: float
+    epsd: float
+
+
 class Motion(NamedTuple):
     """The vessel's motion as machine_at evaluates it (SI units).
 
@@ -100,7 +113,7 @@ class Motion(NamedTuple):
 # Eq. 6-7 and their time derivatives: the one evaluation of the vessel frame
 # ---------------------------------------------------------------------------
 @njit(cache=True)
-def frame_at(phi, om, alpha, ad, beta, bd, eps, epsd, u, e, spin, r, A, r_dot, A_dot, omega_l):
+def frame_at(pose, u, e, spin, r, A, r_dot, A_dot, omega_l):
     """The vessel frame from the kinematic values and their rates (Eq. 6-7, 11-12, docs/model.md 2).
 
     r is Eq. 6. The rotation is ``A = P((1 - spin) phi)^T A_Eq7``, with A_Eq7 = T(alpha, beta) P(phi)
@@ -113,9 +126,8 @@ def frame_at(phi, om, alpha, ad, beta, bd, eps, epsd, u, e, spin, r, A, r_dot, A
     Allocation-free.
 
     Args:
-        phi: rotation phase [rad]; om: its rate, the shaft speed [rad/s].
-        alpha, beta: plate tilts [rad]; ad, bd: their rates [rad/s].
-        eps: shaft eccentricity [m]; epsd: its rate [m/s].
+        pose: the Pose: phase phi [rad] and its rate om, the shaft speed [rad/s]; plate tilts alpha, beta
+            [rad] and their rates ad, bd [rad/s]; shaft eccentricity eps [m] and its rate epsd [m/s].
         u, e: plate dimensions [m].
         spin: the vessel's own turn per shaft turn (1: Eq. 7 as written, 0: tumbling) [-].
         r: out (3,), translation O -> O' in K_g [m].
@@ -125,6 +137,7 @@ def frame_at(phi, om, alpha, ad, beta, bd, eps, epsd, u, e, spin, r, A, r_dot, A
         omega_l: out (3,), vessel angular velocity in K_l components [rad/s], from
             ``S = -A_dot A^T``: ``(S[2,1], S[0,2], S[1,0])``.
     """
+    phi, om, alpha, ad, beta, bd, eps, epsd = pose
     c = math.cos(phi)
     s = math.sin(phi)
     ca = math.cos(alpha)
@@ -268,7 +281,7 @@ def machine_at(m, t, r, A, r_dot, A_dot, omega_l):
     alpha, ad = ramp(t, m.alpha.v0, m.alpha.v1, m.alpha.t0, m.alpha.T)
     beta, bd = ramp(t, m.beta.v0, m.beta.v1, m.beta.t0, m.beta.T)
     eps, epsd = ramp(t, m.eps.v0, m.eps.v1, m.eps.t0, m.eps.T)
-    frame_at(phi, om, alpha, ad, beta, bd, eps, epsd, m.u, m.e, m.spin, r, A, r_dot, A_dot, omega_l)
+    frame_at(Pose(phi, om, alpha, ad, beta, bd, eps, epsd), m.u, m.e, m.spin, r, A, r_dot, A_dot, omega_l)
 
 
 # ---------------------------------------------------------------------------

@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 from .contact import zeta_from_restitution
-from .kinematics import MOTIONS, frame_at
+from .kinematics import MOTIONS, Pose, frame_at
 
 OVERLAP_TARGET = 0.3    # overlap / radius the stiffness floor allows at the estimated fastest impact
 PHASES = 36             # phases of a revolution sampled for the wall speed
@@ -55,7 +55,7 @@ def wall_speed(scene, z_top, r_max_vessel):
     v_wall = 0.0
     w_axis = 0.0
     for phi in np.linspace(0.0, 2.0 * math.pi, PHASES, endpoint=False):
-        frame_at(phi, om, alpha, 0.0, beta, 0.0, scene["machine.eccentricity_m"], 0.0, scene["machine.plate_u_m"],
+        frame_at(Pose(phi, om, alpha, 0.0, beta, 0.0, scene["machine.eccentricity_m"], 0.0), scene["machine.plate_u_m"],
                  scene["machine.plate_e_m"], MOTIONS[scene["machine.motion"]], r, A, rd, Ad, wl)
         w_perp = np.array([wl[0], wl[1], 0.0])
         v = rd + np.cross(w_perp, rim) @ A      # r_dot + A^T (w_perp x q), row-wise

@@ -20,7 +20,7 @@ from . import faults
 from .faults import ADVICE, FAULT_OVERLAP_RATIO, FAULT_SPEED_FACTOR, SimulationFault
 from .feed import ContinuousFeeder, FeedError, batch_positions, beverloo_rate, package_radii
 from .geometry import EV_CROSS, EV_EXIT, LOST_REASONS, ST_FALLING, ST_LEFT, Geometry
-from .kinematics import MOTIONS, MachineMotion, frame_at
+from .kinematics import MOTIONS, MachineMotion, Pose, frame_at
 from .operating import impact_speed, stiffness_floor
 from .scene import Scene, SceneError
 from .state import ParticleState
@@ -523,7 +523,7 @@ def inlet_excursion(scene, samples=72):
     alpha, beta = math.radians(scene["machine.alpha_deg"]), math.radians(scene["machine.beta_deg"])
     out = 0.0
     for phi in np.linspace(0.0, 2.0 * math.pi, samples, endpoint=False):
-        frame_at(phi, 0.0, alpha, 0.0, beta, 0.0, scene["machine.eccentricity_m"], 0.0,
+        frame_at(Pose(phi, 0.0, alpha, 0.0, beta, 0.0, scene["machine.eccentricity_m"], 0.0),
                  scene["machine.plate_u_m"], scene["machine.plate_e_m"], MOTIONS[scene["machine.motion"]],
                  r, A, rd, Ad, wl)
         c = r + A.T @ lid
