@@ -13,6 +13,8 @@ SCENE ?= config/paper_continuous.yaml
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	@echo "compiling the simulation kernels into the numba cache (once per install)"
+	$(PY) -c "from tsm_sim.simulator import warm_up; print(f'compiled in {warm_up():.1f} s')"
 	@touch $(STAMP)
 
 install: $(STAMP)
