@@ -1,6 +1,6 @@
 """Throughput and peak memory against particle count: the settling box of bench.peer_liggghts, scaled.
 
-    python -m bench.throughput [--json PATH] [--png PATH] [--n 1000 3500 ...] [--threads T] [--team T] [--steps S]
+    python -m bench.throughput [--json PATH] [--png PATH] [--n 1000 3500 ...] [--team T] [--steps S]
 
 For each N the spheres (r = 10 mm, same contact law, dt = 2e-5 s) start on the simple cubic lattice of
 spacing 22 mm, 15 layers high as in the peer scene, with a square footprint of ceil(sqrt(N / 15)) points
@@ -9,9 +9,9 @@ same. Each N runs in a fresh subprocess, so ``peak_rss_mb`` (getrusage ru_maxrss
 JIT/cache load included. The child first lets the lattice fall for --settle seconds (the bottom layers
 reach the floor and the columns start to compress; not timed), then times --steps steps of
 ``Simulator.advance`` in 5 blocks; ``particle_steps_per_s`` is the median block's rate (a block that
-another developer's job slowed down does not count), the blocks and the per-CPU-second rate come beside it. ``--threads`` forces the numba thread count for every N (default 1: on a shared
-2-core machine two threads wait at every step's barriers for a time slice, see
-simulator.PARALLEL_MIN_PARTICLES); the load average is recorded with each row.
+another job on the machine slowed down does not count), the blocks and the per-CPU-second rate come
+beside it. ``--team T`` runs every N on a thread team of T (tsm_sim.team; default 1, one thread); the
+load average is recorded with each row.
 """
 import argparse
 import json
@@ -41,7 +41,7 @@ def box_for(n, layers=LAYERS):
     return (side, side, nz), (length, length, BOX[2])
 
 
-def run_child(n, threads, settle, steps, team=1):
+def run_child(n, settle, steps, team=1):
     """Measure one N in this process; returns the row (prints nothing else)."""
 
     from bench.peer_liggghts import DT, lattice, our_scene
@@ -69,7 +69,7 @@ def run_child(n, threads, settle, steps, team=1):
     done = sim.steps - st0
     s = sim.state
     rate = statistics.median(blocks)
-    return dict(n=len(s), threads=threads, team=team, lattice=list(shape), box_m=list(box), steps=done, cpu_s=cpu,
+    return dict(n=len(s), team=team, lattice=list(shape), box_m=list(box), steps=done, cpu_s=cpu,
                 particle_steps_per_s=rate, particle_steps_per_s_blocks=blocks,
                 particle_steps_per_cpu_s=(sim.particle_steps - ps0) / cpu, ns_per_particle_step=1e9 / rate,
                 peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -95,8 +95,8 @@ def plot(rows, path):
     ax2.plot(n, [r["peak_rss_mb"] for r in rows], "s--", color="C3", label="peak RSS")
     ax2.set_ylabel("peak RSS [MB]", color="C3")
     ax2.set_ylim(bottom=0)
-    th, tm = rows[0]["threads"], rows[0].get("team", 1)
-    who = f"a team of {tm} threads" if tm > 1 else f"{th} thread{'s' if th > 1 else ''}"
+    tm = rows[0].get("team", 1)
+    who = f"a team of {tm} threads" if tm > 1 else "one thread"
     ax.set_title(f"settling box, dt = 2e-5 s, {who}")
     ax.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
@@ -108,20 +108,18 @@ def main(argv=None):
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "throughput.json"))
     p.add_argument("--png", default=None, help="plot path (default: the JSON path with .png)")
     p.add_argument("--n", type=int, nargs="+", default=SIZES)
-    p.add_argument("--threads", type=int, default=1)
     p.add_argument("--team", type=int, default=1, help="thread-team size (tsm_sim.team); 1: no team")
     p.add_argument("--settle", type=float, default=0.05, help="untimed settling before the timed steps [s]")
     p.add_argument("--steps", type=int, default=500, help="timed steps per N")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child is not None:
-        print(json.dumps(run_child(a.child, a.threads, a.settle, a.steps, a.team)))
+        print(json.dumps(run_child(a.child, a.settle, a.steps, a.team)))
         return
     rows = []
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [v for v in [os.environ.get("PYTHONPATH")] if v]))
     for n in a.n:
-        cmd = [sys.executable, "-m", "bench.throughput", "--child", str(n), "--threads", str(a.threads),
-               "--team", str(a.team),
+        cmd = [sys.executable, "-m", "bench.throughput", "--child", str(n), "--team", str(a.team),
                "--settle", str(a.settle), "--steps", str(a.steps)]
         out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
         if out.returncode != 0:
@@ -135,7 +133,7 @@ def main(argv=None):
     ratio = (by_n[100000]["particle_steps_per_s"] / by_n[3500]["particle_steps_per_s"]
              if 100000 in by_n and 3500 in by_n else None)
     out = dict(benchmark="throughput", scene="settling box (bench.peer_liggghts law), 15 layers, footprint scaled",
-               dt=2e-5, settle_s=a.settle, steps=a.steps, threads=a.threads, rows=rows,
+               dt=2e-5, settle_s=a.settle, steps=a.steps, team=a.team, rows=rows,
                ratio_100k_to_3500=ratio, load_avg_end=list(os.getloadavg()),
                machine=dict(cpus=os.cpu_count(), python=platform.python_version()))
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
