@@ -1,5 +1,5 @@
 """What each skip saves on the paper scene: every optimisation that leaves out work a scene does not need,
-measured on and off in the same session.
+measured on and off in the same run.
 
     python -m bench.skips [--duration S] [--json PATH] [--png PATH]
 

@@ -1,4 +1,4 @@
-"""Numerical stability stress matrix (issue 3, part 2).
+"""Numerical stability stress matrix.
 
     python -m bench.stability [--quick] [--json PATH] [--plot PATH] [--cases NAME ...]
 

@@ -1,4 +1,4 @@
-"""Run time against error on the paper's scene (issue 3): the scene family of bench.work_precision.
+"""Run time against error on the paper's scene: the scene family of bench.work_precision.
 
 A granular flow is chaotic, so settings are compared by statistics over seeds, never by trajectories.
 Observables at the end of the run: c (paper Eq. 24), c_i per level (Eq. 23), the sorted counts per level

@@ -1,4 +1,4 @@
-"""MCAP recording of the twin's topics, written the way rosbag2's MCAP storage writes them (issue 6).
+"""MCAP recording of the twin's topics, written the way rosbag2's MCAP storage writes them.
 
 :class:`McapRecorder` subscribes with ``raw=True`` (the CDR bytes go to the file untouched, no
 deserialise/serialise round trip) and writes profile ``ros2``: one ``ros2msg`` schema per type with the

@@ -1,5 +1,5 @@
 """tsm-replay: play an MCAP recording back onto the ROS graph, so the monitor (or RViz, Foxglove) works on
-a recording exactly as on the live twin (issue 6).
+a recording exactly as on the live twin.
 
 Each recorded topic gets a publisher of its recorded type with the QoS read back from the channel's
 ``offered_qos_profiles`` (reliability, durability, history depth); the messages go out as their raw CDR

@@ -1,4 +1,4 @@
-"""The offline report of a recording: screening efficiency (paper Eq. 23-24) from an MCAP file (issue 6).
+"""The offline report of a recording: screening efficiency (paper Eq. 23-24) from an MCAP file.
 
 ``tsm-monitor report FILE.mcap [--json PATH] [--plots DIR] [--window S]`` reads /tsm/level_counts
 straight from the file (no ROS graph: the mcap reader and rclpy's CDR deserialiser), feeds each table

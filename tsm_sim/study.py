@@ -1,4 +1,4 @@
-"""Parameter studies (issue 7): grids of scenes x seeds, run in parallel, stored, aggregated, plotted.
+"""Parameter studies: grids of scenes x seeds, run in parallel, stored, aggregated, plotted.
 
     tsm-study SCENE.yaml --sweep KEY=V1,V2,... [--sweep KEY2=...] [--set KEY=VALUE ...] [--seeds N]
               [--duration S] [--out DIR] [--scheduler ADDRESS] [--workers N] [--quiet]
