@@ -1,4 +1,4 @@
-# The paper's batch sieving setting (model.md sections 4 and 8): the whole 3,483-particle package is
+# The paper's batch sieving setting (model.md sections 4 and 9): the whole 3,483-particle package is
 # placed at t = 0 in the top level on a jittered, non-overlapping lattice, at rest relative to the vessel.
 # Everything else is the paper's continuous setting (paper_continuous.yaml). The paper finds batch
 # sieving reaches steady state after about 5 s and gives a better c than continuous feeding.

@@ -1,4 +1,4 @@
-# The paper's continuous screening setting (Alkhaldi & Eberhard 2007; model.md section 8):
+# The paper's continuous screening setting (Alkhaldi & Eberhard 2007; model.md section 9):
 # 3,483 glass-like spheres fed at 147 particles/s through a 30 mm nozzle, 50 rpm, alpha = 1 deg,
 # beta = 0.65 deg, eccentricity 40 mm, w/g = 1, b = 0.8 w. Every parameter is written out, so this file
 # equals Scene.defaults(). Values marked [paper] come from the paper; the rest are our documented choices.

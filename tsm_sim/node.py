@@ -439,7 +439,7 @@ def write_final_state(node, path):
 
     Arrays: ``t`` (the simulated time [s]), ``position`` (N, 3) [m, world], ``radius`` (N,) [m] (both
     float64, the cloud has them as float32), ``level``, ``size_class``, ``state`` (N,) (the cloud's
-    uint8 values) in the cloud's order, and ``counts`` (M, 4) (the level_counts table).
+    uint8 values) in the cloud's order, and ``counts`` (M, 6) (the level_counts table).
     """
     from tsm_msgs_py.contract import pack_particles
     xyz, rad, lev, cls, state = cloud_arrays(node.sim)
