@@ -36,10 +36,10 @@ BATCH = ROOT / "config" / "paper_batch.yaml"
 # The nozzle is fixed on the shaft axis; large eccentricities and tilts move the paper's 0.1 m inlet off
 # the feed stream (Simulator refuses that), so those cases widen the inlet (and the feed tube with it).
 WIDE_INLET_M = 0.4
-# Relative energy drift allowed in the elastic closed box over 10^6 steps at the automatic step. Velocity
-# Verlet's energy error per contact is a random walk of O((dt/t_c)^2) terms: 5.3e-3 was measured at t_c/20
-# (87 s simulated) and 1.7e-2 at t_c/10 (174 s, twice the contacts at four times the error each), the
-# default since the scene ensembles showed t_c/10 within the seed noise. 2 % is what one collision at
+# Relative energy drift allowed in the elastic closed box over 10^6 steps at the automatic step t_c/10.
+# With the continuous-time law velocity Verlet's energy error per contact is a random walk of
+# O((dt/t_c)^2) terms (-1.7e-2 over the 174 s of 10^6 steps); the discrete law, which also solves the
+# elastic contact's mean restitution (tsm_sim.contact), drifts 2.1e-3. 2 % is what one collision at
 # e = 0.99 dissipates; the paper scene's e = 0.8 removes 36 % per collision.
 DRIFT_BOUND = 2e-2
 STIFF = {"contact.particle.stiffness": 1e6, "contact.wall.stiffness": 1e6}
@@ -169,13 +169,16 @@ def cases(quick):
     for rpm in (0.0, 50.0, 150.0):
         out.append((f"speed_{rpm:g}_rpm", lambda rpm=rpm: run_case(f"speed_{rpm:g}_rpm",
                                                                  paper(**{"machine.speed_rpm": rpm}), d)))
-    # Above ~200 rpm particles flung from the centre hit the wall at up to omega R (25 m/s at 300 rpm):
-    # with k = 1e5 N/m that overlaps more than half a radius, a real fault the detector must report;
-    # ten times the stiffness (the automatic step follows) keeps the run healthy.
+    # The spinning vessel above ~200 rpm flings particles from the centre against the wall at up to
+    # omega R (25 m/s at 300 rpm): with k = 1e5 N/m held (no contact.auto_stiffness) that overlaps more
+    # than half a radius, a real fault the detector must report. Ten times the stiffness (the automatic
+    # step follows) keeps it healthy, and the default tumbling vessel at 300 rpm runs at the default k.
+    spin = {"machine.motion": "spinning", "contact.auto_stiffness": False}
     out.append(("speed_300_rpm_k1e6", lambda: run_case("speed_300_rpm_k1e6",
                                                        paper(**{"machine.speed_rpm": 300.0, **STIFF}), d)))
-    out.append(("speed_300_rpm_k1e5_expect_overlap_fault", lambda: run_case(
-        "speed_300_rpm_k1e5_expect_overlap_fault", paper(**{"machine.speed_rpm": 300.0}), d, expect="overlap")))
+    out.append(("speed_300_rpm_spinning_k1e5_expect_overlap_fault", lambda: run_case(
+        "speed_300_rpm_spinning_k1e5_expect_overlap_fault", paper(**{"machine.speed_rpm": 300.0, **spin}), d,
+        expect="overlap")))
     wide = {"geometry.inlet_radius_m": WIDE_INLET_M}
     for name, ch in (("alpha_5_deg", {"machine.alpha_deg": 5.0, **wide}),
                      ("beta_5_deg", {"machine.beta_deg": 5.0, **wide}),

@@ -202,3 +202,21 @@ def test_discrete_damping_law_returns_e_on_average(integrator, limit, e):
         zd = law[0] + x * (law[1] + x * (law[2] + x * (law[3] + x * law[4])))
         mean = np.mean([impact_1d(zd, x, p, integrator, limit) for p in np.linspace(0.01, 0.99, 50)])
         assert mean == pytest.approx(target, rel=2e-3 if e > 0.5 else 5e-3)
+
+
+@pytest.mark.parametrize("integrator", [0, 1])
+@pytest.mark.parametrize("limit", [False, True])
+def test_elastic_contact_returns_e_one_on_average(integrator, limit):
+    """e = 1 has no dashpot in continuous time, but the sampled contact with its edge terms returns about
+    0.9997 at t_c/10, a steady loss of energy over many contacts; the law corrects it like any other e."""
+    from tsm_sim.contact import discrete_damping_law, impact_1d
+    law = discrete_damping_law(1.0, integrator, limit)
+    assert law[0] == 0.0
+    for divisor in (10.0, 13.0, 25.0, 60.0):
+        x = math.pi / divisor
+        zd = law[0] + x * (law[1] + x * (law[2] + x * (law[3] + x * law[4])))
+        mean = np.mean([impact_1d(zd, x, p, integrator, limit) for p in np.linspace(0.01, 0.99, 50)])
+        assert mean == pytest.approx(1.0, abs=1e-4)
+    x = math.pi / 10.0
+    uncorrected = np.mean([impact_1d(0.0, x, p, integrator, limit) for p in np.linspace(0.01, 0.99, 50)])
+    assert 1.0 - uncorrected > 1e-4

@@ -166,6 +166,7 @@ INTEGRATOR_PV = 1
 LAW_X_MAX = 0.6     # largest h omega_0 a contact can have under the step guard h <= t_c / 10 (e >= 0.01)
 LAW_PHASES = 16     # contact starts sampled over one step
 LAW_NODES = (0.04, 0.08, 0.12, 0.16, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)
+ELASTIC_ZETA_RANGE = 0.01   # the search range of the damping ratio of an elastic contact (+-)
 
 
 @njit(cache=True)
@@ -219,19 +220,21 @@ def discrete_damping_law(e, integrator=INTEGRATOR_VV, limit=False):
     zeta_d = zeta) is fitted by least squares. Takes a few milliseconds.
     """
     z0 = zeta_from_restitution(e)
-    if z0 == 0.0:
-        return (0.0, 0.0, 0.0, 0.0, 0.0)
     target = clipped_restitution(e)[0] if limit else e
+    # An elastic contact (e = 1, zeta = 0) is solved too: sampled, it returns 0.9997 on average at t_c/10,
+    # which an elastic scene accumulates over its contacts as a steady loss of energy. Its correction is a
+    # damping ratio of order -1e-4, so its search range is absolute.
+    lo, hi = (0.2 * z0, 5.0 * z0) if z0 > 0.0 else (-ELASTIC_ZETA_RANGE, ELASTIC_ZETA_RANGE)
     xs, dz = [], []
     for x in LAW_NODES:
-        za, zb = z0, z0 * 0.97
+        za, zb = z0, (z0 * 0.97 if z0 > 0.0 else -0.01 * ELASTIC_ZETA_RANGE)
         fa = _mean_restitution(za, x, integrator, limit) - target
         fb = _mean_restitution(zb, x, integrator, limit) - target
         for _ in range(30):
             if fb == fa or abs(fb) < 1e-13:
                 break
             za, zb, fa = zb, zb - fb * (zb - za) / (fb - fa), fb
-            zb = min(max(zb, 0.2 * z0), 5.0 * z0)
+            zb = min(max(zb, lo), hi)
             fb = _mean_restitution(zb, x, integrator, limit) - target
         xs.append(x)
         dz.append((zb - z0) / x)
