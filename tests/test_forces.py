@@ -178,9 +178,19 @@ def test_wall_outlets_and_edges(sim):
     f, *_ = _mc(sim, (R - 0.002) * math.cos(a), (R - 0.002) * math.sin(a), z, r, kk)
     tangential = -f[0] * math.sin(a) + f[1] * math.cos(a)
     assert tangential < 0
-    # a particle passing through a deck cannot exit: the wall is solid for it
-    f, kk2, st, ev = _mc(sim, R - 0.009, 0.0, g.z[1] + 0.001, r, 1, ST_FALLING)
-    assert f[0] < 0 and ev == EV_NONE
+    # a particle passing through a deck cannot exit below it: the lower level's wall is solid
+    f, kk2, st, ev = _mc(sim, R - 0.009, 0.0, g.z[1] - 0.001, r, 1, ST_FALLING)
+    assert f[0] == pytest.approx(-1e5 * 0.001, rel=1e-9) and ev == EV_NONE
+    # above the deck, under the outlet's opening, the lower wall ends at its top edge: a particle that
+    # reached into the opening meets that edge (pushed inwards and up), not a wall inside the opening
+    d = math.hypot(0.004, 0.008)
+    out = machine_contact((R - 0.004, 0.0, g.z[1] + 0.008), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), r,
+                          2500 * 4 / 3 * math.pi * r ** 3, 1, ST_FALLING, sim.vessel, sim.contact)
+    assert out[9] == pytest.approx((r - d) / r, rel=1e-9) and out[9] < 0.15
+    assert out[0] < 0 and out[2] > 0 and out[2] / -out[0] == pytest.approx(2.0, rel=1e-9)
+    # and once its centre is past the wall's radius there, it leaves through the outlet
+    f, kk2, st, ev = _mc(sim, R + 1e-6, 0.0, g.z[1] + 0.008, r, 1, ST_FALLING)
+    assert st == ST_LEFT and ev == EV_EXIT
 
 
 def test_lid_inlet_and_tube(sim):

@@ -302,7 +302,7 @@ def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
     rho2 = x * x + y * y
     R = geo[kk, G_R]
     if st == ST_FALLING:
-        # passing between two levels: the wall of both, solid (a particle in a deck cannot exit)
+        # passing between two levels: the wall of both, solid below the deck (under an outlet, see below)
         R = min(R, geo[kk - 1, G_R])
     # --- ceiling or lid ----------------------------------------------------------------------------
     if kk < vessel.levels - 1:
@@ -332,6 +332,15 @@ def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
             if rho >= R:
                 return acc[:6] + (kk, ST_LEFT, EV_EXIT, acc[6])
             acc = _merge(acc, _outlet_edges(q, v, w, rad, m, R, j_out, zrel, vessel, contact))
+        elif st == ST_FALLING and 0.0 <= zrel < vessel.out_h and abs(dphi) < half:
+            # in a hole under the opening of an outlet: the wall below the deck ends at its top edge
+            if rho >= R:
+                return acc[:6] + (kk, ST_LEFT, EV_EXIT, acc[6])
+            acc = _merge(acc, _outlet_edges(q, v, w, rad, m, R, j_out, zrel, vessel, contact))
+            d2 = (R - rho) * (R - rho) + zrel * zrel
+            if d2 < rad * rad:
+                s = (rho - R) / rho
+                acc = _add(acc, surface_contact((s * x, s * y, zrel), math.sqrt(d2), rad, m, v, w, contact))
         elif rho >= R:
             return ZERO6 + (kk, ST_LOST, EV_LOST_WALL, 1.0)
         else:
