@@ -691,8 +691,10 @@ def test_params_file_sets_parameters_at_start(context, tmp_path):
         c.spin_until(lambda: proc.poll() is not None or len(c.msgs[tm.TOPIC_MACHINE_POSE]) >= 6,
                      START_TIMEOUT_S, "poses")
         assert proc.poll() is None, stop_node(proc)[1]
+        # the poses received while spinning for them (during the parameter request below the depth-10
+        # queue of a node running as fast as it can may drop some, which says nothing about the rate)
+        poses = [convert.msg_to_pose(m) for m in list(c.msgs[tm.TOPIC_MACHINE_POSE])]
         assert c.get(["machine.speed_rpm", "publish.pose_rate_hz", "machine.alpha_deg"]) == [65.0, 50.0, 1.0]
-        poses = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE]]
         np.testing.assert_allclose(np.diff([p.stamp_sec for p in poses]), 1 / 50, atol=1e-4)
         np.testing.assert_allclose(_rate_rpm(poses), 65.0, rtol=1e-6)   # the simulation runs at it
     finally:
