@@ -149,7 +149,8 @@ class RerunLog:
         self.labels = labels
         infos = [rr.AnnotationInfo(id=k, label=txt, color=CLASS_COLORS[(k - 1) % len(CLASS_COLORS)])
                  for k, txt in enumerate(labels, start=1)]
-        self.rec.log("/world", rr.AnnotationContext(infos), static=True)
+        self._classes = rr.AnnotationContext(infos)
+        self.rec.log("/world", self._classes, static=True)
 
     def _static(self, levels):
         rr = self.rr
@@ -231,6 +232,9 @@ class RerunLog:
         self.rec.log("/plots/c/changes", rr.Scalars(self._last_c))
 
     def close(self):
+        # the labels once more, last: a relabel logged within one batch of the first labels was seen to be
+        # dropped from the .rrd, which then kept the labels without radii
+        self.rec.log("/world", self._classes, static=True)
         self.rec.flush()
         self.rec.disconnect()
 
