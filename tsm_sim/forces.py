@@ -328,19 +328,16 @@ def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
         a_out = math.atan2(y, x) * nout / (2.0 * math.pi)
         j_out = math.floor(a_out + 0.5)
         dphi = (a_out - j_out) * 2.0 * math.pi / nout
-        if zrel < vessel.out_h and abs(dphi) < half and st != ST_FALLING:
+        # a particle passing the deck is in the opening only above the deck, where the wall below it ends
+        if zrel < vessel.out_h and abs(dphi) < half and (st != ST_FALLING or zrel >= 0.0):
             if rho >= R:
                 return acc[:6] + (kk, ST_LEFT, EV_EXIT, acc[6])
             acc = _merge(acc, _outlet_edges(q, v, w, rad, m, R, j_out, zrel, vessel, contact))
-        elif st == ST_FALLING and 0.0 <= zrel < vessel.out_h and abs(dphi) < half:
-            # in a hole under the opening of an outlet: the wall below the deck ends at its top edge
-            if rho >= R:
-                return acc[:6] + (kk, ST_LEFT, EV_EXIT, acc[6])
-            acc = _merge(acc, _outlet_edges(q, v, w, rad, m, R, j_out, zrel, vessel, contact))
-            d2 = (R - rho) * (R - rho) + zrel * zrel
-            if d2 < rad * rad:
-                s = (rho - R) / rho
-                acc = _add(acc, surface_contact((s * x, s * y, zrel), math.sqrt(d2), rad, m, v, w, contact))
+            if st == ST_FALLING:
+                d2 = (R - rho) * (R - rho) + zrel * zrel     # the top edge of the wall below the deck
+                if d2 < rad * rad:
+                    s = (rho - R) / rho
+                    acc = _add(acc, surface_contact((s * x, s * y, zrel), math.sqrt(d2), rad, m, v, w, contact))
         elif rho >= R:
             return ZERO6 + (kk, ST_LOST, EV_LOST_WALL, 1.0)
         else:
