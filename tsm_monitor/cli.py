@@ -10,45 +10,21 @@ table. --viewer, --serve and --rrd combine (one rerun recording, all three sinks
 """
 from __future__ import annotations
 
-import argparse
 import sys
 
-from tsm_sim.cli import _Parser  # bad options: exit 2 with one line
+from tsm_sim.cli_common import EXIT_BAD_INPUT, Parser, port, positive
 
 from .efficiency import DEFAULT_WINDOW_S
 
-EXIT_BAD_INPUT = 2
-
-
-def _window(text):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"{text!r}: a window > 0 s is required")
-    return v
-
-
-def _port(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 1 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"{text!r}: a TCP port 1..65535 is required")
-    return v
-
-
 def build_parser():
-    p = _Parser(prog="tsm-monitor", description="Efficiency of the running twin: topics, rerun, MCAP.")
-    p.add_argument("--window", type=_window, default=DEFAULT_WINDOW_S,
+    p = Parser(prog="tsm-monitor", description="Efficiency of the running twin: topics, rerun, MCAP.")
+    p.add_argument("--window", type=positive, default=DEFAULT_WINDOW_S,
                    help=f"sliding window of the windowed efficiency [s] (default {DEFAULT_WINDOW_S:g})")
     p.add_argument("--viewer", action="store_true",
                    help="spawn (or connect to) a local rerun viewer (port 9876, 9877 beside --serve)")
     p.add_argument("--serve", action="store_true",
                    help="host the rerun stream over gRPC for remote viewers (prints the URL)")
-    p.add_argument("--serve-port", type=_port, default=9876, metavar="P", help="port of --serve (default 9876)")
+    p.add_argument("--serve-port", type=port, default=9876, metavar="P", help="port of --serve (default 9876)")
     p.add_argument("--rrd", metavar="PATH", help="write the rerun recording to this .rrd file")
     p.add_argument("--mcap", metavar="PATH", help="record the twin's topics to this MCAP file (rosbag2 style)")
     p.add_argument("--no-particles", action="store_true", help="do not log the particle cloud to rerun")

@@ -13,13 +13,12 @@ live twin would get it. Ends by itself at the end of the file (unless ``--loop``
 """
 from __future__ import annotations
 
-import argparse
-import math
 import sys
 import time
 from typing import Dict, Optional
 
 from tsm_msgs_py import contract as tm
+from tsm_sim.cli_common import Parser, finite_nonneg, positive
 
 from . import mcap_io
 
@@ -181,32 +180,18 @@ class Player:
 
 
 # ---------------------------------------------------------------------------- command line
-def _positive(text):
-    v = float(text)
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return v
-
-
-def _non_negative(text):
-    v = float(text)
-    if not (v >= 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
-    return v
-
-
 def build_parser():
-    p = argparse.ArgumentParser(prog="tsm-replay", description="Play an MCAP recording back onto ROS 2.",
+    p = Parser(prog="tsm-replay", description="Play an MCAP recording back onto ROS 2.",
                                 epilog="Standard ROS arguments follow --ros-args (e.g. -r __ns:=/replay).")
     p.add_argument("file", help="the .mcap recording (one cut short by a killed recorder plays too)")
-    p.add_argument("--rate", type=_positive, default=1.0, help="speed factor (default 1: recorded timing)")
+    p.add_argument("--rate", type=positive, default=1.0, help="speed factor (default 1: recorded timing)")
     p.add_argument("--loop", action="store_true", help="start again at the end, until SIGINT/SIGTERM")
-    p.add_argument("--start", type=_non_negative, default=0.0, metavar="S",
+    p.add_argument("--start", type=finite_nonneg, default=0.0, metavar="S",
                    help="start at simulated time S [s] (publish_time)")
     p.add_argument("--topics", nargs="+", metavar="T", help="topics to play (default: all recorded)")
     p.add_argument("--clock", choices=("auto", "recorded", "synthesized", "none"), default="auto",
                    help="/clock: recorded if present else synthesized from the stamps (auto), or as named")
-    p.add_argument("--delay", type=_non_negative, default=0.5, metavar="S",
+    p.add_argument("--delay", type=finite_nonneg, default=0.5, metavar="S",
                    help="wall seconds between creating the publishers and the first message (discovery)")
     p.add_argument("--wait-for-subscribers", action="store_true",
                    help=f"before playing, wait (up to {WAIT_SUBSCRIBERS_S:g} s) until every topic has a subscriber")

@@ -20,9 +20,7 @@ fault; 130 / 143 interrupted by SIGINT / SIGTERM during the start-up.
 """
 from __future__ import annotations
 
-import argparse
 import json
-import math
 import os
 import signal
 import subprocess
@@ -30,35 +28,22 @@ import sys
 import time
 from pathlib import Path
 
-from tsm_sim.cli import _Parser  # bad options: exit 2 with one line
+from tsm_sim.cli_common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_FAULT, EXIT_SIGNAL_BASE, Parser, positive, progress
 
-EXIT_START_FAILED = 1
-EXIT_BAD_INPUT = 2
-EXIT_FAULT = 3
-EXIT_SIGNAL_BASE = 128    # + the signal's number: interrupted during the start-up
+EXIT_START_FAILED = EXIT_FAILED
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "config" / "paper_continuous.yaml"
 START_TIMEOUT_S = 300.0   # the sim node's first start on a fresh clone compiles the kernels
 DRAIN_S = 1.0             # wall time to receive the last messages after the sim node ends [s]
 SETTLE_S = 0.5            # wall time between seeing the sim node's publishers and resuming it [s]
 
 
-def _duration(text):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"{text!r}: a finite duration > 0 s is required")
-    return v
-
-
 def build_parser():
-    p = _Parser(prog="tsm-twin", description="Run the digital twin: sim node + monitor, record, report.",
+    p = Parser(prog="tsm-twin", description="Run the digital twin: sim node + monitor, record, report.",
                 epilog="Exit codes: 0 done (also after Ctrl-C during the run: the files are finished); 1 the sim "
                        "node did not come up; 2 bad input; 3 numerical fault in the simulation; 130 / 143 "
                        "Ctrl-C / SIGTERM during the start-up.")
     p.add_argument("scene", nargs="?", default=str(DEFAULT_SCENE), help="scene file (default: the paper's)")
-    p.add_argument("--duration", type=_duration, help="simulated seconds (default: solver.duration_s)")
+    p.add_argument("--duration", type=positive, help="simulated seconds (default: solver.duration_s)")
     p.add_argument("--out", default="run", help="output directory (default ./run)")
     p.add_argument("--viewer", action="store_true", help="also show the run live in a rerun viewer")
     p.add_argument("--seed", type=int, help="random seed (overrides solver.seed)")
@@ -117,11 +102,7 @@ def _wait_and_resume(node, ex, proc, recorder, stop):
 
 
 def _progress(duration):
-    if not sys.stderr.isatty():
-        return None
-    from tqdm import tqdm
-    return tqdm(total=duration, unit="sim s", file=sys.stderr, dynamic_ncols=True,
-                bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}] {postfix}")
+    return progress(duration, "sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}] {postfix}")
 
 
 def run_twin(args):

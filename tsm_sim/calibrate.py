@@ -38,8 +38,9 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from .cli_common import EXIT_BAD_INPUT, EXIT_FAULT, Parser, count, positive, progress
 from .scene import SPECS, Scene, SceneError, validate_value
-from .study import (EXIT_BAD_INPUT, EXIT_FAULT, Point, PointStore, RunnerHandle, StudyError,
+from .study import (Point, PointStore, RunnerHandle, StudyError,
                     _jsonable, _overrides, check_scheduler, execute, mean_ci, point_key, seed_list,
                     validate_cases)
 
@@ -400,10 +401,7 @@ def run_calibration(cal: dict, out: Path, scheduler: str | None, workers: int | 
 
 def _bar(quiet: bool):
     """A tqdm bar over simulated points when stderr is a terminal (the total is not known ahead)."""
-    if quiet or not sys.stderr.isatty():
-        return None
-    from tqdm import tqdm
-    return tqdm(unit="point", file=sys.stderr, dynamic_ncols=True)
+    return progress(None, "point", not quiet)
 
 
 def print_result(result: dict, out: Path) -> None:
@@ -469,9 +467,7 @@ def plot_calibration(path: Path, result: dict) -> None:
 
 def build_parser():
     """The tsm-calibrate argument parser (bad options exit 2 with one line)."""
-    from .cli import _Parser, _positive
-    from .study import _count
-    p = _Parser(prog="tsm-calibrate", description="Fit up to three model parameters (default "
+    p = Parser(prog="tsm-calibrate", description="Fit up to three model parameters (default "
                 "mesh.clearance_ratio) so that the simulated c at target points matches the targets (default: "
                 "every point whose c the paper states).")
     p.add_argument("scene", nargs="?", help="scene file (default: the default scene)")
@@ -486,15 +482,15 @@ def build_parser():
     p.add_argument("--also-friction", action="store_true",
                    help="fit contact.particle.friction and contact.wall.friction (one value) too")
     p.add_argument("--friction-bounds", metavar="LO,HI", help="friction search range (default 0 .. 2)")
-    p.add_argument("--grid", type=_count, default=5, help="grid values per coordinate (default 5)")
+    p.add_argument("--grid", type=count, default=5, help="grid values per coordinate (default 5)")
     p.add_argument("--iterations", type=int, default=6, help="golden-section steps per search (default 6)")
-    p.add_argument("--rounds", type=_count, default=2, help="coordinate-descent passes with --also-friction")
-    p.add_argument("--seeds", type=_count, default=2, help="seeds per target speed (default 2)")
-    p.add_argument("--duration", type=_positive, help="simulated seconds per point (default solver.duration_s)")
+    p.add_argument("--rounds", type=count, default=2, help="coordinate-descent passes with --also-friction")
+    p.add_argument("--seeds", type=count, default=2, help="seeds per target speed (default 2)")
+    p.add_argument("--duration", type=positive, help="simulated seconds per point (default solver.duration_s)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fixed scene override")
     p.add_argument("--out", metavar="DIR", default="calibration", help="output folder (default calibration)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler, e.g. tcp://HOST:PORT")
-    p.add_argument("--workers", type=_count, help="local worker processes (default os.cpu_count())")
+    p.add_argument("--workers", type=count, help="local worker processes (default os.cpu_count())")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 

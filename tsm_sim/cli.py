@@ -9,9 +9,7 @@
 Bad input (scene file, --set values, options) exits with code 2 and one clear line, no traceback.
 A run in which particles were lost (a numerical fault) reports each one and exits with code 3.
 """
-import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -19,55 +17,21 @@ from pathlib import Path
 
 import numpy as np
 
-EXIT_BAD_INPUT = 2
-EXIT_FAULT = 3
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(EXIT_BAD_INPUT)
-
-
-def _finite_nonneg(text):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: a finite number >= 0 is required")
-    return v
-
-
-def _positive(text):
-    v = _finite_nonneg(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: a number > 0 is required")
-    return v
-
-
-def _seed(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 0 <= v < 2 ** 31:
-        raise argparse.ArgumentTypeError(f"{text!r}: allowed 0 .. 2147483647")
-    return v
+from .cli_common import EXIT_BAD_INPUT, EXIT_FAULT, Parser, finite_nonneg, positive, progress, seed
 
 
 def build_parser():
-    p = _Parser(prog="tsm-sim", description="Tumbler screening machine DEM simulation (headless).")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = Parser(prog="tsm-sim", description="Tumbler screening machine DEM simulation (headless).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("run", help="run a scene headless and print the efficiency table")
     r.add_argument("scene", help="scene file (ROS 2 parameter YAML, see config/)")
-    r.add_argument("--duration", type=_finite_nonneg, help="simulated seconds (default: solver.duration_s)")
-    r.add_argument("--seed", type=_seed, help="random seed (overrides solver.seed)")
+    r.add_argument("--duration", type=finite_nonneg, help="simulated seconds (default: solver.duration_s)")
+    r.add_argument("--seed", type=seed, help="random seed (overrides solver.seed)")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scene key; VALUE is YAML, as in the scene file (80.0, [1.0, 2.0], true)")
     r.add_argument("--json", metavar="PATH", help="write the run summary as JSON")
     r.add_argument("--states", metavar="PATH.npz", help="write particle states (inertial frame) as npz")
-    r.add_argument("--state-every", type=_positive, default=0.1, metavar="S",
+    r.add_argument("--state-every", type=positive, default=0.1, metavar="S",
                    help="interval of the --states snapshots [s] (default 0.1)")
     r.add_argument("--plot", metavar="PATH.png", help="write a PNG of c(t), c_i(t) and the counts per level")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no table")
@@ -77,9 +41,9 @@ def build_parser():
                        epilog="Standard ROS arguments follow --ros-args, e.g. "
                               "--ros-args -p machine.speed_rpm:=80.0 -r __ns:=/line1")
     n.add_argument("scene", nargs="?", help="scene file (default: the paper's continuous scene)")
-    n.add_argument("--duration", type=_finite_nonneg,
+    n.add_argument("--duration", type=finite_nonneg,
                    help="stop after this many simulated seconds (default: run until SIGINT/SIGTERM)")
-    n.add_argument("--seed", type=_seed, help="random seed (overrides solver.seed)")
+    n.add_argument("--seed", type=seed, help="random seed (overrides solver.seed)")
     n.add_argument("--start-paused", action="store_true",
                    help="start paused; resume with the service /tsm_sim/pause (data: false)")
     n.add_argument("--json", metavar="PATH", help="write the run summary (the tsm-sim run --json schema) at exit")
@@ -87,7 +51,7 @@ def build_parser():
                    help="at exit, write the simulator's particles as /tsm/particles has them (t, position, "
                         "radius, level, size_class, state) and the /tsm/level_counts table (counts) as npz")
     from .rostool import add_parsers
-    add_parsers(sub, _Parser)
+    add_parsers(sub, Parser)
     return p
 
 
@@ -115,11 +79,8 @@ def efficiency_table(summary):
 
 
 def _progress(total, enabled):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-    return tqdm(total=total, unit="sim s", file=sys.stderr, dynamic_ncols=True,
-                bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}, {rate_fmt}] {postfix}")
+    return progress(total, "sim s", enabled,
+                    bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}, {rate_fmt}] {postfix}")
 
 
 def _write_states(path, snaps, sim):

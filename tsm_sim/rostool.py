@@ -17,7 +17,7 @@ from __future__ import annotations
 import sys
 import time
 
-EXIT_FAILED = 1
+from .cli_common import EXIT_FAILED
 WAIT_S = 5.0   # how long to wait for the node or the first message [s]
 
 _TYPE_NAMES = {0: "not set", 1: "boolean", 2: "integer", 3: "double", 4: "string", 5: "byte array",

@@ -26,7 +26,6 @@ numerical fault (SimulationFault, or lost particles) is stored with its message,
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import hashlib
@@ -45,8 +44,7 @@ from typing import Any, Iterable, Iterator
 
 from .scene import SPECS, Scene, SceneError, parse_set_argument, validate_value
 
-EXIT_BAD_INPUT = 2
-EXIT_FAULT = 3
+from .cli_common import EXIT_BAD_INPUT, EXIT_FAULT, Parser, count, positive, progress
 POINT_SCHEMA = 2          # bump when a point file's meaning changes: old files are then rerun
 CONFIDENCE = 0.95
 SCHEDULER_PROTOCOLS = ("tcp", "tls", "inproc", "ucx", "ws", "wss")
@@ -727,44 +725,30 @@ def write_results(out: Path, study: Study, records: list, rows: list, errors: li
 
 # ----------------------------------------------------------------------------- the command line
 
-def _count(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: an integer >= 1 is required")
-    return v
-
-
 def build_parser():
     """The tsm-study argument parser (bad options exit 2 with one line)."""
-    from .cli import _Parser, _positive
     presets = "; ".join(f"{p.name}: {p.figure}, {p.title}" for p in PRESETS.values())
-    p = _Parser(prog="tsm-study", description="Parameter study: a grid of scenes x seeds, run in parallel; "
+    p = Parser(prog="tsm-study", description="Parameter study: a grid of scenes x seeds, run in parallel; "
                 "results.json, summary.csv and PNG plots in DIR.", epilog=f"Presets: {presets}.")
     p.add_argument("target", metavar="SCENE.yaml|PRESET", help="scene file, or a preset of the paper")
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
                    help="swept key and its values (YAML, typed like --set); several --sweep make a grid")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fixed override of the scene")
-    p.add_argument("--seeds", type=_count, help="seeds per grid point: solver.seed .. solver.seed+N-1 "
+    p.add_argument("--seeds", type=count, help="seeds per grid point: solver.seed .. solver.seed+N-1 "
                    "(default 1; presets 5)")
-    p.add_argument("--duration", type=_positive, help="simulated seconds per point "
+    p.add_argument("--duration", type=positive, help="simulated seconds per point "
                    "(default solver.duration_s; presets 15)")
     p.add_argument("--out", metavar="DIR", help="output folder (default studies/NAME); rerun to resume")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler, e.g. tcp://HOST:PORT "
                    "(default: a local process pool)")
-    p.add_argument("--workers", type=_count, help="local worker processes (default os.cpu_count())")
+    p.add_argument("--workers", type=count, help="local worker processes (default os.cpu_count())")
     p.add_argument("--quiet", action="store_true", help="no progress bar or per-point lines")
     return p
 
 
 def _progress(total: int, enabled: bool):
     """A tqdm bar over points when stderr is a terminal, else None."""
-    if not enabled:
-        return None
-    from tqdm import tqdm
-    return tqdm(total=total, unit="point", file=sys.stderr, dynamic_ncols=True)
+    return progress(total, "point", enabled)
 
 
 def _reporter(total: int, quiet: bool):
