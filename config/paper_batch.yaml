@@ -72,4 +72,7 @@ tsm_sim:
       pose_rate_hz: 30.0       # /tsm/machine_pose [Hz]
       counts_rate_hz: 10.0     # /tsm/level_counts [Hz]
       particles_rate_hz: 10.0  # /tsm/particles [Hz], built only while someone subscribes
-      markers_rate_hz: 10.0    # /tsm/machine_markers [Hz], 0 = once at start
+      markers_rate_hz: 0.0     # /tsm/machine_markers re-send [Hz], 0 = once (latched) and after a reset
+      clock: true             # publish the simulated time on clock
+      frame_prefix: ""        # TF frames <prefix>vessel, <prefix>level_<k>
+      particles_reliability: reliable   # QoS of /tsm/particles: reliable or best_effort

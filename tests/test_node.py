@@ -550,7 +550,7 @@ class TestPaperNode:
         c.spin_until(lambda: c.sim_time() > t_pause + 0.1, 10.0, "the clock after resume")
 
 
-    def test_markers_are_latched_in_world(self, paper_node):
+    def test_markers_are_latched_in_the_vessel_frame(self, paper_node):
         _, c = paper_node
         late = make_client(c.node.context, "tsm_test_late")
         try:
@@ -558,7 +558,7 @@ class TestPaperNode:
                             "latched markers and counts for a late subscriber")
             arr = late.msgs[tm.TOPIC_MACHINE_MARKERS][-1]
             assert {m.ns for m in arr.markers} == {"wall", "floor", "deck", "outlet", "inlet"}
-            assert all(m.header.frame_id == "world" for m in arr.markers)
+            assert all(m.header.frame_id == "vessel" and m.frame_locked for m in arr.markers)
         finally:
             late.node.destroy_node()
 

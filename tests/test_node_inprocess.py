@@ -166,7 +166,7 @@ def test_live_change_is_validated_then_applied(context):
         res = node.set_parameters([Parameter("solver.dt", Parameter.Type.DOUBLE, 1e-3)])[0]
         assert not res.successful and "t_c" in res.reason and node.sim.scene["solver.dt"] == 0.0
         res = node.set_parameters([Parameter("solver.real_time_factor", Parameter.Type.DOUBLE, 0.5)])[0]
-        assert res.successful and node._rtf == 0.5
+        assert res.successful and node.pacing.rtf == 0.5
         res = node.set_parameters([Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, math.inf)])[0]
         assert not res.successful and node.sim.motion.speed_rpm == 50.0
     finally:
@@ -191,7 +191,8 @@ def test_read_only_keys_are_the_documented_ones():
     """README's node section lists these as read-only (a change needs a restart)."""
     ro = {k for k, spec in SPECS.items() if tn.descriptor(spec).read_only}
     assert ro == {k for k in SPECS if k.startswith(("geometry.", "particles."))} | {
-        "mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed", "solver.integrator", "machine.motion"}
+        "mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed", "solver.integrator", "machine.motion",
+        "publish.frame_prefix", "publish.particles_reliability"}
 
 
 def test_pacing_starts_after_the_warm_up(context, monkeypatch):
@@ -207,7 +208,7 @@ def test_pacing_starts_after_the_warm_up(context, monkeypatch):
     node = tn.make_node(Scene.defaults().with_changes({"solver.real_time_factor": 1.0}), context=context,
                         node_name="tsm_sim_pace")
     try:
-        w0, t0 = node._anchor
+        w0, t0 = node.pacing.anchor
         assert t0 == 0.0 and w0 >= ended["t"]
         assert node._target_time(time.monotonic()) < 0.3   # before the fix: >= 0.6, the warm-up caught up
         _ticks(node, 1)

@@ -72,7 +72,10 @@ TABLE = {
     "publish.pose_rate_hz": ("double", 30.0, 0.0, 1000.0),
     "publish.counts_rate_hz": ("double", 10.0, 0.0, 1000.0),
     "publish.particles_rate_hz": ("double", 10.0, 0.0, 1000.0),
-    "publish.markers_rate_hz": ("double", 10.0, 0.0, 1000.0),
+    "publish.markers_rate_hz": ("double", 0.0, 0.0, 1000.0),
+    "publish.clock": ("bool", True, None, None),
+    "publish.frame_prefix": ("string", "", None, None),
+    "publish.particles_reliability": ("string", "reliable", None, None),
 }
 
 
@@ -109,7 +112,7 @@ def test_read_only_keys():
     ro = {k for k, s in SPECS.items() if s.read_only}
     expected = {k for k in SPECS if k.startswith(("geometry.", "particles."))}
     expected |= {"mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed",
-                 "solver.integrator", "machine.motion"}
+                 "solver.integrator", "machine.motion", "publish.frame_prefix", "publish.particles_reliability"}
     assert ro == expected
 
 

@@ -1,18 +1,23 @@
 """The ROS 2 node ``tsm_sim`` (docs/architecture.md): a thin rclpy shell around the Simulator.
 
 It declares every scene key as a parameter (same dotted name, a ParameterDescriptor with the unit, the
-range and ``read_only`` where a change needs a restart), steps the Simulator from a wall-clock timer and
-publishes the contract's topics (tsm_msgs_py): /clock every tick, the vessel pose (Eq. 6-7), the level
-counts, the particle cloud (only built while someone subscribes) and the machine markers, each at its
-``publish.*`` rate in simulated time.
+range and ``read_only`` where a change needs a restart), steps the Simulator from a steady-clock timer and
+publishes the contract's topics (tsm_msgs_py): clock every tick (``publish.clock``), the vessel pose
+(Eq. 6-7) as a PoseStamped and as the TF ``world -> <prefix>vessel``, the level frames on /tf_static, the
+level counts, the particle cloud (only built while someone subscribes), the machine markers (latched, in
+the vessel frame) and /diagnostics, each at its ``publish.*`` rate in simulated time.
+
+Time: the stepping timer runs on the steady clock, so ``use_sim_time`` (which launch files often set for
+every node) never stalls it; messages are stamped with the simulated time. The clock topic is relative:
+/clock in the root namespace, /<ns>/clock under ``-r __ns:=/<ns>``, so two twins never mix their clocks.
 
 Live changes go through ``Simulator.check_changes`` (the scene loader's validation plus the time-step
 and feed checks): a bad value is refused with the reason and nothing changes. Accepted values are applied
 before the next tick; the Simulator ramps alpha, beta and the eccentricity (docs/model.md section 2).
 
 Pacing: ``solver.real_time_factor`` f > 0 keeps simulated time = f x wall time (behind when the machine
-cannot keep up, reported); f = 0 runs as fast as possible. A tick simulates for at most TICK_BUDGET_S of
-wall time, so services and parameter requests are answered within about that long.
+cannot keep up, reported on /diagnostics and in the log); f = 0 runs as fast as possible. A tick simulates
+for at most TICK_BUDGET_S of wall time, so services and parameter requests are answered within about that.
 """
 from __future__ import annotations
 
@@ -21,6 +26,11 @@ import math
 import time
 
 import numpy as np
+
+from rclpy.node import Node
+from std_msgs.msg import Header
+
+from tsm_msgs_py import contract as tm
 
 from .counting import InvariantError
 from .geometry import ST_FALLING
@@ -158,269 +168,434 @@ class Schedule:
         return True
 
 
+# ---------------------------------------------------------------------------- TF
+def transform_stamped(stamp_sec, parent, child, position, quat_xyzw):
+    """geometry_msgs/TransformStamped: ``child`` placed in ``parent`` at (position [m], quat (x, y, z, w)),
+    stamped ``stamp_sec`` (REP 105: the transform of child coordinates into the parent frame)."""
+    from geometry_msgs.msg import TransformStamped
+    from tsm_msgs_py.convert import stamp
+
+    t = TransformStamped()
+    t.header.stamp = stamp(stamp_sec)
+    t.header.frame_id = parent
+    t.child_frame_id = child
+    p = np.asarray(position, dtype=np.float64).reshape(3)
+    q = np.asarray(quat_xyzw, dtype=np.float64).reshape(4)
+    t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = (float(v) for v in p)
+    t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z, t.transform.rotation.w = \
+        (float(v) for v in q)
+    return t
+
+
+def tf_message_class():
+    """tf2_msgs/msg/TFMessage, or None where the interface is not installed (``make install`` builds it)."""
+    try:
+        from tf2_msgs.msg import TFMessage
+    except ImportError:
+        return None
+    return TFMessage
+
+
+def static_frames(sim, prefix):
+    """The static TF frames: ``<prefix>level_<k>`` (k = 1 .. M, the floor or deck under level k) in
+    ``<prefix>vessel``, as TransformStamped at t = 0."""
+    vessel = prefix + tm.FRAME_VESSEL
+    return [transform_stamped(0.0, vessel, f"{prefix}level_{k + 1}", (0.0, 0.0, z), (0.0, 0.0, 0.0, 1.0))
+            for k, z in enumerate(np.asarray(sim.geometry.z, dtype=np.float64))]
+
+
 # ---------------------------------------------------------------------------- the node
-def make_node(scene, duration=None, context=None, node_name="tsm_sim", start_paused=False):
-    """Build the TsmSimNode (imports rclpy here, so the core never needs it)."""
-    from rclpy.node import Node
+DIAGNOSTICS_PERIOD_S = 1.0   # wall period of /diagnostics [s]
+TF_QOS_DEPTH = 100           # tf2_ros' dynamic broadcaster depth
 
-    class TsmSimNode(Node):
-        """The simulation node. Args: scene (validated Scene), duration [s] or None (run until stopped)."""
 
-        def __init__(self):
-            super().__init__(node_name, context=context)
-            self.duration = duration
-            self.finished = False
-            self.fault = None
-            self.paused = bool(start_paused)   # a recorder can subscribe before t = 0 moves on
-            self.wall_running = 0.0            # wall time spent stepping (not paused) [s]
-            self.sim = self._declare_and_build(scene)
-            self._create_interfaces()
-            self.jit_time = warm_up(self.sim.scene)   # a throwaway run of this scene: self.sim is untouched
-            self._reset_clocks()
-            self.get_logger().info(
-                f"ready: {len(SPECS)} parameters, dt = {self.sim.dt * 1e6:.2f} us, JIT/cache load "
-                f"{self.jit_time:.1f} s; real_time_factor = {self._rtf:g} (0 = as fast as possible)")
-            self._publish_all(force=True)
-            # pacing starts now: the warm-up and the first publications are not time to catch up
-            self._anchor = (time.monotonic(), self.sim.t)
-            self.timer = self.create_timer(TICK_PERIOD_S, self._on_tick)
+def _steady_clock():
+    from rclpy.clock import Clock, ClockType
+    return Clock(clock_type=ClockType.STEADY_TIME)
 
-        # -------------------------------------------------------------- set-up
-        def _declare_and_build(self, scene0):
-            """Declare every scene key (overrides from --ros-args apply) and build the Simulator."""
-            values = {}
-            for key, spec in SPECS.items():
-                v = to_ros_value(spec, scene0[key])
-                try:
-                    p = self._declare_empty(key, spec) if v is None else \
-                        self.declare_parameter(key, v, descriptor(spec))
-                except Exception as exc:   # rclpy raises its own types for a bad override
-                    raise SceneError(f"parameter {key}: {exc}") from None
-                values[key] = from_ros_value(spec, p.value)
-            scene1 = scene0.with_changes({k: v for k, v in values.items() if v != scene0[k]})
-            sim = Simulator(scene1)
-            self.add_on_set_parameters_callback(self._on_set)
-            self.add_post_set_parameters_callback(self._on_post_set)
-            return sim
 
-        def _declare_empty(self, key, spec):
-            """Declare an array parameter whose value is [] (rclpy cannot infer a type from [])."""
-            from rclpy.parameter import Parameter
-            d = descriptor(spec)
-            d.read_only = False   # set the empty value first, then apply the real descriptor
-            p = self.declare_parameter(key, ros_type(spec), d)
-            if p.type_ == Parameter.Type.NOT_SET:   # no override from --ros-args / --params-file
-                self.set_parameters([Parameter(key, ros_type(spec), [])])
-            self.set_descriptor(key, descriptor(spec))
-            return self.get_parameter(key)
+class Pacing:
+    """Where the simulation should be: simulated time = f x wall time from an anchor (``real_time_factor``
+    f > 0), and how far behind it is since the pacing last started (resume, reset, a change of f)."""
 
-        def _create_interfaces(self):
-            from rosgraph_msgs.msg import Clock
-            from std_srvs.srv import SetBool, Trigger
-            from tsm_msgs_py import contract as tm
+    def __init__(self, rtf, t_now):
+        self.restart(rtf, t_now)
 
-            def pub(topic):
-                # relative name: /tsm/... in the root namespace, /<ns>/tsm/... under -r __ns:=/<ns>
-                return self.create_publisher(tm.TOPICS[topic].msg_class(), topic.lstrip("/"),
-                                             tm.qos_profile(topic))
+    def restart(self, rtf, t_now):
+        self.rtf = float(rtf)
+        self.anchor = (time.monotonic(), t_now)   # re-anchored when too far behind (no catch-up burst)
+        self.origin = self.anchor                 # kept: the lag is measured from here
 
-            self.pub_clock = self.create_publisher(Clock, tm.TOPIC_CLOCK, tm.qos_profile(tm.TOPIC_CLOCK))
-            self.pub_pose = pub(tm.TOPIC_MACHINE_POSE)
-            self.pub_counts = pub(tm.TOPIC_LEVEL_COUNTS)
-            self.pub_particles = pub(tm.TOPIC_PARTICLES)
-            self.pub_markers = pub(tm.TOPIC_MACHINE_MARKERS)
-            # private names: /tsm_sim/reset in the root namespace, /<ns>/tsm_sim/reset otherwise
-            self.srv_reset = self.create_service(Trigger, "~/" + SERVICE_RESET_NAME, self._on_reset)
-            self.srv_pause = self.create_service(SetBool, "~/" + tm.SERVICE_PAUSE.rsplit("/", 1)[1],
-                                                 self._on_pause)
-            self.clouds_built = 0
-            self.clouds_skipped = 0
-            self.published = {}   # topic -> messages published (the run summary's "published")
+    def resume(self, t_now):
+        self.restart(self.rtf, t_now)
 
-        def _reset_clocks(self):
-            sc, t = self.sim.scene, self.sim.t
-            self._rtf = sc["solver.real_time_factor"]
-            self._anchor = (time.monotonic(), t)
-            self._sched = {k: Schedule(sc[k], t) for k in PUBLISH_KEYS}
-            self._last_pub = {}
-            self._next_status = t + STATUS_EVERY_S
+    def lag(self, t_now, now=None):
+        """Wall-clock seconds the simulation is behind f x wall time since the origin (0 when f = 0)."""
+        if self.rtf <= 0.0:
+            return 0.0
+        w0, t0 = self.origin
+        now = time.monotonic() if now is None else now
+        return max(0.0, (now - w0) - (t_now - t0) / self.rtf)
 
-        # -------------------------------------------------------------- parameters
-        def _scene_changes(self, params):
-            return {p.name: from_ros_value(SPECS[p.name], p.value) for p in params if p.name in SPECS}
 
-        def _on_set(self, params):
-            """Validate a set of changes together; refuse all with the reason if one is bad."""
-            from rcl_interfaces.msg import SetParametersResult
+class TsmSimNode(Node):
+    """The simulation node: a thin rclpy shell around the Simulator.
+
+    Args:
+        scene: a validated Scene. duration: simulated seconds to run, None = until stopped.
+        context: rclpy context (None: the default). node_name: the node's name.
+        start_paused: start paused (resume with the pause service, data: false).
+    """
+
+    def __init__(self, scene, duration=None, *, context=None, node_name=tm.NODE_SIM, start_paused=False):
+        super().__init__(node_name, context=context)
+        self.duration = duration
+        self.finished = False
+        self.fault = None
+        self.paused = bool(start_paused)   # a recorder can subscribe before t = 0 moves on
+        self.wall_running = 0.0            # wall time spent stepping (not paused) [s]
+        self.published = {}                # topic -> messages published (the run summary's "published")
+        self.clouds_built = 0
+        self.clouds_skipped = 0
+        self.sim = self._declare_and_build(scene)
+        self.prefix = self.sim.scene["publish.frame_prefix"]
+        self._create_interfaces()
+        self.jit_time = warm_up(self.sim.scene)   # a throwaway run of this scene: self.sim is untouched
+        self._reset_clocks()
+        self.get_logger().info(
+            f"ready: {len(SPECS)} parameters, dt = {self.sim.dt * 1e6:.2f} us, JIT/cache load "
+            f"{self.jit_time:.1f} s; real_time_factor = {self.pacing.rtf:g} (0 = as fast as possible)")
+        if self.get_parameter("use_sim_time").value:
+            self.get_logger().info("use_sim_time is true: the node still steps on the steady clock, and "
+                                   "stamps what it publishes with the simulated time")
+        self._publish_static()
+        self._publish_all(force=True)
+        self.pacing.resume(self.sim.t)   # the warm-up and the first publications are not time to catch up
+        # steady clocks: the stepping never waits for /clock, whatever use_sim_time says
+        self.timer = self.create_timer(TICK_PERIOD_S, self._on_tick, clock=_steady_clock())
+        self.diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
+                                            clock=_steady_clock())
+
+    # ------------------------------------------------------------------ set-up
+    def _declare_and_build(self, scene0):
+        """Declare every scene key (overrides from --ros-args apply) and build the Simulator."""
+        values = {}
+        for key, spec in SPECS.items():
+            v = to_ros_value(spec, scene0[key])
             try:
-                changes = self._scene_changes(params)
-                for k, v in changes.items():
-                    if isinstance(v, float) and not math.isfinite(v):
-                        raise SceneError(f"{k} = {v}: a finite number is required")
-                if changes:
-                    self.sim.check_changes(changes)
-            except SceneError as exc:
-                return SetParametersResult(successful=False, reason=str(exc))
-            return SetParametersResult(successful=True)
+                p = self._declare_empty(key, spec) if v is None else \
+                    self.declare_parameter(key, v, descriptor(spec))
+            except Exception as exc:   # rclpy raises its own types for a bad override
+                raise SceneError(f"parameter {key}: {exc}") from None
+            values[key] = from_ros_value(spec, p.value)
+        scene1 = scene0.with_changes({k: v for k, v in values.items() if v != scene0[k]})
+        sim = Simulator(scene1)
+        self.add_on_set_parameters_callback(self._on_set)
+        self.add_post_set_parameters_callback(self._on_post_set)
+        return sim
 
-        def _on_post_set(self, params):
-            """Apply accepted changes (before the next tick); pacing and rates restart from now."""
-            for key, value in self._scene_changes(params).items():
-                old = self.sim.scene[key]
-                try:
-                    self.sim.set_param(key, value)
-                except SceneError as exc:   # validated in _on_set, so only a change of the world since
-                    self.get_logger().error(f"could not apply {key} = {value!r}: {exc}")
-                    continue
-                self.get_logger().info(f"t = {self.sim.t:.3f} s: {key} {old!r} -> {value!r}")
-                if key == "solver.real_time_factor":
-                    self._rtf = value
-                    self._anchor = (time.monotonic(), self.sim.t)
-                elif key in self._sched:
-                    self._sched[key].set_rate(value, self.sim.t)
+    def _declare_empty(self, key, spec):
+        """Declare an array parameter whose value is [] (rclpy cannot infer a type from [])."""
+        from rclpy.parameter import Parameter
+        d = descriptor(spec)
+        d.read_only = False   # set the empty value first, then apply the real descriptor
+        p = self.declare_parameter(key, ros_type(spec), d)
+        if p.type_ == Parameter.Type.NOT_SET:   # no override from --ros-args / --params-file
+            self.set_parameters([Parameter(key, ros_type(spec), [])])
+        self.set_descriptor(key, descriptor(spec))
+        return self.get_parameter(key)
 
-        # -------------------------------------------------------------- services
-        def _on_reset(self, request, response):
-            """Restart the scene at t = 0 with the current parameter values."""
+    def _create_interfaces(self):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from std_srvs.srv import SetBool, Trigger
+
+        def pub(topic, qos=None):
+            # relative name: /tsm/... in the root namespace, /<ns>/tsm/... under -r __ns:=/<ns>
+            return self.create_publisher(tm.TOPICS[topic].msg_class(), topic.lstrip("/"),
+                                         qos or tm.qos_profile(topic))
+
+        self.pub_clock = None
+        self._set_clock_publisher(self.sim.scene["publish.clock"])
+        self.pub_pose = pub(tm.TOPIC_MACHINE_POSE)
+        self.pub_counts = pub(tm.TOPIC_LEVEL_COUNTS)
+        cloud_qos = tm.qos_profile(tm.TOPIC_PARTICLES)
+        cloud_qos.reliability = ReliabilityPolicy.RELIABLE \
+            if self.sim.scene["publish.particles_reliability"] == tm.RELIABLE else ReliabilityPolicy.BEST_EFFORT
+        self.pub_particles = pub(tm.TOPIC_PARTICLES, cloud_qos)
+        self.pub_markers = pub(tm.TOPIC_MACHINE_MARKERS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        tf = tf_message_class()
+        self.pub_tf = self.pub_tf_static = None
+        if tf is None:
+            self.get_logger().warn("tf2_msgs is not installed (make install builds it): no /tf; the vessel "
+                                   "pose is on " + tm.TOPIC_MACHINE_POSE)
+        else:   # tf2_ros' QoS: /tf reliable, depth 100; /tf_static reliable, transient local
+            self.pub_tf = self.create_publisher(tf, "/tf", QoSProfile(depth=TF_QOS_DEPTH))
+            self.pub_tf_static = self.create_publisher(
+                tf, "/tf_static", QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                             durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        # private names: /tsm_sim/reset in the root namespace, /<ns>/tsm_sim/reset otherwise
+        self.srv_reset = self.create_service(Trigger, "~/" + SERVICE_RESET_NAME, self._on_reset)
+        self.srv_pause = self.create_service(SetBool, "~/" + tm.SERVICE_PAUSE.rsplit("/", 1)[1], self._on_pause)
+
+    def _set_clock_publisher(self, on):
+        """publish.clock: a clock publisher (relative name: /clock, or /<ns>/clock under a namespace)."""
+        from rosgraph_msgs.msg import Clock
+        if on and self.pub_clock is None:
+            self.pub_clock = self.create_publisher(Clock, tm.TOPIC_CLOCK.lstrip("/"),
+                                                   tm.qos_profile(tm.TOPIC_CLOCK))
+        elif not on and self.pub_clock is not None:
+            self.destroy_publisher(self.pub_clock)
+            self.pub_clock = None
+
+    def _reset_clocks(self):
+        sc, t = self.sim.scene, self.sim.t
+        self.pacing = Pacing(sc["solver.real_time_factor"], t)
+        self._sched = {k: Schedule(sc[k], t) for k in PUBLISH_KEYS}
+        self._last_pub = {}
+        self._next_status = t + STATUS_EVERY_S
+        self._diag_mark = (time.monotonic(), t)
+
+    # ------------------------------------------------------------------ parameters
+    def _scene_changes(self, params):
+        return {p.name: from_ros_value(SPECS[p.name], p.value) for p in params if p.name in SPECS}
+
+    def _on_set(self, params):
+        """Validate a set of changes together; refuse all with the reason if one is bad."""
+        from rcl_interfaces.msg import SetParametersResult
+        try:
+            changes = self._scene_changes(params)
+            for k, v in changes.items():
+                if isinstance(v, float) and not math.isfinite(v):
+                    raise SceneError(f"{k} = {v}: a finite number is required")
+            if changes:
+                self.sim.check_changes(changes)
+        except SceneError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _on_post_set(self, params):
+        """Apply accepted changes (before the next tick); pacing and rates restart from now."""
+        for key, value in self._scene_changes(params).items():
+            old = self.sim.scene[key]
             try:
-                self.sim = Simulator(self.sim.scene)
-            except SceneError as exc:
-                response.success, response.message = False, str(exc)
-                return response
-            self.fault, self.finished = None, False
-            self._reset_clocks()
-            self._publish_all(force=True)
-            response.success = True
-            response.message = f"reset: t = 0, {self.sim.fed} particles fed"
-            self.get_logger().info(response.message)
+                self.sim.set_param(key, value)
+            except SceneError as exc:   # validated in _on_set, so only a change of the world since
+                self.get_logger().error(f"could not apply {key} = {value!r}: {exc}")
+                continue
+            self.get_logger().info(f"t = {self.sim.t:.3f} s: {key} {old!r} -> {value!r}")
+            self._apply_live(key, value)
+
+    def _apply_live(self, key, value):
+        """What the node itself does on an accepted change, beyond the Simulator's own."""
+        if key == "solver.real_time_factor":
+            self.pacing.restart(value, self.sim.t)
+        elif key in self._sched:
+            self._sched[key].set_rate(value, self.sim.t)
+        elif key == "publish.clock":
+            self._set_clock_publisher(value)
+
+    # ------------------------------------------------------------------ services
+    def _on_reset(self, request, response):
+        """Restart the scene at t = 0 with the current parameter values."""
+        try:
+            self.sim = Simulator(self.sim.scene)
+        except SceneError as exc:
+            response.success, response.message = False, str(exc)
             return response
+        self.fault, self.finished = None, False
+        self._reset_clocks()
+        self._publish_static()
+        self._publish_all(force=True)
+        response.success = True
+        response.message = f"reset: t = 0, {self.sim.fed} particles fed"
+        self.get_logger().info(response.message)
+        return response
 
-        def _on_pause(self, request, response):
-            """data = true pauses (the state is published at once), false resumes."""
-            if request.data and not self.paused:
-                self._publish_all(force=True)
-            if not request.data and self.fault:
-                response.success, response.message = False, f"cannot resume after a fault ({self.fault}); reset"
-                return response
-            self.paused = bool(request.data)
-            self._anchor = (time.monotonic(), self.sim.t)
-            response.success = True
-            response.message = f"{'paused' if self.paused else 'running'} at t = {self.sim.t:.9f} s"
-            self.get_logger().info(response.message)
+    def _on_pause(self, request, response):
+        """data = true pauses (the state is published at once), false resumes."""
+        if request.data and not self.paused:
+            self._publish_all(force=True)
+        if not request.data and self.fault:
+            response.success, response.message = False, f"cannot resume after a fault ({self.fault}); reset"
             return response
+        self.paused = bool(request.data)
+        self.pacing.resume(self.sim.t)
+        response.success = True
+        response.message = f"{'paused' if self.paused else 'running'} at t = {self.sim.t:.9f} s"
+        self.get_logger().info(response.message)
+        return response
 
-        # -------------------------------------------------------------- stepping
-        def _target_time(self, now):
-            if self._rtf <= 0.0:
-                return math.inf
-            w0, t0 = self._anchor
-            target = t0 + self._rtf * (now - w0)
-            if target - self.sim.t > self._rtf * MAX_LAG_S:
-                self.get_logger().warn(
-                    f"behind real time: simulated {self.sim.t:.2f} s, wall clock wants {target:.2f} s; "
-                    f"real_time_factor {self._rtf:g} is more than this machine can do for this scene",
-                    throttle_duration_sec=10.0)
-                self._anchor = (now, self.sim.t)
-                target = self.sim.t + self._rtf * TICK_BUDGET_S
-            return target
+    # ------------------------------------------------------------------ stepping
+    def _target_time(self, now):
+        pacing = self.pacing
+        if pacing.rtf <= 0.0:
+            return math.inf
+        w0, t0 = pacing.anchor
+        target = t0 + pacing.rtf * (now - w0)
+        if target - self.sim.t > pacing.rtf * MAX_LAG_S:
+            self.get_logger().warn(
+                f"behind real time: simulated {self.sim.t:.2f} s, wall clock wants {target:.2f} s; "
+                f"real_time_factor {pacing.rtf:g} is more than this machine can do for this scene",
+                throttle_duration_sec=10.0)
+            pacing.anchor = (now, self.sim.t)
+            target = self.sim.t + pacing.rtf * TICK_BUDGET_S
+        return target
 
-        def _on_tick(self):
-            try:
-                self._tick()
-            except Exception:
-                if self.context.ok():
-                    raise
-                # SIGINT/SIGTERM shut the context down during the tick: publishing fails, nothing is lost
+    def _on_tick(self):
+        try:
+            self._tick()
+        except Exception:
+            if self.context.ok():
+                raise
+            # SIGINT/SIGTERM shut the context down during the tick: publishing fails, nothing is lost
 
-        def _tick(self):
-            if self.paused or self.fault or self.finished:
-                self._publish_clock()
-                return
-            w_start = time.monotonic()
-            try:
-                self._step_until(w_start)
-            finally:
-                self.wall_running += time.monotonic() - w_start
+    def _tick(self):
+        if self.paused or self.fault or self.finished:
             self._publish_clock()
-            self._status()
-            sim = self.sim
-            if self.duration is not None and sim.t >= self.duration - 0.5 * sim.dt and not self.finished:
-                self._publish_all(force=True)
-                self.finished = True
-                self.get_logger().info(f"finished: {self.duration:g} s simulated")
-
-        def _step_until(self, w_start):
-            """Simulate up to the pacing target for at most TICK_BUDGET_S, publishing what falls due."""
-            target = self._target_time(w_start)
-            if self.duration is not None:
-                target = min(target, self.duration)
-            sim = self.sim
-            try:
-                while sim.t < target - 0.5 * sim.dt and time.monotonic() - w_start < TICK_BUDGET_S:
-                    nxt = min(s.next for s in self._sched.values())
-                    t_to = min(target, sim.t + MAX_ADVANCE_S, max(nxt, sim.t + sim.dt))
-                    sim.advance(max(t_to - sim.t, sim.dt))
-                    self._publish_all()
-            except SimulationFault as exc:   # the simulator rolled back to its last good state
-                self._set_fault(f"{exc}; call {self._reset_name()} to start again")
-            except InvariantError as exc:
-                self._set_fault(f"{type(exc).__name__}: {exc}")
-
-        def _reset_name(self):
-            return self.get_fully_qualified_name() + "/" + SERVICE_RESET_NAME
-
-        def _set_fault(self, what):
-            self.fault = what
+            return
+        w_start = time.monotonic()
+        try:
+            self._step_until(w_start)
+        finally:
+            self.wall_running += time.monotonic() - w_start
+        self._publish_clock()
+        self._status()
+        sim = self.sim
+        if self.duration is not None and sim.t >= self.duration - 0.5 * sim.dt and not self.finished:
             self._publish_all(force=True)
-            self.get_logger().error(f"simulation stopped at t = {self.sim.t:.5f} s: {what}")
+            self.finished = True
+            self.get_logger().info(f"finished: {self.duration:g} s simulated")
 
-        def _status(self):
-            if self.sim.t < self._next_status:
-                return
-            self._next_status = self.sim.t + STATUS_EVERY_S
-            row = self.sim.series[-1] if self.sim.series else None
-            if row is not None:
-                self.get_logger().info(
-                    f"t = {self.sim.t:.1f} s: c = {row['efficiency']:.1f} % (window "
-                    f"{row['efficiency_window']:.1f} %), fed {row['fed']}, in machine {row['in_machine']}, "
-                    f"left {row['left']}, lost {row['lost']}")
+    def _step_until(self, w_start):
+        """Simulate up to the pacing target for at most TICK_BUDGET_S, publishing what falls due."""
+        target = self._target_time(w_start)
+        if self.duration is not None:
+            target = min(target, self.duration)
+        sim = self.sim
+        try:
+            while sim.t < target - 0.5 * sim.dt and time.monotonic() - w_start < TICK_BUDGET_S:
+                nxt = min(s.next for s in self._sched.values())
+                t_to = min(target, sim.t + MAX_ADVANCE_S, max(nxt, sim.t + sim.dt))
+                sim.advance(max(t_to - sim.t, sim.dt))
+                self._publish_all()
+        except SimulationFault as exc:   # the simulator rolled back to its last good state
+            self._set_fault(f"{exc}; call {self._reset_name()} to start again")
+        except InvariantError as exc:
+            self._set_fault(f"{type(exc).__name__}: {exc}")
 
-        # -------------------------------------------------------------- publishing
-        def _send(self, pub, msg):
-            """Publish and count it: ``published`` (topic -> messages) goes into the run summary."""
-            pub.publish(msg)
-            self.published[pub.topic_name] = self.published.get(pub.topic_name, 0) + 1
+    def _reset_name(self):
+        return self.get_fully_qualified_name() + "/" + SERVICE_RESET_NAME
 
-        def _publish_clock(self):
+    def _set_fault(self, what):
+        self.fault = what
+        self._publish_all(force=True)
+        self._publish_diagnostics()
+        self.get_logger().error(f"simulation stopped at t = {self.sim.t:.5f} s: {what}")
+
+    def _status(self):
+        if self.sim.t < self._next_status:
+            return
+        self._next_status = self.sim.t + STATUS_EVERY_S
+        row = self.sim.series[-1] if self.sim.series else None
+        if row is not None:
+            self.get_logger().info(
+                f"t = {self.sim.t:.1f} s: c = {row['efficiency']:.1f} % (window "
+                f"{row['efficiency_window']:.1f} %), fed {row['fed']}, in machine {row['in_machine']}, "
+                f"left {row['left']}, lost {row['lost']}")
+
+    # ------------------------------------------------------------------ publishing
+    def _send(self, pub, msg):
+        """Publish and count it: ``published`` (topic -> messages) goes into the run summary."""
+        pub.publish(msg)
+        self.published[pub.topic_name] = self.published.get(pub.topic_name, 0) + 1
+
+    def _publish_clock(self):
+        if self.pub_clock is not None:
             from tsm_msgs_py.convert import clock_msg
             self._send(self.pub_clock, clock_msg(self.sim.t))
 
-        def _publish_all(self, force=False):
-            """Publish every topic whose time has come (all of them when force)."""
-            from tsm_msgs_py.convert import counts_to_msg, particles_to_cloud, pose_to_msg
-            sim, t = self.sim, self.sim.t
-            tol = 0.5 * sim.dt
-            due = {k: s.due(t, tol) or force for k, s in self._sched.items()}
-            for k in due:   # a forced publication (pause, end, fault) never repeats one of this instant
-                if force and self._last_pub.get(k) == t:
-                    due[k] = False
-                elif due[k]:
-                    self._last_pub[k] = t
-            if due["publish.pose_rate_hz"]:
-                pos, quat = sim.motion.pose(t)
-                self._send(self.pub_pose, pose_to_msg(t, pos, quat))
-            if due["publish.counts_rate_hz"]:
-                self._send(self.pub_counts, counts_to_msg(counts_table(sim), stamp_sec=t))
-            if due["publish.particles_rate_hz"]:
-                if self.pub_particles.get_subscription_count() > 0:
-                    self._send(self.pub_particles, particles_to_cloud(t, *cloud_arrays(sim)))
-                    self.clouds_built += 1
-                else:
-                    self.clouds_skipped += 1
-            if due["publish.markers_rate_hz"] and (force or self._sched["publish.markers_rate_hz"].rate > 0):
-                self._send(self.pub_markers, markers_at(sim, t))
+    def _publish_static(self):
+        """/tf_static (the level frames in the vessel frame) and the machine markers, both latched."""
+        from tsm_msgs_py.convert import machine_markers
+        if self.pub_tf_static is not None:
+            self._send(self.pub_tf_static, tf_message_class()(transforms=static_frames(self.sim, self.prefix)))
+        g = self.sim.geometry
+        angles = 2.0 * math.pi * np.arange(g.outlets) / g.outlets
+        self._send(self.pub_markers, machine_markers(g.radius, g.z, g.H, g.inlet_radius, angles,
+                                                     g.outlet_half_width, g.outlet_height,
+                                                     frame_id=self.prefix + tm.FRAME_VESSEL,
+                                                     stamp_sec=self.sim.t))
 
-    return TsmSimNode()
+    def _publish_all(self, force=False):
+        """Publish every topic whose time has come (all of them when force)."""
+        from tsm_msgs_py.convert import counts_to_msg, particles_to_cloud, pose_to_msg
+        sim, t = self.sim, self.sim.t
+        tol = 0.5 * sim.dt
+        due = {k: s.due(t, tol) or force for k, s in self._sched.items()}
+        for k in due:   # a forced publication (pause, end, fault) never repeats one of this instant
+            if force and self._last_pub.get(k) == t:
+                due[k] = False
+            elif due[k]:
+                self._last_pub[k] = t
+        if due["publish.pose_rate_hz"]:
+            pos, quat = sim.motion.pose(t)
+            self._send(self.pub_pose, pose_to_msg(t, pos, quat))
+            if self.pub_tf is not None:
+                vessel = transform_stamped(t, tm.FRAME_WORLD, self.prefix + tm.FRAME_VESSEL, pos, quat)
+                self._send(self.pub_tf, tf_message_class()(transforms=[vessel]))
+        if due["publish.counts_rate_hz"]:
+            self._send(self.pub_counts, counts_to_msg(counts_table(sim), stamp_sec=t))
+        if due["publish.particles_rate_hz"]:
+            if self.pub_particles.get_subscription_count() > 0:
+                self._send(self.pub_particles, particles_to_cloud(t, *cloud_arrays(sim)))
+                self.clouds_built += 1
+            else:
+                self.clouds_skipped += 1
+        if due["publish.markers_rate_hz"] and not force and self._sched["publish.markers_rate_hz"].rate > 0:
+            self._publish_static()
+
+    def diagnostics(self, now=None):
+        """The node's diagnostic_msgs/DiagnosticStatus: OK, WARN (behind real time, paused) or ERROR (fault),
+        with the simulated time, the real-time factor set and achieved, the lag, the step and the counts."""
+        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+        now = time.monotonic() if now is None else now
+        sim = self.sim
+        w0, t0 = self._diag_mark
+        achieved = (sim.t - t0) / (now - w0) if now > w0 else 0.0
+        self._diag_mark = (now, sim.t)
+        lag = 0.0 if self.paused or self.finished else self.pacing.lag(sim.t, now)
+        if self.fault:
+            level, message = DiagnosticStatus.ERROR, f"fault: {self.fault}"
+        elif lag > MAX_LAG_S:
+            level, message = DiagnosticStatus.WARN, f"behind real time by {lag:.1f} s"
+        elif self.paused:
+            level, message = DiagnosticStatus.OK, "paused"
+        elif self.finished:
+            level, message = DiagnosticStatus.OK, "finished"
+        else:
+            level, message = DiagnosticStatus.OK, "running"
+        row = sim.series[-1] if sim.series else {}
+        values = {"sim_time_s": f"{sim.t:.6f}", "real_time_factor_set": f"{self.pacing.rtf:g}",
+                  "real_time_factor": f"{achieved:.3f}", "lag_s": f"{lag:.3f}", "dt_us": f"{sim.dt * 1e6:.3f}",
+                  "paused": str(self.paused).lower(), "fault": self.fault or "",
+                  "fed": str(sim.fed), "in_machine": str(row.get("in_machine", sim.fed)),
+                  "lost": str(row.get("lost", 0)), "efficiency_pct": f"{row.get('efficiency', float('nan')):.3f}"}
+        return DiagnosticStatus(level=level, name=f"{self.get_name()}: simulation",
+                                message=message, hardware_id=self.get_fully_qualified_name(),
+                                values=[KeyValue(key=k, value=v) for k, v in values.items()])
+
+    def _publish_diagnostics(self):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from tsm_msgs_py.convert import stamp
+        self._send(self.pub_diag, DiagnosticArray(header=Header(stamp=stamp(self.sim.t)),
+                                                  status=[self.diagnostics()]))
+
+
+def make_node(scene, duration=None, context=None, node_name=tm.NODE_SIM, start_paused=False):
+    """The TsmSimNode (the factory callers and tests use)."""
+    return TsmSimNode(scene, duration, context=context, node_name=node_name, start_paused=start_paused)
 
 
 def write_summary(node, path, wall_time):

@@ -38,7 +38,7 @@ _NODE_ALIASES = ("tsm_sim", "/tsm_sim", "/**")
 KINDS = ("double", "integer", "bool", "string", "double_array", "integer_array")
 # Parameters that need a restart of the simulator (geometry, package, RNG, integrator).
 _READ_ONLY_EXTRA = ("mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed",
-                    "solver.integrator", "machine.motion")
+                    "solver.integrator", "machine.motion", "publish.frame_prefix", "publish.particles_reliability")
 
 
 class SceneError(ValueError):
@@ -221,9 +221,19 @@ def _build_specs() -> list[ParamSpec]:
            "rate of /tsm/level_counts [1/s of simulated time]; 0 = off"),
         _d("publish.particles_rate_hz", 10.0, 0.0, 1000.0, "Hz",
            "rate of /tsm/particles [1/s of simulated time], built only while someone subscribes; 0 = off"),
-        _d("publish.markers_rate_hz", 10.0, 0.0, 1000.0, "Hz",
-           "rate of /tsm/machine_markers [1/s of simulated time], the machine drawn in world at its pose; "
-           "0 = once at start"),
+        _d("publish.markers_rate_hz", 0.0, 0.0, 1000.0, "Hz",
+           "re-send rate of /tsm/machine_markers [1/s of simulated time]; 0 = once, latched, and again "
+           "after a reset (the machine is drawn in the vessel frame, frame-locked, so it follows TF)"),
+        ParamSpec("publish.clock", "bool", True,
+                  "publish the simulated time on clock (no unit; /clock in the root namespace, <ns>/clock under a "
+                  "namespace); false when another node owns the clock"),
+        ParamSpec("publish.frame_prefix", "string", "",
+                  "prefix of the twin's TF frames (no unit): <prefix>vessel, <prefix>level_<k>; e.g. line1/ "
+                  "lets two twins share one world (letters, digits, _ and /)"),
+        ParamSpec("publish.particles_reliability", "string", "reliable",
+                  "QoS reliability /tsm/particles offers (no unit): reliable (RViz, Foxglove and recorders "
+                  "open it by default) or best_effort (never blocks on a slow subscriber)",
+                  choices=("reliable", "best_effort")),
     ]
     out = []
     for spec in s:
@@ -388,7 +398,14 @@ def validate_value(key: str, value: Any) -> Any:
         raise _unknown_key(key)
     if spec.kind.endswith("_array"):
         return _check_array(spec, value)
-    return _check_scalar(spec, spec.kind, value, f"{key} = {_fmt(value)}")
+    value = _check_scalar(spec, spec.kind, value, f"{key} = {_fmt(value)}")
+    if key == "publish.frame_prefix" and not _FRAME_PREFIX.fullmatch(value):
+        raise SceneError(f"{key} = {_fmt(value)}: allowed up to 64 letters, digits, _ and /, not starting "
+                         f"with / (a TF frame name), e.g. line1/")
+    return value
+
+
+_FRAME_PREFIX = re.compile(r"(?:[A-Za-z0-9_][A-Za-z0-9_/]{0,63})?")
 
 
 # ----------------------------------------------------------------------------- cross-field checks
