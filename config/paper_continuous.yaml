@@ -76,3 +76,6 @@ tsm_sim:
       clock: true             # publish the simulated time on clock
       frame_prefix: ""        # TF frames <prefix>vessel, <prefix>level_<k>
       particles_reliability: reliable   # QoS of /tsm/particles: reliable or best_effort
+    security:                  # who may change the running node
+      lock: false              # true: refuse every parameter set except the keys in writable
+      writable: ""             # comma-separated live keys that stay writable under lock

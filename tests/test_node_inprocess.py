@@ -192,7 +192,7 @@ def test_read_only_keys_are_the_documented_ones():
     ro = {k for k, spec in SPECS.items() if tn.descriptor(spec).read_only}
     assert ro == {k for k in SPECS if k.startswith(("geometry.", "particles."))} | {
         "mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed", "solver.integrator", "machine.motion",
-        "publish.frame_prefix", "publish.particles_reliability"}
+        "publish.frame_prefix", "publish.particles_reliability", "security.lock", "security.writable"}
 
 
 def test_pacing_starts_after_the_warm_up(context, monkeypatch):

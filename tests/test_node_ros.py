@@ -257,3 +257,40 @@ def test_bad_frame_prefix_is_refused_at_start():
             proc.kill()
     assert proc.returncode == 2, out
     assert "publish.frame_prefix" in out and "Traceback" not in out
+
+
+def _set_remote(lis, node_name, *params):
+    from rcl_interfaces.srv import SetParameters
+    cli = lis.node.create_client(SetParameters, f"{node_name}/set_parameters")
+    assert cli.wait_for_service(timeout_sec=START_TIMEOUT_S)
+    fut = cli.call_async(SetParameters.Request(parameters=[p.to_parameter_msg() for p in params]))
+    lis.spin_until(fut.done, 30.0, "the parameter reply")
+    return fut.result().results
+
+
+def test_locked_node_refuses_sets_from_other_nodes(context):
+    """security.lock: a set from another process is refused with a reason, except the writable keys; an
+    unknown name is refused naming it; a 1 MB value is not echoed back in full."""
+    from rclpy.parameter import Parameter
+    proc = start_node(*SMALL, "-p", "security.lock:=true", "-p", "security.writable:=machine.speed_rpm",
+                      "-r", "__node:=tsm_locked")
+    lis = Listener(context, "tsm_test_lock")
+    try:
+        (r,) = _set_remote(lis, "/tsm_locked", Parameter("machine.alpha_deg", Parameter.Type.DOUBLE, 3.0))
+        assert not r.successful and "machine.alpha_deg is locked" in r.reason and "security.lock" in r.reason
+        (r,) = _set_remote(lis, "/tsm_locked", Parameter("use_sim_time", Parameter.Type.BOOL, True))
+        assert not r.successful and "use_sim_time is locked" in r.reason
+        (r,) = _set_remote(lis, "/tsm_locked", Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, 80.0))
+        assert r.successful, r.reason
+        (r,) = _set_remote(lis, "/tsm_locked", Parameter("no.such_key", Parameter.Type.DOUBLE, 1.0))
+        assert not r.successful and "unknown parameter 'no.such_key'" in r.reason
+        (r,) = _set_remote(lis, "/tsm_locked", Parameter("machine.speed_rpm", Parameter.Type.STRING, "x" * 10**6))
+        assert not r.successful and len(r.reason) < 1000
+        # the node still runs, with the writable change applied
+        clocks = lis.listen("/clock", Clock, 10)
+        lis.spin_until(lambda: clocks and clock_s(clocks[-1]) > 0.2, 60.0, "the clock of the locked node")
+    finally:
+        lis.close()
+        rc, out = stop_node(proc)
+    assert rc == 0, out
+    assert "machine.speed_rpm 50.0 -> 80.0" in out

@@ -76,6 +76,8 @@ TABLE = {
     "publish.clock": ("bool", True, None, None),
     "publish.frame_prefix": ("string", "", None, None),
     "publish.particles_reliability": ("string", "reliable", None, None),
+    "security.lock": ("bool", False, None, None),
+    "security.writable": ("string", "", None, None),
 }
 
 
@@ -112,7 +114,8 @@ def test_read_only_keys():
     ro = {k for k, s in SPECS.items() if s.read_only}
     expected = {k for k in SPECS if k.startswith(("geometry.", "particles."))}
     expected |= {"mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed",
-                 "solver.integrator", "machine.motion", "publish.frame_prefix", "publish.particles_reliability"}
+                 "solver.integrator", "machine.motion", "publish.frame_prefix", "publish.particles_reliability",
+                 "security.lock", "security.writable"}
     assert ro == expected
 
 

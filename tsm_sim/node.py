@@ -32,6 +32,7 @@ from std_msgs.msg import Header
 
 from tsm_msgs_py import contract as tm
 
+from .cli_common import clip
 from .counting import InvariantError
 from .geometry import ST_FALLING
 from .scene import SPECS, SceneError
@@ -248,7 +249,9 @@ class TsmSimNode(Node):
     """
 
     def __init__(self, scene, duration=None, *, context=None, node_name=tm.NODE_SIM, start_paused=False):
-        super().__init__(node_name, context=context)
+        # undeclared names reach _on_set, which refuses them naming the parameter (rclpy's own refusal
+        # names none)
+        super().__init__(node_name, context=context, allow_undeclared_parameters=True)
         self.duration = duration
         self.finished = False
         self.fault = None
@@ -362,9 +365,18 @@ class TsmSimNode(Node):
         return {p.name: from_ros_value(SPECS[p.name], p.value) for p in params if p.name in SPECS}
 
     def _on_set(self, params):
-        """Validate a set of changes together; refuse all with the reason if one is bad."""
+        """Validate a set of changes together; refuse all with the reason if one is bad: an unknown name, a
+        locked parameter (``security.lock``), a bad value. The reason is clipped to a readable length."""
         from rcl_interfaces.msg import SetParametersResult
         try:
+            for p in params:
+                if p.name not in SPECS and not self.has_parameter(p.name):
+                    raise SceneError(f"unknown parameter {clip(p.name, 80)!r}: the node has the scene keys "
+                                     f"(tsm-sim param list) and rclpy's use_sim_time")
+            locked = self._locked(params)
+            if locked:
+                raise SceneError(f"{locked} is locked: security.lock is true and security.writable = "
+                                 f"{self.sim.scene['security.writable']!r}")
             changes = self._scene_changes(params)
             for k, v in changes.items():
                 if isinstance(v, float) and not math.isfinite(v):
@@ -372,8 +384,20 @@ class TsmSimNode(Node):
             if changes:
                 self.sim.check_changes(changes)
         except SceneError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
+            return SetParametersResult(successful=False, reason=clip(str(exc)))
         return SetParametersResult(successful=True)
+
+    def _locked(self, params):
+        """The first parameter of ``params`` that security.lock refuses, or None. The node's own sets at
+        start (before the lock holds) are not refused."""
+        sc = self.sim.scene if hasattr(self, "sim") else None
+        if sc is None or not sc["security.lock"]:
+            return None
+        writable = {k.strip() for k in sc["security.writable"].split(",") if k.strip()}
+        for p in params:
+            if p.name not in writable:
+                return p.name
+        return None
 
     def _on_post_set(self, params):
         """Apply accepted changes (before the next tick); pacing and rates restart from now."""

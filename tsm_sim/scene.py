@@ -38,7 +38,8 @@ _NODE_ALIASES = ("tsm_sim", "/tsm_sim", "/**")
 KINDS = ("double", "integer", "bool", "string", "double_array", "integer_array")
 # Parameters that need a restart of the simulator (geometry, package, RNG, integrator).
 _READ_ONLY_EXTRA = ("mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed",
-                    "solver.integrator", "machine.motion", "publish.frame_prefix", "publish.particles_reliability")
+                    "solver.integrator", "machine.motion", "publish.frame_prefix", "publish.particles_reliability",
+                    "security.lock", "security.writable")
 
 
 class SceneError(ValueError):
@@ -234,6 +235,12 @@ def _build_specs() -> list[ParamSpec]:
                   "QoS reliability /tsm/particles offers (no unit): reliable (RViz, Foxglove and recorders "
                   "open it by default) or best_effort (never blocks on a slow subscriber)",
                   choices=("reliable", "best_effort")),
+        ParamSpec("security.lock", "bool", False,
+                  "lock the running node (no unit): every parameter set from outside is refused, except the "
+                  "keys in security.writable; set it at start (scene file or --ros-args -p)"),
+        ParamSpec("security.writable", "string", "",
+                  "the keys that stay writable under security.lock (no unit): comma-separated, e.g. "
+                  "machine.speed_rpm,machine.alpha_deg; empty = none"),
     ]
     out = []
     for spec in s:
@@ -402,6 +409,11 @@ def validate_value(key: str, value: Any) -> Any:
     if key == "publish.frame_prefix" and not _FRAME_PREFIX.fullmatch(value):
         raise SceneError(f"{key} = {_fmt(value)}: allowed up to 64 letters, digits, _ and /, not starting "
                          f"with / (a TF frame name), e.g. line1/")
+    if key == "security.writable" and value.strip():
+        for k in (k.strip() for k in value.split(",")):
+            if k not in SPECS or SPECS[k].read_only:
+                raise SceneError(f"{key} = {_fmt(value)}: {k!r} is not a live parameter; allowed: a "
+                                 f"comma-separated list of live keys, e.g. machine.speed_rpm,machine.alpha_deg")
     return value
 
 
