@@ -10,9 +10,11 @@ SCENE ?= config/paper_continuous.yaml
 
 .PHONY: run run-headless test install clean bench
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml tools/build_interfaces.py $(wildcard interfaces/*/* interfaces/*/*/*)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	@echo "building tf2_msgs, the ROS 2 interfaces that no wheel provides (skipped when up to date)"
+	$(PY) tools/build_interfaces.py
 	@echo "compiling the simulation kernels into the numba cache (once per install)"
 	$(PY) -c "from tsm_sim.simulator import warm_up; print(f'compiled in {warm_up():.1f} s')"
 	@touch $(STAMP)
