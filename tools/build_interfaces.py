@@ -66,6 +66,11 @@ BUILD_TOOLS = [
     "packaging",
 ]
 
+# The installed runtime wheels whose libraries and headers the build uses (a new version rebuilds).
+RUNTIME = ["ros-builtin-interfaces", "ros-geometry-msgs", "ros-std-msgs", "ros-action-msgs", "ros-service-msgs",
+           "ros-unique-identifier-msgs", "ros-rosidl-runtime-c", "ros-rosidl-generator-py",
+           "ros-rosidl-typesupport-fastrtps-c", "ros-rosidl-typesupport-fastrtps-cpp", "ros-fastcdr", "ros-rclpy"]
+
 # Run in a fresh interpreter: imports every interface, round-trips a TFMessage through the rmw's serializer
 # (which loads the C and rmw type support libraries), and says which distribution provides tf2_msgs.
 CHECK = r"""
@@ -98,8 +103,9 @@ def log(message):
 
 
 def source_version():
-    """``<package.xml version>+src.<hash>``: the hash covers the interface sources, this script's tool list
-    and the interpreter, so a change to any of them builds and installs again."""
+    """``<package.xml version>+src.<hash>``: the hash covers the interface sources, this script's tool list,
+    the interpreter and the ROS runtime wheels the libraries link against, so a change to any of them
+    builds and installs again."""
     text = (SOURCE / "package.xml").read_text()
     found = re.search(r"<version>\s*([0-9.]+)\s*</version>", text)
     if not found:
@@ -107,8 +113,19 @@ def source_version():
     digest = hashlib.sha256()
     for path in sorted(p for p in SOURCE.rglob("*") if p.is_file()):
         digest.update(path.relative_to(SOURCE).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
-    digest.update("\n".join(BUILD_TOOLS).encode() + sys.version.encode())
+    digest.update("\n".join([*BUILD_TOOLS, sys.version, *runtime_versions()]).encode())
     return f"{found.group(1)}+src.{digest.hexdigest()[:12]}"
+
+
+def runtime_versions():
+    """``name==version`` of the installed ROS wheels that the built libraries link against."""
+    out = []
+    for name in RUNTIME:
+        try:
+            out.append(f"{name}=={md.version(name)}")
+        except md.PackageNotFoundError:
+            out.append(f"{name} missing")
+    return out
 
 
 def fresh_env():
@@ -121,9 +138,10 @@ def fresh_env():
 
 
 def installed_state():
-    """(distribution version or None, path of tf2_msgs) when a fresh interpreter imports and serializes
+    """(distribution version or None, path of tf2_msgs) when a fresh interpreter (isolated: no cwd on
+    sys.path, so build/interfaces/tf2_msgs cannot shadow the package) imports and serializes
     tf2_msgs, else None and the error text."""
-    proc = subprocess.run([sys.executable, "-c", CHECK], cwd=str(BUILD if BUILD.is_dir() else ROOT),
+    proc = subprocess.run([sys.executable, "-I", "-c", CHECK], cwd=str(ROOT),
                           env=fresh_env(), capture_output=True, text=True, timeout=120, check=False)
     if proc.returncode != 0:
         return None, (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
@@ -166,9 +184,9 @@ def tools_site():
 
 
 def install_tools():
-    """pip-install the build tools into TOOLS (once per tool list)."""
+    """pip-install the build tools into TOOLS (once per tool list and environment)."""
     stamp = TOOLS / ".installed"
-    wanted = "\n".join(BUILD_TOOLS)
+    wanted = "\n".join([sys.prefix, *BUILD_TOOLS])
     if stamp.is_file() and stamp.read_text() == wanted:
         return
     missing = []
@@ -197,12 +215,17 @@ def build(cmake, jobs):
     build_dir, stage = work / "build", work / "stage"
     if stage.exists():
         shutil.rmtree(stage)
+    # CMake caches the package locations it found: a build made for another environment starts afresh
+    marker = work / "environment"
+    if build_dir.exists() and (not marker.is_file() or marker.read_text() != sys.prefix):
+        shutil.rmtree(build_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    marker.write_text(sys.prefix)
     prefixes = os.pathsep.join([str(TOOLS), sys.prefix])
     env = dict(os.environ, PYTHONPATH=str(tools_site()), AMENT_PREFIX_PATH=prefixes,
                CMAKE_PREFIX_PATH=prefixes)
     env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
     logfile = work / "build.log"
-    work.mkdir(parents=True, exist_ok=True)
     steps = [
         [cmake, "-S", str(SOURCE), "-B", str(build_dir), f"-DCMAKE_INSTALL_PREFIX={stage}",
          f"-DPython3_EXECUTABLE={sys.executable}", "-DCMAKE_BUILD_TYPE=Release", "-DBUILD_TESTING=OFF"],
