@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import sys
 
-from tsm_sim.cli_common import EXIT_BAD_INPUT, Parser, port, positive
+from tsm_sim.cli_common import EXIT_BAD_INPUT, Parser, port, seconds
 
 from .efficiency import DEFAULT_WINDOW_S
 
 def build_parser():
     p = Parser(prog="tsm-monitor", description="Efficiency of the running twin: topics, rerun, MCAP.")
-    p.add_argument("--window", type=positive, default=DEFAULT_WINDOW_S,
+    p.add_argument("--window", type=seconds, default=DEFAULT_WINDOW_S,
                    help=f"sliding window of the windowed efficiency [s] (default {DEFAULT_WINDOW_S:g})")
     p.add_argument("--viewer", action="store_true",
                    help="spawn (or connect to) a local rerun viewer (port 9876, 9877 beside --serve)")

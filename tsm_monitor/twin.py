@@ -28,7 +28,7 @@ import sys
 import time
 from pathlib import Path
 
-from tsm_sim.cli_common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_FAULT, EXIT_SIGNAL_BASE, Parser, positive, progress
+from tsm_sim.cli_common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_FAULT, EXIT_SIGNAL_BASE, Parser, progress, seconds
 
 EXIT_START_FAILED = EXIT_FAILED
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "config" / "paper_continuous.yaml"
@@ -43,7 +43,7 @@ def build_parser():
                        "node did not come up; 2 bad input; 3 numerical fault in the simulation; 130 / 143 "
                        "Ctrl-C / SIGTERM during the start-up.")
     p.add_argument("scene", nargs="?", default=str(DEFAULT_SCENE), help="scene file (default: the paper's)")
-    p.add_argument("--duration", type=positive, help="simulated seconds (default: solver.duration_s)")
+    p.add_argument("--duration", type=seconds, help="simulated seconds (default: solver.duration_s)")
     p.add_argument("--out", default="run", help="output directory (default ./run)")
     p.add_argument("--viewer", action="store_true", help="also show the run live in a rerun viewer")
     p.add_argument("--seed", type=int, help="random seed (overrides solver.seed)")

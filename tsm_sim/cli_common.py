@@ -58,9 +58,17 @@ def finite_nonneg(text: str) -> float:
 
 def positive(text: str) -> float:
     """A finite number > 0."""
-    v = finite_nonneg(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: a number > 0 is required")
+    v = _number(text)
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: a finite number > 0 is required")
+    return v
+
+
+def seconds(text: str) -> float:
+    """A finite duration > 0 [s]."""
+    v = _number(text)
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: a finite duration > 0 s is required")
     return v
 
 
