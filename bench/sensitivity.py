@@ -21,7 +21,7 @@ import shutil
 from pathlib import Path
 
 from tsm_sim.scene import Scene
-from tsm_sim.study import Study, _overrides, aggregate, seed_list, validate_cases
+from tsm_sim.study import Study, aggregate, parse_overrides, seed_list, validate_cases
 from tsm_sim.study import PointStore, RunnerHandle, execute
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -144,7 +144,7 @@ def main(argv=None):
     p.add_argument("--out", default="studies/sensitivity")
     a = p.parse_args(argv)
     speeds = [float(v) for v in a.speeds.split(",")]
-    fixed = _overrides(a.set)
+    fixed = parse_overrides(a.set)
     study, labels = build(speeds, a.seeds, a.duration, fixed)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

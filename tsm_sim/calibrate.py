@@ -40,9 +40,8 @@ from typing import Callable
 
 from .cli_common import EXIT_BAD_INPUT, EXIT_FAULT, Parser, count, positive, progress
 from .scene import SPECS, Scene, SceneError, validate_value
-from .study import (Point, PointStore, RunnerHandle, StudyError,
-                    _jsonable, _overrides, check_scheduler, execute, mean_ci, point_key, seed_list,
-                    validate_cases)
+from .study import (Point, PointStore, RunnerHandle, StudyError, check_scheduler, execute, jsonable, mean_ci,
+                    parse_overrides, point_key, seed_list, validate_cases)
 
 PAPER_TARGETS = ((1.0, 40.0), (50.0, 78.0), (150.0, 72.0), (250.0, 58.0))
 # every operating point whose c the paper states (its section 5; docs/model.md section 9): overrides, c [%].
@@ -261,7 +260,7 @@ def parse_point(text: str) -> tuple[dict, float]:
     if not 0.0 <= c <= 100.0:
         raise StudyError(f"--point {text!r}: the efficiency C = {c:g} is out of range: allowed 0 .. 100 %")
     try:
-        over = _overrides(keys.split(","))
+        over = parse_overrides(keys.split(","))
     except (SceneError, StudyError) as exc:
         raise StudyError(f"--point {text!r}: {exc}") from None
     return over, c
@@ -336,7 +335,7 @@ def build_calibration(args: argparse.Namespace) -> dict:
     check_params(params, args.also_friction, targets)
     if args.bounds and len(args.bounds) > len(params):
         raise StudyError(f"--bounds is given {len(args.bounds)} times for {len(params)} --param")
-    user = _overrides(args.set)
+    user = parse_overrides(args.set)
     for key in (*params, *(FRICTION_KEYS if args.also_friction else ())):
         if key in user:
             raise StudyError(f"--set {key}: it is set by the calibration, do not give it")
@@ -394,7 +393,7 @@ def run_calibration(cal: dict, out: Path, scheduler: str | None, workers: int | 
                   search=dict(grid=cal["grid"], iterations=cal["iterations"], rounds=cal["rounds"]),
                   fitted=found["best"], evaluations=found["evaluations"], points=dict(sim.counts),
                   wall_time=time.perf_counter() - t0)
-    (out / "calibration.json").write_text(json.dumps(_jsonable(result), indent=1))
+    (out / "calibration.json").write_text(json.dumps(jsonable(result), indent=1))
     plot_calibration(out / "calibration.png", result)
     return result
 
