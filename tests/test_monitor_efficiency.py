@@ -119,3 +119,44 @@ def test_the_report_and_the_monitor_default_to_the_same_window():
     assert cli.build_parser().parse_args([]).window == DEFAULT_WINDOW_S
     assert EfficiencyTracker().window_s == DEFAULT_WINDOW_S
     assert report.build_parser().parse_args(["run.mcap", "--window", "2.5"]).window == 2.5
+
+
+def test_a_monitor_that_joins_late_shows_no_windowed_c_until_its_window_is_known():
+    """A tracker whose first table is 10 s into a run (counts already there) knows the counts at t - W only
+    from t = 10 + W on: before, the windowed c and c_i are NaN ("-"), not the cumulative values."""
+    tr = EfficiencyTracker(window_s=2.0, counting="outlets")
+    tr.add(10.0, table([[30, 0, 5, 0], [20, 10, 5, 40]]))
+    p11 = tr.add(11.0, table([[33, 0, 5, 0], [23, 11, 5, 44]]))
+    assert math.isnan(p11.c_window) and np.isnan(p11.c_i_window).all()
+    assert p11.c == pytest.approx((100 + 100 * 23 / 34) / 2)          # the cumulative c is known at once
+    assert "-" in format_table(tr).splitlines()[-1] and "nan" not in format_table(tr)
+    p12 = tr.add(12.0, table([[36, 0, 5, 0], [26, 12, 5, 48]]))
+    # window (10, 12]: level 2 sorted 26 - 20 = 6, gangue 12 - 10 = 2 -> 75 %
+    assert p12.c_i_window[1] == pytest.approx(75.0) and p12.c_window == pytest.approx(87.5)
+    assert "87.5 % over the last 2 s" in format_table(tr)
+
+
+def test_a_series_from_zero_counts_knows_its_window_from_the_start():
+    """Cumulative counts that are zero at the first table were zero before it: the window over the last W
+    seconds is known at once and holds everything counted so far."""
+    tr = EfficiencyTracker(window_s=5.0, counting="outlets")
+    tr.add(0.0, table([[0, 0, 2, 0], [0, 0, 3, 0]]))
+    p = tr.add(1.0, table([[4, 0, 2, 0], [3, 1, 2, 4]]))
+    assert p.c_window == p.c == pytest.approx((100 + 75) / 2)
+    assert p.c_i_window[1] == pytest.approx(75.0)
+
+
+def test_steady_since_is_known_only_after_c_was_seen_outside_the_band():
+    """A late monitor that sees c within the band from its first point cannot tell since when it has been
+    steady (NaN, not its own start); once c moves out and settles, the time it settled is known."""
+    tr = EfficiencyTracker(window_s=2.0, counting="outlets")
+    for t, s2, g2 in ((10.0, 20, 10), (11.0, 23, 11), (12.0, 26, 12)):   # c = 83.3, 83.8, 84.2 %
+        tr.add(t, table([[30, 0, 0, 0], [s2, g2, 0, 0]]))
+    assert math.isnan(tr.steady_since())
+    assert math.isnan(tr.steady_since(windowed=True))   # the windowed c before t = 12 s is not known
+    assert "steady" not in format_table(tr)
+    tr.add(13.0, table([[30, 0, 0, 0], [26, 32, 0, 0]]))   # 20 more gangue: c = (100 + 26/58) / 2 = 72.4 %
+    tr.add(14.0, table([[30, 0, 0, 0], [26, 32, 0, 0]]))
+    assert tr.points[-1].c == pytest.approx((100 + 100 * 26 / 58) / 2)
+    assert tr.steady_since() == 13.0
+    assert "steady (within 2 points) since t = 13.0 s" in format_table(tr)

@@ -7,12 +7,16 @@ recorded efficiency are the same numbers.
     c   = (100 / M) (1 + sum_{i>=2} c_i)  [%]   (Eq. 24: g_1 = 0, so c_1 = 100 % by definition); a level
                                      i >= 2 with no data yet counts as c_i = 0 in the sum
 
-The formula is tsm_sim.counting.efficiency's; this module gives it in percent with NaN for no data.
+The formula and the readings are tsm_sim.counting.reading_efficiency's, the function the simulator
+itself uses; this module converts at its edge only: c_i in percent (the core gives fractions) and NaN
+for a level with no data (the core gives 0 with has_data False).
 
 Cumulative values use all counts since t = 0 (the paper's curves). Windowed values use the counts of
 the last W seconds, the difference of two cumulative tables, so they answer a parameter change within
-W. Sifting rates are deck crossings per second over the window. Everything here is in percent (c and
-c_i) and simulated seconds.
+W. The windowed c and c_i are NaN ("-") while the counts at t - W are not known: the tracker has no
+table that old and its series did not begin from zero counts (a monitor that joined a running
+simulation, or a recording that starts late). Sifting rates are deck crossings per second over the
+window. Everything here is in percent (c and c_i) and simulated seconds.
 """
 from __future__ import annotations
 
@@ -22,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tsm_sim.counting import efficiency
+from tsm_sim.counting import reading_efficiency
 
 # columns of the level_counts table (tsm_msgs_py.contract.COUNT_COLUMNS)
 SORTED, GANGUE, PRESENT, PASSED, PRESENT_SORTED, PRESENT_GANGUE = range(6)
@@ -32,23 +36,25 @@ STEADY_BAND_PCT = 2.0    # c within this many percentage points counts as steady
 DEFAULT_WINDOW_S = 5.0   # the window W of the monitor and of the offline report unless told otherwise [s]
 
 
-def level_efficiency(sorted_counts, gangue_counts):
-    """Eq. 23-24 on per-level counts.
+def level_efficiency(sorted_counts, gangue_counts, present=None):
+    """Eq. 23-24 on per-level counts (tsm_sim.counting.reading_efficiency), c_i in percent.
 
     Args:
-        sorted_counts, gangue_counts: (M,) counts, level 1 first.
+        sorted_counts, gangue_counts: (M,) exits, level 1 first.
+        present: None (the ``outlets`` reading) or the (sorted, gangue) (M,) in each level now, added to
+            the exits (the ``levels`` reading).
     Returns:
         (c [%], c_i (M,) [%] with NaN where a level has no data, has_data (M,) bool).
     """
-    if len(sorted_counts) == 0:
-        return 0.0, np.zeros(0), np.zeros(0, bool)
-    c, frac, has = efficiency(sorted_counts, gangue_counts)
+    c, frac, has = reading_efficiency(np.asarray(sorted_counts, dtype=np.int64),
+                                      np.asarray(gangue_counts, dtype=np.int64), present)
     return float(c), np.where(has, 100.0 * frac, np.nan), has
 
 
 @dataclass
 class EfficiencyPoint:
-    """The efficiency at one time: cumulative and windowed (percent), sifting rates [1/s]."""
+    """The efficiency at one time: cumulative and windowed (percent; the windowed values NaN while the
+    window is not known, see the module docstring), sifting rates [1/s]."""
     t: float
     c: float
     c_i: np.ndarray
@@ -94,13 +100,16 @@ class EfficiencyTracker:
             self.points.pop()
         self.times.append(float(t))
         self.tables.append(counts)
-        here = np.zeros((len(counts), 2), np.int64)
+        here = None
         if self.counting == "levels" and counts.shape[1] > PRESENT_GANGUE:
-            here = counts[:, [PRESENT_SORTED, PRESENT_GANGUE]]
-        c, ci, has = level_efficiency(counts[:, SORTED] + here[:, 0], counts[:, GANGUE] + here[:, 1])
+            here = (counts[:, PRESENT_SORTED], counts[:, PRESENT_GANGUE])
+        c, ci, has = level_efficiency(counts[:, SORTED], counts[:, GANGUE], here)
         old = self._table_at(t - self.window_s)
         d = counts[:, :PASSED + 1] - old[:, :PASSED + 1]
-        cw, ciw, _ = level_efficiency(d[:, SORTED] + here[:, 0], d[:, GANGUE] + here[:, 1])
+        if self._window_known(t):
+            cw, ciw, _ = level_efficiency(d[:, SORTED], d[:, GANGUE], here)
+        else:
+            cw, ciw = math.nan, np.full(len(counts), math.nan)
         span = t - self._time_at(t - self.window_s)
         rate = d[:, PASSED] / span if span > 0 else np.zeros(len(counts))
         p = EfficiencyPoint(float(t), c, ci, cw, ciw, rate.astype(np.float64), has)
@@ -111,6 +120,12 @@ class EfficiencyTracker:
         """Index of the last table at or before t, -1 if none."""
         return bisect.bisect_right(self.times, t + 1e-12) - 1
 
+    def _window_known(self, t):
+        """Are the counts at t - W known? A table at or before then, or a series that began from zero
+        cumulative counts (sorted, gangue and passed), which were then zero at every earlier time too."""
+        return (self._index_at(t - self.window_s) >= 0
+                or not self.tables[0][:, [SORTED, GANGUE, PASSED]].any())
+
     def _table_at(self, t):
         k = self._index_at(t)
         return self.tables[k] if k >= 0 else np.zeros_like(self.tables[-1])
@@ -120,16 +135,21 @@ class EfficiencyTracker:
         return self.times[k] if k >= 0 else 0.0
 
     def steady_since(self, band=STEADY_BAND_PCT, windowed=False):
-        """Earliest time from which c stayed within ``band`` points of its latest value [s], or NaN."""
+        """Earliest time from which c stayed within ``band`` points of its latest value [s].
+
+        Known only once c has been seen outside the band and has stayed within it since; NaN before that
+        (c may have been steady before the tracker's first point), and NaN while the windowed c is not
+        known. A windowed c not known yet (NaN) counts as not known, not as within the band.
+        """
         if not self.points:
             return math.nan
         vals = np.array([p.c_window if windowed else p.c for p in self.points])
-        ts = np.array([p.t for p in self.points])
-        outside = np.nonzero(np.abs(vals - vals[-1]) > band)[0]
-        if len(outside) == 0:
-            return float(ts[0])
-        k = outside[-1] + 1
-        return float(ts[k]) if k < len(ts) else math.nan
+        if math.isnan(vals[-1]):
+            return math.nan
+        off = np.nonzero(np.isnan(vals) | (np.abs(vals - vals[-1]) > band))[0]
+        if len(off) == 0 or math.isnan(vals[off[-1]]):
+            return math.nan
+        return float(self.points[off[-1] + 1].t)
 
     def table_rows(self):
         """The latest point as rows for a printed table (top level first)."""
@@ -160,7 +180,8 @@ def format_table(tracker):
         lines.append(f"{r['level']:>5} {r['sorted']:>7} {r['gangue']:>7} {r['present_sorted']:>7} "
                      f"{r['present_gangue']:>7} {ci:>8} {cw:>7} {r['passed']:>7} {r['sift_rate']:>7.1f}")
     steady = tracker.steady_since()
-    lines.append(f"efficiency c = {p.c:.1f} % cumulative, {p.c_window:.1f} % over the last "
+    window = "-" if math.isnan(p.c_window) else f"{p.c_window:.1f} %"
+    lines.append(f"efficiency c = {p.c:.1f} % cumulative, {window} over the last "
                  f"{tracker.window_s:g} s ({tracker.counting} reading), at t = {p.t:.2f} s"
                  + (f"; steady (within {STEADY_BAND_PCT:g} points) since t = {steady:.1f} s"
                     if not math.isnan(steady) else ""))

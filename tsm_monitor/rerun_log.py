@@ -177,7 +177,8 @@ class RerunLog:
         rr = self.rr
         self._time(point.t)
         self.rec.log("/plots/c/cumulative", rr.Scalars(point.c))
-        self.rec.log("/plots/c/window", rr.Scalars(point.c_window))
+        # while the window is not known (NaN) an empty row: a gap in the plot, not a NaN point
+        self.rec.log("/plots/c/window", rr.Scalars([] if math.isnan(point.c_window) else point.c_window))
         self._last_c = point.c
         for k in range(len(counts)):
             if not math.isnan(point.c_i[k]):

@@ -47,6 +47,25 @@ def efficiency(sorted_counts, gangue_counts):
     return 100.0 * ci.sum() / max(len(s), 1), ci, has
 
 
+def reading_efficiency(sorted_exits, gangue_exits, present=None, oversize=None):
+    """Eq. 23-24 on one reading of the counts: the core, the monitor and the offline report all call this.
+
+    Args:
+        sorted_exits, gangue_exits: per level (level 1 first), the particles that left through its outlets.
+        present: None for the ``outlets`` reading; for ``levels``, the (sorted, gangue) per level of the
+            particles in it now (:func:`level_content`), added to the exits.
+        oversize: on the ``levels`` reading, oversized exits per level, counted as sorted (None: none).
+    Returns:
+        (c [%], c_i (M,) as fractions, has_data (M,) bool), as :func:`efficiency`.
+    """
+    s, g = np.asarray(sorted_exits), np.asarray(gangue_exits)
+    if present is not None:
+        if oversize is not None:
+            s = s + oversize
+        s, g = s + present[0], g + present[1]
+    return efficiency(s, g)
+
+
 def level_content(lev, cls, levels):
     """Sorted and gangue counts (M,) of the particles in each level now (the ``levels`` reading).
 
@@ -120,9 +139,7 @@ class Counter:
         """
         t_from = -np.inf if window is None else t_now - window
         s, g, over, _ = self.counts(t_from, t_now)
-        if present is not None:
-            s, g = s + over + present[0], g + present[1]
-        return efficiency(s, g)
+        return reading_efficiency(s, g, present, over)
 
 
 def check_invariant(fed, in_machine, left, lost):
