@@ -25,6 +25,8 @@ import socket
 
 import numpy as np
 
+from tsm_msgs_py.quaternion import quat_rotate
+
 APP_ID = "tsm_twin"
 TIMELINE = "sim_time"
 SERVE_PORT = 9876    # gRPC port of --serve (rerun's default)
@@ -218,7 +220,7 @@ class RerunLog:
                 outlets_q.append(self.rr.Quaternion(xyzw=q))
             elif m.ns == "inlet":
                 pts = np.array([[p.x, p.y, p.z] for p in m.points])
-                strips.append(np.array([_rotate(q, p) + c for p in pts]))
+                strips.append(quat_rotate(q, pts) + c)
         self.rec.log("/world/machine/rings", self.rr.LineStrips3D(strips, radii=0.002, colors=[(90, 110, 140)]))
         if outlets_c:
             self.rec.log("/world/machine/outlets", self.rr.Boxes3D(centers=outlets_c, half_sizes=outlets_h,
@@ -240,14 +242,7 @@ class RerunLog:
         self.rec.disconnect()
 
 
-def _rotate(q, v):
-    x, y, z, w = q
-    u = np.array([x, y, z])
-    v = np.asarray(v, dtype=np.float64)
-    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
-
-
 def _ring_world(centre, q, radius, z, n=48):
     th = np.linspace(0.0, 2 * math.pi, n + 1)
     local = np.stack([radius * np.cos(th), radius * np.sin(th), np.full_like(th, z)], axis=1)
-    return np.array([_rotate(q, p) for p in local]) + centre
+    return quat_rotate(q, local) + centre

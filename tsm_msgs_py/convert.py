@@ -24,6 +24,7 @@ from .contract import (
     COUNT_COLUMNS, COUNT_COLUMNS_V1, COUNT_DIM_LABELS, FRAME_VESSEL, FRAME_WORLD, PARTICLE_DTYPE, POINTFIELD_TO_NUMPY,
     efficiency_dim_labels, pack_particles, particle_fields, split_sec,
 )
+from .quaternion import quat_multiply, quat_rotate
 
 
 # ---------------------------------------------------------------------------- time
@@ -315,22 +316,6 @@ def machine_markers(radii_per_level, level_floor_z, level_height, inlet_radius, 
     return out
 
 
-def _quat_mul(a, b):
-    """Hamilton product of quaternions (x, y, z, w)."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
-
-
-def _quat_rotate(q, v):
-    """Rotate vector v (3,) by the unit quaternion q (x, y, z, w)."""
-    x, y, z, w = q
-    u = np.array([x, y, z])
-    v = np.asarray(v, dtype=np.float64)
-    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
-
-
 def place_markers(markers: MarkerArray, position, quat_xyzw, frame_id=FRAME_WORLD, stamp_sec=None) -> MarkerArray:
     """Move markers built in the vessel frame into ``frame_id`` at the vessel pose (in place).
 
@@ -348,8 +333,8 @@ def place_markers(markers: MarkerArray, position, quat_xyzw, frame_id=FRAME_WORL
     t = stamp(stamp_sec) if stamp_sec is not None else None
     for m in markers.markers:
         p, o = m.pose.position, m.pose.orientation
-        pw = r + _quat_rotate(q, (p.x, p.y, p.z))
-        qw = _quat_mul(q, (o.x, o.y, o.z, o.w))
+        pw = r + quat_rotate(q, (p.x, p.y, p.z))
+        qw = quat_multiply(q, (o.x, o.y, o.z, o.w))
         m.pose.position = Point(x=float(pw[0]), y=float(pw[1]), z=float(pw[2]))
         m.pose.orientation = Quaternion(x=qw[0], y=qw[1], z=qw[2], w=qw[3])
         m.header.frame_id = frame_id
