@@ -24,18 +24,15 @@ import math
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 from numba import njit
 
-FASTMATH = "--no-fastmath" not in sys.argv
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@njit(fastmath=FASTMATH, cache=True)
 def half_list(x, y, z, n, cut):
     # simple cell list -> CSR half list (i < j)
     lo = np.array([x.min(), y.min(), z.min()])
@@ -74,7 +71,6 @@ def half_list(x, y, z, n, cut):
         start[i + 1] = k
     return start, js[:k]
 
-@njit(fastmath=FASTMATH, cache=True)
 def steps(m, n, x, y, z, vx, vy, vz, wx, wy, wz, fx, fy, fz, tx, ty, tz, rad, mass, imass, iinv, start, js,
           rx, ry, rz, h, g, k, zeta, mu, vreg, kw, zw, muw, hx, hy, half2):
     hh = 0.5 * h
@@ -169,6 +165,13 @@ def steps(m, n, x, y, z, vx, vy, vz, wx, wy, wz, fx, fy, fz, tx, ty, tz, rad, ma
     return m
 
 
+def kernels(fastmath=True):
+    """(half_list, steps) compiled with or without numba fastmath. Only the fastmath pair is cached: numba's
+    cache index does not tell the two apart, so the other is compiled afresh in each process."""
+    jit = njit(fastmath=fastmath, cache=fastmath)
+    return jit(half_list), jit(steps)
+
+
 def fields(state):
     """SoA copies of the engine state's arrays (the prototype starts from the same particles)."""
     f = np.ascontiguousarray
@@ -177,11 +180,13 @@ def fields(state):
                 wz=f(state.omg[:, 2]))
 
 
-def run_prototype(scene, nsteps):
-    """The box scene for nsteps steps on the prototype; returns (loop wall time [s], builds, settle dict)."""
+def run_prototype(scene, nsteps, compiled):
+    """The box scene for nsteps steps on the prototype (``compiled``: :func:`kernels`); returns (loop wall
+    time [s], builds, settle dict)."""
     from tsm_sim.forces import (P_BOX_HX, P_BOX_HY, P_DT, P_G, P_KP, P_KW, P_MUP, P_MUW, P_SKIN, P_VREG, P_ZP,
                                 P_ZW)
     from tsm_sim.simulator import Simulator
+    half_list_jit, steps_jit = compiled
     sim = Simulator(scene)
     st = sim.state
     p = sim.prm
@@ -195,10 +200,10 @@ def run_prototype(scene, nsteps):
     done = builds = 0
     t0 = time.perf_counter()
     while done < nsteps:
-        start, js = half_list(a["x"], a["y"], a["z"], n, cut)
+        start, js = half_list_jit(a["x"], a["y"], a["z"], n, cut)
         builds += 1
         ref = (a["x"].copy(), a["y"].copy(), a["z"].copy())
-        k = steps(nsteps - done, n, a["x"], a["y"], a["z"], a["vx"], a["vy"], a["vz"], a["wx"], a["wy"], a["wz"], *frc,
+        k = steps_jit(nsteps - done, n, a["x"], a["y"], a["z"], a["vx"], a["vy"], a["vz"], a["wx"], a["wy"], a["wz"], *frc,
                   rad, mass, 1.0 / mass, st.inv_i, start, js, *ref, p[P_DT], p[P_G], p[P_KP], p[P_ZP], p[P_MUP],
                   p[P_VREG], p[P_KW], p[P_ZW], p[P_MUW], p[P_BOX_HX], p[P_BOX_HY], 0.25 * skin * skin)
         if k < 0:
@@ -230,15 +235,17 @@ def main(argv=None):
     ap.add_argument("--json", default=str(ROOT / "bench" / "results" / "kernel_prototype.json"))
     ap.add_argument("--no-fastmath", action="store_true", help="compile the prototype without fastmath")
     a = ap.parse_args(argv)
+    fastmath = not a.no_fastmath
+    compiled = kernels(fastmath)
     scene = our_scene(lattice())
     warm_up()
     c0 = time.perf_counter()
-    run_prototype(scene, 20)
+    run_prototype(scene, 20, compiled)
     jit = time.perf_counter() - c0
     run_engine(scene, 20)
     rows = []
     for rep in range(a.reps):
-        pw, pb, ps = run_prototype(scene, STEPS)
+        pw, pb, ps = run_prototype(scene, STEPS, compiled)
         ew, eb, es = run_engine(scene, STEPS)
         rows.append(dict(rep=rep, prototype_wall_s=pw, engine_wall_s=ew, speedup=ew / pw, prototype_builds=pb,
                          engine_builds=eb, load=os.getloadavg()[0]))
@@ -246,7 +253,7 @@ def main(argv=None):
     n = len(lattice())
     med_p = statistics.median(r["prototype_wall_s"] for r in rows)
     med_e = statistics.median(r["engine_wall_s"] for r in rows)
-    out = dict(benchmark="kernel_prototype", fastmath=FASTMATH, n_particles=n, steps=STEPS,
+    out = dict(benchmark="kernel_prototype", fastmath=fastmath, n_particles=n, steps=STEPS,
                prototype_wall_s=med_p, engine_wall_s=med_e, speedup=med_e / med_p,
                speedup_median_of_pairs=statistics.median(r["speedup"] for r in rows),
                prototype_ns_per_particle_step=1e9 * med_p / (n * STEPS),

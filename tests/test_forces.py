@@ -6,7 +6,7 @@ import pytest
 
 from tsm_sim.forces import machine_contact
 from tsm_sim.geometry import (EV_CROSS, EV_EXIT, EV_LOST_WALL, EV_NONE, G_P, G_W, G_WR, G_Z, ST_FALLING,
-                              ST_LEFT, ST_LOST, ST_NORMAL, Geometry, mesh_nearest_solid, reduced_hole_passes)
+                              ST_LEFT, ST_LOST, ST_NORMAL, Geometry, hole_at, reduced_hole_passes)
 from tsm_sim.integrate import pair_forces
 from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator
@@ -107,6 +107,20 @@ def test_spring_force_value(sim):
     f, *_ = _mc(sim, 0.1, 0.1, zk + 0.009, 0.010, 0)
     assert f[2] == pytest.approx(1e5 * 0.001, rel=1e-12)
     assert f[0] == 0 and f[1] == 0
+
+
+def mesh_nearest_solid(x, y, z, geo, kk):
+    """Point of deck kk's solid region nearest to (x', y', z') [m] in the geometric model: straight below
+    over a bar (kind 0), else on the nearest edge of the hole (kind 1; the reference the contacts follow)."""
+    zk = geo[kk, G_Z]
+    ok, dx, dy = hole_at(x, y, geo, kk)
+    w = geo[kk, G_W]
+    if not ok or abs(dx) >= w or abs(dy) >= w:
+        return x, y, zk, 0
+    ddx, ddy = w - abs(dx), w - abs(dy)
+    if ddx <= ddy:
+        return x + math.copysign(ddx, dx), y, zk, 1
+    return x, y + math.copysign(ddy, dy), zk, 1
 
 
 def test_geometric_nearest_point(geo_sim):

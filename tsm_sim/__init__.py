@@ -1,7 +1,9 @@
 """tsm_sim: DEM simulation of a tumbler screening machine (Alkhaldi & Eberhard 2007).
 
-The ROS-free core: scene validation (scene), kinematics, geometry and machine contacts, contact laws,
-neighbour search, integrators, feed and counting, driven by the Simulator.
+The ROS-free core: scene validation (scene), kinematics, the vessel geometry (geometry), the contact laws
+(contact), the pair and machine contacts (forces), neighbour search (neighbours), the integrators
+(integrate), feed and counting, driven by the Simulator. The ROS 2 node (node) and the ros2-like tool
+(rostool) are the only modules here that import rclpy.
 """
 import hashlib
 import os

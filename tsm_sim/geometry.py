@@ -1,4 +1,6 @@
-"""Vessel geometry and machine contacts in the vessel frame K_l (docs/model.md section 3; paper Eq. 13-21).
+"""Vessel geometry in the vessel frame K_l (docs/model.md section 3; paper Eq. 13-16): the levels, decks,
+outlets and lid, the mesh holes, and the particle states and events. The machine contacts on this
+geometry (the deck models below, walls, outlets, lid; Eq. 17-21) are in tsm_sim.forces.
 
 Levels are numbered from the bottom, level 1 first; arrays here are 0-based (``kk = level - 1``).
 Level k spans z' in [z_k, z_k + H]. Its floor is the solid floor (level 1) or a square-mesh deck; its
@@ -193,23 +195,3 @@ def reduced_hole_passes(x, y, r, geo, kk):
     ok, dx, dy = hole_at(x, y, geo, kk)
     wr = geo[kk, G_WR]
     return ok and abs(dx) < wr and abs(dy) < wr
-
-
-@njit(cache=True)
-def mesh_nearest_solid(x, y, z, geo, kk):
-    """Point of deck kk's solid region nearest to (x', y', z') [m] (geometric model).
-
-    Returns:
-        (px, py, pz, kind) with kind 0 = face (over a bar), 1 = edge of a hole.
-    """
-    zk = geo[kk, G_Z]
-    ok, dx, dy = hole_at(x, y, geo, kk)
-    w = geo[kk, G_W]
-    if not ok or abs(dx) >= w or abs(dy) >= w:
-        return x, y, zk, 0
-    # inside a hole: nearest edge
-    ddx = w - abs(dx)
-    ddy = w - abs(dy)
-    if ddx <= ddy:
-        return x + math.copysign(ddx, dx), y, zk, 1
-    return x, y + math.copysign(ddy, dy), zk, 1
