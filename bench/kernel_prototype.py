@@ -203,9 +203,9 @@ def run_prototype(scene, nsteps, compiled):
         start, js = half_list_jit(a["x"], a["y"], a["z"], n, cut)
         builds += 1
         ref = (a["x"].copy(), a["y"].copy(), a["z"].copy())
-        k = steps_jit(nsteps - done, n, a["x"], a["y"], a["z"], a["vx"], a["vy"], a["vz"], a["wx"], a["wy"], a["wz"], *frc,
-                  rad, mass, 1.0 / mass, st.inv_i, start, js, *ref, p[P_DT], p[P_G], p[P_KP], p[P_ZP], p[P_MUP],
-                  p[P_VREG], p[P_KW], p[P_ZW], p[P_MUW], p[P_BOX_HX], p[P_BOX_HY], 0.25 * skin * skin)
+        k = steps_jit(nsteps - done, n, a["x"], a["y"], a["z"], a["vx"], a["vy"], a["vz"], a["wx"], a["wy"], a["wz"],
+                      *frc, rad, mass, 1.0 / mass, st.inv_i, start, js, *ref, p[P_DT], p[P_G], p[P_KP], p[P_ZP],
+                      p[P_MUP], p[P_VREG], p[P_KW], p[P_ZW], p[P_MUW], p[P_BOX_HX], p[P_BOX_HY], 0.25 * skin * skin)
         if k < 0:
             raise RuntimeError(f"prototype: particle {-1 - k} is not finite")
         done += k
