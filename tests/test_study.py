@@ -1,4 +1,4 @@
-"""Tests of the parameter studies (tsm_sim/study.py) and the calibration (tsm_sim/calibrate.py).
+"""Tests of the parameter studies (the tsm_sim.study package) and the calibration (tsm_sim/calibrate.py).
 
 Fast: the simulated points use a 340-particle batch scene for 0.4 s (about 0.4 s of wall time each), the
 calibration's optimiser is tested on cheap analytic objectives, and the simulated calibration on two
