@@ -4,9 +4,9 @@ Entities (timeline ``sim_time``, simulated seconds):
 
     /world/particles         Points3D coloured by size class (an AnnotationContext labels the classes
                              with their radii: see :func:`class_labels`)
-    /world/machine/...       the vessel walls, decks, outlets and inlet, from /tsm/machine_markers
-                             (already placed at the machine pose, so they move with it)
-    /world/pose              the vessel frame's origin and axes (Eq. 6-7)
+    /world/pose              the vessel frame's origin and axes (Eq. 6-7): its transform is the pose
+    /world/pose/machine/...  the vessel walls, decks, outlets and inlet, from /tsm/machine_markers (in the
+                             vessel frame, so they move with the pose)
     /plots/c/{cumulative,window}, /plots/c_i/level_k[/window], /plots/counts/level_k/{sorted,gangue}
     /plots/c/changes         a point on the c curve at each parameter change
     /log/params              one text entry per parameter change (what, from, to, when)
@@ -30,6 +30,7 @@ from tsm_msgs_py.quaternion import quat_rotate
 APP_ID = "tsm_twin"
 TIMELINE = "sim_time"
 SERVE_PORT = 9876    # gRPC port of --serve (rerun's default)
+SERVE_HOST = "127.0.0.1"   # address --serve binds (0.0.0.0: every interface)
 VIEWER_PORT = 9876   # port of the local viewer of --viewer (rerun's default)
 CLASS_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
                 (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
@@ -92,7 +93,8 @@ class RerunLog:
     Args:
         rrd: path of an .rrd file to write, or None.
         viewer: spawn (or connect to) a local viewer on ``viewer_port``.
-        serve: host a gRPC server on ``serve_port`` for remote viewers (its URL is in ``self.url``).
+        serve: host a gRPC server on ``serve_host``:``serve_port`` for remote viewers (its URL is in
+            ``self.url``); serve_host 127.0.0.1 by default (this host only), 0.0.0.0 for every interface.
         levels: number of levels M (the class labels).
         radii_mm, half_width_mm: the package radii and the hole half-widths w_2 .. w_M [mm], for the
             class labels (:func:`class_labels`); :meth:`set_classes` changes them later.
@@ -103,7 +105,7 @@ class RerunLog:
     """
 
     def __init__(self, rrd=None, viewer=False, serve=False, levels=5, radii_mm=None, half_width_mm=None,
-                 serve_port=SERVE_PORT, viewer_port=None):
+                 serve_port=SERVE_PORT, viewer_port=None, serve_host=SERVE_HOST):
         import rerun as rr
         self.rr = rr
         self.levels = levels
@@ -121,7 +123,8 @@ class RerunLog:
         if rrd:
             sinks.append(rr.FileSink(str(rrd)))
         if serve:
-            server = rr.GrpcServerSink(port=serve_port)   # all interfaces: remote viewers connect
+            # localhost unless another address is named: the stream is not authenticated
+            server = rr.GrpcServerSink(bind_ip=serve_host, port=serve_port)
             sinks.append(server)
             self.url = server.uri.replace("0.0.0.0", socket.gethostname())
         if viewer:
@@ -203,8 +206,14 @@ class RerunLog:
                      self.rr.TransformAxes3D(0.3))
 
     def log_markers(self, t, marker_array):
-        """The machine from a visualization_msgs/MarkerArray in world: rings, discs, outlet boxes."""
+        """The machine from a visualization_msgs/MarkerArray: rings, discs, outlet boxes.
+
+        Markers in the vessel frame (the sim node's, frame-locked, sent once) go under /world/pose, whose
+        transform is the vessel pose, so the machine moves with it; markers in world (recordings of
+        earlier versions) go under /world/machine as they are."""
         self._time(t)
+        frame = marker_array.markers[0].header.frame_id if marker_array.markers else ""
+        root = "/world/pose/machine" if frame.endswith("vessel") else "/world/machine"
         strips, outlets_c, outlets_h, outlets_q = [], [], [], []
         for m in marker_array.markers:
             q = (m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w)
@@ -221,9 +230,9 @@ class RerunLog:
             elif m.ns == "inlet":
                 pts = np.array([[p.x, p.y, p.z] for p in m.points])
                 strips.append(quat_rotate(q, pts) + c)
-        self.rec.log("/world/machine/rings", self.rr.LineStrips3D(strips, radii=0.002, colors=[(90, 110, 140)]))
+        self.rec.log(f"{root}/rings", self.rr.LineStrips3D(strips, radii=0.002, colors=[(90, 110, 140)]))
         if outlets_c:
-            self.rec.log("/world/machine/outlets", self.rr.Boxes3D(centers=outlets_c, half_sizes=outlets_h,
+            self.rec.log(f"{root}/outlets", self.rr.Boxes3D(centers=outlets_c, half_sizes=outlets_h,
                                                                    quaternions=outlets_q,
                                                                    colors=[(255, 140, 25)]))
 
