@@ -21,6 +21,8 @@ $(STAMP): pyproject.toml tools/build_interfaces.py $(wildcard interfaces/*/* int
 
 install: $(STAMP)
 
+# the twin is seen by processes on this host only, unless ROS_AUTOMATIC_DISCOVERY_RANGE says otherwise
+run: export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 run: $(STAMP)
 	$(VENV)/bin/tsm-twin $(SCENE) --out run
 
