@@ -1,15 +1,22 @@
-"""MCAP recording of the twin's topics, written the way rosbag2's MCAP storage writes them.
+"""MCAP recording of the twin's topics, written the way rosbag2's MCAP storage (Jazzy) writes them.
 
 :class:`McapRecorder` subscribes with ``raw=True`` (the CDR bytes go to the file untouched, no
 deserialise/serialise round trip) and writes profile ``ros2``: one ``ros2msg`` schema per type with the
 complete definition (tsm_msgs_py.definitions.message_definition), channels with message encoding
-``cdr`` and metadata ``offered_qos_profiles`` (tsm_monitor.mcap_io), chunked, compressed, indexed,
-with statistics (messages per channel) in the summary.
+``cdr`` and metadata ``offered_qos_profiles`` and ``topic_type_hash`` (the RIHS01 hash of the type,
+tsm_monitor.mcap_io), chunked, compressed, with chunk and data-section CRCs, indexed, with statistics
+(messages per channel) in the summary, the ``rosbag2`` metadata record (serialized_metadata,
+ros_distro) at the end of the data, and ``metadata.yaml`` (bag information, version 9) beside the file,
+so the folder is a rosbag2 bag.
 
-Times: log_time is the reception time [ns, wall clock] from the middleware's message info;
-publish_time is the simulated time the message is about: the contract's stamps (header.stamp, the clock
-field of /clock, the counts/efficiency padding), for other topics (/parameter_events, /diagnostics,
-whose stamps are their node's own clock) the latest /clock seen, else the reception time.
+Times (rosbag2 writes publish_time = log_time): with ``time_base='sim'`` (the default) both are the
+simulated time: the contract's stamps (header.stamp, the clock field of /clock, the counts/efficiency
+padding), and for other topics (/parameter_events, /diagnostics, whose stamps are their node's own
+clock) the latest /clock heard; what is heard before the first simulated time is logged at it. A bag of
+15 simulated seconds lasts 15 s. With ``time_base='wall'`` both are the middleware's reception time.
+Messages are written in log_time order, so the chunks follow each other in time: every half
+``flush_s`` the messages of the half period before are sorted and written, those of the latest half
+period that are newer than its oldest one wait for the next turn.
 
 No message lost: every subscription has a history of ``RECORD_DEPTH`` (1000; the contract's depth
 where that is larger) with the contract's reliability and durability, so a recorder busy writing a chunk
@@ -17,22 +24,27 @@ or starved of CPU has 30 s of a 30 Hz topic to catch up before the middleware wo
 its side; the middleware's own message-lost events are counted per topic (``lost``) and printed at the
 end. Per topic the file holds every message from the first one heard: a gap could only come from the
 transport (best effort) or from a publisher whose keep-last history overwrote a sample before the
-recorder acknowledged it (reliable), and ``lost`` reports either.
+recorder acknowledged it (reliable), and ``lost`` reports either (the reader finds it too, from the
+publisher's sequence numbers: tsm_monitor.mcap_io.Gap).
 
-Crash safety: every chunk goes to the OS as soon as it is complete (no user-space buffer) and the chunk
-in progress is closed every ``flush_s`` wall seconds, so a recorder killed with SIGKILL leaves a file
-whose complete chunks read with a streaming reader (the footer and indexes are missing):
-``tsm-monitor report`` and ``tsm-replay`` fall back to it on their own; with the mcap CLI,
-``mcap recover killed.mcap -o fixed.mcap`` rewrites it with indexes.
+Crash safety: every chunk goes to the OS as soon as it is complete (no user-space buffer) and a chunk
+is ended every half ``flush_s`` wall seconds, so a recorder killed with SIGKILL loses about the last
+``flush_s`` and leaves a file whose complete chunks read with a streaming reader (the footer, indexes
+and metadata.yaml are missing): ``tsm-monitor report`` and ``tsm-replay`` read it up to its last
+complete chunk on their own; with the mcap CLI, ``mcap recover killed.mcap -o fixed.mcap`` rewrites it
+with indexes. A write that fails (full disk) stops the recording with one error line (``error``); the
+file keeps its complete chunks and gets no summary.
 
 Command line::
 
     tsm-record [--out FILE.mcap] [--topics T ...] [--duration S] [--compression zstd|lz4|none]
-               [--ros-args ...]
+               [--time sim|wall] [--ros-args ...]
 
 stops on SIGINT/SIGTERM (or after S wall seconds), writes what the middleware had already received
 when the signal came and nothing received later (:meth:`McapRecorder.stop_at`, :func:`drain`), so per
 topic the file is a contiguous run of what was published, and finishes it (summary and indexes).
+``--time`` defaults to sim; ``--ros-args -p use_sim_time:=false`` selects wall time, ``true`` sim time.
+Exit codes: 0, 1 the file could not be written, 2 bad arguments.
 """
 from __future__ import annotations
 
@@ -45,15 +57,18 @@ import threading
 import time
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict, Optional, Tuple
 
 from tsm_msgs_py import contract as tm
+from tsm_sim.cli_common import EXIT_BAD_INPUT, EXIT_FAILED
 
 from . import mcap_io
 
 CHUNK_SIZE = 1024 * 1024     # bytes of uncompressed records per chunk (mcap's default)
 FLUSH_S = 1.0                # wall seconds between forced chunk ends: at most this much is lost on SIGKILL
 RECORD_DEPTH = 1000          # history depth of the recorder's subscriptions (backlog it can absorb)
+TIME_BASES = ("sim", "wall")  # log_time = publish_time: simulated time, or the wall-clock reception time
+DEFAULT_TIME_BASE = "sim"
 EXTRA_TOPICS = {
     # not in the contract, recorded when something publishes them; stamps are not simulated time
     "/parameter_events": tm.TopicSpec("/parameter_events", "rcl_interfaces/msg/ParameterEvent", tm.RELIABLE,
@@ -192,55 +207,111 @@ def offered_profiles(node, spec: tm.TopicSpec) -> list:
     return out
 
 
+class RecorderError(OSError):
+    """The output file cannot be created or written (one line for the user)."""
+
+
+def _os_error(path, exc) -> str:
+    return f"cannot write {path}: {exc.strerror or exc}"
+
+
+def time_base_of(node, requested: Optional[str] = None) -> str:
+    """The time base a recorder on ``node`` uses: ``requested`` ('sim' or 'wall'), else the node's
+    ``use_sim_time`` where it was set (true: 'sim', false: 'wall'), else 'sim'.
+
+    Raises:
+        ValueError: an unknown name, or a request that contradicts a use_sim_time that was set.
+    """
+    if requested is not None and requested not in TIME_BASES:
+        raise ValueError(f"time base {requested!r}: use one of {', '.join(TIME_BASES)}")
+    override = getattr(node, "_parameter_overrides", {}).get("use_sim_time")
+    if override is None:
+        return requested or DEFAULT_TIME_BASE
+    from_param = "sim" if bool(override.value) else "wall"
+    if requested is not None and requested != from_param:
+        raise ValueError(f"--time {requested} contradicts use_sim_time:={str(bool(override.value)).lower()} "
+                         f"(use_sim_time true records on simulated time, false on wall time)")
+    return from_param
+
+
 class McapRecorder:
     """Record topics of a node into an MCAP file (rosbag2's layout); the node's executor runs it.
 
     Args:
         node: the rclpy Node that owns the subscriptions (tsm-record's own, the monitor's, ...).
-        path: output .mcap file (overwritten).
+        path: output .mcap file (overwritten). ``metadata.yaml`` is written beside it at the end.
         topics: names or TopicSpecs (see :func:`resolve_topic`); None = :func:`default_topics`.
         compression: 'zstd' (default), 'lz4' or 'none', per chunk.
         chunk_size: uncompressed bytes per chunk. flush_s: wall seconds between forced chunk ends.
         depth: history depth of the subscriptions. callback_group: for the subscriptions and the timer.
+        time_base: 'sim' (default): log_time = publish_time = the simulated time (the message's stamp,
+            else the latest /clock); 'wall': the middleware's reception time.
+        metadata_yaml: write ``metadata.yaml`` (rosbag2's bag information) beside the file.
     Attributes:
-        counts: topic -> messages written. path: the file.
+        counts: topic -> messages recorded. path: the file. time_base: 'sim' or 'wall'.
         matched: topic -> publishers matched now (the middleware's matched events).
         lost: topic -> messages the middleware reports lost before they reached the subscription.
         late: topic -> messages received after :meth:`stop_at`'s time (not written).
+        reordered: topic -> messages that arrived later than the reorder window allowed and were
+            logged at the time already written instead of their own (0 normally).
+        error: None, or the one-line reason the file could not be written (full disk ...); the
+            recording stopped there, and the file reads up to its last complete chunk.
     The callbacks take a lock, so a MultiThreadedExecutor may run them in parallel. To stop without
     losing what was already received, call :meth:`stop_at` and run :func:`drain` on the node's
     executor before :meth:`close`.
     """
 
     def __init__(self, node, path, topics=None, compression="zstd", chunk_size=CHUNK_SIZE, flush_s=FLUSH_S,
-                 depth=RECORD_DEPTH, callback_group=None):
+                 depth=RECORD_DEPTH, callback_group=None, time_base=DEFAULT_TIME_BASE, metadata_yaml=True):
         from mcap.writer import Writer
         from rclpy.clock import Clock, ClockType
         from tsm_msgs_py.definitions import message_definition
 
-        self.node, self.path, self.compression = node, str(path), compression.lower()
+        if time_base not in TIME_BASES:
+            raise ValueError(f"time_base = {time_base!r}: use one of {', '.join(TIME_BASES)}")
+        self.node, self.path, self.compression, self.time_base = node, str(path), compression.lower(), time_base
         codec = compression_type(self.compression)
         self.topics = [resolve_topic(t) for t in (default_topics() if topics is None else topics)
                        if not (t in EXTRA_TOPICS and not _importable(EXTRA_TOPICS[t].type))]
         if int(depth) < 1:
             raise ValueError(f"depth = {depth!r}: the history depth must be an integer >= 1")
-        self.counts: Dict[str, int] = {t.spec.name: 0 for t in self.topics}
-        self.matched: Dict[str, int] = {t.spec.name: 0 for t in self.topics}
-        self.lost: Dict[str, int] = {t.spec.name: 0 for t in self.topics}
-        self.late: Dict[str, int] = {t.spec.name: 0 for t in self.topics}
+        names = [t.spec.name for t in self.topics]
+        self.counts: Dict[str, int] = {n: 0 for n in names}
+        self.matched: Dict[str, int] = {n: 0 for n in names}
+        self.lost: Dict[str, int] = {n: 0 for n in names}
+        self.late: Dict[str, int] = {n: 0 for n in names}
+        self.reordered: Dict[str, int] = {n: 0 for n in names}
+        self.error: Optional[str] = None
+        self._clock_topic = tm.TOPIC_CLOCK in names
         self._cutoff_ns: Optional[int] = None
         self._lock = threading.Lock()
-        self._closed, self._pending, self._clock_ns = False, False, None
+        self._closed = False
+        self._sim_ns: Optional[int] = None       # the latest simulated time heard [ns]
+        self._first_sim_ns: Optional[int] = None
+        self._buf: list = []                     # [log_ns or None, k, channel, topic, data, sequence, tick, recv_ns]
+        self._k, self._tick = 0, 0
+        self._written_ns: Optional[int] = None   # the last log_time written: the file is in order up to it
+        self._log_range: Optional[Tuple[int, int]] = None
         self._schemas: Dict[str, int] = {}
         self._channels: Dict[str, int] = {}
+        self._channel_info: Dict[str, tuple] = {}   # topic -> (type, offered QoS mappings, type hash)
         # the work of a topic's first message done now, so that no callback is slower than the others
         self._definitions = {t.spec.type: message_definition(t.spec.type).encode("utf-8") for t in self.topics}
-        self._file = _WriteThrough(self.path)
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=codec)
-        self._writer.start(profile=mcap_io.PROFILE, library=_library())
+        self._hashes = {t.spec.type: mcap_io.type_hash(t.spec.type) for t in self.topics}
+        self._yaml_path = (os.path.join(os.path.dirname(os.path.abspath(self.path)), "metadata.yaml")
+                           if metadata_yaml else None)
+        try:
+            self._drop_stale_yaml()
+            self._file = _WriteThrough(self.path)
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=codec, enable_data_crcs=True)
+            self._writer.start(profile=mcap_io.PROFILE, library=_library())
+        except OSError as exc:
+            raise RecorderError(_os_error(self.path, exc)) from None
         self._subs = [self._subscribe(t, depth, callback_group) for t in self.topics]
-        # steady clock: a node on simulated time (use_sim_time) must still flush while the sim is paused
-        self._timer = node.create_timer(flush_s, self.flush, callback_group,
+        # steady clock: a node on simulated time (use_sim_time) must still flush while the sim is paused.
+        # Every half period the messages of the period before are written (sorted by log_time) and the
+        # chunk is ended: a SIGKILL loses at most about flush_s of wall time.
+        self._timer = node.create_timer(flush_s / 2, self._on_tick, callback_group,
                                         clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def __enter__(self):
@@ -248,6 +319,18 @@ class McapRecorder:
 
     def __exit__(self, *exc):
         self.close()
+
+    def _drop_stale_yaml(self):
+        """A metadata.yaml beside the file that describes an earlier recording of this file name."""
+        if self._yaml_path and os.path.exists(self._yaml_path):
+            import yaml
+            try:
+                with open(self._yaml_path) as fh:
+                    info = (yaml.safe_load(fh) or {}).get(mcap_io.BAG_INFO_KEY) or {}
+            except (OSError, ValueError, AttributeError, yaml.YAMLError):
+                return
+            if os.path.basename(self.path) in (info.get("relative_file_paths") or []):
+                os.remove(self._yaml_path)
 
     def _subscribe(self, topic: _Topic, depth, group):
         from rclpy.event_handler import SubscriptionEventCallbacks
@@ -285,25 +368,34 @@ class McapRecorder:
             return None
 
     def _on_message(self, topic: _Topic, data: bytes, info: dict):
-        """Write one message: log_time = reception [ns wall], publish_time = simulated stamp [ns]."""
-        log_ns = int(info.get("received_timestamp") or 0) or time.time_ns()
+        """Take one message: log_time = publish_time = its simulated time (or its reception time)."""
+        recv_ns = int(info.get("received_timestamp") or 0) or time.time_ns()
         stamp = self._stamp(topic, data)
         name = topic.spec.name
         with self._lock:
-            if self._closed:
+            if self._closed or self.error:
                 return
-            if self._cutoff_ns is not None and (log_ns > self._cutoff_ns or self.late[name]):
+            if self._cutoff_ns is not None and (recv_ns > self._cutoff_ns or self.late[name]):
                 self.late[name] += 1
                 return
-            if name == tm.TOPIC_CLOCK and stamp is not None:
-                self._clock_ns = stamp
-            if stamp is None:
-                stamp = self._clock_ns if self._clock_ns is not None else log_ns
-            cid = self._channels.get(name) or self._register(topic)
+            if stamp is not None and (name == tm.TOPIC_CLOCK or not self._clock_topic):
+                self._sim_ns = stamp if self._sim_ns is None else max(self._sim_ns, stamp)
+                if self._first_sim_ns is None:
+                    self._first_sim_ns = stamp
+            if self.time_base == "wall":
+                log_ns = recv_ns
+            else:
+                log_ns = stamp if stamp is not None else self._sim_ns   # None: no simulated time heard yet
+            try:
+                cid = self._channels.get(name) or self._register(topic)
+            except OSError as exc:
+                self._fail(exc)
+                return
             seq = int(info.get("publication_sequence_number") or 0) & 0xFFFFFFFF
-            self._writer.add_message(cid, log_time=log_ns, data=data, publish_time=max(0, stamp), sequence=seq)
+            self._buf.append([None if log_ns is None else max(0, log_ns), self._k, cid, name, data, seq,
+                              self._tick, recv_ns])
+            self._k += 1
             self.counts[name] += 1
-            self._pending = True
 
     def _register(self, topic: _Topic) -> int:
         """Schema (once per type) and channel of a topic, at its first message (its publisher is known)."""
@@ -315,29 +407,108 @@ class McapRecorder:
             sid = self._writer.register_schema(schema_name(spec.type), mcap_io.SCHEMA_ENCODING,
                                                self._definitions[spec.type])
             self._schemas[spec.type] = sid
-        meta = {mcap_io.QOS_KEY: mcap_io.qos_yaml(offered_profiles(self.node, spec))}
+        offers = [mcap_io.qos_to_dict(p) for p in offered_profiles(self.node, spec)]
+        digest = self._hashes[spec.type]
+        meta = {mcap_io.QOS_KEY: yaml_dump(offers), mcap_io.HASH_KEY: digest}
         cid = self._writer.register_channel(spec.name, mcap_io.MESSAGE_ENCODING, sid, meta)
         self._channels[spec.name] = cid
+        self._channel_info[spec.name] = (schema_name(spec.type), offers, digest)
         return cid
 
-    def flush(self):
-        """End the chunk in progress and hand it to the OS (the timer calls this every flush_s)."""
+    # ------------------------------------------------------------------ writing in log_time order
+    def _on_tick(self):
+        """Write what arrived before this period and is not newer than the oldest message of this
+        period (a later arrival can only be older than that if it lagged a whole period), end the chunk."""
         with self._lock:
-            if not self._closed and self._pending:
+            if self._closed or self.error:
+                return
+            recent = [e[0] for e in self._buf if e[6] == self._tick and e[0] is not None]
+            self._tick += 1
+            frontier = min(recent) if recent else None   # messages heard before any simulated time wait for it
+            self._write(lambda e: frontier is None or (e[0] is not None and e[0] <= frontier), end_chunk=True)
+
+    def flush(self):
+        """Write every message taken so far and end the chunk (hand it to the OS)."""
+        with self._lock:
+            if not self._closed and not self.error:
+                self._write(lambda e: True, end_chunk=True)
+
+    def _write(self, take, end_chunk=False):
+        """Write the buffered messages for which ``take`` holds, sorted by log_time (the lock is held).
+        log_time never goes back: one that would is raised to the last written (``reordered``)."""
+        for e in self._buf:
+            if e[0] is None and self._first_sim_ns is not None:
+                e[0] = self._first_sim_ns   # heard before the first simulated time: logged at it
+        out = [e for e in self._buf if take(e)]
+        if not out:
+            return
+        keep = [e for e in self._buf if not take(e)]
+        out.sort(key=lambda e: (e[0] if e[0] is not None else e[7], e[1]))
+        try:
+            for e in out:
+                log_ns = e[0] if e[0] is not None else e[7]   # no simulated time ever: its reception
+                if self._written_ns is not None and log_ns < self._written_ns:
+                    log_ns = self._written_ns
+                    self.reordered[e[3]] += 1
+                self._writer.add_message(e[2], log_time=log_ns, data=e[4], publish_time=log_ns, sequence=e[5])
+                self._written_ns = log_ns
+                lo, hi = self._log_range or (log_ns, log_ns)
+                self._log_range = (min(lo, log_ns), max(hi, log_ns))
+            self._buf = keep
+            if end_chunk:
                 self._writer.flush()
-                self._pending = False
+        except OSError as exc:
+            self._fail(exc)
+
+    def _fail(self, exc):
+        """A write failed (full disk, I/O error): stop recording, keep what is on disk (the lock is held)."""
+        self.error = _os_error(self.path, exc)
+        self._buf = []
+        try:
+            self._file.close()
+        except OSError:
+            pass
+        try:
+            self.node.get_logger().error(f"{self.error}; recording stopped, the file reads up to its last "
+                                         f"complete chunk")
+        except Exception:   # context already shut down
+            pass
+
+    def bag_info(self) -> dict:
+        """The rosbag2 bag information of what was written (metadata.yaml's mapping)."""
+        lo, hi = self._log_range or (0, 0)
+        topics = [(name, *self._channel_info[name][:2], self._channel_info[name][2], self.counts[name])
+                  for name in self._channels]
+        return mcap_io.bag_info(os.path.basename(self.path), topics, lo, hi,
+                                custom_data={"tsm.time_base": self.time_base})
 
     def close(self) -> Dict[str, int]:
-        """Finish the file (last chunk, summary with statistics, indexes, footer); returns counts.
+        """Finish the file (every message taken, the rosbag2 metadata record, summary with statistics,
+        indexes, footer) and write metadata.yaml beside it; returns counts.
 
-        Safe to call twice and after the ROS context was shut down (SIGINT): the file needs no ROS.
+        After a write error (``error``) nothing more is written: the file keeps its complete chunks
+        and gets no summary, and no metadata.yaml is written. Safe to call twice and after the ROS
+        context was shut down (SIGINT): the file needs no ROS.
         """
         with self._lock:
             if self._closed:
                 return dict(self.counts)
             self._closed = True
-            self._writer.finish()
-            self._file.close()
+            if not self.error:
+                try:
+                    self._write(lambda e: True, end_chunk=True)
+                    if not self.error:
+                        info = self.bag_info()
+                        self._writer.add_metadata(mcap_io.BAG_RECORD, mcap_io.bag_record(info))
+                        self._writer.finish()
+                        self._file.close()
+                        if self._yaml_path:
+                            tmp = self._yaml_path + ".tmp"
+                            with open(tmp, "w") as fh:
+                                fh.write(mcap_io.bag_yaml(info))
+                            os.replace(tmp, self._yaml_path)
+                except OSError as exc:
+                    self._fail(exc)
         for ent, destroy in [(s, self.node.destroy_subscription) for s in self._subs] + \
                 [(self._timer, self.node.destroy_timer)]:
             try:
@@ -347,14 +518,23 @@ class McapRecorder:
         return dict(self.counts)
 
     def summary_lines(self):
-        """Human-readable lines: file, size, compression, then messages per topic (and any the
-        middleware reported lost)."""
+        """Human-readable lines: file, size, compression, time base, then messages per topic (and any
+        the middleware reported lost); the write error, if any, last."""
         size = os.path.getsize(self.path) if os.path.exists(self.path) else 0
-        lines = [f"{self.path}: {sum(self.counts.values())} messages, {size / 1e6:.2f} MB, "
-                 f"compression {self.compression}, lost {sum(self.lost.values())}"]
-        lines += [f"  {n:>7}  {topic}" + (f"  ({self.lost[topic]} lost on the way)" if self.lost[topic] else "")
-                  for topic, n in self.counts.items()]
+        lines = [(f"{self.path}: {sum(self.counts.values())} messages, {size / 1e6:.2f} MB, "
+                  f"compression {self.compression}, {self.time_base} time, lost {sum(self.lost.values())}")]
+        for topic, n in self.counts.items():
+            notes = [f"{self.lost[topic]} lost on the way"] if self.lost[topic] else []
+            notes += [f"{self.reordered[topic]} logged late"] if self.reordered[topic] else []
+            lines.append(f"  {n:>7}  {topic}" + (f"  ({', '.join(notes)})" if notes else ""))
+        if self.error:
+            lines.append(f"error: {self.error}")
         return lines
+
+
+def yaml_dump(data) -> str:
+    import yaml
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
 
 
 def _importable(type_name: str) -> bool:
@@ -380,6 +560,10 @@ def build_parser():
     p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
     p.add_argument("--compression", default="zstd", choices=("zstd", "lz4", "none"))
     p.add_argument("--chunk-size", type=int, default=CHUNK_SIZE, metavar="BYTES")
+    p.add_argument("--time", choices=TIME_BASES, default=None,
+                   help="log_time (= publish_time): sim = the simulated time (the messages' stamps, else the "
+                        "latest /clock), wall = the reception time (default: sim, or wall where the node's "
+                        "use_sim_time is set false)")
     p.add_argument("--depth", type=int, default=RECORD_DEPTH,
                    help=f"history depth of the subscriptions (default {RECORD_DEPTH}, at least the contract's)")
     return p
@@ -445,7 +629,8 @@ def drain(executor, recorder, quiet_s=0.2, max_s=2.0):
 
 
 def main(argv=None) -> int:
-    """tsm-record: returns 0 after a clean stop, 2 for bad arguments."""
+    """tsm-record: returns 0 after a clean stop, 1 when the file could not be written (full disk ...),
+    2 for bad arguments."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
@@ -469,8 +654,16 @@ def main(argv=None) -> int:
     stop = _StopFlag()
     rclpy.init(args=ros_args, signal_handler_options=SignalHandlerOptions.NO)
     node = Node("tsm_record")
-    recorder = McapRecorder(node, out, args.topics, compression=args.compression, chunk_size=args.chunk_size,
-                            depth=args.depth)
+    try:
+        base = time_base_of(node, args.time)
+        recorder = McapRecorder(node, out, args.topics, compression=args.compression, chunk_size=args.chunk_size,
+                                depth=args.depth, time_base=base)
+    except (ValueError, RecorderError) as exc:
+        print(f"tsm-record: {exc}", file=sys.stderr)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        stop.restore()
+        return EXIT_BAD_INPUT if isinstance(exc, ValueError) else EXIT_FAILED
     try:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
@@ -485,6 +678,9 @@ def main(argv=None) -> int:
         if rclpy.ok():
             rclpy.shutdown()
         stop.restore()
+    if recorder.error:
+        print(f"tsm-record: {recorder.error}", file=sys.stderr)
+        return EXIT_FAILED
     return 0
 
 

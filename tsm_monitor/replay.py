@@ -3,22 +3,30 @@ a recording exactly as on the live twin.
 
 Each recorded topic gets a publisher of its recorded type with the QoS read back from the channel's
 ``offered_qos_profiles`` (reliability, durability, history depth); the messages go out as their raw CDR
-bytes (no deserialisation), in log_time order, with the recorded wall-clock spacing divided by
-``--rate``. /clock is the recorded one, or, when the file has none (or ``--clock synthesized``), made
-from the contract topics' publish_time (their simulated stamps), so nodes on ``use_sim_time`` follow.
+bytes (no deserialisation), in log_time order, with the recorded log_time spacing divided by
+``--rate`` (simulated seconds in a recording on simulated time, wall seconds in one on wall time).
+/clock is the recorded one, or, when the file has none (or ``--clock synthesized``), made from the
+contract topics' simulated stamps, so nodes on ``use_sim_time`` follow.
 
-``--start S`` skips to simulated time S [s] (publish_time >= S; the t the report shows); the last
-message of each latched (transient-local) topic before S is published first, as a late joiner of the
-live twin would get it. Ends by itself at the end of the file (unless ``--loop``) and on SIGINT/SIGTERM.
+``--start S`` skips to simulated time S [s] (the messages' simulated stamps, else the latest one before
+them; the t the report shows); the last message of each latched (transient-local) topic before S is
+published first, as a late joiner of the live twin would get it. Ends by itself at the end of the file
+(unless ``--loop``) and on SIGINT/SIGTERM, also while it waits for subscribers.
+
+The file is read and checked whole before anything is published (tsm_monitor.mcap_io: CRCs, record
+lengths, summary): a corrupt file gives exit 2 with one line naming the offset. The player's own timing
+is the steady clock, whatever the node's ``use_sim_time`` says (with use_sim_time true its ROS clock
+follows the /clock it publishes).
 """
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from typing import Dict, Optional
 
 from tsm_msgs_py import contract as tm
-from tsm_sim.cli_common import Parser, finite_nonneg, positive
+from tsm_sim.cli_common import EXIT_BAD_INPUT, Parser, finite_nonneg, positive
 
 from . import mcap_io
 
@@ -65,6 +73,8 @@ class Player:
         self.counts: Dict[str, int] = {}
         self.wall_s = 0.0
         self._clock_ns = -1   # last synthesized /clock [ns]
+        self._last_sim_ns = 0
+        self._stampers = {}   # channel id -> stamp reader (None: the topic's stamps are not simulated time)
         recorded = {ch.topic for ch in contents.channels.values()}
         has_clock = tm.TOPIC_CLOCK in recorded
         self.synth_clock = clock == "synthesized" or (clock == "auto" and not has_clock)
@@ -138,15 +148,35 @@ class Player:
         self.clock_pub.publish(msg)
         self.counts[tm.TOPIC_CLOCK] += 1
 
+    def _sim_ns(self, schema, ch, msg) -> int:
+        """Simulated time of a message [ns]: a contract topic's stamp, else the latest stamp before it
+        (0 before the first)."""
+        reader = self._stampers.get(ch.id, False)
+        if reader is False:
+            reader = (mcap_io.stamp_reader(schema.name)
+                      if schema is not None and ch.topic in tm.TOPICS else None)
+            self._stampers[ch.id] = reader
+        t = None
+        if reader is not None:
+            try:
+                t = reader(bytes(msg.data))
+            except Exception:   # a message that does not decode: the latest stamp stands for it
+                t = None
+        if t is None:
+            return self._last_sim_ns
+        self._last_sim_ns = max(self._last_sim_ns, t)
+        return t
+
     def play_once(self) -> bool:
         """Play the file once with its recorded timing; False if interrupted (SIGINT/SIGTERM)."""
         records = mcap_io.in_log_time_order(mcap_io.iter_messages(self.path, topics=set(self.pubs)))
         t0 = None            # (monotonic wall time, log_time) of the first message played
         before = {}          # latched topic -> its last message before --start
-        self._clock_ns = -1
+        self._clock_ns, self._last_sim_ns = -1, 0
         w_start = time.monotonic()
-        for _, ch, msg in records:
-            if msg.publish_time < self.start_ns:
+        for schema, ch, msg in records:
+            sim_ns = self._sim_ns(schema, ch, msg)
+            if sim_ns < self.start_ns:
                 if ch.topic in self.latched:
                     before[ch.topic] = msg.data
                 continue
@@ -159,7 +189,7 @@ class Player:
             try:
                 if self.synth_clock and ch.topic in tm.TOPICS:
                     # only the contract's stamps are simulated time; others fell back to wall time
-                    self._clock_to(msg.publish_time)
+                    self._clock_to(sim_ns)
                 self._publish(ch.topic, msg.data)
             except Exception:
                 if self.node.context.ok():
@@ -187,7 +217,7 @@ def build_parser():
     p.add_argument("--rate", type=positive, default=1.0, help="speed factor (default 1: recorded timing)")
     p.add_argument("--loop", action="store_true", help="start again at the end, until SIGINT/SIGTERM")
     p.add_argument("--start", type=finite_nonneg, default=0.0, metavar="S",
-                   help="start at simulated time S [s] (publish_time)")
+                   help="start at simulated time S [s] (the messages' simulated stamps)")
     p.add_argument("--topics", nargs="+", metavar="T", help="topics to play (default: all recorded)")
     p.add_argument("--clock", choices=("auto", "recorded", "synthesized", "none"), default="auto",
                    help="/clock: recorded if present else synthesized from the stamps (auto), or as named")
@@ -211,10 +241,31 @@ def _check(args, contents):
     return None
 
 
+class _ShutdownOnSignal:
+    """SIGINT/SIGTERM shut the ROS context down (the player's loops check it) instead of raising
+    KeyboardInterrupt wherever the main thread happens to be (a wait, a sleep, a publish)."""
+
+    def __init__(self):
+        import rclpy
+
+        self.signal = None
+
+        def handler(signum, frame):
+            self.signal = signum
+            rclpy.try_shutdown()
+        self._old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore(self):
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+
 def main(argv=None) -> int:
-    """tsm-replay: 0 at the end of the file or on SIGINT/SIGTERM, 2 for bad input."""
+    """tsm-replay: 0 at the end of the file or on SIGINT/SIGTERM (also while it waits for subscribers),
+    2 for bad input (a corrupt file among it)."""
     import rclpy
     from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
 
     argv = list(sys.argv[1:] if argv is None else argv)
     ros_args = None
@@ -226,19 +277,21 @@ def main(argv=None) -> int:
         contents = mcap_io.scan(args.file)
     except mcap_io.McapInputError as exc:
         print(f"tsm-replay: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     problem = _check(args, contents)
     if problem:
         print(f"tsm-replay: {problem}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     if contents.truncated:
         print(f"tsm-replay: {args.file} was not finished (recorder killed?); playing its complete chunks",
               file=sys.stderr)
-    rclpy.init(args=ros_args)   # SIGINT/SIGTERM shut the context down; the player checks it
+    stop = _ShutdownOnSignal()
+    rclpy.init(args=ros_args, signal_handler_options=SignalHandlerOptions.NO)
     node = Node("tsm_replay")
+    rc = 0
     try:
         player = Player(node, args.file, contents, args.topics, args.clock, args.rate, args.start)
-        if args.wait_for_subscribers and not player.wait_for_subscribers():
+        if args.wait_for_subscribers and not player.wait_for_subscribers() and stop.signal is None:
             print("tsm-replay: not every topic has a subscriber; playing anyway", file=sys.stderr)
         if player.sleep_until(time.monotonic() + args.delay):
             while player.play_once() and args.loop:
@@ -248,11 +301,16 @@ def main(argv=None) -> int:
         print(f"replayed {total} messages in {player.wall_s:.2f} s (rate {args.rate:g})", flush=True)
         for topic, n in sorted(player.counts.items()):
             print(f"  {n:>7}  {topic}", flush=True)
+    except mcap_io.McapInputError as exc:   # the file changed under the player
+        print(f"tsm-replay: {exc}", file=sys.stderr)
+        rc = EXIT_BAD_INPUT
+    except KeyboardInterrupt:   # a second Ctrl-C before the handler was installed or after it was restored
+        pass
     finally:
         node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+        rclpy.try_shutdown()
+        stop.restore()
+    return rc
 
 
 if __name__ == "__main__":

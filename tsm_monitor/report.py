@@ -6,7 +6,14 @@ with its simulated time (the counts' padding stamp) to the same EfficiencyTracke
 prints the table, and optionally writes JSON and PNG plots. The live and the offline numbers are
 therefore the same. A file left by a killed recorder is read up to its last complete chunk.
 
-Exit codes: 0, or 2 with one line on stderr for bad input (missing file, not an MCAP, no counts).
+The file is checked whole before any number is printed: chunk CRCs, the data section's and the
+summary's CRC, every record's length, the summary's statistics against the data (tsm_monitor.mcap_io).
+A corrupt file, or a counts message that does not decode, gives exit 2 and one line naming the offset
+(and the topic); never a number from damaged data. A recording with a gap (a publisher's sequence
+numbers jump) or cut short by a killed recorder is reported incomplete, with the missing time range
+(``complete: false``, ``gaps``, ``truncated_at`` in the JSON).
+
+Exit codes: 0, or 2 with one line on stderr for bad input (missing file, not an MCAP, corrupt, no counts).
 """
 from __future__ import annotations
 
@@ -31,32 +38,57 @@ class ReportError(Exception):
 def read_tracker(path, topic=tm.TOPIC_LEVEL_COUNTS, window_s=DEFAULT_WINDOW_S, counting=DEFAULT_COUNTING):
     """Feed the counts recorded on ``topic`` into an EfficiencyTracker, in file (= arrival) order.
 
+    The whole file is read and checked (tsm_monitor.mcap_io: CRCs, record lengths, summary) before the
+    tracker is returned, so a corrupt file never gives numbers.
+
     Args:
         path: the .mcap file. topic: the level_counts topic. window_s: window W [s] of the windowed c.
         counting: the reading (tsm_monitor.efficiency.EfficiencyTracker).
     Returns:
-        (tracker, contents): the tracker after the last table; mcap_io.McapContents (message counts).
+        (tracker, contents): the tracker after the last table; mcap_io.McapContents (message counts,
+        gaps, truncation).
     Raises:
-        ReportError: missing file, not an MCAP, or no counts on the topic.
+        ReportError: missing file, not an MCAP, corrupt, a counts message that does not decode (its
+        topic and offset), or no counts on the topic.
     """
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import UInt32MultiArray
 
     from tsm_msgs_py.convert import counts_stamp, msg_to_counts
 
+    contents = mcap_io.McapContents()
+    tracker = EfficiencyTracker(window_s=window_s, counting=counting)
     try:
-        contents = mcap_io.scan(path)
-        tracker = EfficiencyTracker(window_s=window_s, counting=counting)
-        for _, _, msg in mcap_io.iter_messages(path, topics=[topic]):
-            m = deserialize_message(bytes(msg.data), UInt32MultiArray)
-            t = counts_stamp(m)
-            tracker.add(msg.publish_time * 1e-9 if t is None else t, msg_to_counts(m))
+        for _, ch, msg in mcap_io.iter_messages(path, topics=[topic], contents=contents):
+            try:
+                m = deserialize_message(bytes(msg.data), UInt32MultiArray)
+                t = counts_stamp(m)
+                t = msg.publish_time * 1e-9 if t is None else t
+                counts = msg_to_counts(m)
+                if not math.isfinite(t):
+                    raise ValueError(f"time {t!r}")
+                tracker.add(t, counts)
+            except Exception as exc:   # whatever the decoder or the tracker makes of a bad message
+                raise ReportError(f"{path}: {ch.topic} message at {contents.where}: cannot decode: "
+                                  f"{type(exc).__name__}: {exc}"[:400]) from None
     except mcap_io.McapInputError as exc:
         raise ReportError(str(exc)) from None
     if not tracker.points:
         raise ReportError(f"no {topic} messages in {path} (recorded: "
                           f"{', '.join(sorted(contents.counts)) or 'nothing'})")
     return tracker, contents
+
+
+def problems(contents) -> list:
+    """One line per reason the recording is incomplete: a cut-short file, gaps in a topic."""
+    out = []
+    if contents.truncated:
+        out.append(f"the file was not finished (recorder killed?): it ends inside a record at offset "
+                   f"{contents.truncated_at}; read up to its last complete chunk")
+    for g in contents.gaps:
+        out.append(f"{g.topic}: {g.missing} message(s) missing (sequence {g.first}..{g.last}) between "
+                   f"t = {g.after_ns * 1e-9:.3f} s and {g.before_ns * 1e-9:.3f} s")
+    return out
 
 
 def _num(x):
@@ -66,7 +98,10 @@ def _num(x):
 
 
 def summary(tracker, contents, path) -> dict:
-    """The report as a JSON-ready dict (c in %, times in simulated seconds, NaN as null)."""
+    """The report as a JSON-ready dict (c in %, times in simulated seconds, NaN as null).
+
+    ``end_s`` is the last log_time in the file [s]; gaps' times are log times [s] (simulated time in a
+    recording on simulated time)."""
     p, last = tracker.points[-1], tracker.tables[-1]
     levels = []
     for k in range(len(last)):
@@ -84,7 +119,11 @@ def summary(tracker, contents, path) -> dict:
     return dict(file=str(path), counting=tracker.counting, efficiency=_num(p.c), efficiency_window=_num(p.c_window),
                 window_s=tracker.window_s, sim_time=p.t, steady_since=_num(tracker.steady_since()),
                 levels=levels, series=series, messages=dict(sorted(contents.counts.items())),
-                complete=not contents.truncated)
+                complete=not (contents.truncated or contents.gaps),
+                truncated_at=contents.truncated_at,
+                gaps=[dict(topic=g.topic, missing=g.missing, after_s=g.after_ns * 1e-9, before_s=g.before_ns * 1e-9)
+                      for g in contents.gaps],
+                end_s=max(contents.last_log_ns.values(), default=0) * 1e-9)
 
 
 def _plot_efficiency(plt, tracker, t):
@@ -184,8 +223,11 @@ def main(argv=None) -> int:
         print(f"tsm-monitor report: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 2
     print(format_table(tracker))
-    if contents.truncated:
-        print(f"note: {args.file} was not finished (recorder killed?); read up to its last complete chunk")
+    issues = problems(contents)
+    if issues:
+        print(f"incomplete: {args.file} (read up to t = {tracker.points[-1].t:.3f} s of the counts):")
+        for line in issues:
+            print(f"  {line}")
     for path in ([args.json] if args.json else []) + plots:
         print(f"wrote {path}")
     return 0
