@@ -319,6 +319,14 @@ def _open(path):
     return f, size, finished
 
 
+def _record_name(opcode: int) -> str:
+    from mcap.opcode import Opcode
+    try:
+        return Opcode(opcode).name.lower().replace("_", " ")
+    except ValueError:
+        return f"unknown (opcode 0x{opcode:02x})"
+
+
 def _parse(cls, body: bytes, *args):
     from mcap.data_stream import ReadDataStream
     return cls.read(ReadDataStream(io.BytesIO(body)), *args)
@@ -388,6 +396,8 @@ class _Reader:
             while True:
                 where = f"offset {pos}"
                 head = f.read(9)
+                if len(head) == 9:
+                    where = f"the {_record_name(head[0])} record at offset {pos}"
                 if len(head) < 9:
                     if summary is None and not finished:
                         c.truncated, c.truncated_at = True, pos
@@ -415,11 +425,12 @@ class _Reader:
                         crc = zlib.crc32(body, zlib.crc32(head, crc))
                     if opcode == Opcode.CHUNK:
                         chunk = _parse(Chunk, body)
+                        where = f"the chunk at offset {pos - 9 - length}"
                         try:
                             data = _decompress(chunk)
                         except Exception as exc:
-                            self.fail(f"the chunk at offset {pos - 9 - length}", f"{type(exc).__name__}: {exc}")
-                        for inner, op, b in _split(data, f"the chunk at offset {pos - 9 - length}"):
+                            self.fail(where + self._chunk_topics(f, size), f"{type(exc).__name__}: {exc}")
+                        for inner, op, b in _split(data, where):
                             yield from self._record(inner, op, b)
                     elif opcode == Opcode.STATISTICS and summary is not None:
                         self._check_statistics(where, _parse(Statistics, body))
@@ -434,6 +445,25 @@ class _Reader:
                 except Exception as exc:   # a record that does not parse
                     self.fail(where, f"{type(exc).__name__}: {exc}")
 
+    def _chunk_topics(self, f, size) -> str:
+        """' (topics ...)': the topics the message indexes right after a chunk name, '' if none."""
+        from mcap.opcode import Opcode
+
+        here, ids = f.tell(), []
+        try:
+            while here + 11 <= size:
+                head = f.read(11)
+                if head[0] != Opcode.MESSAGE_INDEX:
+                    break
+                ids.append(struct.unpack_from("<H", head, 9)[0])
+                (length,) = struct.unpack_from("<Q", head, 1)
+                here += 9 + length
+                f.seek(here)
+        except (OSError, struct.error, IndexError):
+            pass
+        topics = sorted({self.c.channels[i].topic for i in ids if i in self.c.channels})
+        return f" (topics {', '.join(topics)})" if topics else ""
+
     def _record(self, where, opcode, body):
         from mcap.opcode import Opcode
         from mcap.records import Channel, Message, Metadata, Schema
@@ -442,6 +472,7 @@ class _Reader:
         try:
             if opcode == Opcode.MESSAGE:
                 msg = _parse(Message, body, len(body))
+                where = f"{where} (channel {msg.channel_id})"
             elif opcode == Opcode.SCHEMA:
                 rec = _parse(Schema, body)
                 c.schemas[rec.id] = rec
@@ -465,6 +496,7 @@ class _Reader:
         ch = c.channels.get(msg.channel_id)
         if ch is None:
             self.fail(where, f"a message on channel {msg.channel_id}, not defined before")
+        where = where.replace(f"(channel {msg.channel_id})", f"({ch.topic})")
         c.counts[ch.topic] = c.counts.get(ch.topic, 0) + 1
         c.last_log_ns[ch.topic] = msg.log_time
         self._sequence(ch, msg)

@@ -69,6 +69,9 @@ FLUSH_S = 1.0                # wall seconds between forced chunk ends: at most t
 RECORD_DEPTH = 1000          # history depth of the recorder's subscriptions (backlog it can absorb)
 TIME_BASES = ("sim", "wall")  # log_time = publish_time: simulated time, or the wall-clock reception time
 DEFAULT_TIME_BASE = "sim"
+# a chunk ends after each message of these types: rerun's MCAP decoder (`rerun mcap check --full`, the
+# viewer) reads several point clouds of one chunk as out of order on every timeline
+ONE_PER_CHUNK = frozenset({"sensor_msgs/msg/PointCloud2"})
 EXTRA_TOPICS = {
     # not in the contract, recorded when something publishes them; stamps are not simulated time
     "/parameter_events": tm.TopicSpec("/parameter_events", "rcl_interfaces/msg/ParameterEvent", tm.RELIABLE,
@@ -295,6 +298,7 @@ class McapRecorder:
         self._schemas: Dict[str, int] = {}
         self._channels: Dict[str, int] = {}
         self._channel_info: Dict[str, tuple] = {}   # topic -> (type, offered QoS mappings, type hash)
+        self._alone: set = set()                    # channels of ONE_PER_CHUNK types
         # the work of a topic's first message done now, so that no callback is slower than the others
         self._definitions = {t.spec.type: message_definition(t.spec.type).encode("utf-8") for t in self.topics}
         self._hashes = {t.spec.type: mcap_io.type_hash(t.spec.type) for t in self.topics}
@@ -412,6 +416,8 @@ class McapRecorder:
         meta = {mcap_io.QOS_KEY: yaml_dump(offers), mcap_io.HASH_KEY: digest}
         cid = self._writer.register_channel(spec.name, mcap_io.MESSAGE_ENCODING, sid, meta)
         self._channels[spec.name] = cid
+        if spec.type in ONE_PER_CHUNK:
+            self._alone.add(cid)
         self._channel_info[spec.name] = (schema_name(spec.type), offers, digest)
         return cid
 
@@ -425,13 +431,14 @@ class McapRecorder:
             recent = [e[0] for e in self._buf if e[6] == self._tick and e[0] is not None]
             self._tick += 1
             frontier = min(recent) if recent else None   # messages heard before any simulated time wait for it
-            self._write(lambda e: frontier is None or (e[0] is not None and e[0] <= frontier), end_chunk=True)
+            self._write(lambda e: e[0] is not None and (frontier is None or e[0] <= frontier), end_chunk=True)
 
     def flush(self):
-        """Write every message taken so far and end the chunk (hand it to the OS)."""
+        """Write every message taken so far and end the chunk (hand it to the OS); on simulated time,
+        those heard before any simulated time wait for it (or for close())."""
         with self._lock:
             if not self._closed and not self.error:
-                self._write(lambda e: True, end_chunk=True)
+                self._write(lambda e: e[0] is not None, end_chunk=True)
 
     def _write(self, take, end_chunk=False):
         """Write the buffered messages for which ``take`` holds, sorted by log_time (the lock is held).
@@ -451,6 +458,8 @@ class McapRecorder:
                     log_ns = self._written_ns
                     self.reordered[e[3]] += 1
                 self._writer.add_message(e[2], log_time=log_ns, data=e[4], publish_time=log_ns, sequence=e[5])
+                if e[2] in self._alone:
+                    self._writer.flush()
                 self._written_ns = log_ns
                 lo, hi = self._log_range or (log_ns, log_ns)
                 self._log_range = (min(lo, log_ns), max(hi, log_ns))

@@ -116,6 +116,7 @@ class Player:
         """Wait until every publisher has a subscriber (True) or timeout_s wall seconds passed (False)."""
         pubs = list(self.pubs.values()) + ([self.clock_pub] if self.clock_pub else [])
         t_end = time.monotonic() + timeout_s
+        print(f"waiting up to {timeout_s:g} s for a subscriber on each of {len(pubs)} topic(s)", flush=True)
         while time.monotonic() < t_end and self.node.context.ok():
             if all(p.get_subscription_count() > 0 for p in pubs):
                 return True
