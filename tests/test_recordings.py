@@ -561,3 +561,52 @@ def test_replay_plays_everything_with_either_use_sim_time(bag, own_domain, tmp_p
         node.destroy_node()
     assert rc == 0, out
     assert got == want
+
+
+def _record_reset(context, path, base, stamps):
+    """Record /clock and the counts stamped ``stamps`` (published here, in this order) on ``base`` time."""
+    node = Node(f"tsm_test_reset_{base}", context=context)
+    pub_node = Node(f"tsm_test_reset_pub_{base}", context=context)
+    recorder = record.McapRecorder(node, path, topics=[tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS], time_base=base)
+    pubs = _publishers(pub_node)
+    ex = SingleThreadedExecutor(context=context)
+    ex.add_node(node)
+    ex.add_node(pub_node)
+    try:
+        wait_for(lambda: all(p.get_subscription_count() for p in pubs) and all(recorder.matched.values()),
+                 30.0, "the recorder to match", ex)
+        time.sleep(0.5)
+        for k, t in enumerate(stamps):
+            _publish(pubs, k, sim_s=t)
+            t_end = time.monotonic() + 0.01
+            while time.monotonic() < t_end:
+                ex.spin_once(timeout_sec=0.005)
+        wait_for(lambda: recorder.counts[tm.TOPIC_LEVEL_COUNTS] == len(stamps), 10.0, "every table", ex)
+        recorder.close()
+    finally:
+        node.destroy_node()
+        pub_node.destroy_node()
+    return recorder
+
+
+def test_a_reset_of_the_simulation_starts_a_new_epoch_of_log_time(own_domain, tmp_path):
+    """Simulated time back to 0 (the sim node's reset): the log times go on from where they were, each
+    message of the new epoch at its stamp plus the time of the old epoch's end, so the file stays in time
+    order; on wall time nothing changes."""
+    context, _ = own_domain
+    stamps = [k / RATE_HZ for k in range(20)] + [k / RATE_HZ for k in range(10)]
+    for base in ("sim", "wall"):
+        path = tmp_path / base / "reset.mcap"
+        path.parent.mkdir()
+        recorder = _record_reset(context, path, base, stamps)
+        with open(path, "rb") as f:
+            msgs = [(ch.topic, m) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+        logs = [m.log_time for _, m in msgs]
+        assert logs == sorted(logs) and len(msgs) == 2 * len(stamps)
+        counts = [m.log_time for topic, m in msgs if topic == tm.TOPIC_LEVEL_COUNTS]
+        if base == "sim":
+            end = round(stamps[19] * 1e9)
+            assert counts == [round(t * 1e9) for t in stamps[:20]] + [round(t * 1e9) + end for t in stamps[20:]]
+            assert recorder.reordered == {tm.TOPIC_CLOCK: 0, tm.TOPIC_LEVEL_COUNTS: 0}
+        else:
+            assert counts[20] - counts[19] < 0.5e9   # the wall clock went on

@@ -1,4 +1,5 @@
-"""MCAP files in the ``ros2`` profile as rosbag2 writes them, shared by the recorder, replay and report.
+"""MCAP files in the ``ros2`` profile as rosbag2 (Jazzy) writes them, shared by the recorder, replay and
+report.
 
 * Channel metadata ``offered_qos_profiles``: a YAML list with one mapping per publisher that was seen,
   keys history, depth, reliability, durability, deadline, lifespan, liveliness,
@@ -6,12 +7,18 @@
   names (``keep_last``, ``reliable``, ``transient_local``, ``automatic`` ...; rosbag2 metadata version 9,
   Jazzy), durations as ``{sec, nsec}``; an unspecified duration is rmw's infinity, INT64_MAX ns =
   {sec: 9223372036, nsec: 854775807}. Reading also accepts the integer policies of older bags.
+  ``topic_type_hash``: the type's RIHS01 hash (:func:`type_hash`).
+* rosbag2's bag information (:func:`bag_info`): ``metadata.yaml`` beside the file (:func:`bag_yaml`)
+  and the ``rosbag2`` metadata record inside it (:func:`bag_record`).
 * Simulated stamps straight from the CDR bytes (no deserialisation of clouds): a type whose first field
   is a std_msgs/Header or a builtin_interfaces/Time has its stamp right after the 4-byte encapsulation
   header; MarkerArray uses its first marker's header; the contract's MultiArrays carry the time in their
   layout padding (tsm_msgs_py.convert.counts_stamp / efficiency_stamp).
-* Reading that survives a recorder killed mid-file: with a summary the indexed reader is used; without
-  one (no footer) the records are read in order up to the first incomplete one.
+* Reading (:func:`iter_messages`, :func:`scan`): one pass over the records with every check (chunk
+  CRCs and sizes, record lengths, the data section's and the summary's CRC, the summary's statistics,
+  the footer); anything wrong raises :class:`McapInputError` with one line naming the offset (and the
+  topics). A file without its footer (recorder killed, disk full) is read in order up to the first
+  incomplete record. Gaps in a publisher's sequence numbers are collected (:class:`Gap`).
 """
 from __future__ import annotations
 
@@ -579,8 +586,9 @@ def scan(path) -> McapContents:
 def in_log_time_order(records, window_ns: int = 5 * NS_PER_S):
     """Re-order (schema, channel, message) tuples by log_time with a bounded look-ahead.
 
-    The recorder writes in callback order and stamps log_time at reception, so the two differ by at
-    most the executor's backlog; a heap holding ``window_ns`` of log time sorts that out lazily.
+    The recorder writes in log_time order; files of other writers (or of older versions of the recorder,
+    which wrote in callback order) may be out of order by a backlog: a heap holding ``window_ns`` of log
+    time sorts that out lazily.
     """
     heap: List[tuple] = []
     for k, rec in enumerate(records):

@@ -13,7 +13,9 @@ Times (rosbag2 writes publish_time = log_time): with ``time_base='sim'`` (the de
 simulated time: the contract's stamps (header.stamp, the clock field of /clock, the counts/efficiency
 padding), and for other topics (/parameter_events, /diagnostics, whose stamps are their node's own
 clock) the latest /clock heard; what is heard before the first simulated time is logged at it. A bag of
-15 simulated seconds lasts 15 s. With ``time_base='wall'`` both are the middleware's reception time.
+15 simulated seconds lasts 15 s. After a reset of the simulation (simulated time back to 0) the log
+times go on from where they were: stamp + the log time the previous epoch ended at. With
+``time_base='wall'`` both are the middleware's reception time.
 Messages are written in log_time order, so the chunks follow each other in time: every half
 ``flush_s`` the messages of the half period before are sorted and written, those of the latest half
 period that are newer than its oldest one wait for the next turn.
@@ -291,6 +293,10 @@ class McapRecorder:
         self._closed = False
         self._sim_ns: Optional[int] = None       # the latest simulated time heard [ns]
         self._first_sim_ns: Optional[int] = None
+        self._offset_ns = 0                      # log_time - stamp of the latest epoch (a reset starts one)
+        self._topic_off: Dict[str, int] = {}     # topic -> the offset of the epoch its stamps are in
+        self._topic_last: Dict[str, int] = {}    # topic -> its last stamp
+        self._max_log_ns = 0
         self._buf: list = []                     # [log_ns or None, k, channel, topic, data, sequence, tick, recv_ns]
         self._k, self._tick = 0, 0
         self._written_ns: Optional[int] = None   # the last log_time written: the file is in order up to it
@@ -382,6 +388,8 @@ class McapRecorder:
             if self._cutoff_ns is not None and (recv_ns > self._cutoff_ns or self.late[name]):
                 self.late[name] += 1
                 return
+            if stamp is not None and self.time_base == "sim":
+                stamp = self._epoch(name, stamp)
             if stamp is not None and (name == tm.TOPIC_CLOCK or not self._clock_topic):
                 self._sim_ns = stamp if self._sim_ns is None else max(self._sim_ns, stamp)
                 if self._first_sim_ns is None:
@@ -390,6 +398,8 @@ class McapRecorder:
                 log_ns = recv_ns
             else:
                 log_ns = stamp if stamp is not None else self._sim_ns   # None: no simulated time heard yet
+                if log_ns is not None:
+                    self._max_log_ns = max(self._max_log_ns, log_ns)
             try:
                 cid = self._channels.get(name) or self._register(topic)
             except OSError as exc:
@@ -400,6 +410,19 @@ class McapRecorder:
                               self._tick, recv_ns])
             self._k += 1
             self.counts[name] += 1
+
+    def _epoch(self, name, stamp) -> int:
+        """A stamp in log time. A topic whose simulated time goes back (the simulation was reset to t = 0)
+        enters a new epoch that starts where the log times so far ended; the topics that follow it back
+        join that epoch, so log_time goes on forward (the lock is held)."""
+        last = self._topic_last.get(name)
+        self._topic_last[name] = stamp
+        off = self._topic_off.get(name, 0)
+        if last is not None and stamp < last:
+            if off == self._offset_ns:   # the first topic back: a new epoch
+                self._offset_ns = max(off, self._max_log_ns - stamp)
+            off = self._topic_off[name] = self._offset_ns
+        return stamp + off
 
     def _register(self, topic: _Topic) -> int:
         """Schema (once per type) and channel of a topic, at its first message (its publisher is known)."""
