@@ -38,9 +38,15 @@ def test_topic_names_reexported_and_specs():
 def test_qos_profiles():
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy, qos_profile_sensor_data
 
+    # the cloud is offered reliable (REP 2003: RViz and Foxglove subscribe reliable by default); consumers
+    # take the sensor-data profile, which matches either offering
     p = tm.qos_profile(tm.TOPIC_PARTICLES)
-    assert p.reliability == ReliabilityPolicy.BEST_EFFORT == qos_profile_sensor_data.reliability
+    assert p.reliability == ReliabilityPolicy.RELIABLE
     assert p.durability == DurabilityPolicy.VOLATILE and p.depth == qos_profile_sensor_data.depth
+    c = tm.consumer_qos(tm.TOPIC_PARTICLES)
+    assert c.reliability == ReliabilityPolicy.BEST_EFFORT == qos_profile_sensor_data.reliability
+    assert c.durability == DurabilityPolicy.VOLATILE and c.depth == qos_profile_sensor_data.depth
+    assert tm.consumer_qos(tm.TOPIC_LEVEL_COUNTS).reliability == ReliabilityPolicy.RELIABLE
     for t in (tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_MARKERS, tm.TOPIC_EFFICIENCY):
         q = tm.qos_profile(t)
         assert q.reliability == ReliabilityPolicy.RELIABLE

@@ -80,6 +80,11 @@ EXTRA_TOPICS = {
                                       tm.VOLATILE, 1000, None, "parameter changes of every node"),
     "/diagnostics": tm.TopicSpec("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", tm.RELIABLE,
                                  tm.VOLATILE, 10, None, "diagnostics"),
+    # the sim node's frames (tf2_msgs, built by make install): world -> <prefix>vessel, the level frames
+    "/tf": tm.TopicSpec("/tf", "tf2_msgs/msg/TFMessage", tm.RELIABLE, tm.VOLATILE, 100, None,
+                        "TF: world -> <prefix>vessel"),
+    "/tf_static": tm.TopicSpec("/tf_static", "tf2_msgs/msg/TFMessage", tm.RELIABLE, tm.TRANSIENT_LOCAL, 1,
+                               None, "static TF: the level frames in the vessel frame"),
 }
 
 
@@ -178,12 +183,17 @@ def default_topics():
     return list(tm.TOPICS) + list(EXTRA_TOPICS)
 
 
-def subscription_qos(spec: tm.TopicSpec, depth: int = RECORD_DEPTH):
+def subscription_qos(spec: tm.TopicSpec, depth: int = RECORD_DEPTH, node=None):
     """The recorder's QoS for a topic: the contract's reliability and durability (so it matches the
-    publisher exactly and gets latched messages), a history deep enough to absorb a backlog."""
+    publisher exactly and gets latched messages), a history deep enough to absorb a backlog. With
+    ``node``, it adapts as rosbag2 does: best effort when a publisher in the graph offers only that
+    (``publish.particles_reliability: best_effort``)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     rel = ReliabilityPolicy.RELIABLE if spec.reliability == tm.RELIABLE else ReliabilityPolicy.BEST_EFFORT
+    if node is not None and any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+                                for i in node.get_publishers_info_by_topic(spec.name)):
+        rel = ReliabilityPolicy.BEST_EFFORT
     dur = DurabilityPolicy.TRANSIENT_LOCAL if spec.durability == tm.TRANSIENT_LOCAL else DurabilityPolicy.VOLATILE
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(int(depth), spec.depth), reliability=rel,
                       durability=dur)
@@ -351,7 +361,7 @@ class McapRecorder:
             message_lost=lambda st: self._on_lost(spec.name, st))
         return self.node.create_subscription(spec.msg_class(), spec.name,
                                              lambda data, info: self._on_message(topic, data, info),
-                                             subscription_qos(spec, depth), callback_group=group,
+                                             subscription_qos(spec, depth, self.node), callback_group=group,
                                              event_callbacks=events, raw=True)
 
     def _on_matched(self, name, status):

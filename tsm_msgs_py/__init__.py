@@ -13,7 +13,8 @@ from .contract import (  # noqa: F401
     SERVICE_TYPE_PAUSE, SERVICE_TYPE_RESET, STATE_FALLING, STATE_IN_MACHINE, STATE_LEFT, STATE_LOST,
     STATE_NAMES, TOPIC_CLOCK, TOPIC_EFFICIENCY, TOPIC_LEVEL_COUNTS, TOPIC_MACHINE_MARKERS,
     TOPIC_MACHINE_POSE, TOPIC_PARTICLES, TOPICS, TRANSIENT_LOCAL, VOLATILE, TopicSpec,
-    efficiency_columns, efficiency_dim_labels, message_class, pack_counts, pack_particles, particle_fields, qos_profile, split_sec,
+    SENSOR_TOPICS, consumer_qos, efficiency_columns, efficiency_dim_labels, message_class, pack_counts, pack_particles,
+    particle_fields, qos_profile, split_sec,
     topic_spec,
 )
 from .definitions import message_definition  # noqa: F401

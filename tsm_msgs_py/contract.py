@@ -96,7 +96,7 @@ TOPICS = {
     TOPIC_MACHINE_POSE: TopicSpec(TOPIC_MACHINE_POSE, "geometry_msgs/msg/PoseStamped", RELIABLE, VOLATILE,
                                   10, FRAME_WORLD,
                                   "origin and orientation of the vessel frame in world (Eq. 6-7)"),
-    TOPIC_PARTICLES: TopicSpec(TOPIC_PARTICLES, "sensor_msgs/msg/PointCloud2", BEST_EFFORT, VOLATILE, 5,
+    TOPIC_PARTICLES: TopicSpec(TOPIC_PARTICLES, "sensor_msgs/msg/PointCloud2", RELIABLE, VOLATILE, 5,
                                FRAME_WORLD, "particles: x y z radius level size_class state"),
     TOPIC_LEVEL_COUNTS: TopicSpec(TOPIC_LEVEL_COUNTS, "std_msgs/msg/UInt32MultiArray", RELIABLE,
                                   TRANSIENT_LOCAL, 1, None,
@@ -131,6 +131,24 @@ def qos_profile(topic):
     rel = {RELIABLE: ReliabilityPolicy.RELIABLE, BEST_EFFORT: ReliabilityPolicy.BEST_EFFORT}[spec.reliability]
     dur = {VOLATILE: DurabilityPolicy.VOLATILE, TRANSIENT_LOCAL: DurabilityPolicy.TRANSIENT_LOCAL}[spec.durability]
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=spec.depth, reliability=rel, durability=dur)
+
+
+# topics whose consumers take sensor-data QoS (REP 2003): best effort matches a reliable or a best-effort
+# publisher, and a slow display never holds the simulation back
+SENSOR_TOPICS = frozenset({TOPIC_PARTICLES})
+
+
+def consumer_qos(topic):
+    """The QoSProfile a consumer (monitor, viewer) subscribes with: the offered profile, but best effort
+    for the sensor-like topics (SENSOR_TOPICS), so it matches whatever ``publish.particles_reliability``
+    the node offers."""
+    from rclpy.qos import ReliabilityPolicy
+
+    spec = topic_spec(topic)
+    q = qos_profile(spec)
+    if spec.name in SENSOR_TOPICS:
+        q.reliability = ReliabilityPolicy.BEST_EFFORT
+    return q
 
 
 def message_class(type_name: str):
