@@ -1,8 +1,11 @@
 """Numerical faults: their detection after a kernel call, the last good state, and the report.
 
 A run stops with the last good state restored when, after a kernel call, a particle has escaped the
-vessel other than through an outlet (an event of the call), a position or velocity is NaN or infinite,
-an overlap exceeds FAULT_OVERLAP_RATIO of a radius, or a particle is faster than :func:`speed_limit`. The
+vessel other than through an outlet (an event of the call), has left through an outlet from a position
+it cannot have reached from inside the vessel in one step (it was outside: it is not counted), a
+position or velocity is NaN or infinite, two particles have the same centre (the contact law has no
+normal for them, so they would stay together unseen), an overlap exceeds FAULT_OVERLAP_RATIO of a
+radius, or a particle is faster than :func:`speed_limit`. The
 failed stretch is then replayed one step at a time from the last good state to name the first step and
 particle showing the fault; :class:`SimulationFault` carries that description, advice, and the state.
 """
@@ -21,6 +24,7 @@ ADVICE = {
     "nan": "reduce solver.dt (or raise solver.dt_divisor); check particles.initial for overlapping spheres",
     "overlap": "raise contact.*.stiffness, or reduce feed.rate / feed.drop_height_m, or reduce solver.dt",
     "speed": "reduce solver.dt (or raise solver.dt_divisor); check particles.initial for overlapping spheres",
+    "coincident": "check particles.initial (two spheres may not share a centre) and reduce solver.dt",
 }
 
 
@@ -28,7 +32,7 @@ class SimulationFault(RuntimeError):
     """A numerical fault the run cannot continue from.
 
     Attributes:
-        info: dict with ``kind`` (escape, nan, overlap, speed), ``pid``, ``t`` [s], ``position`` [m],
+        info: dict with ``kind`` (escape, nan, coincident, overlap, speed), ``pid``, ``t`` [s], ``position`` [m],
             ``level`` (1-based) and ``advice`` (what to change).
         last_good: the Simulator's state before the failing stretch (:func:`last_good_state`), already
             restored into the Simulator, so nothing is lost.
@@ -86,10 +90,15 @@ def find(sim):
         kind = int(ev.kind[k])
         if kind not in (EV_EXIT, EV_CROSS):
             return ("nan" if kind == EV_LOST_NAN else "escape", "event", k, None)
+        if kind == EV_EXIT and _exit_from_outside(sim, k):
+            return ("escape", "event", k, None)
     s = sim.state
     v2 = np.einsum("ij,ij->i", s.vel, s.vel)
     if not np.all(np.isfinite(v2)):
         return ("nan", "particle", int(np.nonzero(~np.isfinite(v2))[0][0]), None)
+    pair = coincident(s)
+    if pair is not None:
+        return ("coincident", "particle", pair[0], pair[1])
     c = sim.engine.counters[0]
     if float(c["max_overlap"]) > FAULT_OVERLAP_RATIO:
         return ("overlap", "particle", int(c["max_overlap_at"]), float(c["max_overlap"]))
@@ -102,16 +111,51 @@ def find(sim):
     return None
 
 
+def _exit_from_outside(sim, k):
+    """Whether exit event k lies farther outside the wall than a particle leaving from inside can be one
+    step later: more than its radius plus a step at the speed limit beyond the wall of its level."""
+    ev = sim.engine.events
+    g = sim.geometry
+    if g.shape != "cylinder":
+        return False
+    kk = min(max(int(ev.lev[k]), 0), g.levels - 1)
+    rho = math.hypot(float(ev.pos[k, 0]), float(ev.pos[k, 1]))
+    reach = float(g.radius[kk]) + float(sim.pid_radius[int(ev.pid[k])]) + speed_limit(sim) * sim.dt
+    return not rho <= reach
+
+
+def coincident(state):
+    """Rows (i, j) of two particles in the machine with the same centre, or None (a sort of the centres)."""
+    from .geometry import ST_LEFT
+    act = np.nonzero(state.st < ST_LEFT)[0]
+    if len(act) < 2:
+        return None
+    p = state.pos[act]
+    order = np.lexsort((p[:, 2], p[:, 1], p[:, 0]))
+    sp = p[order]
+    same = np.nonzero(np.all(sp[1:] == sp[:-1], axis=1))[0]
+    if not len(same):
+        return None
+    return int(act[order[same[0]]]), int(act[order[same[0] + 1]])
+
+
 def describe(sim, f):
     """(kind, pid, t [s], level, position [m], frame, detail) of a fault found after a kernel call."""
     kind, source, k, val = f
     ev = sim.engine.events
     if source == "event":
-        return (kind, int(ev.pid[k]), float(ev.t[k]), int(ev.lev[k]) + 1, ev.pos[k].tolist(), "vessel frame",
-                LOST_REASONS.get(int(ev.kind[k]), "escaped"))
+        if int(ev.kind[k]) == EV_EXIT:
+            rho = math.hypot(float(ev.pos[k, 0]), float(ev.pos[k, 1]))
+            why = (f"left through an outlet at {rho:.4g} m from the axis, beyond the wall of level "
+                   f"{int(ev.lev[k]) + 1}: it was outside the vessel and is not counted")
+        else:
+            why = LOST_REASONS.get(int(ev.kind[k]), "escaped")
+        return (kind, int(ev.pid[k]), float(ev.t[k]), int(ev.lev[k]) + 1, ev.pos[k].tolist(), "vessel frame", why)
     s = sim.state
     i = min(k, len(s) - 1)
+    other = int(s.pid[val]) if kind == "coincident" and val is not None and val < len(s) else -1
     detail = {"nan": "has a NaN/inf velocity",
+              "coincident": f"has the same centre as particle {other}",
               "overlap": f"overlaps by {val or 0:.0%} of its radius (limit {FAULT_OVERLAP_RATIO:.0%})",
               "speed": f"moves at {val or 0:.3g} m/s, above the {speed_limit(sim):.3g} m/s that gravity "
                        f"and the machine can give"}[kind]

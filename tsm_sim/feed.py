@@ -192,11 +192,24 @@ def batch_positions(radii, level_z, level_height, radius, rng, gap_ratio=0.1):
     s = 2.0 * rmax * (1.0 + gap_ratio)
     n_xy = int(radius / s) + 1
     g = np.arange(-n_xy, n_xy + 1) * s
-    xx, yy = np.meshgrid(g, g, indexing="ij")
-    xy = np.column_stack([xx.ravel(), yy.ravel()])
-    xy = xy[np.hypot(xy[:, 0], xy[:, 1]) < radius - s / 2 - rmax * gap_ratio]
+    lim = radius - s / 2 - rmax * gap_ratio
     zs = np.arange(level_z + s / 2, level_z + level_height - s / 2 + 1e-12, s)
-    sites = np.array([(x, y, z) for z in zs for x, y in xy]) if len(zs) and len(xy) else np.zeros((0, 3))
+    # the sites in order (layer by layer from the bottom, each layer row by row in x, then y), built only
+    # as far as the package needs: a few particles in a large vessel do not build every site of the level
+    need = len(radii)
+    rows = []
+    have = 0
+    for z in zs:
+        for x in g:
+            y = g[np.hypot(np.full(len(g), x), g) < lim]
+            if len(y):
+                rows.append(np.column_stack([np.full(len(y), x), y, np.full(len(y), z)]))
+                have += len(y)
+            if have >= need:
+                break
+        if have >= need:
+            break
+    sites = np.concatenate(rows) if rows else np.zeros((0, 3))
     if len(sites) < len(radii):
         raise FeedError(f"feed.mode = batch: the top level (radius {radius:g} m, height {level_height:g} m) "
                         f"holds {len(sites)} lattice sites of {s * 1e3:.1f} mm, fewer than the "

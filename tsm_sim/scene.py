@@ -22,11 +22,13 @@ CLI import it without pulling in the simulator.
 
 from __future__ import annotations
 
+import collections.abc
 import copy
 import difflib
 import math
 import os
 import re
+import sys
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -41,8 +43,26 @@ _READ_ONLY_EXTRA = ("mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.
                     "solver.integrator", "machine.motion")
 
 
+# Caps on what a scene may ask for, checked before any work starts (docs/reliability.md).
+MAX_SCENE_BYTES = 4 * 1024 * 1024   # a scene file larger than this is refused unread
+MAX_YAML_NODES = 500_000            # YAML nodes of a scene file, each alias counted as the nodes it repeats
+MAX_YAML_DEPTH = 32                 # nesting of mappings and sequences (a scene needs about 5)
+MAX_YAML_ALIASES = 64               # alias uses (*name) in one scene file
+MAX_PARTICLES = 1_000_000           # particles of a scene: the package (sum of particles.counts) + particles.initial
+SCENE_MESSAGE_CHARS = 1000          # a SceneError message is clipped to this many characters
+
+
 class SceneError(ValueError):
-    """A scene or a parameter change is invalid; the message is one line."""
+    """A scene or a parameter change is invalid; the message is one line, at most SCENE_MESSAGE_CHARS long
+    (a longer one is clipped, saying how much was left out: a huge value is never echoed back whole)."""
+
+    def __init__(self, message: str = ""):
+        text = str(message)
+        head = " ".join(text[:2 * SCENE_MESSAGE_CHARS].split())   # one line; a huge text is not scanned whole
+        rest = max(len(text) - 2 * SCENE_MESSAGE_CHARS, 0)
+        if len(head) > SCENE_MESSAGE_CHARS or rest:
+            head = f"{head[:SCENE_MESSAGE_CHARS]}... ({len(head) - SCENE_MESSAGE_CHARS + rest} more characters)"
+        super().__init__(head)
 
 
 @dataclass(frozen=True)
@@ -414,9 +434,16 @@ def _check_cross(p: Mapping[str, Any]) -> None:
     if len(r_mm) != len(counts):
         raise SceneError(f"particles.radii_mm has {len(r_mm)} values but particles.counts = "
                          f"{_fmt(counts)} has {len(counts)}: one count per size class is required")
+    n_init = len(p["particles.initial"]) // 7
+    n_package = sum(counts) if p["feed.mode"] != "none" else 0
+    if n_package + n_init > MAX_PARTICLES:
+        raise SceneError(f"the scene has {n_package + n_init} particles (particles.counts sum {n_package} "
+                         f"+ {n_init} in particles.initial): at most {MAX_PARTICLES} are allowed")
     h_out, h = p["geometry.outlet_height_m"], p["geometry.level_height_m"]
     if not h_out < h:
         raise SceneError(f"geometry.outlet_height_m = {h_out} must be < geometry.level_height_m = {h}")
+    if p["geometry.shape"] == "cylinder":
+        _check_cylinder(p, levels, radii, w, r_mm, h)
     inlet = p["geometry.inlet_radius_m"]
     if not inlet < min(radii):
         raise SceneError(f"geometry.inlet_radius_m = {inlet} must be < the smallest "
@@ -436,6 +463,28 @@ def _check_cross(p: Mapping[str, Any]) -> None:
                          f"has no inlet or deck to feed; give its particles in particles.initial")
     if p["solver.dt"] < 0.0:  # the range already refuses it; kept so the rule is written down
         raise SceneError(f"solver.dt = {p['solver.dt']} must be 0 (automatic) or positive")
+
+
+def _check_cylinder(p: Mapping[str, Any], levels: int, radii: list, w: list, r_mm: list, h: float) -> None:
+    """Geometry of the M-level cylinder that cannot work: a deck whose holes do not fit it (it would be
+    solid), outlets that leave no wall between them, particles taller than a level."""
+    per_level = list(radii) * levels if len(radii) == 1 else list(radii)
+    for k in range(1, levels):
+        rm = min(per_level[k - 1], per_level[k])
+        wk = w[k - 1] / 1000.0
+        if wk * math.sqrt(2.0) > rm:
+            raise SceneError(f"mesh.half_width_mm = {_fmt(w)}: element {k - 1} = {w[k - 1]} mm gives holes "
+                             f"of {2 * w[k - 1]:g} mm, wider than the deck of level {k + 1} (radius {rm:g} m) "
+                             f"holds: the deck would be solid; allowed up to {rm / math.sqrt(2.0) * 1000:.1f} mm")
+    n_out, width = p["geometry.outlets_per_level"], p["geometry.outlet_width_deg"]
+    if not n_out * width < 360.0:
+        raise SceneError(f"geometry.outlets_per_level = {n_out} outlets of geometry.outlet_width_deg = "
+                         f"{width} deg cover the whole wall ({n_out * width:g} deg of 360): the level would "
+                         f"have no wall; allowed a total width < 360 deg")
+    if p["feed.mode"] != "none" and r_mm and not 2.0 * max(r_mm) / 1000.0 < h:
+        raise SceneError(f"particles.radii_mm = {_fmt(r_mm)}: a particle of radius {max(r_mm)} mm does not "
+                         f"fit a level of geometry.level_height_m = {h} m (its diameter must be < the level "
+                         f"height)")
 
 
 # ----------------------------------------------------------------------------- flattening
@@ -482,13 +531,59 @@ def _unwrap(tree: Any, source: str = "scene") -> Mapping[str, Any]:
     return params
 
 
+class _YamlLimit(yaml.MarkedYAMLError):
+    """A scene file beyond one of the caps (MAX_YAML_NODES, MAX_YAML_DEPTH, MAX_YAML_ALIASES)."""
+
+
 class _StrictLoader(yaml.SafeLoader):
-    """SafeLoader that refuses duplicate keys and reads ``1e5`` / ``1.0e5`` as doubles.
+    """SafeLoader that refuses duplicate and unhashable keys, reads ``1e5`` / ``1.0e5`` as doubles, and
+    counts while it composes: more than MAX_YAML_NODES nodes (an alias counts as every node it repeats, so
+    an alias bomb is refused after a few hundred nodes, before anything is built), nesting deeper than
+    MAX_YAML_DEPTH or more than MAX_YAML_ALIASES alias uses stop the load at once.
 
     PyYAML follows YAML 1.1, where an exponent needs a dot and a sign (``1.0e+5``) and
     ``1.0e5`` is a string; ROS 2's parameter parser (and YAML 1.2) read it as a double.
     PyYAML also silently keeps the last of two equal keys.
     """
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._nodes = 0
+        self._depth = 0
+        self._aliases = 0
+        self._sizes: dict[int, int] = {}   # id(node) -> nodes it stands for, its aliases expanded
+
+    def _limit(self, what, mark):
+        raise _YamlLimit(None, None, what, mark)
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            self._aliases += 1
+            if self._aliases > MAX_YAML_ALIASES:
+                self._limit(f"more than {MAX_YAML_ALIASES} aliases (*name): not allowed in a scene file",
+                            event.start_mark)
+            target = self.anchors.get(event.anchor)
+            if target is not None:
+                self._nodes += self._sizes.get(id(target), 1)
+                if self._nodes > MAX_YAML_NODES:
+                    self._limit(f"alias *{event.anchor} repeats its anchor's nodes beyond {MAX_YAML_NODES} "
+                                f"nodes in all (an alias bomb?): not allowed in a scene file", event.start_mark)
+            return super().compose_node(parent, index)
+        self._depth += 1
+        self._nodes += 1
+        if self._depth > MAX_YAML_DEPTH or self._nodes > MAX_YAML_NODES:
+            mark = self.peek_event().start_mark
+            if self._depth > MAX_YAML_DEPTH:
+                self._limit(f"nesting deeper than {MAX_YAML_DEPTH} levels: not allowed in a scene file", mark)
+            self._limit(f"more than {MAX_YAML_NODES} YAML nodes: not allowed in a scene file", mark)
+        start = self._nodes - 1
+        try:
+            node = super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+        self._sizes[id(node)] = self._nodes - start
+        return node
 
 
 _StrictLoader.add_implicit_resolver(
@@ -502,6 +597,10 @@ def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool
     seen = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node, deep=deep)
+        if not isinstance(key, collections.abc.Hashable):
+            raise yaml.constructor.ConstructorError(
+                None, None, f"a key of type {_type_name(key)} (a complex '? ...' key): keys are names",
+                key_node.start_mark)
         if key in seen:
             raise yaml.constructor.ConstructorError(
                 None, None, f"duplicate key {key!r}", key_node.start_mark)
@@ -521,23 +620,55 @@ _Dumper.add_representer(
                                                          flow_style=True))
 
 
-def _load_yaml(path: str) -> Any:
+def _read_text(path: str) -> str:
+    """The file's text: at most MAX_SCENE_BYTES bytes of UTF-8 (a larger file, or an endless one such as
+    /dev/zero, is refused after reading one byte more than the cap)."""
     try:
-        with open(path, encoding="utf-8") as f:
-            text = f.read()
+        with open(path, "rb") as f:
+            if os.path.isfile(path) and os.fstat(f.fileno()).st_size > MAX_SCENE_BYTES:
+                size = os.fstat(f.fileno()).st_size
+                raise SceneError(f"scene file '{path}' has {size} bytes: at most {MAX_SCENE_BYTES} are allowed")
+            data = f.read(MAX_SCENE_BYTES + 1)
     except FileNotFoundError:
         raise SceneError(f"scene file '{path}' does not exist") from None
     except OSError as exc:
         raise SceneError(f"scene file '{path}' cannot be read: {exc.strerror or exc}") from None
+    if len(data) > MAX_SCENE_BYTES:
+        raise SceneError(f"scene file '{path}' is longer than {MAX_SCENE_BYTES} bytes: at most "
+                         f"{MAX_SCENE_BYTES} are allowed")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise SceneError(f"{path}:{line}: not UTF-8 text: byte 0x{data[exc.start]:02x} at offset "
+                         f"{exc.start} ({exc.reason}); a scene file is UTF-8") from None
+
+
+def load_yaml_text(text: str, source: str) -> Any:
+    """Parse a scene's YAML text under the caps (:class:`_StrictLoader`); every failure is a SceneError
+    naming ``source`` and, where known, the line and column."""
     try:
         return yaml.load(text, Loader=_StrictLoader)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
-        where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark else path
+        where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark else source
         what = " ".join(s for s in (exc.context, exc.problem) if s)
-        raise SceneError(f"{where}: YAML syntax error: {' '.join(what.split())}") from None
+        kind = "too large" if isinstance(exc, _YamlLimit) else "YAML syntax error"
+        raise SceneError(f"{where}: {kind}: {' '.join(what.split())}") from None
     except yaml.YAMLError as exc:
-        raise SceneError(f"{path}: YAML error: {' '.join(str(exc).split())}") from None
+        raise SceneError(f"{source}: YAML error: {' '.join(str(exc).split())}") from None
+    except RecursionError:
+        raise SceneError(f"{source}: nesting too deep: at most {MAX_YAML_DEPTH} levels are allowed") from None
+    except (ValueError, OverflowError) as exc:   # e.g. an integer of more than 4,300 digits
+        why = str(exc)
+        if "digits" in why:
+            why = (f"an integer of more than {sys.get_int_max_str_digits()} digits (every integer parameter "
+                   f"is below 2**31)")
+        raise SceneError(f"{source}: a value cannot be read: {why}") from None
+
+
+def _load_yaml(path: str) -> Any:
+    return load_yaml_text(_read_text(path), path)
 
 
 # ----------------------------------------------------------------------------- Scene
@@ -715,8 +846,8 @@ def parse_set_argument(text: str) -> tuple[str, Any]:
         raise SceneError(f"--set {text!r} has no key before '=': write key=value")
     try:
         value = yaml.load(raw, Loader=_StrictLoader) if raw.strip() else None
-    except yaml.YAMLError as exc:
-        problem = getattr(exc, "problem", None) or str(exc)
+    except (yaml.YAMLError, ValueError, OverflowError, RecursionError) as exc:
+        problem = getattr(exc, "problem", None) or str(exc) or type(exc).__name__
         raise SceneError(f"--set {key} = {raw!r} is not a valid YAML value: "
                          f"{' '.join(str(problem).split())}") from None
     if value is None:

@@ -93,6 +93,7 @@ class Simulator:
         self.feeder = None
         self._next_feed_try = 0.0
         if init.shape[0]:
+            self._check_initial(init)
             self._add_initial(init)
         mode = scene["feed.mode"]
         if mode == "continuous":
@@ -208,6 +209,32 @@ class Simulator:
     def _level_of(self, z_l):
         g = self.geometry
         return np.clip(np.floor((z_l - g.z[0]) / g.H), 0, g.levels - 1).astype(np.int64)
+
+    def _check_initial(self, init):
+        """Refuse initial particles (SceneError) wholly outside the vessel (:func:`initial_outside`), or
+        that overlap one another by more than FAULT_OVERLAP_RATIO of the smaller radius (coincident centres
+        included, :func:`initial_overlap`): the kernels would count, lose or fling them at the first step."""
+        r, A, rd, Ad, _ = self.motion.frame(self.t)
+        ql = (init[:, :3] - r) @ A.T
+        outside, why = initial_outside(self.geometry, self.scene, ql, init[:, 6])
+        if len(outside):
+            i = int(outside[0])
+            x, y, z = (float(v) for v in init[i, :3])
+            more = f" ({len(outside)} particles in all)" if len(outside) > 1 else ""
+            raise SceneError(f"particles.initial: particle {i} at ({x:.4g}, {y:.4g}, {z:.4g}) m is outside the "
+                             f"vessel: {why}{more}; initial particles must be in the vessel")
+        bad = initial_overlap(init[:, :3], init[:, 6])
+        if bad is not None:
+            i, j, ratio = bad
+            if math.isnan(ratio):
+                raise SceneError(f"particles.initial: the spheres around particle {i} (centre "
+                                 f"{np.round(init[i, :3], 6).tolist()} m) are packed denser than spheres overlapping "
+                                 f"by at most {FAULT_OVERLAP_RATIO:.0%} of a radius can be: they overlap")
+            what = ("have the same centre" if ratio == math.inf else
+                    f"overlap by {ratio:.0%} of the smaller radius (at most {FAULT_OVERLAP_RATIO:.0%} allowed)")
+            raise SceneError(f"particles.initial: particles {i} and {j} (centres {np.round(init[i, :3], 6).tolist()} "
+                             f"and {np.round(init[j, :3], 6).tolist()} m, radii {init[i, 6]:g} and {init[j, 6]:g} m) "
+                             f"{what}")
 
     def _add_initial(self, init):
         r, A, rd, Ad, _ = self.motion.frame(self.t)
@@ -548,6 +575,120 @@ def check_feed_reaches_inlet(scene, r_max):
             f"the feed stream (feed.nozzle_radius_mm {scene['feed.nozzle_radius_mm']:g} + largest particle "
             f"{r_max * 1e3:g} mm) would miss the inlet of geometry.inlet_radius_m = {scene['geometry.inlet_radius_m']:g} m; "
             f"it needs an inlet radius >= {need:.3f} m, or a smaller eccentricity or tilt")
+
+
+def initial_outside(geometry, scene, ql, rad):
+    """Rows of the spheres (vessel-frame centres ``ql`` (N, 3), radii ``rad`` (N,) [m]) wholly outside the
+    vessel, and why the first one is.
+
+    Cylinder: below level 1's floor, above the lid (and not in the feed tube over the inlet), or beyond
+    the wall of the level at the centre's height, each by more than the radius. Box: beyond a side wall or
+    below the floor by more than the radius (the top is open). A sphere that straddles a wall is not
+    refused here: the kernels meet it at the first step, as a numerical fault (it escapes or is pushed
+    back in), or as an exit when it straddles an outlet.
+    """
+    g = geometry
+    x, y, z = ql[:, 0], ql[:, 1], ql[:, 2]
+    rho = np.hypot(x, y)
+    if g.shape == "box":
+        lx, ly, _ = g.box
+        out = (np.abs(x) >= lx / 2 + rad) | (np.abs(y) >= ly / 2 + rad) | (z <= -rad)
+        return np.nonzero(out)[0], f"the box spans |x'| <= {lx / 2:g}, |y'| <= {ly / 2:g} m, z' >= 0"
+    kk = np.clip(np.floor((z - g.z[0]) / g.H), 0, g.levels - 1).astype(np.int64)
+    tube = scene["geometry.inlet_tube_height_m"]
+    in_tube = (rho < g.inlet_radius + rad) & (z < g.z_top + tube + rad)
+    below = z <= g.z[0] - rad
+    above = (z >= g.z_top + rad) & ~in_tube
+    wall = ~below & ~above & (rho >= g.radius[kk] + rad)
+    out = np.nonzero(below | above | wall)[0]
+    if not len(out):
+        return out, ""
+    i = out[0]
+    if below[i]:
+        why = (f"its vessel-frame height {z[i]:.4g} m is more than its radius below the floor of level 1 "
+               f"(z' = {g.z[0]:g} m)")
+    elif above[i]:
+        why = (f"its vessel-frame height {z[i]:.4g} m is more than its radius above the lid "
+               f"(z' = {g.z_top:g} m), outside the feed tube")
+    else:
+        why = (f"its distance {rho[i]:.4g} m from the vessel axis is more than its radius beyond the wall of "
+               f"level {kk[i] + 1} (radius {g.radius[kk[i]]:g} m)")
+    return out, why
+
+
+PAIR_BLOCK = 1 << 22   # candidate pairs the initial-overlap check measures at a time
+
+
+def _most_per_cell(cell, r_min):
+    """More centres than one cell of side ``cell`` can hold when no two overlap by more than
+    FAULT_OVERLAP_RATIO of the smaller radius: their centres are then (2 - ratio) r_min apart, so spheres of
+    half that radius around them do not overlap and lie in the cell grown by that radius; Kepler's density
+    bound 0.7405 gives the count, doubled for a small cell's boundary."""
+    a = (1.0 - 0.5 * FAULT_OVERLAP_RATIO) * r_min
+    return int(2.0 * 0.7405 * (cell + 2.0 * a) ** 3 / (4.0 / 3.0 * math.pi * a ** 3)) + 1
+
+
+def initial_overlap(pos, rad):
+    """The worst overlapping pair of spheres (centres ``pos`` (N, 3), radii ``rad`` (N,) [m]) beyond
+    FAULT_OVERLAP_RATIO of the smaller radius, as (i, j, ratio) (ratio inf: the same centre), or None.
+
+    Coincident centres are found by a sort, the other pairs on a grid of cells of two largest radii (each
+    pair once, measured PAIR_BLOCK at a time). More candidate pairs than 14 cells of :func:`_most_per_cell`
+    per particle cannot occur without such an overlap: that is returned as (i, i, nan), i a particle in
+    the densest cell, without measuring them all.
+    """
+    n = len(pos)
+    if n < 2:
+        return None
+    order = np.lexsort((pos[:, 2], pos[:, 1], pos[:, 0]))
+    sp = pos[order]
+    same = np.nonzero(np.all(sp[1:] == sp[:-1], axis=1))[0]
+    if len(same):
+        i, j = sorted((int(order[same[0]]), int(order[same[0] + 1])))
+        return i, j, math.inf
+    lo = pos.min(axis=0)
+    extent = float(np.max(pos.max(axis=0) - lo))
+    cell = max(2.0 * float(rad.max()), extent / 2.0 ** 20, 1e-300)
+    c = np.floor((pos - lo) / cell).astype(np.int64) + 1
+    dims = c.max(axis=0) + 2
+    key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    offsets = [(0, 0, 0)] + [(a, b, d) for a in (-1, 0, 1) for b in (-1, 0, 1) for d in (-1, 0, 1)
+                             if (a, b, d) > (0, 0, 0)]
+    budget = len(offsets) * _most_per_cell(cell, float(rad.min())) * n
+    seen = 0
+    worst = None
+    for a, b, d in offsets:
+        shift = (a * dims[1] + b) * dims[2] + d
+        start = np.searchsorted(ks, ks + shift, side="left")
+        end = np.searchsorted(ks, ks + shift, side="right")
+        if shift == 0:
+            start = np.arange(n) + 1     # the same cell: each pair once
+        cnt = np.maximum(end - start, 0)
+        seen += int(cnt.sum())
+        if seen > budget:
+            i = int(order[np.argmax(cnt)])
+            return i, i, math.nan
+        cum = np.cumsum(cnt)
+        b0 = 0
+        while b0 < n:     # rows b0 .. b1 - 1 hold at most PAIR_BLOCK pairs (or one row, all its pairs)
+            done = int(cum[b0 - 1]) if b0 else 0
+            b1 = max(int(np.searchsorted(cum, done + PAIR_BLOCK, side="right")), b0 + 1)
+            cb = cnt[b0:b1]
+            tot = int(cb.sum())
+            if tot:
+                ii = np.repeat(np.arange(b0, b1), cb)
+                first = np.repeat(np.cumsum(cb) - cb, cb)
+                jj = np.repeat(start[b0:b1], cb) + (np.arange(tot) - first)
+                pi, pj = order[ii], order[jj]
+                dist = np.sqrt(np.sum((pos[pi] - pos[pj]) ** 2, axis=1))
+                ratio = (rad[pi] + rad[pj] - dist) / np.minimum(rad[pi], rad[pj])
+                k = int(np.argmax(ratio))
+                if ratio[k] > FAULT_OVERLAP_RATIO and (worst is None or ratio[k] > worst[2]):
+                    worst = (int(min(pi[k], pj[k])), int(max(pi[k], pj[k])), float(ratio[k]))
+            b0 = b1
+    return worst
 
 
 WARM_UP_STEPS = 2   # steps of the throwaway simulators of warm_up
