@@ -6,10 +6,12 @@
                  [--final-state PATH.npz] [--ros-args ...]
     tsm-sim param set|get|describe|list NODE ..., topic echo TOPIC, service call SERVICE [DATA]
 
-Bad input (scene file, --set values, options) exits with code 2 and one clear line, no traceback.
+Bad input (scene file, --set values, options, the ``--ros-args`` parameters of ``node``) exits with code 2
+and one clear line, no traceback; every input is bounded before the work starts (docs/reliability.md).
 A run in which particles were lost (a numerical fault) reports each one and exits with code 3.
 """
 import json
+import math
 import os
 import sys
 import time
@@ -17,7 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli_common import EXIT_BAD_INPUT, EXIT_FAULT, Parser, finite_nonneg, positive, progress, seed
+from .cli_common import EXIT_BAD_INPUT, EXIT_FAULT, Parser, clip, finite_nonneg, positive, progress, seed
+
+MAX_SNAPSHOTS = 10_000            # --states snapshots of one run
+MAX_SNAPSHOT_ROWS = 20_000_000    # --states snapshots x particles (about 80 bytes each in memory)
+# parameters every ROS 2 node has besides the scene's (tsm_sim.scene.SPECS)
+ROS_STANDARD_PARAMS = ("use_sim_time", "start_type_description_service")
+ROS_STANDARD_PREFIXES = ("qos_overrides.",)
 
 
 def build_parser():
@@ -116,6 +124,27 @@ def _check_writable(option, path):
         raise OSError(f"{option} {path}: not writable")
 
 
+def _error(prog, exc):
+    sys.stderr.write(f"{prog}: error: {clip(exc)}\n")
+    return EXIT_BAD_INPUT
+
+
+def check_snapshots(state_every, duration, dt, particles):
+    """Refuse (ValueError) a --states request that cannot end or does not fit: an interval below the time
+    step, more than MAX_SNAPSHOTS snapshots, or more than MAX_SNAPSHOT_ROWS particle rows in all."""
+    if state_every < dt:
+        raise ValueError(f"--state-every {state_every:g} s is below the time step dt = {dt:.4g} s: "
+                         f"a snapshot interval of at least one step is required")
+    count = int(math.floor(duration / state_every + 1e-9)) + 2
+    if count > MAX_SNAPSHOTS:
+        raise ValueError(f"--state-every {state_every:g} s over {duration:g} s gives {count} snapshots: at most "
+                         f"{MAX_SNAPSHOTS} are allowed (raise --state-every)")
+    if count * particles > MAX_SNAPSHOT_ROWS:
+        raise ValueError(f"--state-every {state_every:g} s over {duration:g} s gives {count} snapshots of up to "
+                         f"{particles} particles: at most {MAX_SNAPSHOT_ROWS} particle rows in all are allowed "
+                         f"(raise --state-every)")
+
+
 def cmd_run(args):
     from .scene import Scene, SceneError, parse_set_argument
     from .simulator import SimulationFault, Simulator, warm_up
@@ -127,10 +156,11 @@ def cmd_run(args):
         scene = Scene.from_file(args.scene, overrides)
         jit_time = warm_up()
         sim = Simulator(scene, seed=args.seed)
-    except (SceneError, OSError) as exc:
-        sys.stderr.write(f"tsm-sim: error: {exc}\n")
-        return EXIT_BAD_INPUT
-    duration = scene["solver.duration_s"] if args.duration is None else args.duration
+        duration = scene["solver.duration_s"] if args.duration is None else args.duration
+        if args.states:
+            check_snapshots(args.state_every, duration, sim.dt, sim.fed + len(sim.package))
+    except (SceneError, OSError, ValueError) as exc:
+        return _error("tsm-sim", exc)
     bar = _progress(duration, sys.stderr.isatty() and not args.quiet)
     t_wall = time.perf_counter()
 
@@ -147,8 +177,11 @@ def cmd_run(args):
         if args.states:
             snaps.append(sim.snapshot())
             while sim.t < duration - 0.5 * sim.dt:
+                t0 = sim.t
                 sim.advance(min(args.state_every, duration - sim.t), on_report)
                 snaps.append(sim.snapshot())
+                if sim.t <= t0:    # no step fits what is left (below half a step): the run is done
+                    break
         else:
             sim.advance(duration, on_report)
     except SimulationFault as exc:
@@ -171,8 +204,7 @@ def cmd_run(args):
             from .plots import plot_series
             plot_series(summary["series"], args.plot, title=f"{args.scene}, seed {summary['seed']}")
     except OSError as exc:
-        sys.stderr.write(f"tsm-sim: error: cannot write the output: {exc}\n")
-        return EXIT_BAD_INPUT
+        return _error("tsm-sim", f"cannot write the output: {exc}")
     if not args.quiet:
         print(f"Tumbler screening machine: {args.scene} ({summary['motion']} vessel)")
         print(efficiency_table(summary))
@@ -192,19 +224,138 @@ def cmd_run(args):
     return EXIT_FAULT if summary["lost"] else 0
 
 
+def _param_allowed(key):
+    return key in ROS_STANDARD_PARAMS or key.startswith(ROS_STANDARD_PREFIXES)
+
+
+def _flat_params(tree, prefix, source):
+    """{dotted name: value} of a ``ros__parameters`` mapping (nested groups joined with '.')."""
+    from .scene import SceneError
+    out = {}
+    for name, value in tree.items():
+        if not isinstance(name, str):
+            raise SceneError(f"{source}: parameter name {name!r} is not a string")
+        key = f"{prefix}.{name}" if prefix else name
+        if isinstance(value, dict):
+            out.update(_flat_params(value, key, source))
+        else:
+            out[key] = value
+    return out
+
+
+def _check_param(key, value, source):
+    """Refuse (SceneError) a parameter the node does not have, or a value its scene key does not allow."""
+    from .scene import SPECS, SceneError, _unknown_key, validate_value
+    if key in SPECS:
+        try:
+            validate_value(key, value)
+        except SceneError as exc:
+            raise SceneError(f"{source}: {exc}") from None
+    elif key == "use_sim_time":
+        if not isinstance(value, bool):
+            raise SceneError(f"{source}: use_sim_time = {value!r} must be a bool (true or false)")
+    elif not _param_allowed(key):
+        raise SceneError(f"{source}: {_unknown_key(key)}: the node tsm_sim has no such parameter")
+
+
+def _node_applies(pattern, node_name):
+    """Whether a parameter file's node entry (``tsm_sim``, ``/ns/tsm_sim``, ``/**``, ``/*``) names the node."""
+    if pattern.strip("/") in ("**", "*"):
+        return True
+    return pattern.rstrip("/").split("/")[-1] in (node_name, "*", "**")
+
+
+def check_ros_args(ros_args):
+    """Check the parameters that ``--ros-args`` gives the node before it is built: each ``-p name:=value``
+    and each ``--params-file`` entry for the node must name a scene parameter (tsm_sim.scene.SPECS) with an
+    allowed value, or a ROS 2 standard one (use_sim_time, qos_overrides.*). A missing, unreadable or
+    malformed parameter file is refused the way a scene file is (the same caps).
+
+    Raises:
+        SceneError: one line naming the parameter (or the file) and what is allowed.
+    """
+    from .scene import NODE_NAME, SceneError, load_yaml_text
+    if not ros_args:
+        return
+    items = list(ros_args[1:])
+    node_name = NODE_NAME
+    for i, tok in enumerate(items):   # a remapped node name changes which file entries apply
+        if tok in ("-r", "--remap") and i + 1 < len(items) and items[i + 1].startswith("__node:="):
+            node_name = items[i + 1].split(":=", 1)[1]
+        elif tok in ("-r", "--remap") and i + 1 < len(items) and items[i + 1].startswith("__name:="):
+            node_name = items[i + 1].split(":=", 1)[1]
+    in_ros = False
+    i = 0
+    while i < len(items):
+        tok = items[i]
+        if tok == "--ros-args":
+            in_ros = True
+        elif tok == "--":
+            in_ros = False
+        elif in_ros and tok in ("-p", "--param"):
+            if i + 1 >= len(items):
+                raise SceneError(f"--ros-args {tok} needs name:=value")
+            rule = items[i + 1]
+            name, sep, raw = rule.partition(":=")
+            if not sep or not name:
+                raise SceneError(f"--ros-args {tok} {clip(rule, 80)!r}: write name:=value, e.g. "
+                                 f"machine.speed_rpm:=80.0")
+            node, _, key = name.rpartition(":")
+            if not node or _node_applies(node, node_name):
+                try:
+                    value = load_yaml_text(raw, f"--ros-args -p {key}") if raw.strip() else ""
+                except SceneError as exc:
+                    raise SceneError(f"--ros-args -p {key}:={clip(raw, 80)}: {exc}") from None
+                _check_param(key, value, f"--ros-args -p {key}")
+            i += 1
+        elif in_ros and tok == "--params-file":
+            if i + 1 >= len(items):
+                raise SceneError("--ros-args --params-file needs a file name")
+            _check_params_file(items[i + 1], node_name)
+            i += 1
+        i += 1
+
+
+def _check_params_file(path, node_name):
+    from .scene import SceneError, _read_text, load_yaml_text
+    try:
+        text = _read_text(path)
+    except SceneError as exc:
+        raise SceneError(f"--params-file: {str(exc).replace('scene file', 'parameter file')}") from None
+    tree = load_yaml_text(text, path)
+    expected = "expected node names, each with a 'ros__parameters:' mapping (e.g. tsm_sim: or /**:)"
+    if not isinstance(tree, dict):
+        raise SceneError(f"--params-file {path}: the top level is not a mapping: {expected}")
+    for node, entry in tree.items():
+        if not isinstance(node, str) or not isinstance(entry, dict) or \
+                not isinstance(entry.get("ros__parameters"), (dict, type(None))):
+            raise SceneError(f"--params-file {path}: entry {clip(repr(node), 60)} is not a node with a "
+                             f"'ros__parameters:' mapping: {expected}")
+        if _node_applies(node, node_name):
+            for key, value in _flat_params(entry.get("ros__parameters") or {}, "", path).items():
+                _check_param(key, value, f"--params-file {path}")
+
+
 def cmd_node(args, ros_args):
     from .scene import Scene, SceneError
     try:
+        check_ros_args(ros_args)
         scene = Scene.from_file(args.scene) if args.scene else Scene.defaults()
         if args.seed is not None:
             scene = scene.with_changes({"solver.seed": args.seed})
         _check_writable("--json", args.json)
         _check_writable("--final-state", args.final_state)
-        from .node import run_node
+    except (SceneError, OSError) as exc:
+        return _error("tsm-sim node", exc)
+    from .node import run_node
+    try:
         return run_node(scene, ros_args, args.duration, args.start_paused, args.json, args.final_state)
     except (SceneError, OSError) as exc:
-        sys.stderr.write(f"tsm-sim node: error: {exc}\n")
-        return EXIT_BAD_INPUT
+        return _error("tsm-sim node", exc)
+    except Exception as exc:
+        if type(exc).__name__ != "RCLError":   # rcl refusing the --ros-args: bad input, one line
+            raise
+        return _error("tsm-sim node", f"the ROS arguments were refused: {exc}")
 
 
 def main(argv=None):

@@ -561,22 +561,22 @@ class _StrictLoader(yaml.SafeLoader):
             event = self.peek_event()
             self._aliases += 1
             if self._aliases > MAX_YAML_ALIASES:
-                self._limit(f"more than {MAX_YAML_ALIASES} aliases (*name): not allowed in a scene file",
+                self._limit(f"more than {MAX_YAML_ALIASES} aliases (*name): not allowed in a parameter file",
                             event.start_mark)
             target = self.anchors.get(event.anchor)
             if target is not None:
                 self._nodes += self._sizes.get(id(target), 1)
                 if self._nodes > MAX_YAML_NODES:
                     self._limit(f"alias *{event.anchor} repeats its anchor's nodes beyond {MAX_YAML_NODES} "
-                                f"nodes in all (an alias bomb?): not allowed in a scene file", event.start_mark)
+                                f"nodes in all (an alias bomb?): not allowed in a parameter file", event.start_mark)
             return super().compose_node(parent, index)
         self._depth += 1
         self._nodes += 1
         if self._depth > MAX_YAML_DEPTH or self._nodes > MAX_YAML_NODES:
             mark = self.peek_event().start_mark
             if self._depth > MAX_YAML_DEPTH:
-                self._limit(f"nesting deeper than {MAX_YAML_DEPTH} levels: not allowed in a scene file", mark)
-            self._limit(f"more than {MAX_YAML_NODES} YAML nodes: not allowed in a scene file", mark)
+                self._limit(f"nesting deeper than {MAX_YAML_DEPTH} levels: not allowed in a parameter file", mark)
+            self._limit(f"more than {MAX_YAML_NODES} YAML nodes: not allowed in a parameter file", mark)
         start = self._nodes - 1
         try:
             node = super().compose_node(parent, index)
