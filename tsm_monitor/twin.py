@@ -1,6 +1,6 @@
 """``tsm-twin``: the main job. Starts the sim node and the monitor, runs a scene, records it, reports.
 
-    tsm-twin [SCENE.yaml] [--duration S] [--out DIR] [--viewer] [--seed N] [--domain-id N]
+    tsm-twin [SCENE.yaml] [--duration S] [--out DIR] [--overwrite] [--viewer] [--seed N] [--domain-id N]
 
 The sim node runs in its own process (``tsm-sim node --start-paused``, as fast as possible) so it has
 a core to itself; this process runs the monitor node, the MCAP recorder and the rerun log. Once the
@@ -9,6 +9,11 @@ at t = 0. At the end DIR holds ``run.mcap`` (the topics, rosbag2 style), ``run.r
 ``summary.json`` (the ``tsm-sim run --json`` schema with the sim node's ``published`` messages per
 topic, plus a ``monitor`` section: efficiency, the window, the monitor's own ``published``, the
 recorder's ``recorded`` and ``lost`` per topic), and the efficiency table is printed.
+
+Runs are kept: DIR must be new or empty, or ``--overwrite`` be given. The run writes into a fresh folder
+beside DIR (``.DIR.partial-PID``) that replaces DIR only once the run's files are finished; a run that
+fails before (bad input, a sim node that does not come up, a signal during the start-up) leaves DIR as it
+was. The sim node is killed when tsm-twin dies, even by SIGKILL (Linux: PR_SET_PDEATHSIG).
 
 Ctrl-C / SIGTERM during the run stops the sim node, which writes its summary; the files are finished
 as at the end (exit 0). During the start-up (before the run was resumed) it stops the sim node and
@@ -28,7 +33,12 @@ import sys
 import time
 from pathlib import Path
 
-from tsm_sim.cli_common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_FAULT, EXIT_SIGNAL_BASE, Parser, positive, progress
+import argparse
+import ctypes
+import shutil
+
+from tsm_sim.cli_common import (EXIT_BAD_INPUT, EXIT_FAILED, EXIT_FAULT, EXIT_SIGNAL_BASE, Parser, clip, positive,
+                                progress, seed)
 
 EXIT_START_FAILED = EXIT_FAILED
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "config" / "paper_continuous.yaml"
@@ -44,11 +54,86 @@ def build_parser():
                        "Ctrl-C / SIGTERM during the start-up.")
     p.add_argument("scene", nargs="?", default=str(DEFAULT_SCENE), help="scene file (default: the paper's)")
     p.add_argument("--duration", type=positive, help="simulated seconds (default: solver.duration_s)")
-    p.add_argument("--out", default="run", help="output directory (default ./run)")
+    p.add_argument("--out", default="run", help="output directory (default ./run): new or empty, else --overwrite")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the files of an earlier run in --out (only once this run's files are finished)")
     p.add_argument("--viewer", action="store_true", help="also show the run live in a rerun viewer")
-    p.add_argument("--seed", type=int, help="random seed (overrides solver.seed)")
-    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for both nodes (default: the environment's, else 0)")
+    p.add_argument("--seed", type=seed, help="random seed (overrides solver.seed)")
+    p.add_argument("--domain-id", type=domain_id, help="ROS_DOMAIN_ID for both nodes (default: the environment's, else 0)")
     return p
+
+
+def domain_id(text):
+    """A ROS_DOMAIN_ID, 0 .. 232."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{clip(text, 60)!r} is not an integer") from None
+    if not 0 <= v <= 232:
+        raise argparse.ArgumentTypeError(f"{text!r}: a ROS domain id 0..232 is required")
+    return v
+
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent():
+    """A ``preexec_fn``: the child gets SIGKILL when this process dies (Linux prctl PR_SET_PDEATHSIG)."""
+    parent = os.getpid()   # this process: the child's parent
+
+    def arm():
+        try:
+            _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except AttributeError:   # no prctl (not Linux): the child outlives a SIGKILLed parent
+            return
+        if os.getppid() != parent:   # the parent died before the prctl: go now
+            os.kill(os.getpid(), signal.SIGKILL)
+    return arm
+
+
+try:
+    _LIBC = ctypes.CDLL(None, use_errno=True)   # loaded here: the child only calls it
+except OSError:   # pragma: no cover
+    _LIBC = None
+
+
+def prepare_out(out, overwrite):
+    """Check ``--out`` and return (the folder the run writes into, beside ``out``).
+
+    Raises:
+        OSError: ``out`` is a file, holds files and ``overwrite`` is not given, or its parent is not a
+            writable folder.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OSError(f"--out {out}: is a file, a folder is required")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        names = sorted(p.name for p in out.iterdir())
+        shown = ", ".join(names[:4]) + (f", ... ({len(names)} entries)" if len(names) > 4 else "")
+        raise OSError(f"--out {out}: holds an earlier run ({shown}): give a new folder, or --overwrite to "
+                      f"replace it once this run has finished")
+    parent = out.resolve().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    if not os.access(parent, os.W_OK):
+        raise OSError(f"--out {out}: the folder {parent} is not writable")
+    work = parent / f".{out.name}.partial-{os.getpid()}"
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir()
+    return work
+
+
+def install_out(work, out):
+    """Put the finished run's folder ``work`` in place of ``out``: the earlier run is moved aside and
+    removed only after the new folder is in place."""
+    out = Path(out)
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        os.rename(out, old)
+    os.rename(work, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def _sim_command(args, duration, summary_path):
@@ -110,46 +195,58 @@ def run_twin(args):
     from tsm_sim.scene import Scene, SceneError
     try:
         scene = Scene.from_file(args.scene)
+        work = prepare_out(args.out, getattr(args, "overwrite", False))
     except (SceneError, OSError) as exc:
-        sys.stderr.write(f"tsm-twin: error: {exc}\n")
+        sys.stderr.write(f"tsm-twin: error: {clip(exc)}\n")
         return EXIT_BAD_INPUT
     out = Path(args.out)
+    keep = False
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        if not os.access(out, os.W_OK):
-            raise OSError(f"--out {out}: not writable")
-    except OSError as exc:
-        sys.stderr.write(f"tsm-twin: error: {exc}\n")
-        return EXIT_BAD_INPUT
+        rc, keep = _run(args, scene, work, out)
+    finally:
+        if not keep and work.exists():
+            shutil.rmtree(work, ignore_errors=True)   # a run that never started: nothing to keep
+    return rc
+
+
+def _run(args, scene, work, out):
+    """Run into ``work``; install it as ``out`` once the files are finished. Returns (code, keep): keep is
+    False when the run never started (``work`` is then removed), True when ``work`` was installed or is
+    kept where it is (the sim node wrote no summary; its path is printed)."""
     duration = scene["solver.duration_s"] if args.duration is None else args.duration
     if args.domain_id is not None:
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
-    paths = dict(mcap=out / "run.mcap", rrd=out / "run.rrd", summary=out / "summary.json")
-    for p in paths.values():
-        if p.exists():
-            p.unlink()
-
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-
-    from .efficiency import format_table
-    from .node import make_monitor
-    from .record import McapRecorder, drain
-    from .rerun_log import RerunLog
-
-    from rclpy.signals import SignalHandlerOptions
+    paths = dict(mcap=work / "run.mcap", rrd=work / "run.rrd", summary=work / "summary.json")
+    final = {k: out / v.name for k, v in paths.items()}
 
     from .record import _StopFlag
     stop = _StopFlag()   # Ctrl-C / SIGTERM: stop the sim node, then drain and close the files
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    rlog = RerunLog(rrd=paths["rrd"], viewer=args.viewer, levels=scene["geometry.levels"],
-                    radii_mm=scene["particles.radii_mm"], half_width_mm=scene["mesh.half_width_mm"])
-    node = make_monitor(window_s=scene["solver.window_s"], rerun_log=rlog)
-    recorder = McapRecorder(node, str(paths["mcap"]))
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    proc = subprocess.Popen(_sim_command(args, duration, paths["summary"]), env=dict(os.environ))
+    # started before this process has any thread (rclpy, rerun): the preexec_fn runs in a clean fork
+    proc = subprocess.Popen(_sim_command(args, duration, paths["summary"]), env=dict(os.environ),
+                            preexec_fn=_die_with_parent())
     print(f"tsm-twin: starting the sim node (pid {proc.pid}), {duration:g} s of {args.scene}", flush=True)
+    try:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        from .efficiency import format_table
+        from .node import make_monitor
+        from .record import McapRecorder, drain
+        from .rerun_log import RerunLog
+
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        rlog = RerunLog(rrd=paths["rrd"], viewer=args.viewer, levels=scene["geometry.levels"],
+                        radii_mm=scene["particles.radii_mm"], half_width_mm=scene["mesh.half_width_mm"])
+        node = make_monitor(window_s=scene["solver.window_s"], rerun_log=rlog)
+        recorder = McapRecorder(node, str(paths["mcap"]))
+        ex = SingleThreadedExecutor()
+        ex.add_node(node)
+    except BaseException:
+        proc.kill()
+        proc.wait()
+        stop.restore()
+        raise
     bar = _progress(duration)
     t_wall = time.perf_counter()
     early = None   # the exit code when the run never started
@@ -158,6 +255,9 @@ def run_twin(args):
         if status == "stopped":
             sys.stderr.write(f"tsm-twin: {signal.Signals(stop.signal).name} during the start-up: stopped\n")
             early = EXIT_SIGNAL_BASE + stop.signal
+        elif status == "exited" and proc.returncode == EXIT_BAD_INPUT:
+            sys.stderr.write("tsm-twin: error: the sim node refused its input (see its message above)\n")
+            early = EXIT_BAD_INPUT
         elif status != "resumed":
             why = {"exited": f"its process exited with code {proc.returncode}",
                    "timeout": f"no topics and pause service within {START_TIMEOUT_S:g} s",
@@ -167,7 +267,7 @@ def run_twin(args):
         if early is not None:
             if proc.poll() is None:
                 proc.terminate()
-            return early
+            return early, False
         while proc.poll() is None:
             if stop.signal is not None:
                 proc.terminate()   # the node writes its summary on SIGTERM
@@ -203,11 +303,22 @@ def run_twin(args):
                        counts_messages=len(node.tracker.points), wall_time=time.perf_counter() - t_wall,
                        window_s=node.tracker.window_s, published=dict(node.published),
                        recorded=dict(recorder.counts), lost=dict(recorder.lost),
-                       files={k: str(v) for k, v in paths.items()})
+                       files={k: str(v) for k, v in final.items()})
         node.destroy_node()
         rclpy.try_shutdown()
         stop.restore()
-    return _finish(paths, monitor, table, proc.returncode, args.scene)
+    rc = _finish(paths, monitor, table, proc.returncode, args.scene)
+    if not paths["summary"].exists():
+        sys.stderr.write(f"tsm-twin: the incomplete run's files are kept in {work}; {out} is unchanged\n")
+        return rc, True
+    try:
+        install_out(work, out)
+    except OSError as exc:
+        sys.stderr.write(f"tsm-twin: error: the run's files are in {work}, they could not replace {out}: "
+                         f"{clip(exc)}\n")
+        return EXIT_FAILED, True   # the files stay where they are
+    print("wrote " + ", ".join(str(p) for p in final.values()))
+    return rc, True
 
 
 def _finish(paths, monitor, table, sim_rc, scene_file):
@@ -223,7 +334,6 @@ def _finish(paths, monitor, table, sim_rc, scene_file):
     print(f"Tumbler screening machine digital twin: {scene_file}")
     print(efficiency_table(summary))
     print(f"monitor (from /tsm/level_counts): {table.splitlines()[-1]}")
-    print("wrote " + ", ".join(str(p) for p in paths.values()))
     return EXIT_FAULT if summary["lost"] or summary.get("fault") else 0
 
 

@@ -135,7 +135,7 @@ def check_snapshots(state_every, duration, dt, particles):
     if state_every < dt:
         raise ValueError(f"--state-every {state_every:g} s is below the time step dt = {dt:.4g} s: "
                          f"a snapshot interval of at least one step is required")
-    count = int(math.floor(duration / state_every + 1e-9)) + 2
+    count = math.floor(duration / state_every + 1e-9) + 2
     if count > MAX_SNAPSHOTS:
         raise ValueError(f"--state-every {state_every:g} s over {duration:g} s gives {count} snapshots: at most "
                          f"{MAX_SNAPSHOTS} are allowed (raise --state-every)")
@@ -280,9 +280,7 @@ def check_ros_args(ros_args):
     items = list(ros_args[1:])
     node_name = NODE_NAME
     for i, tok in enumerate(items):   # a remapped node name changes which file entries apply
-        if tok in ("-r", "--remap") and i + 1 < len(items) and items[i + 1].startswith("__node:="):
-            node_name = items[i + 1].split(":=", 1)[1]
-        elif tok in ("-r", "--remap") and i + 1 < len(items) and items[i + 1].startswith("__name:="):
+        if tok in ("-r", "--remap") and i + 1 < len(items) and items[i + 1].startswith(("__node:=", "__name:=")):
             node_name = items[i + 1].split(":=", 1)[1]
     in_ros = False
     i = 0
