@@ -19,10 +19,18 @@ import pytest
 from tests import ros_domain
 from tests.conftest import still_machine
 from tests.test_cli import BATCH, PAPER, TWO, assert_bad_input, run_cli
-from tsm_sim import cli, scene as scene_mod
+from tsm_sim import cli
+from tsm_sim import scene as scene_mod
 from tsm_sim.faults import FAULT_OVERLAP_RATIO
 from tsm_sim.feed import batch_positions
-from tsm_sim.scene import MAX_PARTICLES, MAX_YAML_DEPTH, MAX_YAML_NODES, SCENE_MESSAGE_CHARS, Scene, SceneError
+from tsm_sim.scene import (
+    MAX_PARTICLES,
+    MAX_YAML_DEPTH,
+    MAX_YAML_NODES,
+    SCENE_MESSAGE_CHARS,
+    Scene,
+    SceneError,
+)
 from tsm_sim.simulator import SimulationFault, Simulator, initial_overlap
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -324,7 +332,7 @@ def test_the_x5_sphere_is_not_counted_as_sorted(tmp_path):
     with pytest.raises(SimulationFault) as err:
         sim.advance(0.01)
     assert err.value.info["kind"] == "escape" and "not counted" in err.value.info["detail"]
-    s, g, over, cross = sim.counter.counts()
+    s, g, over, _ = sim.counter.counts()
     assert s.sum() == g.sum() == over.sum() == 0 and sim.counter.left == 0 and sim.in_machine == 2
 
 

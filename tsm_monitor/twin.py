@@ -192,12 +192,12 @@ def _progress(duration):
 
 def run_twin(args):
     """The main job; returns the exit code."""
-    from tsm_sim.scene import Scene, SceneError
+    from tsm_sim.scene import SCENE_MESSAGE_CHARS, Scene, SceneError
     try:
         scene = Scene.from_file(args.scene)
         work = prepare_out(args.out, getattr(args, "overwrite", False))
     except (SceneError, OSError) as exc:
-        sys.stderr.write(f"tsm-twin: error: {clip(exc)}\n")
+        sys.stderr.write(f"tsm-twin: error: {clip(exc, SCENE_MESSAGE_CHARS)}\n")
         return EXIT_BAD_INPUT
     out = Path(args.out)
     keep = False

@@ -125,7 +125,9 @@ def _check_writable(option, path):
 
 
 def _error(prog, exc):
-    sys.stderr.write(f"{prog}: error: {clip(exc)}\n")
+    """Write ``prog: error: MESSAGE`` (clipped as a scene message is) and return exit code 2."""
+    from .scene import SCENE_MESSAGE_CHARS
+    sys.stderr.write(f"{prog}: error: {clip(exc, SCENE_MESSAGE_CHARS)}\n")
     return EXIT_BAD_INPUT
 
 
@@ -300,10 +302,7 @@ def check_ros_args(ros_args):
                                  f"machine.speed_rpm:=80.0")
             node, _, key = name.rpartition(":")
             if not node or _node_applies(node, node_name):
-                try:
-                    value = load_yaml_text(raw, f"--ros-args -p {key}") if raw.strip() else ""
-                except SceneError as exc:
-                    raise SceneError(f"--ros-args -p {key}:={clip(raw, 80)}: {exc}") from None
+                value = load_yaml_text(raw, f"--ros-args -p {key}") if raw.strip() else ""
                 _check_param(key, value, f"--ros-args -p {key}")
             i += 1
         elif in_ros and tok == "--params-file":
