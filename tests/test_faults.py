@@ -184,6 +184,9 @@ def test_too_many_snapshots_exit_2(tmp_path):
     with pytest.raises(ValueError, match="particle rows"):
         cli.check_snapshots(0.1, 15.0, 1e-5, 200_000)
     cli.check_snapshots(0.1, 15.0, 1e-5, 3483)   # the paper's run: 152 snapshots of 3,483 particles
+    # the batch package (placed at t = 0) counts once: 6,668 snapshots of the paper's 3,483 particles
+    proc = _run(BATCH, "--duration", "1000", "--states", str(tmp_path / "s.npz"), "--state-every", "0.15")
+    assert_bad_input(proc, "6668 snapshots of up to 3483 particles", f"at most {cli.MAX_SNAPSHOT_ROWS}")
 
 
 def test_snapshots_at_one_step_end_on_time(tmp_path):

@@ -160,7 +160,8 @@ def cmd_run(args):
         sim = Simulator(scene, seed=args.seed)
         duration = scene["solver.duration_s"] if args.duration is None else args.duration
         if args.states:
-            check_snapshots(args.state_every, duration, sim.dt, sim.fed + len(sim.package))
+            check_snapshots(args.state_every, duration, sim.dt,
+                            len(scene["particles.initial"]) // 7 + len(sim.package))
     except (SceneError, OSError, ValueError) as exc:
         return _error("tsm-sim", exc)
     bar = _progress(duration, sys.stderr.isatty() and not args.quiet)
