@@ -24,7 +24,7 @@ install: $(STAMP)
 # the twin is seen by processes on this host only, unless ROS_AUTOMATIC_DISCOVERY_RANGE says otherwise
 run: export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 run: $(STAMP)
-	$(VENV)/bin/tsm-twin $(SCENE) --out run
+	$(VENV)/bin/tsm-twin $(SCENE) --out run --overwrite
 
 run-headless: $(STAMP)
 	$(VENV)/bin/tsm-sim run $(SCENE) --json run_summary.json --plot run_efficiency.png

@@ -44,24 +44,33 @@ def test_twin_writes_the_three_files_and_the_table(tmp_path):
         seqs[m.channel.topic].append(m.sequence_count)
         first_stamp.setdefault(m.channel.topic, m.publish_time_ns)
     # recorded = published, per topic: the sim node's and the monitor's own counts of what they published
-    published = dict(summary["published"], **summary["monitor"]["published"])
-    assert set(published) == {"/clock", "/tsm/machine_pose", "/tsm/level_counts", "/tsm/particles",
-                              "/tsm/machine_markers", "/tsm/efficiency", "/diagnostics"}, published
+    # (/diagnostics has two publishers: the sim node's status and the monitor's)
+    sim_pub, mon_pub = summary["published"], summary["monitor"]["published"]
+    published = {t: sim_pub.get(t, 0) + mon_pub.get(t, 0) for t in set(sim_pub) | set(mon_pub)}
+    assert set(sim_pub) == {"/clock", "/tsm/machine_pose", "/tsm/level_counts", "/tsm/particles",
+                            "/tsm/machine_markers", "/diagnostics", "/tf", "/tf_static"}, sim_pub
+    assert set(mon_pub) == {"/tsm/efficiency", "/diagnostics"}, mon_pub
     recorded = {t: len(v) for t, v in seqs.items()}
     print(f"published {published}\nrecorded  {recorded}")
     assert {t: n for t, n in summary["monitor"]["recorded"].items() if n} == recorded
     assert not any(summary["monitor"]["lost"].values()), summary["monitor"]["lost"]
     for topic, n in published.items():
+        if topic in sim_pub and topic in mon_pub:
+            continue   # two publishers: their sequence numbers interleave
         # the publisher's sequence numbers, from the first message heard to its last one, without a gap
         assert seqs[topic] == list(range(seqs[topic][0], n + 1)), topic
-    # all of them: the latched topics (counts, markers; efficiency, /diagnostics come from tsm-twin's own
-    # monitor node) deliver their first message to a late subscription too
-    exact = {"/tsm/level_counts", "/tsm/machine_markers", "/tsm/efficiency", "/diagnostics"}
+    # all of them: the latched topics (counts, markers, static frames; efficiency and the monitor's
+    # /diagnostics come from tsm-twin's own monitor node) deliver their first message to a late
+    # subscription too
+    exact = {"/tsm/level_counts", "/tsm/machine_markers", "/tsm/efficiency", "/tf_static"}
     assert {t: recorded[t] for t in exact} == {t: published[t] for t in exact}
+    # the sim node's /diagnostics are volatile, once per wall second from its start: those before the
+    # recorder matched it are missed
+    assert mon_pub["/diagnostics"] < recorded["/diagnostics"] <= published["/diagnostics"]
     # volatile topics: all but what the sim node published before the recorder had matched it, which can
     # only be at t = 0, before the resume: the pose and the cloud of its constructor (the cloud is sent
     # once a subscription matched on the node's side; the recorder's side may match a moment later) ...
-    for topic in ("/tsm/machine_pose", "/tsm/particles"):
+    for topic in ("/tsm/machine_pose", "/tsm/particles", "/tf"):
         assert published[topic] - 1 <= recorded[topic] <= published[topic], topic
         assert recorded[topic] == published[topic] or first_stamp[topic] > 0, topic
     # ... and /clock, published at every tick while the node stood paused at t = 0

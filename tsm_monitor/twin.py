@@ -26,6 +26,7 @@ fault; 130 / 143 interrupted by SIGINT / SIGTERM during the start-up.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -297,12 +298,14 @@ def _run(args, scene, work, out):
         recorder.close()
         rlog.close()
         table = format_table(node.tracker)
-        monitor = dict(efficiency=node.tracker.points[-1].c if node.tracker.points else None,
-                       efficiency_window=node.tracker.points[-1].c_window if node.tracker.points else None,
-                       steady_since=node.tracker.steady_since(), changes=node.changes,
+        last = node.tracker.points[-1] if node.tracker.points else None
+        monitor = dict(efficiency=_number(last.c) if last else None,
+                       efficiency_window=_number(last.c_window) if last else None,
+                       steady_since=_number(node.tracker.steady_since()), changes=node.changes,
                        counts_messages=len(node.tracker.points), wall_time=time.perf_counter() - t_wall,
                        window_s=node.tracker.window_s, published=dict(node.published),
                        recorded=dict(recorder.counts), lost=dict(recorder.lost),
+                       recording_error=recorder.error,
                        files={k: str(v) for k, v in final.items()})
         node.destroy_node()
         rclpy.try_shutdown()
@@ -334,7 +337,15 @@ def _finish(paths, monitor, table, sim_rc, scene_file):
     print(f"Tumbler screening machine digital twin: {scene_file}")
     print(efficiency_table(summary))
     print(f"monitor (from /tsm/level_counts): {table.splitlines()[-1]}")
+    if monitor.get("recording_error"):
+        sys.stderr.write(f"tsm-twin: error: the recording failed: {clip(monitor['recording_error'])}\n")
+        return EXIT_FAILED
     return EXIT_FAULT if summary["lost"] or summary.get("fault") else 0
+
+
+def _number(x):
+    """A float for summary.json: None where it is not known (NaN: JSON has no NaN)."""
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x
 
 
 def main(argv=None):
