@@ -435,7 +435,7 @@ def test_twin_overwrite_replaces_the_earlier_run_once_finished(tmp_path):
     out = _earlier_run(tmp_path)
     proc = _twin(TWO, "--duration", "0.2", "--out", str(out), "--overwrite")
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["run.mcap", "run.rrd", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["metadata.yaml", "run.mcap", "run.rrd", "summary.json"]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["sim_time"] == pytest.approx(0.2, abs=1e-3)
     assert summary["monitor"]["files"]["mcap"] == str(out / "run.mcap")
