@@ -294,3 +294,22 @@ def test_locked_node_refuses_sets_from_other_nodes(context):
         rc, out = stop_node(proc)
     assert rc == 0, out
     assert "machine.speed_rpm 50.0 -> 80.0" in out
+
+
+def test_a_second_node_of_the_same_name_is_refused(context):
+    """A node started twice on one name and domain: the second exits 2 with one line, the first runs on."""
+    first = start_node(*SMALL)
+    lis = Listener(context, "tsm_test_twice")
+    try:
+        clocks = lis.listen("/clock", Clock, 10)
+        lis.spin_until(lambda: clocks and clock_s(clocks[-1]) > 0.2, START_TIMEOUT_S, "the first node's clock")
+        second = start_node(*SMALL)
+        out, _ = second.communicate(timeout=120)
+        assert second.returncode == 2, out
+        assert "already runs on ROS_DOMAIN_ID" in out and "Traceback" not in out
+        t = clock_s(clocks[-1])
+        lis.spin_until(lambda: clock_s(clocks[-1]) > t + 0.2, 30.0, "the first node's clock after the refusal")
+    finally:
+        lis.close()
+        rc, out = stop_node(first)
+    assert rc == 0, out

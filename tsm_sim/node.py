@@ -264,6 +264,7 @@ class TsmSimNode(Node):
         self.prefix = self.sim.scene["publish.frame_prefix"]
         self._create_interfaces()
         self.jit_time = warm_up(self.sim.scene)   # a throwaway run of this scene: self.sim is untouched
+        self._refuse_a_twin_of_the_same_name()
         self._reset_clocks()
         self.get_logger().info(
             f"ready: {len(SPECS)} parameters, dt = {self.sim.dt * 1e6:.2f} us, JIT/cache load "
@@ -280,6 +281,16 @@ class TsmSimNode(Node):
                                             clock=_steady_clock())
 
     # ------------------------------------------------------------------ set-up
+    def _refuse_a_twin_of_the_same_name(self):
+        """Two nodes of one name in one domain answer each other's parameter and service calls at random:
+        refuse to start beside one (the check runs after the warm-up, so discovery has had time)."""
+        me = (self.get_name(), self.get_namespace())
+        if sum(1 for n in self.get_node_names_and_namespaces() if tuple(n) == me) > 1:
+            import os
+            raise SceneError(f"a node {self.get_fully_qualified_name()} already runs on ROS_DOMAIN_ID "
+                             f"{os.environ.get('ROS_DOMAIN_ID', '0')}: give this one another name "
+                             f"(--ros-args -r __node:=NAME) or namespace (-r __ns:=/NS)")
+
     def _declare_and_build(self, scene0):
         """Declare every scene key (overrides from --ros-args apply) and build the Simulator."""
         values = {}
