@@ -209,6 +209,9 @@ def cmd_node(args, ros_args):
 
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
+    from . import rostool
+    if rostool.is_node_verb(argv):   # node list: the ros2-like verb, not the sim node
+        return rostool.main(argv)
     ros_args = None
     if "--ros-args" in argv:   # standard ROS arguments go to rclpy untouched
         i = argv.index("--ros-args")
