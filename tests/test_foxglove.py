@@ -417,6 +417,15 @@ def test_monitor_feeds_the_view_from_a_sim_node(monkeypatch):
     proc = subprocess.Popen([sys.executable, "-m", "tsm_sim.cli", "node", "--duration", "1.5", "--start-paused",
                              "--ros-args", "-p", "solver.real_time_factor:=1.0"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        _monitor_feeds_the_view(monkeypatch, proc, rclpy, SingleThreadedExecutor, SetBool, make_monitor)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=30)
+
+
+def _monitor_feeds_the_view(monkeypatch, proc, rclpy, SingleThreadedExecutor, SetBool, make_monitor):
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=DOMAIN_ID)
     v = FoxgloveView(port=0, levels=5)

@@ -232,3 +232,56 @@ def test_monitor_cli_bad_ports_and_windows_exit_2_with_one_line(capsys):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "Traceback" not in err, err
         assert all(w in err for w in words), err
+
+
+# ----------------------------------------------------------------------------- use_sim_time
+@pytest.mark.parametrize("use_sim_time", [False, True])
+def test_monitor_clock_follows_clock_only_with_use_sim_time(use_sim_time):
+    """The monitor's clock (its /diagnostics stamps) is the wall clock by default and /clock with
+    use_sim_time:=true; its periodic work (the STALE diagnostics) runs on whichever, also while /clock
+    stands still."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rosgraph_msgs.msg import Clock
+
+    ctx = rclpy.Context()
+    flag = "true" if use_sim_time else "false"
+    rclpy.init(context=ctx, domain_id=DOMAIN_ID, args=["tsm-monitor", "--ros-args", "-p", f"use_sim_time:={flag}"])
+    mon = make_monitor(context=ctx, node_name=f"tsm_monitor_sim_time_{flag}", sim_node="/tsm_sim_absent")
+    feeder = rclpy.node.Node(f"tsm_test_feeder_{flag}", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    try:
+        assert mon.get_parameter("use_sim_time").value is use_sim_time
+        pub_clock = feeder.create_publisher(Clock, tm.TOPIC_CLOCK, tm.qos_profile(tm.TOPIC_CLOCK))
+        pub_counts = feeder.create_publisher(tm.TOPICS[tm.TOPIC_LEVEL_COUNTS].msg_class(), tm.TOPIC_LEVEL_COUNTS,
+                                             tm.qos_profile(tm.TOPIC_LEVEL_COUNTS))
+        diags = []
+        feeder.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 50)
+        ex.add_node(mon)
+        ex.add_node(feeder)
+
+        def clock_in():   # /clock = 12.5 s until the monitor has it (and its clock, on sim time)
+            pub_clock.publish(convert.clock_msg(12.5))
+            return mon.sim_time == 12.5 and (not use_sim_time or mon.get_clock().now().nanoseconds == 12_500_000_000)
+        spin_until(ex, clock_in, 30.0, "the monitor to hear /clock")
+        table = np.array([[3, 1, 2, 0, 0, 0], [4, 0, 1, 2, 0, 0]], dtype=np.uint32)
+        pub_counts.publish(convert.counts_to_msg(table, stamp_sec=12.5))
+        spin_until(ex, lambda: any(d.status[0].level == DiagnosticStatus.OK for d in diags), 30.0, "the diagnostics")
+        ok = next(d for d in diags if d.status[0].level == DiagnosticStatus.OK)
+        stamp_ns = ok.header.stamp.sec * 1_000_000_000 + ok.header.stamp.nanosec
+        if use_sim_time:
+            assert stamp_ns == 12_500_000_000
+        else:   # the wall clock, seconds since the epoch: not the 12.5 s of /clock
+            assert stamp_ns > 1_000_000_000 * 1_000_000_000 and mon.get_clock().now().nanoseconds > 1e18
+        assert mon.tracker.points[-1].t == 12.5 and mon.tracker.points[-1].c == pytest.approx(
+            level_efficiency(table[:, 0], table[:, 1])[0])
+        # no more counts, /clock stands still: the STALE status comes all the same
+        spin_until(ex, lambda: any(d.status[0].level == DiagnosticStatus.STALE for d in diags),
+                   30.0, "the STALE diagnostics")
+        stale = next(d for d in diags if d.status[0].level == DiagnosticStatus.STALE)
+        stale_ns = stale.header.stamp.sec * 1_000_000_000 + stale.header.stamp.nanosec
+        assert (stale_ns == 12_500_000_000) if use_sim_time else (stale_ns > stamp_ns)
+    finally:
+        ex.shutdown()
+        mon.destroy_node()
+        feeder.destroy_node()
+        ctx.try_shutdown()
