@@ -501,3 +501,34 @@ def _monitor_feeds_the_view(monkeypatch, proc, rclpy, SingleThreadedExecutor, Se
     assert effs[-1]["t"] == pytest.approx(1.5, abs=1e-3)
     # the machine from the sim node's markers
     assert client.got("/tsm/machine")
+
+
+def test_monitor_command_line_serves_the_view():
+    """tsm-monitor --foxglove PORT: it prints the URL, serves the channels there on 127.0.0.1, and stops
+    cleanly on SIGINT."""
+    pytest.importorskip("rclpy")
+    import signal
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_DOMAIN_ID=str(DOMAIN_ID))
+    proc = subprocess.Popen([sys.executable, "-m", "tsm_monitor.cli", "--foxglove", str(port)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith(f"foxglove: open ws://127.0.0.1:{port} in Foxglove"), line
+        assert _listening_addresses(port) == ["127.0.0.1"] or not os.path.exists("/proc/net/tcp")
+        client = Client(f"ws://127.0.0.1:{port}")
+        try:
+            client.wait(lambda: set(TOPICS) <= set(client.channels), 10.0, "the channels")
+        finally:
+            client.close()
+        proc.send_signal(signal.SIGINT)
+        out = proc.communicate(timeout=30)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    assert "Traceback" not in out, out
