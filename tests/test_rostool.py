@@ -304,7 +304,8 @@ def test_topic_echo_any_topic_as_yaml(sim):
     docs = out.split("---\n")
     assert len(docs) == 3 and docs[2] == ""
     for d in docs[:2]:
-        assert d.startswith("header:\n  stamp:\n") and "  name: 'probe: heartbeat'\n  message: ok\n" in d
+        # a byte (the level, WARN = 1) and a string that YAML must quote, as ros2 prints them
+        assert d.startswith("header:\n  stamp:\n") and "- level: \"\\x01\"\n  name: 'probe: heartbeat'\n  message: ok\n" in d
 
     # a type given: the topic need not be on the graph yet
     proc = tool_bg("topic", "echo", "/tsm_test/late", "std_msgs/msg/String", "--once", "--timeout", "30",

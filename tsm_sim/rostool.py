@@ -141,6 +141,8 @@ def main(argv):
 def _scalar(v):
     if isinstance(v, bool):
         return "true" if v else "false"
+    if isinstance(v, (bytes, bytearray)):   # a byte field (DiagnosticStatus.level): "\0", as ros2 prints it
+        v = bytes(v).decode("latin-1")
     if isinstance(v, str):   # quoted where YAML needs it ('a: b', '', 'true', '-1', ...), as ros2 prints
         import yaml
         out = yaml.safe_dump(v, width=float("inf"), allow_unicode=True).rstrip("\n")
