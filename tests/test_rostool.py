@@ -238,10 +238,10 @@ def test_topic_info_counts_the_endpoints(sim):
             probe.node.create_subscription(UInt32MultiArray, tm.TOPIC_LEVEL_COUNTS, lambda m: None,
                                            tm.qos_profile(tm.TOPIC_LEVEL_COUNTS))
     probe.wait(lambda: probe.node.count_subscribers(tm.TOPIC_LEVEL_COUNTS) == 2, 10.0, "the subscriptions")
-    rc, out, err = tool("topic", "info", tm.TOPIC_LEVEL_COUNTS)
+    rc, out, err = tool("topic", "info", tm.TOPIC_LEVEL_COUNTS, "--spin-time", "5")
     assert rc == 0, err
     assert out.splitlines() == ["Type: std_msgs/msg/UInt32MultiArray", "Publisher count: 1", "Subscription count: 2"]
-    rc, out, err = tool("topic", "info", tm.TOPIC_LEVEL_COUNTS, "--verbose")
+    rc, out, err = tool("topic", "info", tm.TOPIC_LEVEL_COUNTS, "--verbose", "--spin-time", "5")
     assert rc == 0, err
     pub = out.split("Publisher count: 1\n\n")[1].split("Subscription count:")[0]
     assert "Node name: tsm_sim\nNode namespace: /\nTopic type: std_msgs/msg/UInt32MultiArray\n" in pub
@@ -337,10 +337,16 @@ def test_topic_echo_of_the_twin_topics(sim):
     assert "  - label: level (1 first)\n" in out
 
 
+def _call_lines(out):
+    """service call's output; ros2's 'waiting for service...' line first when discovery was slow."""
+    lines = out.splitlines()
+    return lines[1:] if lines[:1] == ["waiting for service to become available..."] else lines
+
+
 def test_service_call_in_ros2_syntax_and_the_short_form(sim):
     rc, out, err = tool("service", "call", tm.SERVICE_PAUSE, "std_srvs/srv/SetBool", "{data: true}")
-    assert rc == 0, err
-    lines = out.splitlines()
+    assert rc == 0, (out, err)
+    lines = _call_lines(out)
     assert lines[:3] == ["requester: making request: std_srvs.srv.SetBool_Request(data=True)", "", "response:"]
     assert re.fullmatch(r"std_srvs\.srv\.SetBool_Response\(success=True, message='paused at t = [0-9.]+ s'\)",
                         lines[3]), lines[3]
@@ -357,7 +363,7 @@ def test_service_call_in_ros2_syntax_and_the_short_form(sim):
 
 @pytest.mark.parametrize("args, words", [
     (("topic", "echo", "/a b"), ["'/a b' is not a valid topic name"]),
-    (("topic", "info", "/tsm/nope"), ["/tsm/nope is not a topic on the graph (waited 5 s)", "/tsm/particles"]),
+    (("topic", "info", "/tsm/nope"), ["/tsm/nope is not a topic on the graph (waited 4 s)", "/tsm/particles"]),
     (("topic", "hz", "/tsm/nope", "--spin-time", "0.5"), ["/tsm/nope is not a topic on the graph"]),
     (("topic", "echo", "/tsm/particles", "foo_msgs/msg/Bar"), ["unknown msg type 'foo_msgs/msg/Bar'"]),
     (("topic", "echo", "/tsm/particles", "Bar"), ["'Bar' is not a msg type", "pkg/msg/Type"]),

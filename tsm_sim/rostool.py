@@ -78,6 +78,8 @@ def add_parsers(sub, parser_class):
     ti = tv.add_parser("info", help="a topic's type and its publisher and subscription counts")
     ti.add_argument("topic")
     ti.add_argument("-v", "--verbose", action="store_true", help="each endpoint: node, QoS profile")
+    ti.add_argument("--spin-time", type=_spin_time, default=SPIN_TIME_S, metavar="S",
+                    help=f"how long to gather the graph [s] (default {SPIN_TIME_S:g})")
     th = tv.add_parser("hz", help="the rate at which a topic is published")
     th.add_argument("topic")
     th.add_argument("-w", "--window", type=count, default=HZ_WINDOW, metavar="N",
@@ -91,7 +93,7 @@ def add_parsers(sub, parser_class):
     e.add_argument("--no-arr", action="store_true", help="do not print array fields")
     e.add_argument("--timeout", type=positive, default=WAIT_S, metavar="S",
                    help=f"with --once or --times: give up after S s without a message (default {WAIT_S:g})")
-    for q in (ti, th, e):
+    for q in (th, e):
         q.add_argument("--spin-time", type=_spin_time, default=WAIT_S, metavar="S",
                        help=f"how long to wait for the topic to appear on the graph [s] (default {WAIT_S:g})")
     tl.add_argument("--spin-time", type=_spin_time, default=SPIN_TIME_S, metavar="S",
@@ -445,8 +447,11 @@ def _topic_list(node, args):
 
 def _topic_info(node, args):
     name = _topic_name(node, args.topic)
+    t0 = time.monotonic()
     type_name = _type_on_graph(node, name, args.spin_time)
-    pubs, subs = _endpoints(node, name, args.spin_time)
+    # the counts once the whole graph is gathered: the other participants may come later than the first
+    _spin_for(node, args.spin_time - (time.monotonic() - t0))
+    pubs, subs = _endpoints(node, name, QUIET_S * 4)
     if not args.verbose:
         print(f"Type: {type_name}")
         print(f"Publisher count: {len(pubs)}")
@@ -462,14 +467,12 @@ def _topic_info(node, args):
     return EXIT_OK
 
 
-SETTLE_S = 1.0   # discovery goes on after a topic appears: endpoints are counted once it is this old [s]
-QUIET_S = 0.5    # ... and nothing changed for this long [s]
+QUIET_S = 0.5    # endpoints are counted once nothing changed for this long [s]
 
 
 def _endpoints(node, name, seconds):
-    """The publishers' and subscriptions' endpoint infos of a topic once the graph has settled: at least
-    SETTLE_S after the start, QUIET_S without a change, every endpoint's node named (discovery names an
-    endpoint before its node); at most ``seconds``."""
+    """The publishers' and subscriptions' endpoint infos of a topic once they stay the same for QUIET_S
+    with every endpoint's node named (discovery names an endpoint before its node); at most ``seconds``."""
     import rclpy
     t0 = time.monotonic()
     last, t_change = None, t0
@@ -481,7 +484,7 @@ def _endpoints(node, name, seconds):
         if seen != last:
             last, t_change = seen, now
         named = not any(n.startswith("_NODE_NAME_UNKNOWN") for n in seen[2])
-        if now - t0 >= seconds or (named and now - t0 >= SETTLE_S and now - t_change >= QUIET_S):
+        if now - t0 >= seconds or (named and now - t_change >= QUIET_S):
             return pubs, subs
         rclpy.spin_once(node, timeout_sec=0.05)
 
@@ -638,7 +641,7 @@ def _service_call(node, args):
     name = _topic_name(node, args.service, is_service=True)
     cls, req = _service_request(node, name, args)
     cli = node.create_client(cls, name)
-    if not cli.wait_for_service(timeout_sec=0.1):
+    if not cli.wait_for_service(timeout_sec=0.5):
         print("waiting for service to become available...", flush=True)
         if not cli.wait_for_service(timeout_sec=WAIT_S):
             print(f"service {name} not available within {WAIT_S:g} s", file=sys.stderr)
