@@ -501,6 +501,7 @@ class TsmSimNode(Node):
         if self.duration is not None and sim.t >= self.duration - 0.5 * sim.dt and not self.finished:
             self._publish_all(force=True)
             self.finished = True
+            self._publish_diagnostics()   # the final status, however short the run
             self.get_logger().info(f"finished: {self.duration:g} s simulated")
 
     def _step_until(self, w_start):
