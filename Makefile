@@ -2,13 +2,14 @@
 #   make run    creates .venv if missing, installs, runs the main job: the twin (sim node + monitor) on the
 #               paper's continuous scene, writing run/run.mcap, run/run.rrd, run/summary.json
 #   make test   creates .venv if missing, installs, runs the tests
+#   make lint   the same set-up, then ruff: lint (ruff check) and formatting (ruff format --check)
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 SCENE ?= config/paper_continuous.yaml
 
-.PHONY: run run-headless test install clean bench
+.PHONY: run run-headless test lint install clean bench
 
 $(STAMP): pyproject.toml tools/build_interfaces.py $(wildcard interfaces/*/* interfaces/*/*/*)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,6 +32,10 @@ run-headless: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
 
 clean:
 	rm -rf $(VENV) build *.egg-info run_summary.json run_efficiency.png run
