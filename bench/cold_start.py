@@ -12,6 +12,7 @@ Each measurement is a fresh Python process (as a new clone's first ``tsm-sim`` o
 Times are wall-clock from the process start (interpreter and imports included). The targets: a cold
 compile in at most 30 s, a warm node ready in at most 1 s. Writes bench/results/cold_start.json and .png.
 """
+
 import argparse
 import json
 import os
@@ -23,13 +24,19 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-ENGINE = ("import time; t0 = time.perf_counter(); from tsm_sim.simulator import warm_up; warm_up(); "
-          "print(time.perf_counter() - t0)")
-TEAM = ("import time; t0 = time.perf_counter(); from tsm_sim.scene import Scene; "
-        "from tsm_sim.simulator import Simulator; s = Simulator(Scene.defaults().with_changes("
-        "{'feed.mode': 'batch'})); s.engine.threads = 2; s.step_chunk(2); print(time.perf_counter() - t0)")
-SCENE = ("import time; t0 = time.perf_counter(); from tsm_sim.scene import Scene; "
-         "from tsm_sim.simulator import warm_up; warm_up(Scene.defaults()); print(time.perf_counter() - t0)")
+ENGINE = (
+    "import time; t0 = time.perf_counter(); from tsm_sim.simulator import warm_up; warm_up(); "
+    "print(time.perf_counter() - t0)"
+)
+TEAM = (
+    "import time; t0 = time.perf_counter(); from tsm_sim.scene import Scene; "
+    "from tsm_sim.simulator import Simulator; s = Simulator(Scene.defaults().with_changes("
+    "{'feed.mode': 'batch'})); s.engine.threads = 2; s.step_chunk(2); print(time.perf_counter() - t0)"
+)
+SCENE = (
+    "import time; t0 = time.perf_counter(); from tsm_sim.scene import Scene; "
+    "from tsm_sim.simulator import warm_up; warm_up(Scene.defaults()); print(time.perf_counter() - t0)"
+)
 
 
 def timed(code, cache):
@@ -37,8 +44,11 @@ def timed(code, cache):
     time the code itself reports (imports and kernels, the interpreter's start excluded)."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True,
-                         cwd=str(ROOT)).stdout.strip().splitlines()[-1]
+    out = (
+        subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True, cwd=str(ROOT))
+        .stdout.strip()
+        .splitlines()[-1]
+    )
     return time.perf_counter() - t0, float(out)
 
 
@@ -56,16 +66,22 @@ def main(argv=None):
         scene = [timed(SCENE, cache) for _ in range(a.repeats)]
     rows["warm_engine"] = tuple(statistics.median(v) for v in zip(*warm))
     rows["warm_scene"] = tuple(statistics.median(v) for v in zip(*scene))
-    out = dict(benchmark="cold_start", load=os.getloadavg()[0], cpus=os.cpu_count(),
-               rows={k: dict(process_s=v[0], code_s=v[1]) for k, v in rows.items()},
-               targets=dict(cold_compile_s=30.0, warm_node_ready_s=1.0))
+    out = dict(
+        benchmark="cold_start",
+        load=os.getloadavg()[0],
+        cpus=os.cpu_count(),
+        rows={k: dict(process_s=v[0], code_s=v[1]) for k, v in rows.items()},
+        targets=dict(cold_compile_s=30.0, warm_node_ready_s=1.0),
+    )
     for k, v in rows.items():
         print(f"{k:12s} {v[0]:7.2f} s from the process start ({v[1]:.2f} s in imports and kernels)")
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(out, indent=1))
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(6.5, 3.6), constrained_layout=True)
     names = list(rows)
     ax.barh(names, [rows[k][0] for k in names], color=["C3", "C3", "C0", "C0"])

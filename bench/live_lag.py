@@ -9,6 +9,7 @@ lag is (wall - wall at the first message) - (simulated - simulated at the first 
 twin keeps up, growing when it falls behind. Reported: the lag's largest value and its last, and the
 simulated over wall time of the whole run. Writes bench/results/live_lag.json and .png.
 """
+
 import argparse
 import json
 import os
@@ -36,15 +37,21 @@ def main(argv=None):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
 
-    cmd = [sys.executable, "-m", "tsm_sim.cli", "node"] + ([a.scene] if a.scene else []) + \
-        ["--ros-args", "-p", "solver.real_time_factor:=1.0"]
+    cmd = (
+        [sys.executable, "-m", "tsm_sim.cli", "node"]
+        + ([a.scene] if a.scene else [])
+        + ["--ros-args", "-p", "solver.real_time_factor:=1.0"]
+    )
     proc = subprocess.Popen(cmd, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     rclpy.init()
     node = Node("tsm_live_lag")
     rows = []
-    node.create_subscription(Clock, "/clock",
-                             lambda m: rows.append((time.monotonic(), m.clock.sec + 1e-9 * m.clock.nanosec)),
-                             QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+    node.create_subscription(
+        Clock,
+        "/clock",
+        lambda m: rows.append((time.monotonic(), m.clock.sec + 1e-9 * m.clock.nanosec)),
+        QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT),
+    )
     t_start = time.monotonic()
     try:
         while proc.poll() is None and (not rows or rows[-1][0] - rows[0][0] < a.duration):
@@ -63,21 +70,39 @@ def main(argv=None):
     wall = [w - w0 for w, _ in rows]
     sim = [s - s0 for _, s in rows]
     lag = [w - s for w, s in zip(wall, sim)]
-    res = dict(benchmark="live_lag", scene=a.scene or "default", duration_wall_s=wall[-1], messages=len(rows),
-               sim_time_s=sim[-1], real_time_factor=sim[-1] / wall[-1], lag_max_s=max(lag), lag_last_s=lag[-1],
-               lag_min_s=min(lag), load=os.getloadavg()[0], wall=wall[::10], lag=lag[::10])
-    print(f"{len(rows)} /clock messages over {wall[-1]:.1f} s of wall time: {sim[-1]:.2f} s simulated "
-          f"(factor {res['real_time_factor']:.3f}); lag behind wall time: largest {res['lag_max_s']:.3f} s, "
-          f"last {res['lag_last_s']:.3f} s")
+    res = dict(
+        benchmark="live_lag",
+        scene=a.scene or "default",
+        duration_wall_s=wall[-1],
+        messages=len(rows),
+        sim_time_s=sim[-1],
+        real_time_factor=sim[-1] / wall[-1],
+        lag_max_s=max(lag),
+        lag_last_s=lag[-1],
+        lag_min_s=min(lag),
+        load=os.getloadavg()[0],
+        wall=wall[::10],
+        lag=lag[::10],
+    )
+    print(
+        f"{len(rows)} /clock messages over {wall[-1]:.1f} s of wall time: {sim[-1]:.2f} s simulated "
+        f"(factor {res['real_time_factor']:.3f}); lag behind wall time: largest {res['lag_max_s']:.3f} s, "
+        f"last {res['lag_last_s']:.3f} s"
+    )
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(res, indent=1))
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(6.5, 3.8), constrained_layout=True)
     ax.plot(wall, lag, "-", lw=1)
-    ax.set(xlabel="wall time since the first /clock [s]", ylabel="lag of /clock behind wall time [s]",
-           title=f"live node at real_time_factor 1.0 (simulated / wall = {res['real_time_factor']:.3f})")
+    ax.set(
+        xlabel="wall time since the first /clock [s]",
+        ylabel="lag of /clock behind wall time [s]",
+        title=f"live node at real_time_factor 1.0 (simulated / wall = {res['real_time_factor']:.3f})",
+    )
     ax.grid(alpha=0.3)
     png = a.png or str(Path(a.json).with_suffix(".png"))
     fig.savefig(png, dpi=110)

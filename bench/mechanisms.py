@@ -22,6 +22,7 @@ The run is stepped in chunks of ``--sample-steps`` steps, so its trajectory diff
 from an uninterrupted run of the same seed (the neighbour list restarts per kernel call), an equally
 valid sample. Writes bench/results/mechanisms.json and PNGs (docs/paper/mechanisms_*.png by default).
 """
+
 import argparse
 import json
 import time
@@ -36,10 +37,10 @@ from tsm_sim.simulator import Simulator, warm_up
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
 PLOTS = ROOT / "docs" / "paper"
-BLOCK_EVERY_S = 0.1     # interval of the blocked-mesh shares [s]
-TRACKS = 4              # particles tracked per run
-TRACK_FROM_S = 2.0      # tracked: the first particles of distinct size classes fed after this time [s]
-TRACK_EVERY_S = 0.01    # track sampling [s]
+BLOCK_EVERY_S = 0.1  # interval of the blocked-mesh shares [s]
+TRACKS = 4  # particles tracked per run
+TRACK_FROM_S = 2.0  # tracked: the first particles of distinct size classes fed after this time [s]
+TRACK_EVERY_S = 0.01  # track sampling [s]
 
 
 def open_holes(geo, kk):
@@ -60,13 +61,13 @@ class Probe:
         self.geo = sim.geo
         self.levels = g.levels
         self.holes = [0] + [open_holes(self.geo, kk) for kk in range(1, g.levels)]
-        self.level = np.full(n_max, -1, dtype=np.int64)     # level index by pid, -1 not yet fed / gone
+        self.level = np.full(n_max, -1, dtype=np.int64)  # level index by pid, -1 not yet fed / gone
         self.on_deck = np.zeros(n_max, dtype=bool)
-        self.trials = np.zeros(n_max, dtype=np.int64)       # trials in the current level
+        self.trials = np.zeros(n_max, dtype=np.int64)  # trials in the current level
         self.t_enter = np.zeros(n_max)
-        self.stays = []            # (level 1-based, undersized, passed, trials, residence [s])
-        self.blocked = []          # (t, [oversized share per level], [occupied share per level])
-        self.tracks = {}           # pid -> list of (t, x', y', level)
+        self.stays = []  # (level 1-based, undersized, passed, trials, residence [s])
+        self.blocked = []  # (t, [oversized share per level], [occupied share per level])
+        self.tracks = {}  # pid -> list of (t, x', y', level)
         self._next_block = 0.0
         self._next_track = 0.0
         self._track_classes = set()
@@ -112,7 +113,7 @@ class Probe:
         cls = int(self.sim.pid_cls[p])
         undersized = cls < kk + 1
         self.stays.append((kk + 1, bool(undersized), bool(passed), int(self.trials[p]), float(t - self.t_enter[p])))
-        self.level[p] = -1      # a particle that passed re-enters at its new level in the same sample
+        self.level[p] = -1  # a particle that passed re-enters at its new level in the same sample
         self.on_deck[p] = False
 
     def _block(self, t, lev, ql, rad, touching):
@@ -157,23 +158,29 @@ def summarise(probe, levels):
             sel = [(tr, rt) for lv, under, ps, tr, rt in st if lv == k and under and ps == passed]
             tr = np.array([a for a, _ in sel], dtype=float)
             rt = np.array([b for _, b in sel], dtype=float)
-            row[how] = dict(n=len(sel), trials_mean=float(tr.mean()) if len(sel) else None,
-                            trials_median=float(np.median(tr)) if len(sel) else None,
-                            residence_mean=float(rt.mean()) if len(sel) else None)
+            row[how] = dict(
+                n=len(sel),
+                trials_mean=float(tr.mean()) if len(sel) else None,
+                trials_median=float(np.median(tr)) if len(sel) else None,
+                residence_mean=float(rt.mean()) if len(sel) else None,
+            )
         out.append(row)
     t = np.array([b[0] for b in probe.blocked])
     late = t >= t.max() - 5.0 if len(t) else np.zeros(0, bool)
     over = np.array([b[1] for b in probe.blocked])
     occ = np.array([b[2] for b in probe.blocked])
-    return dict(levels=out,
-                blocked_late=[float(v) for v in over[late].mean(axis=0)] if late.any() else [],
-                occupied_late=[float(v) for v in occ[late].mean(axis=0)] if late.any() else [])
+    return dict(
+        levels=out,
+        blocked_late=[float(v) for v in over[late].mean(axis=0)] if late.any() else [],
+        occupied_late=[float(v) for v in occ[late].mean(axis=0)] if late.any() else [],
+    )
 
 
 def run_one(motion, rpm, duration, seed, sample_steps):
     """One run with the probe; returns its JSON-able record."""
-    scene = Scene.defaults().with_changes({"machine.motion": motion, "machine.speed_rpm": float(rpm),
-                                           "solver.seed": int(seed)})
+    scene = Scene.defaults().with_changes(
+        {"machine.motion": motion, "machine.speed_rpm": float(rpm), "solver.seed": int(seed)}
+    )
     sim = Simulator(scene)
     probe = Probe(sim, len(sim.package) + 16)
     t0 = time.perf_counter()
@@ -183,15 +190,26 @@ def run_one(motion, rpm, duration, seed, sample_steps):
         probe.sample()
     sim.report()
     summ = sim.summary()
-    return dict(motion=motion, speed_rpm=rpm, seed=seed, duration=duration, sample_steps=sample_steps,
-                wall_time=time.perf_counter() - t0, efficiency_outlets=summ["efficiency_outlets"],
-                efficiency_levels=summ["efficiency_levels"], holes=probe.holes[1:],
-                blocked=[dict(t=t, oversized=o, occupied=c) for t, o, c in probe.blocked],
-                stays=probe.stays, tracks={str(p): v for p, v in probe.tracks.items()},
-                summary=summarise(probe, sim.geometry.levels), max_overlap=summ["max_overlap_ratio"])
+    return dict(
+        motion=motion,
+        speed_rpm=rpm,
+        seed=seed,
+        duration=duration,
+        sample_steps=sample_steps,
+        wall_time=time.perf_counter() - t0,
+        efficiency_outlets=summ["efficiency_outlets"],
+        efficiency_levels=summ["efficiency_levels"],
+        holes=probe.holes[1:],
+        blocked=[dict(t=t, oversized=o, occupied=c) for t, o, c in probe.blocked],
+        stays=probe.stays,
+        tracks={str(p): v for p, v in probe.tracks.items()},
+        summary=summarise(probe, sim.geometry.levels),
+        max_overlap=summ["max_overlap_ratio"],
+    )
 
 
 # ----------------------------------------------------------------------------- plots
+
 
 def _style(motion):
     return "-" if motion == "tumbling" else "--"
@@ -199,18 +217,29 @@ def _style(motion):
 
 def plot_blocking(runs, path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     speeds = sorted({r["speed_rpm"] for r in runs})
     fig, axes = plt.subplots(1, len(speeds), figsize=(5 * len(speeds), 4), constrained_layout=True, squeeze=False)
     for ax, rpm in zip(axes[0], speeds):
         for r in (r for r in runs if r["speed_rpm"] == rpm):
             t = [b["t"] for b in r["blocked"]]
             for k in range(len(r["holes"])):
-                ax.plot(t, [100 * b["oversized"][k] for b in r["blocked"]], _style(r["motion"]), color=f"C{k}",
-                        lw=1, label=f"level {k + 2}, {r['motion']}")
-        ax.set(title=f"{rpm:g} rpm: holes covered by particles that cannot pass", xlabel="time [s]",
-               ylabel="share of the deck's open holes [%]")
+                ax.plot(
+                    t,
+                    [100 * b["oversized"][k] for b in r["blocked"]],
+                    _style(r["motion"]),
+                    color=f"C{k}",
+                    lw=1,
+                    label=f"level {k + 2}, {r['motion']}",
+                )
+        ax.set(
+            title=f"{rpm:g} rpm: holes covered by particles that cannot pass",
+            xlabel="time [s]",
+            ylabel="share of the deck's open holes [%]",
+        )
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, ncol=2)
     fig.savefig(path, dpi=110)
@@ -219,8 +248,10 @@ def plot_blocking(runs, path):
 
 def plot_trials(runs, path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
     labels = [f"{r['speed_rpm']:g} rpm\n{r['motion']}" for r in runs]
     x = np.arange(len(runs))
@@ -244,8 +275,10 @@ def plot_trials(runs, path):
 
 def plot_tracks(runs, path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, len(runs), figsize=(4 * len(runs), 4.2), constrained_layout=True, squeeze=False)
     for ax, r in zip(axes[0], runs):
         ax.add_patch(plt.Circle((0, 0), 0.8, fill=False, color="0.5"))
@@ -254,8 +287,14 @@ def plot_tracks(runs, path):
                 a = np.array(path_)
                 ax.plot(a[:, 1], a[:, 2], lw=0.7, color=f"C{k}")
                 ax.plot(a[0, 1], a[0, 2], "o", color=f"C{k}", ms=3)
-        ax.set(aspect="equal", xlim=(-0.85, 0.85), ylim=(-0.85, 0.85), title=f"{r['speed_rpm']:g} rpm, {r['motion']}",
-               xlabel="x' [m]", ylabel="y' [m]")
+        ax.set(
+            aspect="equal",
+            xlim=(-0.85, 0.85),
+            ylim=(-0.85, 0.85),
+            title=f"{r['speed_rpm']:g} rpm, {r['motion']}",
+            xlabel="x' [m]",
+            ylabel="y' [m]",
+        )
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -277,11 +316,14 @@ def main(argv=None):
             r = run_one(motion, rpm, a.duration, a.seed, a.sample_steps)
             runs.append(r)
             s = r["summary"]
-            print(f"{motion:9} {rpm:6g} rpm: c = {r['efficiency_outlets']:.1f} % (outlets), "
-                  f"{r['efficiency_levels']:.1f} % (levels); blocked (last 5 s) "
-                  f"{[round(100 * v, 1) for v in s['blocked_late']]} %; trials before passing "
-                  f"{[lv['passed']['trials_mean'] and round(lv['passed']['trials_mean'], 1) for lv in s['levels']]}; "
-                  f"{r['wall_time']:.0f} s", flush=True)
+            print(
+                f"{motion:9} {rpm:6g} rpm: c = {r['efficiency_outlets']:.1f} % (outlets), "
+                f"{r['efficiency_levels']:.1f} % (levels); blocked (last 5 s) "
+                f"{[round(100 * v, 1) for v in s['blocked_late']]} %; trials before passing "
+                f"{[lv['passed']['trials_mean'] and round(lv['passed']['trials_mean'], 1) for lv in s['levels']]}; "
+                f"{r['wall_time']:.0f} s",
+                flush=True,
+            )
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(dict(benchmark="mechanisms", runs=runs)))
     Path(a.plots).mkdir(parents=True, exist_ok=True)

@@ -16,6 +16,7 @@ tables to ``OUT/tables.md`` and into ``--doc`` between its table markers, and th
 The paper's values are the ones its text states (Alkhaldi & Eberhard 2007, section 5; docs/model.md section
 9); its figures' curves are not digitised, so points without a stated value show "-".
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,21 +33,34 @@ READINGS = (("outlets", "c_outlets"), ("levels", "c_levels"))
 
 # (preset, swept key, {value: paper's c [%]}, paper's statement)
 PAPER = {
-    "paper-fig11": ("machine.speed_rpm", {1.0: 40.0, 50.0: 78.0, 150.0: 72.0, 250.0: 58.0},
-                    "c = 40 % at 1 rpm (mesh blocks), about 78 % at 50 rpm (the best), 72 % at 150, 58 % at 250 "
-                    "rpm; steady state in 10-20 s"),
-    "paper-fig12": ("feed.nozzle_radius_mm", {},
-                    "very low feed rates (30 mm) give low c, larger nozzles raise it; batch sieving beats "
-                    "continuous while the mesh does not block (Fig. 14b's axis spans 58-76 %)"),
-    "paper-fig13": ("machine.alpha_deg", {1.0: 78.2},
-                    "at beta = 0.65 deg, alpha = 1 deg is the optimum with c = 78.2 % (Fig. 15d's axis "
-                    "spans 73-79 %)"),
-    "paper-fig14": ("machine.beta_deg", {0.65: 76.0},
-                    "at alpha = 0, c rises with beta to 76 % at beta = 0.65 deg (Fig. 15b's axis spans "
-                    "71-77 %)"),
-    "paper-fig16": ("machine.eccentricity_m", {0.0: 57.5, 0.04: 80.0, 0.3: 57.5},
-                    "0 and 300 mm are bad (about 55-60 %), about 40 mm gives about 80 %; at 300 mm about 200 "
-                    "particles are sorted at the lowest level against about 500 at small eccentricities"),
+    "paper-fig11": (
+        "machine.speed_rpm",
+        {1.0: 40.0, 50.0: 78.0, 150.0: 72.0, 250.0: 58.0},
+        "c = 40 % at 1 rpm (mesh blocks), about 78 % at 50 rpm (the best), 72 % at 150, 58 % at 250 "
+        "rpm; steady state in 10-20 s",
+    ),
+    "paper-fig12": (
+        "feed.nozzle_radius_mm",
+        {},
+        "very low feed rates (30 mm) give low c, larger nozzles raise it; batch sieving beats "
+        "continuous while the mesh does not block (Fig. 14b's axis spans 58-76 %)",
+    ),
+    "paper-fig13": (
+        "machine.alpha_deg",
+        {1.0: 78.2},
+        "at beta = 0.65 deg, alpha = 1 deg is the optimum with c = 78.2 % (Fig. 15d's axis spans 73-79 %)",
+    ),
+    "paper-fig14": (
+        "machine.beta_deg",
+        {0.65: 76.0},
+        "at alpha = 0, c rises with beta to 76 % at beta = 0.65 deg (Fig. 15b's axis spans 71-77 %)",
+    ),
+    "paper-fig16": (
+        "machine.eccentricity_m",
+        {0.0: 57.5, 0.04: 80.0, 0.3: 57.5},
+        "0 and 300 mm are bad (about 55-60 %), about 40 mm gives about 80 %; at 300 mm about 200 "
+        "particles are sorted at the lowest level against about 500 at small eccentricities",
+    ),
 }
 # where the paper places an optimum: (preset, range of the swept value)
 OPTIMA = {"paper-fig11": (30.0, 70.0), "paper-fig16": (0.025, 0.05)}
@@ -83,37 +97,67 @@ def table(preset, by_variant, img):
     """Markdown lines and the JSON rows of one preset, every variant and reading side by side."""
     key, paper, statement = PAPER[preset]
     names = [v for v in by_variant if preset in by_variant[v]]
-    head = ["case", "paper c [%]"] + [f"{v}, {r} [%]" for v in names for r, _ in READINGS] + \
-        [f"{v}, sorted at level 1 (outlets / levels)" for v in names]
+    head = (
+        ["case", "paper c [%]"]
+        + [f"{v}, {r} [%]" for v in names for r, _ in READINGS]
+        + [f"{v}, sorted at level 1 (outlets / levels)" for v in names]
+    )
     first = by_variant[names[0]][preset]
-    lines = [f"### {preset}: {first['study'].get('title', '').split(': ', 1)[-1]}", "", f"Paper: {statement}.", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines = [
+        f"### {preset}: {first['study'].get('title', '').split(': ', 1)[-1]}",
+        "",
+        f"Paper: {statement}.",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     rows = []
     for case in first["grid"]:
         ck = _case_key(case["params"], key)
         v = case["params"].get(key)
         pc = paper.get(float(v)) if _num(v) else None
-        cells, row = [case["label"], "-" if pc is None else f"{pc:g}"], dict(label=case["label"],
-                                                                              params=case["params"], paper_c=pc)
-        found = {n: next((r for r in by_variant[n][preset]["grid"] if _case_key(r["params"], key) == ck), None)
-                 for n in names}
+        cells, row = (
+            [case["label"], "-" if pc is None else f"{pc:g}"],
+            dict(label=case["label"], params=case["params"], paper_c=pc),
+        )
+        found = {
+            n: next((r for r in by_variant[n][preset]["grid"] if _case_key(r["params"], key) == ck), None)
+            for n in names
+        }
         for n in names:
             r = found[n]
             for reading, field in READINGS:
-                cells.append(_fmt(r and r.get(field)) + (f" ({r['faults']} faulted)" if r and r["faults"] and
-                                                         reading == "outlets" else ""))
-            row[n] = None if r is None else dict(n=r["n"], faults=r["faults"], c=r["c"], c_outlets=r.get("c_outlets"),
-                                                  c_levels=r.get("c_levels"),
-                                                  c_i=r["c_i"], sorted_level1=r["sorted_level1"],
-                                                  sorted_level1_levels=r.get("sorted_level1_levels"))
+                cells.append(
+                    _fmt(r and r.get(field))
+                    + (f" ({r['faults']} faulted)" if r and r["faults"] and reading == "outlets" else "")
+                )
+            row[n] = (
+                None
+                if r is None
+                else dict(
+                    n=r["n"],
+                    faults=r["faults"],
+                    c=r["c"],
+                    c_outlets=r.get("c_outlets"),
+                    c_levels=r.get("c_levels"),
+                    c_i=r["c_i"],
+                    sorted_level1=r["sorted_level1"],
+                    sorted_level1_levels=r.get("sorted_level1_levels"),
+                )
+            )
         for n in names:
             r = found[n]
             cells.append("-" if r is None else f"{_fmt(r['sorted_level1'])} / {_fmt(r.get('sorted_level1_levels'))}")
         lines.append("| " + " | ".join(cells) + " |")
         rows.append(row)
     seeds = sorted({p["seed"] for p in first["points"]})
-    lines += ["", f"{len(seeds)} seeds per point, {first['study'].get('duration')} s simulated each.", "",
-              f"![{preset}: the variants beside the paper]({img})", ""]
+    lines += [
+        "",
+        f"{len(seeds)} seeds per point, {first['study'].get('duration')} s simulated each.",
+        "",
+        f"![{preset}: the variants beside the paper]({img})",
+        "",
+    ]
     return lines, rows
 
 
@@ -131,9 +175,16 @@ def score(data):
                     s = out.setdefault(name, {}).setdefault(reading, dict(points=[], optima={}))
                     c = rec.get(field)
                     if row["paper_c"] is not None and c and c.get("mean") is not None:
-                        s["points"].append(dict(preset=preset, case=row["label"], paper=row["paper_c"],
-                                                model=c["mean"], ci95=c.get("ci95"),
-                                                residual=c["mean"] - row["paper_c"]))
+                        s["points"].append(
+                            dict(
+                                preset=preset,
+                                case=row["label"],
+                                paper=row["paper_c"],
+                                model=c["mean"],
+                                ci95=c.get("ci95"),
+                                residual=c["mean"] - row["paper_c"],
+                            )
+                        )
     for name, per in out.items():
         for reading, field in READINGS:
             s = per.setdefault(reading, dict(points=[], optima={}))
@@ -143,8 +194,11 @@ def score(data):
                 if preset not in data:
                     continue
                 key = PAPER[preset][0]
-                pts = [(row["params"].get(key), row[name].get(field, {}).get("mean")) for row in data[preset]["rows"]
-                       if row.get(name) and _num(row["params"].get(key))]
+                pts = [
+                    (row["params"].get(key), row[name].get(field, {}).get("mean"))
+                    for row in data[preset]["rows"]
+                    if row.get(name) and _num(row["params"].get(key))
+                ]
                 pts = [(x, c) for x, c in pts if c is not None]
                 if pts:
                     x, c = max(pts, key=lambda p: p[1])
@@ -156,8 +210,10 @@ def plot_vs_paper(preset, by_variant, path):
     """c against the swept value for every variant and reading, beside the paper's stated values; cases
     without a numeric swept value (the batch case) as horizontal bands."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     key, paper, _ = PAPER[preset]
     fig, ax = plt.subplots(figsize=(8, 4.8))
     for k, (name, per) in enumerate(by_variant.items()):
@@ -176,10 +232,23 @@ def plot_vs_paper(preset, by_variant, path):
                     ys.append(c["mean"])
                     es.append(c["ci95"] or 0.0)
                 else:
-                    ax.axhline(c["mean"], color=f"C{k}", ls=":" if reading == "levels" else "-.", lw=1,
-                               label=f"{name}, {reading}: {r['label']}")
-            ax.errorbar(xs, ys, yerr=es, fmt="o-" if reading == "outlets" else "s--", color=f"C{k}", capsize=3,
-                        ms=4, label=f"{name}, {reading} reading")
+                    ax.axhline(
+                        c["mean"],
+                        color=f"C{k}",
+                        ls=":" if reading == "levels" else "-.",
+                        lw=1,
+                        label=f"{name}, {reading}: {r['label']}",
+                    )
+            ax.errorbar(
+                xs,
+                ys,
+                yerr=es,
+                fmt="o-" if reading == "outlets" else "s--",
+                color=f"C{k}",
+                capsize=3,
+                ms=4,
+                label=f"{name}, {reading} reading",
+            )
     if paper:
         px = sorted(paper)
         ax.plot(px, [paper[x] for x in px], "*", ms=14, color="k", label="paper (values its text states)")
@@ -192,8 +261,11 @@ def plot_vs_paper(preset, by_variant, path):
 
 
 def summary_lines(scores):
-    lines = ["| variant | reading | RMS against the stated values [points] | speed optimum (paper: 30-70 rpm) | "
-             "eccentricity optimum (paper: 25-50 mm) |", "|---|---|---|---|---|"]
+    lines = [
+        "| variant | reading | RMS against the stated values [points] | speed optimum (paper: 30-70 rpm) | "
+        "eccentricity optimum (paper: 25-50 mm) |",
+        "|---|---|---|---|---|",
+    ]
     for name, per in scores.items():
         for reading, _ in READINGS:
             s = per[reading]
@@ -201,21 +273,30 @@ def summary_lines(scores):
 
             def o(p, scale=1.0, unit=""):
                 return "-" if p not in opt else f"{opt[p]['at'] * scale:g}{unit} ({opt[p]['c']:.1f} %)"
+
             rms = "-" if s["rms"] is None else f"{s['rms']:.1f} ({len(s['points'])} values)"
-            lines.append(f"| {name} | {reading} | {rms} | {o('paper-fig11', 1.0, ' rpm')} | "
-                         f"{o('paper-fig16', 1000.0, ' mm')} |")
+            lines.append(
+                f"| {name} | {reading} | {rms} | {o('paper-fig11', 1.0, ' rpm')} | {o('paper-fig16', 1000.0, ' mm')} |"
+            )
     return lines
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.paper_comparison", description=__doc__.splitlines()[0])
     p.add_argument("--studies", default=str(ROOT / "studies"), help="folder with <variant>/<preset>/results.json")
-    p.add_argument("--variant", action="append", metavar="NAME[=SUBDIR]",
-                   help="a variant and its sub-folder (default: tumbling, spinning, calibrated)")
+    p.add_argument(
+        "--variant",
+        action="append",
+        metavar="NAME[=SUBDIR]",
+        help="a variant and its sub-folder (default: tumbling, spinning, calibrated)",
+    )
     p.add_argument("--out", default=str(ROOT / "docs" / "paper"), help="folder for tables.md and the plots")
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "paper_comparison.json"))
-    p.add_argument("--doc", default=str(ROOT / "docs" / "paper_comparison.md"),
-                   help="report whose block between the table markers is replaced (image links relative to it)")
+    p.add_argument(
+        "--doc",
+        default=str(ROOT / "docs" / "paper_comparison.md"),
+        help="report whose block between the table markers is replaced (image links relative to it)",
+    )
     a = p.parse_args(argv)
     variants = [tuple((v.split("=", 1) + [v])[:2]) for v in (a.variant or ["tumbling", "spinning", "calibrated"])]
     out = Path(a.out)
@@ -248,8 +329,12 @@ def main(argv=None):
             doc.write_text(head + BEGIN + "\n" + text + "\n" + END + rest.split(END, 1)[1])
             print(f"updated the tables in {doc}", file=sys.stderr)
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.json).write_text(json.dumps(dict(presets=data, scores=scores, missing=missing,
-                                            variants=[n for n, _ in variants if n in by_variant]), indent=1))
+    Path(a.json).write_text(
+        json.dumps(
+            dict(presets=data, scores=scores, missing=missing, variants=[n for n, _ in variants if n in by_variant]),
+            indent=1,
+        )
+    )
     print(text)
     print(f"wrote {out / 'tables.md'}, {a.json} and the plots in {out}", file=sys.stderr)
     return 0

@@ -12,6 +12,7 @@ measured on the same machine at the same time (this machine is shared: compare t
 loads are excluded and reported apart. The PNG (default: the JSON path with .png) shows simulated against
 wall time for each run, with real time.
 """
+
 import argparse
 import json
 import os
@@ -54,22 +55,49 @@ def run_once(scene, duration, team=1):
     sim.advance(duration, on_report=lambda row: trace.append((time.perf_counter() - t0, sim.t)))
     wall = time.perf_counter() - t0
     s = sim.summary(wall)
-    return dict(engine="this", team=team, sim_time=s["sim_time"], wall_time=wall,
-                real_time_factor=s["sim_time"] / wall, steps=s["steps"], particle_steps=s["particle_steps"],
-                particle_steps_per_s=s["particle_steps"] / wall, neighbour_builds=s["neighbour_builds"],
-                efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"], in_machine=s["in_machine"],
-                max_overlap_ratio=s["max_overlap_ratio"], motion=s["motion"],
-                trace_wall_s=[w for w, _ in trace], trace_sim_s=[t for _, t in trace])
+    return dict(
+        engine="this",
+        team=team,
+        sim_time=s["sim_time"],
+        wall_time=wall,
+        real_time_factor=s["sim_time"] / wall,
+        steps=s["steps"],
+        particle_steps=s["particle_steps"],
+        particle_steps_per_s=s["particle_steps"] / wall,
+        neighbour_builds=s["neighbour_builds"],
+        efficiency=s["efficiency"],
+        fed=s["fed"],
+        lost=s["lost"],
+        in_machine=s["in_machine"],
+        max_overlap_ratio=s["max_overlap_ratio"],
+        motion=s["motion"],
+        trace_wall_s=[w for w, _ in trace],
+        trace_sim_s=[t for _, t in trace],
+    )
 
 
 def run_baseline(directory, duration):
     """The same scene through the code of ``directory`` in a child process; returns a row."""
     env = dict(os.environ, PYTHONPATH=str(Path(directory).resolve()))
-    out = subprocess.run([sys.executable, "-c", CHILD, str(SCENE), str(duration)], env=env, check=True,
-                         capture_output=True, text=True, cwd=str(directory)).stdout.strip().splitlines()[-1]
+    out = (
+        subprocess.run(
+            [sys.executable, "-c", CHILD, str(SCENE), str(duration)],
+            env=env,
+            check=True,
+            capture_output=True,
+            text=True,
+            cwd=str(directory),
+        )
+        .stdout.strip()
+        .splitlines()[-1]
+    )
     r = json.loads(out)
-    r.update(engine="baseline", team=1, real_time_factor=r["sim_time"] / r["wall_time"],
-             particle_steps_per_s=r["particle_steps"] / r["wall_time"])
+    r.update(
+        engine="baseline",
+        team=1,
+        real_time_factor=r["sim_time"] / r["wall_time"],
+        particle_steps_per_s=r["particle_steps"] / r["wall_time"],
+    )
     return r
 
 
@@ -77,6 +105,7 @@ def plot(out, path):
     """PNG: simulated time against wall time, one line per run of ours, with real time; the baseline's
     medians as points."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -85,16 +114,27 @@ def plot(out, path):
     top = max(r["wall_time"] for r in rows) * 1.05
     for k, r in enumerate(r for r in rows if r["engine"] == "this"):
         who = f"team of {r['team']}" if r["team"] > 1 else "one thread"
-        ax.plot(r["trace_wall_s"], r["trace_sim_s"], "-", color=f"C{k}", lw=1,
-                label=f"this engine, {who}: {r['wall_time']:.1f} s (RTF {r['real_time_factor']:.2f})")
+        ax.plot(
+            r["trace_wall_s"],
+            r["trace_sim_s"],
+            "-",
+            color=f"C{k}",
+            lw=1,
+            label=f"this engine, {who}: {r['wall_time']:.1f} s (RTF {r['real_time_factor']:.2f})",
+        )
     for r in (r for r in rows if r["engine"] == "baseline"):
         ax.plot([r["wall_time"]], [r["sim_time"]], "kx", ms=8)
     if any(r["engine"] == "baseline" for r in rows):
         ax.plot([], [], "kx", label=f"baseline engine: {out['baseline_median_wall_s']:.1f} s (median)")
     d = out["duration"]
     ax.plot([0, min(d, top)], [0, min(d, top)], "--", color="0.4", label="real time")
-    ax.set(xlim=(0, top), ylim=(0, d * 1.05), xlabel="wall time [s] (JIT excluded)", ylabel="simulated time [s]",
-           title="the default scene (config/paper_continuous.yaml)")
+    ax.set(
+        xlim=(0, top),
+        ylim=(0, d * 1.05),
+        xlabel="wall time [s] (JIT excluded)",
+        ylabel="simulated time [s]",
+        title="the default scene (config/paper_continuous.yaml)",
+    )
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=7)
     fig.savefig(path, dpi=110)
@@ -117,27 +157,46 @@ def main(argv=None):
         for tm in [1] + list(a.team):
             row = run_once(scene, a.duration, tm)
             rows.append(row)
-            print(f"this engine, {'team ' + str(tm) if tm > 1 else 'one thread'}: {row['sim_time']:.2f} s simulated in "
-                  f"{row['wall_time']:.1f} s wall (real-time factor {row['real_time_factor']:.3f}), {row['steps']} steps, "
-                  f"{row['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, c = {row['efficiency']:.1f} %, "
-                  f"fed {row['fed']}, in machine {row['in_machine']}, lost {row['lost']}", flush=True)
+            print(
+                f"this engine, {'team ' + str(tm) if tm > 1 else 'one thread'}: {row['sim_time']:.2f} s simulated in "
+                f"{row['wall_time']:.1f} s wall (real-time factor {row['real_time_factor']:.3f}), {row['steps']} steps, "
+                f"{row['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, c = {row['efficiency']:.1f} %, "
+                f"fed {row['fed']}, in machine {row['in_machine']}, lost {row['lost']}",
+                flush=True,
+            )
         if a.baseline:
             row = run_baseline(a.baseline, a.duration)
             rows.append(row)
-            print(f"baseline ({a.baseline}): {row['sim_time']:.2f} s simulated in {row['wall_time']:.1f} s wall "
-                  f"(real-time factor {row['real_time_factor']:.3f}), c = {row['efficiency']:.1f} %, "
-                  f"in machine {row['in_machine']}", flush=True)
+            print(
+                f"baseline ({a.baseline}): {row['sim_time']:.2f} s simulated in {row['wall_time']:.1f} s wall "
+                f"(real-time factor {row['real_time_factor']:.3f}), c = {row['efficiency']:.1f} %, "
+                f"in machine {row['in_machine']}",
+                flush=True,
+            )
     ours = [r["wall_time"] for r in rows if r["engine"] == "this" and r["team"] == 1]
     base = [r["wall_time"] for r in rows if r["engine"] == "baseline"]
-    out = dict(benchmark="paper_scene", scene="config/paper_continuous.yaml", duration=a.duration, jit_time=jit,
-               machine=dict(cpus=os.cpu_count(), load=os.getloadavg()[0], python=platform.python_version(),
-                            numba=numba.__version__), baseline=a.baseline, rows=rows,
-               median_wall_s=statistics.median(ours), real_time_factor=a.duration / statistics.median(ours))
+    out = dict(
+        benchmark="paper_scene",
+        scene="config/paper_continuous.yaml",
+        duration=a.duration,
+        jit_time=jit,
+        machine=dict(
+            cpus=os.cpu_count(), load=os.getloadavg()[0], python=platform.python_version(), numba=numba.__version__
+        ),
+        baseline=a.baseline,
+        rows=rows,
+        median_wall_s=statistics.median(ours),
+        real_time_factor=a.duration / statistics.median(ours),
+    )
     if base:
-        out.update(baseline_median_wall_s=statistics.median(base),
-                   speedup_over_baseline=statistics.median(base) / statistics.median(ours))
-        print(f"median: this engine {out['median_wall_s']:.1f} s, baseline {out['baseline_median_wall_s']:.1f} s: "
-              f"{out['speedup_over_baseline']:.2f}x")
+        out.update(
+            baseline_median_wall_s=statistics.median(base),
+            speedup_over_baseline=statistics.median(base) / statistics.median(ours),
+        )
+        print(
+            f"median: this engine {out['median_wall_s']:.1f} s, baseline {out['baseline_median_wall_s']:.1f} s: "
+            f"{out['speedup_over_baseline']:.2f}x"
+        )
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(out, indent=1))
     png = a.png or str(Path(a.json).with_suffix(".png"))

@@ -40,6 +40,7 @@ The settle check compares the bed's top (highest centre + r), mean centre height
 at the end of the timed runs (the columns are still bouncing then), and once more after --rest-steps
 (untimed), when both beds should rest at the static column height 2 r n - sum_k k m g / k_n.
 """
+
 import argparse
 import json
 import math
@@ -64,19 +65,19 @@ from tsm_sim.simulator import Simulator, warm_up
 
 ROOT = Path(__file__).resolve().parents[1]
 
-R = 0.010             # sphere radius [m]
-DENSITY = 2500.0      # [kg/m^3]
-SIDE = 15             # lattice points per edge
-SPACING = 0.022       # [m]
-OFFSET = 0.011        # first centre from the corner [m]
+R = 0.010  # sphere radius [m]
+DENSITY = 2500.0  # [kg/m^3]
+SIDE = 15  # lattice points per edge
+SPACING = 0.022  # [m]
+OFFSET = 0.011  # first centre from the corner [m]
 BOX = (0.34, 0.34, 1.2)
-K = 1.0e5             # stiffness, pairs and walls [N/m]
-E = 0.8               # restitution
-MU = 0.5              # friction
-DT = 2.0e-5           # [s]
+K = 1.0e5  # stiffness, pairs and walls [N/m]
+E = 0.8  # restitution
+MU = 0.5  # friction
+DT = 2.0e-5  # [s]
 STEPS = 5714
-G = 9.81              # [m/s^2]
-SKIN = 0.004          # [m]; ours: solver.skin_ratio * r_min
+G = 9.81  # [m/s^2]
+SKIN = 0.004  # [m]; ours: solver.skin_ratio * r_min
 
 
 def lattice(shape=(SIDE, SIDE, SIDE), count=None, spacing=SPACING, offset=OFFSET):
@@ -100,30 +101,44 @@ def our_scene(pos, box=BOX, dt=DT):
     init = np.zeros((len(q), 7))
     init[:, :3] = q
     init[:, 6] = R
-    flat = {"geometry.shape": "box", "geometry.box_m": [float(v) for v in box], "feed.mode": "none",
-            "machine.speed_rpm": 0.0, "machine.alpha_deg": 0.0, "machine.beta_deg": 0.0,
-            "machine.eccentricity_m": 0.0, "particles.density": DENSITY,
-            "particles.initial": init.ravel().tolist(), "solver.dt": dt, "solver.gravity": G,
-            "solver.skin_ratio": SKIN / R, "solver.report_interval_s": 100.0, "contact.slip_speed": 0.01,
-            # LIGGGHTS' law exactly: the continuous-time damping and the stiffness as set
-            "contact.exact_restitution": False, "contact.auto_stiffness": False}
+    flat = {
+        "geometry.shape": "box",
+        "geometry.box_m": [float(v) for v in box],
+        "feed.mode": "none",
+        "machine.speed_rpm": 0.0,
+        "machine.alpha_deg": 0.0,
+        "machine.beta_deg": 0.0,
+        "machine.eccentricity_m": 0.0,
+        "particles.density": DENSITY,
+        "particles.initial": init.ravel().tolist(),
+        "solver.dt": dt,
+        "solver.gravity": G,
+        "solver.skin_ratio": SKIN / R,
+        "solver.report_interval_s": 100.0,
+        "contact.slip_speed": 0.01,
+        # LIGGGHTS' law exactly: the continuous-time damping and the stiffness as set
+        "contact.exact_restitution": False,
+        "contact.auto_stiffness": False,
+    }
     for who in ("particle", "wall"):
-        flat.update({f"contact.{who}.stiffness": K, f"contact.{who}.restitution": E,
-                     f"contact.{who}.friction": MU})
+        flat.update({f"contact.{who}.stiffness": K, f"contact.{who}.restitution": E, f"contact.{who}.friction": MU})
     return Scene.from_dict(flat)
 
 
 def settle_state(pos, vel, omg, rad, mass):
     """Bed top (highest centre + r) [m], mean centre height [m], translational and rotational KE [J]."""
-    inertia = 0.4 * mass * rad ** 2
-    return dict(bed_top_m=float((pos[:, 2] + rad).max()), mean_z_m=float(pos[:, 2].mean()),
-                ke_j=float(0.5 * (mass * (vel ** 2).sum(axis=1)).sum()),
-                ke_rot_j=float(0.5 * (inertia * (omg ** 2).sum(axis=1)).sum()))
+    inertia = 0.4 * mass * rad**2
+    return dict(
+        bed_top_m=float((pos[:, 2] + rad).max()),
+        mean_z_m=float(pos[:, 2].mean()),
+        ke_j=float(0.5 * (mass * (vel**2).sum(axis=1)).sum()),
+        ke_rot_j=float(0.5 * (inertia * (omg**2).sum(axis=1)).sum()),
+    )
 
 
 def static_column_top(side=SIDE, r=R, density=DENSITY, k=K, g=G):
     """Top of a resting column of ``side`` spheres on the floor [m]: contact n from the top carries n weights."""
-    m = density * 4.0 / 3.0 * math.pi * r ** 3
+    m = density * 4.0 / 3.0 * math.pi * r**3
     return 2 * r * side - sum(n * m * g / k for n in range(1, side + 1))
 
 
@@ -142,12 +157,15 @@ def config_name(threads, team):
 def run_ours_subprocess(threads, steps=STEPS, team=1):
     """run_ours in a fresh interpreter (its own numba thread pool); returns its result row."""
     kw = f"threads={int(threads)}, team={int(team)}"
-    code = ("import json, sys; from bench.peer_liggghts import lattice, our_scene, run_ours; "
-            "from tsm_sim.simulator import warm_up; warm_up(); scene = our_scene(lattice()); "
-            f"run_ours(scene, steps=200, {kw}); "
-            f"print(json.dumps(run_ours(scene, steps={int(steps)}, {kw})))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
-                         timeout=600)
+    code = (
+        "import json, sys; from bench.peer_liggghts import lattice, our_scene, run_ours; "
+        "from tsm_sim.simulator import warm_up; warm_up(); scene = our_scene(lattice()); "
+        f"run_ours(scene, steps=200, {kw}); "
+        f"print(json.dumps(run_ours(scene, steps={int(steps)}, {kw})))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True, timeout=600
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -160,39 +178,71 @@ def _time_ours(sim, steps, threads, team=1):
     cpu = time.process_time() - c0
     s = sim.state
     n = len(s)
-    return dict(code="ours", wall_s=wall, cpu_s=cpu, steps=sim.steps, n=n,
-                threads=threads, team=team, config=config_name(threads, team),
-                particle_steps_per_s=sim.particle_steps / wall, particle_steps_per_cpu_s=sim.particle_steps / cpu,
-                neighbour_builds=sim.rebuilds, lost=sim.counter.lost,
-                load_before=load, load_after=os.getloadavg()[0],
-                **settle_state(s.pos, s.vel, s.omg, s.rad, s.mass))
+    return dict(
+        code="ours",
+        wall_s=wall,
+        cpu_s=cpu,
+        steps=sim.steps,
+        n=n,
+        threads=threads,
+        team=team,
+        config=config_name(threads, team),
+        particle_steps_per_s=sim.particle_steps / wall,
+        particle_steps_per_cpu_s=sim.particle_steps / cpu,
+        neighbour_builds=sim.rebuilds,
+        lost=sim.counter.lost,
+        load_before=load,
+        load_after=os.getloadavg()[0],
+        **settle_state(s.pos, s.vel, s.omg, s.rad, s.mass),
+    )
 
 
 def liggghts_coefficients(r=R, density=DENSITY, k=K, e=E, mu=MU, g=G, v_reg=0.01):
     """hooke/stiffness coefficients (type 1 spheres, 2 walls) matching our law, see the module docstring."""
-    m = density * 4.0 / 3.0 * math.pi * r ** 3
+    m = density * 4.0 / 3.0 * math.pi * r**3
     zeta = zeta_from_restitution(e)
     m_pair, m_wall = m / 2.0, m
-    return dict(kn=k, kt=k, gamman_pair=2.0 * zeta * math.sqrt(k / m_pair), gamman_wall=2.0 * zeta * math.sqrt(k / m_wall),
-                gammat_pair=mu * m * g / (v_reg * m_pair), gammat_wall=mu * m * g / (v_reg * m_wall), mu=mu, mass=m)
+    return dict(
+        kn=k,
+        kt=k,
+        gamman_pair=2.0 * zeta * math.sqrt(k / m_pair),
+        gamman_wall=2.0 * zeta * math.sqrt(k / m_wall),
+        gammat_pair=mu * m * g / (v_reg * m_pair),
+        gammat_wall=mu * m * g / (v_reg * m_wall),
+        mu=mu,
+        mass=m,
+    )
 
 
 def write_liggghts_case(folder, pos, box=BOX, dt=DT, steps=STEPS, ranks=1):
     """Data file and input script of the box scene in ``folder``; returns the input path."""
     folder = Path(folder)
-    lines = ["LIGGGHTS box scene (tsm bench.peer_liggghts)", "", f"{len(pos)} atoms", "2 atom types", "",
-             f"0.0 {box[0]!r} xlo xhi", f"0.0 {box[1]!r} ylo yhi", f"0.0 {box[2]!r} zlo zhi", "", "Atoms", ""]
+    lines = [
+        "LIGGGHTS box scene (tsm bench.peer_liggghts)",
+        "",
+        f"{len(pos)} atoms",
+        "2 atom types",
+        "",
+        f"0.0 {box[0]!r} xlo xhi",
+        f"0.0 {box[1]!r} ylo yhi",
+        f"0.0 {box[2]!r} zlo zhi",
+        "",
+        "Atoms",
+        "",
+    ]
     lines += [f"{i + 1} 1 {2 * R!r} {DENSITY!r} {p[0]!r} {p[1]!r} {p[2]!r}" for i, p in enumerate(pos.tolist())]
     (folder / "box.data").write_text("\n".join(lines) + "\n")
     c = liggghts_coefficients()
 
-    def pairs(pp, pw):          # peratomtypepair 2: (1,1) (1,2) (2,1) (2,2)
+    def pairs(pp, pw):  # peratomtypepair 2: (1,1) (1,2) (2,1) (2,2)
         return f"2 {pp!r} {pw!r} {pw!r} {pw!r}"
 
     grid = "processors 2 1 1" if ranks == 2 else "processors * * 1"
     walls = [("zplane", 0.0), ("xplane", 0.0), ("xplane", box[0]), ("yplane", 0.0), ("yplane", box[1])]
-    wall_fixes = "\n".join(f"fix w{i} all wall/gran model hooke/stiffness tangential no_history primitive type 2 "
-                           f"{kind} {where!r}" for i, (kind, where) in enumerate(walls))
+    wall_fixes = "\n".join(
+        f"fix w{i} all wall/gran model hooke/stiffness tangential no_history primitive type 2 {kind} {where!r}"
+        for i, (kind, where) in enumerate(walls)
+    )
     text = f"""# box scene of bench.peer_liggghts: same law as tsm_sim (see the bench's docstring)
 atom_style granular
 atom_modify map array
@@ -225,7 +275,7 @@ run {steps}
 """
     path = folder / "in.box"
     path.write_text(text)
-    (folder / "in.setup").write_text(text.replace(f"run {steps}\n", "run 0\n"))   # set-up only, for CPU time
+    (folder / "in.setup").write_text(text.replace(f"run {steps}\n", "run 0\n"))  # set-up only, for CPU time
     return path
 
 
@@ -250,8 +300,9 @@ def liggghts_setup_cpu(binary, folder, ranks, reps=2):
     cpu = []
     for _ in range(reps):
         c0 = _child_cpu()
-        subprocess.run(liggghts_command(binary, ranks, "in.setup"), cwd=folder, capture_output=True, timeout=600,
-                       check=True)
+        subprocess.run(
+            liggghts_command(binary, ranks, "in.setup"), cwd=folder, capture_output=True, timeout=600, check=True
+        )
         cpu.append(_child_cpu() - c0)
     return statistics.median(cpu)
 
@@ -277,11 +328,24 @@ def run_liggghts(binary, folder, ranks, steps=STEPS, setup_cpu=0.0):
     last = [ln.split() for ln in out.stdout.splitlines() if re.match(rf"\s*{nsteps}\s+{natoms}\s", ln)][-1]
     ke, rke, zmax, zavg = (float(v) for v in last[2:6])
     builds = re.search(r"Neighbor list builds = (\d+)", out.stdout)
-    return dict(code="liggghts", ranks=procs, wall_s=loop, cpu_s=cpu, process_wall_s=proc_wall, steps=nsteps,
-                n=natoms, particle_steps_per_s=natoms * nsteps / loop, particle_steps_per_cpu_s=natoms * nsteps / cpu,
-                neighbour_builds=int(builds.group(1)) if builds else None,
-                load_before=load, load_after=os.getloadavg()[0], bed_top_m=zmax + R, mean_z_m=zavg, ke_j=ke,
-                ke_rot_j=rke)
+    return dict(
+        code="liggghts",
+        ranks=procs,
+        wall_s=loop,
+        cpu_s=cpu,
+        process_wall_s=proc_wall,
+        steps=nsteps,
+        n=natoms,
+        particle_steps_per_s=natoms * nsteps / loop,
+        particle_steps_per_cpu_s=natoms * nsteps / cpu,
+        neighbour_builds=int(builds.group(1)) if builds else None,
+        load_before=load,
+        load_after=os.getloadavg()[0],
+        bed_top_m=zmax + R,
+        mean_z_m=zavg,
+        ke_j=ke,
+        ke_rot_j=rke,
+    )
 
 
 def main(argv=None):
@@ -291,15 +355,26 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=5, help="timed repetitions of each code, alternating")
     p.add_argument("--ranks", type=int, nargs="+", default=[1, 2], help="LIGGGHTS MPI ranks to probe")
     p.add_argument("--threads", type=int, nargs="+", default=[1], help="(kept for old command lines: one thread)")
-    p.add_argument("--team", type=int, nargs="*", default=[2],
-                   help="our thread-team sizes to probe (tsm_sim.team; numba itself on one thread)")
+    p.add_argument(
+        "--team",
+        type=int,
+        nargs="*",
+        default=[2],
+        help="our thread-team sizes to probe (tsm_sim.team; numba itself on one thread)",
+    )
     p.add_argument("--liggghts", default=shutil.which("liggghts") or "liggghts")
-    p.add_argument("--rest-steps", type=int, default=25000,
-                   help="steps of the untimed run to rest that compares the settled beds (0: skip)")
+    p.add_argument(
+        "--rest-steps",
+        type=int,
+        default=25000,
+        help="steps of the untimed run to rest that compares the settled beds (0: skip)",
+    )
     a = p.parse_args(argv)
     if shutil.which(a.liggghts) is None:
-        p.error(f"LIGGGHTS binary {a.liggghts!r} not found: install it (Debian: apt-get install -y liggghts) "
-                f"or pass --liggghts PATH")
+        p.error(
+            f"LIGGGHTS binary {a.liggghts!r} not found: install it (Debian: apt-get install -y liggghts) "
+            f"or pass --liggghts PATH"
+        )
     jit = warm_up()
     pos = lattice()
     scene = our_scene(pos)
@@ -314,15 +389,21 @@ def main(argv=None):
         # the same scene run on to rest (untimed): both beds should end at the same height
         (work / "rest").mkdir()
         write_liggghts_case(work / "rest", pos, steps=a.rest_steps)
-        rest = dict(steps=a.rest_steps, ours=run_ours(scene, steps=a.rest_steps),
-                    liggghts=run_liggghts(a.liggghts, work / "rest", 1, steps=a.rest_steps))
+        rest = dict(
+            steps=a.rest_steps,
+            ours=run_ours(scene, steps=a.rest_steps),
+            liggghts=run_liggghts(a.liggghts, work / "rest", 1, steps=a.rest_steps),
+        )
         rest["static_column_top_m"] = static_column_top()
         for c in ("ours", "liggghts"):
             r = rest[c]
-            print(f"at rest after {a.rest_steps} steps, {c:8s}: bed top {r['bed_top_m'] * 1e3:.3f} mm, mean z "
-                  f"{r['mean_z_m'] * 1e3:.3f} mm, KE {r['ke_j']:.3g} J", flush=True)
+            print(
+                f"at rest after {a.rest_steps} steps, {c:8s}: bed top {r['bed_top_m'] * 1e3:.3f} mm, mean z "
+                f"{r['mean_z_m'] * 1e3:.3f} mm, KE {r['ke_j']:.3g} J",
+                flush=True,
+            )
         print(f"static column of {SIDE} spheres: top at {rest['static_column_top_m'] * 1e3:.3f} mm", flush=True)
-    run_ours(scene, steps=200, threads=1)           # warm caches and the allocator, not timed
+    run_ours(scene, steps=200, threads=1)  # warm caches and the allocator, not timed
     setup = {nr: liggghts_setup_cpu(a.liggghts, folders[nr], nr) for nr in a.ranks}
     # probe: each rank count twice, beside our runs, to pick LIGGGHTS' best configuration here
     # and ours on each thread count, to pick our best configuration the same way
@@ -339,61 +420,106 @@ def main(argv=None):
     med_wall = lambda key, v: statistics.median(r["wall_s"] for r in probe if r.get(key) == v)  # noqa: E731
     best = min(a.ranks, key=lambda nr: med_wall("ranks", nr))
     best_th, best_tm = min(configs, key=lambda c: med_wall("config", config_name(*c)))
-    print("probe: LIGGGHTS ranks " + ", ".join(f"{nr}: {med_wall('ranks', nr):.3f} s" for nr in a.ranks)
-          + f" -> {best} rank(s); ours " + ", ".join(f"{config_name(*c)}: {med_wall('config', config_name(*c)):.3f} s"
-                                                     for c in configs)
-          + f" -> {config_name(best_th, best_tm)}", flush=True)
+    print(
+        "probe: LIGGGHTS ranks "
+        + ", ".join(f"{nr}: {med_wall('ranks', nr):.3f} s" for nr in a.ranks)
+        + f" -> {best} rank(s); ours "
+        + ", ".join(f"{config_name(*c)}: {med_wall('config', config_name(*c)):.3f} s" for c in configs)
+        + f" -> {config_name(best_th, best_tm)}",
+        flush=True,
+    )
     if (best_th, best_tm) != (1, 1):
         run_ours(scene, steps=200, threads=best_th, team=best_tm)
     runs = []
     for rep in range(a.reps):
-        pair = [run_ours(scene, threads=best_th, team=best_tm),
-                run_liggghts(a.liggghts, folders[best], best, setup_cpu=setup[best])]
+        pair = [
+            run_ours(scene, threads=best_th, team=best_tm),
+            run_liggghts(a.liggghts, folders[best], best, setup_cpu=setup[best]),
+        ]
         if rep % 2:
-            pair.reverse()      # alternate which code goes first
+            pair.reverse()  # alternate which code goes first
         for r in pair:
             r["rep"] = rep
         runs += pair
         o, lg = (next(r for r in pair if r["code"] == c) for c in ("ours", "liggghts"))
-        print(f"rep {rep}: ours {o['particle_steps_per_s'] / 1e6:6.2f} M/s ({o['wall_s']:.3f} s)   LIGGGHTS "
-              f"{lg['particle_steps_per_s'] / 1e6:6.2f} M/s ({lg['wall_s']:.3f} s)   ratio "
-              f"{o['particle_steps_per_s'] / lg['particle_steps_per_s']:.2f}   load {o['load_before']:.2f}", flush=True)
+        print(
+            f"rep {rep}: ours {o['particle_steps_per_s'] / 1e6:6.2f} M/s ({o['wall_s']:.3f} s)   LIGGGHTS "
+            f"{lg['particle_steps_per_s'] / 1e6:6.2f} M/s ({lg['wall_s']:.3f} s)   ratio "
+            f"{o['particle_steps_per_s'] / lg['particle_steps_per_s']:.2f}   load {o['load_before']:.2f}",
+            flush=True,
+        )
     ours = [r for r in runs if r["code"] == "ours"]
     lig = [r for r in runs if r["code"] == "liggghts"]
     med = lambda rows, key: statistics.median(r[key] for r in rows)  # noqa: E731
-    ratios = [o["particle_steps_per_s"] / lg["particle_steps_per_s"] for o, lg in
-              zip(sorted(ours, key=lambda r: r["rep"]), sorted(lig, key=lambda r: r["rep"]))]
-    settle = {c: {k: med(rows, k) for k in ("bed_top_m", "mean_z_m", "ke_j", "ke_rot_j")}
-              for c, rows in (("ours", ours), ("liggghts", lig))}
-    out = dict(benchmark="peer_liggghts", n_particles=len(pos), steps=STEPS, dt=DT,
-               ours_particle_steps_per_s=med(ours, "particle_steps_per_s"),
-               liggghts_particle_steps_per_s=med(lig, "particle_steps_per_s"),
-               ratio=med(ours, "particle_steps_per_s") / med(lig, "particle_steps_per_s"),
-               ratio_median_of_pairs=statistics.median(ratios),
-               ours_particle_steps_per_cpu_s=med(ours, "particle_steps_per_cpu_s"),
-               liggghts_particle_steps_per_cpu_s=med(lig, "particle_steps_per_cpu_s"),
-               ratio_cpu=med(ours, "particle_steps_per_cpu_s") / med(lig, "particle_steps_per_cpu_s"),
-               liggghts_setup_cpu_s=setup, liggghts_command=" ".join(liggghts_command(a.liggghts, best)),
-               liggghts_ranks=best, ours_threads=best_th, ours_team=best_tm,
-               ours_config=config_name(best_th, best_tm),
-               probe_median_wall_s={**{f"liggghts ranks={nr}": med_wall("ranks", nr) for nr in a.ranks},
-                                    **{f"ours {config_name(*c)}": med_wall("config", config_name(*c))
-                                       for c in configs}},
-               settle=settle, rest=rest, liggghts_coefficients=liggghts_coefficients(),
-               scene=dict(radius_m=R, density=DENSITY, lattice=[SIDE] * 3, spacing_m=SPACING, offset_m=OFFSET,
-                          box_m=list(BOX), stiffness=K, restitution=E, friction=MU, skin_m=SKIN, gravity=G),
-               load_avg_end=list(os.getloadavg()), jit_time=jit,
-               machine=dict(cpus=os.cpu_count(), numba_threads=numba.config.NUMBA_NUM_THREADS,
-                            python=platform.python_version(), numba=numba.__version__,
-                            liggghts=_liggghts_version(a.liggghts)),
-               probe=probe, runs=runs)
-    print(f"ours {out['ours_particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, LIGGGHTS ({best} rank(s)) "
-          f"{out['liggghts_particle_steps_per_s'] / 1e6:.2f} M/s, ratio {out['ratio']:.2f} "
-          f"(median of pairs {out['ratio_median_of_pairs']:.2f}; per CPU second {out['ratio_cpu']:.2f})")
+    ratios = [
+        o["particle_steps_per_s"] / lg["particle_steps_per_s"]
+        for o, lg in zip(sorted(ours, key=lambda r: r["rep"]), sorted(lig, key=lambda r: r["rep"]))
+    ]
+    settle = {
+        c: {k: med(rows, k) for k in ("bed_top_m", "mean_z_m", "ke_j", "ke_rot_j")}
+        for c, rows in (("ours", ours), ("liggghts", lig))
+    }
+    out = dict(
+        benchmark="peer_liggghts",
+        n_particles=len(pos),
+        steps=STEPS,
+        dt=DT,
+        ours_particle_steps_per_s=med(ours, "particle_steps_per_s"),
+        liggghts_particle_steps_per_s=med(lig, "particle_steps_per_s"),
+        ratio=med(ours, "particle_steps_per_s") / med(lig, "particle_steps_per_s"),
+        ratio_median_of_pairs=statistics.median(ratios),
+        ours_particle_steps_per_cpu_s=med(ours, "particle_steps_per_cpu_s"),
+        liggghts_particle_steps_per_cpu_s=med(lig, "particle_steps_per_cpu_s"),
+        ratio_cpu=med(ours, "particle_steps_per_cpu_s") / med(lig, "particle_steps_per_cpu_s"),
+        liggghts_setup_cpu_s=setup,
+        liggghts_command=" ".join(liggghts_command(a.liggghts, best)),
+        liggghts_ranks=best,
+        ours_threads=best_th,
+        ours_team=best_tm,
+        ours_config=config_name(best_th, best_tm),
+        probe_median_wall_s={
+            **{f"liggghts ranks={nr}": med_wall("ranks", nr) for nr in a.ranks},
+            **{f"ours {config_name(*c)}": med_wall("config", config_name(*c)) for c in configs},
+        },
+        settle=settle,
+        rest=rest,
+        liggghts_coefficients=liggghts_coefficients(),
+        scene=dict(
+            radius_m=R,
+            density=DENSITY,
+            lattice=[SIDE] * 3,
+            spacing_m=SPACING,
+            offset_m=OFFSET,
+            box_m=list(BOX),
+            stiffness=K,
+            restitution=E,
+            friction=MU,
+            skin_m=SKIN,
+            gravity=G,
+        ),
+        load_avg_end=list(os.getloadavg()),
+        jit_time=jit,
+        machine=dict(
+            cpus=os.cpu_count(),
+            numba_threads=numba.config.NUMBA_NUM_THREADS,
+            python=platform.python_version(),
+            numba=numba.__version__,
+            liggghts=_liggghts_version(a.liggghts),
+        ),
+        probe=probe,
+        runs=runs,
+    )
+    print(
+        f"ours {out['ours_particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, LIGGGHTS ({best} rank(s)) "
+        f"{out['liggghts_particle_steps_per_s'] / 1e6:.2f} M/s, ratio {out['ratio']:.2f} "
+        f"(median of pairs {out['ratio_median_of_pairs']:.2f}; per CPU second {out['ratio_cpu']:.2f})"
+    )
     for c in ("ours", "liggghts"):
         s = settle[c]
-        print(f"settle {c:8s}: bed top {s['bed_top_m'] * 1e3:.3f} mm, mean z {s['mean_z_m'] * 1e3:.3f} mm, "
-              f"KE {s['ke_j']:.5g} J, rotational KE {s['ke_rot_j']:.3g} J")
+        print(
+            f"settle {c:8s}: bed top {s['bed_top_m'] * 1e3:.3f} mm, mean z {s['mean_z_m'] * 1e3:.3f} mm, "
+            f"KE {s['ke_j']:.5g} J, rotational KE {s['ke_rot_j']:.3g} J"
+        )
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(out, indent=1))
     png = a.png or str(Path(a.json).with_suffix(".png"))
@@ -405,6 +531,7 @@ def main(argv=None):
 def plot(out, path):
     """PNG: the probe's median loop time per configuration, and each timed pair's rates with the ratio."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -420,8 +547,9 @@ def plot(out, path):
     runs = out["runs"]
     reps = sorted({r["rep"] for r in runs})
     ours = [next(r for r in runs if r["rep"] == k and r["code"] == "ours")["particle_steps_per_s"] / 1e6 for k in reps]
-    lig = [next(r for r in runs if r["rep"] == k and r["code"] == "liggghts")["particle_steps_per_s"] / 1e6
-           for k in reps]
+    lig = [
+        next(r for r in runs if r["rep"] == k and r["code"] == "liggghts")["particle_steps_per_s"] / 1e6 for k in reps
+    ]
     a2.plot(reps, ours, "o-", color="C0", label=f"ours ({out.get('ours_config', 'threads=1')})")
     a2.plot(reps, lig, "s-", color="C1", label=f"LIGGGHTS ({out['liggghts_ranks']} rank(s))")
     a2.set_xlabel("repetition (the two codes alternate)")
@@ -436,8 +564,14 @@ def plot(out, path):
 
 def _liggghts_version(binary):
     try:
-        out = subprocess.run([binary, "-h", "-log", "none"], capture_output=True, text=True, timeout=30, input="",
-                             cwd=tempfile.gettempdir())
+        out = subprocess.run(
+            [binary, "-h", "-log", "none"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+            input="",
+            cwd=tempfile.gettempdir(),
+        )
     except OSError:
         return None
     m = re.search(r"LIGGGHTS \(Version ([^,)]+)", out.stdout)

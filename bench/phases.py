@@ -10,6 +10,7 @@ half-list fill), the frame evaluation (Eq. 6-7) and the event collection. Each c
 copy of the state. Reports nanoseconds per particle per call and the share of a step with the measured
 build frequency; writes bench/results/phases.json.
 """
+
 import argparse
 import json
 import os
@@ -74,7 +75,7 @@ def main(argv=None):
     sim = Simulator(Scene.defaults())
     sim.advance(a.at)
     steps0, builds0 = sim.steps, sim.rebuilds
-    sim.advance(0.5)      # the build frequency at this state
+    sim.advance(0.5)  # the build frequency at this state
     per_build = (sim.steps - steps0) / max(sim.rebuilds - builds0, 1)
     base = sim.state.particles()
     n = len(base.rad)
@@ -96,15 +97,16 @@ def main(argv=None):
     k = a.reps
     phases = {
         "frame (Eq. 6-7)": lambda p, w: _rep_frame(k, mach, t, f),
-        "pass one (kick, drift, machine contacts)": lambda p, w: _rep_pass_one(k, n, p, w, f, sim.vessel,
-                                                                               sim.contact, sim.solver),
+        "pass one (kick, drift, machine contacts)": lambda p, w: _rep_pass_one(
+            k, n, p, w, f, sim.vessel, sim.contact, sim.solver
+        ),
         "pair pass (half list, closing kick)": lambda p, w: _rep_pairs(k, n, p, w, sim.contact, sim.solver),
         "build: spatial sort": lambda p, w: _rep_sort(k, n, p, w, sim.solver, dims),
         "build: half-list fill": lambda p, w: _rep_fill(k, n, p, w, dims, sim.solver.skin),
     }
     rows = {}
     for name, fn in phases.items():
-        fn(*prepared())                 # compile or load
+        fn(*prepared())  # compile or load
         best = []
         for _ in range(3):
             p, w = prepared()
@@ -112,14 +114,26 @@ def main(argv=None):
             fn(p, w)
             best.append((time.perf_counter() - t0) / k)
         rows[name] = min(best)
-    step = (rows["frame (Eq. 6-7)"] + rows["pass one (kick, drift, machine contacts)"]
-            + rows["pair pass (half list, closing kick)"]
-            + (rows["build: spatial sort"] + rows["build: half-list fill"]) / per_build)
-    out = dict(benchmark="phases", at_s=a.at, particles=n, steps_per_build=per_build, load=os.getloadavg()[0],
-               seconds_per_call=rows, step_s=step,
-               share={k: (v / per_build if k.startswith("build") else v) / step for k, v in rows.items()})
-    print(f"{n} particles at t = {a.at:g} s, a build every {per_build:.1f} steps; one thread, {a.reps} calls in a "
-          f"row, best of 3:")
+    step = (
+        rows["frame (Eq. 6-7)"]
+        + rows["pass one (kick, drift, machine contacts)"]
+        + rows["pair pass (half list, closing kick)"]
+        + (rows["build: spatial sort"] + rows["build: half-list fill"]) / per_build
+    )
+    out = dict(
+        benchmark="phases",
+        at_s=a.at,
+        particles=n,
+        steps_per_build=per_build,
+        load=os.getloadavg()[0],
+        seconds_per_call=rows,
+        step_s=step,
+        share={k: (v / per_build if k.startswith("build") else v) / step for k, v in rows.items()},
+    )
+    print(
+        f"{n} particles at t = {a.at:g} s, a build every {per_build:.1f} steps; one thread, {a.reps} calls in a "
+        f"row, best of 3:"
+    )
     for k, v in rows.items():
         amort = v / per_build if k.startswith("build") else v
         print(f"  {k:42s} {v * 1e6:8.1f} us  {v / n * 1e9:7.1f} ns/particle  {100 * amort / step:5.1f} % of a step")

@@ -14,6 +14,7 @@ reading's changes too.
 
 Writes ``OUT/sensitivity.json`` and ``OUT/sensitivity.png``, and copies both to bench/results/.
 """
+
 import argparse
 import json
 import math
@@ -60,9 +61,17 @@ def build(speeds, seeds, duration, fixed):
             for which, v in (("low", lo), ("high", hi)):
                 cases.append({"machine.speed_rpm": rpm, **changes(name, v)})
                 labels.append((rpm, name, which))
-    study = Study(name="sensitivity", title="sensitivity of c to the unstated parameters", base=base.as_flat_dict(),
-                  fixed=fixed, sweeps=[], cases=cases, seeds=seed_list(base, seeds), duration=float(duration),
-                  x_key="machine.speed_rpm")
+    study = Study(
+        name="sensitivity",
+        title="sensitivity of c to the unstated parameters",
+        base=base.as_flat_dict(),
+        fixed=fixed,
+        sweeps=[],
+        cases=cases,
+        seeds=seed_list(base, seeds),
+        duration=float(duration),
+        x_key="machine.speed_rpm",
+    )
     validate_cases(study.base, study.cases, study.seeds[0])
     return study, labels
 
@@ -88,12 +97,18 @@ def tornado(study, labels, rows, scene):
         entry = next((e for e in out if e["speed_rpm"] == rpm and e["parameter"] == name), None)
         if entry is None:
             default = scene[STIFFNESS_KEYS[0]] if name == "stiffness" else scene[name]
-            entry = dict(speed_rpm=rpm, parameter=name, default=default, baseline=base[rpm]["c_levels"]["mean"],
-                         baseline_outlets=base[rpm]["c_outlets"]["mean"])
+            entry = dict(
+                speed_rpm=rpm,
+                parameter=name,
+                default=default,
+                baseline=base[rpm]["c_levels"]["mean"],
+                baseline_outlets=base[rpm]["c_outlets"]["mean"],
+            )
             out.append(entry)
         lo_hi = dict(PARAMETERS_BY_NAME[name])
-        entry[which] = dict(value=lo_hi[which], c_levels=row["c_levels"], c_outlets=row["c_outlets"], n=row["n"],
-                            faults=row["faults"])
+        entry[which] = dict(
+            value=lo_hi[which], c_levels=row["c_levels"], c_outlets=row["c_outlets"], n=row["n"], faults=row["faults"]
+        )
         entry[f"delta_{which}"], entry[f"delta_{which}_ci95"] = _diff(row["c_levels"], base[rpm]["c_levels"])
         entry[f"delta_outlets_{which}"], _ = _diff(row["c_outlets"], base[rpm]["c_outlets"])
     for e in out:
@@ -106,12 +121,16 @@ PARAMETERS_BY_NAME = {n: (("low", lo), ("high", hi)) for n, lo, hi in PARAMETERS
 
 def plot(entries, path, speeds):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(speeds), figsize=(5.2 * len(speeds), 5.5), constrained_layout=True,
-                             squeeze=False, sharey=True)
-    order = sorted({e["parameter"] for e in entries},
-                   key=lambda n: max(e["swing"] for e in entries if e["parameter"] == n))
+
+    fig, axes = plt.subplots(
+        1, len(speeds), figsize=(5.2 * len(speeds), 5.5), constrained_layout=True, squeeze=False, sharey=True
+    )
+    order = sorted(
+        {e["parameter"] for e in entries}, key=lambda n: max(e["swing"] for e in entries if e["parameter"] == n)
+    )
     for ax, rpm in zip(axes[0], speeds):
         rows = {e["parameter"]: e for e in entries if e["speed_rpm"] == rpm}
         for y, name in enumerate(order):
@@ -125,9 +144,11 @@ def plot(entries, path, speeds):
         ax.axvline(0.0, color="k", lw=0.8)
         base = next(iter(rows.values()))["baseline"]
         ax.set(title=f"{rpm:g} rpm (baseline c = {base:.1f} %)", xlabel="change of c [percentage points]")
-        ax.set_yticks(range(len(order)),
-                      [f"{n} ({dict(PARAMETERS_BY_NAME[n])['low']:g} / {dict(PARAMETERS_BY_NAME[n])['high']:g})"
-                       for n in order], fontsize=7)
+        ax.set_yticks(
+            range(len(order)),
+            [f"{n} ({dict(PARAMETERS_BY_NAME[n])['low']:g} / {dict(PARAMETERS_BY_NAME[n])['high']:g})" for n in order],
+            fontsize=7,
+        )
         ax.grid(alpha=0.3, axis="x")
         ax.legend(fontsize=7)
     fig.savefig(path, dpi=110)
@@ -152,9 +173,16 @@ def main(argv=None):
         records, errors = execute(study.points(), PointStore(out / "points"), runner.get)
     rows = aggregate(study, records)
     entries = tornado(study, labels, rows, Scene(fixed))
-    result = dict(benchmark="sensitivity", speeds=speeds, seeds=study.seeds, duration=study.duration,
-                  fixed=fixed, parameters=[dict(name=n, low=lo, high=hi) for n, lo, hi in PARAMETERS],
-                  entries=entries, errors=[dict(params=pt.params, seed=pt.seed, error=m) for pt, m in errors])
+    result = dict(
+        benchmark="sensitivity",
+        speeds=speeds,
+        seeds=study.seeds,
+        duration=study.duration,
+        fixed=fixed,
+        parameters=[dict(name=n, low=lo, high=hi) for n, lo, hi in PARAMETERS],
+        entries=entries,
+        errors=[dict(params=pt.params, seed=pt.seed, error=m) for pt, m in errors],
+    )
     (out / "sensitivity.json").write_text(json.dumps(result, indent=1))
     plot(entries, out / "sensitivity.png", speeds)
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -163,9 +191,11 @@ def main(argv=None):
     for rpm in speeds:
         print(f"{rpm:g} rpm:")
         for e in sorted((e for e in entries if e["speed_rpm"] == rpm), key=lambda e: -e["swing"]):
-            fmt = lambda v: "   --" if v is None else f"{v:+5.1f}"   # noqa: E731
-            print(f"  {e['parameter']:<30} low {fmt(e.get('delta_low'))}  high {fmt(e.get('delta_high'))}  "
-                  f"(baseline {e['baseline']:.1f} %)")
+            fmt = lambda v: "   --" if v is None else f"{v:+5.1f}"  # noqa: E731
+            print(
+                f"  {e['parameter']:<30} low {fmt(e.get('delta_low'))}  high {fmt(e.get('delta_high'))}  "
+                f"(baseline {e['baseline']:.1f} %)"
+            )
     print(f"wrote {out / 'sensitivity.json'}, {out / 'sensitivity.png'} (copies in {RESULTS})")
 
 

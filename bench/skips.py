@@ -21,6 +21,7 @@ machine contacts are tested only against the surfaces of a particle's own level 
 tests fire only within a radius of them, the outlet test only at the wall), and levels without
 particles cost nothing (the loops run over particles, not levels).
 """
+
 import argparse
 import json
 import time
@@ -43,11 +44,23 @@ def run(scene, duration, label, setup=None):
     sim.advance(duration)
     wall = time.perf_counter() - t0
     s = sim.summary(wall)
-    row = dict(label=label, wall_s=wall, steps=s["steps"], particle_steps=s["particle_steps"],
-               neighbour_builds=s["neighbour_builds"], efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"],
-               in_machine=s["in_machine"], working_rows=len(sim.state))
-    print(f"{label:32s} {wall:7.2f} s  {s['neighbour_builds']:7d} builds  c = {s['efficiency']:.2f} %  "
-          f"rows {len(sim.state)}", flush=True)
+    row = dict(
+        label=label,
+        wall_s=wall,
+        steps=s["steps"],
+        particle_steps=s["particle_steps"],
+        neighbour_builds=s["neighbour_builds"],
+        efficiency=s["efficiency"],
+        fed=s["fed"],
+        lost=s["lost"],
+        in_machine=s["in_machine"],
+        working_rows=len(sim.state),
+    )
+    print(
+        f"{label:32s} {wall:7.2f} s  {s['neighbour_builds']:7d} builds  c = {s['efficiency']:.2f} %  "
+        f"rows {len(sim.state)}",
+        flush=True,
+    )
     return row, sim
 
 
@@ -62,7 +75,7 @@ def recording_costs(sim, duration):
     try:
         from tsm_msgs_py.convert import particles_to_cloud
         from tsm_sim.node import cloud_arrays
-    except ImportError as e:     # no ROS message packages: the cloud is not measured
+    except ImportError as e:  # no ROS message packages: the cloud is not measured
         out["cloud_unavailable"] = str(e)
         return out
     t0 = time.perf_counter()
@@ -75,6 +88,7 @@ def recording_costs(sim, duration):
 
 def plot(rows, base, path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -109,7 +123,8 @@ def main(argv=None):
     rec = recording_costs(sim, a.duration)
 
     def no_compaction(s):
-        s.state.compact = lambda: 0      # particles that left stay in the working arrays
+        s.state.compact = lambda: 0  # particles that left stay in the working arrays
+
     rows.append(run(scene, a.duration, "no compaction", no_compaction)[0])
     r0 = scene["solver.skin_ratio"]
     for sk in SKINS:
@@ -119,6 +134,7 @@ def main(argv=None):
 
     def force_rotation(s):
         s.contact = s.contact._replace(rot=True)
+
     fr_rot, sim_b = run(slick, a.duration, "frictionless, rotation forced", force_rotation)
     same = bool(np.array_equal(sim_a.state.pos, sim_b.state.pos) and np.array_equal(sim_a.state.vel, sim_b.state.vel))
     fr["same_result_as_rotation_forced"] = fr_rot["same_result_as_skipped"] = same
@@ -127,14 +143,24 @@ def main(argv=None):
     saves = {
         "compaction": rows[1]["wall_s"] - b,
         "rotation_when_frictionless": fr_rot["wall_s"] - fr["wall_s"],
-        "verlet_skin_vs_rebuild_nearly_every_step": next(r for r in rows if r["label"].startswith("skin 0.05"))["wall_s"] - b,
+        "verlet_skin_vs_rebuild_nearly_every_step": next(r for r in rows if r["label"].startswith("skin 0.05"))[
+            "wall_s"
+        ]
+        - b,
         "states_not_recorded": rec["states_every_0_1_s_total_s"],
     }
     if "cloud_10_hz_total_s" in rec:
         saves["cloud_not_built"] = rec["cloud_10_hz_total_s"]
-    out = dict(benchmark="skips", scene="config/paper_continuous.yaml", duration=a.duration, jit_time=jit,
-               rows=rows, recording=rec, saves_s=saves,
-               note="saves_s: seconds of wall time each skip saves on this run (positive = the skip helps)")
+    out = dict(
+        benchmark="skips",
+        scene="config/paper_continuous.yaml",
+        duration=a.duration,
+        jit_time=jit,
+        rows=rows,
+        recording=rec,
+        saves_s=saves,
+        note="saves_s: seconds of wall time each skip saves on this run (positive = the skip helps)",
+    )
     print("saved by each skip (s): " + ", ".join(f"{k} {v:+.2f}" for k, v in saves.items()))
     print(f"frictionless runs identical with rotation skipped and forced: {same}")
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)

@@ -16,6 +16,7 @@ eccentricity 0 and 0.3 m; the batch dump of all 3,483 particles at once; live ju
 250 rpm, eccentricity 0 -> 0.3 m, alpha 0 -> 2 deg); stiffness x10 at the automatic step; feed from 1
 to 2,000 particles/s; particles inserted touching; the elastic closed box.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,13 +69,22 @@ def run_case(name, scene, duration, jumps=(), extra=None, expect=None):
         fault = exc
     wall = time.perf_counter() - t0
     s = sim.summary(wall) if sim is not None else {}
-    row = dict(case=name, ok=fault is None and s.get("lost", 1) == 0,
-               max_overlap_ratio=float(s.get("max_overlap_ratio", math.nan)), lost=int(s.get("lost", 0)),
-               nan=bool(fault is not None and fault.info["kind"] == "nan"),
-               fault=None if fault is None else str(fault), fault_kind=None if fault is None else fault.info["kind"],
-               sim_time=float(s.get("sim_time", 0.0)), wall_time=wall, fed=int(s.get("fed", 0)),
-               in_machine=int(s.get("in_machine", 0)), left=int(s.get("left", 0)), dt=float(s.get("dt", 0.0)),
-               steps=int(s.get("steps", 0)))
+    row = dict(
+        case=name,
+        ok=fault is None and s.get("lost", 1) == 0,
+        max_overlap_ratio=float(s.get("max_overlap_ratio", math.nan)),
+        lost=int(s.get("lost", 0)),
+        nan=bool(fault is not None and fault.info["kind"] == "nan"),
+        fault=None if fault is None else str(fault),
+        fault_kind=None if fault is None else fault.info["kind"],
+        sim_time=float(s.get("sim_time", 0.0)),
+        wall_time=wall,
+        fed=int(s.get("fed", 0)),
+        in_machine=int(s.get("in_machine", 0)),
+        left=int(s.get("left", 0)),
+        dt=float(s.get("dt", 0.0)),
+        steps=int(s.get("steps", 0)),
+    )
     row["ok"] = row["ok"] and row["max_overlap_ratio"] < 0.5
     row["expected_fault"] = expect
     if expect is not None:
@@ -98,11 +108,23 @@ def box_scene(n_side=2, radius=0.018, speed=0.5, seed=3):
                 v = rng.normal(size=3)
                 v *= speed / np.linalg.norm(v)
                 pts.extend([*p, *v, radius])
-    return Scene.from_dict({
-        "feed.mode": "none", "machine.speed_rpm": 0.0, "machine.alpha_deg": 0.0, "machine.beta_deg": 0.0,
-        "machine.eccentricity_m": 0.0, "solver.gravity": 0.0, "geometry.outlet_height_m": 0.01,
-        "geometry.outlet_width_deg": 1.0, "contact.particle.restitution": 1.0, "contact.wall.restitution": 1.0,
-        "contact.particle.friction": 0.0, "contact.wall.friction": 0.0, "particles.initial": pts})
+    return Scene.from_dict(
+        {
+            "feed.mode": "none",
+            "machine.speed_rpm": 0.0,
+            "machine.alpha_deg": 0.0,
+            "machine.beta_deg": 0.0,
+            "machine.eccentricity_m": 0.0,
+            "solver.gravity": 0.0,
+            "geometry.outlet_height_m": 0.01,
+            "geometry.outlet_width_deg": 1.0,
+            "contact.particle.restitution": 1.0,
+            "contact.wall.restitution": 1.0,
+            "contact.particle.friction": 0.0,
+            "contact.wall.friction": 0.0,
+            "particles.initial": pts,
+        }
+    )
 
 
 def kinetic_energy(sim):
@@ -140,13 +162,25 @@ def elastic_box(steps, samples=200):
     tenth = max(len(e) // 10, 1)
     drift = float(np.percentile(e[-tenth:], 95) - np.percentile(e[:tenth], 95)) if len(e) else math.nan
     s = sim.summary(wall)
-    return dict(case=f"elastic_box_{steps}_steps", ok=fault is None and s["lost"] == 0 and abs(drift) < DRIFT_BOUND
-                and s["max_overlap_ratio"] < 0.5, max_overlap_ratio=s["max_overlap_ratio"], lost=s["lost"],
-                nan=bool(fault and fault.info["kind"] == "nan"), fault=None if fault is None else str(fault),
-                fault_kind=None if fault is None else fault.info["kind"], sim_time=s["sim_time"], wall_time=wall,
-                steps=s["steps"], dt=s["dt"], energy_drift=drift, energy_min=float(e.min()) if len(e) else None,
-                energy_max=float(e.max()) if len(e) else None, fed=s["fed"], in_machine=s["in_machine"],
-                left=s["left"])
+    return dict(
+        case=f"elastic_box_{steps}_steps",
+        ok=fault is None and s["lost"] == 0 and abs(drift) < DRIFT_BOUND and s["max_overlap_ratio"] < 0.5,
+        max_overlap_ratio=s["max_overlap_ratio"],
+        lost=s["lost"],
+        nan=bool(fault and fault.info["kind"] == "nan"),
+        fault=None if fault is None else str(fault),
+        fault_kind=None if fault is None else fault.info["kind"],
+        sim_time=s["sim_time"],
+        wall_time=wall,
+        steps=s["steps"],
+        dt=s["dt"],
+        energy_drift=drift,
+        energy_min=float(e.min()) if len(e) else None,
+        energy_max=float(e.max()) if len(e) else None,
+        fed=s["fed"],
+        in_machine=s["in_machine"],
+        left=s["left"],
+    )
 
 
 def touching_scene(n=5, layers=3, radius=0.015):
@@ -155,8 +189,17 @@ def touching_scene(n=5, layers=3, radius=0.015):
     for i in range(n):
         for j in range(n):
             for k in range(layers):
-                pts.extend([-n * radius + 2 * radius * i, -n * radius + 2 * radius * j,
-                            0.05 + radius + 2 * radius * k, 0.0, 0.0, 0.0, radius])
+                pts.extend(
+                    [
+                        -n * radius + 2 * radius * i,
+                        -n * radius + 2 * radius * j,
+                        0.05 + radius + 2 * radius * k,
+                        0.0,
+                        0.0,
+                        0.0,
+                        radius,
+                    ]
+                )
     return paper(**{"feed.mode": "none", "particles.initial": pts})
 
 
@@ -164,39 +207,69 @@ def touching_scene(n=5, layers=3, radius=0.015):
 def cases(quick):
     """(name, thunk) for every case; durations in simulated seconds."""
     d = 1.5 if quick else 5.0
-    out = [("dt_at_refusal_limit_tc_over_10", lambda: run_case("dt_at_refusal_limit_tc_over_10",
-                                                               paper(**{"solver.dt_divisor": 10.0}), d))]
+    out = [
+        (
+            "dt_at_refusal_limit_tc_over_10",
+            lambda: run_case("dt_at_refusal_limit_tc_over_10", paper(**{"solver.dt_divisor": 10.0}), d),
+        )
+    ]
     for rpm in (0.0, 50.0, 150.0):
-        out.append((f"speed_{rpm:g}_rpm", lambda rpm=rpm: run_case(f"speed_{rpm:g}_rpm",
-                                                                 paper(**{"machine.speed_rpm": rpm}), d)))
+        out.append(
+            (
+                f"speed_{rpm:g}_rpm",
+                lambda rpm=rpm: run_case(f"speed_{rpm:g}_rpm", paper(**{"machine.speed_rpm": rpm}), d),
+            )
+        )
     # The spinning vessel above ~200 rpm flings particles from the centre against the wall at up to
     # omega R (25 m/s at 300 rpm): with k = 1e5 N/m held (no contact.auto_stiffness) that overlaps more
     # than half a radius, a real fault the detector must report. Ten times the stiffness (the automatic
     # step follows) keeps it healthy, and the default tumbling vessel at 300 rpm runs at the default k.
     spin = {"machine.motion": "spinning", "contact.auto_stiffness": False}
-    out.append(("speed_300_rpm_k1e6", lambda: run_case("speed_300_rpm_k1e6",
-                                                       paper(**{"machine.speed_rpm": 300.0, **STIFF}), d)))
-    out.append(("speed_300_rpm_spinning_k1e5_expect_overlap_fault", lambda: run_case(
-        "speed_300_rpm_spinning_k1e5_expect_overlap_fault", paper(**{"machine.speed_rpm": 300.0, **spin}), d,
-        expect="overlap")))
+    out.append(
+        (
+            "speed_300_rpm_k1e6",
+            lambda: run_case("speed_300_rpm_k1e6", paper(**{"machine.speed_rpm": 300.0, **STIFF}), d),
+        )
+    )
+    out.append(
+        (
+            "speed_300_rpm_spinning_k1e5_expect_overlap_fault",
+            lambda: run_case(
+                "speed_300_rpm_spinning_k1e5_expect_overlap_fault",
+                paper(**{"machine.speed_rpm": 300.0, **spin}),
+                d,
+                expect="overlap",
+            ),
+        )
+    )
     wide = {"geometry.inlet_radius_m": WIDE_INLET_M}
-    for name, ch in (("alpha_5_deg", {"machine.alpha_deg": 5.0, **wide}),
-                     ("beta_5_deg", {"machine.beta_deg": 5.0, **wide}),
-                     ("alpha_beta_5_deg", {"machine.alpha_deg": 5.0, "machine.beta_deg": 5.0, **wide}),
-                     ("alpha_beta_0_deg", {"machine.alpha_deg": 0.0, "machine.beta_deg": 0.0}),
-                     ("eccentricity_0_m", {"machine.eccentricity_m": 0.0}),
-                     ("eccentricity_0.3_m", {"machine.eccentricity_m": 0.3, **wide}),
-                     ("stiffness_x10_auto_step", STIFF),
-                     ("feed_1_per_s", {"feed.rate": 1.0}), ("feed_2000_per_s", {"feed.rate": 2000.0})):
+    for name, ch in (
+        ("alpha_5_deg", {"machine.alpha_deg": 5.0, **wide}),
+        ("beta_5_deg", {"machine.beta_deg": 5.0, **wide}),
+        ("alpha_beta_5_deg", {"machine.alpha_deg": 5.0, "machine.beta_deg": 5.0, **wide}),
+        ("alpha_beta_0_deg", {"machine.alpha_deg": 0.0, "machine.beta_deg": 0.0}),
+        ("eccentricity_0_m", {"machine.eccentricity_m": 0.0}),
+        ("eccentricity_0.3_m", {"machine.eccentricity_m": 0.3, **wide}),
+        ("stiffness_x10_auto_step", STIFF),
+        ("feed_1_per_s", {"feed.rate": 1.0}),
+        ("feed_2000_per_s", {"feed.rate": 2000.0}),
+    ):
         out.append((name, lambda name=name, ch=ch: run_case(name, paper(**ch), d)))
     half = 0.5 * d
-    for name, key, v0, v1, ch in (("jump_speed_1_to_250_rpm_k1e6", "machine.speed_rpm", 1.0, 250.0, STIFF),
-                                  ("jump_eccentricity_0_to_0.3_m", "machine.eccentricity_m", 0.0, 0.3, wide),
-                                  ("jump_alpha_0_to_2_deg", "machine.alpha_deg", 0.0, 2.0, {})):
-        out.append((name, lambda name=name, key=key, v0=v0, v1=v1, ch=ch:
-                    run_case(name, paper(**{key: v0, **ch}), d, jumps=[(half, key, v1)])))
-    out.append(("batch_dump_3483", lambda: run_case("batch_dump_3483", Scene.from_file(BATCH),
-                                                    0.3 if quick else 1.0)))
+    for name, key, v0, v1, ch in (
+        ("jump_speed_1_to_250_rpm_k1e6", "machine.speed_rpm", 1.0, 250.0, STIFF),
+        ("jump_eccentricity_0_to_0.3_m", "machine.eccentricity_m", 0.0, 0.3, wide),
+        ("jump_alpha_0_to_2_deg", "machine.alpha_deg", 0.0, 2.0, {}),
+    ):
+        out.append(
+            (
+                name,
+                lambda name=name, key=key, v0=v0, v1=v1, ch=ch: run_case(
+                    name, paper(**{key: v0, **ch}), d, jumps=[(half, key, v1)]
+                ),
+            )
+        )
+    out.append(("batch_dump_3483", lambda: run_case("batch_dump_3483", Scene.from_file(BATCH), 0.3 if quick else 1.0)))
     out.append(("inserted_touching", lambda: run_case("inserted_touching", touching_scene(), 0.3 if quick else 1.0)))
     out.append(("elastic_box", lambda: elastic_box(100_000 if quick else 1_000_000)))
     return out
@@ -204,8 +277,10 @@ def cases(quick):
 
 def plot(rows, path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(10, 5))
     names = [r["case"] for r in rows]
     vals = [r["max_overlap_ratio"] for r in rows]
@@ -238,16 +313,27 @@ def main(argv=None):
         r = thunk()
         rows.append(r)
         note = r["fault"] or (f"energy drift {r['energy_drift']:.2e}" if "energy_drift" in r else "")
-        print(f"{r['case']:<34} {'yes' if r['ok'] else 'NO':>3} {r['max_overlap_ratio']:9.3f} {r['lost']:>4} "
-              f"{r['sim_time']:6.2f} {r['wall_time']:7.1f}  {note}", flush=True)
-    out = dict(quick=args.quick, jit_time=jit, cases=rows, all_ok=all(r["ok"] for r in rows),
-               worst_overlap_ratio=max(r["max_overlap_ratio"] for r in rows), machine=platform.node(),
-               load_avg=list(__import__("os").getloadavg()))
+        print(
+            f"{r['case']:<34} {'yes' if r['ok'] else 'NO':>3} {r['max_overlap_ratio']:9.3f} {r['lost']:>4} "
+            f"{r['sim_time']:6.2f} {r['wall_time']:7.1f}  {note}",
+            flush=True,
+        )
+    out = dict(
+        quick=args.quick,
+        jit_time=jit,
+        cases=rows,
+        all_ok=all(r["ok"] for r in rows),
+        worst_overlap_ratio=max(r["max_overlap_ratio"] for r in rows),
+        machine=platform.node(),
+        load_avg=list(__import__("os").getloadavg()),
+    )
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=1))
     plot(rows, args.plot)
-    print(f"all healthy: {out['all_ok']}; worst overlap {out['worst_overlap_ratio']:.3f} of a radius; "
-          f"wrote {args.json}, {args.plot}")
+    print(
+        f"all healthy: {out['all_ok']}; worst overlap {out['worst_overlap_ratio']:.3f} of a radius; "
+        f"wrote {args.json}, {args.plot}"
+    )
     return 0 if out["all_ok"] else 1
 
 

@@ -13,6 +13,7 @@ another job on the machine slowed down does not count), the blocks and the per-C
 beside it. ``--team T`` runs every N on a thread team of T (tsm_sim.team; default 1, one thread); the
 load average is recorded with each row.
 """
+
 import argparse
 import json
 import math
@@ -28,15 +29,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = [1000, 3500, 10000, 30000, 100000]
 LAYERS = 15
-BLOCKS = 5            # the timed steps run in blocks; the rate is the median block's (robust to a busy moment)
+BLOCKS = 5  # the timed steps run in blocks; the rate is the median block's (robust to a busy moment)
 
 
 def box_for(n, layers=LAYERS):
     """(lattice shape, box size [m]) for n spheres: square footprint, ``layers`` high."""
     from bench.peer_liggghts import BOX, OFFSET, SPACING
+
     side = math.ceil(math.sqrt(n / layers))
     nz = math.ceil(n / (side * side))
-    length = SPACING * side + (BOX[0] - SPACING * 15)      # the peer box's 10 mm margin beyond the lattice
+    length = SPACING * side + (BOX[0] - SPACING * 15)  # the peer box's 10 mm margin beyond the lattice
     assert OFFSET < SPACING
     return (side, side, nz), (length, length, BOX[2])
 
@@ -69,18 +71,33 @@ def run_child(n, settle, steps, team=1):
     done = sim.steps - st0
     s = sim.state
     rate = statistics.median(blocks)
-    return dict(n=len(s), team=team, lattice=list(shape), box_m=list(box), steps=done, cpu_s=cpu,
-                particle_steps_per_s=rate, particle_steps_per_s_blocks=blocks,
-                particle_steps_per_cpu_s=(sim.particle_steps - ps0) / cpu, ns_per_particle_step=1e9 / rate,
-                peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-                neighbour_builds=sim.rebuilds, lost=sim.counter.lost, bed_top_m=float((s.pos[:, 2] + s.rad).max()),
-                load_before=load, load_after=os.getloadavg()[0], setup_s=setup, jit_s=jit,
-                team_threads=sim.engine.threads)
+    return dict(
+        n=len(s),
+        team=team,
+        lattice=list(shape),
+        box_m=list(box),
+        steps=done,
+        cpu_s=cpu,
+        particle_steps_per_s=rate,
+        particle_steps_per_s_blocks=blocks,
+        particle_steps_per_cpu_s=(sim.particle_steps - ps0) / cpu,
+        ns_per_particle_step=1e9 / rate,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        neighbour_builds=sim.rebuilds,
+        lost=sim.counter.lost,
+        bed_top_m=float((s.pos[:, 2] + s.rad).max()),
+        load_before=load,
+        load_after=os.getloadavg()[0],
+        setup_s=setup,
+        jit_s=jit,
+        team_threads=sim.engine.threads,
+    )
 
 
 def plot(rows, path):
     """PNG: particle-steps/s and peak RSS against N."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -119,29 +136,56 @@ def main(argv=None):
     rows = []
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [v for v in [os.environ.get("PYTHONPATH")] if v]))
     for n in a.n:
-        cmd = [sys.executable, "-m", "bench.throughput", "--child", str(n), "--team", str(a.team),
-               "--settle", str(a.settle), "--steps", str(a.steps)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "bench.throughput",
+            "--child",
+            str(n),
+            "--team",
+            str(a.team),
+            "--settle",
+            str(a.settle),
+            "--steps",
+            str(a.steps),
+        ]
         out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
         if out.returncode != 0:
             raise RuntimeError(f"N = {n} failed: {out.stderr[-3000:]}")
         row = json.loads(out.stdout.strip().splitlines()[-1])
         rows.append(row)
-        print(f"N = {row['n']:7d}: {row['particle_steps_per_s'] / 1e6:6.2f} M particle-steps/s "
-              f"({row['ns_per_particle_step']:.1f} ns), peak RSS {row['peak_rss_mb']:.0f} MB, "
-              f"{row['neighbour_builds']} builds, load {row['load_before']:.2f}", flush=True)
+        print(
+            f"N = {row['n']:7d}: {row['particle_steps_per_s'] / 1e6:6.2f} M particle-steps/s "
+            f"({row['ns_per_particle_step']:.1f} ns), peak RSS {row['peak_rss_mb']:.0f} MB, "
+            f"{row['neighbour_builds']} builds, load {row['load_before']:.2f}",
+            flush=True,
+        )
     by_n = {r["n"]: r for r in rows}
-    ratio = (by_n[100000]["particle_steps_per_s"] / by_n[3500]["particle_steps_per_s"]
-             if 100000 in by_n and 3500 in by_n else None)
-    out = dict(benchmark="throughput", scene="settling box (bench.peer_liggghts law), 15 layers, footprint scaled",
-               dt=2e-5, settle_s=a.settle, steps=a.steps, team=a.team, rows=rows,
-               ratio_100k_to_3500=ratio, load_avg_end=list(os.getloadavg()),
-               machine=dict(cpus=os.cpu_count(), python=platform.python_version()))
+    ratio = (
+        by_n[100000]["particle_steps_per_s"] / by_n[3500]["particle_steps_per_s"]
+        if 100000 in by_n and 3500 in by_n
+        else None
+    )
+    out = dict(
+        benchmark="throughput",
+        scene="settling box (bench.peer_liggghts law), 15 layers, footprint scaled",
+        dt=2e-5,
+        settle_s=a.settle,
+        steps=a.steps,
+        team=a.team,
+        rows=rows,
+        ratio_100k_to_3500=ratio,
+        load_avg_end=list(os.getloadavg()),
+        machine=dict(cpus=os.cpu_count(), python=platform.python_version()),
+    )
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(out, indent=1))
     png = a.png or str(Path(a.json).with_suffix(".png"))
     plot(rows, png)
     if ratio is not None:
-        print(f"throughput at 100,000 / at 3,500: {ratio:.2f}; peak RSS at 100,000: {by_n[100000]['peak_rss_mb']:.0f} MB")
+        print(
+            f"throughput at 100,000 / at 3,500: {ratio:.2f}; peak RSS at 100,000: {by_n[100000]['peak_rss_mb']:.0f} MB"
+        )
     print(f"wrote {a.json} and {png}")
 
 

@@ -46,6 +46,7 @@ the fitted orders. Wall time is that of ``Simulator.advance`` (construction and 
 Only the impact family is implemented; the scene-level family (the paper scene ensemble) is to be added
 as another entry of :data:`FAMILIES`, writing its own key in the same JSON.
 """
+
 import argparse
 import json
 import math
@@ -68,16 +69,16 @@ DIVISORS = (5, 10, 20, 50, 100, 200)
 QUICK_DIVISORS = (5, 10, 20, 50, 100)
 # (f, p): detuning f of dt = t_c / (divisor + f), contact start p of a step after a step (no ties)
 SAMPLES = tuple((k / 4.0, (0.3 + k / 4.0) % 1.0) for k in range(4))
-GUARD_DIVISOR = 10.0                  # the simulator refuses dt > t_c / GUARD_DIVISOR
-FLIGHT_STEPS = 3                      # whole free-flight steps before an impact starts
+GUARD_DIVISOR = 10.0  # the simulator refuses dt > t_c / GUARD_DIVISOR
+FLIGHT_STEPS = 3  # whole free-flight steps before an impact starts
 # relative errors below this are accumulated round-off (the rolling speed is conserved exactly by both
 # integrators: 1e-15 .. 1e-8 after 10^3 .. 10^4 steps); no order is fitted through them
 ROUNDOFF = 1e-9
-TIMING_REPEATS = 3                    # an impact takes well under a millisecond: the best of 3 is timed
-RADIUS = 0.01                         # sphere radius [m] (the package's smallest class)
-IMPACT_SPEED = 1.0                    # normal approach speed [m/s]
-TANGENTIAL_SPEED = 4.0                # tangential speed of the oblique impact [m/s]
-ROLL_SPEED = 1.0                      # launch speed of the sliding sphere [m/s]
+TIMING_REPEATS = 3  # an impact takes well under a millisecond: the best of 3 is timed
+RADIUS = 0.01  # sphere radius [m] (the package's smallest class)
+IMPACT_SPEED = 1.0  # normal approach speed [m/s]
+TANGENTIAL_SPEED = 4.0  # tangential speed of the oblique impact [m/s]
+ROLL_SPEED = 1.0  # launch speed of the sliding sphere [m/s]
 DEFAULTS = Scene.defaults()
 # the contact law of every impact scene: the default discrete law, or the continuous-time one for the
 # "before" curves (family impact_continuous; tsm_sim.contact)
@@ -85,6 +86,7 @@ LAW = {"contact.exact_restitution": True}
 
 
 # ----------------------------------------------------------------------------- closed forms
+
 
 def normal_closed_form(k, m_eff, e, v_n):
     """Closed form of an unclipped linear spring-dashpot impact (docs/model.md section 5).
@@ -97,8 +99,11 @@ def normal_closed_form(k, m_eff, e, v_n):
     z = zeta_from_restitution(e)
     w0 = math.sqrt(k / m_eff)
     sq = math.sqrt(1.0 - z * z)
-    return dict(restitution=math.exp(-math.pi * z / sq), duration=contact_time(k, m_eff, e),
-                max_overlap=v_n / w0 * math.exp(-z * math.acos(z) / sq))
+    return dict(
+        restitution=math.exp(-math.pi * z / sq),
+        duration=contact_time(k, m_eff, e),
+        max_overlap=v_n / w0 * math.exp(-z * math.acos(z) / sq),
+    )
 
 
 def friction_impulse_factor(e, limit_force=False):
@@ -122,17 +127,22 @@ def rolling_closed_form(v0, mu, g, v_reg):
         dict onset t_1 [s] (slip reaches v_reg), tau [s] (slip decay time below v_reg),
         rolling_speed [m/s], coulomb_onset 2 v0 / (7 mu g) [s].
     """
-    return dict(onset=2.0 * (v0 - v_reg) / (7.0 * mu * g), tau=2.0 * v_reg / (7.0 * mu * g),
-                rolling_speed=5.0 / 7.0 * v0, coulomb_onset=2.0 * v0 / (7.0 * mu * g))
+    return dict(
+        onset=2.0 * (v0 - v_reg) / (7.0 * mu * g),
+        tau=2.0 * v_reg / (7.0 * mu * g),
+        rolling_speed=5.0 / 7.0 * v0,
+        coulomb_onset=2.0 * v0 / (7.0 * mu * g),
+    )
 
 
 def sphere_mass(r, density=None):
     """Mass [kg] of a sphere of radius r [m], with the scene's density [kg/m^3] by default."""
     density = DEFAULTS["particles.density"] if density is None else density
-    return density * 4.0 / 3.0 * math.pi * r ** 3
+    return density * 4.0 / 3.0 * math.pi * r**3
 
 
 # ----------------------------------------------------------------------------- simulator set-up
+
 
 def still_scene(initial, changes):
     """Flat scene dict: vessel at rest and untilted (K_l = K_g), no feed, the given particles.
@@ -142,9 +152,15 @@ def still_scene(initial, changes):
     Returns:
         dict of dotted keys for Scene.from_dict.
     """
-    flat = {"feed.mode": "none", "machine.speed_rpm": 0.0, "machine.alpha_deg": 0.0,
-            "machine.beta_deg": 0.0, "machine.eccentricity_m": 0.0,
-            "particles.initial": [float(v) for p in initial for v in p], **LAW}
+    flat = {
+        "feed.mode": "none",
+        "machine.speed_rpm": 0.0,
+        "machine.alpha_deg": 0.0,
+        "machine.beta_deg": 0.0,
+        "machine.eccentricity_m": 0.0,
+        "particles.initial": [float(v) for p in initial for v in p],
+        **LAW,
+    }
     flat.update(changes)
     return flat
 
@@ -172,7 +188,7 @@ def make_simulator(flat, divisor):
     sim.dt = dt
     sim.solver = sim.solver._replace(dt=dt)
     c = sim.contact
-    if c.law_p[5] > 0.0:     # the discrete law's step
+    if c.law_p[5] > 0.0:  # the discrete law's step
         sim.contact = c._replace(law_p=c.law_p[:5] + (dt,), law_w=c.law_w[:5] + (dt,))
     sim.state.reset_prev(dt, sim.solver.g)
     return sim, refusal
@@ -200,17 +216,19 @@ def timed_run(flat, divisor, duration, t_c, repeats=TIMING_REPEATS):
 def _check_contact_time(sim, t_c):
     """Refuse a set-up where the simulator's step refers to another contact than the one under test."""
     if not math.isclose(sim.t_contact, t_c, rel_tol=1e-12):
-        raise RuntimeError(f"the simulator's t_c = {sim.t_contact:.6g} s is not the tested contact's "
-                           f"{t_c:.6g} s: the divisor would not refer to the contact under test")
+        raise RuntimeError(
+            f"the simulator's t_c = {sim.t_contact:.6g} s is not the tested contact's "
+            f"{t_c:.6g} s: the divisor would not refer to the contact under test"
+        )
 
 
 def _run_record(sim, wall, refusal, measured, reference):
     """The common result dict of one case run (see the case functions)."""
-    return dict(dt=sim.dt, steps=sim.steps, wall_time=wall, refusal=refusal, measured=measured,
-                reference=reference)
+    return dict(dt=sim.dt, steps=sim.steps, wall_time=wall, refusal=refusal, measured=measured, reference=reference)
 
 
 # ----------------------------------------------------------------------------- impact cases
+
 
 def _normal_observables(sim, t_in, v_in, gap, v_n):
     """Restitution, duration and overlap of a finished impact, from the final state.
@@ -224,8 +242,7 @@ def _normal_observables(sim, t_in, v_in, gap, v_n):
     Returns:
         dict restitution, duration [s], max_overlap [m] (largest sampled overlap of the run).
     """
-    return dict(restitution=v_n / v_in, duration=sim.t - gap / v_n - t_in,
-                max_overlap=sim.max_overlap_ratio * RADIUS)
+    return dict(restitution=v_n / v_in, duration=sim.t - gap / v_n - t_in, max_overlap=sim.max_overlap_ratio * RADIUS)
 
 
 def particle_particle_normal(integrator, divisor, sample=SAMPLES[0]):
@@ -245,9 +262,15 @@ def particle_particle_normal(integrator, divisor, sample=SAMPLES[0]):
     x = RADIUS + 0.5 * IMPACT_SPEED * t_in
     z = DEFAULTS["geometry.base_height_m"] + 2.5 * DEFAULTS["geometry.level_height_m"]
     v = 0.5 * IMPACT_SPEED
-    flat = still_scene([(-x, 0.0, z, v, 0.0, 0.0, RADIUS), (x, 0.0, z, -v, 0.0, 0.0, RADIUS)],
-                       {"solver.gravity": 0.0, "contact.particle.friction": 0.0,
-                        "contact.wall.friction": 0.0, "solver.integrator": integrator})
+    flat = still_scene(
+        [(-x, 0.0, z, v, 0.0, 0.0, RADIUS), (x, 0.0, z, -v, 0.0, 0.0, RADIUS)],
+        {
+            "solver.gravity": 0.0,
+            "contact.particle.friction": 0.0,
+            "contact.wall.friction": 0.0,
+            "solver.integrator": integrator,
+        },
+    )
     sim, refusal, wall = timed_run(flat, divisor + sample[0], t_in + 1.5 * ref["duration"], ref["duration"])
     p, u = sim.state.pos, sim.state.vel
     sep = float(np.linalg.norm(p[1] - p[0]))
@@ -263,8 +286,12 @@ def _wall_sphere_changes(integrator, friction):
     stiffness so that the simulator's t_c (the lighter of the two laws) is the wall contact under test.
     """
     k_w = DEFAULTS["contact.wall.stiffness"]
-    return {"contact.particle.stiffness": 0.25 * k_w, "contact.particle.friction": 0.0,
-            "contact.wall.friction": friction, "solver.integrator": integrator}
+    return {
+        "contact.particle.stiffness": 0.25 * k_w,
+        "contact.particle.friction": 0.0,
+        "contact.wall.friction": friction,
+        "solver.integrator": integrator,
+    }
 
 
 def _wall_impact(integrator, divisor, sample, v_t, friction):
@@ -279,8 +306,10 @@ def _wall_impact(integrator, divisor, sample, v_t, friction):
     t_in = (FLIGHT_STEPS + sample[1]) * dt
     floor = DEFAULTS["geometry.base_height_m"]
     z0 = floor + RADIUS + IMPACT_SPEED * t_in
-    flat = still_scene([(-0.2, 0.1, z0, v_t, 0.0, -IMPACT_SPEED, RADIUS)],
-                       {"solver.gravity": 0.0, **_wall_sphere_changes(integrator, friction)})
+    flat = still_scene(
+        [(-0.2, 0.1, z0, v_t, 0.0, -IMPACT_SPEED, RADIUS)],
+        {"solver.gravity": 0.0, **_wall_sphere_changes(integrator, friction)},
+    )
     sim, refusal, wall = timed_run(flat, divisor + sample[0], t_in + 1.5 * ref["duration"], ref["duration"])
     v_n = float(sim.state.vel[0, 2])
     meas = _normal_observables(sim, t_in, IMPACT_SPEED, float(sim.state.pos[0, 2]) - floor - RADIUS, v_n)
@@ -313,10 +342,12 @@ def particle_wall_oblique(integrator, divisor, sample=SAMPLES[0]):
     if TANGENTIAL_SPEED - 3.5 * dv_t < 100.0 * DEFAULTS["contact.slip_speed"]:
         raise ValueError("the oblique impact would stop sliding: raise TANGENTIAL_SPEED")
     rec, sim = _wall_impact(integrator, divisor, sample, TANGENTIAL_SPEED, mu)
-    rec["measured"] = dict(tangential_change=TANGENTIAL_SPEED - float(sim.state.vel[0, 0]),
-                           spin=float(sim.state.omg[0, 1]))
-    rec["reference"] = dict(tangential_change=dv_t, spin=2.5 * dv_t / RADIUS,
-                            tangential_change_textbook=mu * IMPACT_SPEED * (1.0 + e))
+    rec["measured"] = dict(
+        tangential_change=TANGENTIAL_SPEED - float(sim.state.vel[0, 0]), spin=float(sim.state.omg[0, 1])
+    )
+    rec["reference"] = dict(
+        tangential_change=dv_t, spin=2.5 * dv_t / RADIUS, tangential_change_textbook=mu * IMPACT_SPEED * (1.0 + e)
+    )
     return rec
 
 
@@ -360,8 +391,11 @@ def sliding_to_rolling(integrator, divisor, sample=SAMPLES[0]):
         the friction impulse.
     """
     mu, g = DEFAULTS["contact.wall.friction"], DEFAULTS["solver.gravity"]
-    k, e, v_reg = DEFAULTS["contact.wall.stiffness"], DEFAULTS["contact.wall.restitution"], \
-        DEFAULTS["contact.slip_speed"]
+    k, e, v_reg = (
+        DEFAULTS["contact.wall.stiffness"],
+        DEFAULTS["contact.wall.restitution"],
+        DEFAULTS["contact.slip_speed"],
+    )
     m = sphere_mass(RADIUS)
     ref = rolling_closed_form(ROLL_SPEED, mu, g, v_reg)
     t_c = contact_time(k, m, e)
@@ -372,9 +406,13 @@ def sliding_to_rolling(integrator, divisor, sample=SAMPLES[0]):
     speed = float(sim.state.vel[0, 0])
     probe, _ = make_simulator(flat, divisor + sample[0])
     onset = _rolling_onset(probe, v_reg, 0.5 * ref["onset"], int(ref["onset"] / probe.dt) + 10)
-    return _run_record(sim, wall, refusal, dict(onset=onset, rolling_speed=speed),
-                       dict(onset=ref["onset"], rolling_speed=ref["rolling_speed"],
-                            coulomb_onset=ref["coulomb_onset"]))
+    return _run_record(
+        sim,
+        wall,
+        refusal,
+        dict(onset=onset, rolling_speed=speed),
+        dict(onset=ref["onset"], rolling_speed=ref["rolling_speed"], coulomb_onset=ref["coulomb_onset"]),
+    )
 
 
 IMPACT_CASES = {
@@ -386,6 +424,7 @@ IMPACT_CASES = {
 
 
 # ----------------------------------------------------------------------------- measurement and fit
+
 
 def relative_error(measured, reference):
     """|measured - reference| / |reference| (dimensionless); inf for a NaN measurement."""
@@ -406,12 +445,24 @@ def measure(case, integrator, divisor, samples=SAMPLES):
     for obs in runs[0]["measured"]:
         signed = [(r["measured"][obs] - r["reference"][obs]) / abs(r["reference"][obs]) for r in runs]
         worst = max(relative_error(r["measured"][obs], r["reference"][obs]) for r in runs)
-        rows.append(dict(case=case, observable=obs, integrator=integrator, dt=runs[0]["dt"],
-                         dt_divisor=divisor, error=worst, error_aligned=abs(signed[0]), errors=signed,
-                         samples=[list(s) for s in samples], steps=runs[0]["steps"],
-                         wall_time=float(np.median([r["wall_time"] for r in runs])),
-                         reference=runs[0]["reference"][obs],
-                         refused_by_simulator=runs[0]["refusal"] is not None, refusal=runs[0]["refusal"]))
+        rows.append(
+            dict(
+                case=case,
+                observable=obs,
+                integrator=integrator,
+                dt=runs[0]["dt"],
+                dt_divisor=divisor,
+                error=worst,
+                error_aligned=abs(signed[0]),
+                errors=signed,
+                samples=[list(s) for s in samples],
+                steps=runs[0]["steps"],
+                wall_time=float(np.median([r["wall_time"] for r in runs])),
+                reference=runs[0]["reference"][obs],
+                refused_by_simulator=runs[0]["refusal"] is not None,
+                refusal=runs[0]["refusal"],
+            )
+        )
     return rows
 
 
@@ -444,8 +495,16 @@ def fit_orders(rows):
         aligned = fit_order([r["dt"] for r in used], [r["error_aligned"] for r in used])
         for r in series:
             r["order"], r["order_aligned"] = order, aligned
-        out.append(dict(case=case, observable=obs, integrator=integ, order=order, order_aligned=aligned,
-                        divisors=[r["dt_divisor"] for r in used]))
+        out.append(
+            dict(
+                case=case,
+                observable=obs,
+                integrator=integ,
+                order=order,
+                order_aligned=aligned,
+                divisors=[r["dt_divisor"] for r in used],
+            )
+        )
     return out
 
 
@@ -478,7 +537,7 @@ def impact_family(quick=False):
     rows = []
     for case in IMPACT_CASES:
         for integ in INTEGRATORS:
-            for div in (QUICK_DIVISORS if quick else DIVISORS):
+            for div in QUICK_DIVISORS if quick else DIVISORS:
                 rows.extend(measure(case, integ, div))
     return dict(impact=rows, impact_order=fit_orders(rows))
 
@@ -494,10 +553,11 @@ def impact_continuous_family(quick=False):
     return dict(impact_continuous=r["impact"], impact_continuous_order=r["impact_order"])
 
 
-_LAST = {}   # the impact family's result of this run, for the before/after plot
+_LAST = {}  # the impact family's result of this run, for the before/after plot
 
 
 # ----------------------------------------------------------------------------- output
+
 
 def _fmt(x):
     return "      --" if x is None or not math.isfinite(x) else f"{x:8.2e}"
@@ -508,17 +568,22 @@ def print_impact_table(result):
     rows = result["impact"]
     divs = sorted({r["dt_divisor"] for r in rows})
     head = " ".join(f"{'t_c/' + str(d):>9}" for d in divs)
-    print("\nrelative error, worst of the samples (f, p) = " + ", ".join(f"({f:g}, {p:g})" for f, p in SAMPLES)
-          + "\n(* refused by the simulator: run with the guard bypassed, not fitted; aligned = order of "
-          "the first sample)")
+    print(
+        "\nrelative error, worst of the samples (f, p) = "
+        + ", ".join(f"({f:g}, {p:g})" for f, p in SAMPLES)
+        + "\n(* refused by the simulator: run with the guard bypassed, not fitted; aligned = order of "
+        "the first sample)"
+    )
     print(f"{'case':<25} {'observable':<18} {'integrator':<16} {head} {'order':>6} {'aligned':>7}")
     for (case, obs, integ), ser in _series(rows).items():
         by = {r["dt_divisor"]: r for r in ser}
         cells = " ".join(_fmt(by[d]["error"]) + ("*" if by[d]["refused_by_simulator"] else " ") for d in divs)
         order, aligned = (("    --" if v is None else f"{v:6.2f}") for v in (ser[0]["order"], ser[0]["order_aligned"]))
         print(f"{case:<25} {obs:<18} {integ:<16} {cells} {order} {aligned:>7}")
-    print(f"\nwall time of Simulator.advance [ms]: median over the samples of the best of {TIMING_REPEATS} runs "
-          "(one run for sliding_to_rolling)")
+    print(
+        f"\nwall time of Simulator.advance [ms]: median over the samples of the best of {TIMING_REPEATS} runs "
+        "(one run for sliding_to_rolling)"
+    )
     print(f"{'case':<25} {'integrator':<16} {head}")
     for case in dict.fromkeys(r["case"] for r in rows):
         for integ in INTEGRATORS:
@@ -535,6 +600,7 @@ def plot_before_after(result, outdir):
     """work_precision_restitution_before_after.png: the worst restitution error against dt, the continuous-time
     law (before) and the discrete law (after), per case and integrator."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -543,16 +609,31 @@ def plot_before_after(result, outdir):
         return []
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), constrained_layout=True)
     for ax, case in zip(axes, ("particle_particle_normal", "particle_wall_normal")):
-        for rows, style, law in ((result["impact_continuous"], "--", "continuous-time law"),
-                                 (after["impact"], "-", "discrete law")):
+        for rows, style, law in (
+            (result["impact_continuous"], "--", "continuous-time law"),
+            (after["impact"], "-", "discrete law"),
+        ):
             for k, integ in enumerate(INTEGRATORS):
-                ser = [r for r in rows if r["case"] == case and r["observable"] == "restitution"
-                       and r["integrator"] == integ]
-                ax.loglog([r["dt"] for r in ser], [max(r["error"], 1e-16) for r in ser], style, marker="o", ms=4,
-                          color=f"C{k}", label=f"{integ}, {law}")
+                ser = [
+                    r
+                    for r in rows
+                    if r["case"] == case and r["observable"] == "restitution" and r["integrator"] == integ
+                ]
+                ax.loglog(
+                    [r["dt"] for r in ser],
+                    [max(r["error"], 1e-16) for r in ser],
+                    style,
+                    marker="o",
+                    ms=4,
+                    color=f"C{k}",
+                    label=f"{integ}, {law}",
+                )
         ax.axhline(5e-3, color="k", lw=0.8, ls=":", label="0.5 %")
-        ax.set(title=f"{case.replace('_', ' ')}: restitution", xlabel="time step dt [s]",
-               ylabel="relative error (worst sample)")
+        ax.set(
+            title=f"{case.replace('_', ' ')}: restitution",
+            xlabel="time step dt [s]",
+            ylabel="relative error (worst sample)",
+        )
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
     path = str(Path(outdir) / "work_precision_restitution_before_after.png")
@@ -591,6 +672,7 @@ def plot_impact(result, outdir):
         crosses: steps the simulator refuses (run with the guard bypassed).
     """
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -599,13 +681,14 @@ def plot_impact(result, outdir):
     ncol = 2 if len(cases) > 1 else 1
     nrow = -(-len(cases) // ncol)
     paths = []
-    for xkey, xlabel, name in (("dt", "time step dt [s]", "work_precision_impact_dt.png"),
-                               ("wall_time", "wall time of advance [s]", "work_precision_impact_wall.png")):
-        fig, axes = plt.subplots(nrow, ncol, figsize=(6.5 * ncol, 4.6 * nrow), constrained_layout=True,
-                                 squeeze=False)
+    for xkey, xlabel, name in (
+        ("dt", "time step dt [s]", "work_precision_impact_dt.png"),
+        ("wall_time", "wall time of advance [s]", "work_precision_impact_wall.png"),
+    ):
+        fig, axes = plt.subplots(nrow, ncol, figsize=(6.5 * ncol, 4.6 * nrow), constrained_layout=True, squeeze=False)
         for ax, case in zip(axes.flat, cases):
             _plot_case(ax, rows, case, xkey, xlabel)
-        for ax in axes.flat[len(cases):]:
+        for ax in axes.flat[len(cases) :]:
             ax.set_visible(False)
         paths.append(str(Path(outdir) / name))
         fig.savefig(paths[-1], dpi=110)
@@ -616,6 +699,7 @@ def plot_impact(result, outdir):
 class Family(NamedTuple):
     """One section of the benchmark: run(quick) returns the keys it adds to the JSON; report(result)
     prints them; plot(result, outdir) writes PNGs and returns their paths."""
+
     run: Callable
     report: Callable
     plot: Callable
@@ -625,55 +709,85 @@ class Family(NamedTuple):
 # with its own JSON keys, table and plots.
 def _scene_family():
     from . import work_precision_scene as ws
-    return Family(lambda quick: ws.scene_family(quick, SCENE_OPTIONS.get("seeds"), SCENE_OPTIONS.get("duration"),
-                                                SCENE_OPTIONS.get("workers"), SCENE_OPTIONS.get("only"),
-                                                SCENE_OPTIONS.get("reuse")),
-                  ws.print_scene_table, ws.plot_scene)
+
+    return Family(
+        lambda quick: ws.scene_family(
+            quick,
+            SCENE_OPTIONS.get("seeds"),
+            SCENE_OPTIONS.get("duration"),
+            SCENE_OPTIONS.get("workers"),
+            SCENE_OPTIONS.get("only"),
+            SCENE_OPTIONS.get("reuse"),
+        ),
+        ws.print_scene_table,
+        ws.plot_scene,
+    )
 
 
 SCENE_OPTIONS = {}
-FAMILIES = {"impact": Family(impact_family, print_impact_table, plot_impact),
-            "impact_continuous": Family(impact_continuous_family, print_continuous_table, plot_before_after),
-            "scene": None}
+FAMILIES = {
+    "impact": Family(impact_family, print_impact_table, plot_impact),
+    "impact_continuous": Family(impact_continuous_family, print_continuous_table, plot_before_after),
+    "scene": None,
+}
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.work_precision", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help=f"divisors {QUICK_DIVISORS} instead of {DIVISORS}")
-    p.add_argument("--json", help="default bench/results/work_precision.json (--quick: work_precision_quick.json, "
-                                  "so a quick run never replaces the full results)")
+    p.add_argument(
+        "--json",
+        help="default bench/results/work_precision.json (--quick: work_precision_quick.json, "
+        "so a quick run never replaces the full results)",
+    )
     p.add_argument("--plots", help="folder for the PNG plots (default bench/results, --quick: bench/results/quick)")
-    p.add_argument("--only", choices=sorted(FAMILIES), action="append",
-                   help="run only this family (impact: closed-form contacts; scene: the paper scene ensembles)")
+    p.add_argument(
+        "--only",
+        choices=sorted(FAMILIES),
+        action="append",
+        help="run only this family (impact: closed-form contacts; scene: the paper scene ensembles)",
+    )
     p.add_argument("--seeds", type=int, help="scene family: seeds per setting (default 5, --quick 3)")
     p.add_argument("--duration", type=float, help="scene family: simulated seconds (default 15, --quick 4)")
     p.add_argument("--workers", type=int, help="scene family: worker processes (default: the CPU count)")
-    p.add_argument("--setting", action="append", metavar="NAME",
-                   help="scene family: run only this setting (repeatable; reduced_hole_bw_B for any b/w B)")
-    p.add_argument("--reuse", action="store_true",
-                   help="scene family: keep the points already in --json (same duration) and run only the "
-                        "missing setting x seed points, e.g. to add seeds")
+    p.add_argument(
+        "--setting",
+        action="append",
+        metavar="NAME",
+        help="scene family: run only this setting (repeatable; reduced_hole_bw_B for any b/w B)",
+    )
+    p.add_argument(
+        "--reuse",
+        action="store_true",
+        help="scene family: keep the points already in --json (same duration) and run only the "
+        "missing setting x seed points, e.g. to add seeds",
+    )
     a = p.parse_args(argv)
     a.json = a.json or str(RESULTS / ("work_precision_quick.json" if a.quick else "work_precision.json"))
     a.plots = a.plots or str(RESULTS / "quick" if a.quick else RESULTS)
     old_json = json.loads(Path(a.json).read_text()) if (a.only or a.reuse) and Path(a.json).exists() else {}
     if a.setting:
         from . import work_precision_scene as ws
+
         try:
             for n in a.setting:
                 ws.named_setting(n)
         except ValueError as exc:
             p.error(str(exc))
-    SCENE_OPTIONS.update(seeds=a.seeds, duration=a.duration, workers=a.workers, only=a.setting,
-                         reuse=old_json if a.reuse else None)
+    SCENE_OPTIONS.update(
+        seeds=a.seeds, duration=a.duration, workers=a.workers, only=a.setting, reuse=old_json if a.reuse else None
+    )
     jit = warm_up_cases()
-    out = dict(benchmark="work_precision", quick=a.quick, warm_up_time=jit,
-               machine=dict(cpus=numba.config.NUMBA_NUM_THREADS, python=platform.python_version(),
-                            numba=numba.__version__))
+    out = dict(
+        benchmark="work_precision",
+        quick=a.quick,
+        warm_up_time=jit,
+        machine=dict(cpus=numba.config.NUMBA_NUM_THREADS, python=platform.python_version(), numba=numba.__version__),
+    )
     Path(a.plots).mkdir(parents=True, exist_ok=True)
     plots = []
     t0 = time.perf_counter()
-    out = {**old_json, **out}   # --only keeps the other family's results in the file
+    out = {**old_json, **out}  # --only keeps the other family's results in the file
     for name in FAMILIES:
         if a.only and name not in a.only:
             continue
@@ -687,8 +801,10 @@ def main(argv=None):
     out["run_time"] = time.perf_counter() - t0
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(out, indent=1))
-    print(f"\nwarm-up (JIT or cache load) {jit:.1f} s, benchmark {out['run_time']:.1f} s; wrote {a.json}, "
-          f"{', '.join(plots)}")
+    print(
+        f"\nwarm-up (JIT or cache load) {jit:.1f} s, benchmark {out['run_time']:.1f} s; wrote {a.json}, "
+        f"{', '.join(plots)}"
+    )
 
 
 if __name__ == "__main__":

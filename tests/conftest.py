@@ -1,4 +1,5 @@
 """Shared helpers: import path, free-space verification scenes."""
+
 import sys
 from pathlib import Path
 
@@ -19,9 +20,14 @@ def still_machine(initial, **changes):
         initial: list of (x, y, z, vx, vy, vz, r) tuples.
         changes: dotted keys with '.' written as '__' (e.g. solver__gravity=0.0).
     """
-    flat = {"feed.mode": "none", "machine.speed_rpm": 0.0, "machine.alpha_deg": 0.0,
-            "machine.beta_deg": 0.0, "machine.eccentricity_m": 0.0,
-            "particles.initial": [float(v) for p in initial for v in p]}
+    flat = {
+        "feed.mode": "none",
+        "machine.speed_rpm": 0.0,
+        "machine.alpha_deg": 0.0,
+        "machine.beta_deg": 0.0,
+        "machine.eccentricity_m": 0.0,
+        "particles.initial": [float(v) for p in initial for v in p],
+    }
     flat.update({k.replace("__", "."): v for k, v in changes.items()})
     return Scene.from_dict(flat)
 

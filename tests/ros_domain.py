@@ -5,12 +5,13 @@ life of the process and released by the kernel when the process ends (also on SI
 runs on one host never share a domain, and two modules of one run never share one either. IDs come from
 1..101, the range whose DDS ports stay clear of Linux's ephemeral ports.
 """
+
 import fcntl
 import os
 import tempfile
 
 FIRST, LAST = 1, 101
-_held = {}   # id -> open lock file (kept open: closing it would release the lock)
+_held = {}  # id -> open lock file (kept open: closing it would release the lock)
 
 
 def allocate(name):

@@ -2,6 +2,7 @@
 
 The timed runs themselves are benchmarks (bench/), never tests; LIGGGHTS is not needed here.
 """
+
 import math
 
 import numpy as np
@@ -49,11 +50,19 @@ def test_liggghts_case_files(tmp_path):
     pos = pl.lattice((2, 2, 2))
     path = pl.write_liggghts_case(tmp_path, pos, ranks=2)
     text = path.read_text()
-    for part in ("pair_style gran model hooke/stiffness tangential no_history", "fix integr all nve/sphere",
-                 "primitive type 2 zplane 0.0", "primitive type 2 xplane 0.34", "primitive type 2 yplane 0.34",
-                 "timestep 2e-05", "run 5714", "processors 2 1 1", "neighbor 0.004 bin"):
+    for part in (
+        "pair_style gran model hooke/stiffness tangential no_history",
+        "fix integr all nve/sphere",
+        "primitive type 2 zplane 0.0",
+        "primitive type 2 xplane 0.34",
+        "primitive type 2 yplane 0.34",
+        "timestep 2e-05",
+        "run 5714",
+        "processors 2 1 1",
+        "neighbor 0.004 bin",
+    ):
         assert part in text, part
-    assert "zplane 1.2" not in text                     # open top
+    assert "zplane 1.2" not in text  # open top
     assert "run 0" in (tmp_path / "in.setup").read_text()
     data = (tmp_path / "box.data").read_text().splitlines()
     assert "8 atoms" in data and data[-1].split()[:4] == ["8", "1", "0.02", "2500.0"]
@@ -64,7 +73,7 @@ def test_liggghts_case_files(tmp_path):
 def test_throughput_boxes_keep_the_bed_height(n):
     (nx, ny, nz), (lx, ly, lz) = box_for(n)
     assert nx == ny and nx * ny * nz >= n and nx * ny * (nz - 1) < n
-    assert 13 <= nz <= 16                               # 15 layers give or take the rounding
+    assert 13 <= nz <= 16  # 15 layers give or take the rounding
     assert lx == ly == pytest.approx(0.022 * nx + 0.01) and lz == 1.2
     assert box_for(3375) == ((15, 15, 15), (pytest.approx(0.34), pytest.approx(0.34), 1.2))
     assert math.isclose(box_for(3375)[1][0], 0.34)

@@ -1,4 +1,5 @@
 """The box vessel (geometry.shape = box): walls, analytic rest and impact, faults, and the scene rules."""
+
 import math
 
 import numpy as np
@@ -14,8 +15,7 @@ from tsm_sim.simulator import Simulator
 
 R = 0.01
 BOX = [0.34, 0.34, 1.2]
-FREE = dict(solver__gravity=0.0, contact__particle__friction=0.0, contact__wall__friction=0.0,
-            solver__dt_divisor=400.0)
+FREE = dict(solver__gravity=0.0, contact__particle__friction=0.0, contact__wall__friction=0.0, solver__dt_divisor=400.0)
 
 
 def box_scene(initial, **changes):
@@ -23,7 +23,7 @@ def box_scene(initial, **changes):
 
 
 def _m(r, density=2500.0):
-    return density * 4 / 3 * math.pi * r ** 3
+    return density * 4 / 3 * math.pi * r**3
 
 
 @pytest.fixture(scope="module")
@@ -46,21 +46,21 @@ def test_box_parameters_and_geometry(box):
 
 def test_box_walls(box):
     k = 1e5
-    f, st, ev = _mc(box, 0.0, 0.0, 0.5)                       # free
+    f, st, ev = _mc(box, 0.0, 0.0, 0.5)  # free
     assert np.all(f == 0.0) and ev == EV_NONE
-    f, st, ev = _mc(box, 0.0, 0.0, R - 0.001)                 # floor, 1 mm overlap
+    f, st, ev = _mc(box, 0.0, 0.0, R - 0.001)  # floor, 1 mm overlap
     assert f == pytest.approx([0.0, 0.0, k * 0.001]) and st == ST_NORMAL
-    f, _, _ = _mc(box, -0.17 + R - 0.001, 0.0, 0.5)           # wall x' = -lx/2 pushes +x
+    f, _, _ = _mc(box, -0.17 + R - 0.001, 0.0, 0.5)  # wall x' = -lx/2 pushes +x
     assert f == pytest.approx([k * 0.001, 0.0, 0.0])
-    f, _, _ = _mc(box, 0.0, 0.17 - R + 0.002, 0.5)            # wall y' = +ly/2 pushes -y
+    f, _, _ = _mc(box, 0.0, 0.17 - R + 0.002, 0.5)  # wall y' = +ly/2 pushes -y
     assert f == pytest.approx([0.0, -k * 0.002, 0.0])
-    f, _, _ = _mc(box, 0.17 - R + 0.001, -0.17 + R - 0.001, R - 0.001)   # corner: three walls
+    f, _, _ = _mc(box, 0.17 - R + 0.001, -0.17 + R - 0.001, R - 0.001)  # corner: three walls
     assert f == pytest.approx([-k * 0.001, k * 0.001, k * 0.001])
-    f, _, ev = _mc(box, 0.17 - R + 0.001, 0.0, 1.2 + 0.001)   # above the rim: open top
+    f, _, ev = _mc(box, 0.17 - R + 0.001, 0.0, 1.2 + 0.001)  # above the rim: open top
     assert np.all(f == 0.0) and ev == EV_NONE
     assert _mc(box, 0.0, 0.0, -0.001)[1:] == (ST_LOST, EV_LOST_FLOOR)
     assert _mc(box, 0.171, 0.0, 0.5)[1:] == (ST_LOST, EV_LOST_WALL)
-    assert _mc(box, 0.0, -0.2, 1.3)[1:] == (ST_LOST, EV_LOST_WALL)     # fell off the rim outside
+    assert _mc(box, 0.0, -0.2, 1.3)[1:] == (ST_LOST, EV_LOST_WALL)  # fell off the rim outside
 
 
 def test_sphere_rests_on_the_floor_at_the_static_overlap():
@@ -71,14 +71,15 @@ def test_sphere_rests_on_the_floor_at_the_static_overlap():
     assert sim.counter.lost == 0
     assert R - sim.state.pos[0, 2] == pytest.approx(_m(R) * g / k, rel=1e-6)
     assert np.abs(sim.state.vel).max() < 1e-9
-    np.testing.assert_array_equal(sim.state.pos[0, :2], [0.05, -0.03])   # no sideways drift
+    np.testing.assert_array_equal(sim.state.pos[0, :2], [0.05, -0.03])  # no sideways drift
 
 
 @pytest.mark.parametrize("limit", [False, True])
 def test_sphere_hits_a_side_wall_with_the_wall_restitution(limit):
     x0 = 0.17 - R - 0.001
-    sc = box_scene([(x0, 0.02, 0.6, 0.7, 0.0, 0.0, R)], contact__wall__restitution=0.6,
-                   contact__limit_force=limit, **FREE)
+    sc = box_scene(
+        [(x0, 0.02, 0.6, 0.7, 0.0, 0.0, R)], contact__wall__restitution=0.6, contact__limit_force=limit, **FREE
+    )
     sim = Simulator(sc)
     v_in = float(sim.state.vel[0, 0])
     t_start = t_end = None
@@ -109,8 +110,12 @@ def test_box_scene_rules():
 
 def test_lattice_in_a_box_settles_without_loss():
     """A small lattice falls, bounces and settles; nothing escapes, the bed ends near its packed height."""
-    pts = [(-0.17 + 0.011 + 0.022 * i, -0.17 + 0.011 + 0.022 * j, 0.011 + 0.022 * k, 0.0, 0.0, 0.0, R)
-           for k in range(3) for j in range(3) for i in range(3)]
+    pts = [
+        (-0.17 + 0.011 + 0.022 * i, -0.17 + 0.011 + 0.022 * j, 0.011 + 0.022 * k, 0.0, 0.0, 0.0, R)
+        for k in range(3)
+        for j in range(3)
+        for i in range(3)
+    ]
     sim = Simulator(box_scene(pts, solver__dt=2e-5))
     sim.advance(0.4)
     z = sim.state.pos[:, 2]
@@ -121,8 +126,12 @@ def test_lattice_in_a_box_settles_without_loss():
 def test_one_and_two_threads_give_identical_states():
     """The one-thread pair pass and the thread team (two and three threads, each pair's force added to
     both particles in the same order) agree to the bit."""
-    pts = [(-0.17 + 0.011 + 0.022 * i, -0.17 + 0.011 + 0.022 * j, 0.011 + 0.022 * k, 0.01 * i, -0.02 * j, 0.0, R)
-           for k in range(4) for j in range(5) for i in range(5)]
+    pts = [
+        (-0.17 + 0.011 + 0.022 * i, -0.17 + 0.011 + 0.022 * j, 0.011 + 0.022 * k, 0.01 * i, -0.02 * j, 0.0, R)
+        for k in range(4)
+        for j in range(5)
+        for i in range(5)
+    ]
     states = []
     for threads in (1, 2, 3):
         sim = Simulator(box_scene(pts, solver__dt=2e-5))
@@ -131,7 +140,7 @@ def test_one_and_two_threads_give_identical_states():
         sim.advance(0.04)
         states.append((sim.state.pos.copy(), sim.state.vel.copy(), sim.state.omg.copy(), sim.rebuilds))
     p1, v1, w1, b1 = states[0]
-    assert np.abs(w1).max() > 0      # contacts with friction happened
+    assert np.abs(w1).max() > 0  # contacts with friction happened
     for p2, v2, w2, b2 in states[1:]:
         assert b1 == b2
         np.testing.assert_array_equal(p1, p2)

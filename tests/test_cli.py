@@ -28,8 +28,14 @@ def run_cli(*args, cwd=ROOT, timeout=300):
     # these runs have a few particles: numba's thread barriers per step would dominate, and on a busy
     # machine they stall for a time slice each (a 0.2 s run then takes a minute instead of a second)
     env.setdefault("NUMBA_NUM_THREADS", "1")
-    return subprocess.run([sys.executable, "-m", "tsm_sim.cli", "run", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "tsm_sim.cli", "run", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def assert_bad_input(proc, *needles):
@@ -48,28 +54,32 @@ def assert_bad_input(proc, *needles):
 
 # ----------------------------------------------------------------------------- bad input
 
-@pytest.mark.parametrize("args,needles", [
-    # unknown key
-    (["--set", "machine.sped_rpm=80.0"], ["machine.sped_rpm", "unknown key", "machine.speed_rpm"]),
-    (["--set", "nosuchgroup.x=1.0"], ["nosuchgroup.x", "unknown key"]),
-    # wrong type: ROS 2 doubles refuse integers
-    (["--set", "machine.speed_rpm=80"], ["machine.speed_rpm", "integer", "double", "80.0"]),
-    (["--set", "geometry.levels=5.0"], ["geometry.levels", "integer"]),
-    (["--set", "contact.limit_force=1"], ["contact.limit_force", "bool"]),
-    # out of range
-    (["--set", "machine.speed_rpm=500.0"], ["machine.speed_rpm", "out of range", "300"]),
-    (["--set", "contact.particle.restitution=1.5"], ["contact.particle.restitution", "out of range"]),
-    # NaN / infinity
-    (["--set", "machine.speed_rpm=.nan"], ["machine.speed_rpm", "NaN"]),
-    (["--set", "machine.alpha_deg=.inf"], ["machine.alpha_deg", "infinity"]),
-    # --set syntax
-    (["--set", "machine.speed_rpm"], ["machine.speed_rpm", "'='"]),
-    (["--set", "=5.0"], ["no key"]),
-    (["--set", "machine.speed_rpm="], ["machine.speed_rpm", "no value"]),
-    (["--set", "machine.speed_rpm=[1.0"], ["machine.speed_rpm", "YAML"]),
-    # bad string choice
-    (["--set", "mesh.model=exact"], ["mesh.model", "reduced_hole", "geometric"]),
-])
+
+@pytest.mark.parametrize(
+    "args,needles",
+    [
+        # unknown key
+        (["--set", "machine.sped_rpm=80.0"], ["machine.sped_rpm", "unknown key", "machine.speed_rpm"]),
+        (["--set", "nosuchgroup.x=1.0"], ["nosuchgroup.x", "unknown key"]),
+        # wrong type: ROS 2 doubles refuse integers
+        (["--set", "machine.speed_rpm=80"], ["machine.speed_rpm", "integer", "double", "80.0"]),
+        (["--set", "geometry.levels=5.0"], ["geometry.levels", "integer"]),
+        (["--set", "contact.limit_force=1"], ["contact.limit_force", "bool"]),
+        # out of range
+        (["--set", "machine.speed_rpm=500.0"], ["machine.speed_rpm", "out of range", "300"]),
+        (["--set", "contact.particle.restitution=1.5"], ["contact.particle.restitution", "out of range"]),
+        # NaN / infinity
+        (["--set", "machine.speed_rpm=.nan"], ["machine.speed_rpm", "NaN"]),
+        (["--set", "machine.alpha_deg=.inf"], ["machine.alpha_deg", "infinity"]),
+        # --set syntax
+        (["--set", "machine.speed_rpm"], ["machine.speed_rpm", "'='"]),
+        (["--set", "=5.0"], ["no key"]),
+        (["--set", "machine.speed_rpm="], ["machine.speed_rpm", "no value"]),
+        (["--set", "machine.speed_rpm=[1.0"], ["machine.speed_rpm", "YAML"]),
+        # bad string choice
+        (["--set", "mesh.model=exact"], ["mesh.model", "reduced_hole", "geometric"]),
+    ],
+)
 def test_bad_set_values(args, needles):
     assert_bad_input(run_cli(TWO, "--duration", "0.01", *args), *needles)
 
@@ -79,24 +89,27 @@ def test_bad_duration(value, needle):
     assert_bad_input(run_cli(TWO, "--duration", value), "--duration", needle)
 
 
-@pytest.mark.parametrize("args,needles", [
-    (["--seed", "-3"], ["--seed", "-3"]),
-    (["--seed", "1.5"], ["--seed", "1.5"]),
-    (["--state-every", "0", "--states", "x.npz"], ["--state-every", "0"]),
-])
+@pytest.mark.parametrize(
+    "args,needles",
+    [
+        (["--seed", "-3"], ["--seed", "-3"]),
+        (["--seed", "1.5"], ["--seed", "1.5"]),
+        (["--state-every", "0", "--states", "x.npz"], ["--state-every", "0"]),
+    ],
+)
 def test_bad_options(args, needles, tmp_path):
     assert_bad_input(run_cli(TWO, "--duration", "0.01", *args, cwd=tmp_path), *needles)
 
 
 def test_too_large_dt():
-    line = assert_bad_input(run_cli(TWO, "--duration", "0.01", "--set", "solver.dt=0.001"),
-                            "solver.dt", "too large")
+    line = assert_bad_input(run_cli(TWO, "--duration", "0.01", "--set", "solver.dt=0.001"), "solver.dt", "too large")
     assert "t_c" in line
 
 
 def test_batch_does_not_fit():
-    line = assert_bad_input(run_cli(BATCH, "--duration", "0.01", "--quiet", "--set", "geometry.radius_m=[0.2]"),
-                            "feed.mode = batch")
+    line = assert_bad_input(
+        run_cli(BATCH, "--duration", "0.01", "--quiet", "--set", "geometry.radius_m=[0.2]"), "feed.mode = batch"
+    )
     assert "3483" in line
 
 
@@ -119,14 +132,19 @@ def test_yaml_syntax_error(tmp_path):
     assert rest.split(":")[0].isdigit() and rest.split(":")[1].isdigit()
 
 
-@pytest.mark.parametrize("text,needles", [
-    ("tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: 80\n", ["machine.speed_rpm", "80.0"]),
-    ("tsm_sim:\n  ros__parameters:\n    machine:\n      sped_rpm: 80.0\n", ["machine.sped_rpm"]),
-    ("other_node:\n  ros__parameters: {}\n", ["tsm_sim"]),
-    ("", ["empty"]),
-    ("tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: 50.0\n      speed_rpm: 60.0\n",
-     ["duplicate", "speed_rpm"]),
-])
+@pytest.mark.parametrize(
+    "text,needles",
+    [
+        ("tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: 80\n", ["machine.speed_rpm", "80.0"]),
+        ("tsm_sim:\n  ros__parameters:\n    machine:\n      sped_rpm: 80.0\n", ["machine.sped_rpm"]),
+        ("other_node:\n  ros__parameters: {}\n", ["tsm_sim"]),
+        ("", ["empty"]),
+        (
+            "tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: 50.0\n      speed_rpm: 60.0\n",
+            ["duplicate", "speed_rpm"],
+        ),
+    ],
+)
 def test_bad_scene_file_content(tmp_path, text, needles):
     f = tmp_path / "scene.yaml"
     f.write_text(text)
@@ -147,11 +165,11 @@ def test_unwritable_output_path(tmp_path, opt):
 
 # ----------------------------------------------------------------------------- smoke runs
 
+
 @pytest.fixture(scope="module")
 def two_spheres_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("two")
-    proc = run_cli(TWO, "--duration", "0.2", "--json", "out.json", "--states", "st.npz", "--state-every", "0.05",
-                   cwd=d)
+    proc = run_cli(TWO, "--duration", "0.2", "--json", "out.json", "--states", "st.npz", "--state-every", "0.05", cwd=d)
     return proc, d
 
 
@@ -175,8 +193,19 @@ def test_smoke_json(two_spheres_run):
     proc, d = two_spheres_run
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((d / "out.json").read_text())
-    for key in ("efficiency", "levels", "fed", "in_machine", "left", "lost", "sim_time", "wall_time", "steps",
-                "particle_steps", "parameters"):
+    for key in (
+        "efficiency",
+        "levels",
+        "fed",
+        "in_machine",
+        "left",
+        "lost",
+        "sim_time",
+        "wall_time",
+        "steps",
+        "particle_steps",
+        "parameters",
+    ):
         assert key in summary, key
     levels = summary["levels"]
     assert len(levels) == 5
@@ -188,8 +217,8 @@ def test_smoke_json(two_spheres_run):
     assert summary["fed"] == 2 and summary["lost"] == 0
     assert summary["sim_time"] == pytest.approx(0.2, abs=1e-3)
     assert summary["steps"] > 0
-    assert summary["particle_steps"] == 2 * summary["steps"]      # two particles all along
-    assert summary["efficiency"] == 20.0                           # nothing left: c_1 = 100 % alone (Eq. 24)
+    assert summary["particle_steps"] == 2 * summary["steps"]  # two particles all along
+    assert summary["efficiency"] == 20.0  # nothing left: c_1 = 100 % alone (Eq. 24)
     assert summary["motion"] == "tumbling" and summary["counting"] == "levels"
     assert summary["wall_time"] >= 0
     params = summary["parameters"]
@@ -223,7 +252,7 @@ def test_smoke_states(two_spheres_run):
 def test_smoke_paper_quiet(tmp_path):
     proc = run_cli(PAPER, "--duration", "0.2", "--quiet", "--json", "x.json", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == ""                 # --quiet: no table
+    assert proc.stdout.strip() == ""  # --quiet: no table
     assert "Traceback" not in proc.stderr
     s = json.loads((tmp_path / "x.json").read_text())
     due = math.floor(147 * 0.2)
@@ -240,8 +269,7 @@ def test_smoke_paper_quiet(tmp_path):
 
 def test_seed_option_overrides_solver_seed(tmp_path):
     a = run_cli(PAPER, "--duration", "0.05", "--quiet", "--json", "a.json", "--seed", "5", cwd=tmp_path)
-    b = run_cli(PAPER, "--duration", "0.05", "--quiet", "--json", "b.json", "--set", "solver.seed=5",
-                cwd=tmp_path)
+    b = run_cli(PAPER, "--duration", "0.05", "--quiet", "--json", "b.json", "--set", "solver.seed=5", cwd=tmp_path)
     assert a.returncode == 0 and b.returncode == 0, a.stderr + b.stderr
     ja = json.loads((tmp_path / "a.json").read_text())
     jb = json.loads((tmp_path / "b.json").read_text())
@@ -261,8 +289,18 @@ def test_plot_written(tmp_path):
 
 def test_numerical_fault_exits_3_and_keeps_the_last_good_state(tmp_path):
     # a sphere placed beyond the wall escapes at once: exit 3, one clear line, the state written
-    proc = run_cli(TWO, "--set", "particles.initial=[0.0, 0.805, 0.12, 0.0, 0.0, 0.0, 0.01]",
-                   "--duration", "0.1", "--json", "out.json", "--fault-state", "last.npz", cwd=tmp_path)
+    proc = run_cli(
+        TWO,
+        "--set",
+        "particles.initial=[0.0, 0.805, 0.12, 0.0, 0.0, 0.0, 0.01]",
+        "--duration",
+        "0.1",
+        "--json",
+        "out.json",
+        "--fault-state",
+        "last.npz",
+        cwd=tmp_path,
+    )
     assert proc.returncode == 3, proc.stderr
     assert "Traceback" not in proc.stderr
     line = [ln for ln in proc.stderr.splitlines() if "numerical fault" in ln]

@@ -1,4 +1,5 @@
 """Analytic two-body impacts and sliding-to-rolling (docs/model.md section 5; paper Eq. 2-5, 17-21)."""
+
 import math
 
 import numpy as np
@@ -9,9 +10,8 @@ from tsm_sim.contact import clipped_restitution, contact_time, zeta_from_restitu
 from tsm_sim.simulator import Simulator
 
 R = 0.01
-Z_MID = 0.05 + 2 * 0.20 + 0.10        # middle of level 3: far from every surface
-FREE = dict(solver__gravity=0.0, contact__particle__friction=0.0, contact__wall__friction=0.0,
-            solver__dt_divisor=400.0)
+Z_MID = 0.05 + 2 * 0.20 + 0.10  # middle of level 3: far from every surface
+FREE = dict(solver__gravity=0.0, contact__particle__friction=0.0, contact__wall__friction=0.0, solver__dt_divisor=400.0)
 
 
 def _impact(sim, gap_fn, rel_v_fn, max_steps=20000):
@@ -55,20 +55,24 @@ def _clipped_overlap_duration(e, tc):
 
 
 def _m(r, density=2500.0):
-    return density * 4 / 3 * math.pi * r ** 3
+    return density * 4 / 3 * math.pi * r**3
 
 
 @pytest.mark.parametrize("limit", [False, True])
 @pytest.mark.parametrize("e", [0.8, 0.5])
 def test_two_sphere_head_on(limit, e):
-    sc = still_machine([(-0.0105, 0, Z_MID, 0.5, 0, 0, R), (0.0105, 0, Z_MID, -0.5, 0, 0, R)],
-                       contact__particle__restitution=e, contact__limit_force=limit, **FREE)
+    sc = still_machine(
+        [(-0.0105, 0, Z_MID, 0.5, 0, 0, R), (0.0105, 0, Z_MID, -0.5, 0, 0, R)],
+        contact__particle__restitution=e,
+        contact__limit_force=limit,
+        **FREE,
+    )
     sim = Simulator(sc)
     dur, e_out = _impact(sim, _pair_gap, _pair_vn)
     tc = contact_time(1e5, _m(R) / 2, e)
     if limit:
         e_ref, frac = clipped_restitution(e)
-        assert e_ref > e            # clipping removes the pulling tail: a livelier bounce
+        assert e_ref > e  # clipping removes the pulling tail: a livelier bounce
         assert e_out == pytest.approx(e_ref, rel=2e-3)
         assert dur == pytest.approx(_clipped_overlap_duration(e, tc), rel=0.02)
     else:
@@ -92,8 +96,9 @@ def test_unequal_spheres_momentum_conserved():
 @pytest.mark.parametrize("limit", [False, True])
 def test_sphere_floor_impact(limit):
     z0 = 0.05 + R + 0.001
-    sc = still_machine([(0.1, 0.1, z0, 0, 0, -0.5, R)], contact__limit_force=limit,
-                       contact__wall__restitution=0.7, **FREE)
+    sc = still_machine(
+        [(0.1, 0.1, z0, 0, 0, -0.5, R)], contact__limit_force=limit, contact__wall__restitution=0.7, **FREE
+    )
     sim = Simulator(sc)
     dur, e_out = _impact(sim, lambda s: s.state.pos[0, 2] - 0.05 - R, lambda s: float(s.state.vel[0, 2]))
     tc = contact_time(1e5, _m(R), 0.7)
@@ -112,11 +117,11 @@ def test_zeta_formula():
 def test_sliding_to_rolling():
     """A sliding sphere on a flat floor ends rolling at 5/7 of its initial speed (I = 2/5 m r^2)."""
     g, k = 9.81, 1e5
-    z0 = 0.05 + R - _m(R) * g / k       # static overlap: no bounce
+    z0 = 0.05 + R - _m(R) * g / k  # static overlap: no bounce
     v0 = 1.0
     sc = still_machine([(-0.3, 0.0, z0, v0, 0, 0, R)], contact__wall__friction=0.3)
     sim = Simulator(sc)
-    t_roll = 2 * v0 / (7 * 0.3 * g)     # end of the sliding phase
+    t_roll = 2 * v0 / (7 * 0.3 * g)  # end of the sliding phase
     sim.advance(t_roll * 0.5)
     v_mid = sim.state.vel[0, 0]
     # sliding phase: constant deceleration mu g
@@ -140,7 +145,7 @@ def test_no_rotation_without_friction():
 # ----------------------------------------------------------------------------- restitution at the step used
 
 DEFAULT_STEP = dict(solver__gravity=0.0, contact__particle__friction=0.0, contact__wall__friction=0.0)
-OFFSETS = (0.0, 0.13, 0.29, 0.5, 0.71, 0.88)   # where in a step the contact starts, as a fraction of a step
+OFFSETS = (0.0, 0.13, 0.29, 0.5, 0.71, 0.88)  # where in a step the contact starts, as a fraction of a step
 
 
 def _pair_at(offset, integrator, exact):
@@ -148,19 +153,28 @@ def _pair_at(offset, integrator, exact):
     tc = contact_time(1e5, _m(R) / 2, 0.8)
     gap = (3.0 + offset) * tc / 10 * 1.0
     x0 = R + 0.5 * gap
-    return still_machine([(-x0, 0, Z_MID, 0.5, 0, 0, R), (x0, 0, Z_MID, -0.5, 0, 0, R)],
-                         solver__integrator=integrator, contact__exact_restitution=exact, **DEFAULT_STEP)
+    return still_machine(
+        [(-x0, 0, Z_MID, 0.5, 0, 0, R), (x0, 0, Z_MID, -0.5, 0, 0, R)],
+        solver__integrator=integrator,
+        contact__exact_restitution=exact,
+        **DEFAULT_STEP,
+    )
 
 
-K_FLOOR = 2e5 / 1.05 ** 2    # the floor contact lasts 10.5 steps of the pair's t_c / 10: its end is off the grid
+K_FLOOR = 2e5 / 1.05**2  # the floor contact lasts 10.5 steps of the pair's t_c / 10: its end is off the grid
 
 
 def _floor_at(offset, integrator, exact):
     """A sphere onto level 1's floor at 0.5 m/s, touching it after 3 + offset steps."""
-    tc = contact_time(1e5, _m(R) / 2, 0.8)     # the shortest contact (a pair) sets the step
+    tc = contact_time(1e5, _m(R) / 2, 0.8)  # the shortest contact (a pair) sets the step
     z0 = 0.05 + R + (3.0 + offset) * tc / 10 * 0.5
-    return still_machine([(0.1, 0.1, z0, 0, 0, -0.5, R)], solver__integrator=integrator,
-                         contact__exact_restitution=exact, contact__wall__stiffness=K_FLOOR, **DEFAULT_STEP)
+    return still_machine(
+        [(0.1, 0.1, z0, 0, 0, -0.5, R)],
+        solver__integrator=integrator,
+        contact__exact_restitution=exact,
+        contact__wall__stiffness=K_FLOOR,
+        **DEFAULT_STEP,
+    )
 
 
 IMPACTS = {
@@ -193,6 +207,7 @@ def test_discrete_damping_law_returns_e_on_average(integrator, limit, e):
     """The fitted damping polynomial makes the one-dimensional impact of the integrator return the
     continuous restitution on average over where the contact starts in a step, at every allowed step."""
     from tsm_sim.contact import discrete_damping_law, impact_1d
+
     law = discrete_damping_law(e, integrator, limit)
     z = zeta_from_restitution(e)
     assert law[0] == z
@@ -210,6 +225,7 @@ def test_elastic_contact_returns_e_one_on_average(integrator, limit):
     """e = 1 has no dashpot in continuous time, but the sampled contact with its edge terms returns about
     0.9997 at t_c/10, a steady loss of energy over many contacts; the law corrects it like any other e."""
     from tsm_sim.contact import discrete_damping_law, impact_1d
+
     law = discrete_damping_law(1.0, integrator, limit)
     assert law[0] == 0.0
     for divisor in (10.0, 13.0, 25.0, 60.0):

@@ -16,6 +16,7 @@ from tsm_sim.scene import Scene
 
 # ----------------------------------------------------------------------------- Eq. 23-24
 
+
 def test_efficiency_hand_computed():
     # level:        1  2  3  4  5
     s = [3, 4, 0, 5, 1]
@@ -23,7 +24,7 @@ def test_efficiency_hand_computed():
     c, ci, has = efficiency(s, g)
     np.testing.assert_allclose(ci, [1.0, 0.8, 0.0, 0.5, 0.25])
     np.testing.assert_array_equal(has, [True, True, False, True, True])
-    assert c == pytest.approx(100.0 / 5 * (1.0 + 0.8 + 0.0 + 0.5 + 0.25))   # 51 %
+    assert c == pytest.approx(100.0 / 5 * (1.0 + 0.8 + 0.0 + 0.5 + 0.25))  # 51 %
     assert c == pytest.approx(51.0)
 
 
@@ -61,14 +62,15 @@ def test_level1_counts_100_percent_before_its_first_exit():
 
 def test_level_content_reading():
     from tsm_sim.counting import level_content
+
     # particles by 0-based level and target level: level 1 holds a 1 (sorted); level 2 a 2 (sorted) and a 1
     # (undersized: gangue); level 3 a 3 and a 4 (both oversized for its deck: sorted)
     s, g = level_content([0, 1, 1, 2, 2], [1, 2, 1, 3, 4], 5)
     np.testing.assert_array_equal(s, [1, 1, 2, 0, 0])
     np.testing.assert_array_equal(g, [0, 1, 0, 0, 0])
     c = Counter(5)
-    c.record_exit(1.0, 2, 1)     # gangue out of level 2
-    c.record_exit(2.0, 3, 3)     # sorted out of level 3
+    c.record_exit(1.0, 2, 1)  # gangue out of level 2
+    c.record_exit(2.0, 3, 3)  # sorted out of level 3
     cs, ci, _ = c.efficiency(present=(s, g))
     np.testing.assert_allclose(ci, [1.0, 1 / 3, 1.0, 0.0, 0.0])
     assert cs == pytest.approx(20.0 * (1 + 1 / 3 + 1))
@@ -85,11 +87,22 @@ def test_efficiency_perfect_and_all_gangue():
 
 # ----------------------------------------------------------------------------- Counter
 
+
 def _counter():
     c = Counter(5)
     # (t, level the particle left through, its target level)
-    for t, lev, cls in [(0.5, 1, 1), (1.0, 2, 2), (1.5, 2, 1), (2.0, 5, 5), (2.5, 5, 3),
-                        (3.0, 4, 4), (3.5, 3, 3), (4.0, 3, 1), (4.5, 2, 2), (5.0, 1, 1)]:
+    for t, lev, cls in [
+        (0.5, 1, 1),
+        (1.0, 2, 2),
+        (1.5, 2, 1),
+        (2.0, 5, 5),
+        (2.5, 5, 3),
+        (3.0, 4, 4),
+        (3.5, 3, 3),
+        (4.0, 3, 1),
+        (4.5, 2, 2),
+        (5.0, 1, 1),
+    ]:
         c.record_exit(t, lev, cls)
     for t, lev in [(0.1, 5), (0.2, 5), (0.3, 4), (2.2, 2), (4.9, 5)]:
         c.record_cross(t, lev)
@@ -117,7 +130,7 @@ def test_counter_windowed_counts_half_open():
     s, g, over, cross = c.counts(2.0, 4.0)
     np.testing.assert_array_equal(s, [0, 0, 1, 1, 0])
     np.testing.assert_array_equal(g, [0, 0, 1, 0, 1])
-    np.testing.assert_array_equal(cross, [0, 1, 0, 0, 0])     # the crossing of level 2 at 2.2
+    np.testing.assert_array_equal(cross, [0, 1, 0, 0, 0])  # the crossing of level 2 at 2.2
     s, g, _, cross = c.counts(0.0, 0.25)
     assert s.sum() == 0 and g.sum() == 0
     np.testing.assert_array_equal(cross, [0, 0, 0, 0, 2])
@@ -147,12 +160,12 @@ def test_counter_empty():
     assert s.shape == g.shape == over.shape == cross.shape == (4,)
     assert s.sum() + g.sum() + over.sum() + cross.sum() == 0
     cc, ci, has = c.efficiency(1.0, 0.5)
-    assert cc == pytest.approx(25.0) and has.tolist() == [True, False, False, False]   # Eq. 24: c_1 = 1
+    assert cc == pytest.approx(25.0) and has.tolist() == [True, False, False, False]  # Eq. 24: c_1 = 1
 
 
 def test_oversize_counted_apart():
     c = Counter(5)
-    c.record_exit(1.0, 2, 4)        # a level-4 particle leaving level 2: oversize, a numerical fault
+    c.record_exit(1.0, 2, 4)  # a level-4 particle leaving level 2: oversize, a numerical fault
     c.record_exit(1.1, 1, 5)
     c.record_exit(1.2, 2, 2)
     s, g, over, _ = c.counts()
@@ -163,7 +176,7 @@ def test_oversize_counted_apart():
     # oversize is neither sorted nor gangue: level 1 is 100 % by Eq. 24, level 2 is clean
     np.testing.assert_array_equal(has, [True, True, False, False, False])
     np.testing.assert_allclose(ci, [1, 1, 0, 0, 0])
-    assert c.left == 3             # but it did leave the machine
+    assert c.left == 3  # but it did leave the machine
 
 
 def test_lost_events():
@@ -173,6 +186,7 @@ def test_lost_events():
 
 
 # ----------------------------------------------------------------------------- invariant
+
 
 def test_invariant_holds():
     check_invariant(10, 4, 5, 1)
@@ -192,6 +206,7 @@ def test_invariant_broken_message_names_numbers(fed, inm, left, lost):
 
 
 # ----------------------------------------------------------------------------- size class -> level
+
 
 @pytest.fixture(scope="module")
 def geometry():
@@ -214,7 +229,7 @@ def test_target_level_scalar(geometry):
 
 
 def test_target_level_boundaries(geometry):
-    w = geometry.half_width          # w_1 = 0 (solid floor), w_2 .. w_5
+    w = geometry.half_width  # w_1 = 0 (solid floor), w_2 .. w_5
     for k in range(2, 6):
         wk = w[k - 1]
         assert int(geometry.target_level(wk)) == k, f"r = w_{k} must go to level {k}"

@@ -10,8 +10,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np
 import pytest
 
-from tsm_sim.feed import (PAPER_NOZZLE_RADIUS, PAPER_RATE, ContinuousFeeder, FeedError, batch_positions,
-                          beverloo_rate, package_radii)
+from tsm_sim.feed import (
+    PAPER_NOZZLE_RADIUS,
+    PAPER_RATE,
+    ContinuousFeeder,
+    FeedError,
+    batch_positions,
+    beverloo_rate,
+    package_radii,
+)
 from tsm_sim import feed as feed_module
 from tsm_sim.scene import Scene
 
@@ -51,6 +58,7 @@ def _min_gap(pos, rad):
 
 # ----------------------------------------------------------------------------- package
 
+
 def test_package_has_the_papers_exact_counts():
     deck = package_radii(PAPER_RADII, PAPER_COUNTS, np.random.default_rng(1))
     assert deck.shape == (3483,)
@@ -78,6 +86,7 @@ def test_package_with_zero_count_class():
 
 # ----------------------------------------------------------------------------- Beverloo
 
+
 @pytest.mark.parametrize("d_mean", [0.010, 0.0266, 0.030])
 def test_beverloo_anchor_is_147_at_30mm(d_mean):
     assert beverloo_rate(0.030, d_mean) == pytest.approx(147.0, rel=1e-12)
@@ -96,9 +105,9 @@ def test_beverloo_monotonic_and_exponent():
     rates = [beverloo_rate(r, d) for r in (0.016, 0.02, 0.03, 0.05, 0.08)]
     assert all(a < b for a, b in zip(rates, rates[1:]))
     # doubling the free opening D - 1.4 d multiplies the rate by 2^2.5
-    d30 = 0.060 - 1.4 * d                # 0.032
-    r2 = (2 * d30 + 1.4 * d) / 2         # nozzle radius with twice the free opening
-    assert beverloo_rate(r2, d) == pytest.approx(147.0 * 2 ** 2.5, rel=1e-12)
+    d30 = 0.060 - 1.4 * d  # 0.032
+    r2 = (2 * d30 + 1.4 * d) / 2  # nozzle radius with twice the free opening
+    assert beverloo_rate(r2, d) == pytest.approx(147.0 * 2**2.5, rel=1e-12)
 
 
 @pytest.mark.parametrize("radius,d", [(0.7, 1.0), (0.0069, 0.010), (0.005, 0.010), (0.0, 0.01), (0.010, 0.02)])
@@ -119,11 +128,13 @@ def test_beverloo_just_above_limit_is_positive_and_small():
 
 # ----------------------------------------------------------------------------- continuous feeder
 
+
 def _feeder(n=40, rate=100.0, radius=0.03, z=1.1, speed=2.0, seed=3, radii=None):
     if radii is None:
         radii = package_radii(PAPER_RADII, [n // 5] * 5, np.random.default_rng(seed))
-    return ContinuousFeeder(np.asarray(radii, dtype=np.float64), rate, radius, z, speed,
-                            np.random.default_rng(seed + 100))
+    return ContinuousFeeder(
+        np.asarray(radii, dtype=np.float64), rate, radius, z, speed, np.random.default_rng(seed + 100)
+    )
 
 
 def test_schedule_due_and_next_due_time():
@@ -133,7 +144,7 @@ def test_schedule_due_and_next_due_time():
     assert f.due(1 / 147.0 - 1e-6) == 0
     assert f.due(1 / 147.0) == 1
     assert f.due(0.05) == math.floor(0.05 * 147)
-    assert f.due(100.0) == 10          # never more than the package
+    assert f.due(100.0) == 10  # never more than the package
     assert f.due(-1.0) == 0
     assert not f.exhausted
 
@@ -157,11 +168,11 @@ def test_positions_in_nozzle_disc_and_velocity_straight_down():
     assert f.next_due_time() == math.inf
     rr = []
     for k, (p, v, r) in enumerate(placed):
-        assert r == radii[k]                              # feed order = package order
+        assert r == radii[k]  # feed order = package order
         assert p.shape == (3,) and v.shape == (3,)
         assert p[2] == pytest.approx(z, abs=1e-15)
         rho = math.hypot(p[0], p[1])
-        assert rho <= R - r + 1e-12                       # centre at least r inside the rim
+        assert rho <= R - r + 1e-12  # centre at least r inside the rim
         rr.append(rho / (R - r))
         np.testing.assert_allclose(v, [0.0, 0.0, -speed], atol=0, rtol=0)
     rr = np.array(rr)
@@ -181,7 +192,7 @@ def test_fully_blocked_nozzle_waits_and_counts_one_delay():
         assert f.insert(0.1 + 0.001 * k, block_p, block_r) == []
     assert f.fed == 0
     assert f.due(0.104) == 10
-    assert f.delayed == 1                                  # one insertion delayed, not one per retry
+    assert f.delayed == 1  # one insertion delayed, not one per retry
     # free space: everything due comes in at once, without overlapping each other
     new = []
     pos, rad = np.zeros((0, 3)), np.zeros(0)
@@ -189,10 +200,10 @@ def test_fully_blocked_nozzle_waits_and_counts_one_delay():
         if f.fed >= f.due(0.105):
             break
         got = f.insert(0.105, pos, rad)
-        if len(got) > 1:                                   # placed together: never overlapping each other
+        if len(got) > 1:  # placed together: never overlapping each other
             assert _min_gap(np.array([g[0] for g in got]), np.array([g[2] for g in got])) >= -1e-12
         new.extend(got)
-        pos, rad = np.zeros((0, 3)), np.zeros(0)          # they drop away before the next try
+        pos, rad = np.zeros((0, 3)), np.zeros(0)  # they drop away before the next try
     assert f.fed == f.due(0.105) == 10
     assert len(new) == 10
 
@@ -203,9 +214,10 @@ def test_crowded_nozzle_never_overlaps_and_catches_up():
     f = _feeder(n=100, rate=500.0, radius=R, z=z, seed=5)
     # existing particles crowded around the nozzle exit, some of them overlapping its plane
     ex_r = rng.choice(PAPER_RADII, 12)
-    ex_p = np.column_stack([rng.uniform(-0.04, 0.04, 12), rng.uniform(-0.04, 0.04, 12),
-                            z + rng.uniform(-0.03, 0.03, 12)])
-    t = 0.1                                              # 50 due
+    ex_p = np.column_stack(
+        [rng.uniform(-0.04, 0.04, 12), rng.uniform(-0.04, 0.04, 12), z + rng.uniform(-0.03, 0.03, 12)]
+    )
+    t = 0.1  # 50 due
     assert f.due(t) == 50
     new = f.insert(t, ex_p, ex_r)
     # a 30 mm nozzle disc cannot take 50 particles at once: most wait
@@ -221,7 +233,7 @@ def test_crowded_nozzle_never_overlaps_and_catches_up():
         # nor among the new ones
         if len(new) > 1:
             assert _min_gap(np_, nr) >= -1e-12
-        np.testing.assert_array_equal(nr, f.radii[:len(new)])
+        np.testing.assert_array_equal(nr, f.radii[: len(new)])
         assert np.all(np_[:, 2] >= z - 1e-12) and np.all(np_[:, 2] <= z + QUEUE_DEPTH * nr + 1e-12)
         assert np.all(np.hypot(np_[:, 0], np_[:, 1]) <= R - nr + 1e-12)
 
@@ -253,8 +265,12 @@ def _reference_insert(f, rng, t, pos, rad):
         r = f.radii[fed]
         placed = None
         for k in range(feed_module.INSERT_TRIES):
-            lift = (k * feed_module.QUEUE_LEVELS // feed_module.INSERT_TRIES) * QUEUE_DEPTH * r / (
-                feed_module.QUEUE_LEVELS - 1)
+            lift = (
+                (k * feed_module.QUEUE_LEVELS // feed_module.INSERT_TRIES)
+                * QUEUE_DEPTH
+                * r
+                / (feed_module.QUEUE_LEVELS - 1)
+            )
             rr = max(f.nozzle_radius - r, 0.0) * math.sqrt(rng.random())
             a = 2.0 * math.pi * rng.random()
             c = np.array([rr * math.cos(a), rr * math.sin(a), f.nozzle_z + lift])
@@ -276,14 +292,19 @@ def test_candidate_search_equals_one_try_at_a_time():
     R, z = 0.03, 1.0
     crowd = np.random.default_rng(3)
     f = _feeder(n=200, rate=500.0, radius=R, z=z, seed=9)
-    ref_rng = np.random.default_rng(9 + 100)             # the generator _feeder gives the feeder
+    ref_rng = np.random.default_rng(9 + 100)  # the generator _feeder gives the feeder
     t, placed_any, waited = 0.0, 0, 0
     for step in range(40):
         t += 0.01
         n_crowd = int(crowd.integers(0, 14))
         ex_r = crowd.choice(PAPER_RADII, n_crowd)
-        ex_p = np.column_stack([crowd.uniform(-0.04, 0.04, n_crowd), crowd.uniform(-0.04, 0.04, n_crowd),
-                                z + crowd.uniform(-0.03, 0.1, n_crowd)])
+        ex_p = np.column_stack(
+            [
+                crowd.uniform(-0.04, 0.04, n_crowd),
+                crowd.uniform(-0.04, 0.04, n_crowd),
+                z + crowd.uniform(-0.03, 0.1, n_crowd),
+            ]
+        )
         fed0 = f.fed
         want = _reference_insert(f, ref_rng, t, ex_p, ex_r)
         got = f.insert(t, ex_p, ex_r)
@@ -295,7 +316,7 @@ def test_candidate_search_equals_one_try_at_a_time():
         waited += f.fed < f.due(t)
         # the two streams stand at the same draw
         assert f.candidate(0.01)[0] == _reference_insert_draw(ref_rng, f, 0.01)
-    assert placed_any > 20 and waited > 5          # both branches exercised
+    assert placed_any > 20 and waited > 5  # both branches exercised
 
 
 def _reference_insert_draw(rng, f, r):
@@ -311,8 +332,9 @@ def test_crowd_above_and_below_the_exit_never_overlapped():
         rng = np.random.default_rng(seed)
         f = _feeder(n=50, rate=1000.0, radius=R, z=z, seed=seed)
         ex_r = rng.choice(PAPER_RADII, 6)
-        ex_p = np.column_stack([rng.uniform(-0.03, 0.03, 6), rng.uniform(-0.03, 0.03, 6),
-                                z + rng.uniform(-0.05, 0.07, 6)])
+        ex_p = np.column_stack(
+            [rng.uniform(-0.03, 0.03, 6), rng.uniform(-0.03, 0.03, 6), z + rng.uniform(-0.05, 0.07, 6)]
+        )
         new = f.insert(0.05, ex_p, ex_r)
         for p, v, r in new:
             d = np.linalg.norm(ex_p - p, axis=1)
@@ -329,14 +351,17 @@ def test_particle_high_above_exit_is_not_overlapped():
     particle waits (or, with a deeper queue, goes above B), never overlapping it."""
     z = 1.0
     f = ContinuousFeeder(np.full(5, 0.01), 100.0, 0.015, z, 2.0, np.random.default_rng(0))
-    pos = np.array([[0.0, 0.0, z - 0.02],        # A: covers the exit, clear from 16 mm up
-                    [0.0, 0.0, z + 0.045]])      # B: covers 5 .. 85 mm above the exit
+    pos = np.array(
+        [
+            [0.0, 0.0, z - 0.02],  # A: covers the exit, clear from 16 mm up
+            [0.0, 0.0, z + 0.045],
+        ]
+    )  # B: covers 5 .. 85 mm above the exit
     rad = np.array([0.02, 0.03])
     new = f.insert(0.011, pos, rad)
     for p, _, r in new:
         d = np.linalg.norm(pos - p, axis=1)
-        assert np.all(d >= rad + r - 1e-12), (f"inserted at {p.tolist()} overlapping: gaps "
-                                               f"{(d - rad - r).tolist()} m")
+        assert np.all(d >= rad + r - 1e-12), f"inserted at {p.tolist()} overlapping: gaps {(d - rad - r).tolist()} m"
     assert f.fed == len(new)
     if not new:
         assert f.delayed == 1
@@ -346,10 +371,10 @@ def test_each_new_particle_waits_counted_separately():
     f = _feeder(rate=100.0, radius=0.03, z=1.0)
     block_p = np.array([[0.0, 0.0, 1.05]])
     block_r = np.array([0.2])
-    f.insert(0.0101, block_p, block_r)                    # first particle delayed
+    f.insert(0.0101, block_p, block_r)  # first particle delayed
     assert f.delayed == 1
     assert len(f.insert(0.0102, np.zeros((0, 3)), np.zeros(0))) == 1
-    f.insert(0.0201, block_p, block_r)                    # second particle delayed
+    f.insert(0.0201, block_p, block_r)  # second particle delayed
     f.insert(0.0202, block_p, block_r)
     assert f.delayed == 2
     assert f.fed == 1
@@ -358,16 +383,16 @@ def test_each_new_particle_waits_counted_separately():
 def test_rate_change_keeps_due_particles_due():
     f = _feeder(n=200, rate=100.0)
     t = 0.5
-    assert f.due(t) == 50                                  # nothing inserted yet: 50 waiting
+    assert f.due(t) == 50  # nothing inserted yet: 50 waiting
     f.set_rate(10.0, t)
     assert f.rate == 10.0
-    assert f.due(t) == 50                                  # still due after slowing down
+    assert f.due(t) == 50  # still due after slowing down
     assert f.due(t + 0.05) == 50
     assert f.due(t + 0.1) == 51
-    assert f.next_due_time() <= t                          # the next one is overdue
+    assert f.next_due_time() <= t  # the next one is overdue
 
     g = _feeder(n=200, rate=100.0)
-    while g.fed < g.due(0.5):                              # caught up at t = 0.5
+    while g.fed < g.due(0.5):  # caught up at t = 0.5
         g.insert(0.5, np.zeros((0, 3)), np.zeros(0))
     assert g.fed == 50
     g.set_rate(10.0, 0.5)
@@ -389,6 +414,7 @@ def test_rate_change_mid_interval_never_loses_due_count():
 
 # ----------------------------------------------------------------------------- batch
 
+
 def test_batch_positions_non_overlapping_inside_level():
     rng = np.random.default_rng(2)
     radii = package_radii(PAPER_RADII, PAPER_COUNTS, np.random.default_rng(4))
@@ -401,8 +427,8 @@ def test_batch_positions_non_overlapping_inside_level():
     # pairwise non-overlap, in chunks
     worst = np.inf
     for i0 in range(0, len(radii), 500):
-        d = np.linalg.norm(p[i0:i0 + 500, None, :] - p[None, :, :], axis=2)
-        gap = d - radii[i0:i0 + 500, None] - radii[None, :]
+        d = np.linalg.norm(p[i0 : i0 + 500, None, :] - p[None, :, :], axis=2)
+        gap = d - radii[i0 : i0 + 500, None] - radii[None, :]
         idx = np.arange(i0, min(i0 + 500, len(radii)))
         gap[np.arange(len(idx)), idx] = np.inf
         worst = min(worst, float(gap.min()))
@@ -424,7 +450,7 @@ def test_batch_positions_small_level_raises():
     with pytest.raises(FeedError, match="3483"):
         batch_positions(radii, 0.85, 0.20, 0.2, np.random.default_rng(0))
     with pytest.raises(FeedError):
-        batch_positions(np.full(2, 0.02), 0.0, 0.03, 0.5, np.random.default_rng(0))   # too low a level
+        batch_positions(np.full(2, 0.02), 0.0, 0.03, 0.5, np.random.default_rng(0))  # too low a level
 
 
 def test_batch_positions_exactly_fitting_count():
@@ -450,9 +476,11 @@ def test_batch_positions_exactly_fitting_count():
 
 # ----------------------------------------------------------------------------- Simulator, paper scene
 
+
 @pytest.fixture(scope="module")
 def paper_run():
     from tsm_sim.simulator import Simulator
+
     sim = Simulator(Scene.from_file(ROOT / "config" / "paper_continuous.yaml"))
     sim.advance(0.3)
     return sim
@@ -466,8 +494,9 @@ def test_simulator_feeds_at_the_papers_rate(paper_run):
     due = sim.feeder.due(sim.t + 1e-12)
     assert sim.t == pytest.approx(0.3, abs=2 * sim.dt)
     assert due == math.floor(147 * 0.3) == 44
-    assert due - 5 <= sim.fed <= due, (f"fed {sim.fed} vs due {due} at t = {sim.t:.4f} s "
-                                       f"({sim.delayed} delayed insertions)")
+    assert due - 5 <= sim.fed <= due, (
+        f"fed {sim.fed} vs due {due} at t = {sim.t:.4f} s ({sim.delayed} delayed insertions)"
+    )
     if sim.fed < due:
         assert sim.delayed > 0
     assert sim.summary()["delayed"] == sim.delayed == sim.feeder.delayed
@@ -475,15 +504,16 @@ def test_simulator_feeds_at_the_papers_rate(paper_run):
 
 def test_simulator_feed_lag_stays_small_and_catches_up():
     from tsm_sim.simulator import Simulator
+
     sim = Simulator(Scene.from_file(ROOT / "config" / "paper_continuous.yaml"))
     lags = []
     while sim.t < 0.45:
         sim.advance(0.002)
         lags.append(sim.feeder.due(sim.t + 1e-12) - sim.fed)
     lags = np.array(lags)
-    assert lags.min() >= 0                    # never ahead of the schedule
-    assert lags.max() <= 8                    # a delayed insertion is retried every ms
-    assert np.count_nonzero(lags[len(lags) // 2:] == 0) > 0   # the feed catches up again
+    assert lags.min() >= 0  # never ahead of the schedule
+    assert lags.max() <= 8  # a delayed insertion is retried every ms
+    assert np.count_nonzero(lags[len(lags) // 2 :] == 0) > 0  # the feed catches up again
     assert sim.fed >= math.floor(147 * 0.45) - 8
 
 
@@ -505,12 +535,15 @@ def test_simulator_fed_radii_follow_package_order(paper_run):
     sim = paper_run
     fed = np.array(sim.pid_radius)
     assert len(fed) == sim.fed
-    np.testing.assert_array_equal(fed, sim.package[:sim.fed])
+    np.testing.assert_array_equal(fed, sim.package[: sim.fed])
     assert _counts_by_radius(sim.package) == PAPER_COUNTS
     # the live particles carry the radii of their ids
     s = sim.state
     np.testing.assert_array_equal(s.rad, fed[s.pid])
     # the package is seeded by solver.seed: the same scene gives the same order
-    again = package_radii(np.asarray(sim.scene["particles.radii_mm"]) / 1000.0, sim.scene["particles.counts"],
-                          np.random.default_rng(sim.scene["solver.seed"]))
+    again = package_radii(
+        np.asarray(sim.scene["particles.radii_mm"]) / 1000.0,
+        sim.scene["particles.counts"],
+        np.random.default_rng(sim.scene["solver.seed"]),
+    )
     np.testing.assert_array_equal(again, sim.package)

@@ -1,12 +1,28 @@
 """Contact forces: Newton's third law, the deck models (paper Eq. 14-21), outlets and walls."""
+
 import math
 
 import numpy as np
 import pytest
 
 from tsm_sim.forces import machine_contact
-from tsm_sim.geometry import (EV_CROSS, EV_EXIT, EV_LOST_WALL, EV_NONE, G_P, G_W, G_WR, G_Z, ST_FALLING,
-                              ST_LEFT, ST_LOST, ST_NORMAL, Geometry, hole_at, reduced_hole_passes)
+from tsm_sim.geometry import (
+    EV_CROSS,
+    EV_EXIT,
+    EV_LOST_WALL,
+    EV_NONE,
+    G_P,
+    G_W,
+    G_WR,
+    G_Z,
+    ST_FALLING,
+    ST_LEFT,
+    ST_LOST,
+    ST_NORMAL,
+    Geometry,
+    hole_at,
+    reduced_hole_passes,
+)
 from tsm_sim.integrate import pair_forces
 from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator
@@ -14,34 +30,36 @@ from tsm_sim.simulator import Simulator
 
 @pytest.fixture(scope="module")
 def sim():
-    return Simulator(Scene.from_dict({"feed.mode": "none", "particles.initial":
-                                      [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01]}))
+    return Simulator(Scene.from_dict({"feed.mode": "none", "particles.initial": [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01]}))
 
 
 @pytest.fixture(scope="module")
 def geo_sim():
-    return Simulator(Scene.from_dict({"feed.mode": "none", "mesh.model": "geometric", "particles.initial":
-                                      [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01]}))
+    return Simulator(
+        Scene.from_dict(
+            {"feed.mode": "none", "mesh.model": "geometric", "particles.initial": [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01]}
+        )
+    )
 
 
 def _mc(sim, x, y, z, r, kk, st=ST_NORMAL, v=(0.0, 0.0, 0.0)):
-    m = 2500 * 4 / 3 * math.pi * r ** 3
+    m = 2500 * 4 / 3 * math.pi * r**3
     out = machine_contact((x, y, z), tuple(v), (0.0, 0.0, 0.0), r, m, kk, st, sim.vessel, sim.contact)
     return np.array(out[:3]), out[6], out[7], out[8]
 
 
 def test_newton_third_law(rng, sim):
     n = 400
-    pos = rng.random((n, 3)) * 0.12          # dense: many overlapping pairs
+    pos = rng.random((n, 3)) * 0.12  # dense: many overlapping pairs
     rad = rng.choice([0.010, 0.014, 0.018], n)
     vel = rng.normal(size=(n, 3))
     omg = rng.normal(size=(n, 3)) * 50
-    mass = 2500 * 4 / 3 * np.pi * rad ** 3
+    mass = 2500 * 4 / 3 * np.pi * rad**3
     lev = np.zeros(n, dtype=np.int64)
     st = np.zeros(n, dtype=np.int64)
     frc, trq = pair_forces(pos, vel, omg, rad, mass, lev, st, sim.contact, sim.solver)
     scale = np.abs(frc).max()
-    assert scale > 1.0                      # there are contacts
+    assert scale > 1.0  # there are contacts
     assert np.abs(frc.sum(axis=0)).max() < 1e-12 * scale * n
     # torques are non-trivial (friction acts) but forces still balance
     assert np.abs(trq).max() > 0
@@ -65,14 +83,14 @@ def test_reduced_hole_rule(sim):
     kk = 1
     w, wr, p = geo[kk, G_W], geo[kk, G_WR], geo[kk, G_P]
     assert w == pytest.approx(0.011) and wr == pytest.approx(0.0022) and p == pytest.approx(0.033)
-    assert reduced_hole_passes(0.0, 0.0, 0.010, geo, kk)                 # centred, small
-    assert reduced_hole_passes(0.0021, -0.0021, 0.010, geo, kk)          # inside the reduced hole
-    assert not reduced_hole_passes(0.0023, 0.0, 0.010, geo, kk)          # in the hole but within b of its edge
-    assert not reduced_hole_passes(0.0, 0.0, 0.011, geo, kk)             # r = w: too big
+    assert reduced_hole_passes(0.0, 0.0, 0.010, geo, kk)  # centred, small
+    assert reduced_hole_passes(0.0021, -0.0021, 0.010, geo, kk)  # inside the reduced hole
+    assert not reduced_hole_passes(0.0023, 0.0, 0.010, geo, kk)  # in the hole but within b of its edge
+    assert not reduced_hole_passes(0.0, 0.0, 0.011, geo, kk)  # r = w: too big
     assert not reduced_hole_passes(0.0, 0.0, 0.012, geo, kk)
-    assert reduced_hole_passes(3 * p + 0.001, -2 * p, 0.010, geo, kk)    # another hole of the lattice
-    assert not reduced_hole_passes(p / 2, 0.0, 0.010, geo, kk)           # over a bar
-    assert not reduced_hole_passes(0.0, 0.0, 0.005, geo, 0)              # level 1: solid floor
+    assert reduced_hole_passes(3 * p + 0.001, -2 * p, 0.010, geo, kk)  # another hole of the lattice
+    assert not reduced_hole_passes(p / 2, 0.0, 0.010, geo, kk)  # over a bar
+    assert not reduced_hole_passes(0.0, 0.0, 0.005, geo, 0)  # level 1: solid floor
     # holes whose square leaves the deck disc (R = 0.8 m) are closed
     i = math.floor(0.8 / p)
     assert not reduced_hole_passes(i * p, 0.0, 0.005, geo, kk)
@@ -125,7 +143,7 @@ def mesh_nearest_solid(x, y, z, geo, kk):
 
 def test_geometric_nearest_point(geo_sim):
     geo = geo_sim.geo
-    kk = 2                                      # deck of level 3: w = 13 mm
+    kk = 2  # deck of level 3: w = 13 mm
     zk, w, p = geo[kk, G_Z], geo[kk, G_W], geo[kk, G_P]
     # face: over a bar the nearest solid point is straight below
     px, py, pz, kind = mesh_nearest_solid(p / 2, 0.3 * p, zk + 0.004, geo, kk)
@@ -168,8 +186,8 @@ def test_wall_outlets_and_edges(sim):
     kk = 0
     zk = g.z[0]
     r = 0.01
-    z = zk + 0.03                               # inside the outlet height (0.06 m)
-    half = g.outlet_half_width                  # 10 deg
+    z = zk + 0.03  # inside the outlet height (0.06 m)
+    half = g.outlet_half_width  # 10 deg
     # solid wall between the outlets: pushed inwards by k delta
     a = math.radians(90)
     f, kk2, st, ev = _mc(sim, (R - 0.009) * math.cos(a), (R - 0.009) * math.sin(a), z, r, kk)
@@ -198,8 +216,17 @@ def test_wall_outlets_and_edges(sim):
     # above the deck, under the outlet's opening, the lower wall ends at its top edge: a particle that
     # reached into the opening meets that edge (pushed inwards and up), not a wall inside the opening
     d = math.hypot(0.004, 0.008)
-    out = machine_contact((R - 0.004, 0.0, g.z[1] + 0.008), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), r,
-                          2500 * 4 / 3 * math.pi * r ** 3, 1, ST_FALLING, sim.vessel, sim.contact)
+    out = machine_contact(
+        (R - 0.004, 0.0, g.z[1] + 0.008),
+        (0.0, 0.0, 0.0),
+        (0.0, 0.0, 0.0),
+        r,
+        2500 * 4 / 3 * math.pi * r**3,
+        1,
+        ST_FALLING,
+        sim.vessel,
+        sim.contact,
+    )
     assert out[9] == pytest.approx((r - d) / r, rel=1e-9) and out[9] < 0.15
     assert out[0] < 0 and out[2] > 0 and out[2] / -out[0] == pytest.approx(2.0, rel=1e-9)
     # and once its centre is past the wall's radius there, it leaves through the outlet
@@ -227,9 +254,9 @@ def test_feed_tube_cap(sim):
     top = g.levels - 1
     h = sim.scene["geometry.inlet_tube_height_m"]
     f, *_ = _mc(sim, 0.0, 0.0, g.z_top + h - 0.009, 0.01, top)
-    assert f[2] == pytest.approx(-1e5 * 0.001)           # the cap pushes it back down
+    assert f[2] == pytest.approx(-1e5 * 0.001)  # the cap pushes it back down
     f, kk2, st, ev = _mc(sim, 0.0, 0.0, g.z_top + h + 0.001, 0.01, top)
-    assert st == ST_LOST                                  # above the cap: escaped, reported
+    assert st == ST_LOST  # above the cap: escaped, reported
 
 
 def test_size_class_and_deck_rule_agree_at_the_boundary(sim):
@@ -242,7 +269,7 @@ def test_size_class_and_deck_rule_agree_at_the_boundary(sim):
         assert not reduced_hole_passes(0.0, 0.0, w, sim.geo, k)
         below = np.nextafter(w, 0.0)
         assert g.target_level(np.array([below]))[0] == k and reduced_hole_passes(0.0, 0.0, below, sim.geo, k)
-    assert g.target_level(np.array([0.013]))[0] == 3          # a literal 0.013 m is the 13 mm class
+    assert g.target_level(np.array([0.013]))[0] == 3  # a literal 0.013 m is the 13 mm class
 
 
 def _rest_on_deck(model, offsets, kk=2, duration=1.0):
@@ -253,15 +280,25 @@ def _rest_on_deck(model, offsets, kk=2, duration=1.0):
     r = w - 0.001
     init = []
     for i, (ox, oy) in enumerate(offsets):
-        cx = (i % 4 - 2) * 2 * p         # holes two pitches apart, away from the wall: the spheres never meet
+        cx = (i % 4 - 2) * 2 * p  # holes two pitches apart, away from the wall: the spheres never meet
         cy = (3 * (i // 4) - 1) * p
         init += [cx + ox * w, cy + oy * w, zk + r + 1e-4, 0.0, 0.0, 0.0, r]
-    sim = Simulator(Scene.from_dict({"feed.mode": "none", "mesh.model": model, "particles.initial": init,
-                                     "machine.speed_rpm": 0.0, "machine.alpha_deg": 0.0, "machine.beta_deg": 0.0,
-                                     "machine.eccentricity_m": 0.0}))
+    sim = Simulator(
+        Scene.from_dict(
+            {
+                "feed.mode": "none",
+                "mesh.model": model,
+                "particles.initial": init,
+                "machine.speed_rpm": 0.0,
+                "machine.alpha_deg": 0.0,
+                "machine.beta_deg": 0.0,
+                "machine.eccentricity_m": 0.0,
+            }
+        )
+    )
     sim.advance(duration)
     s = sim.state
-    lev = np.full(len(offsets), -1)     # -1: left the machine
+    lev = np.full(len(offsets), -1)  # -1: left the machine
     lev[s.pid] = s.lev
     summ = sim.summary(0.0)
     assert summ["lost"] == 0 and summ["levels"][kk]["left"] == 0
@@ -272,8 +309,16 @@ def test_geometric_deck_funnels_a_sphere_over_a_hole():
     """At rest, a sphere smaller than the hole whose centre is anywhere over the hole touches at most the
     rims, whose normals all point into the hole: it rolls in and passes (the deck funnels). One centred
     over a bar rests on it. The reduced-hole model (b/w = 0.8) passes only centres within w - b = 0.2 w."""
-    offsets = [(0.0, 0.0), (0.1, 0.1), (0.4, 0.0), (0.6, 0.3), (0.8, 0.0), (0.9, 0.5),   # over the hole
-               (1.2, 0.0), (1.4, 0.3)]                                                  # over a bar
+    offsets = [
+        (0.0, 0.0),
+        (0.1, 0.1),
+        (0.4, 0.0),
+        (0.6, 0.3),
+        (0.8, 0.0),
+        (0.9, 0.5),  # over the hole
+        (1.2, 0.0),
+        (1.4, 0.3),
+    ]  # over a bar
     over_hole = np.array([max(abs(a), abs(b)) < 1.0 for a, b in offsets])
     geo = _rest_on_deck("geometric", offsets)
     assert np.all(geo[over_hole] < 2) and np.all(geo[~over_hole] == 2)

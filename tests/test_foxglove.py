@@ -5,6 +5,7 @@ advertises, subscribes and decodes what arrives: protobuf messages with the sche
 FileDescriptorSet of each channel, decoded here by a small protobuf wire reader), JSON as JSON. The
 decoded content must be what was fed, directly and through the monitor node against a sim node.
 """
+
 import base64
 import json
 import math
@@ -37,9 +38,14 @@ from tsm_msgs_py import contract as tm  # noqa: E402
 # the Foxglove WebSocket protocol v1: foxglove.websocket.v1 is its name in the Foxglove app and the
 # older servers, foxglove.sdk.v1 in foxglove-sdk's server; a client offers both, the server picks one
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
-TOPICS = {tm.TOPIC_PARTICLES: "foxglove.PointCloud", "/tsm/machine": "foxglove.SceneUpdate",
-          "/tf": "foxglove.FrameTransforms", tm.TOPIC_EFFICIENCY: None, "/tsm/size_classes": None,
-          "/tsm/parameter_changes": "foxglove.Log"}
+TOPICS = {
+    tm.TOPIC_PARTICLES: "foxglove.PointCloud",
+    "/tsm/machine": "foxglove.SceneUpdate",
+    "/tf": "foxglove.FrameTransforms",
+    tm.TOPIC_EFFICIENCY: None,
+    "/tsm/size_classes": None,
+    "/tsm/parameter_changes": "foxglove.Log",
+}
 
 
 # ----------------------------------------------------------------------------- protobuf, from the wire
@@ -63,12 +69,12 @@ def _wire(buf):
         if kind == 0:
             v, i = _varint(buf, i)
         elif kind == 1:
-            v, i = buf[i:i + 8], i + 8
+            v, i = buf[i : i + 8], i + 8
         elif kind == 2:
             n, i = _varint(buf, i)
-            v, i = buf[i:i + n], i + n
+            v, i = buf[i : i + n], i + n
         elif kind == 5:
-            v, i = buf[i:i + 4], i + 4
+            v, i = buf[i : i + 4], i + 4
         else:
             raise ValueError(f"wire type {kind}")
         out.setdefault(number, []).append(v)
@@ -132,8 +138,8 @@ class Client:
         self.ws = websockets_sync.connect(url, subprotocols=SUBPROTOCOLS, open_timeout=10)
         self.subprotocol = self.ws.subprotocol
         self.server_info, self.channels = None, {}
-        self.messages = {}     # topic -> [(log_time_ns, payload)]
-        self.times = []        # the server's time broadcasts [ns]
+        self.messages = {}  # topic -> [(log_time_ns, payload)]
+        self.times = []  # the server's time broadcasts [ns]
         self._subs = {}
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -143,7 +149,7 @@ class Client:
         try:
             with self.ws as ws:
                 self._read(ws)
-        except (ConnectionClosed, OSError):   # the server went away: the test reads what came
+        except (ConnectionClosed, OSError):  # the server went away: the test reads what came
             return
 
     def _read(self, ws):
@@ -155,11 +161,11 @@ class Client:
                 elif msg["op"] == "advertise":
                     with self._lock:
                         self.channels.update({c["topic"]: c for c in msg["channels"]})
-            elif frame[0] == 1:   # message data: subscription id, log time, payload
+            elif frame[0] == 1:  # message data: subscription id, log time, payload
                 sub, t = struct.unpack_from("<IQ", frame, 1)
                 with self._lock:
                     self.messages.setdefault(self._subs[sub], []).append((t, bytes(frame[13:])))
-            elif frame[0] == 2:   # time
+            elif frame[0] == 2:  # time
                 self.times.append(struct.unpack_from("<Q", frame, 1)[0])
 
     def wait(self, pred, timeout, what):
@@ -199,22 +205,24 @@ def _subscribed(view, client, topics):
 
 def _cloud(n, seed=3):
     rng = np.random.default_rng(seed)
-    return tm.pack_particles(rng.uniform(-0.4, 0.4, (n, 3)), rng.uniform(0.009, 0.019, n),
-                             rng.integers(1, 6, n), rng.integers(1, 6, n), 0)
+    return tm.pack_particles(
+        rng.uniform(-0.4, 0.4, (n, 3)), rng.uniform(0.009, 0.019, n), rng.integers(1, 6, n), rng.integers(1, 6, n), 0
+    )
 
 
 def _markers(frame_id, radii=(0.5, 0.5, 0.5)):
     from tsm_msgs_py.convert import machine_markers
-    return machine_markers(list(radii), [0.0, 0.2, 0.4], 0.2, 0.1, [0.0, math.pi], 0.2, 0.05,
-                           frame_id=frame_id, stamp_sec=0.0)
+
+    return machine_markers(
+        list(radii), [0.0, 0.2, 0.4], 0.2, 0.1, [0.0, math.pi], 0.2, 0.05, frame_id=frame_id, stamp_sec=0.0
+    )
 
 
 # ----------------------------------------------------------------------------- the view, fed directly
 @pytest.fixture
 def view(monkeypatch):
-    monkeypatch.setattr(foxglove_view, "RESEND_S", 1e9)   # no periodic resend: what is sent is what was fed
-    v = FoxgloveView(port=0, levels=5, radii_mm=[10.0, 12.0, 14.0, 16.0, 18.0],
-                     half_width_mm=[11.0, 13.0, 15.0, 17.0])
+    monkeypatch.setattr(foxglove_view, "RESEND_S", 1e9)  # no periodic resend: what is sent is what was fed
+    v = FoxgloveView(port=0, levels=5, radii_mm=[10.0, 12.0, 14.0, 16.0, 18.0], half_width_mm=[11.0, 13.0, 15.0, 17.0])
     yield v
     v.close()
 
@@ -238,14 +246,21 @@ def test_view_advertises_the_channels_and_delivers_what_was_fed(view):
         pts = _cloud(37)
         view.log_particles(1.25, pts)
         tracker = EfficiencyTracker(window_s=1.0)
-        counts = np.array([[3, 1, 2, 0, 0, 0], [5, 0, 1, 4, 0, 0], [0, 0, 0, 2, 0, 0], [2, 2, 0, 1, 0, 0],
-                           [7, 1, 3, 0, 0, 0]])
+        counts = np.array(
+            [[3, 1, 2, 0, 0, 0], [5, 0, 1, 4, 0, 0], [0, 0, 0, 2, 0, 0], [2, 2, 0, 1, 0, 0], [7, 1, 3, 0, 0, 0]]
+        )
         point = tracker.add(1.25, counts)
         view.log_efficiency(point, counts)
         view.log_pose(1.25, [0.01, -0.02, 0.003], [0.0, 0.0, math.sin(0.15), math.cos(0.15)])
         view.log_change(1.25, "machine.speed_rpm", 50.0, 80.0)
-        client.wait(lambda: all(client.messages.get(t) for t in (tm.TOPIC_PARTICLES, tm.TOPIC_EFFICIENCY, "/tf",
-                                                                  "/tsm/parameter_changes")), 10.0, "the messages")
+        client.wait(
+            lambda: all(
+                client.messages.get(t)
+                for t in (tm.TOPIC_PARTICLES, tm.TOPIC_EFFICIENCY, "/tf", "/tsm/parameter_changes")
+            ),
+            10.0,
+            "the messages",
+        )
         t_ns, buf = client.got(tm.TOPIC_PARTICLES)[-1]
         assert t_ns == 1_250_000_000
         cloud = dec.decode("foxglove.PointCloud", buf)
@@ -258,7 +273,8 @@ def test_view_advertises_the_channels_and_delivers_what_was_fed(view):
 
         def column(name, dtype):
             k = offsets[name]
-            return arr[:, k:k + np.dtype(dtype).itemsize].copy().view(dtype).ravel()
+            return arr[:, k : k + np.dtype(dtype).itemsize].copy().view(dtype).ravel()
+
         np.testing.assert_array_equal(column("x", "<f4"), pts["x"])
         np.testing.assert_array_equal(column("radius", "<f4"), pts["radius"])
         np.testing.assert_array_equal(column("size_class", "u1"), pts["size_class"])
@@ -283,8 +299,9 @@ def test_view_advertises_the_channels_and_delivers_what_was_fed(view):
         assert log["message"] == [b"t = 1.250 s: machine.speed_rpm 50.0 -> 80.0"]
         # the class labels
         classes = json.loads(client.got("/tsm/size_classes")[-1][1])["classes"]
-        assert [c["label"] for c in classes] == class_labels(5, [10.0, 12.0, 14.0, 16.0, 18.0],
-                                                             [11.0, 13.0, 15.0, 17.0])
+        assert [c["label"] for c in classes] == class_labels(
+            5, [10.0, 12.0, 14.0, 16.0, 18.0], [11.0, 13.0, 15.0, 17.0]
+        )
         # the server's clock is the simulated time
         assert 1_250_000_000 in client.times
     finally:
@@ -381,12 +398,17 @@ def test_server_listens_on_localhost_only_by_default():
 
 def test_monitor_cli_foxglove_address(capsys):
     from tsm_monitor import cli
+
     assert cli.foxglove_address("8765") == ("127.0.0.1", 8765)
     assert cli.foxglove_address("0.0.0.0:9000") == ("0.0.0.0", 9000)
     assert cli.foxglove_address("[::1]:9000") == ("::1", 9000)
     assert cli.build_parser().parse_args([]).foxglove is None
-    for arg, words in (("0", ["--foxglove", "'0'", "1..65535"]), ("host:", ["--foxglove", "integer"]),
-                       (":8765", ["--foxglove", "HOST:PORT"]), ("x:99999", ["--foxglove", "1..65535"])):
+    for arg, words in (
+        ("0", ["--foxglove", "'0'", "1..65535"]),
+        ("host:", ["--foxglove", "integer"]),
+        (":8765", ["--foxglove", "HOST:PORT"]),
+        ("x:99999", ["--foxglove", "1..65535"]),
+    ):
         with pytest.raises(SystemExit) as exc:
             cli.main(["--foxglove", arg])
         assert exc.value.code == 2, arg
@@ -414,9 +436,24 @@ def test_monitor_feeds_the_view_from_a_sim_node(monkeypatch):
     from tsm_monitor.node import make_monitor
 
     env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_DOMAIN_ID=str(DOMAIN_ID))
-    proc = subprocess.Popen([sys.executable, "-m", "tsm_sim.cli", "node", "--duration", "1.5", "--start-paused",
-                             "--ros-args", "-p", "solver.real_time_factor:=1.0"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tsm_sim.cli",
+            "node",
+            "--duration",
+            "1.5",
+            "--start-paused",
+            "--ros-args",
+            "-p",
+            "solver.real_time_factor:=1.0",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         _monitor_feeds_the_view(monkeypatch, proc, rclpy, SingleThreadedExecutor, SetBool, make_monitor)
     finally:
@@ -439,6 +476,7 @@ def _monitor_feeds_the_view(monkeypatch, proc, rclpy, SingleThreadedExecutor, Se
     def spy_pose(t, position, quat):
         fed["poses"][round(t * 1e9)] = list(position)
         log_pose(t, position, quat)
+
     monkeypatch.setattr(v, "log_particles", spy_particles)
     monkeypatch.setattr(v, "log_pose", spy_pose)
     mon = make_monitor(context=ctx, foxglove=v)
@@ -454,6 +492,7 @@ def _monitor_feeds_the_view(monkeypatch, proc, rclpy, SingleThreadedExecutor, Se
             if pred():
                 return
         pytest.fail(f"timed out after {timeout:g} s waiting for {what}")
+
     try:
         client.subscribe([tm.TOPIC_PARTICLES, "/tf", tm.TOPIC_EFFICIENCY, "/tsm/machine"])
         pause = mon.create_client(SetBool, tm.SERVICE_PAUSE)
@@ -484,7 +523,7 @@ def _monitor_feeds_the_view(monkeypatch, proc, rclpy, SingleThreadedExecutor, Se
     for t_ns, buf in clouds:
         cloud = dec.decode("foxglove.PointCloud", buf)
         stride = _fixed32(cloud["point_stride"])
-        data = cloud["data"][0] if cloud["data"] else b""   # proto3 leaves out an empty field
+        data = cloud["data"][0] if cloud["data"] else b""  # proto3 leaves out an empty field
         assert stride == 24 and len(data) // stride == fed["particles"][t_ns], t_ns
     assert max(fed["particles"].values()) > 0
     for t_ns, buf in client.got("/tf"):
@@ -509,12 +548,18 @@ def test_monitor_command_line_serves_the_view():
     pytest.importorskip("rclpy")
     import signal
     import socket
+
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_DOMAIN_ID=str(DOMAIN_ID))
-    proc = subprocess.Popen([sys.executable, "-m", "tsm_monitor.cli", "--foxglove", str(port)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tsm_monitor.cli", "--foxglove", str(port)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         line = proc.stdout.readline()
         assert line.startswith(f"foxglove: open ws://127.0.0.1:{port} in Foxglove"), line

@@ -7,6 +7,7 @@
 - The ROS-free core (tsm_sim except node.py and rostool.py, and tsm_msgs_py) imports no rclpy when it is
   imported: neither itself at module level nor through a project module it imports at module level.
 """
+
 import ast
 from pathlib import Path
 
@@ -51,7 +52,7 @@ def imports_of(name, path, modules, module_level_only=False):
             targets = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:
-                base = package.split(".")[:len(package.split(".")) - node.level + 1]
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
                 base = ".".join(base + ([node.module] if node.module else []))
             else:
                 base = node.module
@@ -60,7 +61,7 @@ def imports_of(name, path, modules, module_level_only=False):
             continue
         for t in targets:
             while t not in modules and "." in t and t.split(".")[0] in PACKAGES:
-                t = t.rpartition(".")[0]          # pkg.module.attribute -> pkg.module
+                t = t.rpartition(".")[0]  # pkg.module.attribute -> pkg.module
             out.add(t if t in modules else t.split(".")[0])
     out.discard(name)
     return out
@@ -86,7 +87,7 @@ def find_cycle(edges):
         stack.append(m)
         for n in sorted(edges.get(m, ())):
             if state.get(n) == "open":
-                return stack[stack.index(n):] + [n]
+                return stack[stack.index(n) :] + [n]
             if n not in state:
                 found = visit(n)
                 if found:
@@ -105,8 +106,8 @@ def find_cycle(edges):
 
 def test_the_packages_have_no_import_cycle():
     edges, _ = graph()
-    assert len(edges) > 40 and "tsm_sim.study.grid" in edges     # the packages were read
-    assert "tsm_sim.scene" in edges["tsm_sim.study.grid"]         # and their imports resolved
+    assert len(edges) > 40 and "tsm_sim.study.grid" in edges  # the packages were read
+    assert "tsm_sim.scene" in edges["tsm_sim.study.grid"]  # and their imports resolved
     assert "tsm_sim.study.grid" in edges["tsm_sim.study"]
     cycle = find_cycle(edges)
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
@@ -118,7 +119,7 @@ def test_the_ros_free_core_imports_no_rclpy():
     assert "tsm_sim.simulator" in core and "tsm_msgs_py.contract" in core
     for m in core:
         seen, todo = set(), [m]
-        while todo:                                   # what importing m imports, within the project
+        while todo:  # what importing m imports, within the project
             k = todo.pop()
             if k not in seen:
                 seen.add(k)
@@ -146,8 +147,14 @@ def test_the_checks_find_a_cycle_and_a_module_level_rclpy(tmp_path):
     assert "rclpy" in names["tsm_sim.plots"] and "rclpy" not in names["tsm_sim.lazy"]
 
 
-OWN_PUBLIC = ("tsm_sim.study", "tsm_sim.calibrate", "tsm_sim.counting", "tsm_monitor.efficiency",
-              "tsm_monitor.rerun_log", "tsm_msgs_py")
+OWN_PUBLIC = (
+    "tsm_sim.study",
+    "tsm_sim.calibrate",
+    "tsm_sim.counting",
+    "tsm_monitor.efficiency",
+    "tsm_monitor.rerun_log",
+    "tsm_msgs_py",
+)
 
 
 @pytest.mark.parametrize("module", sorted(m for m in module_files(ROOT) if m.startswith(OWN_PUBLIC)))
@@ -155,7 +162,11 @@ def test_these_modules_import_public_names_only(module):
     """The study package, calibrate, the efficiency and quaternion code use each other's public names only
     (a leading underscore stays inside its module)."""
     path = module_files(ROOT)[module]
-    bad = [(node.lineno, a.name) for node in ast.walk(ast.parse(path.read_text()))
-           if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").split(".")[0] in PACKAGES)
-           for a in node.names if a.name.startswith("_")]
+    bad = [
+        (node.lineno, a.name)
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").split(".")[0] in PACKAGES)
+        for a in node.names
+        if a.name.startswith("_")
+    ]
     assert not bad, f"{module} imports private names: {bad}"

@@ -28,7 +28,7 @@ from tsm_sim.kinematics import (  # noqa: E402
     vessel_point_velocity,
 )
 
-VECTORS = _REPO / "tests" / "data" / "kinematics_vectors.json"   # independent values, checked by finite differences
+VECTORS = _REPO / "tests" / "data" / "kinematics_vectors.json"  # independent values, checked by finite differences
 RPM = 2.0 * math.pi / 60.0
 
 
@@ -39,22 +39,26 @@ def r_ref(phi, alpha, beta, eps, u, e):
     c, s = math.cos(phi), math.sin(phi)
     ca, sa = math.cos(alpha), math.sin(alpha)
     cb, sb = math.cos(beta), math.sin(beta)
-    return np.array([
-        u * c - u * c * cb + e * s - eps * s + u * s * sa * sb - e * s * ca,
-        u * s - u * s * cb - e * c + eps * c - u * c * sa * sb + e * c * ca,
-        u * sb * ca + e * sa,
-    ])
+    return np.array(
+        [
+            u * c - u * c * cb + e * s - eps * s + u * s * sa * sb - e * s * ca,
+            u * s - u * s * cb - e * c + eps * c - u * c * sa * sb + e * c * ca,
+            u * sb * ca + e * sa,
+        ]
+    )
 
 
 def A_ref(phi, alpha, beta):
     c, s = math.cos(phi), math.sin(phi)
     ca, sa = math.cos(alpha), math.sin(alpha)
     cb, sb = math.cos(beta), math.sin(beta)
-    return np.array([
-        [c * cb - s * sa * sb, s * cb + c * sa * sb, -ca * sb],
-        [-s * ca, c * ca, sa],
-        [c * sb + s * sa * cb, s * sb - c * sa * cb, ca * cb],
-    ])
+    return np.array(
+        [
+            [c * cb - s * sa * sb, s * cb + c * sa * sb, -ca * sb],
+            [-s * ca, c * ca, sa],
+            [c * sb + s * sa * cb, s * sb - c * sa * cb, ca * cb],
+        ]
+    )
 
 
 def P_ref(phi):
@@ -70,8 +74,7 @@ def A_tumbling_ref(phi, alpha, beta):
 
 def frame(phi, alpha, beta, eps, u, e, rates=(0.0, 0.0, 0.0, 0.0), spin=1.0):
     """frame_at with the rates (phi, alpha, beta, eps) given; returns (r, A, r_dot, A_dot, omega_l)."""
-    out = [np.full(3, np.nan), np.full((3, 3), np.nan), np.full(3, np.nan), np.full((3, 3), np.nan),
-           np.full(3, np.nan)]
+    out = [np.full(3, np.nan), np.full((3, 3), np.nan), np.full(3, np.nan), np.full((3, 3), np.nan), np.full(3, np.nan)]
     om, ad, bd, epsd = rates
     frame_at(Pose(phi, om, alpha, ad, beta, bd, eps, epsd), u, e, spin, *out)
     return out
@@ -81,8 +84,7 @@ def eval_derivs(phi, alpha, beta, eps, u, e, spin=1.0):
     """r, A and the partial derivatives by phi, alpha, beta and eps, each as frame_at's total derivative
     with that one rate set to 1."""
     out = {}
-    for var, rates in (("phi", (1, 0, 0, 0)), ("alpha", (0, 1, 0, 0)), ("beta", (0, 0, 1, 0)),
-                       ("eps", (0, 0, 0, 1))):
+    for var, rates in (("phi", (1, 0, 0, 0)), ("alpha", (0, 1, 0, 0)), ("beta", (0, 0, 1, 0)), ("eps", (0, 0, 0, 1))):
         r, A, rd, Ad, _ = frame(phi, alpha, beta, eps, u, e, rates, spin)
         out["r"], out["A"] = r, A
         out["dr_d" + var], out["dA_d" + var] = rd, Ad
@@ -90,9 +92,13 @@ def eval_derivs(phi, alpha, beta, eps, u, e, spin=1.0):
 
 
 def eval_machine(mach, t):
-    r, A, rd, Ad, om = (np.full(3, np.nan), np.full((3, 3), np.nan),
-                        np.full(3, np.nan), np.full((3, 3), np.nan),
-                        np.full(3, np.nan))
+    r, A, rd, Ad, om = (
+        np.full(3, np.nan),
+        np.full((3, 3), np.nan),
+        np.full(3, np.nan),
+        np.full((3, 3), np.nan),
+        np.full(3, np.nan),
+    )
     machine_at(mach, t, r, A, rd, Ad, om)
     return r, A, rd, Ad, om
 
@@ -113,8 +119,7 @@ def param_sets():
     rng = np.random.default_rng(12345)
     sets = [random_params(rng, 2.0) for _ in range(4)]
     sets += [random_params(rng, 30.0) for _ in range(4)]
-    sets.append(dict(phi=0.3, alpha=math.radians(30), beta=math.radians(-30),
-                     eps=0.3, u=0.15, e=0.10))
+    sets.append(dict(phi=0.3, alpha=math.radians(30), beta=math.radians(-30), eps=0.3, u=0.15, e=0.10))
     return sets
 
 
@@ -143,22 +148,30 @@ def test_reference_vectors():
         want = {k: np.array(case[k]) for k in ("r", "A", "r_dot", "A_dot")}
 
         d = eval_derivs(phi, alpha, beta, eps, u, e)
-        got = dict(r=d["r"], A=d["A"], r_dot=omega * d["dr_dphi"],
-                   A_dot=omega * d["dA_dphi"])
+        got = dict(r=d["r"], A=d["A"], r_dot=omega * d["dr_dphi"], A_dot=omega * d["dA_dphi"])
         for k in want:
-            np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-12,
-                                       err_msg=f"frame_at {k} {case}")
+            np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-12, err_msg=f"frame_at {k} {case}")
 
         # Same through the packed kernel (constant alpha/beta/eps, no ramps), both motions.
         for motion in MOTIONS:
-            m = MachineMotion(case["speed_rpm"], case["alpha_deg"], case["beta_deg"],
-                              eps, u, e, ramp_time_s=0.5, phase0_rad=phi - omega * 2.0, motion=motion)
+            m = MachineMotion(
+                case["speed_rpm"],
+                case["alpha_deg"],
+                case["beta_deg"],
+                eps,
+                u,
+                e,
+                ramp_time_s=0.5,
+                phase0_rad=phi - omega * 2.0,
+                motion=motion,
+            )
             r, A, rd, Ad, _ = m.frame(2.0)
             tumbling = motion == "tumbling"
             for k, v in (("r", r), ("A", A), ("r_dot", rd), ("A_dot", Ad)):
                 key = k + "_tumbling" if tumbling and k.startswith("A") else k
-                np.testing.assert_allclose(v, np.array(case[key]), rtol=0, atol=1e-12,
-                                           err_msg=f"machine_at {motion} {k} {case}")
+                np.testing.assert_allclose(
+                    v, np.array(case[key]), rtol=0, atol=1e-12, err_msg=f"machine_at {motion} {k} {case}"
+                )
 
 
 # ---------------------------------------------------------------------------
@@ -173,8 +186,7 @@ A_FORMS = {"spinning": A_ref, "tumbling": A_tumbling_ref}
 def test_frame_matches_equations(p, motion):
     d = eval_derivs(**p, spin=SPIN[motion])
     np.testing.assert_allclose(d["r"], r_ref(**p), rtol=0, atol=1e-14)
-    np.testing.assert_allclose(d["A"], A_FORMS[motion](p["phi"], p["alpha"], p["beta"]),
-                               rtol=0, atol=1e-14)
+    np.testing.assert_allclose(d["A"], A_FORMS[motion](p["phi"], p["alpha"], p["beta"]), rtol=0, atol=1e-14)
 
 
 @pytest.mark.parametrize("p", PARAM_SETS)
@@ -188,8 +200,7 @@ def test_partials_finite_differences(p, var, motion):
     hi[var] += h
     lo[var] -= h
     dr_fd = (r_ref(**hi) - r_ref(**lo)) / (2 * h)
-    dA_fd = (A_of(hi["phi"], hi["alpha"], hi["beta"])
-             - A_of(lo["phi"], lo["alpha"], lo["beta"])) / (2 * h)
+    dA_fd = (A_of(hi["phi"], hi["alpha"], hi["beta"]) - A_of(lo["phi"], lo["alpha"], lo["beta"])) / (2 * h)
     np.testing.assert_allclose(d["dr_d" + var], dr_fd, rtol=0, atol=1e-8)
     if var == "eps":
         np.testing.assert_array_equal(dA_fd, 0.0)
@@ -201,8 +212,13 @@ def test_frame_overwrites_outputs():
     p = PARAM_SETS[-1]
     rates = (0.3, -0.2, 0.1, 0.05)
     out = [np.full(3, 7.0), np.full((3, 3), 7.0), np.full(3, 7.0), np.full((3, 3), 7.0), np.full(3, 7.0)]
-    frame_at(Pose(p["phi"], rates[0], p["alpha"], rates[1], p["beta"], rates[2], p["eps"], rates[3]), p["u"], p["e"],
-             0.0, *out)
+    frame_at(
+        Pose(p["phi"], rates[0], p["alpha"], rates[1], p["beta"], rates[2], p["eps"], rates[3]),
+        p["u"],
+        p["e"],
+        0.0,
+        *out,
+    )
     for got, want in zip(out, frame(**p, rates=rates, spin=0.0)):
         np.testing.assert_array_equal(got, want)
 
@@ -285,7 +301,7 @@ def test_packed_motion():
     assert pk.eps.v1 == 0.04
     m.set_alpha_deg(2.0, 1.0)
     assert m.packed().alpha == km.Ramp(math.radians(1.0), math.radians(2.0), 1.0, 0.5)
-    assert pk.alpha.v1 == pytest.approx(math.radians(1.0))      # the earlier Motion is unchanged
+    assert pk.alpha.v1 == pytest.approx(math.radians(1.0))  # the earlier Motion is unchanged
 
 
 # ---------------------------------------------------------------------------
@@ -321,14 +337,18 @@ def test_total_derivatives_during_ramp(large, motion):
         np.testing.assert_allclose(rd, (r_p - r_m) / (2 * h), rtol=0, atol=1e-8)
         np.testing.assert_allclose(Ad, (A_p - A_m) / (2 * h), rtol=0, atol=1e-8)
         # consistency with the chain rule over the partial derivatives
-        d = eval_derivs(vals["phi"], vals["alpha"], vals["beta"], vals["eps"],
-                        m.u_m, m.e_m, spin=SPIN[motion])
+        d = eval_derivs(vals["phi"], vals["alpha"], vals["beta"], vals["eps"], m.u_m, m.e_m, spin=SPIN[motion])
         np.testing.assert_allclose(r, d["r"], rtol=0, atol=1e-14)
         np.testing.assert_allclose(A, d["A"], rtol=0, atol=1e-14)
-        rd_chain = (vals["omega"] * d["dr_dphi"] + vals["alpha_rate"] * d["dr_dalpha"]
-                    + vals["beta_rate"] * d["dr_dbeta"] + vals["eps_rate"] * d["dr_deps"])
-        Ad_chain = (vals["omega"] * d["dA_dphi"] + vals["alpha_rate"] * d["dA_dalpha"]
-                    + vals["beta_rate"] * d["dA_dbeta"])
+        rd_chain = (
+            vals["omega"] * d["dr_dphi"]
+            + vals["alpha_rate"] * d["dr_dalpha"]
+            + vals["beta_rate"] * d["dr_dbeta"]
+            + vals["eps_rate"] * d["dr_deps"]
+        )
+        Ad_chain = (
+            vals["omega"] * d["dA_dphi"] + vals["alpha_rate"] * d["dA_dalpha"] + vals["beta_rate"] * d["dA_dbeta"]
+        )
         np.testing.assert_allclose(rd, rd_chain, rtol=0, atol=1e-12)
         np.testing.assert_allclose(Ad, Ad_chain, rtol=0, atol=1e-12)
 
@@ -353,8 +373,7 @@ def test_omega_l_vessel_fixed_point(large, motion):
             v_fd = ((r_p + A_p.T @ q_l) - (r_m + A_m.T @ q_l)) / (2 * h)
             v_an = rd + A.T @ np.cross(om, q_l)
             np.testing.assert_allclose(v_an, v_fd, rtol=0, atol=1e-8)
-            np.testing.assert_allclose(vessel_point_velocity(q_l, rd, A, om), v_an,
-                                       rtol=0, atol=1e-14)
+            np.testing.assert_allclose(vessel_point_velocity(q_l, rd, A, om), v_an, rtol=0, atol=1e-14)
             # such a point is at rest relative to the vessel
             q_g = r + A.T @ q_l
             ql2, vl = to_vessel(q_g, v_an, r, A, rd, Ad)
@@ -401,8 +420,7 @@ def test_speed_change_phase_continuous():
     # the frame rotates at the new speed: r_dot = omega_new * dr/dphi
     v = m.values(t1 + 0.5)
     d = eval_derivs(v["phi"], v["alpha"], v["beta"], v["eps"], 0.15, 0.10)
-    np.testing.assert_allclose(m.frame(t1 + 0.5)[2], 120.0 * RPM * d["dr_dphi"],
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m.frame(t1 + 0.5)[2], 120.0 * RPM * d["dr_dphi"], rtol=0, atol=1e-12)
     # a second change keeps continuity too
     phi2 = m.phase(4.0)
     m.set_speed_rpm(10.0, 4.0)
@@ -438,11 +456,14 @@ def test_speed_ramp_integrates_the_phase_exactly():
     assert m.values(t1 + 0.75)["omega"] == 0.0
 
 
-@pytest.mark.parametrize("setter,key,scale,start,target", [
-    ("set_alpha_deg", "alpha", math.radians(1.0), 1.0, 3.0),
-    ("set_beta_deg", "beta", math.radians(1.0), 0.65, -2.0),
-    ("set_eccentricity_m", "eps", 1.0, 0.04, 0.025),
-])
+@pytest.mark.parametrize(
+    "setter,key,scale,start,target",
+    [
+        ("set_alpha_deg", "alpha", math.radians(1.0), 1.0, 3.0),
+        ("set_beta_deg", "beta", math.radians(1.0), 0.65, -2.0),
+        ("set_eccentricity_m", "eps", 1.0, 0.04, 0.025),
+    ],
+)
 def test_ramp_reaches_target_linearly(setter, key, scale, start, target):
     T = 0.5
     kw = dict(alpha_deg=1.0, beta_deg=0.65, eccentricity_m=0.04)
@@ -483,8 +504,7 @@ def test_retarget_mid_ramp_is_continuous():
     np.testing.assert_allclose(A_a, A_b, rtol=0, atol=1e-14)
     # new ramp: from 1.8 deg to 0 over a full ramp_time
     assert m.values(t1 + 0.25)["alpha"] == pytest.approx(math.radians(0.9), abs=1e-14)
-    assert m.values(t1 + 0.25)["alpha_rate"] == pytest.approx(
-        -math.radians(1.8) / T, abs=1e-13)
+    assert m.values(t1 + 0.25)["alpha_rate"] == pytest.approx(-math.radians(1.8) / T, abs=1e-13)
     assert m.values(t1 + T)["alpha"] == pytest.approx(0.0, abs=1e-15)
     # new ramp time applies to ramps started afterwards
     m.set_ramp_time_s(2.0)
@@ -509,11 +529,13 @@ def test_pose_quaternion(motion):
             assert q.shape == (4,)
             assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-14)
             x, y, z, w = q
-            R = np.array([
-                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-            ])
+            R = np.array(
+                [
+                    [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+                ]
+            )
             np.testing.assert_allclose(R, A.T, rtol=0, atol=1e-13)
             # R maps K_l components to K_g components
             q_l = np.array([0.1, 0.2, 0.3])
@@ -524,8 +546,7 @@ def test_quaternion_all_branches():
     # rotations by ~pi about each axis hit every branch of the conversion
     for axis in np.eye(3):
         for ang in (0.1, 3.1, math.pi):
-            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]],
-                          [-axis[1], axis[0], 0]])
+            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
             R = np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
             q = km._rotation_to_quaternion(R)
             want = np.append(axis * math.sin(ang / 2), math.cos(ang / 2))

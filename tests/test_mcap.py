@@ -5,6 +5,7 @@ independent of the recorder). The sim node, tsm-record and tsm-replay run in the
 cross-process discovery); every test module gets a ROS_DOMAIN_ID no other process holds (tests/ros_domain.py) and
 discovery stays on this host.
 """
+
 import json
 import math
 import os
@@ -42,28 +43,48 @@ from tsm_msgs_py import convert  # noqa: E402
 from tsm_msgs_py.definitions import message_definition  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-START_TIMEOUT_S = 180.0        # a cold numba cache compiles the kernels in the node process first
+START_TIMEOUT_S = 180.0  # a cold numba cache compiles the kernels in the node process first
 LOAD_POINTS, LOAD_RATE_HZ, LOAD_S = 3500, 30.0, 3.0
 LOAD_TOPIC = "/tsm_test/particles"
-SETTLE_S = 1.0                 # after both sides matched, before the load (see _recorder_and_publishers)
-QOS_KEYS = ["history", "depth", "reliability", "durability", "deadline", "lifespan", "liveliness",
-            "liveliness_lease_duration", "avoid_ros_namespace_conventions"]
+SETTLE_S = 1.0  # after both sides matched, before the load (see _recorder_and_publishers)
+QOS_KEYS = [
+    "history",
+    "depth",
+    "reliability",
+    "durability",
+    "deadline",
+    "lifespan",
+    "liveliness",
+    "liveliness_lease_duration",
+    "avoid_ros_namespace_conventions",
+]
 
 
 def env(domain_id=DOMAIN_ID):
-    return dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-                PYTHONUNBUFFERED="1", PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    return dict(
+        os.environ,
+        ROS_DOMAIN_ID=str(domain_id),
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        PYTHONUNBUFFERED="1",
+        PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+    )
 
 
 def start(module, *args, log=None, domain_id=DOMAIN_ID):
     """``python -m module args`` in its own process, output to a pipe read when it ends, or to the file
     ``log`` (readable while it runs)."""
     out = open(log, "w") if log else subprocess.PIPE
-    proc = subprocess.Popen([sys.executable, "-m", module, *args], env=env(domain_id), cwd=ROOT, stdout=out,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", module, *args],
+        env=env(domain_id),
+        cwd=ROOT,
+        stdout=out,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     proc.log = log
     if log:
-        out.close()   # the child has its own copy
+        out.close()  # the child has its own copy
     return proc
 
 
@@ -114,7 +135,9 @@ def decoded(path, reader_cls=None):
     """[(channel, message, decoded ROS message)] by mcap-ros2-support's decoder, in file order."""
     with open(path, "rb") as f:
         factories = [DecoderFactory()]
-        reader = reader_cls(f, decoder_factories=factories) if reader_cls else make_reader(f, decoder_factories=factories)
+        reader = (
+            reader_cls(f, decoder_factories=factories) if reader_cls else make_reader(f, decoder_factories=factories)
+        )
         return [(ch, m, d) for _, ch, m, d in reader.iter_decoded_messages(log_time_order=False)]
 
 
@@ -125,6 +148,7 @@ def test_qos_yaml_round_trip_and_older_integer_bags():
     q = tm.qos_profile(tm.TOPIC_LEVEL_COUNTS)
     text = mcap_io.qos_yaml([q])
     import yaml
+
     (d,) = yaml.safe_load(text)
     assert list(d) == QOS_KEYS
     assert d["history"] == "keep_last" and d["depth"] == 1 and d["reliability"] == "reliable"
@@ -132,10 +156,12 @@ def test_qos_yaml_round_trip_and_older_integer_bags():
     (back,) = mcap_io.qos_from_yaml(text)
     assert (back.history, back.depth, back.reliability, back.durability) == (q.history, 1, q.reliability, q.durability)
     # rosbag2 metadata version <= 8 (Humble, Iron) wrote the policies as rmw's integers
-    old = ("- history: 1\n  depth: 5\n  reliability: 2\n  durability: 2\n  deadline: {sec: 9223372036, "
-           "nsec: 854775807}\n  lifespan: {sec: 9223372036, nsec: 854775807}\n  liveliness: 1\n"
-           "  liveliness_lease_duration: {sec: 9223372036, nsec: 854775807}\n"
-           "  avoid_ros_namespace_conventions: false\n")
+    old = (
+        "- history: 1\n  depth: 5\n  reliability: 2\n  durability: 2\n  deadline: {sec: 9223372036, "
+        "nsec: 854775807}\n  lifespan: {sec: 9223372036, nsec: 854775807}\n  liveliness: 1\n"
+        "  liveliness_lease_duration: {sec: 9223372036, nsec: 854775807}\n"
+        "  avoid_ros_namespace_conventions: false\n"
+    )
     (o,) = mcap_io.qos_from_yaml(old)
     assert o.history == HistoryPolicy.KEEP_LAST and o.depth == 5 and o.durability == DurabilityPolicy.VOLATILE
     assert o.liveliness == LivelinessPolicy.AUTOMATIC and o.deadline.nanoseconds == mcap_io.INFINITE_NS
@@ -152,14 +178,22 @@ def test_stamps_come_straight_from_the_cdr_bytes():
     cloud = convert.particles_to_cloud(t, np.zeros((3, 3)), 0.01, 1, 1, 0)
     counts = convert.counts_to_msg(np.zeros((5, 6), dtype=np.uint32), stamp_sec=t)
     markers = convert.machine_markers([0.8] * 2, [0.05, 0.25], 0.2, 0.1, [0.0], 0.1, 0.06, stamp_sec=t)
-    cases = [(pose, "geometry_msgs/msg/PoseStamped"), (cloud, "sensor_msgs/msg/PointCloud2"),
-             (Clock(clock=convert.stamp(t)), "rosgraph_msgs/msg/Clock"),
-             (counts, "std_msgs/msg/UInt32MultiArray"), (markers, "visualization_msgs/msg/MarkerArray")]
+    cases = [
+        (pose, "geometry_msgs/msg/PoseStamped"),
+        (cloud, "sensor_msgs/msg/PointCloud2"),
+        (Clock(clock=convert.stamp(t)), "rosgraph_msgs/msg/Clock"),
+        (counts, "std_msgs/msg/UInt32MultiArray"),
+        (markers, "visualization_msgs/msg/MarkerArray"),
+    ]
     for msg, type_name in cases:
         assert mcap_io.stamp_reader(type_name)(serialize_message(msg)) == ns, type_name
     assert mcap_io.stamp_reader("visualization_msgs/msg/MarkerArray")(serialize_message(MarkerArray())) is None
-    assert mcap_io.stamp_reader("std_msgs/msg/UInt32MultiArray")(serialize_message(convert.counts_to_msg(
-        np.zeros((5, 6), dtype=np.uint32)))) is None       # counts without a stamp
+    assert (
+        mcap_io.stamp_reader("std_msgs/msg/UInt32MultiArray")(
+            serialize_message(convert.counts_to_msg(np.zeros((5, 6), dtype=np.uint32)))
+        )
+        is None
+    )  # counts without a stamp
     assert mcap_io.stamp_reader("std_msgs/msg/String") is None
 
 
@@ -185,22 +219,35 @@ def sim_recording(context, tmp_path_factory):
     def on_counts(msg):
         live_counts.append(msg)
         tracker.add(convert.counts_stamp(msg), convert.msg_to_counts(msg))
+
     # the contract's reliability and durability; deeper history so this test subscriber drops nothing
-    live.create_subscription(UInt32MultiArray, tm.TOPIC_LEVEL_COUNTS, on_counts,
-                             record.subscription_qos(tm.TOPICS[tm.TOPIC_LEVEL_COUNTS]))
+    live.create_subscription(
+        UInt32MultiArray, tm.TOPIC_LEVEL_COUNTS, on_counts, record.subscription_qos(tm.TOPICS[tm.TOPIC_LEVEL_COUNTS])
+    )
     params = AsyncParameterClient(live, f"/{tm.NODE_SIM}")
     spin = Spinner(context, rec_node, live)
     proc = start("tsm_sim.cli", "node", "--duration", "3", "--ros-args", "-p", "solver.real_time_factor:=0.0001")
     try:
-        spin.spin_until(lambda: proc.poll() is not None or (params.services_are_ready() and live_counts and all(
-            recorder.counts[t] for t in (tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_MARKERS))),
-            START_TIMEOUT_S, "the sim node's topics and parameter services")
+        spin.spin_until(
+            lambda: (
+                proc.poll() is not None
+                or (
+                    params.services_are_ready()
+                    and live_counts
+                    and all(
+                        recorder.counts[t] for t in (tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_MARKERS)
+                    )
+                )
+            ),
+            START_TIMEOUT_S,
+            "the sim node's topics and parameter services",
+        )
         assert proc.poll() is None, stop(proc)[1]
         fut = params.set_parameters([Parameter("solver.real_time_factor", Parameter.Type.DOUBLE, 0.0)])
         spin.spin_until(fut.done, 30.0, "set real_time_factor")
         assert fut.result().results[0].successful
         spin.spin_until(lambda: proc.poll() is not None, 120.0, "the sim node to finish 3 s")
-        spin.spin_for(0.5)   # what is still queued
+        spin.spin_for(0.5)  # what is still queued
     finally:
         counts = recorder.close()
         rc, out = stop(proc)
@@ -218,10 +265,15 @@ def test_recording_is_rosbag2s_mcap_and_decodes_with_the_independent_reader(sim_
         header, summary = reader.get_header(), reader.get_summary()
     assert header.profile == "ros2" and header.library.startswith("tsm_monitor.record/")
     assert summary.chunk_indexes and {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
-    assert all(ci.message_index_offsets for ci in summary.chunk_indexes)   # indexed
+    assert all(ci.message_index_offsets for ci in summary.chunk_indexes)  # indexed
     topics = {ch.topic: ch for ch in summary.channels.values()}
-    contract = {tm.TOPIC_CLOCK, tm.TOPIC_MACHINE_POSE, tm.TOPIC_PARTICLES, tm.TOPIC_LEVEL_COUNTS,
-                tm.TOPIC_MACHINE_MARKERS}
+    contract = {
+        tm.TOPIC_CLOCK,
+        tm.TOPIC_MACHINE_POSE,
+        tm.TOPIC_PARTICLES,
+        tm.TOPIC_LEVEL_COUNTS,
+        tm.TOPIC_MACHINE_MARKERS,
+    }
     assert contract <= set(topics) <= contract | set(record.EXTRA_TOPICS)
     stats = summary.statistics.channel_message_counts
     assert {t: stats[ch.id] for t, ch in topics.items()} == {t: n for t, n in counts.items() if n}
@@ -231,6 +283,7 @@ def test_recording_is_rosbag2s_mcap_and_decodes_with_the_independent_reader(sim_
         assert ch.message_encoding == "cdr" and schema.encoding == "ros2msg" and schema.name == spec.type
         assert schema.data.decode() == message_definition(spec.type)
         import yaml
+
         offers = yaml.safe_load(ch.metadata["offered_qos_profiles"])
         assert offers and all(list(o) == QOS_KEYS for o in offers)
         assert offers[0]["reliability"] == spec.reliability and offers[0]["durability"] == spec.durability
@@ -247,15 +300,16 @@ def _check_decoded(path, summary):
     for ch, m, d in msgs:
         seqs[ch.topic].append(m.sequence)
         logs[ch.topic].append(m.log_time)
-        if ch.topic not in tm.TOPICS:   # extras: stamped by the latest /clock
+        if ch.topic not in tm.TOPICS:  # extras: stamped by the latest /clock
             assert m.publish_time <= clock_max or clock_max == 0
             continue
         if ch.topic == tm.TOPIC_LEVEL_COUNTS:
             assert d.layout.data_offset == 2
             expected = d.data[0] * 10**9 + d.data[1]
         else:
-            t = {tm.TOPIC_CLOCK: lambda: d.clock,
-                 tm.TOPIC_MACHINE_MARKERS: lambda: d.markers[0].header.stamp}.get(ch.topic, lambda: d.header.stamp)()
+            t = {tm.TOPIC_CLOCK: lambda: d.clock, tm.TOPIC_MACHINE_MARKERS: lambda: d.markers[0].header.stamp}.get(
+                ch.topic, lambda: d.header.stamp
+            )()
             expected = t.sec * 10**9 + t.nanosec
         assert m.publish_time == expected, ch.topic
         if ch.topic == tm.TOPIC_CLOCK:
@@ -269,8 +323,13 @@ def _check_decoded(path, summary):
 def _live_series(tracker):
     nan = lambda x: None if math.isnan(x) else x  # noqa: E731
     pts = tracker.points
-    return dict(t=[p.t for p in pts], c=[nan(p.c) for p in pts], c_window=[nan(p.c_window) for p in pts],
-                c_i=[[nan(v) for v in p.c_i] for p in pts], c_i_window=[[nan(v) for v in p.c_i_window] for p in pts])
+    return dict(
+        t=[p.t for p in pts],
+        c=[nan(p.c) for p in pts],
+        c_window=[nan(p.c_window) for p in pts],
+        c_i=[[nan(v) for v in p.c_i] for p in pts],
+        c_i_window=[[nan(v) for v in p.c_i_window] for p in pts],
+    )
 
 
 def test_report_equals_the_live_efficiency_point_by_point(sim_recording, tmp_path, capsys):
@@ -281,8 +340,10 @@ def test_report_equals_the_live_efficiency_point_by_point(sim_recording, tmp_pat
     assert "efficiency c =" in printed and "over the last 1 s" in printed
     data = json.loads(out_json.read_text())
     # the same counts stream, one point per message, the same numbers
-    recorded = [deserialize_message(bytes(m.data), type(sim_recording["live_counts"][0]))
-                for _, _, m in mcap_io.iter_messages(path, topics=[tm.TOPIC_LEVEL_COUNTS])]
+    recorded = [
+        deserialize_message(bytes(m.data), type(sim_recording["live_counts"][0]))
+        for _, _, m in mcap_io.iter_messages(path, topics=[tm.TOPIC_LEVEL_COUNTS])
+    ]
     assert len(recorded) == len(sim_recording["live_counts"]) > 20
     assert data["series"] == _live_series(live)
     p, last = live.points[-1], live.tables[-1]
@@ -291,8 +352,14 @@ def test_report_equals_the_live_efficiency_point_by_point(sim_recording, tmp_pat
     assert data["steady_since"] == live.steady_since() and data["window_s"] == 1.0 and data["complete"]
     assert [lv["level"] for lv in data["levels"]] == list(range(1, len(last) + 1))
     for k, lv in enumerate(data["levels"]):
-        assert [lv["sorted"], lv["gangue"], lv["present"], lv["passed"], lv["present_sorted"],
-                lv["present_gangue"]] == last[k].tolist()
+        assert [
+            lv["sorted"],
+            lv["gangue"],
+            lv["present"],
+            lv["passed"],
+            lv["present_sorted"],
+            lv["present_gangue"],
+        ] == last[k].tolist()
         assert lv["efficiency"] == (None if math.isnan(p.c_i[k]) else p.c_i[k])
         assert lv["sift_rate"] == p.sift_rate[k]
     assert data["messages"] == {t: n for t, n in sorted(sim_recording["counts"].items()) if n}
@@ -304,7 +371,7 @@ def test_report_reads_a_file_cut_short(sim_recording, tmp_path, capsys):
     """A file without its end (what SIGKILL leaves) reports on the complete chunks before the cut."""
     cut = tmp_path / "cut.mcap"
     data = Path(sim_recording["path"]).read_bytes()
-    cut.write_bytes(data[:int(len(data) * 0.7)])
+    cut.write_bytes(data[: int(len(data) * 0.7)])
     out_json = tmp_path / "cut.json"
     assert report.main([str(cut), "--json", str(out_json), "--window", "1.0"]) == 0
     assert "not finished" in capsys.readouterr().out
@@ -327,9 +394,14 @@ def publish_clouds(pubs, points, rate_hz, seconds, seed=0, after=None):
     n = int(round(rate_hz * seconds))
     t0 = time.monotonic()
     for k in range(n):
-        cloud = convert.particles_to_cloud(k / rate_hz, rng.uniform(-0.8, 0.8, (points, 3)),
-                                           rng.uniform(0.01, 0.018, points), rng.integers(1, 6, points),
-                                           rng.integers(1, 6, points), 0)
+        cloud = convert.particles_to_cloud(
+            k / rate_hz,
+            rng.uniform(-0.8, 0.8, (points, 3)),
+            rng.uniform(0.01, 0.018, points),
+            rng.integers(1, 6, points),
+            rng.integers(1, 6, points),
+            0,
+        )
         for p in pubs:
             p.publish(cloud)
         if after is not None:
@@ -373,13 +445,16 @@ def _recorder_and_publishers(own_domain, path, *topics):
 
     context, dom = own_domain
     args = [t if t == tm.TOPIC_PARTICLES else f"{t}:sensor_msgs/msg/PointCloud2" for t in topics]
-    proc = start("tsm_monitor.record", "--out", str(path), "--topics", *args, log=path.with_suffix(".log"),
-                 domain_id=dom)
+    proc = start(
+        "tsm_monitor.record", "--out", str(path), "--topics", *args, log=path.with_suffix(".log"), domain_id=dom
+    )
     node = Node(f"tsm_test_load_{len(topics)}", context=context)
     pubs = [node.create_publisher(PointCloud2, t, _load_qos(t)) for t in topics]
     t_end = time.monotonic() + 60.0
-    while not (all(p.get_subscription_count() for p in pubs) and
-               all(f"matched 1 publisher(s): {t}" in Path(proc.log).read_text() for t in topics)):
+    while not (
+        all(p.get_subscription_count() for p in pubs)
+        and all(f"matched 1 publisher(s): {t}" in Path(proc.log).read_text() for t in topics)
+    ):
         assert proc.poll() is None and time.monotonic() < t_end, stop(proc)[1]
         time.sleep(0.02)
     time.sleep(SETTLE_S)
@@ -425,14 +500,16 @@ def test_record_under_load_drops_nothing_and_sigint_leaves_an_indexed_file(own_d
     try:
         n, rate = publish_clouds(pubs, LOAD_POINTS, LOAD_RATE_HZ, LOAD_S)
         pubs[0].wait_for_all_acked(Duration(seconds=5.0))
-        time.sleep(0.3)   # best effort has no acknowledgements
+        time.sleep(0.3)  # best effort has no acknowledgements
         rc, out = stop(proc, signal.SIGINT)
     finally:
         node.destroy_node()
     assert rc == 0 and "Traceback" not in out, out
     got, summary = _assert_finished(path)
-    print(f"load: {n} clouds of {LOAD_POINTS} points per topic at {rate:.1f} Hz; recorded {got}; "
-          f"{path.stat().st_size / 1e6:.1f} MB in {summary.statistics.chunk_count} chunks")
+    print(
+        f"load: {n} clouds of {LOAD_POINTS} points per topic at {rate:.1f} Hz; recorded {got}; "
+        f"{path.stat().st_size / 1e6:.1f} MB in {summary.statistics.chunk_count} chunks"
+    )
     assert got == {t: n for t in LOAD_TOPICS}, out
     assert "lost 0" in out, out
     rec = _recorded_clouds(path)
@@ -447,11 +524,12 @@ def test_a_signal_under_load_leaves_a_finished_file_with_a_prefix_of_each_topic(
     first on without a gap up to about the signal, none of the ones a while after it."""
     path = tmp_path / f"signal_{sig.name}.mcap"
     proc, node, pubs = _recorder_and_publishers(own_domain, path, *LOAD_TOPICS)
-    k_sig = int(2.0 * LOAD_RATE_HZ)   # messages 0 .. k_sig - 1 were out when the signal was sent
+    k_sig = int(2.0 * LOAD_RATE_HZ)  # messages 0 .. k_sig - 1 were out when the signal was sent
 
     def signal_at(k):
         if k == k_sig - 1:
             proc.send_signal(sig)
+
     try:
         n, _ = publish_clouds(pubs, LOAD_POINTS, LOAD_RATE_HZ, 3.0, after=signal_at)
         rc, out = stop(proc, sig)
@@ -479,16 +557,16 @@ def test_sigkill_leaves_a_file_whose_complete_chunks_read(own_domain, tmp_path):
         proc.communicate(timeout=30)
     finally:
         node.destroy_node()
-    assert path.read_bytes()[-8:] != b"\x89MCAP0\r\n"   # no footer: the indexed reader has nothing to go by
+    assert path.read_bytes()[-8:] != b"\x89MCAP0\r\n"  # no footer: the indexed reader has nothing to go by
     stream = []
-    with open(path, "rb") as f:          # mcap's streaming reader reads every complete chunk
+    with open(path, "rb") as f:  # mcap's streaming reader reads every complete chunk
         try:
             for rec in StreamReader(f).records:
                 stream.append(rec)
-        except Exception as exc:         # the cut: end of file inside the last record
+        except Exception as exc:  # the cut: end of file inside the last record
             print(f"stream reader stopped at the cut: {type(exc).__name__}")
     n_read = sum(type(r).__name__ == "Message" for r in stream)
-    flushed = n - LOAD_RATE_HZ * (record.FLUSH_S + 0.5)   # a chunk is closed every FLUSH_S
+    flushed = n - LOAD_RATE_HZ * (record.FLUSH_S + 0.5)  # a chunk is closed every FLUSH_S
     print(f"SIGKILL: {n} published, {n_read} in complete chunks, {path.stat().st_size / 1e6:.1f} MB")
     assert flushed <= n_read <= n
     # the same messages through the decoder and through the project's reader (replay, report)
@@ -521,9 +599,13 @@ def _raw_listener(context, name, topics):
     for topic in topics:
         spec = tm.TOPICS[topic]
         # the middleware's reception time: callbacks of a process starved of CPU run late, in bursts
-        node.create_subscription(spec.msg_class(), topic,
-                                 lambda d, info, topic=topic: got[topic].append((info["received_timestamp"] * 1e-9, d)),
-                                 record.subscription_qos(spec, 500), raw=True)
+        node.create_subscription(
+            spec.msg_class(),
+            topic,
+            lambda d, info, topic=topic: got[topic].append((info["received_timestamp"] * 1e-9, d)),
+            record.subscription_qos(spec, 500),
+            raw=True,
+        )
     return node, got
 
 
@@ -540,7 +622,7 @@ def _assert_delivered(spec, got, sent):
 
 def test_replay_republishes_every_message_with_its_timing_and_clock(sim_recording, context):
     path = str(sim_recording["path"])
-    topics = [t for t in tm.TOPICS if sim_recording["counts"][t]]   # the contract's, /parameter_events aside
+    topics = [t for t in tm.TOPICS if sim_recording["counts"][t]]  # the contract's, /parameter_events aside
     want = _recorded(path, topics)
     logs = [lt for v in want.values() for lt, _ in v]
     rec_span = (max(logs) - min(logs)) * 1e-9
@@ -549,20 +631,31 @@ def test_replay_republishes_every_message_with_its_timing_and_clock(sim_recordin
     try:
         for rate in (1.0, 4.0):
             got.clear()
-            proc = start("tsm_monitor.replay", path, "--rate", str(rate), "--wait-for-subscribers", "--delay", "0.2",
-                         "--topics", *topics)
+            proc = start(
+                "tsm_monitor.replay",
+                path,
+                "--rate",
+                str(rate),
+                "--wait-for-subscribers",
+                "--delay",
+                "0.2",
+                "--topics",
+                *topics,
+            )
             spin.spin_until(lambda: proc.poll() is not None, 60.0, f"tsm-replay --rate {rate:g} to end")
             spin.spin_for(0.3)
             rc, out = stop(proc)
             assert rc == 0 and "replayed" in out, out
-            for topic in topics:   # every message, the same bytes, in the recorded order
+            for topic in topics:  # every message, the same bytes, in the recorded order
                 _assert_delivered(tm.TOPICS[topic], [d for _, d in got[topic]], [d for _, d in want[topic]])
             recv = [t for v in got.values() for t, _ in v]
             spans[rate] = max(recv) - min(recv)
     finally:
         node.destroy_node()
-    print(f"replay: recorded span {rec_span:.3f} s, received over {spans[1.0]:.3f} s at rate 1, "
-          f"{spans[4.0]:.3f} s at rate 4")
+    print(
+        f"replay: recorded span {rec_span:.3f} s, received over {spans[1.0]:.3f} s at rate 1, "
+        f"{spans[4.0]:.3f} s at rate 4"
+    )
     assert spans[1.0] == pytest.approx(rec_span, rel=0.1, abs=0.05)
     assert spans[4.0] == pytest.approx(rec_span / 4, rel=0.15, abs=0.05)
     assert tm.TOPIC_CLOCK in topics and len(got[tm.TOPIC_CLOCK]) == sim_recording["counts"][tm.TOPIC_CLOCK]
@@ -572,17 +665,29 @@ def test_monitor_on_a_replay_reproduces_the_live_efficiency(sim_recording, conte
     """tsm-replay -> the monitor node, exactly as live: the same efficiency at the same simulated times."""
     from tsm_monitor.node import make_monitor
     from std_msgs.msg import Float64MultiArray
+
     path = str(sim_recording["path"])
     mon = make_monitor(context=context, window_s=sim_recording["tracker"].window_s, node_name="tsm_monitor_replayed")
     probe = Node("tsm_test_eff_probe", context=context)
     eff = []
-    probe.create_subscription(Float64MultiArray, tm.TOPIC_EFFICIENCY, eff.append,
-                              record.subscription_qos(tm.TOPICS[tm.TOPIC_EFFICIENCY], 500))
+    probe.create_subscription(
+        Float64MultiArray, tm.TOPIC_EFFICIENCY, eff.append, record.subscription_qos(tm.TOPICS[tm.TOPIC_EFFICIENCY], 500)
+    )
     spin = Spinner(context, mon, probe)
     live = sim_recording["tracker"]
     try:
-        proc = start("tsm_monitor.replay", path, "--rate", "2", "--wait-for-subscribers", "--delay", "0.3",
-                     "--topics", tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS)
+        proc = start(
+            "tsm_monitor.replay",
+            path,
+            "--rate",
+            "2",
+            "--wait-for-subscribers",
+            "--delay",
+            "0.3",
+            "--topics",
+            tm.TOPIC_CLOCK,
+            tm.TOPIC_LEVEL_COUNTS,
+        )
         spin.spin_until(lambda: proc.poll() is not None, 60.0, "tsm-replay to end")
         spin.spin_for(0.5)
         rc, out = stop(proc)
@@ -614,24 +719,48 @@ def test_replay_synthesized_clock_start_and_loop_stop_on_sigterm(sim_recording, 
     stamps = sorted({m.publish_time for _, _, m in mcap_io.iter_messages(path, topics=played)})
     node = Node("tsm_test_replay_clock", context=context)
     clock, counts = [], []
-    node.create_subscription(Clock, tm.TOPIC_CLOCK, lambda m: clock.append(m.clock.sec * 10**9 + m.clock.nanosec),
-                             QoSProfile(depth=500))
-    node.create_subscription(UInt32MultiArray, tm.TOPIC_LEVEL_COUNTS, lambda m: counts.append(convert.counts_stamp(m)),
-                             record.subscription_qos(tm.TOPICS[tm.TOPIC_LEVEL_COUNTS], 500))
+    node.create_subscription(
+        Clock, tm.TOPIC_CLOCK, lambda m: clock.append(m.clock.sec * 10**9 + m.clock.nanosec), QoSProfile(depth=500)
+    )
+    node.create_subscription(
+        UInt32MultiArray,
+        tm.TOPIC_LEVEL_COUNTS,
+        lambda m: counts.append(convert.counts_stamp(m)),
+        record.subscription_qos(tm.TOPICS[tm.TOPIC_LEVEL_COUNTS], 500),
+    )
     poses = []
-    node.create_subscription(PoseStamped, tm.TOPIC_MACHINE_POSE, lambda m: poses.append(convert.to_sec(m.header.stamp)),
-                             record.subscription_qos(tm.TOPICS[tm.TOPIC_MACHINE_POSE], 500))
-    proc = start("tsm_monitor.replay", path, "--clock", "synthesized", "--start", str(start_s), "--rate", "4", "--loop",
-                 "--wait-for-subscribers", "--delay", "0.2", "--topics", *played)
+    node.create_subscription(
+        PoseStamped,
+        tm.TOPIC_MACHINE_POSE,
+        lambda m: poses.append(convert.to_sec(m.header.stamp)),
+        record.subscription_qos(tm.TOPICS[tm.TOPIC_MACHINE_POSE], 500),
+    )
+    proc = start(
+        "tsm_monitor.replay",
+        path,
+        "--clock",
+        "synthesized",
+        "--start",
+        str(start_s),
+        "--rate",
+        "4",
+        "--loop",
+        "--wait-for-subscribers",
+        "--delay",
+        "0.2",
+        "--topics",
+        *played,
+    )
     loops = lambda: sum(b < a for a, b in zip(clock, clock[1:]))  # noqa: E731
     try:
-        Spinner(context, node).spin_until(lambda: loops() >= 1 and len(clock) > 2 * loops() + 5 or proc.poll() is not None,
-                                          60.0, "a second loop")
+        Spinner(context, node).spin_until(
+            lambda: loops() >= 1 and len(clock) > 2 * loops() + 5 or proc.poll() is not None, 60.0, "a second loop"
+        )
         rc, out = stop(proc, signal.SIGTERM)
     finally:
         node.destroy_node()
     assert rc == 0 and "replayed" in out, out
-    first = clock[:next(k for k in range(1, len(clock)) if clock[k] < clock[k - 1])]
+    first = clock[: next(k for k in range(1, len(clock)) if clock[k] < clock[k - 1])]
     assert np.all(np.diff(first) > 0) and first[0] >= start_s * 1e9 and set(first) <= set(stamps)
     assert first[-1] == stamps[-1]
     later = [s for s in stamps if s >= start_s * 1e9]
@@ -643,10 +772,10 @@ def test_replay_synthesized_clock_start_and_loop_stop_on_sigterm(sim_recording, 
     recorded = sim_recording["tracker"].times
     before = max(t for t in recorded if t < start_s)
     assert counts[0] == pytest.approx(before, abs=1e-9)
-    back = [k for k in range(1, len(counts)) if counts[k] < counts[k - 1]]   # where the next loop began
-    loop1 = counts[1:back[0] if back else len(counts)]
+    back = [k for k in range(1, len(counts)) if counts[k] < counts[k - 1]]  # where the next loop began
+    loop1 = counts[1 : back[0] if back else len(counts)]
     assert loop1 == pytest.approx([t for t in recorded if t >= start_s], abs=1e-9)
-    assert min(poses[:len(poses) // 2]) >= start_s   # the first loop's poses: none before the start
+    assert min(poses[: len(poses) // 2]) >= start_s  # the first loop's poses: none before the start
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -666,22 +795,27 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys):
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
     clock_only = tmp_path / "clock.mcap"
-    with open(clock_only, "wb") as f:     # a valid MCAP without level counts
+    with open(clock_only, "wb") as f:  # a valid MCAP without level counts
         w = Writer(f)
         w.start(profile="ros2", library="test")
-        sid = w.register_schema("rosgraph_msgs/msg/Clock", "ros2msg", message_definition("rosgraph_msgs/msg/Clock").encode())
+        sid = w.register_schema(
+            "rosgraph_msgs/msg/Clock", "ros2msg", message_definition("rosgraph_msgs/msg/Clock").encode()
+        )
         cid = w.register_channel("/clock", "cdr", sid, {"offered_qos_profiles": ""})
         w.add_message(cid, log_time=1, data=serialize_message(Clock()), publish_time=0)
         w.finish()
-    cases = [(report.main, [str(tmp_path / "missing.mcap")], ["no such file"]),
-             (report.main, [str(text)], ["not an MCAP"]), (report.main, [str(empty)], ["not an MCAP"]),
-             (report.main, [str(clock_only)], ["no /tsm/level_counts", "/clock"]),
-             (report.main, [str(clock_only), "--window", "0"], ["--window"]),
-             (replay.main, [str(tmp_path / "missing.mcap")], ["no such file"]),
-             (replay.main, [str(text)], ["not an MCAP"]),
-             (replay.main, [str(clock_only), "--topics", "/tsm/particles"], ["not in", "/tsm/particles"]),
-             (record.main, ["--topics", "/no/such/topic"], ["unknown topic"]),
-             (record.main, ["--out", str(tmp_path / "no" / "dir.mcap")], ["no such directory"])]
+    cases = [
+        (report.main, [str(tmp_path / "missing.mcap")], ["no such file"]),
+        (report.main, [str(text)], ["not an MCAP"]),
+        (report.main, [str(empty)], ["not an MCAP"]),
+        (report.main, [str(clock_only)], ["no /tsm/level_counts", "/clock"]),
+        (report.main, [str(clock_only), "--window", "0"], ["--window"]),
+        (replay.main, [str(tmp_path / "missing.mcap")], ["no such file"]),
+        (replay.main, [str(text)], ["not an MCAP"]),
+        (replay.main, [str(clock_only), "--topics", "/tsm/particles"], ["not in", "/tsm/particles"]),
+        (record.main, ["--topics", "/no/such/topic"], ["unknown topic"]),
+        (record.main, ["--out", str(tmp_path / "no" / "dir.mcap")], ["no such directory"]),
+    ]
     for main, args, words in cases:
         assert main(args) == 2, (main.__module__, args)
         _one_line_error(capsys, *words)

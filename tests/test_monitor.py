@@ -2,6 +2,7 @@
 counts it was computed from, /diagnostics has one status per level, parameter changes are marked with
 their old and new values, and the rerun recording verifies.
 """
+
 import os
 import shutil
 import subprocess
@@ -41,12 +42,27 @@ def spin_until(ex, pred, timeout, what):
 
 
 def test_monitor_live_against_the_sim_node(tmp_path):
-    env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_DOMAIN_ID=str(DOMAIN_ID))   # other modules set theirs
+    env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_DOMAIN_ID=str(DOMAIN_ID))  # other modules set theirs
     # wall-clock pace: /tsm/level_counts is latched with depth 1, so a node running as fast as possible
     # can publish faster than this single executor takes them in, and the monitor would see only some
-    proc = subprocess.Popen([sys.executable, "-m", "tsm_sim.cli", "node", "--duration", "3.0", "--start-paused",
-                             "--ros-args", "-p", "solver.real_time_factor:=1.0"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tsm_sim.cli",
+            "node",
+            "--duration",
+            "3.0",
+            "--start-paused",
+            "--ros-args",
+            "-p",
+            "solver.real_time_factor:=1.0",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=DOMAIN_ID)
     rrd = tmp_path / "live.rrd"
@@ -54,8 +70,9 @@ def test_monitor_live_against_the_sim_node(tmp_path):
     mon = make_monitor(context=ctx, rerun_log=rlog)
     probe = rclpy.node.Node("tsm_test_probe", context=ctx)
     eff, diags = [], []
-    probe.create_subscription(tm.TOPICS[tm.TOPIC_EFFICIENCY].msg_class(), tm.TOPIC_EFFICIENCY, eff.append,
-                              tm.qos_profile(tm.TOPIC_EFFICIENCY))
+    probe.create_subscription(
+        tm.TOPICS[tm.TOPIC_EFFICIENCY].msg_class(), tm.TOPIC_EFFICIENCY, eff.append, tm.qos_profile(tm.TOPIC_EFFICIENCY)
+    )
     probe.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 50)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(mon)
@@ -67,8 +84,12 @@ def test_monitor_live_against_the_sim_node(tmp_path):
         params = AsyncParameterClient(probe, "/tsm_sim")
         spin_until(ex, lambda: len(mon.params) > 40, 60.0, "the monitor to read the sim node's parameters")
         # both sides of the discovery: we see its publishers, then give it a moment to see our subscriptions
-        spin_until(ex, lambda: all(mon.count_publishers(t) > 0 for t in (tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_CLOCK)),
-                   60.0, "the sim node's publishers")
+        spin_until(
+            ex,
+            lambda: all(mon.count_publishers(t) > 0 for t in (tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_CLOCK)),
+            60.0,
+            "the sim node's publishers",
+        )
         t_settle = time.monotonic() + 1.0
         spin_until(ex, lambda: time.monotonic() > t_settle, 2.0, "")
         fut = pause.call_async(SetBool.Request(data=False))
@@ -128,6 +149,7 @@ def _rerun_exe():
 
 def _free_port():
     import socket
+
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -137,6 +159,7 @@ def _rrd_contents(rrd):
     """(entity path -> rows of temporal data, the class labels of /world's AnnotationContext) of an .rrd,
     by rerun's own reader (rerun.chunk.RrdReader)."""
     from rerun.chunk import RrdReader
+
     rows, labels = {}, None
     for chunk in RrdReader(str(rrd)).stream():
         if not chunk.is_static:
@@ -155,13 +178,17 @@ def test_rerun_serve_and_rrd_together_both_get_everything(tmp_path):
     it equals the .rrd, and both hold every point logged."""
     import signal
     from tsm_monitor.efficiency import EfficiencyTracker
+
     a, b = tmp_path / "file.rrd", tmp_path / "served.rrd"
     port = _free_port()
     rlog = RerunLog(rrd=a, serve=True, serve_port=port, levels=2, radii_mm=[10.0, 12.0], half_width_mm=[11.0])
     assert rlog.url.endswith(f":{port}/proxy")
-    client = subprocess.Popen([_rerun_exe(), "--port", str(_free_port()), "--save", str(b),
-                               f"rerun+http://127.0.0.1:{port}/proxy"], stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
+    client = subprocess.Popen(
+        [_rerun_exe(), "--port", str(_free_port()), "--save", str(b), f"rerun+http://127.0.0.1:{port}/proxy"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         tracker, n = EfficiencyTracker(window_s=1.0), 20
         for k in range(n):
@@ -170,7 +197,7 @@ def test_rerun_serve_and_rrd_together_both_get_everything(tmp_path):
             time.sleep(0.02)
         rlog.close()
         last, t_last, t_end = -1, time.monotonic(), time.monotonic() + 30.0
-        while time.monotonic() - t_last < 1.0 and time.monotonic() < t_end:   # until the saved file stops growing
+        while time.monotonic() - t_last < 1.0 and time.monotonic() < t_end:  # until the saved file stops growing
             size = b.stat().st_size if b.exists() else 0
             if size != last:
                 last, t_last = size, time.monotonic()
@@ -187,8 +214,10 @@ def test_rerun_serve_and_rrd_together_both_get_everything(tmp_path):
         assert rows["/plots/c/cumulative"] == rows["/plots/c/window"] == n, (path, rows)
         assert rows["/plots/counts/level_2/sorted"] == rows["/plots/c_i/level_1"] == n, (path, rows)
         # the class labels carry the sizes
-        assert labels == ["class 1: r < 11 mm (package 10 mm), kept by level 1",
-                          "class 2: r >= 11 mm (package 12 mm), kept by level 2"], (path, labels)
+        assert labels == [
+            "class 1: r < 11 mm (package 10 mm), kept by level 1",
+            "class 2: r >= 11 mm (package 12 mm), kept by level 2",
+        ], (path, labels)
     r = subprocess.run([_rerun_exe(), "rrd", "compare", str(a), str(b)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
 
@@ -200,18 +229,23 @@ def test_class_labels_name_the_radii_each_level_keeps():
     scene = Scene.from_file(os.path.join(os.path.dirname(__file__), "..", "config", "paper_continuous.yaml"))
     radii, w = scene["particles.radii_mm"], scene["mesh.half_width_mm"]
     labels = class_labels(scene["geometry.levels"], radii, w)
-    assert labels == ["class 1: r < 11 mm (package 10 mm), kept by level 1",
-                      "class 2: 11 <= r < 13 mm (package 12 mm), kept by level 2",
-                      "class 3: 13 <= r < 15 mm (package 14 mm), kept by level 3",
-                      "class 4: 15 <= r < 17 mm (package 16 mm), kept by level 4",
-                      "class 5: r >= 17 mm (package 18 mm), kept by level 5"]
+    assert labels == [
+        "class 1: r < 11 mm (package 10 mm), kept by level 1",
+        "class 2: 11 <= r < 13 mm (package 12 mm), kept by level 2",
+        "class 3: 13 <= r < 15 mm (package 14 mm), kept by level 3",
+        "class 4: 15 <= r < 17 mm (package 16 mm), kept by level 4",
+        "class 5: r >= 17 mm (package 18 mm), kept by level 5",
+    ]
     # the classes are the simulator's (Geometry.target_level), also for radii between the package's
     geo = Geometry.from_scene(scene)
     probe = [9.0, 11.0, 12.9, 13.0, 16.99, 17.0, 30.0]
     got = class_labels(scene["geometry.levels"], probe, w)
     for r, k in zip(probe, geo.target_level(np.array(probe) / 1000.0)):
         assert f"{r:g}" in got[k - 1].split("package ")[1], (r, k, got)
-    assert class_labels(3, [10.0, 30.0], [11.0, 13.0])[1] == "class 2: 11 <= r < 13 mm (none in the package), kept by level 2"
+    assert (
+        class_labels(3, [10.0, 30.0], [11.0, 13.0])[1]
+        == "class 2: 11 <= r < 13 mm (none in the package), kept by level 2"
+    )
     assert class_labels(2) == ["class 1, kept by level 1", "class 2, kept by level 2"]
     with pytest.raises(ValueError, match=r"half_width_mm has 2 values; 5 levels need 4"):
         class_labels(5, radii, [11.0, 13.0])
@@ -223,9 +257,12 @@ def test_class_labels_name_the_radii_each_level_keeps():
 
 def test_monitor_cli_bad_ports_and_windows_exit_2_with_one_line(capsys):
     from tsm_monitor import cli
-    for argv, words in ((["--serve-port", "0"], ["--serve-port", "'0'", "1..65535"]),
-                        (["--serve-port", "http"], ["--serve-port", "'http'", "integer"]),
-                        (["--window", "-1"], ["--window", "'-1'", "> 0 s"])):
+
+    for argv, words in (
+        (["--serve-port", "0"], ["--serve-port", "'0'", "1..65535"]),
+        (["--serve-port", "http"], ["--serve-port", "'http'", "integer"]),
+        (["--window", "-1"], ["--window", "'-1'", "> 0 s"]),
+    ):
         with pytest.raises(SystemExit) as exc:
             cli.main(argv)
         assert exc.value.code == 2, argv
@@ -252,16 +289,18 @@ def test_monitor_clock_follows_clock_only_with_use_sim_time(use_sim_time):
     try:
         assert mon.get_parameter("use_sim_time").value is use_sim_time
         pub_clock = feeder.create_publisher(Clock, tm.TOPIC_CLOCK, tm.qos_profile(tm.TOPIC_CLOCK))
-        pub_counts = feeder.create_publisher(tm.TOPICS[tm.TOPIC_LEVEL_COUNTS].msg_class(), tm.TOPIC_LEVEL_COUNTS,
-                                             tm.qos_profile(tm.TOPIC_LEVEL_COUNTS))
+        pub_counts = feeder.create_publisher(
+            tm.TOPICS[tm.TOPIC_LEVEL_COUNTS].msg_class(), tm.TOPIC_LEVEL_COUNTS, tm.qos_profile(tm.TOPIC_LEVEL_COUNTS)
+        )
         diags = []
         feeder.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 50)
         ex.add_node(mon)
         ex.add_node(feeder)
 
-        def clock_in():   # /clock = 12.5 s until the monitor has it (and its clock, on sim time)
+        def clock_in():  # /clock = 12.5 s until the monitor has it (and its clock, on sim time)
             pub_clock.publish(convert.clock_msg(12.5))
             return mon.sim_time == 12.5 and (not use_sim_time or mon.get_clock().now().nanoseconds == 12_500_000_000)
+
         spin_until(ex, clock_in, 30.0, "the monitor to hear /clock")
         table = np.array([[3, 1, 2, 0, 0, 0], [4, 0, 1, 2, 0, 0]], dtype=np.uint32)
         pub_counts.publish(convert.counts_to_msg(table, stamp_sec=12.5))
@@ -270,13 +309,15 @@ def test_monitor_clock_follows_clock_only_with_use_sim_time(use_sim_time):
         stamp_ns = ok.header.stamp.sec * 1_000_000_000 + ok.header.stamp.nanosec
         if use_sim_time:
             assert stamp_ns == 12_500_000_000
-        else:   # the wall clock, seconds since the epoch: not the 12.5 s of /clock
+        else:  # the wall clock, seconds since the epoch: not the 12.5 s of /clock
             assert stamp_ns > 1_000_000_000 * 1_000_000_000 and mon.get_clock().now().nanoseconds > 1e18
         assert mon.tracker.points[-1].t == 12.5 and mon.tracker.points[-1].c == pytest.approx(
-            level_efficiency(table[:, 0], table[:, 1])[0])
+            level_efficiency(table[:, 0], table[:, 1])[0]
+        )
         # no more counts, /clock stands still: the STALE status comes all the same
-        spin_until(ex, lambda: any(d.status[0].level == DiagnosticStatus.STALE for d in diags),
-                   30.0, "the STALE diagnostics")
+        spin_until(
+            ex, lambda: any(d.status[0].level == DiagnosticStatus.STALE for d in diags), 30.0, "the STALE diagnostics"
+        )
         stale = next(d for d in diags if d.status[0].level == DiagnosticStatus.STALE)
         stale_ns = stale.header.stamp.sec * 1_000_000_000 + stale.header.stamp.nanosec
         assert (stale_ns == 12_500_000_000) if use_sim_time else (stale_ns > stamp_ns)

@@ -1,4 +1,5 @@
 """tsm_monitor.efficiency against hand-computed cases (paper Eq. 23-24)."""
+
 import math
 
 import numpy as np
@@ -41,7 +42,7 @@ def test_window_is_the_difference_of_cumulative_counts():
 
 def test_reset_starts_a_new_series_and_steady_state():
     tr = EfficiencyTracker(window_s=1.0)
-    for k, s in enumerate([0, 1, 2, 6, 8, 10, 12]):   # c cumulative: level 1 sorted only -> 100 after k=1
+    for k, s in enumerate([0, 1, 2, 6, 8, 10, 12]):  # c cumulative: level 1 sorted only -> 100 after k=1
         tr.add(0.1 * k, table([[s, 0, 0, 0], [s, s, 0, 0]]))
     # level 1 100 % (by Eq. 24, from the start), level 2 50 % once data arrive: c = 75 from t = 0.1 on, 50 at
     # t = 0
@@ -59,6 +60,7 @@ def test_windowed_c_answers_a_change_within_the_window_while_cumulative_lags():
     level 3 +3 sorted +1 gangue (75 %): c = (100 + 50 + 75) / 3 = 75 %. After t0: level 2 +3 / +1 (75 %),
     level 3 +1 / +0 (100 %): c = 91.67 %.
     """
+
     def eq24(c2, c3):
         return (100.0 + c2 + c3) / 3.0
 
@@ -66,7 +68,7 @@ def test_windowed_c_answers_a_change_within_the_window_while_cumulative_lags():
     tr = EfficiencyTracker(window_s=w)
     s1 = g1 = s2 = g2 = 0
     pts = {}
-    for k in range(201):                 # t = 0 .. 20 s
+    for k in range(201):  # t = 0 .. 20 s
         t = k / 10
         if k > 0:
             before = t <= t0 + 1e-9
@@ -106,7 +108,7 @@ def test_the_levels_reading_adds_the_particles_in_each_level():
     t2 = t1.copy()
     t2[1, 1] += 1
     lv.add(3.0, t2)
-    assert lv.points[-1].c_i_window[1] == pytest.approx(100 * 5 / 11)   # window (2, 3]: 0 + 5 sorted, 1 + 5 gangue
+    assert lv.points[-1].c_i_window[1] == pytest.approx(100 * 5 / 11)  # window (2, 3]: 0 + 5 sorted, 1 + 5 gangue
     old = EfficiencyTracker(window_s=1.0, counting="levels")
     old.add(1.0, t1[:, :4])
     assert old.points[-1].c_i[1] == pytest.approx(75.0)
@@ -115,6 +117,7 @@ def test_the_levels_reading_adds_the_particles_in_each_level():
 def test_the_report_and_the_monitor_default_to_the_same_window():
     from tsm_monitor import cli, report
     from tsm_monitor.efficiency import DEFAULT_WINDOW_S
+
     assert report.build_parser().parse_args(["run.mcap"]).window == DEFAULT_WINDOW_S
     assert cli.build_parser().parse_args([]).window == DEFAULT_WINDOW_S
     assert EfficiencyTracker().window_s == DEFAULT_WINDOW_S
@@ -128,7 +131,7 @@ def test_a_monitor_that_joins_late_shows_no_windowed_c_until_its_window_is_known
     tr.add(10.0, table([[30, 0, 5, 0], [20, 10, 5, 40]]))
     p11 = tr.add(11.0, table([[33, 0, 5, 0], [23, 11, 5, 44]]))
     assert math.isnan(p11.c_window) and np.isnan(p11.c_i_window).all()
-    assert p11.c == pytest.approx((100 + 100 * 23 / 34) / 2)          # the cumulative c is known at once
+    assert p11.c == pytest.approx((100 + 100 * 23 / 34) / 2)  # the cumulative c is known at once
     assert "-" in format_table(tr).splitlines()[-1] and "nan" not in format_table(tr)
     p12 = tr.add(12.0, table([[36, 0, 5, 0], [26, 12, 5, 48]]))
     # window (10, 12]: level 2 sorted 26 - 20 = 6, gangue 12 - 10 = 2 -> 75 %
@@ -150,12 +153,12 @@ def test_steady_since_is_known_only_after_c_was_seen_outside_the_band():
     """A late monitor that sees c within the band from its first point cannot tell since when it has been
     steady (NaN, not its own start); once c moves out and settles, the time it settled is known."""
     tr = EfficiencyTracker(window_s=2.0, counting="outlets")
-    for t, s2, g2 in ((10.0, 20, 10), (11.0, 23, 11), (12.0, 26, 12)):   # c = 83.3, 83.8, 84.2 %
+    for t, s2, g2 in ((10.0, 20, 10), (11.0, 23, 11), (12.0, 26, 12)):  # c = 83.3, 83.8, 84.2 %
         tr.add(t, table([[30, 0, 0, 0], [s2, g2, 0, 0]]))
     assert math.isnan(tr.steady_since())
-    assert math.isnan(tr.steady_since(windowed=True))   # the windowed c before t = 12 s is not known
+    assert math.isnan(tr.steady_since(windowed=True))  # the windowed c before t = 12 s is not known
     assert "steady" not in format_table(tr)
-    tr.add(13.0, table([[30, 0, 0, 0], [26, 32, 0, 0]]))   # 20 more gangue: c = (100 + 26/58) / 2 = 72.4 %
+    tr.add(13.0, table([[30, 0, 0, 0], [26, 32, 0, 0]]))  # 20 more gangue: c = (100 + 26/58) / 2 = 72.4 %
     tr.add(14.0, table([[30, 0, 0, 0], [26, 32, 0, 0]]))
     assert tr.points[-1].c == pytest.approx((100 + 100 * 26 / 58) / 2)
     assert tr.steady_since() == 13.0

@@ -1,4 +1,5 @@
 """The message contract (tsm_msgs_py): layouts, QoS, converters (round trips), definitions, markers."""
+
 import math
 import subprocess
 import sys
@@ -14,18 +15,26 @@ convert = pytest.importorskip("tsm_msgs_py.convert")
 
 # ---------------------------------------------------------------------------- contract (ROS-free)
 def test_contract_and_definitions_import_without_rclpy():
-    code = ("import sys, tsm_msgs_py, tsm_msgs_py.contract, tsm_msgs_py.definitions;"
-            "tsm_msgs_py.message_definition('std_msgs/msg/Header');"
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('rclpy', 'sensor_msgs', 'std_msgs')];"
-            "assert not bad, bad")
+    code = (
+        "import sys, tsm_msgs_py, tsm_msgs_py.contract, tsm_msgs_py.definitions;"
+        "tsm_msgs_py.message_definition('std_msgs/msg/Header');"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('rclpy', 'sensor_msgs', 'std_msgs')];"
+        "assert not bad, bad"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_topic_names_reexported_and_specs():
     assert tm.TOPIC_PARTICLES == "/tsm/particles" and tm.NODE_SIM == "tsm_sim"
     assert tm.SERVICE_RESET == "/tsm_sim/reset" and tm.FRAME_VESSEL == "vessel"
-    assert set(tm.TOPICS) == {tm.TOPIC_CLOCK, tm.TOPIC_MACHINE_POSE, tm.TOPIC_PARTICLES,
-                              tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_EFFICIENCY, tm.TOPIC_MACHINE_MARKERS}
+    assert set(tm.TOPICS) == {
+        tm.TOPIC_CLOCK,
+        tm.TOPIC_MACHINE_POSE,
+        tm.TOPIC_PARTICLES,
+        tm.TOPIC_LEVEL_COUNTS,
+        tm.TOPIC_EFFICIENCY,
+        tm.TOPIC_MACHINE_MARKERS,
+    }
     for name, spec in tm.TOPICS.items():
         assert spec.name == name and spec.type.count("/msg/") == 1 and spec.depth >= 1
         assert spec.msg_class().__name__ == spec.type.split("/")[-1]
@@ -131,8 +140,7 @@ def test_cloud_foreign_layout_is_copied():
     from sensor_msgs.msg import PointCloud2, PointField
 
     msg = PointCloud2(height=1, width=2, point_step=16, row_step=32, is_dense=True)
-    msg.fields = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1)
-                  for i, n in enumerate("xyz")]
+    msg.fields = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1) for i, n in enumerate("xyz")]
     raw = np.zeros((2, 4), dtype="<f4")
     raw[:, :3] = [[1, 2, 3], [4, 5, 6]]
     msg.data = raw.tobytes()
@@ -151,8 +159,10 @@ def test_counts_round_trip(rng):
     counts = rng.integers(0, 2**31, size=(4, 6)).astype(np.uint32)
     msg = convert.counts_to_msg(counts)
     # the labels say what a plain echo shows: rows are levels (level 1 first), columns named in order
-    assert [d.label for d in msg.layout.dim] == ["level (1 first)",
-                                                 "sorted,gangue,present,passed,present_sorted,present_gangue"]
+    assert [d.label for d in msg.layout.dim] == [
+        "level (1 first)",
+        "sorted,gangue,present,passed,present_sorted,present_gangue",
+    ]
     assert msg.layout.dim[1].label.split(",") == list(tm.COUNT_COLUMNS)
     assert [(d.size, d.stride) for d in msg.layout.dim] == [(4, 24), (6, 6)]
     back = convert.msg_to_counts(msg)
@@ -176,8 +186,10 @@ def test_counts_decoder_reads_sizes_and_refuses_other_tables():
     msg.layout.dim[0].label, msg.layout.dim[1].label = "level", "count"
     np.testing.assert_array_equal(convert.msg_to_counts(msg), table)
     three = UInt32MultiArray()
-    three.layout.dim = [MultiArrayDimension(label="level", size=2, stride=6),
-                        MultiArrayDimension(label="count", size=3, stride=3)]
+    three.layout.dim = [
+        MultiArrayDimension(label="level", size=2, stride=6),
+        MultiArrayDimension(label="count", size=3, stride=3),
+    ]
     three.data = list(range(6))
     with pytest.raises(ValueError, match="6 columns"):
         convert.msg_to_counts(three)
@@ -187,8 +199,10 @@ def test_counts_decoder_reads_sizes_and_refuses_other_tables():
         convert.msg_to_counts(short)
     # a recording made before the present_sorted and present_gangue columns: four columns, read as they are
     four = UInt32MultiArray()
-    four.layout.dim = [MultiArrayDimension(label="level", size=2, stride=8),
-                       MultiArrayDimension(label="count", size=4, stride=4)]
+    four.layout.dim = [
+        MultiArrayDimension(label="level", size=2, stride=8),
+        MultiArrayDimension(label="count", size=4, stride=4),
+    ]
     four.data = list(range(8))
     np.testing.assert_array_equal(convert.msg_to_counts(four), np.arange(8).reshape(2, 4))
 
@@ -217,8 +231,9 @@ def test_pose_round_trip():
     np.testing.assert_array_equal(qq, q)
 
 
-@pytest.mark.parametrize("sec, parts", [(0.0, (0, 0)), (1.25, (1, 250_000_000)),
-                                        (123456.000000001, (123456, 1)), (0.9999999996, (1, 0))])
+@pytest.mark.parametrize(
+    "sec, parts", [(0.0, (0, 0)), (1.25, (1, 250_000_000)), (123456.000000001, (123456, 1)), (0.9999999996, (1, 0))]
+)
 def test_clock_and_stamps(sec, parts):
     c = convert.clock_msg(sec)
     assert (c.clock.sec, c.clock.nanosec) == parts
@@ -231,8 +246,9 @@ def test_machine_markers():
     from visualization_msgs.msg import Marker
 
     m = 3
-    arr = convert.machine_markers([0.3, 0.35, 0.4], [0.1, 0.4, 0.7], 0.3, 0.05,
-                                  [0.0, math.pi / 2, math.pi], math.radians(10), 0.08, stamp_sec=2.0)
+    arr = convert.machine_markers(
+        [0.3, 0.35, 0.4], [0.1, 0.4, 0.7], 0.3, 0.05, [0.0, math.pi / 2, math.pi], math.radians(10), 0.08, stamp_sec=2.0
+    )
     keys = [(mk.ns, mk.id) for mk in arr.markers]
     assert len(keys) == len(set(keys))
     ns = [k[0] for k in keys]
@@ -281,8 +297,11 @@ def test_pointcloud2_definition():
             assert lines[i - 1] == SEPARATOR and len(SEPARATOR) == 80 and set(SEPARATOR) == {"="}
     assert text.count(SEPARATOR) == 3
     # depth first: Header then its Time, then PointField
-    assert text.index("MSG: std_msgs/Header") < text.index("MSG: builtin_interfaces/Time") \
+    assert (
+        text.index("MSG: std_msgs/Header")
+        < text.index("MSG: builtin_interfaces/Time")
         < text.index("MSG: sensor_msgs/PointField")
+    )
 
 
 @pytest.mark.parametrize("spec", list(tm.TOPICS.values()), ids=lambda s: s.type)
@@ -313,39 +332,47 @@ def test_definitions_decode_with_mcap_ros2(rng):
 
     xyz, r, lev, cls, st = _random_particles(rng, 20)
     cloud = convert.particles_to_cloud(5.5, xyz, r, lev, cls, st)
-    dec = _dynamic("sensor_msgs/msg/PointCloud2", message_definition("sensor_msgs/msg/PointCloud2"),
-                   "generate_dynamic")(serialize_message(cloud))
+    dec = _dynamic(
+        "sensor_msgs/msg/PointCloud2", message_definition("sensor_msgs/msg/PointCloud2"), "generate_dynamic"
+    )(serialize_message(cloud))
     assert (dec.header.stamp.sec, dec.header.stamp.nanosec) == (5, 500_000_000)
     assert dec.header.frame_id == "world" and dec.width == 20 and dec.point_step == cloud.point_step
-    assert [(f.name, f.offset, f.datatype) for f in dec.fields] == \
-        [(f.name, f.offset, f.datatype) for f in cloud.fields]
+    assert [(f.name, f.offset, f.datatype) for f in dec.fields] == [
+        (f.name, f.offset, f.datatype) for f in cloud.fields
+    ]
     assert bytes(dec.data) == bytes(cloud.data)
 
     counts = convert.counts_to_msg(np.arange(18, dtype=np.uint32).reshape(3, 6))
-    d2 = _dynamic("std_msgs/msg/UInt32MultiArray", message_definition("std_msgs/msg/UInt32MultiArray"),
-                  "generate_dynamic")(serialize_message(counts))
+    d2 = _dynamic(
+        "std_msgs/msg/UInt32MultiArray", message_definition("std_msgs/msg/UInt32MultiArray"), "generate_dynamic"
+    )(serialize_message(counts))
     assert [x.label for x in d2.layout.dim] == list(tm.COUNT_DIM_LABELS) and list(d2.data) == list(range(18))
 
     markers = convert.machine_markers([0.3, 0.4], [0.0, 0.3], 0.3, 0.05, [0.0, 3.0], 0.1, 0.05)
-    d3 = _dynamic("visualization_msgs/msg/MarkerArray",
-                  message_definition("visualization_msgs/msg/MarkerArray"),
-                  "generate_dynamic")(serialize_message(markers))
+    d3 = _dynamic(
+        "visualization_msgs/msg/MarkerArray",
+        message_definition("visualization_msgs/msg/MarkerArray"),
+        "generate_dynamic",
+    )(serialize_message(markers))
     assert [(m.ns, m.id) for m in d3.markers] == [(m.ns, m.id) for m in markers.markers]
 
     pose = convert.pose_to_msg(1.0, [1, 2, 3], [0, 0, 0, 1])
-    d4 = _dynamic("geometry_msgs/msg/PoseStamped", message_definition("geometry_msgs/msg/PoseStamped"),
-                  "generate_dynamic")(serialize_message(pose))
+    d4 = _dynamic(
+        "geometry_msgs/msg/PoseStamped", message_definition("geometry_msgs/msg/PoseStamped"), "generate_dynamic"
+    )(serialize_message(pose))
     assert (d4.pose.position.z, d4.pose.orientation.w) == (3.0, 1.0)
 
 
 def test_clock_and_efficiency_decode_with_mcap_ros2():
     from rclpy.serialization import serialize_message
 
-    clk = _dynamic("rosgraph_msgs/msg/Clock", message_definition("rosgraph_msgs/msg/Clock"),
-                   "generate_dynamic")(serialize_message(convert.clock_msg(7.000000003)))
+    clk = _dynamic("rosgraph_msgs/msg/Clock", message_definition("rosgraph_msgs/msg/Clock"), "generate_dynamic")(
+        serialize_message(convert.clock_msg(7.000000003))
+    )
     assert (clk.clock.sec, clk.clock.nanosec) == (7, 3)
     eff = convert.efficiency_to_msg(50.0, [0.5, 1.0], 25.0, [0.25, 0.0])
-    d = _dynamic("std_msgs/msg/Float64MultiArray", message_definition("std_msgs/msg/Float64MultiArray"),
-                 "generate_dynamic")(serialize_message(eff))
+    d = _dynamic(
+        "std_msgs/msg/Float64MultiArray", message_definition("std_msgs/msg/Float64MultiArray"), "generate_dynamic"
+    )(serialize_message(eff))
     assert [x.label for x in d.layout.dim] == ["cumulative,window", "c,c_1,c_2"]
     assert list(d.data) == [50.0, 0.5, 1.0, 25.0, 0.25, 0.0]

@@ -1,4 +1,5 @@
 """Cell list + Verlet list against brute force."""
+
 import numpy as np
 
 from tsm_sim.geometry import ST_LEFT, ST_NORMAL
@@ -14,12 +15,12 @@ def _random_cloud(rng, n, box=0.3):
 
 def test_matches_brute_force(rng):
     pos, rad, st = _random_cloud(rng, 600)
-    st[::17] = ST_LEFT                     # particles that have left are never neighbours
+    st[::17] = ST_LEFT  # particles that have left are never neighbours
     skin = 0.004
-    nb, nbc = build_neighbours(pos, rad, st, len(rad), skin, rad.max(), 4)   # tiny width: forces growth
+    nb, nbc = build_neighbours(pos, rad, st, len(rad), skin, rad.max(), 4)  # tiny width: forces growth
     ref = brute_force_neighbours(pos, rad, st, skin)
     for i in range(len(rad)):
-        got = set(nb[i, :nbc[i]].tolist()) if st[i] < ST_LEFT else set()
+        got = set(nb[i, : nbc[i]].tolist()) if st[i] < ST_LEFT else set()
         assert got == ref[i], i
 
 
@@ -32,6 +33,6 @@ def test_elongated_and_degenerate_boxes(rng):
     st = np.zeros(n, dtype=np.int64)
     nb, nbc = build_neighbours(pos, rad, st, n, 0.001, 0.006, 8)
     ref = brute_force_neighbours(pos, rad, st, 0.001)
-    assert all(set(nb[i, :nbc[i]].tolist()) == ref[i] for i in range(n))
+    assert all(set(nb[i, : nbc[i]].tolist()) == ref[i] for i in range(n))
     nb, nbc = build_neighbours(pos[:1], rad[:1], st[:1], 1, 0.001, 0.006, 8)
     assert nbc[0] == 0

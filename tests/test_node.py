@@ -4,6 +4,7 @@ is driven from this one through the same services that ``ros2 param set`` and ``
 Every test module gets a ROS_DOMAIN_ID no other process holds (tests/ros_domain.py) and discovery stays
 on this host, so parallel runs never hear each other.
 """
+
 import math
 import os
 import random
@@ -35,7 +36,7 @@ from tsm_sim.kinematics import MachineMotion  # noqa: E402
 from tsm_sim.scene import SPECS, Scene, SceneError  # noqa: E402
 from tsm_sim.simulator import Simulator  # noqa: E402
 
-START_TIMEOUT_S = 180.0   # a cold numba cache compiles the kernels in the node process first
+START_TIMEOUT_S = 180.0  # a cold numba cache compiles the kernels in the node process first
 
 
 def _plain(v):
@@ -43,8 +44,9 @@ def _plain(v):
 
 
 def node_env():
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
+    env = dict(
+        os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1"
+    )
     return env
 
 
@@ -74,8 +76,16 @@ class Client:
         self.params = AsyncParameterClient(self.node, f"{ns}/{tm.NODE_SIM}")
         self.reset = self.node.create_client(Trigger, ns + tm.SERVICE_RESET)
         self.pause = self.node.create_client(SetBool, ns + tm.SERVICE_PAUSE)
-        self.msgs = {t: [] for t in (tm.TOPIC_CLOCK, tm.TOPIC_MACHINE_POSE, tm.TOPIC_LEVEL_COUNTS,
-                                     tm.TOPIC_PARTICLES, tm.TOPIC_MACHINE_MARKERS)}
+        self.msgs = {
+            t: []
+            for t in (
+                tm.TOPIC_CLOCK,
+                tm.TOPIC_MACHINE_POSE,
+                tm.TOPIC_LEVEL_COUNTS,
+                tm.TOPIC_PARTICLES,
+                tm.TOPIC_MACHINE_MARKERS,
+            )
+        }
         self.counts_t = []
         for topic in self.msgs:
             cls = tm.TOPICS[topic].msg_class()
@@ -89,6 +99,7 @@ class Client:
             self.msgs[topic].append(msg)
             if topic == tm.TOPIC_LEVEL_COUNTS:
                 self.counts_t.append(convert.counts_stamp(msg))
+
         return cb
 
     def spin_until(self, pred, timeout, what):
@@ -128,6 +139,7 @@ def context():
 
 def make_client(context, name, ns=""):
     from rclpy.executors import SingleThreadedExecutor
+
     c = Client(context, name, ns)
     c.executor = SingleThreadedExecutor(context=context)
     c.executor.add_node(c.node)
@@ -140,8 +152,11 @@ def paper_node(context):
     proc = start_node("--ros-args", "-p", "solver.real_time_factor:=1.0")
     client = make_client(context, "tsm_test_paper")
     try:
-        client.spin_until(lambda: proc.poll() is not None or client.params.services_are_ready(),
-                          START_TIMEOUT_S, "the node's parameter services")
+        client.spin_until(
+            lambda: proc.poll() is not None or client.params.services_are_ready(),
+            START_TIMEOUT_S,
+            "the node's parameter services",
+        )
         assert proc.poll() is None, stop_node(proc)[1]
         client.spin_until(lambda: len(client.msgs[tm.TOPIC_MACHINE_POSE]) >= 5, 60.0, "poses")
         yield proc, client
@@ -198,8 +213,11 @@ def _random_bad(rng):
             if spec.kind == "double_array":
                 return Parameter(key, Parameter.Type.DOUBLE_ARRAY, [0.5] * n)
             return Parameter(key, Parameter.Type.INTEGER_ARRAY, [3] * n)
-        return Parameter(key, Parameter.Type.STRING, "x") if rng.random() < 0.5 else \
-            Parameter(key, Parameter.Type.BOOL, True)
+        return (
+            Parameter(key, Parameter.Type.STRING, "x")
+            if rng.random() < 0.5
+            else Parameter(key, Parameter.Type.BOOL, True)
+        )
     kind = rng.randrange(4)
     if spec.kind == "double":
         if kind == 0:
@@ -211,7 +229,7 @@ def _random_bad(rng):
         return Parameter(key, Parameter.Type.DOUBLE, float(spec.lo) - 1.0 - rng.random())
     if spec.kind == "string":
         return Parameter(key, Parameter.Type.DOUBLE, 1.0)
-    return Parameter(key, Parameter.Type.STRING, "true")   # bool keys: a string is refused
+    return Parameter(key, Parameter.Type.STRING, "true")  # bool keys: a string is refused
 
 
 # values that pass rclpy's descriptor checks (type, range, writable) for the project's validation to judge:
@@ -224,14 +242,28 @@ IN_RANGE = {
     "feed.nozzle_radius_mm": lambda r: r.uniform(5.0, 500.0),
     "feed.nozzle_gap_m": lambda r: r.uniform(0.0, 2.0),
     "solver.dt": lambda r: r.uniform(0.0, 0.01),
-    "mesh.model": lambda r: r.choice(["", "holes", "Geometric", "reduced_hole ", " geometric", "reduced-hole",
-                                      "geometric,reduced_hole", "REDUCED_HOLE", "géométrique", "none"]),
+    "mesh.model": lambda r: r.choice(
+        [
+            "",
+            "holes",
+            "Geometric",
+            "reduced_hole ",
+            " geometric",
+            "reduced-hole",
+            "geometric,reduced_hole",
+            "REDUCED_HOLE",
+            "géométrique",
+            "none",
+        ]
+    ),
 }
 # pairs that can each be accepted alone and refused together (the inlet/feed-stream rule), sampled in the
 # ranges where each is accepted alone in the paper scene (about one draw in ten is refused together)
-CROSS_PAIRS = [(("machine.eccentricity_m", 0.0, 0.065), ("feed.nozzle_radius_mm", 18.5, 56.5)),
-               (("machine.alpha_deg", 0.0, 4.9), ("machine.beta_deg", 0.0, 2.5)),
-               (("machine.alpha_deg", 0.0, 4.9), ("feed.nozzle_radius_mm", 18.5, 56.5))]
+CROSS_PAIRS = [
+    (("machine.eccentricity_m", 0.0, 0.065), ("feed.nozzle_radius_mm", 18.5, 56.5)),
+    (("machine.alpha_deg", 0.0, 4.9), ("machine.beta_deg", 0.0, 2.5)),
+    (("machine.alpha_deg", 0.0, 4.9), ("feed.nozzle_radius_mm", 18.5, 56.5)),
+]
 
 
 def _param(key, value):
@@ -281,17 +313,19 @@ def _poses_after(c, t, n, timeout=30.0):
     n0 = len(c.msgs[tm.TOPIC_MACHINE_POSE])
 
     def after():
-        return [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE][n0:]
-                if convert.to_sec(m.header.stamp) > t]
+        return [
+            convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE][n0:] if convert.to_sec(m.header.stamp) > t
+        ]
+
     c.spin_until(lambda: len(after()) >= n, timeout, f"{n} poses after t = {t:.3f} s")
     return after()
 
 
 def _poses_since_reset(c, n):
     """Poses from the n-th on after the last step back of their stamps (older in-flight ones skipped)."""
-    ps = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE][max(n - 1, 0):]]
+    ps = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE][max(n - 1, 0) :]]
     back = [i for i in range(1, len(ps)) if ps[i].stamp_sec < ps[i - 1].stamp_sec]
-    return ps[back[-1]:] if back else []
+    return ps[back[-1] :] if back else []
 
 
 def _pause_and_receive(c):
@@ -304,8 +338,12 @@ def _pause_and_receive(c):
 
     def at_pause(stamp):
         return stamp is not None and abs(stamp - t_pause) < 1e-6
-    c.spin_until(lambda: any(at_pause(convert.to_sec(m.header.stamp)) for m in c.msgs[tm.TOPIC_PARTICLES][n_cloud:]),
-                 10.0, "the cloud at the pause")
+
+    c.spin_until(
+        lambda: any(at_pause(convert.to_sec(m.header.stamp)) for m in c.msgs[tm.TOPIC_PARTICLES][n_cloud:]),
+        10.0,
+        "the cloud at the pause",
+    )
     c.spin_until(lambda: any(at_pause(t) for t in c.counts_t[n_counts:]), 10.0, "the counts at the pause")
     cloud = [m for m in c.msgs[tm.TOPIC_PARTICLES][n_cloud:] if at_pause(convert.to_sec(m.header.stamp))][-1]
     k = max(i for i, t in enumerate(c.counts_t) if at_pause(t))
@@ -319,6 +357,7 @@ def _counts_after(c, t, timeout=30.0):
     def newest():
         ks = [k for k in range(n0, len(c.counts_t)) if c.counts_t[k] is not None and c.counts_t[k] > t]
         return ks[-1] if ks else None
+
     c.spin_until(lambda: newest() is not None, timeout, f"counts after t = {t:.3f} s")
     k = newest()
     return convert.msg_to_counts(c.msgs[tm.TOPIC_LEVEL_COUNTS][k]), c.counts_t[k]
@@ -327,10 +366,10 @@ def _counts_after(c, t, timeout=30.0):
 def _check_counts(table, t, feed_rate):
     """The level_counts table is a consistent state: nothing made or lost between the levels."""
     s, g, present, passed = (table[:, j].astype(np.int64) for j in range(4))
-    assert g[0] == 0 and passed[0] == 0   # level 1: nothing undersize, a solid floor
+    assert g[0] == 0 and passed[0] == 0  # level 1: nothing undersize, a solid floor
     # level k (below the top) gains what fell through the deck above and loses what left or fell on
     np.testing.assert_array_equal(present[:-1], passed[1:] - passed[:-1] - s[:-1] - g[:-1])
-    fed = int(present.sum() + s.sum() + g.sum())   # in the machine + left
+    fed = int(present.sum() + s.sum() + g.sum())  # in the machine + left
     assert 0 < fed <= feed_rate * t + 1.0, (fed, feed_rate, t)
     return fed
 
@@ -367,9 +406,18 @@ class TestPaperNode:
         # a known history: 50 rpm from t = 0 (a reset keeps the parameters and restarts the motion)
         (res,) = c.set(Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, 50.0))
         assert res.successful, res.reason
-        keys = ["machine.speed_rpm", "machine.alpha_deg", "machine.beta_deg", "machine.eccentricity_m",
-                "machine.plate_u_m", "machine.plate_e_m", "machine.ramp_time_s", "machine.phase0_rad",
-                "machine.speed_ramp_time_s", "machine.motion"]
+        keys = [
+            "machine.speed_rpm",
+            "machine.alpha_deg",
+            "machine.beta_deg",
+            "machine.eccentricity_m",
+            "machine.plate_u_m",
+            "machine.plate_e_m",
+            "machine.ramp_time_s",
+            "machine.phase0_rad",
+            "machine.speed_ramp_time_s",
+            "machine.motion",
+        ]
         model = MachineMotion(*c.get(keys))
         n = len(c.msgs[tm.TOPIC_MACHINE_POSE])
         res = c.call(c.reset, Trigger.Request())
@@ -381,7 +429,7 @@ class TestPaperNode:
         for p in before:
             r, q = model.pose(p.stamp_sec)
             np.testing.assert_allclose(p.position, r, atol=1e-9)
-            assert abs(abs(float(np.dot(q, p.quat_xyzw))) - 1.0) < 1e-9   # same rotation (q ~ -q)
+            assert abs(abs(float(np.dot(q, p.quat_xyzw))) - 1.0) < 1e-9  # same rotation (q ~ -q)
         stamps = np.array([p.stamp_sec for p in before])
         assert np.all(np.diff(stamps) > 0) and np.allclose(np.diff(stamps), 1 / 30, atol=1e-4)  # within a step
         np.testing.assert_allclose(_rate_rpm(before), 50.0, rtol=1e-6)
@@ -393,10 +441,18 @@ class TestPaperNode:
         # the drive accelerates over machine.speed_ramp_time_s, then turns at the new speed
         after = _poses_after(c, t_set + c.get(["machine.speed_ramp_time_s"])[0] + 0.1, 6)
         np.testing.assert_allclose(_rate_rpm(after), 80.0, rtol=1e-6)
-        c.spin_until(lambda: any(p.name == "machine.speed_rpm" for e in c.events[n_events:]
-                                 for p in e.changed_parameters), 10.0, "/parameter_events")
-        ev = [p for e in c.events[n_events:] if e.node == "/tsm_sim" for p in e.changed_parameters
-              if p.name == "machine.speed_rpm"]
+        c.spin_until(
+            lambda: any(p.name == "machine.speed_rpm" for e in c.events[n_events:] for p in e.changed_parameters),
+            10.0,
+            "/parameter_events",
+        )
+        ev = [
+            p
+            for e in c.events[n_events:]
+            if e.node == "/tsm_sim"
+            for p in e.changed_parameters
+            if p.name == "machine.speed_rpm"
+        ]
         assert ev and ev[-1].value.double_value == 80.0
         assert c.get(["machine.speed_rpm"]) == [80.0]
 
@@ -421,16 +477,16 @@ class TestPaperNode:
         t = np.array([p.stamp_sec for p in poses])
         alpha = np.array([_tilt_deg(p, beta) for p in poses])
         up = np.sign(a1 - a0)
-        assert np.all(up * np.diff(alpha) >= -1e-9)                        # monotone from old to new
+        assert np.all(up * np.diff(alpha) >= -1e-9)  # monotone from old to new
         assert np.all((alpha - a0) * up >= -1e-9) and np.all((a1 - alpha) * up >= -1e-9)
-        assert abs(alpha[-1] - a1) < 1e-9                                   # reached the new value
+        assert abs(alpha[-1] - a1) < 1e-9  # reached the new value
         mid = (np.abs(alpha - a0) > 1e-6) & (np.abs(alpha - a1) > 1e-6)
-        assert mid.sum() >= int(0.8 * ramp * rate_hz), alpha                # ~ ramp x rate values in between
+        assert mid.sum() >= int(0.8 * ramp * rate_hz), alpha  # ~ ramp x rate values in between
         slope = np.polyfit(t[mid], alpha[mid], 1)[0]
-        np.testing.assert_allclose(slope, (a1 - a0) / ramp, rtol=1e-6)      # linear, over ramp_time_s
-        t_start = t[mid][0] - (alpha[mid][0] - a0) / slope                  # where the line leaves a0
+        np.testing.assert_allclose(slope, (a1 - a0) / ramp, rtol=1e-6)  # linear, over ramp_time_s
+        t_start = t[mid][0] - (alpha[mid][0] - a0) / slope  # where the line leaves a0
         first = int(np.argmax(mid))
-        assert first == 0 or t[first - 1] <= t_start + 1e-9                 # at a0 until the ramp began
+        assert first == 0 or t[first - 1] <= t_start + 1e-9  # at a0 until the ramp began
         assert t[mid][-1] - t_start <= ramp + 1e-9 and t[~mid][-1] >= t_start + ramp - 1e-9
         # back to the scene's values for the tests that follow
         for key, value in (("machine.ramp_time_s", Scene.defaults()["machine.ramp_time_s"]), ("machine.alpha_deg", a0)):
@@ -455,13 +511,14 @@ class TestPaperNode:
         proc, c = paper_node
         names = sorted(SPECS)
         before = c.get(names)
-        assert len(before) == len(names)   # every parameter has a value (none NOT_SET)
+        assert len(before) == len(names)  # every parameter has a value (none NOT_SET)
         current = dict(zip(names, before))
-        speed, alpha, beta, feed_rate = (current[k] for k in ("machine.speed_rpm", "machine.alpha_deg",
-                                                             "machine.beta_deg", "feed.rate"))
-        sim = Simulator(Scene.from_dict(current))   # judges the project's refusals as the node must
+        speed, alpha, beta, feed_rate = (
+            current[k] for k in ("machine.speed_rpm", "machine.alpha_deg", "machine.beta_deg", "feed.rate")
+        )
+        sim = Simulator(Scene.from_dict(current))  # judges the project's refusals as the node must
         ramps = max(current["machine.ramp_time_s"], current["machine.speed_ramp_time_s"])
-        steady = _poses_after(c, c.sim_time() + ramps + 0.2, 4)   # no ramp of an earlier change still running
+        steady = _poses_after(c, c.sim_time() + ramps + 0.2, 4)  # no ramp of an earlier change still running
         np.testing.assert_allclose(_rate_rpm(steady), speed, rtol=1e-6)
         counts0, t0 = _counts_after(c, -1.0)
         fed0 = _check_counts(counts0, t0, feed_rate)
@@ -474,7 +531,7 @@ class TestPaperNode:
                 rclpy_level.append(_random_bad(rng))
             elif u < 0.90:
                 project.append(_project_refused(rng, sim))
-            elif u < 0.95:   # a good change with a refused one: all refused
+            elif u < 0.95:  # a good change with a refused one: all refused
                 good = Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, rng.uniform(10.0, 100.0))
                 bad, _ = _project_refused(rng, sim)
                 reason = _refusal(sim, {good.name: good.value, bad.name: bad.value})
@@ -483,12 +540,12 @@ class TestPaperNode:
                 atomic.append(_cross_refused(rng, sim))
         assert len(project) > 350 and len(atomic) > 60
         for k in range(0, len(rclpy_level), 50):
-            for r in c.set(*rclpy_level[k:k + 50]):
+            for r in c.set(*rclpy_level[k : k + 50]):
                 assert not r.successful and r.reason
         for k in range(0, len(project), 50):
-            batch = project[k:k + 50]
+            batch = project[k : k + 50]
             for r, (_, reason) in zip(c.set(*[p for p, _ in batch]), batch):
-                assert not r.successful and r.reason == reason   # the project's reason, not rclpy's
+                assert not r.successful and r.reason == reason  # the project's reason, not rclpy's
         for params, reason in atomic:
             r = c.wait(c.params.set_parameters_atomically(params), what="set_parameters_atomically").result
             assert not r.successful and r.reason == reason
@@ -508,12 +565,18 @@ class TestPaperNode:
 
     def test_cloud_and_counts_match_the_paused_state(self, paper_node):
         _, c = paper_node
-        assert c.call(c.pause, SetBool.Request(data=False)).success   # running, whatever came before
-        c.spin_until(lambda: c.msgs[tm.TOPIC_PARTICLES] and c.msgs[tm.TOPIC_PARTICLES][-1].width > 10, 60.0,
-                     "a cloud with particles")
+        assert c.call(c.pause, SetBool.Request(data=False)).success  # running, whatever came before
+        c.spin_until(
+            lambda: c.msgs[tm.TOPIC_PARTICLES] and c.msgs[tm.TOPIC_PARTICLES][-1].width > 10,
+            60.0,
+            "a cloud with particles",
+        )
         t_pause, cloud, counts = _pause_and_receive(c)
-        pose = [convert.msg_to_pose(m) for m in c.msgs[tm.TOPIC_MACHINE_POSE]
-                if abs(convert.to_sec(m.header.stamp) - t_pause) < 1e-6][-1]
+        pose = [
+            convert.msg_to_pose(m)
+            for m in c.msgs[tm.TOPIC_MACHINE_POSE]
+            if abs(convert.to_sec(m.header.stamp) - t_pause) < 1e-6
+        ][-1]
         pts = convert.cloud_to_particles(cloud)
         sc = Scene.defaults()
         geo = Geometry.from_scene(sc)
@@ -526,11 +589,15 @@ class TestPaperNode:
         assert np.all(np.min(np.abs(pts["radius"][:, None] - radii[None, :]), axis=1) < 1e-7)
         np.testing.assert_array_equal(pts["size_class"], geo.target_level(pts["radius"].astype(np.float64)))
         x, y, z, w = pose.quat_xyzw
-        rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        rot = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
         q_g = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float64)
-        q_l = (q_g - pose.position) @ rot          # R^T (q_g - r), row-wise
+        q_l = (q_g - pose.position) @ rot  # R^T (q_g - r), row-wise
         rho = np.hypot(q_l[:, 0], q_l[:, 1])
         lev = pts["level"].astype(int) - 1
         in_tube = q_l[:, 2] > geo.z_top
@@ -549,28 +616,35 @@ class TestPaperNode:
         assert res.success
         c.spin_until(lambda: c.sim_time() > t_pause + 0.1, 10.0, "the clock after resume")
 
-
     def test_markers_are_latched_in_the_vessel_frame(self, paper_node):
         _, c = paper_node
         late = make_client(c.node.context, "tsm_test_late")
         try:
-            late.spin_until(lambda: late.msgs[tm.TOPIC_MACHINE_MARKERS] and late.msgs[tm.TOPIC_LEVEL_COUNTS], 20.0,
-                            "latched markers and counts for a late subscriber")
+            late.spin_until(
+                lambda: late.msgs[tm.TOPIC_MACHINE_MARKERS] and late.msgs[tm.TOPIC_LEVEL_COUNTS],
+                20.0,
+                "latched markers and counts for a late subscriber",
+            )
             arr = late.msgs[tm.TOPIC_MACHINE_MARKERS][-1]
             assert {m.ns for m in arr.markers} == {"wall", "floor", "deck", "outlet", "inlet"}
             assert all(m.header.frame_id == "vessel" and m.frame_locked for m in arr.markers)
         finally:
             late.node.destroy_node()
 
-
     def test_reset_restarts_the_scene(self, paper_node):
         _, c = paper_node
         (res,) = c.set(Parameter("machine.speed_rpm", Parameter.Type.DOUBLE, 65.0))
         assert res.successful, res.reason
 
-        def counted():   # something has left or fallen through a deck since the start
-            return bool(c.msgs[tm.TOPIC_LEVEL_COUNTS]) and convert.msg_to_counts(c.msgs[tm.TOPIC_LEVEL_COUNTS][-1])[
-                :, [tm.COUNT_SORTED, tm.COUNT_GANGUE, tm.COUNT_PASSED]].sum() > 0
+        def counted():  # something has left or fallen through a deck since the start
+            return (
+                bool(c.msgs[tm.TOPIC_LEVEL_COUNTS])
+                and convert.msg_to_counts(c.msgs[tm.TOPIC_LEVEL_COUNTS][-1])[
+                    :, [tm.COUNT_SORTED, tm.COUNT_GANGUE, tm.COUNT_PASSED]
+                ].sum()
+                > 0
+            )
+
         c.spin_until(lambda: c.sim_time() > 3.0 and counted(), 60.0, "three simulated seconds and counts")
         n = len(c.msgs[tm.TOPIC_LEVEL_COUNTS])
         n_clk = len(c.msgs[tm.TOPIC_CLOCK])
@@ -580,14 +654,17 @@ class TestPaperNode:
 
         def after_reset():
             return [k for k in range(n, len(c.counts_t)) if c.counts_t[k] < 0.05]
+
         c.spin_until(lambda: after_reset(), 10.0, "counts after the reset")
         counts = convert.msg_to_counts(c.msgs[tm.TOPIC_LEVEL_COUNTS][after_reset()[0]])
         assert counts[:, [tm.COUNT_SORTED, tm.COUNT_GANGUE, tm.COUNT_PASSED]].sum() == 0
+
         # the clock goes back: /clock keeps only the newest message (depth 1), so a client that lags behind
         # a real-time node may never see t < 0.5; what it must see is a step backwards after the reset
         def clock_went_back():
-            t = [convert.to_sec(m.clock) for m in c.msgs[tm.TOPIC_CLOCK][max(n_clk - 1, 0):]]
+            t = [convert.to_sec(m.clock) for m in c.msgs[tm.TOPIC_CLOCK][max(n_clk - 1, 0) :]]
             return any(b < a - 1.0 for a, b in zip(t[:-1], t[1:]))
+
         c.spin_until(clock_went_back, 10.0, "the clock to restart")
         # the live value survives the reset (parameters are the scene): the restarted motion turns at it
         assert c.get(["machine.speed_rpm"]) == [65.0]
@@ -596,9 +673,11 @@ class TestPaperNode:
 
     def test_command_line_verbs_speak_like_ros2(self, paper_node):
         """tsm-sim param/topic/service: the services ros2 param set etc. call, with their output."""
+
         def cli(*args):
-            r = subprocess.run([sys.executable, "-m", "tsm_sim.cli", *args], env=node_env(), capture_output=True,
-                               text=True, timeout=60)
+            r = subprocess.run(
+                [sys.executable, "-m", "tsm_sim.cli", *args], env=node_env(), capture_output=True, text=True, timeout=60
+            )
             return r.returncode, r.stdout, r.stderr
 
         rc, out, err = cli("param", "set", "/tsm_sim", "machine.speed_rpm", "70")
@@ -611,7 +690,10 @@ class TestPaperNode:
         assert "Type: integer" in out and "Read only: true" in out and "Min value: 2" in out
         rc, out, err = cli("topic", "echo", "/tsm/level_counts", "--once")
         assert rc == 0 and out.rstrip().endswith("---")
-        assert "  - label: level (1 first)\n" in out and "  - label: sorted,gangue,present,passed,present_sorted,present_gangue\n" in out
+        assert (
+            "  - label: level (1 first)\n" in out
+            and "  - label: sorted,gangue,present,passed,present_sorted,present_gangue\n" in out
+        )
         rc, out, err = cli("service", "call", "/tsm_sim/pause", "false")
         assert rc == 0 and "success=True" in out
 
@@ -622,22 +704,29 @@ def test_resting_spheres_cloud_is_the_static_solution(context, tmp_path):
     scene = tmp_path / "rest.yaml"
     init = [[-0.2, 0.1, 0.06, 0.01], [0.1, -0.3, 0.062, 0.012], [0.3, 0.3, 0.068, 0.018]]
     flat = ", ".join(f"{x}, {y}, {z}, 0.0, 0.0, 0.0, {r}" for x, y, z, r in init)
-    scene.write_text("tsm_sim:\n  ros__parameters:\n    machine: {speed_rpm: 0.0, alpha_deg: 0.0, beta_deg: 0.0, "
-                     "eccentricity_m: 0.0}\n    feed: {mode: none}\n"
-                     f"    particles: {{initial: [{flat}]}}\n")
+    scene.write_text(
+        "tsm_sim:\n  ros__parameters:\n    machine: {speed_rpm: 0.0, alpha_deg: 0.0, beta_deg: 0.0, "
+        "eccentricity_m: 0.0}\n    feed: {mode: none}\n"
+        f"    particles: {{initial: [{flat}]}}\n"
+    )
     proc = start_node(str(scene), "--ros-args", "-p", "publish.particles_rate_hz:=20.0", "-r", "__ns:=/rest")
     c = make_client(context, "tsm_test_rest", ns="/rest")
     try:
-        c.spin_until(lambda: proc.poll() is not None or any(convert.to_sec(m.header.stamp) >= 0.5
-                                                           for m in c.msgs[tm.TOPIC_PARTICLES]),
-                     START_TIMEOUT_S, "a cloud after 0.5 s")
+        c.spin_until(
+            lambda: (
+                proc.poll() is not None
+                or any(convert.to_sec(m.header.stamp) >= 0.5 for m in c.msgs[tm.TOPIC_PARTICLES])
+            ),
+            START_TIMEOUT_S,
+            "a cloud after 0.5 s",
+        )
         assert proc.poll() is None, stop_node(proc)[1]
         assert c.get(["publish.particles_rate_hz", "feed.mode"]) == [20.0, "none"]
         pts = convert.cloud_to_particles(c.msgs[tm.TOPIC_PARTICLES][-1])
         sc = Scene.defaults()
         k_w, rho, g = sc["contact.wall.stiffness"], sc["particles.density"], sc["solver.gravity"]
         for p, (x, y, _, r) in zip(pts, init):
-            m = rho * 4.0 / 3.0 * math.pi * r ** 3
+            m = rho * 4.0 / 3.0 * math.pi * r**3
             assert abs(p["radius"] - r) < 1e-8
             assert abs(p["x"] - x) < 1e-6 and abs(p["y"] - y) < 1e-6
             assert abs(p["z"] - (sc["geometry.base_height_m"] + r - m * g / k_w)) < 1e-6
@@ -652,18 +741,22 @@ def test_resting_spheres_cloud_is_the_static_solution(context, tmp_path):
 def test_decoded_cloud_and_counts_are_the_simulator_state(context, tmp_path):
     """A subscriber decodes /tsm/particles and /tsm/level_counts through tsm_msgs_py; the node, paused and
     then stopped, writes its simulator's state (--final-state): the two are the same, float32 for float32."""
-    out = tmp_path / "final_state"   # no .npz suffix: the file is written under exactly this name
+    out = tmp_path / "final_state"  # no .npz suffix: the file is written under exactly this name
     proc = start_node("--final-state", str(out), "--ros-args", "-r", "__ns:=/final")
     c = make_client(context, "tsm_test_final", ns="/final")
     try:
-        c.spin_until(lambda: proc.poll() is not None or (c.msgs[tm.TOPIC_PARTICLES]
-                                                         and c.msgs[tm.TOPIC_PARTICLES][-1].width > 40),
-                     START_TIMEOUT_S, "a cloud of more than 40 particles")
+        c.spin_until(
+            lambda: (
+                proc.poll() is not None or (c.msgs[tm.TOPIC_PARTICLES] and c.msgs[tm.TOPIC_PARTICLES][-1].width > 40)
+            ),
+            START_TIMEOUT_S,
+            "a cloud of more than 40 particles",
+        )
         assert proc.poll() is None, stop_node(proc)[1]
         t_pause, cloud, counts = _pause_and_receive(c)
     finally:
         c.node.destroy_node()
-        rc, log = stop_node(proc)   # SIGINT while paused: the state is still the one at the pause
+        rc, log = stop_node(proc)  # SIGINT while paused: the state is still the one at the pause
     assert rc == 0 and "shutting down" in log, log
     with np.load(out) as f:
         d = dict(f)
@@ -683,20 +776,22 @@ def test_decoded_cloud_and_counts_are_the_simulator_state(context, tmp_path):
 def test_params_file_sets_parameters_at_start(context, tmp_path):
     """--ros-args --params-file FILE (the ROS 2 params-file format, the node's full name as the key)."""
     pf = tmp_path / "params.yaml"
-    pf.write_text("/pf/tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: 65.0\n"
-                  "    publish.pose_rate_hz: 50.0\n")
+    pf.write_text(
+        "/pf/tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: 65.0\n    publish.pose_rate_hz: 50.0\n"
+    )
     proc = start_node("--ros-args", "--params-file", str(pf), "-r", "__ns:=/pf")
     c = make_client(context, "tsm_test_params_file", ns="/pf")
     try:
-        c.spin_until(lambda: proc.poll() is not None or len(c.msgs[tm.TOPIC_MACHINE_POSE]) >= 6,
-                     START_TIMEOUT_S, "poses")
+        c.spin_until(
+            lambda: proc.poll() is not None or len(c.msgs[tm.TOPIC_MACHINE_POSE]) >= 6, START_TIMEOUT_S, "poses"
+        )
         assert proc.poll() is None, stop_node(proc)[1]
         # the poses received while spinning for them (during the parameter request below the depth-10
         # queue of a node running as fast as it can may drop some, which says nothing about the rate)
         poses = [convert.msg_to_pose(m) for m in list(c.msgs[tm.TOPIC_MACHINE_POSE])]
         assert c.get(["machine.speed_rpm", "publish.pose_rate_hz", "machine.alpha_deg"]) == [65.0, 50.0, 1.0]
         np.testing.assert_allclose(np.diff([p.stamp_sec for p in poses]), 1 / 50, atol=1e-4)
-        np.testing.assert_allclose(_rate_rpm(poses), 65.0, rtol=1e-6)   # the simulation runs at it
+        np.testing.assert_allclose(_rate_rpm(poses), 65.0, rtol=1e-6)  # the simulation runs at it
     finally:
         c.node.destroy_node()
         rc, out = stop_node(proc)
@@ -707,9 +802,13 @@ def test_params_file_sets_parameters_at_start(context, tmp_path):
 def test_node_bad_input_exits_2_without_traceback(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("tsm_sim:\n  ros__parameters:\n    machine: {speed_rpm: 80}\n")
-    for args in ([str(bad)], ["--ros-args", "-p", "machine.speed_rpm:=80"],
-                 ["--ros-args", "-p", "machine.speed_rpm:=900.0"], [str(tmp_path / "missing.yaml")],
-                 ["--final-state", str(tmp_path / "missing" / "state.npz")]):
+    for args in (
+        [str(bad)],
+        ["--ros-args", "-p", "machine.speed_rpm:=80"],
+        ["--ros-args", "-p", "machine.speed_rpm:=900.0"],
+        [str(tmp_path / "missing.yaml")],
+        ["--final-state", str(tmp_path / "missing" / "state.npz")],
+    ):
         proc = start_node(*args)
         out, _ = proc.communicate(timeout=60)
         assert proc.returncode == 2, out

@@ -1,6 +1,7 @@
 """In-process tests of tsm_sim.node: descriptors, value conversion, the arrays behind the messages, the
 publication schedule, the skipped cloud and fault handling (the node object is driven tick by tick).
 """
+
 import math
 import os
 import time
@@ -46,6 +47,7 @@ def test_descriptors_state_unit_range_and_read_only():
 
 def test_values_round_trip_between_scene_and_ros():
     import array
+
     sc = Scene.defaults()
     for key, spec in SPECS.items():
         v = tn.to_ros_value(spec, sc[key])
@@ -69,7 +71,7 @@ def test_schedule_publishes_at_multiples_of_the_period():
 
 def _sim_with_particles():
     sim = Simulator(Scene.defaults())
-    sim.advance(0.6)   # fed particles on the way down through level 5 and the feed tube
+    sim.advance(0.6)  # fed particles on the way down through level 5 and the feed tube
     assert len(sim.state) > 20
     return sim
 
@@ -104,14 +106,13 @@ def test_markers_follow_the_vessel_pose():
     _, A, _, _, _ = sim.motion.frame(t)
     walls = [m for m in arr.markers if m.ns == "wall"]
     g = sim.geometry
-    for k, m in enumerate(walls):   # the wall centre of level k is A^T (0, 0, z_k + H/2) + r
+    for k, m in enumerate(walls):  # the wall centre of level k is A^T (0, 0, z_k + H/2) + r
         want = r + A.T @ np.array([0.0, 0.0, g.z[k] + g.H / 2])
         got = np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z])
         np.testing.assert_allclose(got, want, atol=1e-12)
         mq = m.pose.orientation
         assert abs(abs(float(np.dot([mq.x, mq.y, mq.z, mq.w], q))) - 1.0) < 1e-12
-    assert all(m.header.frame_id == "world" and abs(convert.to_sec(m.header.stamp) - t) < 1e-9
-               for m in arr.markers)
+    assert all(m.header.frame_id == "world" and abs(convert.to_sec(m.header.stamp) - t) < 1e-9 for m in arr.markers)
 
 
 def _ticks(node, n):
@@ -121,6 +122,7 @@ def _ticks(node, n):
 
 def test_cloud_is_only_built_for_a_subscriber(context):
     from sensor_msgs.msg import PointCloud2
+
     node = tn.make_node(Scene.defaults().with_changes({"publish.particles_rate_hz": 100.0}), context=context)
     try:
         _ticks(node, 5)
@@ -135,6 +137,7 @@ def test_cloud_is_only_built_for_a_subscriber(context):
 
 def test_a_lost_particle_stops_the_node_and_reset_recovers(context):
     from std_srvs.srv import SetBool, Trigger
+
     # a particle placed beyond the wall (not in an outlet) is lost: reported, the run stops
     sc = still_machine([(0.0, 0.805, 0.12, 0.0, 0.0, 0.0, 0.01), (0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01)])
     node = tn.make_node(sc, context=context, node_name="tsm_sim_fault")
@@ -144,7 +147,7 @@ def test_a_lost_particle_stops_the_node_and_reset_recovers(context):
         assert "/tsm_sim_fault/reset" in node.fault
         t_fault = node.sim.t
         _ticks(node, 3)
-        assert node.sim.t == t_fault   # stopped, not silently going on
+        assert node.sim.t == t_fault  # stopped, not silently going on
         res = node._on_pause(SetBool.Request(data=False), SetBool.Response())
         assert not res.success and "reset" in res.message
         # rolled back to the last good state: nothing lost
@@ -157,6 +160,7 @@ def test_a_lost_particle_stops_the_node_and_reset_recovers(context):
 
 def test_live_change_is_validated_then_applied(context):
     from rclpy.parameter import Parameter
+
     node = tn.make_node(Scene.defaults(), context=context, node_name="tsm_sim_live")
     try:
         _ticks(node, 2)
@@ -175,50 +179,78 @@ def test_live_change_is_validated_then_applied(context):
 
 def test_echo_and_describe_text_have_the_ros2_layout():
     from tsm_sim import rostool
+
     table = np.array([[1, 0, 3, 0, 3, 0], [2, 5, 4, 7, 1, 3]], dtype=np.uint32)
     text = rostool.message_yaml(convert.counts_to_msg(table, stamp_sec=1.5))
-    assert text.split("\n")[:8] == ["layout:", "  dim:", "  - label: level (1 first)", "    size: 2", "    stride: 12",
-                                    "  - label: sorted,gangue,present,passed,present_sorted,present_gangue",
-                                    "    size: 6", "    stride: 6"]
+    assert text.split("\n")[:8] == [
+        "layout:",
+        "  dim:",
+        "  - label: level (1 first)",
+        "    size: 2",
+        "    stride: 12",
+        "  - label: sorted,gangue,present,passed,present_sorted,present_gangue",
+        "    size: 6",
+        "    stride: 6",
+    ]
     assert "data_offset: 2" in text and text.split("data:\n")[1].split("\n")[:3] == ["- 1", "- 500000000", "- 1"]
     d = tn.descriptor(SPECS["machine.speed_rpm"])
     assert rostool.descriptor_text(d).split("\n") == [
-        "Parameter name: machine.speed_rpm", "  Type: double", f"  Description: {d.description}",
-        "  Constraints:", "    Min value: 0.0", "    Max value: 300.0"]
+        "Parameter name: machine.speed_rpm",
+        "  Type: double",
+        f"  Description: {d.description}",
+        "  Constraints:",
+        "    Min value: 0.0",
+        "    Max value: 300.0",
+    ]
 
 
 def test_read_only_keys_are_the_documented_ones():
     """README's node section lists these as read-only (a change needs a restart)."""
     ro = {k for k, spec in SPECS.items() if tn.descriptor(spec).read_only}
     assert ro == {k for k in SPECS if k.startswith(("geometry.", "particles."))} | {
-        "mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed", "solver.integrator", "machine.motion",
-        "publish.frame_prefix", "publish.particles_reliability", "security.lock", "security.writable"}
+        "mesh.half_width_mm",
+        "mesh.w_over_g",
+        "feed.mode",
+        "solver.seed",
+        "solver.integrator",
+        "machine.motion",
+        "publish.frame_prefix",
+        "publish.particles_reliability",
+        "security.lock",
+        "security.writable",
+    }
 
 
 def test_pacing_starts_after_the_warm_up(context, monkeypatch):
     """At real_time_factor 1 the first tick targets about t = 0, not the warm-up's wall time."""
     ended = {}
 
-    def slow_warm_up(scene=None):   # a cold numba cache: the warm-up takes a while
+    def slow_warm_up(scene=None):  # a cold numba cache: the warm-up takes a while
         time.sleep(0.6)
         ended["t"] = time.monotonic()
         return 0.6
 
     monkeypatch.setattr(tn, "warm_up", slow_warm_up)
-    node = tn.make_node(Scene.defaults().with_changes({"solver.real_time_factor": 1.0}), context=context,
-                        node_name="tsm_sim_pace")
+    node = tn.make_node(
+        Scene.defaults().with_changes({"solver.real_time_factor": 1.0}), context=context, node_name="tsm_sim_pace"
+    )
     try:
         w0, t0 = node.pacing.anchor
         assert t0 == 0.0 and w0 >= ended["t"]
-        assert node._target_time(time.monotonic()) < 0.3   # before the fix: >= 0.6, the warm-up caught up
+        assert node._target_time(time.monotonic()) < 0.3  # before the fix: >= 0.6, the warm-up caught up
         _ticks(node, 1)
         assert 0.0 < node.sim.t < 0.3
     finally:
         node.destroy_node()
     # started paused: the wall time while paused is not caught up after the resume either
     from std_srvs.srv import SetBool
-    node = tn.make_node(Scene.defaults().with_changes({"solver.real_time_factor": 1.0}), context=context,
-                        node_name="tsm_sim_pace_paused", start_paused=True)
+
+    node = tn.make_node(
+        Scene.defaults().with_changes({"solver.real_time_factor": 1.0}),
+        context=context,
+        node_name="tsm_sim_pace_paused",
+        start_paused=True,
+    )
     try:
         _ticks(node, 3)
         time.sleep(0.5)
@@ -231,10 +263,35 @@ def test_pacing_starts_after_the_warm_up(context, monkeypatch):
 
 def test_warm_up_of_the_scene_leaves_other_simulators_alone():
     """warm_up(scene) runs a throwaway Simulator of the scene: the node's own run is bit for bit the same."""
-    sc = Scene.from_dict({"feed.mode": "none", "machine.speed_rpm": 50.0,
-                          "particles.initial": [0.1, 0.0, 0.07, 0.0, 0.0, 0.0, 0.012,
-                                                0.125, 0.0, 0.07, 0.0, 0.0, 0.0, 0.012,
-                                                -0.2, 0.1, 0.09, 0.3, 0.0, 0.0, 0.016]})
+    sc = Scene.from_dict(
+        {
+            "feed.mode": "none",
+            "machine.speed_rpm": 50.0,
+            "particles.initial": [
+                0.1,
+                0.0,
+                0.07,
+                0.0,
+                0.0,
+                0.0,
+                0.012,
+                0.125,
+                0.0,
+                0.07,
+                0.0,
+                0.0,
+                0.0,
+                0.012,
+                -0.2,
+                0.1,
+                0.09,
+                0.3,
+                0.0,
+                0.0,
+                0.016,
+            ],
+        }
+    )
     a = Simulator(sc)
     assert warm_up(sc) > 0.0
     a.advance(0.05)
@@ -258,7 +315,7 @@ def test_a_stop_during_start_up_is_a_clean_exit(monkeypatch):
 
     def interrupted(*args, **kw):
         calls.append(1)
-        rclpy.shutdown()          # what rclpy's handler does on the signal
+        rclpy.shutdown()  # what rclpy's handler does on the signal
         return real(*args, **kw)
 
     monkeypatch.setattr(tn, "make_node", interrupted)
@@ -271,4 +328,4 @@ def test_a_stop_during_start_up_is_a_clean_exit(monkeypatch):
     monkeypatch.setattr(tn, "make_node", broken)
     with pytest.raises(ValueError, match="not a stop"):
         tn.run_node(Scene.defaults(), [])
-    assert not rclpy.ok()         # run_node shut its context down on the way out
+    assert not rclpy.ok()  # run_node shut its context down on the way out

@@ -2,6 +2,7 @@
 switch, and two namespaced twins side by side. Each node runs in its own process on this module's
 ROS_DOMAIN_ID (tests/ros_domain.py), discovery on this host only.
 """
+
 import math
 import os
 import signal
@@ -29,7 +30,7 @@ from tsm_msgs_py import contract as tm  # noqa: E402
 from tsm_msgs_py import convert  # noqa: E402
 from tsm_sim.scene import Scene  # noqa: E402
 
-START_TIMEOUT_S = 180.0   # a cold numba cache compiles the kernels in the node process first
+START_TIMEOUT_S = 180.0  # a cold numba cache compiles the kernels in the node process first
 SMALL = ["-p", "feed.rate:=40.0", "-p", "solver.real_time_factor:=1.0"]
 
 
@@ -38,8 +39,9 @@ def start_node(*ros_args, duration=None):
     if duration is not None:
         cmd += ["--duration", str(duration)]
     cmd += ["--ros-args", *ros_args]
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
+    env = dict(
+        os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1"
+    )
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -67,6 +69,7 @@ class Listener:
 
     def __init__(self, context, name):
         from rclpy.executors import SingleThreadedExecutor
+
         self.node = Node(name, context=context)
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
@@ -110,14 +113,16 @@ def test_use_sim_time_true_does_not_stop_the_node(context):
         t1, w1 = clock_s(clocks[-1]), time.monotonic()
         lis.spin_until(lambda: clock_s(clocks[-1]) > t1 + 1.0, 30.0, "one more simulated second")
         rate = (clock_s(clocks[-1]) - t1) / (time.monotonic() - w1)
-        assert 0.3 < rate < 1.5, rate   # paced at real_time_factor 1 (a busy host runs behind)
+        assert 0.3 < rate < 1.5, rate  # paced at real_time_factor 1 (a busy host runs behind)
         # and a set of use_sim_time on the running node (as any participant may send) does not stop it
         from rcl_interfaces.srv import SetParameters
         from rclpy.parameter import Parameter
+
         cli = lis.node.create_client(SetParameters, "/tsm_sim/set_parameters")
         assert cli.wait_for_service(timeout_sec=30.0)
-        fut = cli.call_async(SetParameters.Request(
-            parameters=[Parameter("use_sim_time", Parameter.Type.BOOL, True).to_parameter_msg()]))
+        fut = cli.call_async(
+            SetParameters.Request(parameters=[Parameter("use_sim_time", Parameter.Type.BOOL, True).to_parameter_msg()])
+        )
         lis.spin_until(fut.done, 20.0, "the parameter reply")
         t2 = clock_s(clocks[-1])
         lis.spin_until(lambda: clock_s(clocks[-1]) > t2 + 0.5, 30.0, "the clock after setting use_sim_time")
@@ -138,24 +143,32 @@ def test_tf_diagnostics_qos_and_latched_markers(context):
     subscriber (RViz's default), and the markers are latched in the vessel frame."""
     from tf2_msgs.msg import TFMessage
     from visualization_msgs.msg import MarkerArray
+
     proc = start_node(*SMALL, "-p", "publish.particles_rate_hz:=5.0")
     lis = Listener(context, "tsm_test_tf")
-    static_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    static_qos = QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    )
     try:
         tf = lis.listen("/tf", TFMessage, 100)
         tf_static = lis.listen("/tf_static", TFMessage, static_qos)
         diags = lis.listen("/diagnostics", DiagnosticArray, 10)
-        clouds = lis.listen(tm.TOPIC_PARTICLES, PointCloud2, QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+        clouds = lis.listen(
+            tm.TOPIC_PARTICLES, PointCloud2, QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+        )
         markers = lis.listen(tm.TOPIC_MACHINE_MARKERS, MarkerArray, static_qos)
-        lis.spin_until(lambda: tf and tf_static and len(diags) >= 2 and clouds and markers, START_TIMEOUT_S,
-                       "/tf, /tf_static, /diagnostics, the cloud and the markers")
+        lis.spin_until(
+            lambda: tf and tf_static and len(diags) >= 2 and clouds and markers,
+            START_TIMEOUT_S,
+            "/tf, /tf_static, /diagnostics, the cloud and the markers",
+        )
         lis.spin_for(1.0)
     finally:
         lis.close()
         stop_node(proc)
     # /tf: world -> vessel, at the pose the kinematics give for the stamp
     from tsm_sim.simulator import Simulator
+
     sim = Simulator(Scene.defaults().with_changes({"feed.rate": 40.0}))
     motion = sim.motion
     checked = 0
@@ -190,15 +203,24 @@ def test_best_effort_cloud_and_no_clock(context):
     """publish.particles_reliability:=best_effort offers best effort (a reliable subscription is
     incompatible and gets nothing, a best-effort one gets the cloud); publish.clock:=false publishes no
     clock."""
-    proc = start_node(*SMALL, "-p", "publish.particles_reliability:=best_effort", "-p", "publish.clock:=false",
-                      "-p", "publish.particles_rate_hz:=5.0")
+    proc = start_node(
+        *SMALL,
+        "-p",
+        "publish.particles_reliability:=best_effort",
+        "-p",
+        "publish.clock:=false",
+        "-p",
+        "publish.particles_rate_hz:=5.0",
+    )
     lis = Listener(context, "tsm_test_qos")
     try:
-        reliable = lis.listen(tm.TOPIC_PARTICLES, PointCloud2,
-                              QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+        reliable = lis.listen(
+            tm.TOPIC_PARTICLES, PointCloud2, QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+        )
         lis.msgs["be"] = best = []
-        lis.node.create_subscription(PointCloud2, tm.TOPIC_PARTICLES, best.append,
-                                     QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT))
+        lis.node.create_subscription(
+            PointCloud2, tm.TOPIC_PARTICLES, best.append, QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+        )
         clocks = lis.listen("/clock", Clock, 10)
         lis.spin_until(lambda: len(best) >= 3, START_TIMEOUT_S, "best-effort clouds")
         lis.spin_for(0.5)
@@ -216,9 +238,9 @@ def test_two_namespaced_twins_side_by_side(context):
     """Two twins under /line1 and /line2 with frame prefixes: each has its own clock and its own TF frames,
     and neither hears the other's."""
     from tf2_msgs.msg import TFMessage
+
     a = start_node("-r", "__ns:=/line1", "-p", "publish.frame_prefix:=line1/", *SMALL)
-    b = start_node("-r", "__ns:=/line2", "-p", "publish.frame_prefix:=line2/", *SMALL,
-                   "-p", "machine.speed_rpm:=150.0")
+    b = start_node("-r", "__ns:=/line2", "-p", "publish.frame_prefix:=line2/", *SMALL, "-p", "machine.speed_rpm:=150.0")
     lis = Listener(context, "tsm_test_two")
     try:
         c1 = lis.listen("/line1/clock", Clock, 10)
@@ -226,10 +248,14 @@ def test_two_namespaced_twins_side_by_side(context):
         root = lis.listen("/clock", Clock, 10)
         tf = lis.listen("/tf", TFMessage, 100)
         p1 = lis.listen("/line1" + tm.TOPIC_MACHINE_POSE, tm.TOPICS[tm.TOPIC_MACHINE_POSE].msg_class(), 10)
-        lis.spin_until(lambda: c1 and c2 and clock_s(c1[-1]) > 0.3 and clock_s(c2[-1]) > 0.3, START_TIMEOUT_S,
-                       "both clocks")
-        lis.spin_until(lambda: {t.child_frame_id for m in tf for t in m.transforms} >= {"line1/vessel", "line2/vessel"},
-                       30.0, "both vessel frames")
+        lis.spin_until(
+            lambda: c1 and c2 and clock_s(c1[-1]) > 0.3 and clock_s(c2[-1]) > 0.3, START_TIMEOUT_S, "both clocks"
+        )
+        lis.spin_until(
+            lambda: {t.child_frame_id for m in tf for t in m.transforms} >= {"line1/vessel", "line2/vessel"},
+            30.0,
+            "both vessel frames",
+        )
     finally:
         lis.close()
         stop_node(a)
@@ -261,6 +287,7 @@ def test_bad_frame_prefix_is_refused_at_start():
 
 def _set_remote(lis, node_name, *params):
     from rcl_interfaces.srv import SetParameters
+
     cli = lis.node.create_client(SetParameters, f"{node_name}/set_parameters")
     assert cli.wait_for_service(timeout_sec=START_TIMEOUT_S)
     fut = cli.call_async(SetParameters.Request(parameters=[p.to_parameter_msg() for p in params]))
@@ -272,8 +299,10 @@ def test_locked_node_refuses_sets_from_other_nodes(context):
     """security.lock: a set from another process is refused with a reason, except the writable keys; an
     unknown name is refused naming it; a 1 MB value is not echoed back in full."""
     from rclpy.parameter import Parameter
-    proc = start_node(*SMALL, "-p", "security.lock:=true", "-p", "security.writable:=machine.speed_rpm",
-                      "-r", "__node:=tsm_locked")
+
+    proc = start_node(
+        *SMALL, "-p", "security.lock:=true", "-p", "security.writable:=machine.speed_rpm", "-r", "__node:=tsm_locked"
+    )
     lis = Listener(context, "tsm_test_lock")
     try:
         (r,) = _set_remote(lis, "/tsm_locked", Parameter("machine.alpha_deg", Parameter.Type.DOUBLE, 3.0))

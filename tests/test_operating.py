@@ -1,4 +1,5 @@
 """The stiffness an operating point needs (tsm_sim.operating) and how the Simulator applies it live."""
+
 import math
 
 import numpy as np
@@ -10,7 +11,7 @@ from tsm_sim.operating import OVERLAP_TARGET, impact_speed, stiffness_floor, wal
 from tsm_sim.scene import Scene, SceneError
 from tsm_sim.simulator import Simulator
 
-WIDE_INLET = {"geometry.inlet_radius_m": 0.45}    # the inlet check passes at every eccentricity used here
+WIDE_INLET = {"geometry.inlet_radius_m": 0.45}  # the inlet check passes at every eccentricity used here
 
 
 def scene(**kw):
@@ -22,8 +23,13 @@ def test_wall_speed_of_an_untilted_tumbler_is_its_orbit():
     and it does not turn about its axis; spinning adds omega about the axis."""
     om = 120 * 2 * math.pi / 60
     for motion, w_axis in (("tumbling", 0.0), ("spinning", om)):
-        sc = scene(machine__alpha_deg=0.0, machine__beta_deg=0.0, machine__speed_rpm=120.0,
-                   machine__eccentricity_m=0.1, machine__motion=motion)
+        sc = scene(
+            machine__alpha_deg=0.0,
+            machine__beta_deg=0.0,
+            machine__speed_rpm=120.0,
+            machine__eccentricity_m=0.1,
+            machine__motion=motion,
+        )
         v, w = wall_speed(sc, 1.05, 0.8)
         assert w == pytest.approx(w_axis, abs=1e-12)
         assert v == pytest.approx(om * 0.1, rel=1e-9)
@@ -32,8 +38,10 @@ def test_wall_speed_of_an_untilted_tumbler_is_its_orbit():
 def test_impact_speed_grows_with_speed_and_the_spin():
     sims = {}
     for motion in ("tumbling", "spinning"):
-        v = [impact_speed(scene(machine__speed_rpm=rpm, machine__motion=motion), 1.05, 0.8)
-             for rpm in (1.0, 50.0, 150.0, 250.0)]
+        v = [
+            impact_speed(scene(machine__speed_rpm=rpm, machine__motion=motion), 1.05, 0.8)
+            for rpm in (1.0, 50.0, 150.0, 250.0)
+        ]
         assert all(b > a for a, b in zip(v, v[1:]))
         sims[motion] = v
     # at rest both are the fall of a fed particle: sqrt(2 g (0.2 + 0.05 + 0.2)) m/s
@@ -47,11 +55,11 @@ def test_the_floor_keeps_the_overlap_of_the_fastest_impact_below_the_target():
     v = impact_speed(sc, 1.05, 0.8)
     r = 0.018
     kp, kw = stiffness_floor(sc, v, r)
-    m = 2500 * 4 / 3 * math.pi * r ** 3
-    z = -math.log(0.8) / math.sqrt(math.pi ** 2 + math.log(0.8) ** 2)
+    m = 2500 * 4 / 3 * math.pi * r**3
+    z = -math.log(0.8) / math.sqrt(math.pi**2 + math.log(0.8) ** 2)
     peak = v / math.sqrt(kw / m) * math.exp(-z * math.acos(z) / math.sqrt(1 - z * z))
     assert peak == pytest.approx(OVERLAP_TARGET * r, rel=1e-12)
-    assert kp == pytest.approx(kw / 2, rel=1e-12)     # a pair of them: m* = m / 2
+    assert kp == pytest.approx(kw / 2, rel=1e-12)  # a pair of them: m* = m / 2
 
 
 def test_default_scene_keeps_its_stiffness_up_to_250_rpm_and_stiffens_beyond():
@@ -62,10 +70,16 @@ def test_default_scene_keeps_its_stiffness_up_to_250_rpm_and_stiffens_beyond():
     kp, kw = sim.stiffness()
     assert kp > 3e5 and kw == pytest.approx(2 * kp)
     # the automatic step follows the stiffer contacts: t_c / 10 of the lightest pair at the raised k
-    m = 2500 * 4 / 3 * math.pi * 0.01 ** 3
+    m = 2500 * 4 / 3 * math.pi * 0.01**3
     assert sim.dt == pytest.approx(min(contact_time(kp, m / 2, 0.8), contact_time(kw, m, 0.8)) / 10, rel=1e-12)
-    off = Simulator(scene(machine__speed_rpm=300.0, machine__eccentricity_m=0.3, machine__motion="tumbling",
-                          contact__auto_stiffness=False))
+    off = Simulator(
+        scene(
+            machine__speed_rpm=300.0,
+            machine__eccentricity_m=0.3,
+            machine__motion="tumbling",
+            contact__auto_stiffness=False,
+        )
+    )
     assert off.stiffness() == (1e5, 1e5) and off.dt > 1.5 * sim.dt
 
 
@@ -93,7 +107,7 @@ def test_a_live_change_into_a_fast_setting_re_derives_the_step_and_holds_it_thro
     assert sim.stiffness() == k_fast
     sim.advance(end - sim.t - 0.1)
     assert sim.stiffness() == k_fast
-    sim.advance(0.2)                              # past the ramps' end
+    sim.advance(0.2)  # past the ramps' end
     assert sim.stiffness() == (1e5, 1e5) and sim.dt == pytest.approx(dt0)
     assert sim.counter.lost == 0
 

@@ -7,6 +7,7 @@ full disk, Ctrl-C in tsm-replay, and the use_sim_time settings of the recorder a
 node, tsm-record and tsm-replay run in their own processes; every test module (and every test that
 needs a clean graph) gets a ROS_DOMAIN_ID of its own (tests/ros_domain.py).
 """
+
 import errno
 import json
 import os
@@ -40,22 +41,32 @@ from tsm_msgs_py import contract as tm  # noqa: E402
 from tsm_msgs_py import convert  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-START_TIMEOUT_S = 180.0        # a cold numba cache compiles the kernels in the node process first
-SIM_S = 2.0                    # simulated seconds of the module's recording
-CONTRACT = (tm.TOPIC_CLOCK, tm.TOPIC_MACHINE_POSE, tm.TOPIC_PARTICLES, tm.TOPIC_LEVEL_COUNTS,
-            tm.TOPIC_MACHINE_MARKERS)
+START_TIMEOUT_S = 180.0  # a cold numba cache compiles the kernels in the node process first
+SIM_S = 2.0  # simulated seconds of the module's recording
+CONTRACT = (tm.TOPIC_CLOCK, tm.TOPIC_MACHINE_POSE, tm.TOPIC_PARTICLES, tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_MARKERS)
 
 
 def env(domain_id=DOMAIN_ID):
-    return dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-                PYTHONUNBUFFERED="1", PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    return dict(
+        os.environ,
+        ROS_DOMAIN_ID=str(domain_id),
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        PYTHONUNBUFFERED="1",
+        PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+    )
 
 
 def start(module, *args, log, domain_id=DOMAIN_ID):
     """``python -m module args`` in its own process, output to the file ``log`` (readable while it runs)."""
     with open(log, "w") as out:
-        proc = subprocess.Popen([sys.executable, "-m", module, *args], env=env(domain_id), cwd=ROOT, stdout=out,
-                                stderr=subprocess.STDOUT, text=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", module, *args],
+            env=env(domain_id),
+            cwd=ROOT,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
     proc.log = Path(log)
     return proc
 
@@ -126,15 +137,40 @@ def bag(context, tmp_path_factory):
     ex.add_node(node)
     ex.add_node(monitor)
     early = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
-    wait_for(lambda: early.get_subscription_count() > 0 and recorder.matched["/diagnostics"], 30.0,
-             "the recorder to match /diagnostics", ex)
-    early.publish(DiagnosticArray())   # stamp 0: before any time was known
-    proc = start("tsm_sim.cli", "node", "--duration", repr(SIM_S), "--ros-args", "-p", "feed.rate:=60.0",
-                 "-p", "solver.real_time_factor:=0.0001", log=folder / "sim.log")
+    wait_for(
+        lambda: early.get_subscription_count() > 0 and recorder.matched["/diagnostics"],
+        30.0,
+        "the recorder to match /diagnostics",
+        ex,
+    )
+    early.publish(DiagnosticArray())  # stamp 0: before any time was known
+    proc = start(
+        "tsm_sim.cli",
+        "node",
+        "--duration",
+        repr(SIM_S),
+        "--ros-args",
+        "-p",
+        "feed.rate:=60.0",
+        "-p",
+        "solver.real_time_factor:=0.0001",
+        log=folder / "sim.log",
+    )
     try:
-        wait_for(lambda: proc.poll() is not None or (params.services_are_ready() and all(
-            recorder.counts[t] for t in (tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_MARKERS))),
-            START_TIMEOUT_S, "the sim node's topics and parameter services", ex)
+        wait_for(
+            lambda: (
+                proc.poll() is not None
+                or (
+                    params.services_are_ready()
+                    and all(
+                        recorder.counts[t] for t in (tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS, tm.TOPIC_MACHINE_MARKERS)
+                    )
+                )
+            ),
+            START_TIMEOUT_S,
+            "the sim node's topics and parameter services",
+            ex,
+        )
         assert proc.poll() is None, proc.log.read_text()
         fut = params.set_parameters([Parameter("solver.real_time_factor", Parameter.Type.DOUBLE, 0.0)])
         wait_for(fut.done, 30.0, "set real_time_factor", ex)
@@ -156,14 +192,26 @@ def bag(context, tmp_path_factory):
 
 def _typestore():
     from rosbags.typesys import Stores, get_typestore
+
     return get_typestore(Stores.ROS2_JAZZY)
 
 
 def test_metadata_yaml_is_rosbag2_jazzys_bag_information(bag):
     info = yaml.safe_load((bag["folder"] / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    assert list(info) == ["version", "storage_identifier", "duration", "starting_time", "message_count",
-                          "topics_with_message_count", "compression_format", "compression_mode",
-                          "relative_file_paths", "files", "custom_data", "ros_distro"]
+    assert list(info) == [
+        "version",
+        "storage_identifier",
+        "duration",
+        "starting_time",
+        "message_count",
+        "topics_with_message_count",
+        "compression_format",
+        "compression_mode",
+        "relative_file_paths",
+        "files",
+        "custom_data",
+        "ros_distro",
+    ]
     assert info["version"] == 9 and info["storage_identifier"] == "mcap" and info["relative_file_paths"] == ["run.mcap"]
     assert info["ros_distro"] == "jazzy" and info["custom_data"] == {"tsm.time_base": "sim"}
     counts = {t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]}
@@ -200,7 +248,7 @@ def test_mcap_has_the_rosbag2_record_type_hashes_and_one_time_base(bag):
     # rosbag2: publish_time = log_time; here both the simulated time
     assert all(m.publish_time == m.log_time for _, _, m, _ in msgs)
     logs = [m.log_time for _, _, m, _ in msgs]
-    assert logs == sorted(logs)                         # written in time order
+    assert logs == sorted(logs)  # written in time order
     # a bag of SIM_S simulated seconds lasts SIM_S seconds (to the last step)
     assert min(logs) == 0 and max(logs) == pytest.approx(SIM_S * 1e9, abs=1e6)
     for _, ch, m, d in msgs:
@@ -209,11 +257,17 @@ def test_mcap_has_the_rosbag2_record_type_hashes_and_one_time_base(bag):
         elif ch.topic == tm.TOPIC_EFFICIENCY:
             from rclpy.serialization import deserialize_message
             from std_msgs.msg import Float64MultiArray
+
             stamp = convert.efficiency_stamp(deserialize_message(bytes(m.data), Float64MultiArray))
             assert m.log_time == round(stamp * 1e9)
         elif ch.topic in tm.TOPICS:
-            t = (d.clock if ch.topic == tm.TOPIC_CLOCK else
-                 d.markers[0].header.stamp if ch.topic == tm.TOPIC_MACHINE_MARKERS else d.header.stamp)
+            t = (
+                d.clock
+                if ch.topic == tm.TOPIC_CLOCK
+                else d.markers[0].header.stamp
+                if ch.topic == tm.TOPIC_MACHINE_MARKERS
+                else d.header.stamp
+            )
             assert m.log_time == t.sec * 10**9 + t.nanosec, ch.topic
     diag = [(mm.log_time, dd.header.stamp.sec) for _, cc, mm, dd in msgs if cc.topic == "/diagnostics"]
     # the monitor's, stamped with the simulated time, and the first one, heard before any simulated time:
@@ -242,7 +296,7 @@ def test_rosbags_reads_the_folder_and_the_file(bag):
                 if conn.topic == tm.TOPIC_CLOCK:
                     assert t == msg.clock.sec * 10**9 + msg.clock.nanosec
             assert n == sum(want.values())
-            if where == bag["folder"]:   # (on a bare .mcap, rosbags leaves the digest empty whatever the file says)
+            if where == bag["folder"]:  # (on a bare .mcap, rosbags leaves the digest empty whatever the file says)
                 assert all(c.digest == ts.hash_rihs01(c.msgtype) for c in reader.connections)
     with AnyReader([bag["folder"]], default_typestore=ts) as reader:
         got = {}
@@ -262,8 +316,9 @@ def test_rerun_mcap_check_finds_no_problem(bag):
     if exe is None:
         pytest.skip("no rerun binary")
     for full in ([], ["--full"]):
-        out = subprocess.run([exe, "mcap", "check", *full, str(bag["path"])], capture_output=True, text=True,
-                             timeout=120)
+        out = subprocess.run(
+            [exe, "mcap", "check", *full, str(bag["path"])], capture_output=True, text=True, timeout=120
+        )
         text = out.stdout + out.stderr
         print(text)
         assert out.returncode == 0 and "PROBLEM" not in text and "unordered" not in text, text
@@ -287,7 +342,7 @@ def test_100_corrupt_copies_give_the_clean_figures_or_exit_2(bag, tmp_path, caps
     for k in range(100):
         bad = bytearray(data)
         at = int(rng.integers(0, len(data) - 16))
-        bad[at:at + 16] = rng.integers(0, 256, 16, dtype=np.uint8).tobytes()
+        bad[at : at + 16] = rng.integers(0, 256, 16, dtype=np.uint8).tobytes()
         path = tmp_path / f"bad{k}.mcap"
         path.write_bytes(bytes(bad))
         out_json = tmp_path / f"bad{k}.json"
@@ -311,37 +366,41 @@ def test_100_corrupt_copies_give_the_clean_figures_or_exit_2(bag, tmp_path, caps
         else:
             assert _one_line(err) and err.startswith("tsm-monitor report: "), (k, at, err)
             assert not scanned or "cannot decode" in err, (k, at, err)
-            if not scanned:   # tsm-replay refuses it before it publishes anything
+            if not scanned:  # tsm-replay refuses it before it publishes anything
                 assert replay.main([str(path)]) == 2
                 err = capsys.readouterr().err
                 assert _one_line(err) and err.startswith("tsm-replay: ") and "corrupt at" in err, (k, at, err)
         path.unlink()
     print(f"corruption: {outcomes[0]} of 100 read with the clean figures, {outcomes[2]} refused (exit 2)")
-    assert outcomes[2] > 50   # most of the file is compressed chunks under a CRC
+    assert outcomes[2] > 50  # most of the file is compressed chunks under a CRC
 
 
 def _copy(src, dst, keep):
     """Rewrite ``src`` into ``dst`` with the same channels, keeping the messages for which keep(topic, msg)."""
     from mcap.writer import Writer
+
     with open(src, "rb") as f, open(dst, "wb") as out:
         reader = make_reader(f)
         summary = reader.get_summary()
         w = Writer(out)
         w.start(profile="ros2", library="test")
         sids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
-        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id], c.metadata)
-                for cid, c in summary.channels.items()}
+        cids = {
+            cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id], c.metadata)
+            for cid, c in summary.channels.items()
+        }
         for _, ch, m in reader.iter_messages(log_time_order=False):
             if keep(ch.topic, m):
-                w.add_message(cids[ch.id], log_time=m.log_time, data=m.data, publish_time=m.publish_time,
-                              sequence=m.sequence)
+                w.add_message(
+                    cids[ch.id], log_time=m.log_time, data=m.data, publish_time=m.publish_time, sequence=m.sequence
+                )
         w.finish()
 
 
 def test_a_gap_is_reported_incomplete_with_its_time_range(bag, tmp_path, capsys):
     with open(bag["path"], "rb") as f:
         counts = [m for _, ch, m in make_reader(f).iter_messages(topics=[tm.TOPIC_LEVEL_COUNTS])]
-    drop = counts[5:9]   # four consecutive tables
+    drop = counts[5:9]  # four consecutive tables
     gone = {m.sequence for m in drop}
     path = tmp_path / "gap.mcap"
     _copy(bag["path"], path, lambda topic, m: not (topic == tm.TOPIC_LEVEL_COUNTS and m.sequence in gone))
@@ -366,14 +425,19 @@ RATE_HZ = 20.0
 def _publishers(node):
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import UInt32MultiArray
-    return (node.create_publisher(Clock, tm.TOPIC_CLOCK, tm.qos_profile(tm.TOPIC_CLOCK)),
-            node.create_publisher(UInt32MultiArray, tm.TOPIC_LEVEL_COUNTS,
-                                  record.subscription_qos(tm.TOPICS[tm.TOPIC_LEVEL_COUNTS], 100)))
+
+    return (
+        node.create_publisher(Clock, tm.TOPIC_CLOCK, tm.qos_profile(tm.TOPIC_CLOCK)),
+        node.create_publisher(
+            UInt32MultiArray, tm.TOPIC_LEVEL_COUNTS, record.subscription_qos(tm.TOPICS[tm.TOPIC_LEVEL_COUNTS], 100)
+        ),
+    )
 
 
 def _publish(pubs, k, sim_s=None):
     """Table k: /clock and /tsm/level_counts stamped k / RATE_HZ [s] (or sim_s)."""
     from rosgraph_msgs.msg import Clock
+
     t = k / RATE_HZ if sim_s is None else sim_s
     table = np.zeros((5, 6), dtype=np.uint32)
     table[:, 0], table[:, 1] = k, 2 * k
@@ -384,13 +448,33 @@ def _publish(pubs, k, sim_s=None):
 def _recorder(own_domain, path, *extra):
     """tsm-record on /clock and the counts (in its own process) and this process's publishers, matched."""
     context, dom = own_domain
-    proc = start("tsm_monitor.record", "--out", str(path), "--topics", tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS,
-                 *extra, log=path.with_suffix(".log"), domain_id=dom)
+    proc = start(
+        "tsm_monitor.record",
+        "--out",
+        str(path),
+        "--topics",
+        tm.TOPIC_CLOCK,
+        tm.TOPIC_LEVEL_COUNTS,
+        *extra,
+        log=path.with_suffix(".log"),
+        domain_id=dom,
+    )
     node = Node("tsm_test_pub", context=context)
     pubs = _publishers(node)
-    wait_for(lambda: proc.poll() is not None or (all(p.get_subscription_count() for p in pubs) and all(
-        f"matched 1 publisher(s): {t}" in proc.log.read_text() for t in (tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS))),
-        60.0, "tsm-record to match")
+    wait_for(
+        lambda: (
+            proc.poll() is not None
+            or (
+                all(p.get_subscription_count() for p in pubs)
+                and all(
+                    f"matched 1 publisher(s): {t}" in proc.log.read_text()
+                    for t in (tm.TOPIC_CLOCK, tm.TOPIC_LEVEL_COUNTS)
+                )
+            )
+        ),
+        60.0,
+        "tsm-record to match",
+    )
     assert proc.poll() is None, proc.log.read_text()
     time.sleep(1.0)
     return proc, node, pubs
@@ -438,7 +522,7 @@ def test_use_sim_time_selects_the_recorders_time_base(own_domain, tmp_path):
         t_wall = time.time_ns()
         proc, node, pubs = _recorder(own_domain, path, "--ros-args", "-p", f"use_sim_time:={setting}")
         try:
-            _paced(pubs, 10, t0_k=100)   # simulated 5.0 .. 5.45 s
+            _paced(pubs, 10, t0_k=100)  # simulated 5.0 .. 5.45 s
             time.sleep(0.5)
             rc, out = stop(proc)
         finally:
@@ -454,9 +538,25 @@ def test_use_sim_time_selects_the_recorders_time_base(own_domain, tmp_path):
             assert min(logs) > t_wall and max(logs) < time.time_ns()
         info = yaml.safe_load((tmp_path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
         assert info["custom_data"] == {"tsm.time_base": expect}
-    bad = subprocess.run([sys.executable, "-m", "tsm_monitor.record", "--out", str(tmp_path / "x.mcap"), "--time",
-                          "wall", "--ros-args", "-p", "use_sim_time:=true"], env=env(own_domain[1]), cwd=ROOT,
-                         capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tsm_monitor.record",
+            "--out",
+            str(tmp_path / "x.mcap"),
+            "--time",
+            "wall",
+            "--ros-args",
+            "-p",
+            "use_sim_time:=true",
+        ],
+        env=env(own_domain[1]),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and _one_line(bad.stderr) and "use_sim_time" in bad.stderr, bad.stderr
 
 
@@ -471,6 +571,7 @@ def _full_disk(room):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         left[0] -= n
         return real(obj, data)
+
     return write
 
 
@@ -488,8 +589,12 @@ def test_a_full_disk_stops_the_recording_with_one_error_and_no_summary(own_domai
     ex.add_node(node)
     ex.add_node(pub_node)
     try:
-        wait_for(lambda: all(p.get_subscription_count() for p in pubs) and all(recorder.matched.values()), 30.0,
-                 "the recorder to match", ex)
+        wait_for(
+            lambda: all(p.get_subscription_count() for p in pubs) and all(recorder.matched.values()),
+            30.0,
+            "the recorder to match",
+            ex,
+        )
         for k in range(200):
             _publish(pubs, k)
             t_end = time.monotonic() + 0.02
@@ -521,9 +626,10 @@ def test_tsm_record_on_a_full_disk_exits_1_with_one_line(tmp_path, monkeypatch, 
 
 # ----------------------------------------------------------------------------- tsm-replay
 def test_ctrl_c_while_replay_waits_for_subscribers_exits_cleanly(bag, own_domain, tmp_path):
-    _, dom = own_domain   # nobody subscribes in this domain
-    proc = start("tsm_monitor.replay", str(bag["path"]), "--wait-for-subscribers", log=tmp_path / "replay.log",
-                 domain_id=dom)
+    _, dom = own_domain  # nobody subscribes in this domain
+    proc = start(
+        "tsm_monitor.replay", str(bag["path"]), "--wait-for-subscribers", log=tmp_path / "replay.log", domain_id=dom
+    )
     wait_for(lambda: "waiting" in proc.log.read_text() or proc.poll() is not None, 60.0, "the wait")
     time.sleep(0.5)
     rc, out = stop(proc, signal.SIGINT)
@@ -544,13 +650,27 @@ def test_replay_plays_everything_with_either_use_sim_time(bag, own_domain, tmp_p
     got = {t: [] for t in want}
     for topic in want:
         spec = tm.TOPICS[topic]
-        node.create_subscription(spec.msg_class(), topic, got[topic].append, record.subscription_qos(spec, 500),
-                                 raw=True)
+        node.create_subscription(
+            spec.msg_class(), topic, got[topic].append, record.subscription_qos(spec, 500), raw=True
+        )
     ex = SingleThreadedExecutor(context=context)
     ex.add_node(node)
-    proc = start("tsm_monitor.replay", str(bag["path"]), "--rate", "4", "--wait-for-subscribers", "--delay", "0.3",
-                 "--topics", *want, "--ros-args", "-p", f"use_sim_time:={setting}", log=tmp_path / "replay.log",
-                 domain_id=dom)
+    proc = start(
+        "tsm_monitor.replay",
+        str(bag["path"]),
+        "--rate",
+        "4",
+        "--wait-for-subscribers",
+        "--delay",
+        "0.3",
+        "--topics",
+        *want,
+        "--ros-args",
+        "-p",
+        f"use_sim_time:={setting}",
+        log=tmp_path / "replay.log",
+        domain_id=dom,
+    )
     try:
         wait_for(lambda: proc.poll() is not None, 60.0, "tsm-replay to end", ex)
         t_end = time.monotonic() + 0.3
@@ -573,8 +693,12 @@ def _record_reset(context, path, base, stamps):
     ex.add_node(node)
     ex.add_node(pub_node)
     try:
-        wait_for(lambda: all(p.get_subscription_count() for p in pubs) and all(recorder.matched.values()),
-                 30.0, "the recorder to match", ex)
+        wait_for(
+            lambda: all(p.get_subscription_count() for p in pubs) and all(recorder.matched.values()),
+            30.0,
+            "the recorder to match",
+            ex,
+        )
         time.sleep(0.5)
         for k, t in enumerate(stamps):
             _publish(pubs, k, sim_s=t)
@@ -609,4 +733,4 @@ def test_a_reset_of_the_simulation_starts_a_new_epoch_of_log_time(own_domain, tm
             assert counts == [round(t * 1e9) for t in stamps[:20]] + [round(t * 1e9) + end for t in stamps[20:]]
             assert recorder.reordered == {tm.TOPIC_CLOCK: 0, tm.TOPIC_LEVEL_COUNTS: 0}
         else:
-            assert counts[20] - counts[19] < 0.5e9   # the wall clock went on
+            assert counts[20] - counts[19] < 0.5e9  # the wall clock went on

@@ -1,4 +1,5 @@
 """RerunLog: where the machine goes (it follows the vessel pose), and where --serve listens (localhost)."""
+
 import socket
 
 import numpy as np
@@ -25,8 +26,7 @@ class _Rec:
 def _log_markers(frame_id):
     rlog = RerunLog(levels=2)
     rlog.rec = _Rec()
-    markers = convert.machine_markers([0.8] * 2, [0.05, 0.25], 0.2, 0.1, [0.0, np.pi], 0.1, 0.06,
-                                      frame_id=frame_id)
+    markers = convert.machine_markers([0.8] * 2, [0.05, 0.25], 0.2, 0.1, [0.0, np.pi], 0.1, 0.06, frame_id=frame_id)
     rlog.log_markers(0.0, markers)
     return rlog.rec.logged
 
@@ -48,7 +48,7 @@ def _listening_addresses(port):
         for line in fh:
             local, state = line.split()[1], line.split()[3]
             ip_hex, port_hex = local.split(":")
-            if int(port_hex, 16) == port and state == "0A":   # 0A = LISTEN
+            if int(port_hex, 16) == port and state == "0A":  # 0A = LISTEN
                 out.add(socket.inet_ntoa(bytes.fromhex(ip_hex)[::-1]))
     return out
 

@@ -2,6 +2,7 @@
 of other nodes (this process publishes some): topic list|info|hz|echo, node list, service call, with
 ros2's output and the exit codes of tsm_sim.cli_common.
 """
+
 import os
 import re
 import signal
@@ -20,26 +21,40 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 from tsm_sim import rostool  # noqa: E402
 
-START_TIMEOUT_S = 180.0   # a cold numba cache compiles the kernels in the node process first
-HZ_LINE = re.compile(r"^average rate: (\d+\.\d{3})\n\tmin: (\d+\.\d{3})s max: (\d+\.\d{3})s "
-                     r"std dev: (\d+\.\d{5})s window: (\d+)$")
+START_TIMEOUT_S = 180.0  # a cold numba cache compiles the kernels in the node process first
+HZ_LINE = re.compile(
+    r"^average rate: (\d+\.\d{3})\n\tmin: (\d+\.\d{3})s max: (\d+\.\d{3})s "
+    r"std dev: (\d+\.\d{5})s window: (\d+)$"
+)
 
 
 def env():
-    return dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-                PYTHONUNBUFFERED="1")
+    return dict(
+        os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1"
+    )
 
 
 def tool(*args, timeout=60):
     """tsm-sim ARGS in a process of its own: (exit code, stdout, stderr)."""
-    r = subprocess.run([sys.executable, "-m", "tsm_sim.cli", *args], env=env(), capture_output=True, text=True,
-                       timeout=timeout, check=False)
+    r = subprocess.run(
+        [sys.executable, "-m", "tsm_sim.cli", *args],
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
     return r.returncode, r.stdout, r.stderr
 
 
 def tool_bg(*args):
-    return subprocess.Popen([sys.executable, "-m", "tsm_sim.cli", *args], env=env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "tsm_sim.cli", *args],
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 # ----------------------------------------------------------------------------- ROS-free parts
@@ -54,8 +69,8 @@ def test_rate_meter_is_ros2_topic_hz():
     assert m.report() == ("average rate: 6.667\n\tmin: 0.100s max: 0.300s std dev: 0.08660s window: 5")
     assert m.report() is None
     m.add(round(0.7 * 1e9))
-    assert m.report().startswith("average rate: 7.143\n")   # 5 gaps over 0.7 s
-    w = rostool.RateMeter(window=3)   # three messages: the last two gaps
+    assert m.report().startswith("average rate: 7.143\n")  # 5 gaps over 0.7 s
+    w = rostool.RateMeter(window=3)  # three messages: the last two gaps
     for t in (0.0, 0.5, 0.6, 0.7):
         w.add(round(t * 1e9))
     assert w.report() == "average rate: 10.000\n\tmin: 0.100s max: 0.100s std dev: 0.00000s window: 3"
@@ -71,14 +86,17 @@ def test_types_import_and_bad_types_are_refused():
     pytest.importorskip("std_msgs")
     from std_msgs.msg import String
     from std_srvs.srv import SetBool
+
     assert rostool.import_type("std_msgs/msg/String") is String
     assert rostool.import_type("std_msgs/String") is String
     assert rostool.import_type("std_srvs/srv/SetBool", "srv") is SetBool
-    for name, kind, words in (("std_msgs/msg/Nope", "msg", "unknown msg type 'std_msgs/msg/Nope'"),
-                              ("nope_msgs/msg/X", "msg", "no nope_msgs.msg.X is installed"),
-                              ("String", "msg", "pkg/msg/Type is required"),
-                              ("std_srvs/srv/SetBool", "msg", "is a srv type; a msg type"),
-                              ("std_msgs/msg/String; rm", "msg", "is not a msg type")):
+    for name, kind, words in (
+        ("std_msgs/msg/Nope", "msg", "unknown msg type 'std_msgs/msg/Nope'"),
+        ("nope_msgs/msg/X", "msg", "no nope_msgs.msg.X is installed"),
+        ("String", "msg", "pkg/msg/Type is required"),
+        ("std_srvs/srv/SetBool", "msg", "is a srv type; a msg type"),
+        ("std_msgs/msg/String; rm", "msg", "is not a msg type"),
+    ):
         with pytest.raises(rostool.BadInput, match=re.escape(words)):
             rostool.import_type(name, kind)
 
@@ -87,11 +105,14 @@ def test_request_fields_from_yaml():
     pytest.importorskip("std_srvs")
     from rcl_interfaces.srv import SetParameters
     from std_srvs.srv import SetBool
+
     req = rostool.set_fields(SetBool.Request(), {"data": True})
     assert req.data is True
     # nested messages and sequences of messages, an integer where a double is declared
-    req = rostool.set_fields(SetParameters.Request(), {"parameters": [
-        {"name": "machine.speed_rpm", "value": {"type": 3, "double_value": 80}}]})
+    req = rostool.set_fields(
+        SetParameters.Request(),
+        {"parameters": [{"name": "machine.speed_rpm", "value": {"type": 3, "double_value": 80}}]},
+    )
     assert req.parameters[0].name == "machine.speed_rpm" and req.parameters[0].value.double_value == 80.0
     with pytest.raises(rostool.BadInput, match=r"has no field 'dat'; fields: data"):
         rostool.set_fields(SetBool.Request(), {"dat": True})
@@ -105,8 +126,9 @@ def test_request_fields_from_yaml():
         rostool.set_fields(SetParameters.Request(), {"parameters": [{"name": 5}]})
     with pytest.raises(rostool.BadInput, match=r"parameters = 'x': a list"):
         rostool.set_fields(SetParameters.Request(), {"parameters": "x"})
-    req = rostool.set_fields(SetParameters.Request(), {"parameters": [
-        {"value": {"type": 8, "double_array_value": [1, 2.5]}}]})
+    req = rostool.set_fields(
+        SetParameters.Request(), {"parameters": [{"value": {"type": 8, "double_array_value": [1, 2.5]}}]}
+    )
     assert list(req.parameters[0].value.double_array_value) == [1.0, 2.5]
     with pytest.raises(rostool.BadInput, match=r"must be a YAML mapping"):
         rostool.set_fields(SetBool.Request(), [True])
@@ -168,9 +190,24 @@ class Probe:
 @pytest.fixture(scope="module")
 def sim():
     """A sim node on wall-clock pace (real_time_factor 1), running, and a probe of this process."""
-    proc = subprocess.Popen([sys.executable, "-m", "tsm_sim.cli", "node", "--duration", "600", "--start-paused",
-                             "--ros-args", "-p", "solver.real_time_factor:=1.0"], env=env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tsm_sim.cli",
+            "node",
+            "--duration",
+            "600",
+            "--start-paused",
+            "--ros-args",
+            "-p",
+            "solver.real_time_factor:=1.0",
+        ],
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     probe = Probe()
     try:
         with probe.lock:
@@ -211,7 +248,7 @@ def test_topic_list_shows_every_topic_with_its_type(sim):
     lines = out.splitlines()
     assert lines == sorted(lines)
     for spec in tm.TOPICS.values():
-        if spec.name != tm.TOPIC_EFFICIENCY:   # the monitor's, not running here
+        if spec.name != tm.TOPIC_EFFICIENCY:  # the monitor's, not running here
             assert f"{spec.name} [{spec.type}]" in lines, (spec.name, out)
     assert "/tsm_test/chatter [std_msgs/msg/String]" in lines
     assert "/parameter_events [rcl_interfaces/msg/ParameterEvent]" in lines
@@ -226,7 +263,7 @@ def test_node_list_shows_the_nodes_but_not_itself(sim):
     assert rc == 0, err
     lines = out.splitlines()
     assert "/tsm_sim" in lines and "/tsm_test_rostool_probe" in lines and lines == sorted(lines)
-    assert not any(n.split("/")[-1].startswith("_") for n in lines), out   # hidden nodes, this tool's own too
+    assert not any(n.split("/")[-1].startswith("_") for n in lines), out  # hidden nodes, this tool's own too
     rc, n, _ = tool("node", "list", "-c", "--spin-time", "5")
     assert rc == 0 and int(n) == len(lines)
 
@@ -235,8 +272,9 @@ def test_topic_info_counts_the_endpoints(sim):
     _, probe = sim
     with probe.lock:
         for _ in range(2):
-            probe.node.create_subscription(UInt32MultiArray, tm.TOPIC_LEVEL_COUNTS, lambda m: None,
-                                           tm.qos_profile(tm.TOPIC_LEVEL_COUNTS))
+            probe.node.create_subscription(
+                UInt32MultiArray, tm.TOPIC_LEVEL_COUNTS, lambda m: None, tm.qos_profile(tm.TOPIC_LEVEL_COUNTS)
+            )
     probe.wait(lambda: probe.node.count_subscribers(tm.TOPIC_LEVEL_COUNTS) == 2, 10.0, "the subscriptions")
     rc, out, err = tool("topic", "info", tm.TOPIC_LEVEL_COUNTS, "--spin-time", "5")
     assert rc == 0, err
@@ -262,7 +300,7 @@ def test_topic_hz_reports_like_ros2(sim):
         rate, lo, hi, std, window = (float(x) for x in m.groups())
         # the average of the gaps lies between the smallest and the largest, the spread within their range
         assert lo - 5e-4 <= 1.0 / rate <= hi + 5e-4 and 0.0 <= std <= hi - lo + 5e-5 and window >= 2
-    assert int(reports[1].group(5)) > int(reports[0].group(5))   # the window fills
+    assert int(reports[1].group(5)) > int(reports[0].group(5))  # the window fills
 
 
 def test_topic_echo_any_topic_as_yaml(sim):
@@ -287,7 +325,9 @@ def test_topic_echo_any_topic_as_yaml(sim):
             proc.kill()
     assert proc.returncode == 0, err
     assert out.endswith("---\n") and out.count("---\n") == 1
-    assert "node: /tsm_sim\n" in out and "changed_parameters:\n- name: machine.speed_rpm\n  value:\n    type: 3\n" in out
+    assert (
+        "node: /tsm_sim\n" in out and "changed_parameters:\n- name: machine.speed_rpm\n  value:\n    type: 3\n" in out
+    )
     assert re.search(r"^    double_value: 6[12]\.0$", out, re.MULTILINE), out
 
     # /diagnostics, published by this process: --times 2, two YAML documents
@@ -298,6 +338,7 @@ def test_topic_echo_any_topic_as_yaml(sim):
             arr = DiagnosticArray()
             arr.status.append(DiagnosticStatus(level=DiagnosticStatus.WARN, name="probe: heartbeat", message="ok"))
             pub.publish(arr)
+
         probe.node.create_timer(0.1, beat)
     rc, out, err = tool("topic", "echo", "/diagnostics", "--times", "2")
     assert rc == 0, err
@@ -305,11 +346,15 @@ def test_topic_echo_any_topic_as_yaml(sim):
     assert len(docs) == 3 and docs[2] == ""
     for d in docs[:2]:
         # a byte (the level, WARN = 1) and a string that YAML must quote, as ros2 prints them
-        assert d.startswith("header:\n  stamp:\n") and "- level: \"\\x01\"\n  name: 'probe: heartbeat'\n  message: ok\n" in d
+        assert (
+            d.startswith("header:\n  stamp:\n")
+            and "- level: \"\\x01\"\n  name: 'probe: heartbeat'\n  message: ok\n" in d
+        )
 
     # a type given: the topic need not be on the graph yet
-    proc = tool_bg("topic", "echo", "/tsm_test/late", "std_msgs/msg/String", "--once", "--timeout", "30",
-                   "--spin-time", "1")
+    proc = tool_bg(
+        "topic", "echo", "/tsm_test/late", "std_msgs/msg/String", "--once", "--timeout", "30", "--spin-time", "1"
+    )
     try:
         probe.wait(lambda: _cli_endpoint(probe, "/tsm_test/late", proc.pid), 30.0, "the echo's subscription")
         with probe.lock:
@@ -331,7 +376,9 @@ def test_topic_echo_of_the_twin_topics(sim):
     rc, out, err = tool("topic", "echo", tm.TOPIC_PARTICLES, "--once", "--no-arr")
     assert rc == 0, err
     assert "fields: '<sequence type: sensor_msgs/msg/PointField, length: 7>'\n" in out
-    assert "  frame_id: world\n" in out and re.search(r"^data: '<sequence type: uint8, length: \d+>'$", out, re.MULTILINE), out
+    assert "  frame_id: world\n" in out and re.search(
+        r"^data: '<sequence type: uint8, length: \d+>'$", out, re.MULTILINE
+    ), out
     rc, out, err = tool("topic", "echo", "/tsm/level_counts", "--once")
     assert rc == 0 and out.rstrip().endswith("---")
     assert "  - label: level (1 first)\n" in out
@@ -348,36 +395,46 @@ def test_service_call_in_ros2_syntax_and_the_short_form(sim):
     assert rc == 0, (out, err)
     lines = _call_lines(out)
     assert lines[:3] == ["requester: making request: std_srvs.srv.SetBool_Request(data=True)", "", "response:"]
-    assert re.fullmatch(r"std_srvs\.srv\.SetBool_Response\(success=True, message='paused at t = [0-9.]+ s'\)",
-                        lines[3]), lines[3]
+    assert re.fullmatch(
+        r"std_srvs\.srv\.SetBool_Response\(success=True, message='paused at t = [0-9.]+ s'\)", lines[3]
+    ), lines[3]
     paused_at = float(re.search(r"t = ([0-9.]+) s", lines[3]).group(1))
     # the short form: the type from the graph
     rc, out, err = tool("service", "call", tm.SERVICE_PAUSE, "false")
     assert rc == 0 and "std_srvs.srv.SetBool_Request(data=False)" in out, err
     resumed_at = float(re.search(r"running at t = ([0-9.]+) s", out).group(1))
-    assert resumed_at == pytest.approx(paused_at, abs=1e-9)   # no step while paused
+    assert resumed_at == pytest.approx(paused_at, abs=1e-9)  # no step while paused
     # the ros2 form, no values: the default request (Trigger has none)
     rc, out, err = tool("service", "call", tm.SERVICE_RESET, "std_srvs/srv/Trigger")
     assert rc == 0 and "std_srvs.srv.Trigger_Request()" in out and "success=True" in out, (out, err)
 
 
-@pytest.mark.parametrize("args, words", [
-    (("topic", "echo", "/a b"), ["'/a b' is not a valid topic name"]),
-    (("topic", "info", "/tsm/nope"), ["/tsm/nope is not a topic on the graph (waited 4 s)", "/tsm/particles"]),
-    (("topic", "hz", "/tsm/nope", "--spin-time", "0.5"), ["/tsm/nope is not a topic on the graph"]),
-    (("topic", "echo", "/tsm/particles", "foo_msgs/msg/Bar"), ["unknown msg type 'foo_msgs/msg/Bar'"]),
-    (("topic", "echo", "/tsm/particles", "Bar"), ["'Bar' is not a msg type", "pkg/msg/Type"]),
-    (("topic", "echo", "/tsm/particles", "--times", "0"), ["--times", "'0'", ">= 1"]),
-    (("service", "call", "/tsm_sim/pause", "std_srvs/srv/SetBool", "{data: 3}"), ["data = 3", "boolean (true or false)"]),
-    (("service", "call", "/tsm_sim/pause", "std_srvs/srv/SetBool", "{dat: true}"), ["no field 'dat'", "data"]),
-    (("service", "call", "/tsm_sim/pause", "std_srvs/srv/SetBool", "[1"), ["'[1' is not YAML"]),
-    (("service", "call", "/tsm_sim/pause", "std_srvs/srv/Nope"), ["unknown srv type 'std_srvs/srv/Nope'"]),
-    (("service", "call", "/tsm_sim/pause", "std_msgs/msg/String"), ["is a msg type; a srv type"]),
-    (("service", "call", "/tsm_sim/pause", "maybe"), ["std_srvs/srv/SetBool: give true or false", "'maybe'"]),
-    (("service", "call", "/tsm_sim/nothing"), ["/tsm_sim/nothing is not a service on the graph", "/tsm_sim/pause"]),
-    (("service", "call", "/tsm_sim/pause", "std_srvs/srv/SetBool", "{data: true}", "x"), ["at most TYPE and VALUES"]),
-    (("node", "list", "--spin-time", "-1"), ["--spin-time", "'-1'"]),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (("topic", "echo", "/a b"), ["'/a b' is not a valid topic name"]),
+        (("topic", "info", "/tsm/nope"), ["/tsm/nope is not a topic on the graph (waited 4 s)", "/tsm/particles"]),
+        (("topic", "hz", "/tsm/nope", "--spin-time", "0.5"), ["/tsm/nope is not a topic on the graph"]),
+        (("topic", "echo", "/tsm/particles", "foo_msgs/msg/Bar"), ["unknown msg type 'foo_msgs/msg/Bar'"]),
+        (("topic", "echo", "/tsm/particles", "Bar"), ["'Bar' is not a msg type", "pkg/msg/Type"]),
+        (("topic", "echo", "/tsm/particles", "--times", "0"), ["--times", "'0'", ">= 1"]),
+        (
+            ("service", "call", "/tsm_sim/pause", "std_srvs/srv/SetBool", "{data: 3}"),
+            ["data = 3", "boolean (true or false)"],
+        ),
+        (("service", "call", "/tsm_sim/pause", "std_srvs/srv/SetBool", "{dat: true}"), ["no field 'dat'", "data"]),
+        (("service", "call", "/tsm_sim/pause", "std_srvs/srv/SetBool", "[1"), ["'[1' is not YAML"]),
+        (("service", "call", "/tsm_sim/pause", "std_srvs/srv/Nope"), ["unknown srv type 'std_srvs/srv/Nope'"]),
+        (("service", "call", "/tsm_sim/pause", "std_msgs/msg/String"), ["is a msg type; a srv type"]),
+        (("service", "call", "/tsm_sim/pause", "maybe"), ["std_srvs/srv/SetBool: give true or false", "'maybe'"]),
+        (("service", "call", "/tsm_sim/nothing"), ["/tsm_sim/nothing is not a service on the graph", "/tsm_sim/pause"]),
+        (
+            ("service", "call", "/tsm_sim/pause", "std_srvs/srv/SetBool", "{data: true}", "x"),
+            ["at most TYPE and VALUES"],
+        ),
+        (("node", "list", "--spin-time", "-1"), ["--spin-time", "'-1'"]),
+    ],
+)
 def test_bad_names_types_and_values_exit_2_with_one_line(sim, args, words):
     rc, out, err = tool(*args)
     assert rc == 2, (args, rc, out, err)

@@ -100,6 +100,7 @@ def raises(match_parts, fn, *args, **kwargs):
 
 # ----------------------------------------------------------------------------- specs and defaults
 
+
 def test_specs_match_the_table_in_order():
     assert list(SPECS) == list(TABLE)
     for key, (kind, default, lo, hi) in TABLE.items():
@@ -113,9 +114,18 @@ def test_specs_match_the_table_in_order():
 def test_read_only_keys():
     ro = {k for k, s in SPECS.items() if s.read_only}
     expected = {k for k in SPECS if k.startswith(("geometry.", "particles."))}
-    expected |= {"mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed",
-                 "solver.integrator", "machine.motion", "publish.frame_prefix", "publish.particles_reliability",
-                 "security.lock", "security.writable"}
+    expected |= {
+        "mesh.half_width_mm",
+        "mesh.w_over_g",
+        "feed.mode",
+        "solver.seed",
+        "solver.integrator",
+        "machine.motion",
+        "publish.frame_prefix",
+        "publish.particles_reliability",
+        "security.lock",
+        "security.writable",
+    }
     assert ro == expected
 
 
@@ -137,6 +147,7 @@ def test_defaults_scene():
 
 
 # ----------------------------------------------------------------------------- config files
+
 
 @pytest.mark.parametrize("name", CONFIG_FILES)
 def test_config_file_loads_and_round_trips(name, tmp_path):
@@ -160,8 +171,7 @@ def test_config_contents():
     assert stepped.radii_per_level() == [0.8, 0.75, 0.7, 0.65, 0.6]
     two = Scene.from_file(CONFIG / "two_spheres.yaml")
     assert two["feed.mode"] == "none" and two["solver.duration_s"] == 0.5
-    for key in ("machine.speed_rpm", "machine.alpha_deg", "machine.beta_deg",
-                "machine.eccentricity_m"):
+    for key in ("machine.speed_rpm", "machine.alpha_deg", "machine.beta_deg", "machine.eccentricity_m"):
         assert two[key] == 0.0
     p = np.array(two["particles.initial"]).reshape(-1, 7)
     assert p.shape == (2, 7)
@@ -173,54 +183,69 @@ def test_config_contents():
 
 
 def test_overrides_and_dotted_keys_in_file(tmp_path):
-    path = write(tmp_path, "tsm_sim:\n  ros__parameters:\n    machine.speed_rpm: 80.0\n"
-                           "    contact:\n      particle.stiffness: 1.0e6\n")
+    path = write(
+        tmp_path,
+        "tsm_sim:\n  ros__parameters:\n    machine.speed_rpm: 80.0\n    contact:\n      particle.stiffness: 1.0e6\n",
+    )
     scene = Scene.from_file(path, overrides={"feed.rate": 10.0})
     assert scene["machine.speed_rpm"] == 80.0
     assert scene["contact.particle.stiffness"] == 1.0e6  # 1.0e6 is a double (as in ROS 2)
     assert scene["feed.rate"] == 10.0
-    raises(["machine.speed_rpm = 80", "write 80.0"],
-           Scene.from_file, path, overrides={"machine.speed_rpm": 80})
+    raises(["machine.speed_rpm = 80", "write 80.0"], Scene.from_file, path, overrides={"machine.speed_rpm": 80})
 
 
 # ----------------------------------------------------------------------------- value errors
 
-@pytest.mark.parametrize("key, value, parts", [
-    ("machine.speed_rpm", 80, ["machine.speed_rpm = 80", "type integer", "double", "write 80.0"]),
-    ("machine.speed_rpm", True, ["machine.speed_rpm = True", "type bool"]),
-    ("machine.speed_rpm", "fast", ["machine.speed_rpm = 'fast'", "type string", "double"]),
-    ("geometry.levels", 5.0, ["geometry.levels = 5.0", "type double", "integer", "write 5"]),
-    ("geometry.levels", True, ["geometry.levels = True", "type bool", "integer"]),
-    ("feed.rate_from_nozzle", 1, ["feed.rate_from_nozzle = 1", "type integer", "bool"]),
-    ("mesh.model", 3, ["mesh.model = 3", "string"]),
-    ("machine.speed_rpm", 400.0, ["machine.speed_rpm = 400.0", "out of range", "0.0 .. 300.0 rpm"]),
-    ("geometry.levels", 11, ["geometry.levels = 11", "out of range", "2 .. 10"]),
-    ("machine.speed_rpm", float("nan"), ["machine.speed_rpm = nan", "NaN is not allowed"]),
-    ("machine.speed_rpm", float("inf"), ["machine.speed_rpm = inf", "infinity is not allowed"]),
-    ("machine.alpha_deg", -math.inf, ["machine.alpha_deg = -inf", "infinity is not allowed"]),
-    ("mesh.model", "exact", ["mesh.model = 'exact'", "reduced_hole, geometric"]),
-    ("feed.mode", "Batch", ["feed.mode = 'Batch'", "continuous, batch, none"]),
-    ("geometry.radius_m", [0.8, 5.0], ["geometry.radius_m = [0.8, 5.0]", "element 1 = 5.0",
-                                       "out of range", "0.1 .. 3.0 m"]),
-    ("geometry.radius_m", [0.8, 1], ["element 1 = 1", "type integer", "write 1.0"]),
-    ("geometry.radius_m", [float("nan")], ["geometry.radius_m", "NaN is not allowed"]),
-    ("geometry.radius_m", 0.8, ["geometry.radius_m = 0.8", "double_array", "write [0.8]"]),
-    ("geometry.radius_m", [], ["geometry.radius_m = []", "0 values"]),
-    ("particles.counts", [10, 2.0], ["particles.counts", "element 1 = 2.0", "integer"]),
-    ("particles.initial", [0.0] * 6, ["particles.initial", "6 values", "multiple of 7"]),
-    ("particles.initial", [0.0] * 7, ["particles.initial", "element 6 = 0.0", "radius", "> 0"]),
-    ("particles.initial", [0.0] * 6 + [math.inf], ["particles.initial", "infinity is not allowed"]),
-])
+
+@pytest.mark.parametrize(
+    "key, value, parts",
+    [
+        ("machine.speed_rpm", 80, ["machine.speed_rpm = 80", "type integer", "double", "write 80.0"]),
+        ("machine.speed_rpm", True, ["machine.speed_rpm = True", "type bool"]),
+        ("machine.speed_rpm", "fast", ["machine.speed_rpm = 'fast'", "type string", "double"]),
+        ("geometry.levels", 5.0, ["geometry.levels = 5.0", "type double", "integer", "write 5"]),
+        ("geometry.levels", True, ["geometry.levels = True", "type bool", "integer"]),
+        ("feed.rate_from_nozzle", 1, ["feed.rate_from_nozzle = 1", "type integer", "bool"]),
+        ("mesh.model", 3, ["mesh.model = 3", "string"]),
+        ("machine.speed_rpm", 400.0, ["machine.speed_rpm = 400.0", "out of range", "0.0 .. 300.0 rpm"]),
+        ("geometry.levels", 11, ["geometry.levels = 11", "out of range", "2 .. 10"]),
+        ("machine.speed_rpm", float("nan"), ["machine.speed_rpm = nan", "NaN is not allowed"]),
+        ("machine.speed_rpm", float("inf"), ["machine.speed_rpm = inf", "infinity is not allowed"]),
+        ("machine.alpha_deg", -math.inf, ["machine.alpha_deg = -inf", "infinity is not allowed"]),
+        ("mesh.model", "exact", ["mesh.model = 'exact'", "reduced_hole, geometric"]),
+        ("feed.mode", "Batch", ["feed.mode = 'Batch'", "continuous, batch, none"]),
+        (
+            "geometry.radius_m",
+            [0.8, 5.0],
+            ["geometry.radius_m = [0.8, 5.0]", "element 1 = 5.0", "out of range", "0.1 .. 3.0 m"],
+        ),
+        ("geometry.radius_m", [0.8, 1], ["element 1 = 1", "type integer", "write 1.0"]),
+        ("geometry.radius_m", [float("nan")], ["geometry.radius_m", "NaN is not allowed"]),
+        ("geometry.radius_m", 0.8, ["geometry.radius_m = 0.8", "double_array", "write [0.8]"]),
+        ("geometry.radius_m", [], ["geometry.radius_m = []", "0 values"]),
+        ("particles.counts", [10, 2.0], ["particles.counts", "element 1 = 2.0", "integer"]),
+        ("particles.initial", [0.0] * 6, ["particles.initial", "6 values", "multiple of 7"]),
+        ("particles.initial", [0.0] * 7, ["particles.initial", "element 6 = 0.0", "radius", "> 0"]),
+        ("particles.initial", [0.0] * 6 + [math.inf], ["particles.initial", "infinity is not allowed"]),
+    ],
+)
 def test_bad_values(key, value, parts):
     raises(parts, validate_value, key, value)
     raises(parts, Scene.defaults().with_changes, {key: value})
 
 
 def test_unknown_key_suggests_closest():
-    raises(["unknown key 'machine.sped_rpm'", "did you mean 'machine.speed_rpm'?"],
-           validate_value, "machine.sped_rpm", 50.0)
-    raises(["unknown key 'contact.particle.stifness'", "'contact.particle.stiffness'"],
-           Scene.from_dict, {"contact": {"particle": {"stifness": 1.0e5}}})
+    raises(
+        ["unknown key 'machine.sped_rpm'", "did you mean 'machine.speed_rpm'?"],
+        validate_value,
+        "machine.sped_rpm",
+        50.0,
+    )
+    raises(
+        ["unknown key 'contact.particle.stifness'", "'contact.particle.stiffness'"],
+        Scene.from_dict,
+        {"contact": {"particle": {"stifness": 1.0e5}}},
+    )
     raises(["unknown key 'bogus'"], Scene.from_dict, {"bogus": 1.0})
 
 
@@ -236,29 +261,34 @@ def test_validate_value_normalises():
 
 # ----------------------------------------------------------------------------- cross-field checks
 
-@pytest.mark.parametrize("changes, parts", [
-    ({"geometry.radius_m": [0.8, 0.7]}, ["geometry.radius_m", "geometry.levels = 5"]),
-    ({"geometry.levels": 4}, ["mesh.half_width_mm", "geometry.levels = 4", "needs 3"]),
-    ({"mesh.half_width_mm": [11.0, 15.0, 13.0, 17.0]}, ["mesh.half_width_mm", "strictly increasing"]),
-    ({"particles.counts": [1, 2]}, ["particles.radii_mm", "particles.counts"]),
-    ({"geometry.outlet_height_m": 0.2}, ["geometry.outlet_height_m = 0.2",
-                                         "geometry.level_height_m = 0.2"]),
-    ({"geometry.inlet_radius_m": 0.8}, ["geometry.inlet_radius_m = 0.8", "geometry.radius_m"]),
-    ({"feed.nozzle_radius_mm": 18.0}, ["feed.nozzle_radius_mm = 18.0", "particles.radii_mm = 18.0"]),
-    ({"geometry.shape": "box"}, ["geometry.shape = 'box'", "feed.mode = 'none'", "'continuous'"]),
-    ({"geometry.box_m": [0.3, 0.3]}, ["geometry.box_m", "2 values", "allowed length 3 .. 3"]),
-])
+
+@pytest.mark.parametrize(
+    "changes, parts",
+    [
+        ({"geometry.radius_m": [0.8, 0.7]}, ["geometry.radius_m", "geometry.levels = 5"]),
+        ({"geometry.levels": 4}, ["mesh.half_width_mm", "geometry.levels = 4", "needs 3"]),
+        ({"mesh.half_width_mm": [11.0, 15.0, 13.0, 17.0]}, ["mesh.half_width_mm", "strictly increasing"]),
+        ({"particles.counts": [1, 2]}, ["particles.radii_mm", "particles.counts"]),
+        ({"geometry.outlet_height_m": 0.2}, ["geometry.outlet_height_m = 0.2", "geometry.level_height_m = 0.2"]),
+        ({"geometry.inlet_radius_m": 0.8}, ["geometry.inlet_radius_m = 0.8", "geometry.radius_m"]),
+        ({"feed.nozzle_radius_mm": 18.0}, ["feed.nozzle_radius_mm = 18.0", "particles.radii_mm = 18.0"]),
+        ({"geometry.shape": "box"}, ["geometry.shape = 'box'", "feed.mode = 'none'", "'continuous'"]),
+        ({"geometry.box_m": [0.3, 0.3]}, ["geometry.box_m", "2 values", "allowed length 3 .. 3"]),
+    ],
+)
 def test_cross_field_checks(changes, parts):
     raises(parts, Scene.defaults().with_changes, changes)
 
 
 def test_cross_field_consistent_change_is_accepted():
-    scene = Scene.defaults().with_changes({
-        "geometry.levels": 3, "mesh.half_width_mm": [12.0, 16.0],
-        "geometry.radius_m": [0.9, 0.8, 0.7]})
+    scene = Scene.defaults().with_changes(
+        {"geometry.levels": 3, "mesh.half_width_mm": [12.0, 16.0], "geometry.radius_m": [0.9, 0.8, 0.7]}
+    )
     assert scene.radii_per_level() == [0.9, 0.8, 0.7]
-    assert Scene.defaults().with_changes({"geometry.levels": 3, "mesh.half_width_mm": [12.0, 16.0]}
-                                         ).radii_per_level() == [0.8] * 3
+    assert (
+        Scene.defaults().with_changes({"geometry.levels": 3, "mesh.half_width_mm": [12.0, 16.0]}).radii_per_level()
+        == [0.8] * 3
+    )
 
 
 def test_with_changes_leaves_original_unchanged():
@@ -276,38 +306,50 @@ def test_with_changes_leaves_original_unchanged():
 
 def test_read_only_refused_when_asked():
     scene = Scene.defaults()
-    raises(["geometry.levels = 4", "read-only"], scene.with_changes,
-           {"geometry.levels": 4, "mesh.half_width_mm": [1.0, 2.0, 3.0]}, allow_read_only=False)
-    assert scene.with_changes({"machine.speed_rpm": 10.0, "geometry.levels": 5},
-                              allow_read_only=False)["machine.speed_rpm"] == 10.0
+    raises(
+        ["geometry.levels = 4", "read-only"],
+        scene.with_changes,
+        {"geometry.levels": 4, "mesh.half_width_mm": [1.0, 2.0, 3.0]},
+        allow_read_only=False,
+    )
+    assert (
+        scene.with_changes({"machine.speed_rpm": 10.0, "geometry.levels": 5}, allow_read_only=False)[
+            "machine.speed_rpm"
+        ]
+        == 10.0
+    )
 
 
 # ----------------------------------------------------------------------------- file errors
+
 
 def test_missing_file(tmp_path):
     raises(["nope.yaml", "does not exist"], Scene.from_file, tmp_path / "nope.yaml")
 
 
 def test_yaml_syntax_error_names_line_and_column(tmp_path):
-    path = write(tmp_path, "tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: [50.0\n"
-                           "    feed:\n      rate: 1.0\n")
+    path = write(
+        tmp_path, "tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: [50.0\n    feed:\n      rate: 1.0\n"
+    )
     msg = raises([str(path), "YAML syntax error"], Scene.from_file, path)
     assert f"{path}:" in msg and any(f":{n}:" in msg for n in range(1, 8))
 
 
 def test_duplicate_key(tmp_path):
-    path = write(tmp_path, "tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: 1.0\n"
-                           "      speed_rpm: 2.0\n")
+    path = write(tmp_path, "tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: 1.0\n      speed_rpm: 2.0\n")
     raises([str(path), "duplicate key 'speed_rpm'"], Scene.from_file, path)
 
 
-@pytest.mark.parametrize("text", [
-    "machine:\n  speed_rpm: 50.0\n",
-    "tsm_sim:\n  machine:\n    speed_rpm: 50.0\n",
-    "other_node:\n  ros__parameters: {}\n",
-    "- 1\n- 2\n",
-    "",
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "machine:\n  speed_rpm: 50.0\n",
+        "tsm_sim:\n  machine:\n    speed_rpm: 50.0\n",
+        "other_node:\n  ros__parameters: {}\n",
+        "- 1\n- 2\n",
+        "",
+    ],
+)
 def test_wrong_top_level(tmp_path, text):
     raises(["tsm_sim:", "ros__parameters"], Scene.from_file, write(tmp_path, text))
 
@@ -321,8 +363,7 @@ def test_bad_value_in_file_names_file_and_key(tmp_path):
     path = write(tmp_path, "tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: 80\n")
     raises([str(path), "machine.speed_rpm = 80", "write 80.0"], Scene.from_file, path)
     path = write(tmp_path, "tsm_sim:\n  ros__parameters:\n    machine:\n      sped_rpm: 80.0\n")
-    raises([str(path), "'machine.sped_rpm'", "did you mean 'machine.speed_rpm'"],
-           Scene.from_file, path)
+    raises([str(path), "'machine.sped_rpm'", "did you mean 'machine.speed_rpm'"], Scene.from_file, path)
     path = write(tmp_path, "tsm_sim:\n  ros__parameters:\n    machine:\n      speed_rpm: .nan\n")
     raises([str(path), "NaN is not allowed"], Scene.from_file, path)
 
@@ -333,6 +374,7 @@ def test_empty_parameters_give_defaults(tmp_path):
 
 
 # ----------------------------------------------------------------------------- --set
+
 
 def test_parse_set_argument():
     assert parse_set_argument("machine.speed_rpm=80.0") == ("machine.speed_rpm", 80.0)

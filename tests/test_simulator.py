@@ -1,4 +1,5 @@
 """The Simulator end to end: invariant, determinism, time step rules, live changes, faults."""
+
 import math
 
 import numpy as np
@@ -21,7 +22,7 @@ def paper_run():
 def test_paper_run_invariant_and_feed(paper_run):
     sim, rows = paper_run
     assert sim.counter.lost == 0
-    assert len(rows) == 10                     # a report every 0.1 s, each one checked the invariant
+    assert len(rows) == 10  # a report every 0.1 s, each one checked the invariant
     for row in rows:
         assert row["fed"] == row["in_machine"] + row["left"] + row["lost"]
         # fed on schedule (147/s), at most a few insertions waiting for room at the nozzle
@@ -66,8 +67,8 @@ def test_time_step_auto_and_refused():
     tc = min(sim.contact_times())
     assert sim.dt == pytest.approx(tc / 10)
     # the lightest (10 mm) pair: m* = m/2, t_c = pi / omega_d
-    m = 2500 * 4 / 3 * math.pi * 0.01 ** 3
-    z = -math.log(0.8) / math.sqrt(math.pi ** 2 + math.log(0.8) ** 2)
+    m = 2500 * 4 / 3 * math.pi * 0.01**3
+    z = -math.log(0.8) / math.sqrt(math.pi**2 + math.log(0.8) ** 2)
     assert tc == pytest.approx(math.pi / (math.sqrt(1e5 / (m / 2)) * math.sqrt(1 - z * z)), rel=1e-12)
     assert Simulator(sc.with_changes({"solver.dt": tc / 10})).dt == tc / 10
     with pytest.raises(SceneError, match=r"solver\.dt = .* t_c/10"):
@@ -79,9 +80,9 @@ def test_live_changes():
     sim.advance(0.1)
     phi0 = sim.motion.phase(sim.t)
     sim.set_param("machine.speed_rpm", 100.0)
-    assert sim.motion.phase(sim.t) == pytest.approx(phi0)          # no jump
+    assert sim.motion.phase(sim.t) == pytest.approx(phi0)  # no jump
     t0 = sim.t
-    sim.advance(0.7)   # through the 0.5 s speed ramp: the phase gains the mean of 50 and 100 rpm over it
+    sim.advance(0.7)  # through the 0.5 s speed ramp: the phase gains the mean of 50 and 100 rpm over it
     T = sim.scene["machine.speed_ramp_time_s"]
     rpm = 2 * math.pi / 60
     assert sim.motion.phase(sim.t) - phi0 == pytest.approx(75 * rpm * T + 100 * rpm * (sim.t - t0 - T))
@@ -94,8 +95,13 @@ def test_live_changes():
     assert sim.dt == pytest.approx(dt / 2, rel=0.05) or sim.dt < dt
     # refused changes leave everything as it was
     before = sim.scene
-    for key, value in [("geometry.levels", 4), ("machine.speed_rpm", 80), ("machine.speed_rpm", 1e9),
-                       ("machine.speed_rpm", float("nan")), ("mesh.model", "wire")]:
+    for key, value in [
+        ("geometry.levels", 4),
+        ("machine.speed_rpm", 80),
+        ("machine.speed_rpm", 1e9),
+        ("machine.speed_rpm", float("nan")),
+        ("mesh.model", "wire"),
+    ]:
         with pytest.raises(SceneError):
             sim.set_param(key, value)
     assert sim.scene == before
@@ -140,8 +146,13 @@ def test_nan_stops_the_run():
 def test_runaway_overlap_stops_the_run():
     # a soft wall (k = 20 N/m) cannot stop a 10 mm glass sphere at 2 m/s within half a radius; the step
     # is t_c/40 so that one step's travel (1.8 mm) is well below the half radius it must be caught at
-    sc = still_machine([(0.0, 0.0, 0.10, 0.0, 0.0, -2.0, 0.01)], contact__wall__stiffness=20.0,
-                       contact__particle__stiffness=20.0, solver__gravity=0.0, solver__dt_divisor=40.0)
+    sc = still_machine(
+        [(0.0, 0.0, 0.10, 0.0, 0.0, -2.0, 0.01)],
+        contact__wall__stiffness=20.0,
+        contact__particle__stiffness=20.0,
+        solver__gravity=0.0,
+        solver__dt_divisor=40.0,
+    )
     sim = Simulator(sc)
     f = _fault(sim, 0.2)
     assert f.info["kind"] == "overlap" and f.info["pid"] == 0 and "of its radius" in f.info["detail"]
@@ -191,8 +202,9 @@ def test_batch_and_stepped_scenes_run():
 def test_rotation_skipped_without_friction_changes_nothing():
     """With both friction coefficients 0 the torques vanish, so skipping rotation (contact.rot False, the
     default then) gives the same bits as integrating it (what bench.skips times)."""
-    sc = Scene.from_file("config/paper_batch.yaml").with_changes({"contact.particle.friction": 0.0,
-                                                                    "contact.wall.friction": 0.0})
+    sc = Scene.from_file("config/paper_batch.yaml").with_changes(
+        {"contact.particle.friction": 0.0, "contact.wall.friction": 0.0}
+    )
     a = Simulator(sc)
     b = Simulator(sc)
     assert a.contact.rot is False

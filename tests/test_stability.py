@@ -1,5 +1,6 @@
 """Fast cases of the stability matrix (bench.stability): healthy runs hold no fault, lost = 0 and bounded
 overlaps; the elastic closed box keeps its energy."""
+
 import pytest
 
 from bench import stability as st
@@ -21,8 +22,9 @@ def test_particles_inserted_touching_stay_healthy():
 
 
 def test_speed_jump_to_250_rpm_is_ramped_and_healthy():
-    row = st.run_case("jump", st.paper(**{"machine.speed_rpm": 1.0, **st.STIFF}), 0.6,
-                      jumps=[(0.1, "machine.speed_rpm", 250.0)])
+    row = st.run_case(
+        "jump", st.paper(**{"machine.speed_rpm": 1.0, **st.STIFF}), 0.6, jumps=[(0.1, "machine.speed_rpm", 250.0)]
+    )
     assert row["ok"], row["fault"]
     assert row["lost"] == 0 and row["max_overlap_ratio"] < 0.5
 
@@ -30,6 +32,7 @@ def test_speed_jump_to_250_rpm_is_ramped_and_healthy():
 def test_eccentricity_beyond_the_inlet_is_refused_with_the_remedy():
     from tsm_sim.scene import SceneError
     from tsm_sim.simulator import Simulator
+
     with pytest.raises(SceneError, match="geometry.inlet_radius_m"):
         Simulator(st.paper(**{"machine.eccentricity_m": 0.3}))
     Simulator(st.paper(**{"machine.eccentricity_m": 0.3, "geometry.inlet_radius_m": st.WIDE_INLET_M}))

@@ -1,5 +1,6 @@
 """The thread team (tsm_sim.team): the same bits as the one-thread sweep for any team size, with events,
 rebuilds, both integrators and a neighbour list that outgrows its width mid-call."""
+
 import numpy as np
 import pytest
 
@@ -12,17 +13,27 @@ R = 0.01
 
 
 def box_lattice(nx=5, ny=5, nz=4, **changes):
-    pts = [(-0.17 + 0.011 + 0.022 * i, -0.17 + 0.011 + 0.022 * j, 0.011 + 0.022 * k, 0.01 * i, -0.02 * j, 0.0, R)
-           for k in range(nz) for j in range(ny) for i in range(nx)]
+    pts = [
+        (-0.17 + 0.011 + 0.022 * i, -0.17 + 0.011 + 0.022 * j, 0.011 + 0.022 * k, 0.01 * i, -0.02 * j, 0.0, R)
+        for k in range(nz)
+        for j in range(ny)
+        for i in range(nx)
+    ]
     # a small skin, so that the list is rebuilt within the short runs
-    return still_machine(pts, geometry__shape="box", geometry__box_m=[0.34, 0.34, 1.2], solver__dt=2e-5,
-                         solver__skin_ratio=0.4, **changes)
+    return still_machine(
+        pts,
+        geometry__shape="box",
+        geometry__box_m=[0.34, 0.34, 1.2],
+        solver__dt=2e-5,
+        solver__skin_ratio=0.4,
+        **changes,
+    )
 
 
 def run(scene, duration, threads, width=None, cells=None):
     sim = Simulator(scene)
     sim.engine.threads = threads
-    sim.engine.team_min_particles = 0    # the team even for these small scenes
+    sim.engine.team_min_particles = 0  # the team even for these small scenes
     if width is not None:
         sim.engine.width = width
     if cells is not None:
@@ -42,7 +53,7 @@ def assert_same(a, b):
 def test_team_sizes_give_the_bits_of_one_thread(integrator):
     scene = box_lattice(solver__integrator=integrator)
     one = run(scene, 0.04, 1)
-    assert np.abs(one.state.omg).max() > 0 and one.rebuilds > 1   # friction contacts and rebuilds happened
+    assert np.abs(one.state.omg).max() > 0 and one.rebuilds > 1  # friction contacts and rebuilds happened
     for threads in (2, 3):
         assert_same(one, run(scene, 0.04, threads))
 
@@ -62,6 +73,7 @@ def test_a_list_that_outgrows_its_width_repeats_the_call(monkeypatch):
     """A call whose build needs a wider list stops mid-step; the engine restores the state and repeats
     it with the width needed, with the same bits as a run that never ran short."""
     from tsm_sim import engine as eng
+
     calls = []
     real = eng.run_chunk
 
@@ -95,13 +107,21 @@ def test_the_portable_fallback_gives_the_same_bits(tmp_path):
     import os
     import subprocess
     import sys
-    code = ("import numpy as np, sys; sys.path.insert(0, 'tests'); from test_team import box_lattice, run; "
-            "from tsm_sim import lowlevel; assert not lowlevel.NATIVE; s = run(box_lattice(), 0.02, 2); "
-            "np.save(sys.argv[1], np.concatenate([s.state.pos, s.state.vel, s.state.omg]))")
+
+    code = (
+        "import numpy as np, sys; sys.path.insert(0, 'tests'); from test_team import box_lattice, run; "
+        "from tsm_sim import lowlevel; assert not lowlevel.NATIVE; s = run(box_lattice(), 0.02, 2); "
+        "np.save(sys.argv[1], np.concatenate([s.state.pos, s.state.vel, s.state.omg]))"
+    )
     env = dict(os.environ, TSM_TEAM_PORTABLE="1")
     out = tmp_path / "portable.npy"
-    subprocess.run([sys.executable, "-c", code, str(out)], check=True, env=env, timeout=900,
-                   cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    subprocess.run(
+        [sys.executable, "-c", code, str(out)],
+        check=True,
+        env=env,
+        timeout=900,
+        cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]),
+    )
     one = run(box_lattice(), 0.02, 1)
     np.testing.assert_array_equal(np.load(out), np.concatenate([one.state.pos, one.state.vel, one.state.omg]))
 

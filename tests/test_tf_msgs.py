@@ -9,6 +9,7 @@ subscriber in a fresh interpreter, started without any path variable set, which 
 Every test module gets a ROS_DOMAIN_ID no other process holds (tests/ros_domain.py) and discovery stays
 on this host.
 """
+
 import json
 import math
 import os
@@ -37,8 +38,9 @@ try:
     from tf2_msgs.action import LookupTransform
     from tf2_msgs.msg import TF2Error, TFMessage
     from tf2_msgs.srv import FrameGraph
+
     TF2_ERROR = None
-except ImportError as exc:       # the install step did not provide it: every test fails with the reason
+except ImportError as exc:  # the install step did not provide it: every test fails with the reason
     TF2_ERROR = exc
 
 WAIT_S = 30.0
@@ -48,9 +50,14 @@ TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durabilit
 # world -> vessel: a translation and a rotation of 30 degrees about an axis that is not a coordinate axis
 HALF = math.radians(30.0) / 2.0
 AXIS = (1.0 / math.sqrt(3.0),) * 3
-TRANSFORM = {"sec": 12, "nanosec": 345_678_901, "frame_id": "world", "child_frame_id": "vessel",
-             "translation": (0.125, -0.5, 1.75),
-             "rotation": tuple(math.sin(HALF) * a for a in AXIS) + (math.cos(HALF),)}
+TRANSFORM = {
+    "sec": 12,
+    "nanosec": 345_678_901,
+    "frame_id": "world",
+    "child_frame_id": "vessel",
+    "translation": (0.125, -0.5, 1.75),
+    "rotation": tuple(math.sin(HALF) * a for a in AXIS) + (math.cos(HALF),),
+}
 
 SUBSCRIBER = r"""
 import json, sys
@@ -82,8 +89,10 @@ rclpy.shutdown()
 @pytest.fixture(autouse=True)
 def _tf2_msgs_installed():
     if TF2_ERROR is not None:
-        pytest.fail(f"tf2_msgs is not importable ({TF2_ERROR}); `make install` builds and installs it "
-                    "(tools/build_interfaces.py)")
+        pytest.fail(
+            f"tf2_msgs is not importable ({TF2_ERROR}); `make install` builds and installs it "
+            "(tools/build_interfaces.py)"
+        )
 
 
 @pytest.fixture(scope="module")
@@ -100,8 +109,9 @@ def tf_message():
     t.header.frame_id = TRANSFORM["frame_id"]
     t.child_frame_id = TRANSFORM["child_frame_id"]
     t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = TRANSFORM["translation"]
-    (t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z,
-     t.transform.rotation.w) = TRANSFORM["rotation"]
+    (t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z, t.transform.rotation.w) = TRANSFORM[
+        "rotation"
+    ]
     return TFMessage(transforms=[t])
 
 
@@ -112,26 +122,48 @@ def assert_transform(t):
     tr, q = t.transform.translation, t.transform.rotation
     assert (tr.x, tr.y, tr.z) == TRANSFORM["translation"]
     assert (q.x, q.y, q.z, q.w) == TRANSFORM["rotation"]
-    assert math.isclose(q.x ** 2 + q.y ** 2 + q.z ** 2 + q.w ** 2, 1.0, rel_tol=0, abs_tol=1e-15)
+    assert math.isclose(q.x**2 + q.y**2 + q.z**2 + q.w**2, 1.0, rel_tol=0, abs_tol=1e-15)
 
 
 def test_interfaces_match_ros2_jazzy():
     """Type names, constants and fields of all four interfaces are those of ROS 2 Jazzy's tf2_msgs."""
     assert TFMessage.get_fields_and_field_types() == {"transforms": "sequence<geometry_msgs/TransformStamped>"}
-    assert [(name, getattr(TF2Error, name)) for name in (
-        "NO_ERRORS", "LOOKUP_ERROR", "CONNECTIVITY_ERROR", "EXTRAPOLATION_ERROR", "INVALID_ARGUMENT_ERROR",
-        "TIMEOUT_ERROR", "TRANSFORM_ERROR")] == [
-        ("NO_ERRORS", 0), ("LOOKUP_ERROR", 1), ("CONNECTIVITY_ERROR", 2), ("EXTRAPOLATION_ERROR", 3),
-        ("INVALID_ARGUMENT_ERROR", 4), ("TIMEOUT_ERROR", 5), ("TRANSFORM_ERROR", 6)]
+    assert [
+        (name, getattr(TF2Error, name))
+        for name in (
+            "NO_ERRORS",
+            "LOOKUP_ERROR",
+            "CONNECTIVITY_ERROR",
+            "EXTRAPOLATION_ERROR",
+            "INVALID_ARGUMENT_ERROR",
+            "TIMEOUT_ERROR",
+            "TRANSFORM_ERROR",
+        )
+    ] == [
+        ("NO_ERRORS", 0),
+        ("LOOKUP_ERROR", 1),
+        ("CONNECTIVITY_ERROR", 2),
+        ("EXTRAPOLATION_ERROR", 3),
+        ("INVALID_ARGUMENT_ERROR", 4),
+        ("TIMEOUT_ERROR", 5),
+        ("TRANSFORM_ERROR", 6),
+    ]
     assert TF2Error.get_fields_and_field_types() == {"error": "uint8", "error_string": "string"}
     assert FrameGraph.Request.get_fields_and_field_types() == {}
     assert FrameGraph.Response.get_fields_and_field_types() == {"frame_yaml": "string"}
     assert LookupTransform.Goal.get_fields_and_field_types() == {
-        "target_frame": "string", "source_frame": "string", "source_time": "builtin_interfaces/Time",
-        "timeout": "builtin_interfaces/Duration", "target_time": "builtin_interfaces/Time",
-        "fixed_frame": "string", "advanced": "boolean"}
+        "target_frame": "string",
+        "source_frame": "string",
+        "source_time": "builtin_interfaces/Time",
+        "timeout": "builtin_interfaces/Duration",
+        "target_time": "builtin_interfaces/Time",
+        "fixed_frame": "string",
+        "advanced": "boolean",
+    }
     assert LookupTransform.Result.get_fields_and_field_types() == {
-        "transform": "geometry_msgs/TransformStamped", "error": "tf2_msgs/TF2Error"}
+        "transform": "geometry_msgs/TransformStamped",
+        "error": "tf2_msgs/TF2Error",
+    }
     assert LookupTransform.Feedback.get_fields_and_field_types() == {}
 
 
@@ -142,11 +174,18 @@ def test_wire_format_is_ros2_jazzy_cdr():
     decoded = JAZZY.deserialize_cdr(raw, "tf2_msgs/msg/TFMessage")
     (t,) = decoded.transforms
     assert (t.header.stamp.sec, t.header.stamp.nanosec, t.header.frame_id, t.child_frame_id) == (
-        TRANSFORM["sec"], TRANSFORM["nanosec"], "world", "vessel")
-    assert (t.transform.translation.x, t.transform.translation.y, t.transform.translation.z) == \
-        TRANSFORM["translation"]
-    assert (t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z, t.transform.rotation.w) == \
-        TRANSFORM["rotation"]
+        TRANSFORM["sec"],
+        TRANSFORM["nanosec"],
+        "world",
+        "vessel",
+    )
+    assert (t.transform.translation.x, t.transform.translation.y, t.transform.translation.z) == TRANSFORM["translation"]
+    assert (
+        t.transform.rotation.x,
+        t.transform.rotation.y,
+        t.transform.rotation.z,
+        t.transform.rotation.w,
+    ) == TRANSFORM["rotation"]
     # same layout (length); the bytes differ only in CDR padding, which Fast CDR leaves unwritten
     theirs = bytes(JAZZY.serialize_cdr(decoded, "tf2_msgs/msg/TFMessage"))
     assert len(theirs) == len(raw)
@@ -164,11 +203,15 @@ def test_wire_format_is_ros2_jazzy_cdr():
 def test_service_and_action_types_serialize():
     """The service and action type supports were built: a LookupTransform goal and result and a
     FrameGraph response survive the rmw's serializer."""
-    goal = LookupTransform.Goal(target_frame="world", source_frame="vessel", source_time=Time(sec=3),
-                                timeout=Duration(sec=1, nanosec=500_000_000), fixed_frame="world",
-                                advanced=True)
-    result = LookupTransform.Result(transform=tf_message().transforms[0],
-                                    error=TF2Error(error=TF2Error.NO_ERRORS))
+    goal = LookupTransform.Goal(
+        target_frame="world",
+        source_frame="vessel",
+        source_time=Time(sec=3),
+        timeout=Duration(sec=1, nanosec=500_000_000),
+        fixed_frame="world",
+        advanced=True,
+    )
+    result = LookupTransform.Result(transform=tf_message().transforms[0], error=TF2Error(error=TF2Error.NO_ERRORS))
     response = FrameGraph.Response(frame_yaml="world: {parent: ''}\nvessel: {parent: world}\n")
     for msg in (goal, result, response):
         back = deserialize_message(serialize_message(msg), type(msg))
@@ -211,11 +254,15 @@ def test_publisher_and_subscriber_in_one_process(context):
 def test_subscriber_in_a_fresh_interpreter_receives_it(context):
     """A subscriber in another process (a fresh interpreter with no path variables set) gets the
     world -> vessel transform that this process publishes."""
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("PYTHONPATH", "LD_LIBRARY_PATH", "AMENT_PREFIX_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("PYTHONPATH", "LD_LIBRARY_PATH", "AMENT_PREFIX_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE")
+    }
     env.update(ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-c", SUBSCRIBER], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SUBSCRIBER], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     node = Node("tf_test_broadcaster_x", context=context)
     try:
         pub = node.create_publisher(TFMessage, "/tf", TF_QOS)
@@ -235,5 +282,9 @@ def test_subscriber_in_a_fresh_interpreter_receives_it(context):
     got = json.loads(lines[-1])
     assert got["count"] == 1
     assert (got["sec"], got["nanosec"], got["frame_id"], got["child_frame_id"]) == (
-        TRANSFORM["sec"], TRANSFORM["nanosec"], "world", "vessel")
+        TRANSFORM["sec"],
+        TRANSFORM["nanosec"],
+        "world",
+        "vessel",
+    )
     assert got["hex"] == [v.hex() for v in TRANSFORM["translation"] + TRANSFORM["rotation"]]

@@ -1,4 +1,5 @@
 """The impact family of bench.work_precision: closed forms, physics at a fine step, observed orders."""
+
 import json
 import math
 
@@ -48,7 +49,7 @@ def test_normal_impact_at_a_fine_step(case):
         run = wp.IMPACT_CASES[case](VV, FINE, sample)
         assert run["refusal"] is None
         assert run["reference"]["restitution"] == pytest.approx(e, rel=1e-12)
-        if i == 0:   # t_c / dt an integer
+        if i == 0:  # t_c / dt an integer
             assert abs(run["measured"]["restitution"] - e) < 1e-4
         # the dashpot force c v_n at zero overlap is a jump: its impulse error at the start and at the end
         # of the contact is below (c / m*) dt = 2 zeta omega_0 dt of the speed each, of opposite signs
@@ -62,8 +63,7 @@ def test_oblique_impact_brakes_through_the_pulling_tail():
     run = wp.particle_wall_oblique(VV, FINE)
     assert abs(_rel(run, "tangential_change")) < 1e-3
     # the ratio of spin to tangential change is fixed by I = 2/5 m r^2 and the lever arm r
-    assert run["measured"]["spin"] * wp.RADIUS / run["measured"]["tangential_change"] == \
-        pytest.approx(2.5, rel=1e-9)
+    assert run["measured"]["spin"] * wp.RADIUS / run["measured"]["tangential_change"] == pytest.approx(2.5, rel=1e-9)
     # mu (1 + e) v_n (friction only while F_n > 0) is off by more than the step explains
     textbook = run["reference"]["tangential_change_textbook"]
     assert abs(run["measured"]["tangential_change"] / textbook - 1.0) > 5e-3
@@ -73,7 +73,7 @@ def test_oblique_impact_brakes_through_the_pulling_tail():
 def test_sliding_to_rolling(integrator):
     run = wp.sliding_to_rolling(integrator, 50)
     assert abs(_rel(run, "rolling_speed")) < 0.01
-    assert abs(_rel(run, "rolling_speed")) < 1e-9      # angular momentum about the contact is conserved
+    assert abs(_rel(run, "rolling_speed")) < 1e-9  # angular momentum about the contact is conserved
     assert abs(run["measured"]["onset"] - run["reference"]["onset"]) < run["dt"]
     assert run["reference"]["onset"] < run["reference"]["coulomb_onset"]
 
@@ -93,8 +93,8 @@ def continuous_law():
 
 def test_observed_orders_of_the_normal_impact_with_the_continuous_law(continuous_law):
     worst, aligned = _orders("particle_wall_normal", VV, "restitution")
-    assert aligned == pytest.approx(2.0, abs=0.15)      # t_c / dt an integer: the entry and exit errors cancel
-    assert worst == pytest.approx(1.0, abs=0.2)         # otherwise the dashpot's force jump is O(dt)
+    assert aligned == pytest.approx(2.0, abs=0.15)  # t_c / dt an integer: the entry and exit errors cancel
+    assert worst == pytest.approx(1.0, abs=0.2)  # otherwise the dashpot's force jump is O(dt)
     assert _orders("particle_wall_normal", VV, "duration")[0] == pytest.approx(2.0, abs=0.15)
     assert _orders("particle_wall_normal", PV, "restitution")[0] == pytest.approx(1.0, abs=0.2)
 
@@ -149,8 +149,9 @@ def test_main_writes_json_and_plots(tmp_path, monkeypatch, capsys):
         assert {"case", "integrator", "dt", "dt_divisor", "error", "wall_time", "order"} <= set(r)
         assert r["refused_by_simulator"] == (r["dt_divisor"] < 10)
         assert r["wall_time"] > 0
-    assert {(o["case"], o["integrator"]) for o in data["impact_order"]} == \
-        {("particle_wall_normal", i) for i in wp.INTEGRATORS}
+    assert {(o["case"], o["integrator"]) for o in data["impact_order"]} == {
+        ("particle_wall_normal", i) for i in wp.INTEGRATORS
+    }
     assert (tmp_path / "work_precision_impact_dt.png").stat().st_size > 0
     assert (tmp_path / "work_precision_impact_wall.png").stat().st_size > 0
     assert "restitution" in capsys.readouterr().out
@@ -159,24 +160,40 @@ def test_main_writes_json_and_plots(tmp_path, monkeypatch, capsys):
 # ----------------------------------------------------------------------------- the scene family's statistics
 def test_scene_statistics_and_the_choice_of_defaults():
     from bench import work_precision_scene as ws
+
     m, ci = ws.mean_ci([1.0, 2.0, 3.0])
     assert m == 2.0 and ci == pytest.approx(4.303 * 1.0 / math.sqrt(3))
     d, dci = ws.diff_ci([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
-    assert d == 0.0 and dci == pytest.approx(2.776 * math.sqrt(2 / 3), rel=1e-3)   # Welch df = 4
+    assert d == 0.0 and dci == pytest.approx(2.776 * math.sqrt(2 / 3), rel=1e-3)  # Welch df = 4
     pts = []
-    for name, c, wall in ((ws.REFERENCE, [50, 52, 48], 10.0), (ws.BASE, [49, 51, 50], 4.0),
-                          ("cheap_but_off", [30, 31, 29], 1.0), ("geometric_deck", [60, 61, 59], 6.0),
-                          ("reduced_hole_bw_0.5", [70, 71, 69], 4.0), ("reduced_hole_bw_0.9", [40, 41, 39], 4.0)):
+    for name, c, wall in (
+        (ws.REFERENCE, [50, 52, 48], 10.0),
+        (ws.BASE, [49, 51, 50], 4.0),
+        ("cheap_but_off", [30, 31, 29], 1.0),
+        ("geometric_deck", [60, 61, 59], 6.0),
+        ("reduced_hole_bw_0.5", [70, 71, 69], 4.0),
+        ("reduced_hole_bw_0.9", [40, 41, 39], 4.0),
+    ):
         for k, ck in enumerate(c):
-            pts.append(dict(setting=name, seed=k, c=float(ck), c_i=[ck] * 5, sorted=[10] * 5, residence=1.0,
-                            wall_time=wall, fault=None))
+            pts.append(
+                dict(
+                    setting=name,
+                    seed=k,
+                    c=float(ck),
+                    c_i=[ck] * 5,
+                    sorted=[10] * 5,
+                    residence=1.0,
+                    wall_time=wall,
+                    fault=None,
+                )
+            )
     rows = ws.summarise(pts)
     by = {r["setting"]: r for r in rows}
     assert by[ws.BASE]["within_noise"] and not by["cheap_but_off"]["within_noise"]
-    assert ws.choose_default(rows) == ws.BASE   # the cheaper setting is off by 20 points
+    assert ws.choose_default(rows) == ws.BASE  # the cheaper setting is off by 20 points
     cal = ws.calibrate_bw(rows)
     # c(b/w): 0.5 -> 70, 0.8 -> 50, 0.9 -> 40; the geometric deck's 60 is met at b/w = 0.65
     assert cal["fitted_bw"] == pytest.approx(0.65) and cal["residual"] == pytest.approx(0.0, abs=1e-9)
     assert cal["interpolated"] and cal["bracket"] == [0.5, 0.8] and cal["nearest_run_bw"] in (0.5, 0.8)
-    assert cal["nearest_run_c_i_rms_vs_geometric"] == pytest.approx(10.0)   # c_i = c: |60 - 70| or |60 - 50|
+    assert cal["nearest_run_c_i_rms_vs_geometric"] == pytest.approx(10.0)  # c_i = c: |60 - 70| or |60 - 50|
     assert cal["speed_up"] == pytest.approx(1.5)

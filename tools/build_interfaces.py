@@ -21,6 +21,7 @@ says which is missing and exits 1.
 
     python tools/build_interfaces.py [--force] [--jobs N]
 """
+
 import argparse
 import base64
 import csv
@@ -50,11 +51,30 @@ CMAKE_MIN = (3, 21)
 # rosidl 4.6.6). Installed with --no-deps: their wheels do not declare all of what CMake loads, so the list
 # is complete by itself. A distribution the environment already has is not installed again.
 BUILD_TOOLS = [
-    *(f"ros-ament-cmake{part}==2.5.4" for part in (
-        "", "-core", "-export-definitions", "-export-dependencies", "-export-include-directories",
-        "-export-interfaces", "-export-libraries", "-export-link-flags", "-export-targets", "-gen-version-h",
-        "-include-directories", "-libraries", "-python", "-target-dependencies", "-test", "-version",
-        "-gmock", "-gtest", "-pytest")),
+    *(
+        f"ros-ament-cmake{part}==2.5.4"
+        for part in (
+            "",
+            "-core",
+            "-export-definitions",
+            "-export-dependencies",
+            "-export-include-directories",
+            "-export-interfaces",
+            "-export-libraries",
+            "-export-link-flags",
+            "-export-targets",
+            "-gen-version-h",
+            "-include-directories",
+            "-libraries",
+            "-python",
+            "-target-dependencies",
+            "-test",
+            "-version",
+            "-gmock",
+            "-gtest",
+            "-pytest",
+        )
+    ),
     "ros-ament-cmake-ros==0.12.0",
     "ros-domain-coordinator==0.12.0",
     "ros-ament-package==0.16.4",
@@ -67,9 +87,20 @@ BUILD_TOOLS = [
 ]
 
 # The installed runtime wheels whose libraries and headers the build uses (a new version rebuilds).
-RUNTIME = ["ros-builtin-interfaces", "ros-geometry-msgs", "ros-std-msgs", "ros-action-msgs", "ros-service-msgs",
-           "ros-unique-identifier-msgs", "ros-rosidl-runtime-c", "ros-rosidl-generator-py",
-           "ros-rosidl-typesupport-fastrtps-c", "ros-rosidl-typesupport-fastrtps-cpp", "ros-fastcdr", "ros-rclpy"]
+RUNTIME = [
+    "ros-builtin-interfaces",
+    "ros-geometry-msgs",
+    "ros-std-msgs",
+    "ros-action-msgs",
+    "ros-service-msgs",
+    "ros-unique-identifier-msgs",
+    "ros-rosidl-runtime-c",
+    "ros-rosidl-generator-py",
+    "ros-rosidl-typesupport-fastrtps-c",
+    "ros-rosidl-typesupport-fastrtps-cpp",
+    "ros-fastcdr",
+    "ros-rclpy",
+]
 
 # Run in a fresh interpreter: imports every interface, round-trips a TFMessage through the rmw's serializer
 # (which loads the C and rmw type support libraries), and says which distribution provides tf2_msgs.
@@ -141,8 +172,15 @@ def installed_state():
     """(distribution version or None, path of tf2_msgs) when a fresh interpreter (isolated: no cwd on
     sys.path, so build/interfaces/tf2_msgs cannot shadow the package) imports and serializes
     tf2_msgs, else None and the error text."""
-    proc = subprocess.run([sys.executable, "-I", "-c", CHECK], cwd=str(ROOT),
-                          env=fresh_env(), capture_output=True, text=True, timeout=120, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-I", "-c", CHECK],
+        cwd=str(ROOT),
+        env=fresh_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     if proc.returncode != 0:
         return None, (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
     state = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -152,26 +190,36 @@ def installed_state():
 def check_toolchain():
     cmake = shutil.which("cmake")
     if not cmake:
-        fail(f"cannot build {PACKAGE}: cmake (>= {'.'.join(map(str, CMAKE_MIN))}) is not on PATH "
-             "(Debian/Ubuntu: apt-get install cmake)")
+        fail(
+            f"cannot build {PACKAGE}: cmake (>= {'.'.join(map(str, CMAKE_MIN))}) is not on PATH "
+            "(Debian/Ubuntu: apt-get install cmake)"
+        )
     out = subprocess.run([cmake, "--version"], capture_output=True, text=True, check=False).stdout
     found = re.search(r"(\d+)\.(\d+)", out)
     if not found or tuple(map(int, found.groups())) < CMAKE_MIN:
-        fail(f"cannot build {PACKAGE}: cmake {found.group(0) if found else '?'} at {cmake} is older than "
-             f"{'.'.join(map(str, CMAKE_MIN))}")
-    for var, names, what in (("CC", ("cc", "gcc", "clang"), "C compiler"),
-                             ("CXX", ("c++", "g++", "clang++"), "C++ compiler")):
+        fail(
+            f"cannot build {PACKAGE}: cmake {found.group(0) if found else '?'} at {cmake} is older than "
+            f"{'.'.join(map(str, CMAKE_MIN))}"
+        )
+    for var, names, what in (
+        ("CC", ("cc", "gcc", "clang"), "C compiler"),
+        ("CXX", ("c++", "g++", "clang++"), "C++ compiler"),
+    ):
         given = os.environ.get(var)
         if given:
             if not shutil.which(given.split()[0]):
                 fail(f"cannot build {PACKAGE}: {var}={given!r} is not an executable")
         elif not any(shutil.which(n) for n in names):
-            fail(f"cannot build {PACKAGE}: no {what} on PATH (looked for {', '.join(names)}; "
-                 "Debian/Ubuntu: apt-get install g++)")
+            fail(
+                f"cannot build {PACKAGE}: no {what} on PATH (looked for {', '.join(names)}; "
+                "Debian/Ubuntu: apt-get install g++)"
+            )
     include = Path(sysconfig.get_paths()["include"])
     if not (include / "Python.h").is_file():
-        fail(f"cannot build {PACKAGE}: the Python headers are missing ({include / 'Python.h'}); "
-             f"install the development files of Python {sys.version.split()[0]}")
+        fail(
+            f"cannot build {PACKAGE}: the Python headers are missing ({include / 'Python.h'}); "
+            f"install the development files of Python {sys.version.split()[0]}"
+        )
     try:
         import numpy  # noqa: F401  (rosidl_generator_py compiles against its headers)
     except ImportError:
@@ -193,7 +241,7 @@ def install_tools():
     for req in BUILD_TOOLS:
         name = re.split(r"[=<>~!]", req, maxsplit=1)[0]
         try:
-            md.distribution(name)   # the environment has it: CMAKE_PREFIX_PATH includes sys.prefix
+            md.distribution(name)  # the environment has it: CMAKE_PREFIX_PATH includes sys.prefix
         except md.PackageNotFoundError:
             missing.append(req)
     if TOOLS.exists():
@@ -201,9 +249,23 @@ def install_tools():
     TOOLS.mkdir(parents=True)
     if missing:
         log(f"installing {len(missing)} build tools into {TOOLS.relative_to(ROOT)}")
-        proc = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--disable-pip-version-check",
-                               "--no-deps", "--only-binary", ":all:", "--prefix", str(TOOLS), *missing],
-                              check=False)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--disable-pip-version-check",
+                "--no-deps",
+                "--only-binary",
+                ":all:",
+                "--prefix",
+                str(TOOLS),
+                *missing,
+            ],
+            check=False,
+        )
         if proc.returncode != 0:
             fail(f"pip could not install the build tools into {TOOLS}: {' '.join(missing)}")
     stamp.write_text(wanted)
@@ -222,13 +284,21 @@ def build(cmake, jobs):
     work.mkdir(parents=True, exist_ok=True)
     marker.write_text(sys.prefix)
     prefixes = os.pathsep.join([str(TOOLS), sys.prefix])
-    env = dict(os.environ, PYTHONPATH=str(tools_site()), AMENT_PREFIX_PATH=prefixes,
-               CMAKE_PREFIX_PATH=prefixes)
+    env = dict(os.environ, PYTHONPATH=str(tools_site()), AMENT_PREFIX_PATH=prefixes, CMAKE_PREFIX_PATH=prefixes)
     env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
     logfile = work / "build.log"
     steps = [
-        [cmake, "-S", str(SOURCE), "-B", str(build_dir), f"-DCMAKE_INSTALL_PREFIX={stage}",
-         f"-DPython3_EXECUTABLE={sys.executable}", "-DCMAKE_BUILD_TYPE=Release", "-DBUILD_TESTING=OFF"],
+        [
+            cmake,
+            "-S",
+            str(SOURCE),
+            "-B",
+            str(build_dir),
+            f"-DCMAKE_INSTALL_PREFIX={stage}",
+            f"-DPython3_EXECUTABLE={sys.executable}",
+            "-DCMAKE_BUILD_TYPE=Release",
+            "-DBUILD_TESTING=OFF",
+        ],
         [cmake, "--build", str(build_dir), "--parallel", str(jobs)],
         [cmake, "--install", str(build_dir)],
     ]
@@ -240,8 +310,10 @@ def build(cmake, jobs):
             if proc.returncode != 0:
                 fh.close()
                 tail = "\n".join(logfile.read_text().splitlines()[-25:])
-                fail(f"building {PACKAGE} failed in `{' '.join(step[:2])}` (exit {proc.returncode}); "
-                     f"full log: {logfile}\n{tail}")
+                fail(
+                    f"building {PACKAGE} failed in `{' '.join(step[:2])}` (exit {proc.returncode}); "
+                    f"full log: {logfile}\n{tail}"
+                )
     return stage
 
 
@@ -259,7 +331,7 @@ def make_wheel(stage, version):
     data_dir, info_dir = f"{dist}-{version}.data/data", f"{dist}-{version}.dist-info"
     py = f"cp{sys.version_info[0]}{sys.version_info[1]}"
     tag = f"{py}-{py}-{sysconfig.get_platform().replace('-', '_').replace('.', '_')}"
-    files = []   # (name in the wheel, bytes)
+    files = []  # (name in the wheel, bytes)
     for path in sorted((site / PACKAGE).rglob("*")):
         if path.is_file() and "__pycache__" not in path.parts:
             files.append((path.relative_to(site).as_posix(), path.read_bytes()))
@@ -268,11 +340,20 @@ def make_wheel(stage, version):
         if path.is_file() and not rel.as_posix().startswith(site.relative_to(stage).as_posix() + "/"):
             files.append((f"{data_dir}/{rel.as_posix()}", path.read_bytes()))
     files += [
-        (f"{info_dir}/METADATA", (f"Metadata-Version: 2.1\nName: {DIST_NAME}\nVersion: {version}\n"
-                                  "Summary: tf2_msgs (ROS 2 Jazzy interface definitions) built from "
-                                  "interfaces/tf2_msgs for the pip-installed ROS 2 runtime\n").encode()),
-        (f"{info_dir}/WHEEL", (f"Wheel-Version: 1.0\nGenerator: tools/build_interfaces.py\n"
-                               f"Root-Is-Purelib: false\nTag: {tag}\n").encode()),
+        (
+            f"{info_dir}/METADATA",
+            (
+                f"Metadata-Version: 2.1\nName: {DIST_NAME}\nVersion: {version}\n"
+                "Summary: tf2_msgs (ROS 2 Jazzy interface definitions) built from "
+                "interfaces/tf2_msgs for the pip-installed ROS 2 runtime\n"
+            ).encode(),
+        ),
+        (
+            f"{info_dir}/WHEEL",
+            (
+                f"Wheel-Version: 1.0\nGenerator: tools/build_interfaces.py\nRoot-Is-Purelib: false\nTag: {tag}\n"
+            ).encode(),
+        ),
         (f"{info_dir}/top_level.txt", f"{PACKAGE}\n".encode()),
     ]
     record = io.StringIO()
@@ -292,7 +373,7 @@ def make_wheel(stage, version):
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = (0o755 if name.endswith(".so") else 0o644) << 16
             zf.writestr(info, data)
-    return wheel, [name[len(data_dir) + 1:] for name, _ in files if name.startswith(data_dir + "/")]
+    return wheel, [name[len(data_dir) + 1 :] for name, _ in files if name.startswith(data_dir + "/")]
 
 
 def owned_files():
@@ -307,13 +388,31 @@ def owned_files():
 def install_wheel(wheel, data_files):
     """pip-install the wheel; refuses when one of its files under sys.prefix belongs to something else."""
     ours = owned_files()
-    clash = [rel for rel in data_files
-             if (Path(sys.prefix) / rel).exists() and (Path(sys.prefix) / rel).resolve() not in ours]
+    clash = [
+        rel
+        for rel in data_files
+        if (Path(sys.prefix) / rel).exists() and (Path(sys.prefix) / rel).resolve() not in ours
+    ]
     if clash:
-        fail(f"not installing {wheel.name}: {len(clash)} of its files already exist under {sys.prefix} and "
-             f"belong to another package, e.g. {clash[0]}")
-    proc = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--disable-pip-version-check",
-                           "--no-deps", "--no-index", "--force-reinstall", str(wheel)], check=False)
+        fail(
+            f"not installing {wheel.name}: {len(clash)} of its files already exist under {sys.prefix} and "
+            f"belong to another package, e.g. {clash[0]}"
+        )
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--disable-pip-version-check",
+            "--no-deps",
+            "--no-index",
+            "--force-reinstall",
+            str(wheel),
+        ],
+        check=False,
+    )
     if proc.returncode != 0:
         fail(f"pip could not install {wheel}")
 
@@ -321,8 +420,9 @@ def install_wheel(wheel, data_files):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--force", action="store_true", help="build and install even when up to date")
-    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 2,
-                        help="parallel compile jobs (default: the number of CPUs)")
+    parser.add_argument(
+        "--jobs", type=int, default=os.cpu_count() or 2, help="parallel compile jobs (default: the number of CPUs)"
+    )
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error(f"--jobs {args.jobs}: must be >= 1")
@@ -336,8 +436,10 @@ def main(argv=None):
             log(f"{PACKAGE} is already provided by another distribution ({state['file']}): nothing to do")
             return 0
     t0 = time.monotonic()
-    log(f"building {PACKAGE} {version} from {SOURCE.relative_to(ROOT)}"
-        + (f" (installed: {state['version']})" if state else f" (not importable: {error})"))
+    log(
+        f"building {PACKAGE} {version} from {SOURCE.relative_to(ROOT)}"
+        + (f" (installed: {state['version']})" if state else f" (not importable: {error})")
+    )
     cmake = check_toolchain()
     install_tools()
     stage = build(cmake, args.jobs)
@@ -345,8 +447,7 @@ def main(argv=None):
     install_wheel(wheel, data_files)
     state, error = installed_state()
     if not state or state["version"] != version:
-        fail(f"{wheel.name} is installed but a fresh interpreter cannot use {PACKAGE}: "
-             f"{error or state}")
+        fail(f"{wheel.name} is installed but a fresh interpreter cannot use {PACKAGE}: {error or state}")
     log(f"{PACKAGE} {version} built and installed in {time.monotonic() - t0:.1f} s ({state['file']})")
     return 0
 

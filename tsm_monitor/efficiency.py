@@ -18,6 +18,7 @@ table that old and its series did not begin from zero counts (a monitor that joi
 simulation, or a recording that starts late). Sifting rates are deck crossings per second over the
 window. Everything here is in percent (c and c_i) and simulated seconds.
 """
+
 from __future__ import annotations
 
 import bisect
@@ -30,10 +31,10 @@ from tsm_sim.counting import reading_efficiency
 
 # columns of the level_counts table (tsm_msgs_py.contract.COUNT_COLUMNS)
 SORTED, GANGUE, PRESENT, PASSED, PRESENT_SORTED, PRESENT_GANGUE = range(6)
-COUNTING = ("levels", "outlets")   # the readings of tsm_sim.counting
+COUNTING = ("levels", "outlets")  # the readings of tsm_sim.counting
 DEFAULT_COUNTING = "levels"
-STEADY_BAND_PCT = 2.0    # c within this many percentage points counts as steady
-DEFAULT_WINDOW_S = 5.0   # the window W of the monitor and of the offline report unless told otherwise [s]
+STEADY_BAND_PCT = 2.0  # c within this many percentage points counts as steady
+DEFAULT_WINDOW_S = 5.0  # the window W of the monitor and of the offline report unless told otherwise [s]
 
 
 def level_efficiency(sorted_counts, gangue_counts, present=None):
@@ -46,8 +47,9 @@ def level_efficiency(sorted_counts, gangue_counts, present=None):
     Returns:
         (c [%], c_i (M,) [%] with NaN where a level has no data, has_data (M,) bool).
     """
-    c, frac, has = reading_efficiency(np.asarray(sorted_counts, dtype=np.int64),
-                                      np.asarray(gangue_counts, dtype=np.int64), present)
+    c, frac, has = reading_efficiency(
+        np.asarray(sorted_counts, dtype=np.int64), np.asarray(gangue_counts, dtype=np.int64), present
+    )
     return float(c), np.where(has, 100.0 * frac, np.nan), has
 
 
@@ -55,12 +57,13 @@ def level_efficiency(sorted_counts, gangue_counts, present=None):
 class EfficiencyPoint:
     """The efficiency at one time: cumulative and windowed (percent; the windowed values NaN while the
     window is not known, see the module docstring), sifting rates [1/s]."""
+
     t: float
     c: float
     c_i: np.ndarray
     c_window: float
     c_i_window: np.ndarray
-    sift_rate: np.ndarray   # deck crossings per second over the window, per level (level 1: 0)
+    sift_rate: np.ndarray  # deck crossings per second over the window, per level (level 1: 0)
     has_data: np.ndarray
 
 
@@ -75,6 +78,7 @@ class EfficiencyTracker:
             only). A table without the present_sorted and present_gangue columns (older recordings) is
             read on ``outlets``.
     """
+
     window_s: float = DEFAULT_WINDOW_S
     counting: str = DEFAULT_COUNTING
     times: list = field(default_factory=list)
@@ -94,7 +98,7 @@ class EfficiencyTracker:
         counts = np.asarray(counts, dtype=np.int64)
         if self.times and t < self.times[-1]:
             self.reset()
-        elif self.times and t == self.times[-1]:   # the same instant again (a repeated message)
+        elif self.times and t == self.times[-1]:  # the same instant again (a repeated message)
             self.times.pop()
             self.tables.pop()
             self.points.pop()
@@ -105,7 +109,7 @@ class EfficiencyTracker:
             here = (counts[:, PRESENT_SORTED], counts[:, PRESENT_GANGUE])
         c, ci, has = level_efficiency(counts[:, SORTED], counts[:, GANGUE], here)
         old = self._table_at(t - self.window_s)
-        d = counts[:, :PASSED + 1] - old[:, :PASSED + 1]
+        d = counts[:, : PASSED + 1] - old[:, : PASSED + 1]
         if self._window_known(t):
             cw, ciw, _ = level_efficiency(d[:, SORTED], d[:, GANGUE], here)
         else:
@@ -123,8 +127,7 @@ class EfficiencyTracker:
     def _window_known(self, t):
         """Are the counts at t - W known? A table at or before then, or a series that began from zero
         cumulative counts (sorted, gangue and passed), which were then zero at every earlier time too."""
-        return (self._index_at(t - self.window_s) >= 0
-                or not self.tables[0][:, [SORTED, GANGUE, PASSED]].any())
+        return self._index_at(t - self.window_s) >= 0 or not self.tables[0][:, [SORTED, GANGUE, PASSED]].any()
 
     def _table_at(self, t):
         k = self._index_at(t)
@@ -157,12 +160,20 @@ class EfficiencyTracker:
         last = self.tables[-1]
         rows = []
         for k in reversed(range(len(last))):
-            rows.append(dict(level=k + 1, sorted=int(last[k, SORTED]), gangue=int(last[k, GANGUE]),
-                             present=int(last[k, PRESENT]), passed=int(last[k, PASSED]),
-                             present_sorted=int(last[k, PRESENT_SORTED]) if last.shape[1] > PRESENT_GANGUE else 0,
-                             present_gangue=int(last[k, PRESENT_GANGUE]) if last.shape[1] > PRESENT_GANGUE else 0,
-                             c_i=float(p.c_i[k]), c_i_window=float(p.c_i_window[k]),
-                             sift_rate=float(p.sift_rate[k])))
+            rows.append(
+                dict(
+                    level=k + 1,
+                    sorted=int(last[k, SORTED]),
+                    gangue=int(last[k, GANGUE]),
+                    present=int(last[k, PRESENT]),
+                    passed=int(last[k, PASSED]),
+                    present_sorted=int(last[k, PRESENT_SORTED]) if last.shape[1] > PRESENT_GANGUE else 0,
+                    present_gangue=int(last[k, PRESENT_GANGUE]) if last.shape[1] > PRESENT_GANGUE else 0,
+                    c_i=float(p.c_i[k]),
+                    c_i_window=float(p.c_i_window[k]),
+                    sift_rate=float(p.sift_rate[k]),
+                )
+            )
         return rows
 
 
@@ -171,18 +182,23 @@ def format_table(tracker):
     if not tracker.points:
         return "no level counts received"
     p = tracker.points[-1]
-    lines = [f"{'':>5} {'left (outlets)':>15} {'in the level':>15}",
-             f"{'level':>5} {'sorted':>7} {'gangue':>7} {'sorted':>7} {'gangue':>7} {'c_i [%]':>8} {'window':>7} "
-             f"{'passed':>7} {'sift/s':>7}"]
+    lines = [
+        f"{'':>5} {'left (outlets)':>15} {'in the level':>15}",
+        f"{'level':>5} {'sorted':>7} {'gangue':>7} {'sorted':>7} {'gangue':>7} {'c_i [%]':>8} {'window':>7} "
+        f"{'passed':>7} {'sift/s':>7}",
+    ]
     for r in tracker.table_rows():
         ci = "no data" if math.isnan(r["c_i"]) else f"{r['c_i']:.1f}"
         cw = "-" if math.isnan(r["c_i_window"]) else f"{r['c_i_window']:.1f}"
-        lines.append(f"{r['level']:>5} {r['sorted']:>7} {r['gangue']:>7} {r['present_sorted']:>7} "
-                     f"{r['present_gangue']:>7} {ci:>8} {cw:>7} {r['passed']:>7} {r['sift_rate']:>7.1f}")
+        lines.append(
+            f"{r['level']:>5} {r['sorted']:>7} {r['gangue']:>7} {r['present_sorted']:>7} "
+            f"{r['present_gangue']:>7} {ci:>8} {cw:>7} {r['passed']:>7} {r['sift_rate']:>7.1f}"
+        )
     steady = tracker.steady_since()
     window = "-" if math.isnan(p.c_window) else f"{p.c_window:.1f} %"
-    lines.append(f"efficiency c = {p.c:.1f} % cumulative, {window} over the last "
-                 f"{tracker.window_s:g} s ({tracker.counting} reading), at t = {p.t:.2f} s"
-                 + (f"; steady (within {STEADY_BAND_PCT:g} points) since t = {steady:.1f} s"
-                    if not math.isnan(steady) else ""))
+    lines.append(
+        f"efficiency c = {p.c:.1f} % cumulative, {window} over the last "
+        f"{tracker.window_s:g} s ({tracker.counting} reading), at t = {p.t:.2f} s"
+        + (f"; steady (within {STEADY_BAND_PCT:g} points) since t = {steady:.1f} s" if not math.isnan(steady) else "")
+    )
     return "\n".join(lines)

@@ -24,6 +24,7 @@ Channels (every stamp and log time is simulated time; the server broadcasts it a
 :class:`FoxgloveView` has the methods of :class:`tsm_monitor.rerun_log.RerunLog` that the monitor calls,
 so the monitor feeds both the same way.
 """
+
 from __future__ import annotations
 
 import math
@@ -40,18 +41,20 @@ from tsm_msgs_py import contract as tm
 
 from .rerun_log import CLASS_COLORS, class_labels
 
-HOST = "127.0.0.1"   # only this host, unless another address is named
-PORT = 8765          # Foxglove's default WebSocket port
+HOST = "127.0.0.1"  # only this host, unless another address is named
+PORT = 8765  # Foxglove's default WebSocket port
 SERVER_NAME = "tsm_twin"
-RESEND_S = 2.0       # the frame-locked machine and the class labels are sent again this often [s wall]
+RESEND_S = 2.0  # the frame-locked machine and the class labels are sent again this often [s wall]
 
 # the PointCloud layout: PARTICLE_DTYPE's fields and the colour of each point's size class
-CLOUD_DTYPE = np.dtype({
-    "names": ["x", "y", "z", "radius", "red", "green", "blue", "alpha", "level", "size_class", "state"],
-    "formats": ["<f4", "<f4", "<f4", "<f4", "u1", "u1", "u1", "u1", "u1", "u1", "u1"],
-    "offsets": [0, 4, 8, 12, 16, 17, 18, 19, 20, 21, 22],
-    "itemsize": 24,
-})
+CLOUD_DTYPE = np.dtype(
+    {
+        "names": ["x", "y", "z", "radius", "red", "green", "blue", "alpha", "level", "size_class", "state"],
+        "formats": ["<f4", "<f4", "<f4", "<f4", "u1", "u1", "u1", "u1", "u1", "u1", "u1"],
+        "offsets": [0, 4, 8, 12, 16, 17, 18, 19, 20, 21, 22],
+        "itemsize": 24,
+    }
+)
 _PALETTE = np.array([(*c, 255) for c in CLASS_COLORS], dtype=np.uint8)
 
 EFFICIENCY_SCHEMA = {
@@ -62,10 +65,16 @@ EFFICIENCY_SCHEMA = {
         "t": {"type": "number", "description": "simulated time [s]"},
         "c": {"type": ["number", "null"], "description": "efficiency c, cumulative [%]"},
         "c_window": {"type": ["number", "null"], "description": "efficiency c over the window [%]"},
-        "c_i": {"type": "array", "items": {"type": ["number", "null"]},
-                "description": "c_i per level, level 1 first, cumulative [%]"},
-        "c_i_window": {"type": "array", "items": {"type": ["number", "null"]},
-                       "description": "c_i per level over the window [%]"},
+        "c_i": {
+            "type": "array",
+            "items": {"type": ["number", "null"]},
+            "description": "c_i per level, level 1 first, cumulative [%]",
+        },
+        "c_i_window": {
+            "type": "array",
+            "items": {"type": ["number", "null"]},
+            "description": "c_i per level over the window [%]",
+        },
         "sorted": {"type": "array", "items": {"type": "integer"}},
         "gangue": {"type": "array", "items": {"type": "integer"}},
     },
@@ -73,9 +82,19 @@ EFFICIENCY_SCHEMA = {
 CLASSES_SCHEMA = {
     "title": "tsm size classes",
     "type": "object",
-    "properties": {"classes": {"type": "array", "items": {"type": "object", "properties": {
-        "size_class": {"type": "integer"}, "label": {"type": "string"},
-        "color": {"type": "array", "items": {"type": "integer"}}}}}},
+    "properties": {
+        "classes": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "size_class": {"type": "integer"},
+                    "label": {"type": "string"},
+                    "color": {"type": "array", "items": {"type": "integer"}},
+                },
+            },
+        }
+    },
 }
 
 # visualization_msgs/Marker types
@@ -122,16 +141,31 @@ class FoxgloveView:
         ValueError: a port out of range; RuntimeError: the server cannot listen there.
     """
 
-    def __init__(self, host=HOST, port=PORT, levels=5, radii_mm=None, half_width_mm=None,
-                 world_frame=tm.FRAME_WORLD, vessel_frame=tm.FRAME_VESSEL, name=SERVER_NAME):
+    def __init__(
+        self,
+        host=HOST,
+        port=PORT,
+        levels=5,
+        radii_mm=None,
+        half_width_mm=None,
+        world_frame=tm.FRAME_WORLD,
+        vessel_frame=tm.FRAME_VESSEL,
+        name=SERVER_NAME,
+    ):
         if not (isinstance(port, int) and 0 <= port <= 65535):
             raise ValueError(f"port = {port!r}: a TCP port 1..65535 is required (0: a free one)")
         self.levels = int(levels)
         self.world_frame, self.vessel_frame = world_frame, vessel_frame
         self.context = foxglove.Context()
         self._listener = _Listener()
-        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context,
-                                            capabilities=[Capability.Time], server_listener=self._listener)
+        self.server = foxglove.start_server(
+            name=name,
+            host=host,
+            port=port,
+            context=self.context,
+            capabilities=[Capability.Time],
+            server_listener=self._listener,
+        )
         self.host, self.port = host, self.server.port
         self.url = f"ws://{host}:{self.port}"
         self.app_url = self.server.app_url()
@@ -142,11 +176,20 @@ class FoxgloveView:
         self.ch_efficiency = foxglove.Channel(tm.TOPIC_EFFICIENCY, schema=EFFICIENCY_SCHEMA, context=ctx)
         self.ch_classes = foxglove.Channel("/tsm/size_classes", schema=CLASSES_SCHEMA, context=ctx)
         self.ch_changes = ch.LogChannel("/tsm/parameter_changes", context=ctx)
-        self.channels = {c.topic(): c for c in (self.ch_particles, self.ch_machine, self.ch_tf, self.ch_efficiency,
-                                                self.ch_classes, self.ch_changes)}
-        self.sent = {}             # topic -> messages logged
-        self._t = 0.0              # the latest simulated time [s]
-        self._machine = None       # (key, SceneUpdate, frame-locked) of the machine last sent
+        self.channels = {
+            c.topic(): c
+            for c in (
+                self.ch_particles,
+                self.ch_machine,
+                self.ch_tf,
+                self.ch_efficiency,
+                self.ch_classes,
+                self.ch_changes,
+            )
+        }
+        self.sent = {}  # topic -> messages logged
+        self._t = 0.0  # the latest simulated time [s]
+        self._machine = None  # (key, SceneUpdate, frame-locked) of the machine last sent
         self._resent = time.monotonic()
         self.set_classes(radii_mm, half_width_mm)
 
@@ -181,19 +224,27 @@ class FoxgloveView:
         levels = self.levels if levels is None else int(levels)
         labels = class_labels(levels, radii_mm, half_width_mm)
         self.levels, self.labels = levels, labels
-        self._classes_msg = {"classes": [
-            {"size_class": k, "label": txt, "color": list(CLASS_COLORS[(k - 1) % len(CLASS_COLORS)])}
-            for k, txt in enumerate(labels, start=1)]}
+        self._classes_msg = {
+            "classes": [
+                {"size_class": k, "label": txt, "color": list(CLASS_COLORS[(k - 1) % len(CLASS_COLORS)])}
+                for k, txt in enumerate(labels, start=1)
+            ]
+        }
         self._log(self.ch_classes, self._classes_msg, self._t)
 
     def log_efficiency(self, point, counts):
         """An EfficiencyPoint (tsm_monitor.efficiency) and its (M, >= 2) counts table."""
         ts = self._stamp(point.t)
-        msg = {"timestamp": {"sec": ts.sec, "nsec": ts.nsec}, "t": float(point.t), "c": _finite(point.c),
-               "c_window": _finite(point.c_window), "c_i": [_finite(v) for v in point.c_i],
-               "c_i_window": [_finite(v) for v in point.c_i_window],
-               "sorted": [int(v) for v in counts[:, tm.COUNT_SORTED]],
-               "gangue": [int(v) for v in counts[:, tm.COUNT_GANGUE]]}
+        msg = {
+            "timestamp": {"sec": ts.sec, "nsec": ts.nsec},
+            "t": float(point.t),
+            "c": _finite(point.c),
+            "c_window": _finite(point.c_window),
+            "c_i": [_finite(v) for v in point.c_i],
+            "c_i_window": [_finite(v) for v in point.c_i_window],
+            "sorted": [int(v) for v in counts[:, tm.COUNT_SORTED]],
+            "gangue": [int(v) for v in counts[:, tm.COUNT_GANGUE]],
+        }
         self._clock(point.t)
         self._log(self.ch_efficiency, msg, point.t)
 
@@ -206,10 +257,20 @@ class FoxgloveView:
         for j, name in enumerate(("red", "green", "blue", "alpha")):
             out[name] = rgba[:, j]
         types = {"<f4": m.PackedElementFieldNumericType.Float32, "|u1": m.PackedElementFieldNumericType.Uint8}
-        fields = [m.PackedElementField(name=name, offset=int(CLOUD_DTYPE.fields[name][1]),
-                                       type=types[CLOUD_DTYPE.fields[name][0].str]) for name in CLOUD_DTYPE.names]
-        cloud = m.PointCloud(timestamp=self._stamp(t), frame_id=self.world_frame, pose=_identity(m),
-                             point_stride=CLOUD_DTYPE.itemsize, fields=fields, data=out.tobytes())
+        fields = [
+            m.PackedElementField(
+                name=name, offset=int(CLOUD_DTYPE.fields[name][1]), type=types[CLOUD_DTYPE.fields[name][0].str]
+            )
+            for name in CLOUD_DTYPE.names
+        ]
+        cloud = m.PointCloud(
+            timestamp=self._stamp(t),
+            frame_id=self.world_frame,
+            pose=_identity(m),
+            point_stride=CLOUD_DTYPE.itemsize,
+            fields=fields,
+            data=out.tobytes(),
+        )
         self._clock(t)
         self._log(self.ch_particles, cloud, t)
 
@@ -217,9 +278,13 @@ class FoxgloveView:
         """The vessel frame (Eq. 6-7) at time t [s]: the transform world -> vessel."""
         p = [float(v) for v in position]
         q = [float(v) for v in quat_xyzw]
-        tf = m.FrameTransform(timestamp=self._stamp(t), parent_frame_id=self.world_frame,
-                              child_frame_id=self.vessel_frame, translation=m.Vector3(x=p[0], y=p[1], z=p[2]),
-                              rotation=m.Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
+        tf = m.FrameTransform(
+            timestamp=self._stamp(t),
+            parent_frame_id=self.world_frame,
+            child_frame_id=self.vessel_frame,
+            translation=m.Vector3(x=p[0], y=p[1], z=p[2]),
+            rotation=m.Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]),
+        )
         self._clock(t)
         self._log(self.ch_tf, m.FrameTransforms(transforms=[tf]), t)
 
@@ -242,8 +307,16 @@ class FoxgloveView:
     def log_change(self, t, name, old, new):
         """A parameter change: one Log entry."""
         self._clock(t)
-        self._log(self.ch_changes, m.Log(timestamp=self._stamp(t), level=m.LogLevel.Info, name="tsm_monitor",
-                                         message=f"t = {t:.3f} s: {name} {old!r} -> {new!r}"), t)
+        self._log(
+            self.ch_changes,
+            m.Log(
+                timestamp=self._stamp(t),
+                level=m.LogLevel.Info,
+                name="tsm_monitor",
+                message=f"t = {t:.3f} s: {name} {old!r} -> {new!r}",
+            ),
+            t,
+        )
 
     def close(self):
         """Stop the server (clients are disconnected)."""
@@ -261,20 +334,28 @@ class FoxgloveView:
             size = m.Vector3(x=float(mk.scale.x), y=float(mk.scale.y), z=float(mk.scale.z))
             color = m.Color(r=float(mk.color.r), g=float(mk.color.g), b=float(mk.color.b), a=float(mk.color.a))
             if mk.type == _CYLINDER:
-                g["cylinders"].append(m.CylinderPrimitive(pose=pose, size=size, bottom_scale=1.0, top_scale=1.0,
-                                                          color=color))
+                g["cylinders"].append(
+                    m.CylinderPrimitive(pose=pose, size=size, bottom_scale=1.0, top_scale=1.0, color=color)
+                )
             elif mk.type == _CUBE:
                 g["cubes"].append(m.CubePrimitive(pose=pose, size=size, color=color))
             elif mk.type == _SPHERE:
                 g["spheres"].append(m.SpherePrimitive(pose=pose, size=size, color=color))
             elif mk.type == _LINE_STRIP:
-                g["lines"].append(m.LinePrimitive(type=m.LinePrimitiveLineType.LineStrip, pose=pose,
-                                                  thickness=float(mk.scale.x), color=color,
-                                                  points=[m.Point3(x=float(p.x), y=float(p.y), z=float(p.z))
-                                                          for p in mk.points]))
+                g["lines"].append(
+                    m.LinePrimitive(
+                        type=m.LinePrimitiveLineType.LineStrip,
+                        pose=pose,
+                        thickness=float(mk.scale.x),
+                        color=color,
+                        points=[m.Point3(x=float(p.x), y=float(p.y), z=float(p.z)) for p in mk.points],
+                    )
+                )
         stamp = self._stamp(t)
-        entities = [m.SceneEntity(timestamp=stamp, frame_id=frame, id=f"machine/{ns}", frame_locked=locked, **prims)
-                    for ns, prims in groups.items()]
+        entities = [
+            m.SceneEntity(timestamp=stamp, frame_id=frame, id=f"machine/{ns}", frame_locked=locked, **prims)
+            for ns, prims in groups.items()
+        ]
         return m.SceneUpdate(entities=entities)
 
 
@@ -283,19 +364,44 @@ def _identity(m):
 
 
 def _pose(m, p):
-    return m.Pose(position=m.Vector3(x=float(p.position.x), y=float(p.position.y), z=float(p.position.z)),
-                  orientation=m.Quaternion(x=float(p.orientation.x), y=float(p.orientation.y),
-                                           z=float(p.orientation.z), w=float(p.orientation.w)))
+    return m.Pose(
+        position=m.Vector3(x=float(p.position.x), y=float(p.position.y), z=float(p.position.z)),
+        orientation=m.Quaternion(
+            x=float(p.orientation.x), y=float(p.orientation.y), z=float(p.orientation.z), w=float(p.orientation.w)
+        ),
+    )
 
 
 def _geometry_key(marker_array):
     """What the machine looks like (frame, shapes, poses to 1 um, sizes, colours), to send it only on change."""
+
     def r(v):
         return round(float(v), 6)
+
     out = []
     for mk in marker_array.markers:
         p, o, s, c = mk.pose.position, mk.pose.orientation, mk.scale, mk.color
-        out.append((mk.header.frame_id, mk.ns, mk.id, mk.type, r(p.x), r(p.y), r(p.z), r(o.x), r(o.y), r(o.z),
-                    r(o.w), r(s.x), r(s.y), r(s.z), r(c.r), r(c.g), r(c.b), r(c.a),
-                    tuple((r(q.x), r(q.y), r(q.z)) for q in mk.points)))
+        out.append(
+            (
+                mk.header.frame_id,
+                mk.ns,
+                mk.id,
+                mk.type,
+                r(p.x),
+                r(p.y),
+                r(p.z),
+                r(o.x),
+                r(o.y),
+                r(o.z),
+                r(o.w),
+                r(s.x),
+                r(s.y),
+                r(s.z),
+                r(c.r),
+                r(c.g),
+                r(c.b),
+                r(c.a),
+                tuple((r(q.x), r(q.y), r(q.z)) for q in mk.points),
+            )
+        )
     return tuple(out)

@@ -20,6 +20,7 @@ report.
   topics). A file without its footer (recorder killed, disk full) is read in order up to the first
   incomplete record. Gaps in a publisher's sequence numbers are collected (:class:`Gap`).
 """
+
 from __future__ import annotations
 
 import heapq
@@ -36,12 +37,12 @@ PROFILE = "ros2"
 SCHEMA_ENCODING = "ros2msg"
 MESSAGE_ENCODING = "cdr"
 QOS_KEY = "offered_qos_profiles"
-HASH_KEY = "topic_type_hash"          # channel metadata: the RIHS01 type hash (rosbag2 Jazzy)
-BAG_RECORD = "rosbag2"               # name of the metadata record rosbag2 writes
+HASH_KEY = "topic_type_hash"  # channel metadata: the RIHS01 type hash (rosbag2 Jazzy)
+BAG_RECORD = "rosbag2"  # name of the metadata record rosbag2 writes
 BAG_INFO_KEY = "rosbag2_bagfile_information"
-BAG_VERSION = 9                      # rosbag2 metadata version of Jazzy
+BAG_VERSION = 9  # rosbag2 metadata version of Jazzy
 NS_PER_S = 1_000_000_000
-INFINITE_NS = 2 ** 63 - 1          # RMW_DURATION_INFINITE (rclpy.duration.Infinite) [ns]
+INFINITE_NS = 2**63 - 1  # RMW_DURATION_INFINITE (rclpy.duration.Infinite) [ns]
 QOS_POLICY_KEYS = ("history", "reliability", "durability", "liveliness")
 QOS_DURATION_KEYS = ("deadline", "lifespan", "liveliness_lease_duration")
 
@@ -49,8 +50,10 @@ QOS_DURATION_KEYS = ("deadline", "lifespan", "liveliness_lease_duration")
 # ---------------------------------------------------------------------------- QoS <-> YAML
 def _policy_enums():
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, ReliabilityPolicy
-    return dict(history=HistoryPolicy, reliability=ReliabilityPolicy, durability=DurabilityPolicy,
-                liveliness=LivelinessPolicy)
+
+    return dict(
+        history=HistoryPolicy, reliability=ReliabilityPolicy, durability=DurabilityPolicy, liveliness=LivelinessPolicy
+    )
 
 
 def _duration_dict(d) -> dict:
@@ -127,15 +130,20 @@ def _first_field_type(type_name: str) -> Optional[str]:
 
 def _is_time_like(token: Optional[str]) -> bool:
     """True for a Header or builtin_interfaces/Time field token: both start with (int32 sec, uint32 nsec)."""
-    return token in ("Header", "std_msgs/Header", "std_msgs/msg/Header", "builtin_interfaces/Time",
-                     "builtin_interfaces/msg/Time")
+    return token in (
+        "Header",
+        "std_msgs/Header",
+        "std_msgs/msg/Header",
+        "builtin_interfaces/Time",
+        "builtin_interfaces/msg/Time",
+    )
 
 
 def _time_at(data: bytes, offset: int) -> Optional[int]:
     """(int32 sec, uint32 nanosec) at ``offset`` of the CDR payload (after the 4-byte header) -> ns."""
     if len(data) < 4 + offset + 8:
         return None
-    order = "<" if data[1] & 1 else ">"      # encapsulation kind: odd = little endian
+    order = "<" if data[1] & 1 else ">"  # encapsulation kind: odd = little endian
     sec, nsec = struct.unpack_from(order + "iI", data, 4 + offset)
     return sec * NS_PER_S + nsec
 
@@ -179,6 +187,7 @@ def _multiarray_stamp_reader(pkg, name):
     def read(data):
         t = get(deserialize_message(data, cls))
         return None if t is None else int(round(t * NS_PER_S))
+
     return read
 
 
@@ -226,15 +235,29 @@ def bag_info(file_name: str, topics, start_ns: int, end_ns: int, custom_data=Non
         "starting_time": {"nanoseconds_since_epoch": start},
         "message_count": count,
         "topics_with_message_count": [
-            {"topic_metadata": {"name": name, "type": type_name, "serialization_format": MESSAGE_ENCODING,
-                                "offered_qos_profiles": list(qos), "type_description_hash": digest},
-             "message_count": n}
-            for name, type_name, qos, digest, n in topics],
-        "compression_format": "",     # chunk compression is the storage's own (rosbag2: storage preset)
+            {
+                "topic_metadata": {
+                    "name": name,
+                    "type": type_name,
+                    "serialization_format": MESSAGE_ENCODING,
+                    "offered_qos_profiles": list(qos),
+                    "type_description_hash": digest,
+                },
+                "message_count": n,
+            }
+            for name, type_name, qos, digest, n in topics
+        ],
+        "compression_format": "",  # chunk compression is the storage's own (rosbag2: storage preset)
         "compression_mode": "",
         "relative_file_paths": [file_name],
-        "files": [{"path": file_name, "starting_time": {"nanoseconds_since_epoch": start},
-                   "duration": {"nanoseconds": duration}, "message_count": count}],
+        "files": [
+            {
+                "path": file_name,
+                "starting_time": {"nanoseconds_since_epoch": start},
+                "duration": {"nanoseconds": duration},
+                "message_count": count,
+            }
+        ],
         "custom_data": dict(custom_data) if custom_data else None,
         "ros_distro": ros_distro(),
     }
@@ -248,8 +271,10 @@ def bag_yaml(info: dict) -> str:
 def bag_record(info: dict) -> dict:
     """The MCAP metadata record rosbag2 writes (name ``rosbag2``): serialized_metadata (the mapping
     without its top key, as YAML) and ros_distro."""
-    return {"serialized_metadata": yaml.safe_dump(info, sort_keys=False, default_flow_style=False),
-            "ros_distro": info.get("ros_distro") or ros_distro()}
+    return {
+        "serialized_metadata": yaml.safe_dump(info, sort_keys=False, default_flow_style=False),
+        "ros_distro": info.get("ros_distro") or ros_distro(),
+    }
 
 
 # ---------------------------------------------------------------------------- reading
@@ -261,6 +286,7 @@ class McapInputError(Exception):
 class Gap:
     """Publications of one topic missing from the file: sequence numbers ``first``..``last`` between
     the messages logged at ``after_ns`` and ``before_ns``."""
+
     topic: str
     first: int
     last: int
@@ -286,6 +312,7 @@ class McapContents:
             whose numbers interleave, is not checked). last_log_ns: topic -> last log_time.
         where: the position of the message last yielded ('offset N' or 'chunk at offset N, byte M').
     """
+
     channels: Dict[int, object] = field(default_factory=dict)
     schemas: Dict[int, object] = field(default_factory=dict)
     counts: Dict[str, int] = field(default_factory=dict)
@@ -301,7 +328,7 @@ class McapContents:
 
 
 MAGIC = b"\x89MCAP0\r\n"
-MAX_CHUNK_BYTES = 1 << 28     # an uncompressed chunk larger than this is taken as corruption
+MAX_CHUNK_BYTES = 1 << 28  # an uncompressed chunk larger than this is taken as corruption
 
 
 def _open(path):
@@ -328,6 +355,7 @@ def _open(path):
 
 def _record_name(opcode: int) -> str:
     from mcap.opcode import Opcode
+
     try:
         return Opcode(opcode).name.lower().replace("_", " ")
     except ValueError:
@@ -336,6 +364,7 @@ def _record_name(opcode: int) -> str:
 
 def _parse(cls, body: bytes, *args):
     from mcap.data_stream import ReadDataStream
+
     return cls.read(ReadDataStream(io.BytesIO(body)), *args)
 
 
@@ -347,18 +376,21 @@ def _decompress(chunk) -> bytes:
         data = chunk.data
     elif chunk.compression == "zstd":
         import zstandard
+
         declared = zstandard.frame_content_size(chunk.data)
         if declared not in (-1, chunk.uncompressed_size):
             raise ValueError(f"the zstd frame holds {declared} bytes, the chunk says {chunk.uncompressed_size}")
         data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
     elif chunk.compression == "lz4":
         import lz4.frame
+
         data = lz4.frame.decompress(chunk.data)
     else:
         raise ValueError(f"unknown compression {chunk.compression[:20]!r}")
     if data is None or len(data) != chunk.uncompressed_size:
-        raise ValueError(f"decompresses to {'?' if data is None else len(data)} bytes, the chunk says "
-                         f"{chunk.uncompressed_size}")
+        raise ValueError(
+            f"decompresses to {'?' if data is None else len(data)} bytes, the chunk says {chunk.uncompressed_size}"
+        )
     if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
         raise ValueError("CRC mismatch")
     return data
@@ -374,7 +406,7 @@ def _split(data: bytes, base: str):
         (length,) = struct.unpack_from("<Q", data, pos + 1)
         if length > n - pos - 9:
             raise ValueError(f"{base}, byte {pos}: a record of {length} bytes runs past the chunk's end")
-        yield f"{base}, byte {pos}", opcode, data[pos + 9:pos + 9 + length]
+        yield f"{base}, byte {pos}", opcode, data[pos + 9 : pos + 9 + length]
         pos += 9 + length
 
 
@@ -397,7 +429,7 @@ class _Reader:
         f, size, finished = _open(self.path)
         c = self.c
         crc = zlib.crc32(MAGIC)
-        summary = None          # bytes after the data end (summary, summary offsets, footer)
+        summary = None  # bytes after the data end (summary, summary offsets, footer)
         with f:
             pos = len(MAGIC)
             while True:
@@ -449,7 +481,7 @@ class _Reader:
                         yield from self._record(where, opcode, body)
                 except McapInputError:
                     raise
-                except Exception as exc:   # a record that does not parse
+                except Exception as exc:  # a record that does not parse
                     self.fail(where, f"{type(exc).__name__}: {exc}")
 
     def _chunk_topics(self, f, size) -> str:
@@ -495,7 +527,7 @@ class _Reader:
                 c.metadata[rec.name] = dict(rec.metadata)
                 return
             else:
-                return   # header, indexes, attachments: covered by the data section's CRC
+                return  # header, indexes, attachments: covered by the data section's CRC
         except McapInputError:
             raise
         except Exception as exc:
@@ -548,13 +580,14 @@ class _Reader:
             self.fail(f"offset {pos}", "no magic right after the footer")
         if footer.summary_crc:
             # from the summary's start through the footer's summary_offset_start field
-            covered = summary[:len(summary) - 4]
+            covered = summary[: len(summary) - 4]
             if zlib.crc32(covered) != footer.summary_crc:
                 self.fail(where, "summary CRC mismatch")
 
 
-def iter_messages(path, topics=None, contents: Optional[McapContents] = None
-                  ) -> Iterator[Tuple[object, object, object]]:
+def iter_messages(
+    path, topics=None, contents: Optional[McapContents] = None
+) -> Iterator[Tuple[object, object, object]]:
     """(schema, channel, message) of every message in file order, every record checked.
 
     A corruption found late (the data section's CRC is checked at its end) raises after earlier
@@ -599,7 +632,26 @@ def in_log_time_order(records, window_ns: int = 5 * NS_PER_S):
         yield heapq.heappop(heap)[2]
 
 
-__all__ = ["PROFILE", "SCHEMA_ENCODING", "MESSAGE_ENCODING", "QOS_KEY", "HASH_KEY", "BAG_RECORD", "McapContents",
-           "McapInputError", "Gap", "type_hash", "bag_info", "bag_yaml", "bag_record",
-           "qos_to_dict", "qos_yaml", "qos_from_dict", "qos_from_yaml", "stamp_reader", "iter_messages",
-           "scan", "in_log_time_order"]
+__all__ = [
+    "PROFILE",
+    "SCHEMA_ENCODING",
+    "MESSAGE_ENCODING",
+    "QOS_KEY",
+    "HASH_KEY",
+    "BAG_RECORD",
+    "McapContents",
+    "McapInputError",
+    "Gap",
+    "type_hash",
+    "bag_info",
+    "bag_yaml",
+    "bag_record",
+    "qos_to_dict",
+    "qos_yaml",
+    "qos_from_dict",
+    "qos_from_yaml",
+    "stamp_reader",
+    "iter_messages",
+    "scan",
+    "in_log_time_order",
+]

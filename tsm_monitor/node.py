@@ -14,6 +14,7 @@ STALE diagnostics) runs on a steady clock, so it goes on while the simulation is
 This module imports rclpy; the efficiency maths (tsm_monitor.efficiency) and the viewers import without
 ROS.
 """
+
 from __future__ import annotations
 
 import math
@@ -32,9 +33,9 @@ from tsm_msgs_py.convert import cloud_to_particles, counts_stamp, efficiency_to_
 from .efficiency import COUNTING, DEFAULT_WINDOW_S, EfficiencyTracker
 from .record import subscription_qos
 
-STALE_AFTER_S = 3.0      # no counts for this long [s wall]: the diagnostics say STALE
-CLASS_KEYS = ("particles.radii_mm", "mesh.half_width_mm", "geometry.levels")   # what the class labels show
-TIMER_PERIOD_S = 1.0     # parameter reading and STALE check [s, steady clock]
+STALE_AFTER_S = 3.0  # no counts for this long [s wall]: the diagnostics say STALE
+CLASS_KEYS = ("particles.radii_mm", "mesh.half_width_mm", "geometry.levels")  # what the class labels show
+TIMER_PERIOD_S = 1.0  # parameter reading and STALE check [s, steady clock]
 MACHINE_NAME = "tsm_monitor: screening efficiency"
 
 
@@ -65,8 +66,16 @@ class MonitorNode(Node):
         views: the viewers fed (rerun first, then Foxglove).
     """
 
-    def __init__(self, context=None, window_s=DEFAULT_WINDOW_S, sim_node="/tsm_sim", rerun_log=None,
-                 particles=True, node_name=tm.NODE_MONITOR, foxglove=None):
+    def __init__(
+        self,
+        context=None,
+        window_s=DEFAULT_WINDOW_S,
+        sim_node="/tsm_sim",
+        rerun_log=None,
+        particles=True,
+        node_name=tm.NODE_MONITOR,
+        foxglove=None,
+    ):
         super().__init__(node_name, context=context)
         self.tracker = EfficiencyTracker(window_s)
         self.sim_node = sim_node
@@ -79,8 +88,9 @@ class MonitorNode(Node):
         self.last_counts = None
         self.published = {}
         self._last_counts_wall = None
-        self.pub_eff = self.create_publisher(tm.TOPICS[tm.TOPIC_EFFICIENCY].msg_class(), tm.TOPIC_EFFICIENCY,
-                                             tm.qos_profile(tm.TOPIC_EFFICIENCY))
+        self.pub_eff = self.create_publisher(
+            tm.TOPICS[tm.TOPIC_EFFICIENCY].msg_class(), tm.TOPIC_EFFICIENCY, tm.qos_profile(tm.TOPIC_EFFICIENCY)
+        )
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._sub(tm.TOPIC_LEVEL_COUNTS, self._on_counts)
         self._sub(tm.TOPIC_CLOCK, self._on_clock)
@@ -178,7 +188,7 @@ class MonitorNode(Node):
         for n, v in zip(req[2], fut.result().values):
             self.params.setdefault(n, _param_value(v))
         if self.params.get("solver.counting") in COUNTING:
-            self.tracker.counting = self.params["solver.counting"]   # the sim node's reading
+            self.tracker.counting = self.params["solver.counting"]  # the sim node's reading
         self._param_request = ("done", fut)
         self._relabel()
 
@@ -186,8 +196,11 @@ class MonitorNode(Node):
         """The viewers' class labels from the sim node's package radii and hole half-widths."""
         for view in self.views:
             try:
-                view.set_classes(self.params.get("particles.radii_mm"), self.params.get("mesh.half_width_mm"),
-                                 self.params.get("geometry.levels"))
+                view.set_classes(
+                    self.params.get("particles.radii_mm"),
+                    self.params.get("mesh.half_width_mm"),
+                    self.params.get("geometry.levels"),
+                )
             except ValueError as exc:
                 self.get_logger().warn(f"class labels without radii: {exc}")
 
@@ -202,35 +215,69 @@ class MonitorNode(Node):
 
     def _machine_status(self, p, counts):
         steady = self.tracker.steady_since()
-        st = DiagnosticStatus(level=DiagnosticStatus.OK, name=MACHINE_NAME, hardware_id=self.sim_node,
-                              message=f"c = {p.c:.1f} % cumulative, {p.c_window:.1f} % over "
-                                      f"{self.tracker.window_s:g} s")
-        st.values = [KeyValue(key=k, value=v) for k, v in (
-            ("t [s]", f"{p.t:.3f}"), ("c [%]", f"{p.c:.2f}"), ("c window [%]", f"{p.c_window:.2f}"),
-            ("steady since [s]", "no" if math.isnan(steady) else f"{steady:.1f}"),
-            ("in machine", str(int(counts[:, 2].sum()))), ("left", str(int(counts[:, :2].sum()))))]
+        st = DiagnosticStatus(
+            level=DiagnosticStatus.OK,
+            name=MACHINE_NAME,
+            hardware_id=self.sim_node,
+            message=f"c = {p.c:.1f} % cumulative, {p.c_window:.1f} % over {self.tracker.window_s:g} s",
+        )
+        st.values = [
+            KeyValue(key=k, value=v)
+            for k, v in (
+                ("t [s]", f"{p.t:.3f}"),
+                ("c [%]", f"{p.c:.2f}"),
+                ("c window [%]", f"{p.c_window:.2f}"),
+                ("steady since [s]", "no" if math.isnan(steady) else f"{steady:.1f}"),
+                ("in machine", str(int(counts[:, 2].sum()))),
+                ("left", str(int(counts[:, :2].sum()))),
+            )
+        ]
         return st
 
     def _level_status(self, p, counts, k):
-        st = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"tsm_monitor: level {k + 1}",
-                              hardware_id=self.sim_node,
-                              message="no data" if math.isnan(p.c_i[k]) else f"c_{k + 1} = {p.c_i[k]:.1f} %")
-        st.values = [KeyValue(key=n, value=str(int(counts[k, j])))
-                     for j, n in enumerate(("sorted", "gangue", "present", "passed"))]
+        st = DiagnosticStatus(
+            level=DiagnosticStatus.OK,
+            name=f"tsm_monitor: level {k + 1}",
+            hardware_id=self.sim_node,
+            message="no data" if math.isnan(p.c_i[k]) else f"c_{k + 1} = {p.c_i[k]:.1f} %",
+        )
+        st.values = [
+            KeyValue(key=n, value=str(int(counts[k, j])))
+            for j, n in enumerate(("sorted", "gangue", "present", "passed"))
+        ]
         st.values.append(KeyValue(key="sift rate [1/s]", value=f"{p.sift_rate[k]:.2f}"))
         return st
 
     def _stale(self):
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
-        arr.status.append(DiagnosticStatus(level=DiagnosticStatus.STALE, name=MACHINE_NAME,
-                                           hardware_id=self.sim_node,
-                                           message=f"no level counts for {STALE_AFTER_S:g} s"))
+        arr.status.append(
+            DiagnosticStatus(
+                level=DiagnosticStatus.STALE,
+                name=MACHINE_NAME,
+                hardware_id=self.sim_node,
+                message=f"no level counts for {STALE_AFTER_S:g} s",
+            )
+        )
         return arr
 
 
-def make_monitor(context=None, window_s=DEFAULT_WINDOW_S, sim_node="/tsm_sim", rerun_log=None, particles=True,
-                 node_name=tm.NODE_MONITOR, foxglove=None):
+def make_monitor(
+    context=None,
+    window_s=DEFAULT_WINDOW_S,
+    sim_node="/tsm_sim",
+    rerun_log=None,
+    particles=True,
+    node_name=tm.NODE_MONITOR,
+    foxglove=None,
+):
     """The monitor node (:class:`MonitorNode`)."""
-    return MonitorNode(context=context, window_s=window_s, sim_node=sim_node, rerun_log=rerun_log,
-                       particles=particles, node_name=node_name, foxglove=foxglove)
+    return MonitorNode(
+        context=context,
+        window_s=window_s,
+        sim_node=sim_node,
+        rerun_log=rerun_log,
+        particles=particles,
+        node_name=node_name,
+        foxglove=foxglove,
+    )

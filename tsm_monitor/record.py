@@ -48,6 +48,7 @@ topic the file is a contiguous run of what was published, and finishes it (summa
 ``--time`` defaults to sim; ``--ros-args -p use_sim_time:=false`` selects wall time, ``true`` sim time.
 Exit codes: 0, 1 the file could not be written, 2 bad arguments.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -66,9 +67,9 @@ from tsm_sim.cli_common import EXIT_BAD_INPUT, EXIT_FAILED
 
 from . import mcap_io
 
-CHUNK_SIZE = 1024 * 1024     # bytes of uncompressed records per chunk (mcap's default)
-FLUSH_S = 1.0                # wall seconds between forced chunk ends: at most this much is lost on SIGKILL
-RECORD_DEPTH = 1000          # history depth of the recorder's subscriptions (backlog it can absorb)
+CHUNK_SIZE = 1024 * 1024  # bytes of uncompressed records per chunk (mcap's default)
+FLUSH_S = 1.0  # wall seconds between forced chunk ends: at most this much is lost on SIGKILL
+RECORD_DEPTH = 1000  # history depth of the recorder's subscriptions (backlog it can absorb)
 TIME_BASES = ("sim", "wall")  # log_time = publish_time: simulated time, or the wall-clock reception time
 DEFAULT_TIME_BASE = "sim"
 # a chunk ends after each message of these types: rerun's MCAP decoder (`rerun mcap check --full`, the
@@ -76,24 +77,42 @@ DEFAULT_TIME_BASE = "sim"
 ONE_PER_CHUNK = frozenset({"sensor_msgs/msg/PointCloud2"})
 EXTRA_TOPICS = {
     # not in the contract, recorded when something publishes them; stamps are not simulated time
-    "/parameter_events": tm.TopicSpec("/parameter_events", "rcl_interfaces/msg/ParameterEvent", tm.RELIABLE,
-                                      tm.VOLATILE, 1000, None, "parameter changes of every node"),
-    "/diagnostics": tm.TopicSpec("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", tm.RELIABLE,
-                                 tm.VOLATILE, 10, None, "diagnostics"),
+    "/parameter_events": tm.TopicSpec(
+        "/parameter_events",
+        "rcl_interfaces/msg/ParameterEvent",
+        tm.RELIABLE,
+        tm.VOLATILE,
+        1000,
+        None,
+        "parameter changes of every node",
+    ),
+    "/diagnostics": tm.TopicSpec(
+        "/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", tm.RELIABLE, tm.VOLATILE, 10, None, "diagnostics"
+    ),
     # the sim node's frames (tf2_msgs, built by make install): world -> <prefix>vessel, the level frames
-    "/tf": tm.TopicSpec("/tf", "tf2_msgs/msg/TFMessage", tm.RELIABLE, tm.VOLATILE, 100, None,
-                        "TF: world -> <prefix>vessel"),
-    "/tf_static": tm.TopicSpec("/tf_static", "tf2_msgs/msg/TFMessage", tm.RELIABLE, tm.TRANSIENT_LOCAL, 1,
-                               None, "static TF: the level frames in the vessel frame"),
+    "/tf": tm.TopicSpec(
+        "/tf", "tf2_msgs/msg/TFMessage", tm.RELIABLE, tm.VOLATILE, 100, None, "TF: world -> <prefix>vessel"
+    ),
+    "/tf_static": tm.TopicSpec(
+        "/tf_static",
+        "tf2_msgs/msg/TFMessage",
+        tm.RELIABLE,
+        tm.TRANSIENT_LOCAL,
+        1,
+        None,
+        "static TF: the level frames in the vessel frame",
+    ),
 }
 
 
 def _library() -> str:
     from mcap.writer import LIBRARY_IDENTIFIER
+
     try:
         from importlib.metadata import version
+
         ours = version("tsm-twin")
-    except Exception:   # running from a source tree that is not installed
+    except Exception:  # running from a source tree that is not installed
         ours = "0+unknown"
     return f"tsm_monitor.record/{ours}; {LIBRARY_IDENTIFIER}"
 
@@ -105,9 +124,11 @@ def compression_type(name: str):
     name = name.lower()
     if name == "zstd":
         import zstandard  # noqa: F401  (mcap compresses with it; a dependency of the mcap package)
+
         return CompressionType.ZSTD
     if name == "lz4":
         import lz4.frame  # noqa: F401
+
         return CompressionType.LZ4
     if name == "none":
         return CompressionType.NONE
@@ -127,7 +148,7 @@ class _WriteThrough:
     def write(self, data) -> int:
         view = memoryview(data)
         done = 0
-        while done < len(view):   # FileIO.write may write less than asked
+        while done < len(view):  # FileIO.write may write less than asked
             done += self._f.write(view[done:])
         return len(view)
 
@@ -144,6 +165,7 @@ class _WriteThrough:
 @dataclass
 class _Topic:
     """A recorded topic: its spec, whether its stamps are simulated time, its stamp reader."""
+
     spec: tm.TopicSpec
     simulated: bool
     stamp: Optional[Callable[[bytes], Optional[int]]]
@@ -191,12 +213,14 @@ def subscription_qos(spec: tm.TopicSpec, depth: int = RECORD_DEPTH, node=None):
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     rel = ReliabilityPolicy.RELIABLE if spec.reliability == tm.RELIABLE else ReliabilityPolicy.BEST_EFFORT
-    if node is not None and any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
-                                for i in node.get_publishers_info_by_topic(spec.name)):
+    if node is not None and any(
+        i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in node.get_publishers_info_by_topic(spec.name)
+    ):
         rel = ReliabilityPolicy.BEST_EFFORT
     dur = DurabilityPolicy.TRANSIENT_LOCAL if spec.durability == tm.TRANSIENT_LOCAL else DurabilityPolicy.VOLATILE
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(int(depth), spec.depth), reliability=rel,
-                      durability=dur)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=max(int(depth), spec.depth), reliability=rel, durability=dur
+    )
 
 
 def offered_profiles(node, spec: tm.TopicSpec) -> list:
@@ -217,7 +241,7 @@ def offered_profiles(node, spec: tm.TopicSpec) -> list:
         out.append(q)
     if not out:
         q = tm.qos_profile(spec)
-        q.deadline = q.lifespan = q.liveliness_lease_duration = Infinite   # "unspecified", as offered
+        q.deadline = q.lifespan = q.liveliness_lease_duration = Infinite  # "unspecified", as offered
         out.append(q)
     return out
 
@@ -244,8 +268,10 @@ def time_base_of(node, requested: Optional[str] = None) -> str:
         return requested or DEFAULT_TIME_BASE
     from_param = "sim" if bool(override.value) else "wall"
     if requested is not None and requested != from_param:
-        raise ValueError(f"--time {requested} contradicts use_sim_time:={str(bool(override.value)).lower()} "
-                         f"(use_sim_time true records on simulated time, false on wall time)")
+        raise ValueError(
+            f"--time {requested} contradicts use_sim_time:={str(bool(override.value)).lower()} "
+            f"(use_sim_time true records on simulated time, false on wall time)"
+        )
     return from_param
 
 
@@ -276,8 +302,19 @@ class McapRecorder:
     executor before :meth:`close`.
     """
 
-    def __init__(self, node, path, topics=None, compression="zstd", chunk_size=CHUNK_SIZE, flush_s=FLUSH_S,
-                 depth=RECORD_DEPTH, callback_group=None, time_base=DEFAULT_TIME_BASE, metadata_yaml=True):
+    def __init__(
+        self,
+        node,
+        path,
+        topics=None,
+        compression="zstd",
+        chunk_size=CHUNK_SIZE,
+        flush_s=FLUSH_S,
+        depth=RECORD_DEPTH,
+        callback_group=None,
+        time_base=DEFAULT_TIME_BASE,
+        metadata_yaml=True,
+    ):
         from mcap.writer import Writer
         from rclpy.clock import Clock, ClockType
         from tsm_msgs_py.definitions import message_definition
@@ -286,8 +323,11 @@ class McapRecorder:
             raise ValueError(f"time_base = {time_base!r}: use one of {', '.join(TIME_BASES)}")
         self.node, self.path, self.compression, self.time_base = node, str(path), compression.lower(), time_base
         codec = compression_type(self.compression)
-        self.topics = [resolve_topic(t) for t in (default_topics() if topics is None else topics)
-                       if not (t in EXTRA_TOPICS and not _importable(EXTRA_TOPICS[t].type))]
+        self.topics = [
+            resolve_topic(t)
+            for t in (default_topics() if topics is None else topics)
+            if not (t in EXTRA_TOPICS and not _importable(EXTRA_TOPICS[t].type))
+        ]
         if int(depth) < 1:
             raise ValueError(f"depth = {depth!r}: the history depth must be an integer >= 1")
         names = [t.spec.name for t in self.topics]
@@ -301,25 +341,26 @@ class McapRecorder:
         self._cutoff_ns: Optional[int] = None
         self._lock = threading.Lock()
         self._closed = False
-        self._sim_ns: Optional[int] = None       # the latest simulated time heard [ns]
+        self._sim_ns: Optional[int] = None  # the latest simulated time heard [ns]
         self._first_sim_ns: Optional[int] = None
-        self._offset_ns = 0                      # log_time - stamp of the latest epoch (a reset starts one)
-        self._topic_off: Dict[str, int] = {}     # topic -> the offset of the epoch its stamps are in
-        self._topic_last: Dict[str, int] = {}    # topic -> its last stamp
+        self._offset_ns = 0  # log_time - stamp of the latest epoch (a reset starts one)
+        self._topic_off: Dict[str, int] = {}  # topic -> the offset of the epoch its stamps are in
+        self._topic_last: Dict[str, int] = {}  # topic -> its last stamp
         self._max_log_ns = 0
-        self._buf: list = []                     # [log_ns or None, k, channel, topic, data, sequence, tick, recv_ns]
+        self._buf: list = []  # [log_ns or None, k, channel, topic, data, sequence, tick, recv_ns]
         self._k, self._tick = 0, 0
-        self._written_ns: Optional[int] = None   # the last log_time written: the file is in order up to it
+        self._written_ns: Optional[int] = None  # the last log_time written: the file is in order up to it
         self._log_range: Optional[Tuple[int, int]] = None
         self._schemas: Dict[str, int] = {}
         self._channels: Dict[str, int] = {}
-        self._channel_info: Dict[str, tuple] = {}   # topic -> (type, offered QoS mappings, type hash)
-        self._alone: set = set()                    # channels of ONE_PER_CHUNK types
+        self._channel_info: Dict[str, tuple] = {}  # topic -> (type, offered QoS mappings, type hash)
+        self._alone: set = set()  # channels of ONE_PER_CHUNK types
         # the work of a topic's first message done now, so that no callback is slower than the others
         self._definitions = {t.spec.type: message_definition(t.spec.type).encode("utf-8") for t in self.topics}
         self._hashes = {t.spec.type: mcap_io.type_hash(t.spec.type) for t in self.topics}
-        self._yaml_path = (os.path.join(os.path.dirname(os.path.abspath(self.path)), "metadata.yaml")
-                           if metadata_yaml else None)
+        self._yaml_path = (
+            os.path.join(os.path.dirname(os.path.abspath(self.path)), "metadata.yaml") if metadata_yaml else None
+        )
         try:
             self._drop_stale_yaml()
             self._file = _WriteThrough(self.path)
@@ -331,8 +372,9 @@ class McapRecorder:
         # steady clock: a node on simulated time (use_sim_time) must still flush while the sim is paused.
         # Every half period the messages of the period before are written (sorted by log_time) and the
         # chunk is ended: a SIGKILL loses at most about flush_s of wall time.
-        self._timer = node.create_timer(flush_s / 2, self._on_tick, callback_group,
-                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._timer = node.create_timer(
+            flush_s / 2, self._on_tick, callback_group, clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
 
     def __enter__(self):
         return self
@@ -344,6 +386,7 @@ class McapRecorder:
         """A metadata.yaml beside the file that describes an earlier recording of this file name."""
         if self._yaml_path and os.path.exists(self._yaml_path):
             import yaml
+
             try:
                 with open(self._yaml_path) as fh:
                     info = (yaml.safe_load(fh) or {}).get(mcap_io.BAG_INFO_KEY) or {}
@@ -357,12 +400,17 @@ class McapRecorder:
 
         spec = topic.spec
         events = SubscriptionEventCallbacks(
-            matched=lambda st: self._on_matched(spec.name, st),
-            message_lost=lambda st: self._on_lost(spec.name, st))
-        return self.node.create_subscription(spec.msg_class(), spec.name,
-                                             lambda data, info: self._on_message(topic, data, info),
-                                             subscription_qos(spec, depth, self.node), callback_group=group,
-                                             event_callbacks=events, raw=True)
+            matched=lambda st: self._on_matched(spec.name, st), message_lost=lambda st: self._on_lost(spec.name, st)
+        )
+        return self.node.create_subscription(
+            spec.msg_class(),
+            spec.name,
+            lambda data, info: self._on_message(topic, data, info),
+            subscription_qos(spec, depth, self.node),
+            callback_group=group,
+            event_callbacks=events,
+            raw=True,
+        )
 
     def _on_matched(self, name, status):
         self.matched[name] = int(status.current_count)
@@ -384,7 +432,7 @@ class McapRecorder:
             return None
         try:
             return topic.stamp(data)
-        except Exception:   # a malformed message still gets recorded, stamped by the clock
+        except Exception:  # a malformed message still gets recorded, stamped by the clock
             return None
 
     def _on_message(self, topic: _Topic, data: bytes, info: dict):
@@ -407,7 +455,7 @@ class McapRecorder:
             if self.time_base == "wall":
                 log_ns = recv_ns
             else:
-                log_ns = stamp if stamp is not None else self._sim_ns   # None: no simulated time heard yet
+                log_ns = stamp if stamp is not None else self._sim_ns  # None: no simulated time heard yet
                 if log_ns is not None:
                     self._max_log_ns = max(self._max_log_ns, log_ns)
             try:
@@ -416,8 +464,9 @@ class McapRecorder:
                 self._fail(exc)
                 return
             seq = int(info.get("publication_sequence_number") or 0) & 0xFFFFFFFF
-            self._buf.append([None if log_ns is None else max(0, log_ns), self._k, cid, name, data, seq,
-                              self._tick, recv_ns])
+            self._buf.append(
+                [None if log_ns is None else max(0, log_ns), self._k, cid, name, data, seq, self._tick, recv_ns]
+            )
             self._k += 1
             self.counts[name] += 1
 
@@ -429,7 +478,7 @@ class McapRecorder:
         self._topic_last[name] = stamp
         off = self._topic_off.get(name, 0)
         if last is not None and stamp < last:
-            if off == self._offset_ns:   # the first topic back: a new epoch
+            if off == self._offset_ns:  # the first topic back: a new epoch
                 self._offset_ns = max(off, self._max_log_ns - stamp)
             off = self._topic_off[name] = self._offset_ns
         return stamp + off
@@ -441,8 +490,9 @@ class McapRecorder:
         spec = topic.spec
         sid = self._schemas.get(spec.type)
         if sid is None:
-            sid = self._writer.register_schema(schema_name(spec.type), mcap_io.SCHEMA_ENCODING,
-                                               self._definitions[spec.type])
+            sid = self._writer.register_schema(
+                schema_name(spec.type), mcap_io.SCHEMA_ENCODING, self._definitions[spec.type]
+            )
             self._schemas[spec.type] = sid
         offers = [mcap_io.qos_to_dict(p) for p in offered_profiles(self.node, spec)]
         digest = self._hashes[spec.type]
@@ -463,7 +513,7 @@ class McapRecorder:
                 return
             recent = [e[0] for e in self._buf if e[6] == self._tick and e[0] is not None]
             self._tick += 1
-            frontier = min(recent) if recent else None   # messages heard before any simulated time wait for it
+            frontier = min(recent) if recent else None  # messages heard before any simulated time wait for it
             self._write(lambda e: e[0] is not None and (frontier is None or e[0] <= frontier), end_chunk=True)
 
     def flush(self):
@@ -478,7 +528,7 @@ class McapRecorder:
         log_time never goes back: one that would is raised to the last written (``reordered``)."""
         for e in self._buf:
             if e[0] is None and self._first_sim_ns is not None:
-                e[0] = self._first_sim_ns   # heard before the first simulated time: logged at it
+                e[0] = self._first_sim_ns  # heard before the first simulated time: logged at it
         out = [e for e in self._buf if take(e)]
         if not out:
             return
@@ -486,7 +536,7 @@ class McapRecorder:
         out.sort(key=lambda e: (e[0] if e[0] is not None else e[7], e[1]))
         try:
             for e in out:
-                log_ns = e[0] if e[0] is not None else e[7]   # no simulated time ever: its reception
+                log_ns = e[0] if e[0] is not None else e[7]  # no simulated time ever: its reception
                 if self._written_ns is not None and log_ns < self._written_ns:
                     log_ns = self._written_ns
                     self.reordered[e[3]] += 1
@@ -511,18 +561,22 @@ class McapRecorder:
         except OSError:
             pass
         try:
-            self.node.get_logger().error(f"{self.error}; recording stopped, the file reads up to its last "
-                                         f"complete chunk")
-        except Exception:   # context already shut down
+            self.node.get_logger().error(
+                f"{self.error}; recording stopped, the file reads up to its last complete chunk"
+            )
+        except Exception:  # context already shut down
             pass
 
     def bag_info(self) -> dict:
         """The rosbag2 bag information of what was written (metadata.yaml's mapping)."""
         lo, hi = self._log_range or (0, 0)
-        topics = [(name, *self._channel_info[name][:2], self._channel_info[name][2], self.counts[name])
-                  for name in self._channels]
-        return mcap_io.bag_info(os.path.basename(self.path), topics, lo, hi,
-                                custom_data={"tsm.time_base": self.time_base})
+        topics = [
+            (name, *self._channel_info[name][:2], self._channel_info[name][2], self.counts[name])
+            for name in self._channels
+        ]
+        return mcap_io.bag_info(
+            os.path.basename(self.path), topics, lo, hi, custom_data={"tsm.time_base": self.time_base}
+        )
 
     def close(self) -> Dict[str, int]:
         """Finish the file (every message taken, the rosbag2 metadata record, summary with statistics,
@@ -551,11 +605,12 @@ class McapRecorder:
                             os.replace(tmp, self._yaml_path)
                 except OSError as exc:
                     self._fail(exc)
-        for ent, destroy in [(s, self.node.destroy_subscription) for s in self._subs] + \
-                [(self._timer, self.node.destroy_timer)]:
+        for ent, destroy in [(s, self.node.destroy_subscription) for s in self._subs] + [
+            (self._timer, self.node.destroy_timer)
+        ]:
             try:
                 destroy(ent)
-            except Exception:   # node or context already gone: nothing left to release
+            except Exception:  # node or context already gone: nothing left to release
                 pass
         return dict(self.counts)
 
@@ -563,8 +618,12 @@ class McapRecorder:
         """Human-readable lines: file, size, compression, time base, then messages per topic (and any
         the middleware reported lost); the write error, if any, last."""
         size = os.path.getsize(self.path) if os.path.exists(self.path) else 0
-        lines = [(f"{self.path}: {sum(self.counts.values())} messages, {size / 1e6:.2f} MB, "
-                  f"compression {self.compression}, {self.time_base} time, lost {sum(self.lost.values())}")]
+        lines = [
+            (
+                f"{self.path}: {sum(self.counts.values())} messages, {size / 1e6:.2f} MB, "
+                f"compression {self.compression}, {self.time_base} time, lost {sum(self.lost.values())}"
+            )
+        ]
         for topic, n in self.counts.items():
             notes = [f"{self.lost[topic]} lost on the way"] if self.lost[topic] else []
             notes += [f"{self.reordered[topic]} logged late"] if self.reordered[topic] else []
@@ -576,6 +635,7 @@ class McapRecorder:
 
 def yaml_dump(data) -> str:
     import yaml
+
     return yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
 
 
@@ -590,24 +650,38 @@ def _importable(type_name: str) -> bool:
 # ---------------------------------------------------------------------------- command line
 def build_parser():
     p = argparse.ArgumentParser(
-        prog="tsm-record", description="Record the twin's topics into an MCAP file (rosbag2's layout).",
+        prog="tsm-record",
+        description="Record the twin's topics into an MCAP file (rosbag2's layout).",
         epilog="Standard ROS arguments follow --ros-args. SIGINT/SIGTERM stop and finish the file. A file "
-               "left by a killed recorder still reads (tsm-replay, tsm-monitor report) up to its last "
-               "complete chunk; 'mcap recover' rewrites it with indexes.")
+        "left by a killed recorder still reads (tsm-replay, tsm-monitor report) up to its last "
+        "complete chunk; 'mcap recover' rewrites it with indexes.",
+    )
     p.add_argument("--out", "-o", help="output file (default: tsm_YYYYmmdd_HHMMSS.mcap here)")
-    p.add_argument("--topics", nargs="+", metavar="T",
-                   help="topics: contract names (/tsm/particles or particles), /parameter_events, "
-                        "/diagnostics, or /name:pkg/msg/Type[:best_effort][:transient_local] "
-                        "(default: all of the contract and both extras)")
+    p.add_argument(
+        "--topics",
+        nargs="+",
+        metavar="T",
+        help="topics: contract names (/tsm/particles or particles), /parameter_events, "
+        "/diagnostics, or /name:pkg/msg/Type[:best_effort][:transient_local] "
+        "(default: all of the contract and both extras)",
+    )
     p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
     p.add_argument("--compression", default="zstd", choices=("zstd", "lz4", "none"))
     p.add_argument("--chunk-size", type=int, default=CHUNK_SIZE, metavar="BYTES")
-    p.add_argument("--time", choices=TIME_BASES, default=None,
-                   help="log_time (= publish_time): sim = the simulated time (the messages' stamps, else the "
-                        "latest /clock), wall = the reception time (default: sim, or wall where the node's "
-                        "use_sim_time is set false)")
-    p.add_argument("--depth", type=int, default=RECORD_DEPTH,
-                   help=f"history depth of the subscriptions (default {RECORD_DEPTH}, at least the contract's)")
+    p.add_argument(
+        "--time",
+        choices=TIME_BASES,
+        default=None,
+        help="log_time (= publish_time): sim = the simulated time (the messages' stamps, else the "
+        "latest /clock), wall = the reception time (default: sim, or wall where the node's "
+        "use_sim_time is set false)",
+    )
+    p.add_argument(
+        "--depth",
+        type=int,
+        default=RECORD_DEPTH,
+        help=f"history depth of the subscriptions (default {RECORD_DEPTH}, at least the contract's)",
+    )
     return p
 
 
@@ -625,7 +699,7 @@ class _StopFlag:
 
     def __init__(self):
         self.signal = None
-        self.time_ns = None   # wall clock [ns] when the handler ran (the recorder's cut-off)
+        self.time_ns = None  # wall clock [ns] when the handler ran (the recorder's cut-off)
         self._old = {sig: signal.signal(sig, self._handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _handler(self, signum, frame):
@@ -684,7 +758,7 @@ def main(argv=None) -> int:
     out = args.out or datetime.now().strftime("tsm_%Y%m%d_%H%M%S.mcap")
     try:
         for t in args.topics or ():
-            resolve_topic(t)   # unknown names and bad types fail here, before the file exists
+            resolve_topic(t)  # unknown names and bad types fail here, before the file exists
         compression_type(args.compression)
         if args.depth < 1:
             raise ValueError(f"--depth {args.depth}: the history depth must be an integer >= 1")
@@ -698,8 +772,15 @@ def main(argv=None) -> int:
     node = Node("tsm_record")
     try:
         base = time_base_of(node, args.time)
-        recorder = McapRecorder(node, out, args.topics, compression=args.compression, chunk_size=args.chunk_size,
-                                depth=args.depth, time_base=base)
+        recorder = McapRecorder(
+            node,
+            out,
+            args.topics,
+            compression=args.compression,
+            chunk_size=args.chunk_size,
+            depth=args.depth,
+            time_base=base,
+        )
     except (ValueError, RecorderError) as exc:
         print(f"tsm-record: {exc}", file=sys.stderr)
         node.destroy_node()
@@ -711,7 +792,7 @@ def main(argv=None) -> int:
         executor.add_node(node)
         print(f"recording {len(recorder.topics)} topics to {out}", flush=True)
         _spin(executor, stop, args.duration, recorder)
-        recorder.stop_at(stop.time_ns)   # the signal's time, or now (--duration)
+        recorder.stop_at(stop.time_ns)  # the signal's time, or now (--duration)
         drain(executor, recorder)
     finally:
         recorder.close()

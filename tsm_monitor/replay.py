@@ -18,6 +18,7 @@ lengths, summary): a corrupt file gives exit 2 with one line naming the offset. 
 is the steady clock, whatever the node's ``use_sim_time`` says (with use_sim_time true its ROS clock
 follows the /clock it publishes).
 """
+
 from __future__ import annotations
 
 import signal
@@ -30,9 +31,9 @@ from tsm_sim.cli_common import EXIT_BAD_INPUT, Parser, finite_nonneg, positive
 
 from . import mcap_io
 
-SLEEP_SLICE_S = 0.05        # longest sleep between shutdown checks [s]
-WAIT_SUBSCRIBERS_S = 30.0   # longest wait for --wait-for-subscribers [s]
-ACK_TIMEOUT_S = 2.0         # wait for reliable subscribers to acknowledge the last messages [s]
+SLEEP_SLICE_S = 0.05  # longest sleep between shutdown checks [s]
+WAIT_SUBSCRIBERS_S = 30.0  # longest wait for --wait-for-subscribers [s]
+ACK_TIMEOUT_S = 2.0  # wait for reliable subscribers to acknowledge the last messages [s]
 
 
 def choose_qos(profiles, spec: Optional[tm.TopicSpec]):
@@ -72,20 +73,21 @@ class Player:
         self.start_ns = int(round(max(0.0, start_s) * 1e9))
         self.counts: Dict[str, int] = {}
         self.wall_s = 0.0
-        self._clock_ns = -1   # last synthesized /clock [ns]
+        self._clock_ns = -1  # last synthesized /clock [ns]
         self._last_sim_ns = 0
-        self._stampers = {}   # channel id -> stamp reader (None: the topic's stamps are not simulated time)
+        self._stampers = {}  # channel id -> stamp reader (None: the topic's stamps are not simulated time)
         recorded = {ch.topic for ch in contents.channels.values()}
         has_clock = tm.TOPIC_CLOCK in recorded
         self.synth_clock = clock == "synthesized" or (clock == "auto" and not has_clock)
         wanted = set(recorded if topics is None else topics)
-        wanted.discard(tm.TOPIC_CLOCK)   # /clock follows --clock, whatever --topics says
+        wanted.discard(tm.TOPIC_CLOCK)  # /clock follows --clock, whatever --topics says
         if clock in ("auto", "recorded") and has_clock:
             wanted.add(tm.TOPIC_CLOCK)
         self.pubs, self.latched = self._publishers(contents, wanted)
         self.clock_pub = None
         if self.synth_clock:
             from rosgraph_msgs.msg import Clock
+
             self.clock_pub = node.create_publisher(Clock, tm.TOPIC_CLOCK, tm.qos_profile(tm.TOPIC_CLOCK))
 
     def _publishers(self, contents, wanted):
@@ -154,14 +156,13 @@ class Player:
         (0 before the first)."""
         reader = self._stampers.get(ch.id, False)
         if reader is False:
-            reader = (mcap_io.stamp_reader(schema.name)
-                      if schema is not None and ch.topic in tm.TOPICS else None)
+            reader = mcap_io.stamp_reader(schema.name) if schema is not None and ch.topic in tm.TOPICS else None
             self._stampers[ch.id] = reader
         t = None
         if reader is not None:
             try:
                 t = reader(bytes(msg.data))
-            except Exception:   # a message that does not decode: the latest stamp stands for it
+            except Exception:  # a message that does not decode: the latest stamp stands for it
                 t = None
         if t is None:
             return self._last_sim_ns
@@ -171,8 +172,8 @@ class Player:
     def play_once(self) -> bool:
         """Play the file once with its recorded timing; False if interrupted (SIGINT/SIGTERM)."""
         records = mcap_io.in_log_time_order(mcap_io.iter_messages(self.path, topics=set(self.pubs)))
-        t0 = None            # (monotonic wall time, log_time) of the first message played
-        before = {}          # latched topic -> its last message before --start
+        t0 = None  # (monotonic wall time, log_time) of the first message played
+        before = {}  # latched topic -> its last message before --start
         self._clock_ns, self._last_sim_ns = -1, 0
         w_start = time.monotonic()
         for schema, ch, msg in records:
@@ -195,7 +196,7 @@ class Player:
             except Exception:
                 if self.node.context.ok():
                     raise
-                return False   # a signal shut the context down between the check and the publish
+                return False  # a signal shut the context down between the check and the publish
         self.wall_s += time.monotonic() - w_start
         return True
 
@@ -206,26 +207,46 @@ class Player:
         for p in list(self.pubs.values()) + ([self.clock_pub] if self.clock_pub else []):
             try:
                 p.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
-            except Exception:   # context already shut down by a signal
+            except Exception:  # context already shut down by a signal
                 pass
 
 
 # ---------------------------------------------------------------------------- command line
 def build_parser():
-    p = Parser(prog="tsm-replay", description="Play an MCAP recording back onto ROS 2.",
-                                epilog="Standard ROS arguments follow --ros-args (e.g. -r __ns:=/replay).")
+    p = Parser(
+        prog="tsm-replay",
+        description="Play an MCAP recording back onto ROS 2.",
+        epilog="Standard ROS arguments follow --ros-args (e.g. -r __ns:=/replay).",
+    )
     p.add_argument("file", help="the .mcap recording (one cut short by a killed recorder plays too)")
     p.add_argument("--rate", type=positive, default=1.0, help="speed factor (default 1: recorded timing)")
     p.add_argument("--loop", action="store_true", help="start again at the end, until SIGINT/SIGTERM")
-    p.add_argument("--start", type=finite_nonneg, default=0.0, metavar="S",
-                   help="start at simulated time S [s] (the messages' simulated stamps)")
+    p.add_argument(
+        "--start",
+        type=finite_nonneg,
+        default=0.0,
+        metavar="S",
+        help="start at simulated time S [s] (the messages' simulated stamps)",
+    )
     p.add_argument("--topics", nargs="+", metavar="T", help="topics to play (default: all recorded)")
-    p.add_argument("--clock", choices=("auto", "recorded", "synthesized", "none"), default="auto",
-                   help="/clock: recorded if present else synthesized from the stamps (auto), or as named")
-    p.add_argument("--delay", type=finite_nonneg, default=0.5, metavar="S",
-                   help="wall seconds between creating the publishers and the first message (discovery)")
-    p.add_argument("--wait-for-subscribers", action="store_true",
-                   help=f"before playing, wait (up to {WAIT_SUBSCRIBERS_S:g} s) until every topic has a subscriber")
+    p.add_argument(
+        "--clock",
+        choices=("auto", "recorded", "synthesized", "none"),
+        default="auto",
+        help="/clock: recorded if present else synthesized from the stamps (auto), or as named",
+    )
+    p.add_argument(
+        "--delay",
+        type=finite_nonneg,
+        default=0.5,
+        metavar="S",
+        help="wall seconds between creating the publishers and the first message (discovery)",
+    )
+    p.add_argument(
+        "--wait-for-subscribers",
+        action="store_true",
+        help=f"before playing, wait (up to {WAIT_SUBSCRIBERS_S:g} s) until every topic has a subscriber",
+    )
     return p
 
 
@@ -254,6 +275,7 @@ class _ShutdownOnSignal:
         def handler(signum, frame):
             self.signal = signum
             rclpy.try_shutdown()
+
         self._old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def restore(self):
@@ -284,8 +306,9 @@ def main(argv=None) -> int:
         print(f"tsm-replay: {problem}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if contents.truncated:
-        print(f"tsm-replay: {args.file} was not finished (recorder killed?); playing its complete chunks",
-              file=sys.stderr)
+        print(
+            f"tsm-replay: {args.file} was not finished (recorder killed?); playing its complete chunks", file=sys.stderr
+        )
     stop = _ShutdownOnSignal()
     rclpy.init(args=ros_args, signal_handler_options=SignalHandlerOptions.NO)
     node = Node("tsm_replay")
@@ -302,10 +325,10 @@ def main(argv=None) -> int:
         print(f"replayed {total} messages in {player.wall_s:.2f} s (rate {args.rate:g})", flush=True)
         for topic, n in sorted(player.counts.items()):
             print(f"  {n:>7}  {topic}", flush=True)
-    except mcap_io.McapInputError as exc:   # the file changed under the player
+    except mcap_io.McapInputError as exc:  # the file changed under the player
         print(f"tsm-replay: {exc}", file=sys.stderr)
         rc = EXIT_BAD_INPUT
-    except KeyboardInterrupt:   # a second Ctrl-C before the handler was installed or after it was restored
+    except KeyboardInterrupt:  # a second Ctrl-C before the handler was installed or after it was restored
         pass
     finally:
         node.destroy_node()

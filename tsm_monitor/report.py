@@ -15,6 +15,7 @@ numbers jump) or cut short by a killed recorder is reported incomplete, with the
 
 Exit codes: 0, or 2 with one line on stderr for bad input (missing file, not an MCAP, corrupt, no counts).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,14 +69,16 @@ def read_tracker(path, topic=tm.TOPIC_LEVEL_COUNTS, window_s=DEFAULT_WINDOW_S, c
                 if not math.isfinite(t):
                     raise ValueError(f"time {t!r}")
                 tracker.add(t, counts)
-            except Exception as exc:   # whatever the decoder or the tracker makes of a bad message
-                raise ReportError(f"{path}: {ch.topic} message at {contents.where}: cannot decode: "
-                                  f"{type(exc).__name__}: {exc}"[:400]) from None
+            except Exception as exc:  # whatever the decoder or the tracker makes of a bad message
+                raise ReportError(
+                    f"{path}: {ch.topic} message at {contents.where}: cannot decode: {type(exc).__name__}: {exc}"[:400]
+                ) from None
     except mcap_io.McapInputError as exc:
         raise ReportError(str(exc)) from None
     if not tracker.points:
-        raise ReportError(f"no {topic} messages in {path} (recorded: "
-                          f"{', '.join(sorted(contents.counts)) or 'nothing'})")
+        raise ReportError(
+            f"no {topic} messages in {path} (recorded: {', '.join(sorted(contents.counts)) or 'nothing'})"
+        )
     return tracker, contents
 
 
@@ -83,11 +86,15 @@ def problems(contents) -> list:
     """One line per reason the recording is incomplete: a cut-short file, gaps in a topic."""
     out = []
     if contents.truncated:
-        out.append(f"the file was not finished (recorder killed?): it ends inside a record at offset "
-                   f"{contents.truncated_at}; read up to its last complete chunk")
+        out.append(
+            f"the file was not finished (recorder killed?): it ends inside a record at offset "
+            f"{contents.truncated_at}; read up to its last complete chunk"
+        )
     for g in contents.gaps:
-        out.append(f"{g.topic}: {g.missing} message(s) missing (sequence {g.first}..{g.last}) between "
-                   f"t = {g.after_ns * 1e-9:.3f} s and {g.before_ns * 1e-9:.3f} s")
+        out.append(
+            f"{g.topic}: {g.missing} message(s) missing (sequence {g.first}..{g.last}) between "
+            f"t = {g.after_ns * 1e-9:.3f} s and {g.before_ns * 1e-9:.3f} s"
+        )
     return out
 
 
@@ -105,25 +112,53 @@ def summary(tracker, contents, path) -> dict:
     p, last = tracker.points[-1], tracker.tables[-1]
     levels = []
     for k in range(len(last)):
-        levels.append(dict(level=k + 1, sorted=int(last[k, tm.COUNT_SORTED]), gangue=int(last[k, tm.COUNT_GANGUE]),
-                           efficiency=_num(p.c_i[k]), efficiency_window=_num(p.c_i_window[k]),
-                           present=int(last[k, tm.COUNT_PRESENT]), passed=int(last[k, tm.COUNT_PASSED]),
-                           sift_rate=_num(p.sift_rate[k]),
-                           **({} if last.shape[1] <= tm.COUNT_PRESENT_GANGUE else dict(
-                               present_sorted=int(last[k, tm.COUNT_PRESENT_SORTED]),
-                               present_gangue=int(last[k, tm.COUNT_PRESENT_GANGUE])))))
+        levels.append(
+            dict(
+                level=k + 1,
+                sorted=int(last[k, tm.COUNT_SORTED]),
+                gangue=int(last[k, tm.COUNT_GANGUE]),
+                efficiency=_num(p.c_i[k]),
+                efficiency_window=_num(p.c_i_window[k]),
+                present=int(last[k, tm.COUNT_PRESENT]),
+                passed=int(last[k, tm.COUNT_PASSED]),
+                sift_rate=_num(p.sift_rate[k]),
+                **(
+                    {}
+                    if last.shape[1] <= tm.COUNT_PRESENT_GANGUE
+                    else dict(
+                        present_sorted=int(last[k, tm.COUNT_PRESENT_SORTED]),
+                        present_gangue=int(last[k, tm.COUNT_PRESENT_GANGUE]),
+                    )
+                ),
+            )
+        )
     pts = tracker.points
-    series = dict(t=[q.t for q in pts], c=[_num(q.c) for q in pts], c_window=[_num(q.c_window) for q in pts],
-                  c_i=[[_num(v) for v in q.c_i] for q in pts],
-                  c_i_window=[[_num(v) for v in q.c_i_window] for q in pts])
-    return dict(file=str(path), counting=tracker.counting, efficiency=_num(p.c), efficiency_window=_num(p.c_window),
-                window_s=tracker.window_s, sim_time=p.t, steady_since=_num(tracker.steady_since()),
-                levels=levels, series=series, messages=dict(sorted(contents.counts.items())),
-                complete=not (contents.truncated or contents.gaps),
-                truncated_at=contents.truncated_at,
-                gaps=[dict(topic=g.topic, missing=g.missing, after_s=g.after_ns * 1e-9, before_s=g.before_ns * 1e-9)
-                      for g in contents.gaps],
-                end_s=max(contents.last_log_ns.values(), default=0) * 1e-9)
+    series = dict(
+        t=[q.t for q in pts],
+        c=[_num(q.c) for q in pts],
+        c_window=[_num(q.c_window) for q in pts],
+        c_i=[[_num(v) for v in q.c_i] for q in pts],
+        c_i_window=[[_num(v) for v in q.c_i_window] for q in pts],
+    )
+    return dict(
+        file=str(path),
+        counting=tracker.counting,
+        efficiency=_num(p.c),
+        efficiency_window=_num(p.c_window),
+        window_s=tracker.window_s,
+        sim_time=p.t,
+        steady_since=_num(tracker.steady_since()),
+        levels=levels,
+        series=series,
+        messages=dict(sorted(contents.counts.items())),
+        complete=not (contents.truncated or contents.gaps),
+        truncated_at=contents.truncated_at,
+        gaps=[
+            dict(topic=g.topic, missing=g.missing, after_s=g.after_ns * 1e-9, before_s=g.before_ns * 1e-9)
+            for g in contents.gaps
+        ],
+        end_s=max(contents.last_log_ns.values(), default=0) * 1e-9,
+    )
 
 
 def _plot_efficiency(plt, tracker, t):
@@ -137,7 +172,7 @@ def _plot_efficiency(plt, tracker, t):
 
 
 def _plot_levels(plt, tracker, t, colors):
-    ci = np.array([p.c_i for p in tracker.points])   # (N, M) [%], NaN until a level has data
+    ci = np.array([p.c_i for p in tracker.points])  # (N, M) [%], NaN until a level has data
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
     for k in range(ci.shape[1]):
         ax.plot(t, ci[:, k], color=colors[k], label=f"c_{k + 1}")
@@ -148,7 +183,7 @@ def _plot_levels(plt, tracker, t, colors):
 
 
 def _plot_counts(plt, tracker, t, colors):
-    tables = np.array(tracker.tables)   # (N, M, 4)
+    tables = np.array(tracker.tables)  # (N, M, 4)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.5), constrained_layout=True, sharex=True)
     for k in range(tables.shape[1]):
         a1.plot(t, tables[:, k, tm.COUNT_SORTED], color=colors[k], label=f"level {k + 1}")
@@ -169,15 +204,18 @@ def write_plots(tracker, directory, title=""):
         the paths written.
     """
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     os.makedirs(directory, exist_ok=True)
     t = np.array([p.t for p in tracker.points])
     colors = plt.cm.viridis(np.linspace(0, 0.9, len(tracker.tables[-1])))
-    figures = {"efficiency.png": _plot_efficiency(plt, tracker, t),
-               "efficiency_levels.png": _plot_levels(plt, tracker, t, colors),
-               "counts.png": _plot_counts(plt, tracker, t, colors)}
+    figures = {
+        "efficiency.png": _plot_efficiency(plt, tracker, t),
+        "efficiency_levels.png": _plot_levels(plt, tracker, t, colors),
+        "counts.png": _plot_counts(plt, tracker, t, colors),
+    }
     paths = []
     for name, fig in figures.items():
         if title:
@@ -189,19 +227,30 @@ def write_plots(tracker, directory, title=""):
 
 
 def build_parser(prog="tsm-monitor report"):
-    p = argparse.ArgumentParser(prog=prog, description="Screening efficiency of an MCAP recording "
-                                "(paper Eq. 23-24), from its /tsm/level_counts.")
+    p = argparse.ArgumentParser(
+        prog=prog,
+        description="Screening efficiency of an MCAP recording (paper Eq. 23-24), from its /tsm/level_counts.",
+    )
     p.add_argument("file", help="the .mcap recording")
     p.add_argument("--json", metavar="PATH", help="write the report as JSON")
     p.add_argument("--plots", metavar="DIR", help="write PNG plots of c(t), c_i(t) and the counts here")
-    p.add_argument("--window", type=float, default=DEFAULT_WINDOW_S, metavar="S",
-                   help=f"window of the windowed efficiency [simulated s] (default {DEFAULT_WINDOW_S:g}, "
-                        f"tsm-monitor's default; give the monitor's --window, or the scene's solver.window_s "
-                        f"for a tsm-twin run, to get its numbers)")
+    p.add_argument(
+        "--window",
+        type=float,
+        default=DEFAULT_WINDOW_S,
+        metavar="S",
+        help=f"window of the windowed efficiency [simulated s] (default {DEFAULT_WINDOW_S:g}, "
+        f"tsm-monitor's default; give the monitor's --window, or the scene's solver.window_s "
+        f"for a tsm-twin run, to get its numbers)",
+    )
     p.add_argument("--topic", default=tm.TOPIC_LEVEL_COUNTS, help="the level counts topic")
-    p.add_argument("--counting", choices=COUNTING, default=DEFAULT_COUNTING,
-                   help=f"which particles c counts at a level (tsm_sim.counting; default {DEFAULT_COUNTING}, the "
-                        f"scene's default solver.counting)")
+    p.add_argument(
+        "--counting",
+        choices=COUNTING,
+        default=DEFAULT_COUNTING,
+        help=f"which particles c counts at a level (tsm_sim.counting; default {DEFAULT_COUNTING}, the "
+        f"scene's default solver.counting)",
+    )
     return p
 
 
@@ -219,7 +268,7 @@ def main(argv=None) -> int:
     except ReportError as exc:
         print(f"tsm-monitor report: {exc}", file=sys.stderr)
         return 2
-    except OSError as exc:   # --json / --plots not writable
+    except OSError as exc:  # --json / --plots not writable
         print(f"tsm-monitor report: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 2
     print(format_table(tracker))

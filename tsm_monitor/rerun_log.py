@@ -18,6 +18,7 @@ Sinks (one ``set_sinks`` call, since each call replaces the sinks before it): an
 default rerun's 9876), and a local viewer spawned (or found) on ``viewer_port`` and fed as a client
 (``GrpcSink``); any combination. With both a server and a local viewer on 9876 the viewer moves to 9877.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,11 +30,21 @@ from tsm_msgs_py.quaternion import quat_rotate
 
 APP_ID = "tsm_twin"
 TIMELINE = "sim_time"
-SERVE_PORT = 9876    # gRPC port of --serve (rerun's default)
-SERVE_HOST = "127.0.0.1"   # address --serve binds (0.0.0.0: every interface)
-VIEWER_PORT = 9876   # port of the local viewer of --viewer (rerun's default)
-CLASS_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-                (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+SERVE_PORT = 9876  # gRPC port of --serve (rerun's default)
+SERVE_HOST = "127.0.0.1"  # address --serve binds (0.0.0.0: every interface)
+VIEWER_PORT = 9876  # port of the local viewer of --viewer (rerun's default)
+CLASS_COLORS = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+]
 
 
 def class_labels(levels, radii_mm=None, half_width_mm=None):
@@ -74,6 +85,7 @@ def class_labels(levels, radii_mm=None, half_width_mm=None):
 def blueprint():
     """The default layout: 3D view left, c / c_i / counts plots and the change log right."""
     import rerun.blueprint as rrb
+
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(name="machine", origin="/world"),
@@ -82,9 +94,12 @@ def blueprint():
                 rrb.TimeSeriesView(name="c_i per level [%]", origin="/plots/c_i"),
                 rrb.TimeSeriesView(name="sorted / gangue per level", origin="/plots/counts"),
                 rrb.TextLogView(name="parameter changes", origin="/log"),
-                row_shares=[3, 3, 3, 1]),
-            column_shares=[3, 2]),
-        collapse_panels=True)
+                row_shares=[3, 3, 3, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
 
 
 class RerunLog:
@@ -104,9 +119,20 @@ class RerunLog:
         ValueError: a port out of range, or both on one port.
     """
 
-    def __init__(self, rrd=None, viewer=False, serve=False, levels=5, radii_mm=None, half_width_mm=None,
-                 serve_port=SERVE_PORT, viewer_port=None, serve_host=SERVE_HOST):
+    def __init__(
+        self,
+        rrd=None,
+        viewer=False,
+        serve=False,
+        levels=5,
+        radii_mm=None,
+        half_width_mm=None,
+        serve_port=SERVE_PORT,
+        viewer_port=None,
+        serve_host=SERVE_HOST,
+    ):
         import rerun as rr
+
         self.rr = rr
         self.levels = levels
         if viewer_port is None:
@@ -115,8 +141,7 @@ class RerunLog:
             if not (isinstance(port, int) and 1 <= port <= 65535):
                 raise ValueError(f"{name} = {port!r}: a TCP port 1..65535 is required")
         if serve and viewer and serve_port == viewer_port:
-            raise ValueError(f"serve_port = viewer_port = {serve_port}: the server and the local viewer "
-                             f"need two ports")
+            raise ValueError(f"serve_port = viewer_port = {serve_port}: the server and the local viewer need two ports")
         self.rec = rr.RecordingStream(APP_ID)
         sinks = []
         self.url = None
@@ -152,8 +177,10 @@ class RerunLog:
             self.levels = levels
             self._static(levels)
         self.labels = labels
-        infos = [rr.AnnotationInfo(id=k, label=txt, color=CLASS_COLORS[(k - 1) % len(CLASS_COLORS)])
-                 for k, txt in enumerate(labels, start=1)]
+        infos = [
+            rr.AnnotationInfo(id=k, label=txt, color=CLASS_COLORS[(k - 1) % len(CLASS_COLORS)])
+            for k, txt in enumerate(labels, start=1)
+        ]
         self._classes = rr.AnnotationContext(infos)
         self.rec.log("/world", self._classes, static=True)
 
@@ -163,15 +190,19 @@ class RerunLog:
         for k in range(1, levels + 1):
             col = CLASS_COLORS[(k - 1) % len(CLASS_COLORS)]
             self.rec.log(f"/plots/c_i/level_{k}", rr.SeriesLines(colors=[col], names=[f"c_{k}"]), static=True)
-            self.rec.log(f"/plots/counts/level_{k}/sorted", rr.SeriesLines(colors=[col], names=[f"s_{k}"]),
-                         static=True)
-            self.rec.log(f"/plots/counts/level_{k}/gangue",
-                         rr.SeriesLines(colors=[tuple(c // 2 for c in col)], names=[f"g_{k}"]), static=True)
-        self.rec.log("/plots/c/cumulative", rr.SeriesLines(colors=[(20, 20, 20)], names=["c cumulative"]),
-                     static=True)
+            self.rec.log(f"/plots/counts/level_{k}/sorted", rr.SeriesLines(colors=[col], names=[f"s_{k}"]), static=True)
+            self.rec.log(
+                f"/plots/counts/level_{k}/gangue",
+                rr.SeriesLines(colors=[tuple(c // 2 for c in col)], names=[f"g_{k}"]),
+                static=True,
+            )
+        self.rec.log("/plots/c/cumulative", rr.SeriesLines(colors=[(20, 20, 20)], names=["c cumulative"]), static=True)
         self.rec.log("/plots/c/window", rr.SeriesLines(colors=[(200, 60, 60)], names=["c window"]), static=True)
-        self.rec.log("/plots/c/changes", rr.SeriesPoints(colors=[(0, 90, 255)], names=["parameter change"],
-                                                         marker_sizes=[6.0]), static=True)
+        self.rec.log(
+            "/plots/c/changes",
+            rr.SeriesPoints(colors=[(0, 90, 255)], names=["parameter change"], marker_sizes=[6.0]),
+            static=True,
+        )
 
     def _time(self, t):
         self.rec.set_time(TIMELINE, duration=float(t))
@@ -195,15 +226,19 @@ class RerunLog:
         """A PARTICLE_DTYPE array (tsm_msgs_py.convert.cloud_to_particles) at time t [s]."""
         self._time(t)
         pos = np.stack([pts["x"], pts["y"], pts["z"]], axis=1)
-        self.rec.log("/world/particles", self.rr.Points3D(pos, radii=pts["radius"],
-                                                          class_ids=pts["size_class"].astype(np.uint16)))
+        self.rec.log(
+            "/world/particles",
+            self.rr.Points3D(pos, radii=pts["radius"], class_ids=pts["size_class"].astype(np.uint16)),
+        )
 
     def log_pose(self, t, position, quat_xyzw):
         """The vessel frame (Eq. 6-7) at time t [s]."""
         self._time(t)
-        self.rec.log("/world/pose", self.rr.Transform3D(translation=position,
-                                                        quaternion=self.rr.Quaternion(xyzw=quat_xyzw)),
-                     self.rr.TransformAxes3D(0.3))
+        self.rec.log(
+            "/world/pose",
+            self.rr.Transform3D(translation=position, quaternion=self.rr.Quaternion(xyzw=quat_xyzw)),
+            self.rr.TransformAxes3D(0.3),
+        )
 
     def log_markers(self, t, marker_array):
         """The machine from a visualization_msgs/MarkerArray: rings, discs, outlet boxes.
@@ -232,9 +267,12 @@ class RerunLog:
                 strips.append(quat_rotate(q, pts) + c)
         self.rec.log(f"{root}/rings", self.rr.LineStrips3D(strips, radii=0.002, colors=[(90, 110, 140)]))
         if outlets_c:
-            self.rec.log(f"{root}/outlets", self.rr.Boxes3D(centers=outlets_c, half_sizes=outlets_h,
-                                                                   quaternions=outlets_q,
-                                                                   colors=[(255, 140, 25)]))
+            self.rec.log(
+                f"{root}/outlets",
+                self.rr.Boxes3D(
+                    centers=outlets_c, half_sizes=outlets_h, quaternions=outlets_q, colors=[(255, 140, 25)]
+                ),
+            )
 
     def log_change(self, t, name, old, new):
         """A parameter change: a text entry and a point on the c curve."""

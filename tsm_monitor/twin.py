@@ -23,6 +23,7 @@ Exit codes: 0; 1 the sim node did not come up (it exited, or did not offer its t
 service within START_TIMEOUT_S, or refused to resume); 2 bad input; 3 the simulation hit a numerical
 fault; 130 / 143 interrupted by SIGINT / SIGTERM during the start-up.
 """
+
 from __future__ import annotations
 
 import json
@@ -38,29 +39,46 @@ import argparse
 import ctypes
 import shutil
 
-from tsm_sim.cli_common import (EXIT_BAD_INPUT, EXIT_FAILED, EXIT_FAULT, EXIT_SIGNAL_BASE, Parser, clip, progress,
-                                seconds, seed)
+from tsm_sim.cli_common import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_FAULT,
+    EXIT_SIGNAL_BASE,
+    Parser,
+    clip,
+    progress,
+    seconds,
+    seed,
+)
 
 EXIT_START_FAILED = EXIT_FAILED
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "config" / "paper_continuous.yaml"
-START_TIMEOUT_S = 300.0   # the sim node's first start on a fresh clone compiles the kernels
-DRAIN_S = 1.0             # wall time to receive the last messages after the sim node ends [s]
-SETTLE_S = 0.5            # wall time between seeing the sim node's publishers and resuming it [s]
+START_TIMEOUT_S = 300.0  # the sim node's first start on a fresh clone compiles the kernels
+DRAIN_S = 1.0  # wall time to receive the last messages after the sim node ends [s]
+SETTLE_S = 0.5  # wall time between seeing the sim node's publishers and resuming it [s]
 
 
 def build_parser():
-    p = Parser(prog="tsm-twin", description="Run the digital twin: sim node + monitor, record, report.",
-                epilog="Exit codes: 0 done (also after Ctrl-C during the run: the files are finished); 1 the sim "
-                       "node did not come up; 2 bad input; 3 numerical fault in the simulation; 130 / 143 "
-                       "Ctrl-C / SIGTERM during the start-up.")
+    p = Parser(
+        prog="tsm-twin",
+        description="Run the digital twin: sim node + monitor, record, report.",
+        epilog="Exit codes: 0 done (also after Ctrl-C during the run: the files are finished); 1 the sim "
+        "node did not come up; 2 bad input; 3 numerical fault in the simulation; 130 / 143 "
+        "Ctrl-C / SIGTERM during the start-up.",
+    )
     p.add_argument("scene", nargs="?", default=str(DEFAULT_SCENE), help="scene file (default: the paper's)")
     p.add_argument("--duration", type=seconds, help="simulated seconds (default: solver.duration_s)")
     p.add_argument("--out", default="run", help="output directory (default ./run): new or empty, else --overwrite")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the files of an earlier run in --out (only once this run's files are finished)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the files of an earlier run in --out (only once this run's files are finished)",
+    )
     p.add_argument("--viewer", action="store_true", help="also show the run live in a rerun viewer")
     p.add_argument("--seed", type=seed, help="random seed (overrides solver.seed)")
-    p.add_argument("--domain-id", type=domain_id, help="ROS_DOMAIN_ID for both nodes (default: the environment's, else 0)")
+    p.add_argument(
+        "--domain-id", type=domain_id, help="ROS_DOMAIN_ID for both nodes (default: the environment's, else 0)"
+    )
     return p
 
 
@@ -80,21 +98,22 @@ PR_SET_PDEATHSIG = 1
 
 def _die_with_parent():
     """A ``preexec_fn``: the child gets SIGKILL when this process dies (Linux prctl PR_SET_PDEATHSIG)."""
-    parent = os.getpid()   # this process: the child's parent
+    parent = os.getpid()  # this process: the child's parent
 
     def arm():
         try:
             _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-        except AttributeError:   # no prctl (not Linux): the child outlives a SIGKILLed parent
+        except AttributeError:  # no prctl (not Linux): the child outlives a SIGKILLed parent
             return
-        if os.getppid() != parent:   # the parent died before the prctl: go now
+        if os.getppid() != parent:  # the parent died before the prctl: go now
             os.kill(os.getpid(), signal.SIGKILL)
+
     return arm
 
 
 try:
-    _LIBC = ctypes.CDLL(None, use_errno=True)   # loaded here: the child only calls it
-except OSError:   # pragma: no cover
+    _LIBC = ctypes.CDLL(None, use_errno=True)  # loaded here: the child only calls it
+except OSError:  # pragma: no cover
     _LIBC = None
 
 
@@ -111,8 +130,10 @@ def prepare_out(out, overwrite):
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         names = sorted(p.name for p in out.iterdir())
         shown = ", ".join(names[:4]) + (f", ... ({len(names)} entries)" if len(names) > 4 else "")
-        raise OSError(f"--out {out}: holds an earlier run ({shown}): give a new folder, or --overwrite to "
-                      f"replace it once this run has finished")
+        raise OSError(
+            f"--out {out}: holds an earlier run ({shown}): give a new folder, or --overwrite to "
+            f"replace it once this run has finished"
+        )
     parent = out.resolve().parent
     parent.mkdir(parents=True, exist_ok=True)
     if not os.access(parent, os.W_OK):
@@ -138,8 +159,18 @@ def install_out(work, out):
 
 
 def _sim_command(args, duration, summary_path):
-    cmd = [sys.executable, "-m", "tsm_sim.cli", "node", args.scene, "--duration", repr(duration),
-           "--start-paused", "--json", str(summary_path)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "tsm_sim.cli",
+        "node",
+        args.scene,
+        "--duration",
+        repr(duration),
+        "--start-paused",
+        "--json",
+        str(summary_path),
+    ]
     if args.seed is not None:
         cmd += ["--seed", str(args.seed)]
     return cmd + ["--ros-args", "-p", "solver.real_time_factor:=0.0"]
@@ -158,6 +189,7 @@ def _wait_and_resume(node, ex, proc, recorder, stop):
     """
     from std_srvs.srv import SetBool
     from tsm_msgs_py import contract as tm
+
     client = node.create_client(SetBool, tm.SERVICE_PAUSE)
     t_end = time.monotonic() + START_TIMEOUT_S
 
@@ -168,8 +200,11 @@ def _wait_and_resume(node, ex, proc, recorder, stop):
         if interrupted():
             return interrupted()
         ex.spin_once(timeout_sec=0.1)
-        if client.service_is_ready() and recorder.counts[tm.TOPIC_CLOCK] > 0 and all(
-                recorder.matched.get(t, 0) > 0 and node.count_publishers(t) > 0 for t in SIM_TOPICS):
+        if (
+            client.service_is_ready()
+            and recorder.counts[tm.TOPIC_CLOCK] > 0
+            and all(recorder.matched.get(t, 0) > 0 and node.count_publishers(t) > 0 for t in SIM_TOPICS)
+        ):
             # our subscriptions matched its publishers and its timer ticks (a /clock came: its constructor
             # is done); give its side of the discovery a moment to match ours
             print(f"tsm-twin: the sim node is up and matched; resuming it in {SETTLE_S:g} s", flush=True)
@@ -188,12 +223,15 @@ def _wait_and_resume(node, ex, proc, recorder, stop):
 
 
 def _progress(duration):
-    return progress(duration, "sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}] {postfix}")
+    return progress(
+        duration, "sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}] {postfix}"
+    )
 
 
 def run_twin(args):
     """The main job; returns the exit code."""
     from tsm_sim.scene import SCENE_MESSAGE_CHARS, Scene, SceneError
+
     try:
         scene = Scene.from_file(args.scene)
         work = prepare_out(args.out, getattr(args, "overwrite", False))
@@ -206,7 +244,7 @@ def run_twin(args):
         rc, keep = _run(args, scene, work, out)
     finally:
         if not keep and work.exists():
-            shutil.rmtree(work, ignore_errors=True)   # a run that never started: nothing to keep
+            shutil.rmtree(work, ignore_errors=True)  # a run that never started: nothing to keep
     return rc
 
 
@@ -221,10 +259,12 @@ def _run(args, scene, work, out):
     final = {k: out / v.name for k, v in paths.items()}
 
     from .record import _StopFlag
-    stop = _StopFlag()   # Ctrl-C / SIGTERM: stop the sim node, then drain and close the files
+
+    stop = _StopFlag()  # Ctrl-C / SIGTERM: stop the sim node, then drain and close the files
     # started before this process has any thread (rclpy, rerun): the preexec_fn runs in a clean fork
-    proc = subprocess.Popen(_sim_command(args, duration, paths["summary"]), env=dict(os.environ),
-                            preexec_fn=_die_with_parent())
+    proc = subprocess.Popen(
+        _sim_command(args, duration, paths["summary"]), env=dict(os.environ), preexec_fn=_die_with_parent()
+    )
     print(f"tsm-twin: starting the sim node (pid {proc.pid}), {duration:g} s of {args.scene}", flush=True)
     try:
         import rclpy
@@ -237,8 +277,13 @@ def _run(args, scene, work, out):
         from .rerun_log import RerunLog
 
         rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-        rlog = RerunLog(rrd=paths["rrd"], viewer=args.viewer, levels=scene["geometry.levels"],
-                        radii_mm=scene["particles.radii_mm"], half_width_mm=scene["mesh.half_width_mm"])
+        rlog = RerunLog(
+            rrd=paths["rrd"],
+            viewer=args.viewer,
+            levels=scene["geometry.levels"],
+            radii_mm=scene["particles.radii_mm"],
+            half_width_mm=scene["mesh.half_width_mm"],
+        )
         node = make_monitor(window_s=scene["solver.window_s"], rerun_log=rlog)
         recorder = McapRecorder(node, str(paths["mcap"]))
         ex = SingleThreadedExecutor()
@@ -250,7 +295,7 @@ def _run(args, scene, work, out):
         raise
     bar = _progress(duration)
     t_wall = time.perf_counter()
-    early = None   # the exit code when the run never started
+    early = None  # the exit code when the run never started
     try:
         status = _wait_and_resume(node, ex, proc, recorder, stop)
         if status == "stopped":
@@ -260,9 +305,11 @@ def _run(args, scene, work, out):
             sys.stderr.write("tsm-twin: error: the sim node refused its input (see its message above)\n")
             early = EXIT_BAD_INPUT
         elif status != "resumed":
-            why = {"exited": f"its process exited with code {proc.returncode}",
-                   "timeout": f"no topics and pause service within {START_TIMEOUT_S:g} s",
-                   "refused": "it refused to resume"}[status]
+            why = {
+                "exited": f"its process exited with code {proc.returncode}",
+                "timeout": f"no topics and pause service within {START_TIMEOUT_S:g} s",
+                "refused": "it refused to resume",
+            }[status]
             sys.stderr.write(f"tsm-twin: error: the sim node did not come up: {why} (see its messages above)\n")
             early = EXIT_START_FAILED
         if early is not None:
@@ -271,7 +318,7 @@ def _run(args, scene, work, out):
             return early, False
         while proc.poll() is None:
             if stop.signal is not None:
-                proc.terminate()   # the node writes its summary on SIGTERM
+                proc.terminate()  # the node writes its summary on SIGTERM
                 proc.wait(timeout=60)
                 break
             ex.spin_once(timeout_sec=0.05)
@@ -292,21 +339,27 @@ def _run(args, scene, work, out):
         if proc.poll() is None:
             try:
                 proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:   # still in its start-up (e.g. compiling): it cannot answer
+            except subprocess.TimeoutExpired:  # still in its start-up (e.g. compiling): it cannot answer
                 proc.kill()
                 proc.wait()
         recorder.close()
         rlog.close()
         table = format_table(node.tracker)
         last = node.tracker.points[-1] if node.tracker.points else None
-        monitor = dict(efficiency=_number(last.c) if last else None,
-                       efficiency_window=_number(last.c_window) if last else None,
-                       steady_since=_number(node.tracker.steady_since()), changes=node.changes,
-                       counts_messages=len(node.tracker.points), wall_time=time.perf_counter() - t_wall,
-                       window_s=node.tracker.window_s, published=dict(node.published),
-                       recorded=dict(recorder.counts), lost=dict(recorder.lost),
-                       recording_error=recorder.error,
-                       files={k: str(v) for k, v in final.items()})
+        monitor = dict(
+            efficiency=_number(last.c) if last else None,
+            efficiency_window=_number(last.c_window) if last else None,
+            steady_since=_number(node.tracker.steady_since()),
+            changes=node.changes,
+            counts_messages=len(node.tracker.points),
+            wall_time=time.perf_counter() - t_wall,
+            window_s=node.tracker.window_s,
+            published=dict(node.published),
+            recorded=dict(recorder.counts),
+            lost=dict(recorder.lost),
+            recording_error=recorder.error,
+            files={k: str(v) for k, v in final.items()},
+        )
         node.destroy_node()
         rclpy.try_shutdown()
         stop.restore()
@@ -317,9 +370,8 @@ def _run(args, scene, work, out):
     try:
         install_out(work, out)
     except OSError as exc:
-        sys.stderr.write(f"tsm-twin: error: the run's files are in {work}, they could not replace {out}: "
-                         f"{clip(exc)}\n")
-        return EXIT_FAILED, True   # the files stay where they are
+        sys.stderr.write(f"tsm-twin: error: the run's files are in {work}, they could not replace {out}: {clip(exc)}\n")
+        return EXIT_FAILED, True  # the files stay where they are
     print("wrote " + ", ".join(str(p) for p in final.values()))
     return rc, True
 
@@ -327,6 +379,7 @@ def _run(args, scene, work, out):
 def _finish(paths, monitor, table, sim_rc, scene_file):
     """Add the monitor's section to summary.json, print the tables; returns the exit code."""
     from tsm_sim.cli import efficiency_table
+
     if not paths["summary"].exists():
         sys.stderr.write(f"tsm-twin: error: the sim node wrote no summary (exit code {sim_rc})\n")
         return EXIT_FAULT

@@ -25,6 +25,7 @@ Layouts
   data_offset = 1, data[0] = the simulated time [s].
   The monitor publishes c and every c_i in percent (paper Eq. 23-24), NaN where a level has no data.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -67,6 +68,7 @@ class TopicSpec:
         frame_id: header frame id of the messages, None where the type has no header.
         description: one line for docs and ``--help``.
     """
+
     name: str
     type: str
     reliability: str
@@ -91,23 +93,54 @@ class TopicSpec:
 
 
 TOPICS = {
-    TOPIC_CLOCK: TopicSpec(TOPIC_CLOCK, "rosgraph_msgs/msg/Clock", RELIABLE, VOLATILE, 1, None,
-                           "simulated time, published every tick"),
-    TOPIC_MACHINE_POSE: TopicSpec(TOPIC_MACHINE_POSE, "geometry_msgs/msg/PoseStamped", RELIABLE, VOLATILE,
-                                  10, FRAME_WORLD,
-                                  "origin and orientation of the vessel frame in world (Eq. 6-7)"),
-    TOPIC_PARTICLES: TopicSpec(TOPIC_PARTICLES, "sensor_msgs/msg/PointCloud2", RELIABLE, VOLATILE, 5,
-                               FRAME_WORLD, "particles: x y z radius level size_class state"),
-    TOPIC_LEVEL_COUNTS: TopicSpec(TOPIC_LEVEL_COUNTS, "std_msgs/msg/UInt32MultiArray", RELIABLE,
-                                  TRANSIENT_LOCAL, 1, None,
-                                  "per level: sorted, gangue, present, passed"),
-    TOPIC_EFFICIENCY: TopicSpec(TOPIC_EFFICIENCY, "std_msgs/msg/Float64MultiArray", RELIABLE,
-                                TRANSIENT_LOCAL, 1, None,
-                                "efficiency c and c_i, cumulative and windowed (Eq. 23-24)"),
-    TOPIC_MACHINE_MARKERS: TopicSpec(TOPIC_MACHINE_MARKERS, "visualization_msgs/msg/MarkerArray", RELIABLE,
-                                     TRANSIENT_LOCAL, 1, FRAME_WORLD,
-                                     "vessel walls, decks and outlets for RViz / Foxglove, placed at the "
-                                     "machine pose (no tf needed)"),
+    TOPIC_CLOCK: TopicSpec(
+        TOPIC_CLOCK, "rosgraph_msgs/msg/Clock", RELIABLE, VOLATILE, 1, None, "simulated time, published every tick"
+    ),
+    TOPIC_MACHINE_POSE: TopicSpec(
+        TOPIC_MACHINE_POSE,
+        "geometry_msgs/msg/PoseStamped",
+        RELIABLE,
+        VOLATILE,
+        10,
+        FRAME_WORLD,
+        "origin and orientation of the vessel frame in world (Eq. 6-7)",
+    ),
+    TOPIC_PARTICLES: TopicSpec(
+        TOPIC_PARTICLES,
+        "sensor_msgs/msg/PointCloud2",
+        RELIABLE,
+        VOLATILE,
+        5,
+        FRAME_WORLD,
+        "particles: x y z radius level size_class state",
+    ),
+    TOPIC_LEVEL_COUNTS: TopicSpec(
+        TOPIC_LEVEL_COUNTS,
+        "std_msgs/msg/UInt32MultiArray",
+        RELIABLE,
+        TRANSIENT_LOCAL,
+        1,
+        None,
+        "per level: sorted, gangue, present, passed",
+    ),
+    TOPIC_EFFICIENCY: TopicSpec(
+        TOPIC_EFFICIENCY,
+        "std_msgs/msg/Float64MultiArray",
+        RELIABLE,
+        TRANSIENT_LOCAL,
+        1,
+        None,
+        "efficiency c and c_i, cumulative and windowed (Eq. 23-24)",
+    ),
+    TOPIC_MACHINE_MARKERS: TopicSpec(
+        TOPIC_MACHINE_MARKERS,
+        "visualization_msgs/msg/MarkerArray",
+        RELIABLE,
+        TRANSIENT_LOCAL,
+        1,
+        FRAME_WORLD,
+        "vessel walls, decks and outlets for RViz / Foxglove, placed at the machine pose (no tf needed)",
+    ),
 }
 
 
@@ -161,20 +194,21 @@ def message_class(type_name: str):
 
 
 # ---------------------------------------------------------------------------- particles (PointCloud2)
-STATE_IN_MACHINE = 0   # moving inside its level
-STATE_FALLING = 1      # falling through a deck
-STATE_LEFT = 2         # left through an outlet
-STATE_LOST = 3         # numerical fault (tsm_sim ST_LOST); normally not published
-STATE_NAMES = {STATE_IN_MACHINE: "in_machine", STATE_FALLING: "falling", STATE_LEFT: "left",
-               STATE_LOST: "lost"}
+STATE_IN_MACHINE = 0  # moving inside its level
+STATE_FALLING = 1  # falling through a deck
+STATE_LEFT = 2  # left through an outlet
+STATE_LOST = 3  # numerical fault (tsm_sim ST_LOST); normally not published
+STATE_NAMES = {STATE_IN_MACHINE: "in_machine", STATE_FALLING: "falling", STATE_LEFT: "left", STATE_LOST: "lost"}
 
 PARTICLE_FIELDS = ("x", "y", "z", "radius", "level", "size_class", "state")
-PARTICLE_DTYPE = np.dtype({
-    "names": list(PARTICLE_FIELDS),
-    "formats": ["<f4", "<f4", "<f4", "<f4", "u1", "u1", "u1"],
-    "offsets": [0, 4, 8, 12, 16, 17, 18],
-    "itemsize": 20,
-})
+PARTICLE_DTYPE = np.dtype(
+    {
+        "names": list(PARTICLE_FIELDS),
+        "formats": ["<f4", "<f4", "<f4", "<f4", "u1", "u1", "u1"],
+        "offsets": [0, 4, 8, 12, 16, 17, 18],
+        "itemsize": 20,
+    }
+)
 POINT_STEP = PARTICLE_DTYPE.itemsize
 
 # sensor_msgs/PointField datatype codes <-> numpy (little endian)
@@ -245,8 +279,7 @@ def split_sec(sec: float):
 
 def pack_counts(sorted_counts, gangue, present, passed, present_sorted, present_gangue) -> np.ndarray:
     """The (M, 6) uint32 level_counts table from six per-level arrays (level 1 first; COUNT_COLUMNS)."""
-    cols = [np.asarray(a).reshape(-1) for a in (sorted_counts, gangue, present, passed, present_sorted,
-                                                present_gangue)]
+    cols = [np.asarray(a).reshape(-1) for a in (sorted_counts, gangue, present, passed, present_sorted, present_gangue)]
     if any(c.shape != cols[0].shape for c in cols) or any(c.size and c.min() < 0 for c in cols):
         raise ValueError("counts must be six non-negative arrays of the same length")
     return np.stack(cols, axis=1).astype(np.uint32)

@@ -6,6 +6,7 @@ Time: simulated seconds (float) <-> builtin_interfaces/Time (sec, nanosec with 0
 Pose: the vessel frame K_l in world (paper Eq. 6-7): position of its origin [m] and orientation as a
 unit quaternion (x, y, z, w).
 """
+
 from __future__ import annotations
 
 import array
@@ -21,8 +22,17 @@ from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension, UInt
 from visualization_msgs.msg import Marker, MarkerArray
 
 from .contract import (
-    COUNT_COLUMNS, COUNT_COLUMNS_V1, COUNT_DIM_LABELS, FRAME_VESSEL, FRAME_WORLD, PARTICLE_DTYPE, POINTFIELD_TO_NUMPY,
-    efficiency_dim_labels, pack_particles, particle_fields, split_sec,
+    COUNT_COLUMNS,
+    COUNT_COLUMNS_V1,
+    COUNT_DIM_LABELS,
+    FRAME_VESSEL,
+    FRAME_WORLD,
+    PARTICLE_DTYPE,
+    POINTFIELD_TO_NUMPY,
+    efficiency_dim_labels,
+    pack_particles,
+    particle_fields,
+    split_sec,
 )
 from .quaternion import quat_multiply, quat_rotate
 
@@ -100,7 +110,7 @@ def cloud_to_particles(msg) -> np.ndarray:
         src = np.frombuffer(buf, dtype=src_dt, count=n)
     else:  # padded rows: gather each row
         raw = np.frombuffer(buf, dtype=np.uint8).reshape(msg.height, msg.row_step)
-        src = np.ascontiguousarray(raw[:, :msg.width * msg.point_step]).view(src_dt).reshape(-1)
+        src = np.ascontiguousarray(raw[:, : msg.width * msg.point_step]).view(src_dt).reshape(-1)
     if src_dt == PARTICLE_DTYPE:
         return src
     out = np.zeros(n, dtype=PARTICLE_DTYPE)
@@ -121,7 +131,7 @@ def _dims(labels, shape):
 
 def _table(msg, dtype, ncols_default, what):
     data = np.frombuffer(msg.data, dtype=dtype) if len(msg.data) else np.zeros(0, dtype=dtype)
-    data = data[msg.layout.data_offset:]  # offset in elements, as MultiArrayLayout's formula uses it
+    data = data[msg.layout.data_offset :]  # offset in elements, as MultiArrayLayout's formula uses it
     dims = msg.layout.dim
     if len(dims) >= 2:
         rows, cols = dims[0].size, dims[1].size
@@ -129,9 +139,11 @@ def _table(msg, dtype, ncols_default, what):
         cols = ncols_default
         rows = data.size // cols if cols else 0
     if data.size < rows * cols:
-        raise ValueError(f"{what}: the layout describes {rows} x {cols} values after data_offset "
-                         f"{msg.layout.data_offset} but the message holds {data.size}")
-    return data[:rows * cols].reshape(rows, cols)
+        raise ValueError(
+            f"{what}: the layout describes {rows} x {cols} values after data_offset "
+            f"{msg.layout.data_offset} but the message holds {data.size}"
+        )
+    return data[: rows * cols].reshape(rows, cols)
 
 
 def counts_to_msg(counts, stamp_sec=None) -> UInt32MultiArray:
@@ -167,8 +179,10 @@ def msg_to_counts(msg) -> np.ndarray:
     """
     t = _table(msg, np.uint32, len(COUNT_COLUMNS), "level_counts")
     if t.shape[1] not in (len(COUNT_COLUMNS), len(COUNT_COLUMNS_V1)):
-        raise ValueError(f"level_counts must have {len(COUNT_COLUMNS)} columns ({','.join(COUNT_COLUMNS)}) or "
-                         f"the older {len(COUNT_COLUMNS_V1)}, the layout gives {t.shape[1]}")
+        raise ValueError(
+            f"level_counts must have {len(COUNT_COLUMNS)} columns ({','.join(COUNT_COLUMNS)}) or "
+            f"the older {len(COUNT_COLUMNS_V1)}, the layout gives {t.shape[1]}"
+        )
     return t.copy()
 
 
@@ -220,7 +234,7 @@ def msg_to_efficiency(msg) -> dict:
 # ---------------------------------------------------------------------------- pose
 class PoseData(NamedTuple):
     stamp_sec: float
-    position: np.ndarray   # (3,) [m]
+    position: np.ndarray  # (3,) [m]
     quat_xyzw: np.ndarray  # (4,)
     frame_id: str
 
@@ -240,8 +254,9 @@ def pose_to_msg(stamp_sec, position, quat_xyzw, frame_id=FRAME_WORLD) -> PoseSta
 def msg_to_pose(msg) -> PoseData:
     """geometry_msgs/PoseStamped -> PoseData(stamp_sec, position (3,), quat_xyzw (4,), frame_id)."""
     p, q = msg.pose.position, msg.pose.orientation
-    return PoseData(to_sec(msg.header.stamp), np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]),
-                    msg.header.frame_id)
+    return PoseData(
+        to_sec(msg.header.stamp), np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]), msg.header.frame_id
+    )
 
 
 # ---------------------------------------------------------------------------- markers
@@ -270,8 +285,17 @@ def _ring(radius, z, n=64):
     return [Point(x=float(radius * math.cos(a)), y=float(radius * math.sin(a)), z=float(z)) for a in th]
 
 
-def machine_markers(radii_per_level, level_floor_z, level_height, inlet_radius, outlet_angles_rad,
-                    outlet_half_width_rad, outlet_height, frame_id=FRAME_VESSEL, stamp_sec=0.0) -> MarkerArray:
+def machine_markers(
+    radii_per_level,
+    level_floor_z,
+    level_height,
+    inlet_radius,
+    outlet_angles_rad,
+    outlet_half_width_rad,
+    outlet_height,
+    frame_id=FRAME_VESSEL,
+    stamp_sec=0.0,
+) -> MarkerArray:
     """The machine for RViz / Foxglove, in the vessel frame K_l.
 
     Args:
@@ -295,20 +319,46 @@ def machine_markers(radii_per_level, level_floor_z, level_height, inlet_radius, 
     line = max(2e-3, 0.005 * float(R.max()) if m_levels else 2e-3)
     out = MarkerArray()
     for k in range(m_levels):
-        out.markers.append(_marker("wall", k + 1, Marker.CYLINDER, frame_id, t, (0, 0, z[k] + H / 2),
-                                   (2 * R[k], 2 * R[k], H), WALL_COLOR))
+        out.markers.append(
+            _marker(
+                "wall", k + 1, Marker.CYLINDER, frame_id, t, (0, 0, z[k] + H / 2), (2 * R[k], 2 * R[k], H), WALL_COLOR
+            )
+        )
         if k == 0:
-            out.markers.append(_marker("floor", 1, Marker.CYLINDER, frame_id, t, (0, 0, z[k] - thin / 2),
-                                       (2 * R[k], 2 * R[k], thin), FLOOR_COLOR))
+            out.markers.append(
+                _marker(
+                    "floor",
+                    1,
+                    Marker.CYLINDER,
+                    frame_id,
+                    t,
+                    (0, 0, z[k] - thin / 2),
+                    (2 * R[k], 2 * R[k], thin),
+                    FLOOR_COLOR,
+                )
+            )
         else:
-            out.markers.append(_marker("deck", k + 1, Marker.CYLINDER, frame_id, t, (0, 0, z[k]),
-                                       (2 * R[k], 2 * R[k], thin), DECK_COLOR))
+            out.markers.append(
+                _marker(
+                    "deck", k + 1, Marker.CYLINDER, frame_id, t, (0, 0, z[k]), (2 * R[k], 2 * R[k], thin), DECK_COLOR
+                )
+            )
         chord = max(2 * R[k] * math.sin(float(outlet_half_width_rad)), thin)
         for j, a in enumerate(ang[k]):
             pos = (R[k] * math.cos(a), R[k] * math.sin(a), z[k] + outlet_height / 2)
-            out.markers.append(_marker("outlet", k * ang.shape[1] + j, Marker.CUBE, frame_id, t, pos,
-                                       (max(2 * thin, 0.02 * R[k]), chord, float(outlet_height)),
-                                       OUTLET_COLOR, yaw=float(a)))
+            out.markers.append(
+                _marker(
+                    "outlet",
+                    k * ang.shape[1] + j,
+                    Marker.CUBE,
+                    frame_id,
+                    t,
+                    pos,
+                    (max(2 * thin, 0.02 * R[k]), chord, float(outlet_height)),
+                    OUTLET_COLOR,
+                    yaw=float(a),
+                )
+            )
     if m_levels:
         ring = _marker("inlet", 0, Marker.LINE_STRIP, frame_id, t, (0, 0, 0), (line, line, line), INLET_COLOR)
         ring.points = _ring(float(inlet_radius), z[-1] + H)

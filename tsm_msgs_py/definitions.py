@@ -4,6 +4,7 @@ The text of the type's .msg file comes first; then, for every nested type (depth
 appearance, each once), a line of 80 '=' characters, a line ``MSG: pkg/Type`` and that type's .msg text.
 The .msg files are read from the installed ``share/<pkg>/msg/`` directories; no rclpy import.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -14,12 +15,27 @@ from functools import lru_cache
 from pathlib import Path
 
 SEPARATOR = "=" * 80
-PRIMITIVES = frozenset({
-    "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32", "uint32",
-    "int64", "uint64", "string", "wstring",
-})
-_ARRAY = re.compile(r"\[[^\]]*\]$")   # [], [9], [<=5]
-_BOUND = re.compile(r"<=\d+$")       # string<=10
+PRIMITIVES = frozenset(
+    {
+        "bool",
+        "byte",
+        "char",
+        "float32",
+        "float64",
+        "int8",
+        "uint8",
+        "int16",
+        "uint16",
+        "int32",
+        "uint32",
+        "int64",
+        "uint64",
+        "string",
+        "wstring",
+    }
+)
+_ARRAY = re.compile(r"\[[^\]]*\]$")  # [], [9], [<=5]
+_BOUND = re.compile(r"<=\d+$")  # string<=10
 
 
 def _share_dirs(pkg):

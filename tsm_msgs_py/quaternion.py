@@ -3,6 +3,7 @@
 The vessel pose of the contract (``/tsm/machine_pose``, paper Eq. 6-7) is a position and such a quaternion;
 the message converters and the rerun logger both place the machine with these two functions.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,8 +13,12 @@ def quat_multiply(a, b) -> tuple[float, float, float, float]:
     """Hamilton product a * b of quaternions (x, y, z, w): the rotation b, then a."""
     ax, ay, az, aw = (float(c) for c in a)
     bx, by, bz, bw = (float(c) for c in b)
-    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    )
 
 
 def quat_rotate(q, v) -> np.ndarray:

@@ -5,14 +5,24 @@ The ROS-free core: scene validation (scene), kinematics, the vessel geometry (ge
 (integrate), feed and counting, driven by the Simulator. The ROS 2 node (node) and the ros2-like tool
 (rostool) are the only modules here that import rclpy.
 """
+
 import hashlib
 import os
 import shutil
 from pathlib import Path
 
 __version__ = "0.1.0"
-_KERNEL_MODULES = ("lowlevel", "bundles", "contact", "geometry", "forces", "neighbours", "integrate", "kinematics",
-                   "team")
+_KERNEL_MODULES = (
+    "lowlevel",
+    "bundles",
+    "contact",
+    "geometry",
+    "forces",
+    "neighbours",
+    "integrate",
+    "kinematics",
+    "team",
+)
 
 
 def _numba_cache_dir():
@@ -38,6 +48,7 @@ def _numba_cache_dir():
     except OSError:
         return  # read-only install: numba falls back to its own locations
     import numba
+
     numba.config.CACHE_DIR = str(target)
 
 

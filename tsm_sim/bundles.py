@@ -6,6 +6,7 @@ a compile-time offset, so a bundle costs nothing per particle, and a new field i
 of an edit of every signature. Flags are typed (bool, int enums); no kernel tests a float against 0.5.
 Units are SI; frames as tsm_sim.kinematics.
 """
+
 from typing import NamedTuple
 
 import numpy as np
@@ -14,21 +15,25 @@ from numba import njit
 from .lowlevel import unowned
 
 # vessel shapes
-SHAPE_CYLINDER = 0      # the M-level screening machine
-SHAPE_BOX = 1           # one open-top box (benchmarks and tests)
+SHAPE_CYLINDER = 0  # the M-level screening machine
+SHAPE_BOX = 1  # one open-top box (benchmarks and tests)
 
 # integrators (tsm_sim.contact uses the same numbers for its discrete damping law)
 VELOCITY_VERLET = 0
 POSITION_VERLET = 1
 
 # the counters a kernel call fills (one record)
-COUNTERS = np.dtype([("steps", np.int64),            # steps done in this call
-                     ("rebuilds", np.int64),         # neighbour-list builds in this call
-                     ("max_overlap", np.float64),    # largest overlap / radius seen in this call
-                     ("max_overlap_at", np.int64),   # row of the particle with it (-1: none)
-                     ("pair_entries", np.int64),     # half-list entries at the last build
-                     ("need_width", np.int64),       # a row width the list needed and did not have (0: none)
-                     ("need_cells", np.int64)])      # a cell count the grid needed and did not have (0: none)
+COUNTERS = np.dtype(
+    [
+        ("steps", np.int64),  # steps done in this call
+        ("rebuilds", np.int64),  # neighbour-list builds in this call
+        ("max_overlap", np.float64),  # largest overlap / radius seen in this call
+        ("max_overlap_at", np.int64),  # row of the particle with it (-1: none)
+        ("pair_entries", np.int64),  # half-list entries at the last build
+        ("need_width", np.int64),  # a row width the list needed and did not have (0: none)
+        ("need_cells", np.int64),
+    ]
+)  # a cell count the grid needed and did not have (0: none)
 
 
 class Particles(NamedTuple):
@@ -39,6 +44,7 @@ class Particles(NamedTuple):
     (N,) [m, kg, 1/kg, 1/(kg m^2)]; lev (N,) 0-based level; st (N,) state ST_*; pid (N,) particle id;
     cls (N,) 1-based target level. A rebuild sorts the rows in space (tsm_sim.neighbours.sort_rows).
     """
+
     pos: np.ndarray
     vel: np.ndarray
     omg: np.ndarray
@@ -63,6 +69,7 @@ class Contact(NamedTuple):
     regularisation speed [m/s]; limit: clip the normal force at zero; rot: integrate rotation and
     friction torques (False when both friction coefficients are zero).
     """
+
     kp: float
     law_p: tuple
     mup: float
@@ -82,6 +89,7 @@ class Vessel(NamedTuple):
     out_h: outlet height [m]; out_n: outlets per level; out_half: outlet half width [rad]; geometric:
     the geometric deck model (else reduced holes); box: (lx / 2, ly / 2, lz) of a box vessel [m].
     """
+
     shape: int
     levels: int
     geo: np.ndarray
@@ -99,6 +107,7 @@ class Vessel(NamedTuple):
 class Solver(NamedTuple):
     """dt: step [s]; g: gravity [m/s^2] along -z of K_g; skin: Verlet skin [m]; rmax: largest radius [m]
     (the cell size is 2 rmax + skin); integrator: VELOCITY_VERLET or POSITION_VERLET."""
+
     dt: float
     g: float
     skin: float
@@ -109,6 +118,7 @@ class Solver(NamedTuple):
 class Frame(NamedTuple):
     """The vessel frame at one time (tsm_sim.kinematics.machine_at): r (3,) [m], A (3, 3), rd (3,) [m/s],
     Ad (3, 3) [1/s], wl (3,) [rad/s]."""
+
     r: np.ndarray
     A: np.ndarray
     rd: np.ndarray
@@ -123,6 +133,7 @@ def new_frame():
 class Events(NamedTuple):
     """The event log a call appends to: kind (EV_*), pid, lev (0-based), t [s], pos (K_l) [m], each (cap,);
     n (1,): the entries used."""
+
     kind: np.ndarray
     pid: np.ndarray
     lev: np.ndarray
@@ -138,6 +149,7 @@ class Work(NamedTuple):
     nb (N, width) int32 half list (j > i), nbc (N,) its row lengths, nbmax (N,) the largest j of a row;
     cstart (C + 1,), cfill (C,), cidx (N,), corder (N,): the cell grid of tsm_sim.neighbours; swap3 (N, 3),
     swap1 (N,), swapi (N,): scratch of the rows' spatial sort."""
+
     veval: np.ndarray
     weval: np.ndarray
     xnew: np.ndarray
@@ -163,35 +175,91 @@ def new_counters():
 
 def new_work(n, width, cells):
     """Scratch for n rows, a half list of ``width`` entries per row, a cell grid of ``cells`` cells."""
-    return Work(np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.zeros(n, np.int64), np.zeros((n, 3)),
-                np.zeros(n), np.empty((n, 3)), np.empty((n, width), np.int32), np.zeros(n, np.int64),
-                np.full(n, -1, np.int64), np.zeros(cells + 1, np.int64), np.zeros(cells, np.int64),
-                np.zeros(n, np.int64), np.zeros(n, np.int64), np.empty((n, 3)), np.empty(n), np.empty(n, np.int64))
+    return Work(
+        np.empty((n, 3)),
+        np.empty((n, 3)),
+        np.empty((n, 3)),
+        np.zeros(n, np.int64),
+        np.zeros((n, 3)),
+        np.zeros(n),
+        np.empty((n, 3)),
+        np.empty((n, width), np.int32),
+        np.zeros(n, np.int64),
+        np.full(n, -1, np.int64),
+        np.zeros(cells + 1, np.int64),
+        np.zeros(cells, np.int64),
+        np.zeros(n, np.int64),
+        np.zeros(n, np.int64),
+        np.empty((n, 3)),
+        np.empty(n),
+        np.empty(n, np.int64),
+    )
 
 
 # ----------------------------------------------------------------------------- unowned views (kernels)
 # A kernel phase takes these views of its bundles at entry, so that the inlined row helpers carry no
 # reference counts (tsm_sim.lowlevel.unowned); the caller keeps the arrays alive.
 
+
 @njit(cache=True, inline="always")
 def unowned_particles(p):
-    return Particles(unowned(p.pos), unowned(p.vel), unowned(p.omg), unowned(p.frc), unowned(p.trq),
-                     unowned(p.prev), unowned(p.rad), unowned(p.mass), unowned(p.imass), unowned(p.inv_i),
-                     unowned(p.lev), unowned(p.st), unowned(p.pid), unowned(p.cls))
+    return Particles(
+        unowned(p.pos),
+        unowned(p.vel),
+        unowned(p.omg),
+        unowned(p.frc),
+        unowned(p.trq),
+        unowned(p.prev),
+        unowned(p.rad),
+        unowned(p.mass),
+        unowned(p.imass),
+        unowned(p.inv_i),
+        unowned(p.lev),
+        unowned(p.st),
+        unowned(p.pid),
+        unowned(p.cls),
+    )
 
 
 @njit(cache=True, inline="always")
 def unowned_work(w):
-    return Work(unowned(w.veval), unowned(w.weval), unowned(w.xnew), unowned(w.evc), unowned(w.evx),
-                unowned(w.ovl), unowned(w.ref), unowned(w.nb), unowned(w.nbc), unowned(w.nbmax),
-                unowned(w.cstart), unowned(w.cfill), unowned(w.cidx), unowned(w.corder), unowned(w.swap3),
-                unowned(w.swap1), unowned(w.swapi))
+    return Work(
+        unowned(w.veval),
+        unowned(w.weval),
+        unowned(w.xnew),
+        unowned(w.evc),
+        unowned(w.evx),
+        unowned(w.ovl),
+        unowned(w.ref),
+        unowned(w.nb),
+        unowned(w.nbc),
+        unowned(w.nbmax),
+        unowned(w.cstart),
+        unowned(w.cfill),
+        unowned(w.cidx),
+        unowned(w.corder),
+        unowned(w.swap3),
+        unowned(w.swap1),
+        unowned(w.swapi),
+    )
 
 
 @njit(cache=True, inline="always")
 def unowned_vessel(v):
-    return Vessel(v.shape, v.levels, unowned(v.geo), v.h, v.z_top, v.inlet, v.tube, v.out_h, v.out_n, v.out_half,
-                  v.geometric, v.box)
+    return Vessel(
+        v.shape,
+        v.levels,
+        unowned(v.geo),
+        v.h,
+        v.z_top,
+        v.inlet,
+        v.tube,
+        v.out_h,
+        v.out_n,
+        v.out_half,
+        v.geometric,
+        v.box,
+    )
 
 
 @njit(cache=True, inline="always")

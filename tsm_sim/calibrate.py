@@ -27,6 +27,7 @@ residual.
 Writes ``DIR/calibration.json`` and ``DIR/calibration.png`` (targets against the fitted values; residual
 against the first parameter). Bad input exits 2 with one line; faulted points make the exit code 3.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,8 +41,20 @@ from typing import Callable
 
 from .cli_common import EXIT_BAD_INPUT, EXIT_FAULT, Parser, count, positive, progress
 from .scene import SPECS, Scene, SceneError, validate_value
-from .study import (Point, PointStore, RunnerHandle, StudyError, check_scheduler, execute, jsonable, mean_ci,
-                    parse_overrides, point_key, seed_list, validate_cases)
+from .study import (
+    Point,
+    PointStore,
+    RunnerHandle,
+    StudyError,
+    check_scheduler,
+    execute,
+    jsonable,
+    mean_ci,
+    parse_overrides,
+    point_key,
+    seed_list,
+    validate_cases,
+)
 
 PAPER_TARGETS = ((1.0, 40.0), (50.0, 78.0), (150.0, 72.0), (250.0, 58.0))
 # every operating point whose c the paper states (its section 5; docs/model.md section 9): overrides, c [%].
@@ -52,14 +65,15 @@ PAPER_POINTS = tuple(({"machine.speed_rpm": rpm}, c) for rpm, c in PAPER_TARGETS
     ({"machine.eccentricity_m": 0.0, "geometry.inlet_radius_m": 0.4}, 57.5),
     ({"machine.eccentricity_m": 0.3, "geometry.inlet_radius_m": 0.4}, 57.5),
 )
-MAX_PARAMS = 3          # the fitted coordinates: b/w and at most two more
-FRICTION = "friction"   # the combined coordinate of --also-friction
+MAX_PARAMS = 3  # the fitted coordinates: b/w and at most two more
+FRICTION = "friction"  # the combined coordinate of --also-friction
 FRICTION_KEYS = ("contact.particle.friction", "contact.wall.friction")
 INVPHI = (math.sqrt(5.0) - 1.0) / 2.0
-DIGITS = 6              # parameter values are rounded so that point keys and reports stay readable
+DIGITS = 6  # parameter values are rounded so that point keys and reports stay readable
 
 
 # ----------------------------------------------------------------------------- the search
+
 
 class Memo:
     """Wraps an objective: evaluations are kept in order and never repeated for the same values.
@@ -79,8 +93,9 @@ class Memo:
         key = tuple(sorted(values.items()))
         if key not in self._seen:
             detail = dict(self.objective(values))
-            self._seen[key] = dict(detail, values=values, residual=float(detail["residual"]),
-                                   index=len(self.evaluations))
+            self._seen[key] = dict(
+                detail, values=values, residual=float(detail["residual"]), index=len(self.evaluations)
+            )
             self.evaluations.append(self._seen[key])
         return self._seen[key]["residual"]
 
@@ -92,7 +107,7 @@ class Memo:
 def golden_section(f: Callable[[float], float], a: float, b: float, iterations: int) -> None:
     """Golden-section steps on [a, b]: two interior points, then one new point per step (``iterations``
     evaluations in all, fewer when the interval shrinks to the rounding)."""
-    if iterations < 1 or b - a <= 10.0 ** -DIGITS:
+    if iterations < 1 or b - a <= 10.0**-DIGITS:
         return
     c, d = b - INVPHI * (b - a), a + INVPHI * (b - a)
     fc = f(c)
@@ -133,8 +148,14 @@ def bounded_search(f: Callable[[float], float], lo: float, hi: float, grid: int,
     return min(seen, key=lambda x: seen[x])
 
 
-def fit(objective: Callable[[dict], dict], space: list[tuple[str, float, float]], start: dict,
-        grid: int = 5, iterations: int = 6, rounds: int = 2) -> dict:
+def fit(
+    objective: Callable[[dict], dict],
+    space: list[tuple[str, float, float]],
+    start: dict,
+    grid: int = 5,
+    iterations: int = 6,
+    rounds: int = 2,
+) -> dict:
     """Bounded minimisation of ``objective`` over ``space`` (coordinate descent for several coordinates).
 
     Args:
@@ -157,11 +178,12 @@ def fit(objective: Callable[[dict], dict], space: list[tuple[str, float, float]]
 
 # ----------------------------------------------------------------------------- the simulated objective
 
+
 def scene_changes(values: dict) -> dict:
     """Scene overrides of a set of coordinates (``friction`` sets both friction coefficients)."""
     out = {}
     for name, v in values.items():
-        for key in (FRICTION_KEYS if name == FRICTION else (name,)):
+        for key in FRICTION_KEYS if name == FRICTION else (name,):
             out[key] = float(v)
     return out
 
@@ -204,23 +226,34 @@ class SimObjective:
         pts = self.points(values)
         self.counts["points"] += len(pts)
         records, errors = execute(pts, self.store, self.runner.get, self._done)
-        per_target, faults = [], [dict(seed=p.seed, point=point_label(self.targets[p.case][0]), fault=msg)
-                                  for p, msg in errors]
+        per_target, faults = (
+            [],
+            [dict(seed=p.seed, point=point_label(self.targets[p.case][0]), fault=msg) for p, msg in errors],
+        )
         for i, (over, target) in enumerate(self.targets):
             recs = [r for r in records if r is not None and r["case"] == i]
             label = point_label(over)
             faults += [dict(seed=r["seed"], point=label, fault=r["fault"], key=r["key"]) for r in recs if r["fault"]]
             ok = [r["efficiency"] for r in recs if not r["fault"]]
-            per_target.append(dict(point=label, params=over, rpm=over.get("machine.speed_rpm",
-                                                                            self.base["machine.speed_rpm"]),
-                                   target=target, per_seed=ok, **mean_ci(ok)))
+            per_target.append(
+                dict(
+                    point=label,
+                    params=over,
+                    rpm=over.get("machine.speed_rpm", self.base["machine.speed_rpm"]),
+                    target=target,
+                    per_seed=ok,
+                    **mean_ci(ok),
+                )
+            )
         bad = faults or any(t["mean"] is None for t in per_target)
-        residual = math.inf if bad else math.sqrt(sum((t["mean"] - t["target"]) ** 2 for t in per_target)
-                                                  / len(per_target))
+        residual = (
+            math.inf if bad else math.sqrt(sum((t["mean"] - t["target"]) ** 2 for t in per_target) / len(per_target))
+        )
         return dict(residual=residual, targets=per_target, faults=faults)
 
 
 # ----------------------------------------------------------------------------- input
+
 
 def parse_target(text: str) -> tuple[float, float]:
     """``RPM=C``: a speed within machine.speed_rpm's range and an efficiency in 0..100 %.
@@ -301,14 +334,16 @@ def parse_bounds(text: str | None, key: str) -> tuple[float, float]:
 def check_params(keys: list[str], also_friction: bool, targets: list[tuple[dict, float]]) -> None:
     """The fitted parameters: double scene parameters, none the targets set, at most MAX_PARAMS (StudyError)."""
     if len(keys) + also_friction > MAX_PARAMS:
-        raise StudyError(f"--param {' '.join(keys)}{' with --also-friction' if also_friction else ''}: at most "
-                         f"{MAX_PARAMS} parameters are fitted at once")
+        raise StudyError(
+            f"--param {' '.join(keys)}{' with --also-friction' if also_friction else ''}: at most "
+            f"{MAX_PARAMS} parameters are fitted at once"
+        )
     for key in keys:
         if keys.count(key) > 1:
             raise StudyError(f"--param {key} is given twice")
         spec = SPECS.get(key)
         if spec is None:
-            validate_value(key, 0.0)   # raises the scene's "unknown key ... (did you mean ...)" error
+            validate_value(key, 0.0)  # raises the scene's "unknown key ... (did you mean ...)" error
         if spec.kind != "double":
             raise StudyError(f"--param {key} is a parameter of type {spec.kind}: a double parameter is required")
         if any(key in over for over, _ in targets):
@@ -318,6 +353,7 @@ def check_params(keys: list[str], also_friction: bool, targets: list[tuple[dict,
 
 
 # ----------------------------------------------------------------------------- building and running
+
 
 def build_calibration(args: argparse.Namespace) -> dict:
     """Resolve and validate the command line (nothing is run).
@@ -352,20 +388,34 @@ def build_calibration(args: argparse.Namespace) -> dict:
     if args.also_friction:
         space.append((FRICTION, *parse_bounds(args.friction_bounds, FRICTION_KEYS[0])))
     start = {**{key: scene[key] for key in params}, FRICTION: scene[FRICTION_KEYS[0]]}
-    cal = dict(base=scene.as_flat_dict(), scene_file=args.scene, fixed=fixed, targets=targets, space=space,
-               start=start, seeds=seed_list(scene, args.seeds),
-               duration=float(args.duration if args.duration is not None else scene["solver.duration_s"]),
-               grid=args.grid, iterations=args.iterations, rounds=args.rounds)
+    cal = dict(
+        base=scene.as_flat_dict(),
+        scene_file=args.scene,
+        fixed=fixed,
+        targets=targets,
+        space=space,
+        start=start,
+        seeds=seed_list(scene, args.seeds),
+        duration=float(args.duration if args.duration is not None else scene["solver.duration_s"]),
+        grid=args.grid,
+        iterations=args.iterations,
+        rounds=args.rounds,
+    )
     corners = [{}]
     for name, lo, hi in space:
         corners = [{**c, name: v} for c in corners for v in (lo, hi)]
-    validate_cases(cal["base"], [{**over, **scene_changes(c)} for over, _ in targets for c in corners],
-                   cal["seeds"][0])
+    validate_cases(cal["base"], [{**over, **scene_changes(c)} for over, _ in targets for c in corners], cal["seeds"][0])
     return cal
 
 
-def run_calibration(cal: dict, out: Path, scheduler: str | None, workers: int | None, quiet: bool,
-                    objective: Callable[[dict], dict] | None = None) -> dict:
+def run_calibration(
+    cal: dict,
+    out: Path,
+    scheduler: str | None,
+    workers: int | None,
+    quiet: bool,
+    objective: Callable[[dict], dict] | None = None,
+) -> dict:
     """Fit, then write calibration.json and calibration.png under ``out``; returns the result dict.
 
     Args:
@@ -375,24 +425,38 @@ def run_calibration(cal: dict, out: Path, scheduler: str | None, workers: int | 
     t0 = time.perf_counter()
     try:
         with RunnerHandle(scheduler, workers) as runner:
-            sim = SimObjective(cal["base"], cal["targets"], cal["seeds"], cal["duration"],
-                               PointStore(out / "points"), runner,
-                               lambda rec, resumed: bar.update(1) if bar is not None else None)
-            found = fit(objective or sim, cal["space"], cal["start"], cal["grid"], cal["iterations"],
-                        cal["rounds"])
+            sim = SimObjective(
+                cal["base"],
+                cal["targets"],
+                cal["seeds"],
+                cal["duration"],
+                PointStore(out / "points"),
+                runner,
+                lambda rec, resumed: bar.update(1) if bar is not None else None,
+            )
+            found = fit(objective or sim, cal["space"], cal["start"], cal["grid"], cal["iterations"], cal["rounds"])
     finally:
         if bar is not None:
             bar.close()
-    result = dict(param=cal["space"][0][0], params=[n for n, _, _ in cal["space"]],
-                  also_friction=any(n == FRICTION for n, _, _ in cal["space"]),
-                  space=[dict(name=n, lo=lo, hi=hi) for n, lo, hi in cal["space"]],
-                  targets=[dict(point=point_label(o), params=o,
-                                rpm=o.get("machine.speed_rpm", cal["base"]["machine.speed_rpm"]), c=c)
-                           for o, c in cal["targets"]], seeds=cal["seeds"],
-                  duration=cal["duration"], scene_file=cal["scene_file"], fixed=cal["fixed"],
-                  search=dict(grid=cal["grid"], iterations=cal["iterations"], rounds=cal["rounds"]),
-                  fitted=found["best"], evaluations=found["evaluations"], points=dict(sim.counts),
-                  wall_time=time.perf_counter() - t0)
+    result = dict(
+        param=cal["space"][0][0],
+        params=[n for n, _, _ in cal["space"]],
+        also_friction=any(n == FRICTION for n, _, _ in cal["space"]),
+        space=[dict(name=n, lo=lo, hi=hi) for n, lo, hi in cal["space"]],
+        targets=[
+            dict(point=point_label(o), params=o, rpm=o.get("machine.speed_rpm", cal["base"]["machine.speed_rpm"]), c=c)
+            for o, c in cal["targets"]
+        ],
+        seeds=cal["seeds"],
+        duration=cal["duration"],
+        scene_file=cal["scene_file"],
+        fixed=cal["fixed"],
+        search=dict(grid=cal["grid"], iterations=cal["iterations"], rounds=cal["rounds"]),
+        fitted=found["best"],
+        evaluations=found["evaluations"],
+        points=dict(sim.counts),
+        wall_time=time.perf_counter() - t0,
+    )
     (out / "calibration.json").write_text(json.dumps(jsonable(result), indent=1))
     plot_calibration(out / "calibration.png", result)
     return result
@@ -419,15 +483,18 @@ def print_result(result: dict, out: Path) -> None:
             ci = f"+-{t['ci95']:6.2f}" if t["ci95"] is not None else f"{'-':>8}"
             print(f"{t['point']:<{width}} {t['target']:9.1f} {mean} {ci} {t['n']:>5}")
     pts = result["points"]
-    print(f"{len(result['evaluations'])} evaluations ({pts['points']} points: {pts['run']} run, "
-          f"{pts['resumed']} from {out / 'points'}), {result['wall_time']:.1f} s wall; written: "
-          f"{out / 'calibration.json'}, {out / 'calibration.png'}")
+    print(
+        f"{len(result['evaluations'])} evaluations ({pts['points']} points: {pts['run']} run, "
+        f"{pts['resumed']} from {out / 'points'}), {result['wall_time']:.1f} s wall; written: "
+        f"{out / 'calibration.json'}, {out / 'calibration.png'}"
+    )
 
 
 def plot_calibration(path: Path, result: dict) -> None:
     """Two panels: target c and the fitted simulation's c (95 % CI) against speed; residual against the
     fitted parameter for every evaluation (coloured by friction with --also-friction)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -437,10 +504,21 @@ def plot_calibration(path: Path, result: dict) -> None:
     a1.plot(x, [t["c"] for t in tg], "ks", label="target (paper)")
     fitted = [(i, t) for i, t in enumerate(result["fitted"].get("targets", [])) if t["mean"] is not None]
     if fitted:
-        a1.errorbar([i for i, _ in fitted], [t["mean"] for _, t in fitted], fmt="o", capsize=4,
-                    yerr=[t["ci95"] or 0.0 for _, t in fitted], label="simulated at the fitted values")
-    a1.set_xticks(x, [t["point"].replace("machine.", "").replace(", geometry.inlet_radius_m", "\ninlet")
-                      for t in tg], fontsize=6, rotation=30, ha="right")
+        a1.errorbar(
+            [i for i, _ in fitted],
+            [t["mean"] for _, t in fitted],
+            fmt="o",
+            capsize=4,
+            yerr=[t["ci95"] or 0.0 for _, t in fitted],
+            label="simulated at the fitted values",
+        )
+    a1.set_xticks(
+        x,
+        [t["point"].replace("machine.", "").replace(", geometry.inlet_radius_m", "\ninlet") for t in tg],
+        fontsize=6,
+        rotation=30,
+        ha="right",
+    )
     a1.set(ylabel="efficiency c [%]", title="targets and the fitted values' efficiency")
     name = result["param"]
     ev = [e for e in result["evaluations"] if math.isfinite(e["residual"])]
@@ -455,8 +533,11 @@ def plot_calibration(path: Path, result: dict) -> None:
     if math.isfinite(best["residual"]):
         a2.plot([best["values"][name]], [best["residual"]], "r*", ms=14, label="fitted")
     n_bad = len(result["evaluations"]) - len(ev)
-    a2.set(xlabel=name, ylabel="residual, RMS of c - target [percentage points]",
-           title="residual per evaluation" + (f" ({n_bad} faulted, not shown)" if n_bad else ""))
+    a2.set(
+        xlabel=name,
+        ylabel="residual, RMS of c - target [percentage points]",
+        title="residual per evaluation" + (f" ({n_bad} faulted, not shown)" if n_bad else ""),
+    )
     for a in (a1, a2):
         a.grid(alpha=0.3)
         a.legend(fontsize=8)
@@ -466,20 +547,40 @@ def plot_calibration(path: Path, result: dict) -> None:
 
 def build_parser():
     """The tsm-calibrate argument parser (bad options exit 2 with one line)."""
-    p = Parser(prog="tsm-calibrate", description="Fit up to three model parameters (default "
-                "mesh.clearance_ratio) so that the simulated c at target points matches the targets (default: "
-                "every point whose c the paper states).")
+    p = Parser(
+        prog="tsm-calibrate",
+        description="Fit up to three model parameters (default "
+        "mesh.clearance_ratio) so that the simulated c at target points matches the targets (default: "
+        "every point whose c the paper states).",
+    )
     p.add_argument("scene", nargs="?", help="scene file (default: the default scene)")
-    p.add_argument("--target", action="append", default=[], metavar="RPM=C",
-                   help="target efficiency C [%%] at speed RPM")
-    p.add_argument("--point", action="append", default=[], metavar="KEY=V[,KEY=V]:C",
-                   help="target efficiency C [%%] at the operating point given by these scene overrides")
-    p.add_argument("--param", action="append", metavar="KEY",
-                   help="a fitted parameter (a double; repeatable, up to 3; default mesh.clearance_ratio)")
-    p.add_argument("--bounds", action="append", metavar="LO,HI",
-                   help="search range of the --param of the same position (default: its allowed range)")
-    p.add_argument("--also-friction", action="store_true",
-                   help="fit contact.particle.friction and contact.wall.friction (one value) too")
+    p.add_argument(
+        "--target", action="append", default=[], metavar="RPM=C", help="target efficiency C [%%] at speed RPM"
+    )
+    p.add_argument(
+        "--point",
+        action="append",
+        default=[],
+        metavar="KEY=V[,KEY=V]:C",
+        help="target efficiency C [%%] at the operating point given by these scene overrides",
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        metavar="KEY",
+        help="a fitted parameter (a double; repeatable, up to 3; default mesh.clearance_ratio)",
+    )
+    p.add_argument(
+        "--bounds",
+        action="append",
+        metavar="LO,HI",
+        help="search range of the --param of the same position (default: its allowed range)",
+    )
+    p.add_argument(
+        "--also-friction",
+        action="store_true",
+        help="fit contact.particle.friction and contact.wall.friction (one value) too",
+    )
     p.add_argument("--friction-bounds", metavar="LO,HI", help="friction search range (default 0 .. 2)")
     p.add_argument("--grid", type=count, default=5, help="grid values per coordinate (default 5)")
     p.add_argument("--iterations", type=int, default=6, help="golden-section steps per search (default 6)")

@@ -3,6 +3,7 @@
 Every tool (``tsm-sim``, ``tsm-monitor``, ``tsm-twin``, ``tsm-replay``, ``tsm-study``, ``tsm-calibrate``)
 exits with the same codes, and refuses a bad option with one line on stderr and exit 2, no traceback.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -10,12 +11,12 @@ import math
 import sys
 
 EXIT_OK = 0
-EXIT_FAILED = 1        # the work could not be done (a node did not start, a service did not answer)
-EXIT_BAD_INPUT = 2     # a bad option, scene, value or file: one line names it
-EXIT_FAULT = 3         # the run ended in a numerical fault (lost particles)
+EXIT_FAILED = 1  # the work could not be done (a node did not start, a service did not answer)
+EXIT_BAD_INPUT = 2  # a bad option, scene, value or file: one line names it
+EXIT_FAULT = 3  # the run ended in a numerical fault (lost particles)
 EXIT_SIGNAL_BASE = 128  # + the signal's number: interrupted during the start-up
 
-MESSAGE_CHARS = 400    # an error message longer than this is clipped (a 1 MB value is not echoed back)
+MESSAGE_CHARS = 400  # an error message longer than this is clipped (a 1 MB value is not echoed back)
 
 
 def clip(text: str, limit: int = MESSAGE_CHARS) -> str:
@@ -75,7 +76,7 @@ def seconds(text: str) -> float:
 def seed(text: str) -> int:
     """A random seed, 0 .. 2**31 - 1."""
     v = _integer(text)
-    if not 0 <= v < 2 ** 31:
+    if not 0 <= v < 2**31:
         raise argparse.ArgumentTypeError(f"{text!r}: allowed 0 .. 2147483647")
     return v
 
@@ -101,4 +102,5 @@ def progress(total: float | None, unit: str, enabled: bool = True, **tqdm_option
     if not enabled or not sys.stderr.isatty():
         return None
     from tqdm import tqdm
+
     return tqdm(total=total, unit=unit, file=sys.stderr, dynamic_ncols=True, **tqdm_options)

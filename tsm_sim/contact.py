@@ -38,6 +38,7 @@ the force falls linearly to zero with the slip speed, so a resting contact does 
 +mu F_n and -mu F_n from one step to the next. The price is creep: a contact that Coulomb friction
 would hold at rest slips at a speed below v_reg (default 1 cm/s).
 """
+
 import math
 
 import numpy as np
@@ -161,12 +162,12 @@ def clipped_restitution(e):
 
 
 # ----------------------------------------------------------------------------- discrete damping law
-INTEGRATOR_VV = 0   # the integrators of tsm_sim.integrate (velocity Verlet, position Verlet)
+INTEGRATOR_VV = 0  # the integrators of tsm_sim.integrate (velocity Verlet, position Verlet)
 INTEGRATOR_PV = 1
-LAW_X_MAX = 0.6     # largest h omega_0 a contact can have under the step guard h <= t_c / 10 (e >= 0.01)
-LAW_PHASES = 16     # contact starts sampled over one step
+LAW_X_MAX = 0.6  # largest h omega_0 a contact can have under the step guard h <= t_c / 10 (e >= 0.01)
+LAW_PHASES = 16  # contact starts sampled over one step
 LAW_NODES = (0.04, 0.08, 0.12, 0.16, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)
-ELASTIC_ZETA_RANGE = 0.01   # the search range of the damping ratio of an elastic contact (+-)
+ELASTIC_ZETA_RANGE = 0.01  # the search range of the damping ratio of an elastic contact (+-)
 
 
 @njit(cache=True)
@@ -182,7 +183,7 @@ def impact_1d(zeta_d, x, phase, integrator, limit):
     """
     h = x
     c = 2.0 * zeta_d
-    gap = h * (1.0 - phase)          # sphere above the wall, approaching at unit speed
+    gap = h * (1.0 - phase)  # sphere above the wall, approaching at unit speed
     v = -1.0
     prev = gap + h
     a = 0.0
@@ -207,8 +208,7 @@ def impact_1d(zeta_d, x, phase, integrator, limit):
 
 
 def _mean_restitution(zeta_d, x, integrator, limit):
-    return sum(impact_1d(zeta_d, x, (p + 0.5) / LAW_PHASES, integrator, limit)
-               for p in range(LAW_PHASES)) / LAW_PHASES
+    return sum(impact_1d(zeta_d, x, (p + 0.5) / LAW_PHASES, integrator, limit) for p in range(LAW_PHASES)) / LAW_PHASES
 
 
 def discrete_damping_law(e, integrator=INTEGRATOR_VV, limit=False):

@@ -16,6 +16,7 @@ apart as ``oversize``. Values are cumulative (the paper's curves) and over a sli
 W seconds (what an operator needs after changing a setting; for ``levels`` the particles present now plus
 those that left within the window).
 """
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,13 +79,16 @@ def level_content(lev, cls, levels):
     lev = np.asarray(lev, dtype=np.int64)
     cls = np.asarray(cls, dtype=np.int64)
     here = lev + 1
-    return (np.bincount(lev[cls >= here], minlength=levels)[:levels],
-            np.bincount(lev[cls < here], minlength=levels)[:levels])
+    return (
+        np.bincount(lev[cls >= here], minlength=levels)[:levels],
+        np.bincount(lev[cls < here], minlength=levels)[:levels],
+    )
 
 
 @dataclass
 class Counter:
     """Cumulative counts and the event log of one run (levels 1-based in the API)."""
+
     levels: int
     exit_t: list = field(default_factory=list)
     exit_level: list = field(default_factory=list)
@@ -145,5 +149,6 @@ class Counter:
 def check_invariant(fed, in_machine, left, lost):
     """fed = in machine + left + lost (docs/model.md section 7); raises InvariantError otherwise."""
     if fed != in_machine + left + lost:
-        raise InvariantError(f"particle count invariant broken: fed {fed} != in machine {in_machine} "
-                             f"+ left {left} + lost {lost}")
+        raise InvariantError(
+            f"particle count invariant broken: fed {fed} != in machine {in_machine} + left {left} + lost {lost}"
+        )

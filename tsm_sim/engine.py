@@ -4,6 +4,7 @@ It owns what the kernels need between calls: the event log, the counters, the ca
 and of the cell grid, and the team. A call whose build needs more room than it was given stops mid-step;
 the engine then has the caller restore its state and repeats the call with more room (:meth:`Engine.run`).
 """
+
 import os
 import time
 
@@ -25,8 +26,14 @@ CELL_ARRAYS = ("cstart", "cfill")
 
 
 def new_events(cap):
-    return Events(np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros(cap),
-                  np.zeros((cap, 3)), np.zeros(1, np.int64))
+    return Events(
+        np.zeros(cap, np.int64),
+        np.zeros(cap, np.int64),
+        np.zeros(cap, np.int64),
+        np.zeros(cap),
+        np.zeros((cap, 3)),
+        np.zeros(1, np.int64),
+    )
 
 
 class Engine:
@@ -49,7 +56,7 @@ class Engine:
         self.counters = new_counters()
         self.kernel_time = 0.0
         self._team = None
-        self._work = None           # scratch kept from call to call (rows, width, cells, Work)
+        self._work = None  # scratch kept from call to call (rows, width, cells, Work)
 
     def _scratch(self, n):
         """Scratch for n rows: the kept one's first n rows while it is large enough and its list width
@@ -86,10 +93,10 @@ class Engine:
             w = self._scratch(n)
             if self.uses_team(n):
                 from .team import Team, run_chunk_team
+
                 if self._team is None or self._team.nthreads != self.threads:
                     self._team = Team(self.threads)
-                run_chunk_team(self._team, nsteps, t0, p, mach, vessel, contact, solver, self.events,
-                               self.counters, w)
+                run_chunk_team(self._team, nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w)
             else:
                 run_chunk(nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w)
             c = self.counters[0]

@@ -9,6 +9,7 @@ radius, or a particle is faster than :func:`speed_limit`. The
 failed stretch is then replayed one step at a time from the last good state to name the first step and
 particle showing the fault; :class:`SimulationFault` carries that description, advice, and the state.
 """
+
 import math
 from dataclasses import fields
 
@@ -16,8 +17,8 @@ import numpy as np
 
 from .geometry import EV_CROSS, EV_EXIT, EV_LOST_NAN, LOST_REASONS
 
-FAULT_OVERLAP_RATIO = 0.5   # an overlap beyond half a radius is a numerical fault, not a contact
-FAULT_SPEED_FACTOR = 5.0    # a particle faster than this many times what gravity and the machine give
+FAULT_OVERLAP_RATIO = 0.5  # an overlap beyond half a radius is a numerical fault, not a contact
+FAULT_SPEED_FACTOR = 5.0  # a particle faster than this many times what gravity and the machine give
 
 ADVICE = {
     "escape": "reduce solver.dt (or raise solver.dt_divisor) or raise contact.wall.stiffness",
@@ -48,9 +49,17 @@ def _fall_speed(sim):
     """Speed [m/s] of a free fall from the nozzle's drop height to the floor of the lowest level."""
     g = sim.geometry
     sc = sim.scene
-    return math.sqrt(2.0 * sc["solver.gravity"] * (g.z_top + sc["geometry.inlet_tube_height_m"]
-                                                   + sc["feed.nozzle_gap_m"] + sc["feed.drop_height_m"]
-                                                   + abs(float(g.z[0]))))
+    return math.sqrt(
+        2.0
+        * sc["solver.gravity"]
+        * (
+            g.z_top
+            + sc["geometry.inlet_tube_height_m"]
+            + sc["feed.nozzle_gap_m"]
+            + sc["feed.drop_height_m"]
+            + abs(float(g.z[0]))
+        )
+    )
 
 
 def speed_limit(sim):
@@ -60,8 +69,9 @@ def speed_limit(sim):
     sc = sim.scene
     fall = _fall_speed(sim)
     omega = abs(sim.motion.values(sim.t)["omega"])
-    wall = omega * (float(np.max(g.radius)) + 2.0 * sc["machine.eccentricity_m"]
-                    + sc["machine.plate_u_m"] + sc["machine.plate_e_m"])
+    wall = omega * (
+        float(np.max(g.radius)) + 2.0 * sc["machine.eccentricity_m"] + sc["machine.plate_u_m"] + sc["machine.plate_e_m"]
+    )
     return FAULT_SPEED_FACTOR * (fall + wall + 1.0)
 
 
@@ -127,6 +137,7 @@ def _exit_from_outside(sim, k):
 def coincident(state):
     """Rows (i, j) of two particles in the machine with the same centre, or None (a sort of the centres)."""
     from .geometry import ST_LEFT
+
     act = np.nonzero(state.st < ST_LEFT)[0]
     if len(act) < 2:
         return None
@@ -146,19 +157,23 @@ def describe(sim, f):
     if source == "event":
         if int(ev.kind[k]) == EV_EXIT:
             rho = math.hypot(float(ev.pos[k, 0]), float(ev.pos[k, 1]))
-            why = (f"left through an outlet at {rho:.4g} m from the axis, beyond the wall of level "
-                   f"{int(ev.lev[k]) + 1}: it was outside the vessel and is not counted")
+            why = (
+                f"left through an outlet at {rho:.4g} m from the axis, beyond the wall of level "
+                f"{int(ev.lev[k]) + 1}: it was outside the vessel and is not counted"
+            )
         else:
             why = LOST_REASONS.get(int(ev.kind[k]), "escaped")
         return (kind, int(ev.pid[k]), float(ev.t[k]), int(ev.lev[k]) + 1, ev.pos[k].tolist(), "vessel frame", why)
     s = sim.state
     i = min(k, len(s) - 1)
     other = int(s.pid[val]) if kind == "coincident" and val is not None and val < len(s) else -1
-    detail = {"nan": "has a NaN/inf velocity",
-              "coincident": f"has the same centre as particle {other}",
-              "overlap": f"overlaps by {val or 0:.0%} of its radius (limit {FAULT_OVERLAP_RATIO:.0%})",
-              "speed": f"moves at {val or 0:.3g} m/s, above the {speed_limit(sim):.3g} m/s that gravity "
-                       f"and the machine can give"}[kind]
+    detail = {
+        "nan": "has a NaN/inf velocity",
+        "coincident": f"has the same centre as particle {other}",
+        "overlap": f"overlaps by {val or 0:.0%} of its radius (limit {FAULT_OVERLAP_RATIO:.0%})",
+        "speed": f"moves at {val or 0:.3g} m/s, above the {speed_limit(sim):.3g} m/s that gravity "
+        f"and the machine can give",
+    }[kind]
     return kind, int(s.pid[i]), sim.t, int(s.lev[i]) + 1, s.pos[i].tolist(), "inertial frame", detail
 
 
@@ -181,20 +196,41 @@ def locate(sim, fault, done):
 def last_good_state(sim):
     """The current state (after a fault: the restored last good state) as arrays by particle."""
     s = sim.state
-    return dict(t=sim.t, pid=s.pid.copy(), position=s.pos.copy(), velocity=s.vel.copy(),
-                angular_velocity=s.omg.copy(), radius=s.rad.copy(), level=s.lev + 1, target_level=s.cls.copy(),
-                state=s.st.copy(), fed=sim.fed, left=sim.counter.left)
+    return dict(
+        t=sim.t,
+        pid=s.pid.copy(),
+        position=s.pos.copy(),
+        velocity=s.vel.copy(),
+        angular_velocity=s.omg.copy(),
+        radius=s.rad.copy(),
+        level=s.lev + 1,
+        target_level=s.cls.copy(),
+        state=s.st.copy(),
+        fed=sim.fed,
+        left=sim.counter.left,
+    )
 
 
 def raise_fault(sim, fault, done, good):
     """Describe the fault (located to its step when the call was longer than one step) and raise it."""
     kind, pid, t, lev, where, frame, detail = locate(sim, fault, done)
     sim.engine.events.n[0] = 0
-    info = dict(kind=kind, pid=pid, t=t, position=[float(v) for v in where], frame=frame, level=lev,
-                radius=float(sim.pid_radius[pid]), detail=detail, advice=ADVICE[kind],
-                t_last_good=float(good["t"]))
-    msg = (f"numerical fault at t = {t:.5f} s: particle {pid} (r = {info['radius'] * 1e3:g} mm, level {lev}) "
-           f"{detail}, at {np.round(where, 4).tolist()} m ({frame}); {ADVICE[kind]}. The run stopped at the "
-           f"last good state, t = {good['t']:.5f} s")
+    info = dict(
+        kind=kind,
+        pid=pid,
+        t=t,
+        position=[float(v) for v in where],
+        frame=frame,
+        level=lev,
+        radius=float(sim.pid_radius[pid]),
+        detail=detail,
+        advice=ADVICE[kind],
+        t_last_good=float(good["t"]),
+    )
+    msg = (
+        f"numerical fault at t = {t:.5f} s: particle {pid} (r = {info['radius'] * 1e3:g} mm, level {lev}) "
+        f"{detail}, at {np.round(where, 4).tolist()} m ({frame}); {ADVICE[kind]}. The run stopped at the "
+        f"last good state, t = {good['t']:.5f} s"
+    )
     sim.faults.append(info)
     raise SimulationFault(msg, info, last_good_state(sim))

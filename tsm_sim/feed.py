@@ -13,18 +13,19 @@
 * Batch: every particle placed at t = 0 in the top level on a jittered, non-overlapping lattice, at rest
   relative to the vessel.
 """
+
 import math
 
 import numpy as np
 
-PAPER_RATE = 147.0          # particles/s through the 30 mm radius nozzle [paper]
+PAPER_RATE = 147.0  # particles/s through the 30 mm radius nozzle [paper]
 PAPER_NOZZLE_RADIUS = 0.030  # m
-INSERT_TRIES = 32            # random positions tried per insertion before it waits
-QUEUE_LEVELS = 8             # heights tried, from the nozzle exit up to QUEUE_DEPTH r into the nozzle
+INSERT_TRIES = 32  # random positions tried per insertion before it waits
+QUEUE_LEVELS = 8  # heights tried, from the nozzle exit up to QUEUE_DEPTH r into the nozzle
 QUEUE_DEPTH = 8.0
 # candidate k's height step above the nozzle exit (of QUEUE_LEVELS - 1 up to QUEUE_DEPTH r)
 LIFT_STEP = np.arange(INSERT_TRIES) * QUEUE_LEVELS // INSERT_TRIES
-UNIFORM_BLOCK = 4096         # uniforms drawn from the generator at a time
+UNIFORM_BLOCK = 4096  # uniforms drawn from the generator at a time
 
 
 class FeedError(ValueError):
@@ -44,13 +45,17 @@ def beverloo_rate(nozzle_radius_m, mean_diameter_m):
     top = 2.0 * nozzle_radius_m - d
     ref = 2.0 * PAPER_NOZZLE_RADIUS - d
     if ref <= 0.0:
-        raise FeedError(f"feed.rate_from_nozzle: particles of mean diameter {mean_diameter_m * 1e3:.1f} mm do not "
-                        f"flow through the paper's 30 mm radius anchor nozzle (Beverloo needs 60 mm > 1.4 d); "
-                        f"give feed.rate instead")
+        raise FeedError(
+            f"feed.rate_from_nozzle: particles of mean diameter {mean_diameter_m * 1e3:.1f} mm do not "
+            f"flow through the paper's 30 mm radius anchor nozzle (Beverloo needs 60 mm > 1.4 d); "
+            f"give feed.rate instead"
+        )
     if top <= 1e-12 * ref:
-        raise FeedError(f"feed.nozzle_radius_mm = {nozzle_radius_m * 1e3:g}: a nozzle of diameter "
-                        f"{2 * nozzle_radius_m * 1e3:g} mm does not flow particles of mean diameter "
-                        f"{mean_diameter_m * 1e3:.1f} mm (Beverloo needs D > 1.4 d = {d * 1e3:.1f} mm)")
+        raise FeedError(
+            f"feed.nozzle_radius_mm = {nozzle_radius_m * 1e3:g}: a nozzle of diameter "
+            f"{2 * nozzle_radius_m * 1e3:g} mm does not flow particles of mean diameter "
+            f"{mean_diameter_m * 1e3:.1f} mm (Beverloo needs D > 1.4 d = {d * 1e3:.1f} mm)"
+        )
     return PAPER_RATE * (top / ref) ** 2.5
 
 
@@ -72,7 +77,7 @@ class ContinuousFeeder:
         self.fed = 0
         self.delayed = 0
         self._waiting = False
-        self._t_anchor = 0.0   # rate changes re-anchor the schedule
+        self._t_anchor = 0.0  # rate changes re-anchor the schedule
         self._n_anchor = 0
         self._u = np.empty(0)  # uniforms drawn ahead from rng, used in order (the same stream as one by one)
         self._u_at = 0
@@ -101,9 +106,9 @@ class ContinuousFeeder:
     def _uniforms(self, n):
         """The next n uniforms of the feed's random stream, not yet consumed (:meth:`_consume`)."""
         if self._u_at + n > len(self._u):
-            self._u = np.concatenate([self._u[self._u_at:], self.rng.random(max(n, UNIFORM_BLOCK))])
+            self._u = np.concatenate([self._u[self._u_at :], self.rng.random(max(n, UNIFORM_BLOCK))])
             self._u_at = 0
-        return self._u[self._u_at:self._u_at + n]
+        return self._u[self._u_at : self._u_at + n]
 
     def _consume(self, n):
         self._u_at += n
@@ -211,10 +216,12 @@ def batch_positions(radii, level_z, level_height, radius, rng, gap_ratio=0.1):
             break
     sites = np.concatenate(rows) if rows else np.zeros((0, 3))
     if len(sites) < len(radii):
-        raise FeedError(f"feed.mode = batch: the top level (radius {radius:g} m, height {level_height:g} m) "
-                        f"holds {len(sites)} lattice sites of {s * 1e3:.1f} mm, fewer than the "
-                        f"{len(radii)} particles of the package")
-    sites = sites[:len(radii)]
-    room = (s / 2 - radii)[:, None]          # >= rmax * gap_ratio > 0
+        raise FeedError(
+            f"feed.mode = batch: the top level (radius {radius:g} m, height {level_height:g} m) "
+            f"holds {len(sites)} lattice sites of {s * 1e3:.1f} mm, fewer than the "
+            f"{len(radii)} particles of the package"
+        )
+    sites = sites[: len(radii)]
+    room = (s / 2 - radii)[:, None]  # >= rmax * gap_ratio > 0
     jitter = (rng.random((len(radii), 3)) * 2 - 1) * room * 0.9
     return sites + jitter

@@ -4,15 +4,32 @@ Both call the same contact law (tsm_sim.contact) through :func:`apply_contact`. 
 in through the bundles of tsm_sim.bundles (Contact, Vessel) or the geometry table; a particle's
 position, velocity and spin travel as 3-tuples, which cost nothing once inlined.
 """
+
 import math
 
 from numba import njit
 
 from .bundles import SHAPE_BOX
 from .contact import damping_law_coefficient, friction_scale, normal_force
-from .geometry import (EV_CROSS, EV_EXIT, EV_LOST_CEILING, EV_LOST_DECK, EV_LOST_FLOOR, EV_LOST_LID,
-                       EV_LOST_WALL, EV_NONE, G_R, G_W, G_Z, ST_FALLING, ST_LEFT, ST_LOST, ST_NORMAL,
-                       hole_at, reduced_hole_passes)
+from .geometry import (
+    EV_CROSS,
+    EV_EXIT,
+    EV_LOST_CEILING,
+    EV_LOST_DECK,
+    EV_LOST_FLOOR,
+    EV_LOST_LID,
+    EV_LOST_WALL,
+    EV_NONE,
+    G_R,
+    G_W,
+    G_Z,
+    ST_FALLING,
+    ST_LEFT,
+    ST_LOST,
+    ST_NORMAL,
+    hole_at,
+    reduced_hole_passes,
+)
 
 ZERO6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -83,23 +100,22 @@ def surface_contact(d, dist, rad, m, v, w, contact):
     k = contact.kw
     c = damping_law_coefficient(contact.law_w, k, m)
     delta = rad - dist
-    fx, fy, fz, tx, ty, tz = apply_contact((d[0] * inv, d[1] * inv, d[2] * inv), delta, v, w, rad,
-                                           (k, c, contact.muw, contact.law_w[5]), contact)
+    fx, fy, fz, tx, ty, tz = apply_contact(
+        (d[0] * inv, d[1] * inv, d[2] * inv), delta, v, w, rad, (k, c, contact.muw, contact.law_w[5]), contact
+    )
     return fx, fy, fz, tx, ty, tz, delta / rad
 
 
 @njit(cache=True, inline="always")
 def _merge(acc, b):
     """Two sums of contacts: forces and torques added, the larger overlap."""
-    return (acc[0] + b[0], acc[1] + b[1], acc[2] + b[2], acc[3] + b[3], acc[4] + b[4], acc[5] + b[5],
-            max(acc[6], b[6]))
+    return (acc[0] + b[0], acc[1] + b[1], acc[2] + b[2], acc[3] + b[3], acc[4] + b[4], acc[5] + b[5], max(acc[6], b[6]))
 
 
 @njit(cache=True, inline="always")
 def _add(acc, f):
     """acc (fx, fy, fz, tx, ty, tz, overlap) plus one surface contact's force, torque and overlap."""
-    return (acc[0] + f[0], acc[1] + f[1], acc[2] + f[2], acc[3] + f[3], acc[4] + f[4], acc[5] + f[5],
-            max(acc[6], f[6]))
+    return (acc[0] + f[0], acc[1] + f[1], acc[2] + f[2], acc[3] + f[3], acc[4] + f[4], acc[5] + f[5], max(acc[6], f[6]))
 
 
 @njit(cache=True, inline="always")
@@ -168,7 +184,7 @@ def _geometric_deck(q, v, w, rad, m, kk, st, vessel, contact):
         ok, hx, hy = hole_at(x, y, geo, kk)
         hw = geo[kk, G_W]
         if ok and abs(hx) < hw and abs(hy) < hw:
-            st = ST_FALLING   # in the hole: may touch particles on both sides of the deck
+            st = ST_FALLING  # in the hole: may touch particles on both sides of the deck
             # rim: the four edges of the hole, foot of the perpendicular on each
             for side in range(4):
                 if side == 0:
@@ -334,7 +350,7 @@ def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
                 return acc[:6] + (kk, ST_LEFT, EV_EXIT, acc[6])
             acc = _merge(acc, _outlet_edges(q, v, w, rad, m, R, j_out, zrel, vessel, contact))
             if st == ST_FALLING:
-                d2 = (R - rho) * (R - rho) + zrel * zrel     # the top edge of the wall below the deck
+                d2 = (R - rho) * (R - rho) + zrel * zrel  # the top edge of the wall below the deck
                 if d2 < rad * rad:
                     s = (rho - R) / rho
                     acc = _add(acc, surface_contact((s * x, s * y, zrel), math.sqrt(d2), rad, m, v, w, contact))
@@ -364,8 +380,9 @@ def pair_law(d, d2, rs, mi, mj, dv, a, contact):
     inv = 1.0 / dist
     k = contact.kp
     c = damping_law_coefficient(contact.law_p, k, mi * mj / (mi + mj))
-    fx, fy, fz, ex, ey, ez = apply_contact((d[0] * inv, d[1] * inv, d[2] * inv), rs - dist, dv, a, 1.0,
-                                           (k, c, contact.mup, contact.law_p[5]), contact)
+    fx, fy, fz, ex, ey, ez = apply_contact(
+        (d[0] * inv, d[1] * inv, d[2] * inv), rs - dist, dv, a, 1.0, (k, c, contact.mup, contact.law_p[5]), contact
+    )
     return True, fx, fy, fz, ex, ey, ez, rs - dist
 
 
@@ -386,7 +403,13 @@ def pair_contact(i, j, p, veval, weval, contact):
     st = p.st
     if d2 >= rs * rs or st[j] >= ST_LEFT or (p.lev[j] != p.lev[i] and st[i] != ST_FALLING and st[j] != ST_FALLING):
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    return pair_law((dx, dy, dz), d2, rs, p.mass[i], p.mass[j],
-                    (veval[i, 0] - veval[j, 0], veval[i, 1] - veval[j, 1], veval[i, 2] - veval[j, 2]),
-                    (ri * weval[i, 0] + rj * weval[j, 0], ri * weval[i, 1] + rj * weval[j, 1],
-                     ri * weval[i, 2] + rj * weval[j, 2]), contact)
+    return pair_law(
+        (dx, dy, dz),
+        d2,
+        rs,
+        p.mass[i],
+        p.mass[j],
+        (veval[i, 0] - veval[j, 0], veval[i, 1] - veval[j, 1], veval[i, 2] - veval[j, 2]),
+        (ri * weval[i, 0] + rj * weval[j, 0], ri * weval[i, 1] + rj * weval[j, 1], ri * weval[i, 2] + rj * weval[j, 2]),
+        contact,
+    )

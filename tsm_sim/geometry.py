@@ -28,6 +28,7 @@ with at most n_k = round(R_k / (2 w_k + g_k) + 1) holes per radius (Eq. 13). Onl
 lies wholly inside the deck's mesh disc (radius min(R_(k-1), R_k)) are open; outside that disc the deck
 is solid (the ledge of a stepped vessel).
 """
+
 import math
 from dataclasses import dataclass
 
@@ -35,20 +36,20 @@ import numpy as np
 from numba import njit
 
 # columns of the per-level geometry table ``geo`` (M, GEO_SIZE)
-G_Z = 0        # floor height z_k of the level [m]
-G_R = 1        # wall radius R_k [m]
-G_W = 2        # hole half-width w_k of the deck at the level's floor [m] (0: solid floor)
-G_P = 3        # lattice pitch 2 w + g [m]
-G_WR = 4       # reduced half-width w - b [m]
-G_N = 5        # max hole index n_k - 1 (as float)
-G_RM = 6       # radius of the mesh disc [m]
+G_Z = 0  # floor height z_k of the level [m]
+G_R = 1  # wall radius R_k [m]
+G_W = 2  # hole half-width w_k of the deck at the level's floor [m] (0: solid floor)
+G_P = 3  # lattice pitch 2 w + g [m]
+G_WR = 4  # reduced half-width w - b [m]
+G_N = 5  # max hole index n_k - 1 (as float)
+G_RM = 6  # radius of the mesh disc [m]
 GEO_SIZE = 7
 
 # particle states
 ST_NORMAL = 0
-ST_FALLING = 1   # passing through a deck (reduced-hole: committed; geometric: centre below the plane)
-ST_LEFT = 2      # left through an outlet
-ST_LOST = 3      # numerical fault: escaped the vessel
+ST_FALLING = 1  # passing through a deck (reduced-hole: committed; geometric: centre below the plane)
+ST_LEFT = 2  # left through an outlet
+ST_LOST = 3  # numerical fault: escaped the vessel
 
 # event codes (first is no event)
 EV_NONE = 0
@@ -82,6 +83,7 @@ class Geometry:
         inlet_radius, outlet_height [m]; outlets: count; outlet_half_width: half angular width [rad].
         geometric: True for the geometric mesh model.
     """
+
     levels: int
     z: np.ndarray
     H: float
@@ -118,13 +120,23 @@ class Geometry:
         n[1:] = np.round(radius[1:] / (2 * w[1:] + g[1:]) + 1).astype(np.int64)
         mesh_r = radius.copy()
         mesh_r[1:] = np.minimum(radius[1:], radius[:-1])
-        return cls(levels=m, z=z, H=H, z_top=float(z[-1] + H), radius=radius, half_width=w, bar=g,
-                   clearance=b, n_holes=n, mesh_radius=mesh_r,
-                   inlet_radius=scene["geometry.inlet_radius_m"],
-                   outlet_height=scene["geometry.outlet_height_m"],
-                   outlets=int(scene["geometry.outlets_per_level"]),
-                   outlet_half_width=math.radians(scene["geometry.outlet_width_deg"]) / 2,
-                   geometric=scene["mesh.model"] == "geometric")
+        return cls(
+            levels=m,
+            z=z,
+            H=H,
+            z_top=float(z[-1] + H),
+            radius=radius,
+            half_width=w,
+            bar=g,
+            clearance=b,
+            n_holes=n,
+            mesh_radius=mesh_r,
+            inlet_radius=scene["geometry.inlet_radius_m"],
+            outlet_height=scene["geometry.outlet_height_m"],
+            outlets=int(scene["geometry.outlets_per_level"]),
+            outlet_half_width=math.radians(scene["geometry.outlet_width_deg"]) / 2,
+            geometric=scene["mesh.model"] == "geometric",
+        )
 
     @classmethod
     def _box(cls, scene):
@@ -135,13 +147,25 @@ class Geometry:
         """
         lx, ly, lz = (float(v) for v in scene["geometry.box_m"])
         zero = np.zeros(1)
-        return cls(levels=1, z=zero.copy(), H=lz, z_top=lz, radius=np.array([math.hypot(lx, ly) / 2]),
-                   half_width=zero.copy(), bar=zero.copy(), clearance=zero.copy(),
-                   n_holes=np.zeros(1, dtype=np.int64), mesh_radius=np.array([math.hypot(lx, ly) / 2]),
-                   inlet_radius=scene["geometry.inlet_radius_m"], outlet_height=scene["geometry.outlet_height_m"],
-                   outlets=int(scene["geometry.outlets_per_level"]),
-                   outlet_half_width=math.radians(scene["geometry.outlet_width_deg"]) / 2,
-                   geometric=False, shape="box", box=(lx, ly, lz))
+        return cls(
+            levels=1,
+            z=zero.copy(),
+            H=lz,
+            z_top=lz,
+            radius=np.array([math.hypot(lx, ly) / 2]),
+            half_width=zero.copy(),
+            bar=zero.copy(),
+            clearance=zero.copy(),
+            n_holes=np.zeros(1, dtype=np.int64),
+            mesh_radius=np.array([math.hypot(lx, ly) / 2]),
+            inlet_radius=scene["geometry.inlet_radius_m"],
+            outlet_height=scene["geometry.outlet_height_m"],
+            outlets=int(scene["geometry.outlets_per_level"]),
+            outlet_half_width=math.radians(scene["geometry.outlet_width_deg"]) / 2,
+            geometric=False,
+            shape="box",
+            box=(lx, ly, lz),
+        )
 
     def table(self):
         """The per-level table ``geo`` (M, GEO_SIZE) read by the kernels."""

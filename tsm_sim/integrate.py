@@ -20,13 +20,23 @@ the prediction v_(n+1) ~ v_(n+1/2) + h/2 a_n (second order); position Verlet use
 backward difference (x_n - x_(n-1)) / h (first order in the damping term); the discrete damping law of
 tsm_sim.contact corrects the restitution of both.
 """
+
 import math
 
 import numpy as np
 from numba import njit
 
-from .bundles import (POSITION_VERLET, VELOCITY_VERLET, Frame, Particles, unowned_events, unowned_frame,
-                      unowned_particles, unowned_vessel, unowned_work)
+from .bundles import (
+    POSITION_VERLET,
+    VELOCITY_VERLET,
+    Frame,
+    Particles,
+    unowned_events,
+    unowned_frame,
+    unowned_particles,
+    unowned_vessel,
+    unowned_work,
+)
 from .forces import machine_contact, pair_contact
 from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
 from .kinematics import machine_at
@@ -154,16 +164,25 @@ def pass_one_row(i, p, w, f, still, vessel, contact, solver):
     dz = pz - ref[i, 2]
     moved = 1 if dx * dx + dy * dy + dz * dz > 0.25 * solver.skin * solver.skin else 0
     ve, we = w.veval, w.weval
-    fin = (math.isfinite(px) & math.isfinite(py) & math.isfinite(pz) & math.isfinite(ve[i, 0])
-           & math.isfinite(ve[i, 1]) & math.isfinite(ve[i, 2]) & math.isfinite(we[i, 0]) & math.isfinite(we[i, 1])
-           & math.isfinite(we[i, 2]))
+    fin = (
+        math.isfinite(px)
+        & math.isfinite(py)
+        & math.isfinite(pz)
+        & math.isfinite(ve[i, 0])
+        & math.isfinite(ve[i, 1])
+        & math.isfinite(ve[i, 2])
+        & math.isfinite(we[i, 0])
+        & math.isfinite(we[i, 1])
+        & math.isfinite(we[i, 2])
+    )
     if not fin:
         p.st[i] = ST_LOST
         w.evc[i] = EV_LOST_NAN
         return 1, moved
     q, v, om = _to_vessel(i, p, w, f, still)
-    fx, fy, fz, tx, ty, tz, kk, s, ev, o = machine_contact(q, v, om, p.rad[i], p.mass[i], p.lev[i], p.st[i],
-                                                           vessel, contact)
+    fx, fy, fz, tx, ty, tz, kk, s, ev, o = machine_contact(
+        q, v, om, p.rad[i], p.mass[i], p.lev[i], p.st[i], vessel, contact
+    )
     frc, trq = p.frc, p.trq
     if still:
         frc[i, 0] = fx
@@ -462,12 +481,25 @@ def pair_forces(pos, vel, omg, rad, mass, lev, st, contact, solver):
     copies of the arrays.
     """
     from .bundles import Solver, new_work
+
     n = len(rad)
     z3, z1 = np.zeros((n, 3)), np.zeros(n)
-    p = Particles(np.array(pos, dtype=np.float64), np.array(vel, dtype=np.float64), np.array(omg, dtype=np.float64),
-                  z3.copy(), z3.copy(), z3.copy(), np.array(rad, dtype=np.float64), np.array(mass, dtype=np.float64),
-                  1.0 / np.asarray(mass, dtype=np.float64), z1.copy(), np.array(lev, dtype=np.int64),
-                  np.array(st, dtype=np.int64), np.arange(n, dtype=np.int64), np.zeros(n, np.int64))
+    p = Particles(
+        np.array(pos, dtype=np.float64),
+        np.array(vel, dtype=np.float64),
+        np.array(omg, dtype=np.float64),
+        z3.copy(),
+        z3.copy(),
+        z3.copy(),
+        np.array(rad, dtype=np.float64),
+        np.array(mass, dtype=np.float64),
+        1.0 / np.asarray(mass, dtype=np.float64),
+        z1.copy(),
+        np.array(lev, dtype=np.int64),
+        np.array(st, dtype=np.int64),
+        np.arange(n, dtype=np.int64),
+        np.zeros(n, np.int64),
+    )
     still = Solver(0.0, 0.0, solver.skin, float(np.max(rad)), VELOCITY_VERLET)
     width, cells = 16, 64
     while True:

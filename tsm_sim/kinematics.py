@@ -64,11 +64,13 @@ __all__ = [
     "Ramp",
 ]
 
+
 # ---------------------------------------------------------------------------
 # The machine state the kernels take
 # ---------------------------------------------------------------------------
 class Ramp(NamedTuple):
     """A linear ramp from v0 at t0 to v1 at t0 + T (T = 0: a step at t0); units of the quantity, [s]."""
+
     v0: float
     v1: float
     t0: float
@@ -78,6 +80,7 @@ class Ramp(NamedTuple):
 class Pose(NamedTuple):
     """The kinematic values at one time and their rates: phi [rad] and om = dphi/dt [rad/s]; alpha, beta
     [rad] and ad, bd [rad/s]; eps [m] and epsd [m/s]."""
+
     phi: float
     om: float
     alpha: float
@@ -96,6 +99,7 @@ class Motion(NamedTuple):
     plate dimensions [m]; spin: the vessel's own turn about its axis per turn of the shaft, 1 for
     spinning (Eq. 7 as written) and 0 for tumbling (:data:`MOTIONS`), a factor of the phase, not a switch.
     """
+
     phi0: float
     omega0: float
     omega1: float
@@ -203,9 +207,9 @@ def frame_at(pose, u, e, spin, r, A, r_dot, A_dot, omega_l):
     A_dot[2, 2] = d22
 
     # --- omega_l from S = -A_dot A^T
-    omega_l[0] = -(A_dot[2, 0] * A[1, 0] + A_dot[2, 1] * A[1, 1] + A_dot[2, 2] * A[1, 2])   # S[2,1]
-    omega_l[1] = -(A_dot[0, 0] * A[2, 0] + A_dot[0, 1] * A[2, 1] + A_dot[0, 2] * A[2, 2])   # S[0,2]
-    omega_l[2] = -(A_dot[1, 0] * A[0, 0] + A_dot[1, 1] * A[0, 1] + A_dot[1, 2] * A[0, 2])   # S[1,0]
+    omega_l[0] = -(A_dot[2, 0] * A[1, 0] + A_dot[2, 1] * A[1, 1] + A_dot[2, 2] * A[1, 2])  # S[2,1]
+    omega_l[1] = -(A_dot[0, 0] * A[2, 0] + A_dot[0, 1] * A[2, 1] + A_dot[0, 2] * A[2, 2])  # S[0,2]
+    omega_l[2] = -(A_dot[1, 0] * A[0, 0] + A_dot[1, 1] * A[0, 1] + A_dot[1, 2] * A[0, 2])  # S[1,0]
 
 
 # ---------------------------------------------------------------------------
@@ -314,8 +318,7 @@ def to_vessel(q_g, v_g, r, A, r_dot, A_dot):
     w2 = v_g[2] - r_dot[2]
     for i in range(3):
         q_l[i] = A[i, 0] * d0 + A[i, 1] * d1 + A[i, 2] * d2
-        v_l[i] = (A[i, 0] * w0 + A[i, 1] * w1 + A[i, 2] * w2
-                  + A_dot[i, 0] * d0 + A_dot[i, 1] * d1 + A_dot[i, 2] * d2)
+        v_l[i] = A[i, 0] * w0 + A[i, 1] * w1 + A[i, 2] * w2 + A_dot[i, 0] * d0 + A_dot[i, 1] * d1 + A_dot[i, 2] * d2
     return q_l, v_l
 
 
@@ -408,8 +411,19 @@ class MachineMotion:
             written, the body turns with the shaft); see :data:`MOTIONS`.
     """
 
-    def __init__(self, speed_rpm, alpha_deg, beta_deg, eccentricity_m, u_m,
-                 e_m, ramp_time_s, phase0_rad=0.0, speed_ramp_time_s=0.0, motion="tumbling"):
+    def __init__(
+        self,
+        speed_rpm,
+        alpha_deg,
+        beta_deg,
+        eccentricity_m,
+        u_m,
+        e_m,
+        ramp_time_s,
+        phase0_rad=0.0,
+        speed_ramp_time_s=0.0,
+        motion="tumbling",
+    ):
         if motion not in MOTIONS:
             raise ValueError(f"motion = {motion!r} is not allowed: choose one of {', '.join(MOTIONS)}")
         self.motion = motion
@@ -421,9 +435,19 @@ class MachineMotion:
         a = math.radians(self._finite(alpha_deg, "alpha_deg"))
         b = math.radians(self._finite(beta_deg, "beta_deg"))
         ep = self._finite(eccentricity_m, "eccentricity_m")
-        self._m = Motion(self._finite(phase0_rad, "phase0_rad"), om, om, 0.0, 0.0, self._finite(u_m, "u_m"),
-                         self._finite(e_m, "e_m"), MOTIONS[motion], Ramp(a, a, 0.0, 0.0), Ramp(b, b, 0.0, 0.0),
-                         Ramp(ep, ep, 0.0, 0.0))
+        self._m = Motion(
+            self._finite(phase0_rad, "phase0_rad"),
+            om,
+            om,
+            0.0,
+            0.0,
+            self._finite(u_m, "u_m"),
+            self._finite(e_m, "e_m"),
+            MOTIONS[motion],
+            Ramp(a, a, 0.0, 0.0),
+            Ramp(b, b, 0.0, 0.0),
+            Ramp(ep, ep, 0.0, 0.0),
+        )
 
     # -- helpers --------------------------------------------------------
     @staticmethod
@@ -506,9 +530,12 @@ class MachineMotion:
         return {
             "phi": self.phase(t),
             "omega": self._spin(t)[1],
-            "alpha": float(a), "alpha_rate": float(ad),
-            "beta": float(b), "beta_rate": float(bd),
-            "eps": float(ep), "eps_rate": float(epd),
+            "alpha": float(a),
+            "alpha_rate": float(ad),
+            "beta": float(b),
+            "beta_rate": float(bd),
+            "eps": float(ep),
+            "eps_rate": float(epd),
         }
 
     def frame(self, t):
@@ -518,8 +545,7 @@ class MachineMotion:
             (r [m], A [-], r_dot [m/s], A_dot [1/s], omega_l [rad/s]) as new
             numpy arrays.
         """
-        r, A, r_dot, A_dot, omega_l = (np.empty(3), np.empty((3, 3)), np.empty(3),
-                                       np.empty((3, 3)), np.empty(3))
+        r, A, r_dot, A_dot, omega_l = (np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3))
         machine_at(self._m, float(t), r, A, r_dot, A_dot, omega_l)
         return r, A, r_dot, A_dot, omega_l
 

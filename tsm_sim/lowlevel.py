@@ -14,6 +14,7 @@
 * :func:`cycles`: llvm.readcyclecounter (the time-stamp counter on x86; 0 where a target has none), the
   thread team's busy time per thread.
 """
+
 import os
 import platform
 import sys
@@ -23,9 +24,12 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-NATIVE = (sys.platform.startswith("linux") and platform.machine() in ("x86_64", "AMD64")
-          and os.environ.get("TSM_TEAM_PORTABLE", "") != "1")
-SYS_FUTEX = 202       # x86-64 Linux system call number
+NATIVE = (
+    sys.platform.startswith("linux")
+    and platform.machine() in ("x86_64", "AMD64")
+    and os.environ.get("TSM_TEAM_PORTABLE", "") != "1"
+)
+SYS_FUTEX = 202  # x86-64 Linux system call number
 FUTEX_WAIT_PRIVATE = 128
 FUTEX_WAKE_PRIVATE = 129
 
@@ -49,6 +53,7 @@ def unowned(typingctx, arr):
             setattr(dst, name, getattr(src, name))
         dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
         return dst._getvalue()
+
     return sig, codegen
 
 
@@ -59,6 +64,7 @@ def atomic_add(typingctx, arr, idx, val):
 
     def codegen(context, builder, signature, args):
         return builder.atomic_rmw("add", _pointer(context, builder, signature, args), args[2], "seq_cst")
+
     return sig, codegen
 
 
@@ -69,6 +75,7 @@ def atomic_load(typingctx, arr, idx):
 
     def codegen(context, builder, signature, args):
         return builder.load_atomic(_pointer(context, builder, signature, args), "acquire", 8)
+
     return sig, codegen
 
 
@@ -79,6 +86,7 @@ def atomic_store(typingctx, arr, idx, val):
 
     def codegen(context, builder, signature, args):
         return builder.atomic_rmw("xchg", _pointer(context, builder, signature, args), args[2], "seq_cst")
+
     return sig, codegen
 
 
@@ -90,6 +98,7 @@ def cycles(typingctx):
     def codegen(context, builder, signature, args):
         fn = builder.module.declare_intrinsic("llvm.readcyclecounter", fnty=ir.FunctionType(ir.IntType(64), []))
         return builder.call(fn, [])
+
     return sig, codegen
 
 
@@ -102,6 +111,7 @@ def _pause(typingctx):
         fn = builder.module.declare_intrinsic("llvm.x86.sse2.pause", fnty=ir.FunctionType(ir.VoidType(), []))
         builder.call(fn, [])
         return context.get_dummy_value()
+
     return sig, codegen
 
 
@@ -112,6 +122,7 @@ def _no_pause(typingctx):
 
     def codegen(context, builder, signature, args):
         return context.get_dummy_value()
+
     return sig, codegen
 
 
@@ -131,8 +142,17 @@ def _futex_syscall(typingctx, arr, idx, op, val):
         fn = cgutils.get_or_insert_function(builder.module, fnty, "syscall")
         addr = builder.ptrtoint(ptr, i64)
         i32 = ir.IntType(32)
-        return builder.call(fn, [ir.Constant(i64, SYS_FUTEX), addr, builder.trunc(args[2], i32),
-                                 builder.trunc(args[3], i32), ir.Constant(i64, 0)])
+        return builder.call(
+            fn,
+            [
+                ir.Constant(i64, SYS_FUTEX),
+                addr,
+                builder.trunc(args[2], i32),
+                builder.trunc(args[3], i32),
+                ir.Constant(i64, 0),
+            ],
+        )
+
     return sig, codegen
 
 
@@ -143,6 +163,7 @@ def _futex_none(typingctx, arr, idx, op, val):
 
     def codegen(context, builder, signature, args):
         return ir.Constant(ir.IntType(64), 0)
+
     return sig, codegen
 
 

@@ -85,7 +85,7 @@ def sort_rows(p, w, n, cell, lo, dims, ncell):
     """
     pos, st = p.pos, p.st
     count, fill, cidx, order = w.cstart, w.cfill, w.cidx, w.corder
-    count[:ncell + 1] = 0
+    count[: ncell + 1] = 0
     for i in range(n):
         if st[i] >= ST_LEFT:
             cidx[i] = -1
@@ -149,7 +149,7 @@ def fill_half_row(i, pos, rad, cidx, dims, cstart, skin, nb, width):
             for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
                 cc = (z * dims[1] + y) * dims[0] + x
                 if cc < c:
-                    continue        # a lower cell holds only rows below i
+                    continue  # a lower cell holds only rows below i
                 for j in range(max(cstart[cc], i + 1), cstart[cc + 1]):
                     dx = xi - pos[j, 0]
                     dy = yi - pos[j, 1]
@@ -181,6 +181,7 @@ def fill_rows(lo, hi, p, w, dims, skin):
 
 # ----------------------------------------------------------------------------- for tests and benchmarks
 
+
 def build_neighbours(pos, rad, st, n, skin, rmax, width):
     """The full neighbour list of the first n particles in their given order, from the kernels' own
     sort and half list (each half entry mirrored): (nb (n, width') int32, nbc (n,)), for tests.
@@ -188,11 +189,26 @@ def build_neighbours(pos, rad, st, n, skin, rmax, width):
     The arrays given are not changed (the sort runs on copies).
     """
     from .bundles import new_work
+
     pos, rad, st = np.array(pos[:n], dtype=np.float64), np.array(rad[:n], dtype=np.float64), np.array(st[:n])
     z3 = np.zeros((n, 3))
     z1 = np.zeros(n)
-    p = Particles(pos, z3.copy(), z3.copy(), z3.copy(), z3.copy(), z3.copy(), rad, z1.copy(), z1.copy(), z1.copy(),
-                  np.zeros(n, np.int64), st, np.arange(n, dtype=np.int64), np.zeros(n, np.int64))
+    p = Particles(
+        pos,
+        z3.copy(),
+        z3.copy(),
+        z3.copy(),
+        z3.copy(),
+        z3.copy(),
+        rad,
+        z1.copy(),
+        z1.copy(),
+        z1.copy(),
+        np.zeros(n, np.int64),
+        st,
+        np.arange(n, dtype=np.int64),
+        np.zeros(n, np.int64),
+    )
     cell = 2.0 * rmax + skin
     lo, dims = np.empty(3), np.ones(3, np.int64)
     ncell = cell_grid(pos, st, n, cell, lo, dims) if n else 1
@@ -216,7 +232,7 @@ def build_neighbours(pos, rad, st, n, skin, rmax, width):
     nb = np.zeros((n, full), np.int32)
     nbc = np.zeros(n, np.int64)
     for i, r in enumerate(rows):
-        nb[i, :len(r)] = r
+        nb[i, : len(r)] = r
         nbc[i] = len(r)
     return nb, nbc
 

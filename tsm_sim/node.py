@@ -19,6 +19,7 @@ Pacing: ``solver.real_time_factor`` f > 0 keeps simulated time = f x wall time (
 cannot keep up, reported on /diagnostics and in the log); f = 0 runs as fast as possible. A tick simulates
 for at most TICK_BUDGET_S of wall time, so services and parameter requests are answered within about that.
 """
+
 from __future__ import annotations
 
 import array
@@ -38,24 +39,34 @@ from .geometry import ST_FALLING
 from .scene import SPECS, SceneError
 from .simulator import SimulationFault, Simulator, warm_up
 
-TICK_PERIOD_S = 0.01     # wall period of the stepping timer [s]
-TICK_BUDGET_S = 0.05     # wall time one tick may simulate before yielding to the executor [s]
-MAX_ADVANCE_S = 0.02     # longest simulated stretch between two budget checks [s]
-MAX_LAG_S = 1.0          # behind real time by more than this [s wall]: re-anchor instead of catching up
-STATUS_EVERY_S = 5.0     # simulated seconds between status log lines
+TICK_PERIOD_S = 0.01  # wall period of the stepping timer [s]
+TICK_BUDGET_S = 0.05  # wall time one tick may simulate before yielding to the executor [s]
+MAX_ADVANCE_S = 0.02  # longest simulated stretch between two budget checks [s]
+MAX_LAG_S = 1.0  # behind real time by more than this [s wall]: re-anchor instead of catching up
+STATUS_EVERY_S = 5.0  # simulated seconds between status log lines
 
-SERVICE_RESET_NAME = "reset"   # private: /tsm_sim/reset (tsm_msgs_py.contract.SERVICE_RESET)
-PUBLISH_KEYS = ("publish.pose_rate_hz", "publish.counts_rate_hz", "publish.particles_rate_hz",
-                "publish.markers_rate_hz")
+SERVICE_RESET_NAME = "reset"  # private: /tsm_sim/reset (tsm_msgs_py.contract.SERVICE_RESET)
+PUBLISH_KEYS = (
+    "publish.pose_rate_hz",
+    "publish.counts_rate_hz",
+    "publish.particles_rate_hz",
+    "publish.markers_rate_hz",
+)
 
 
 # ---------------------------------------------------------------------------- parameters
 def ros_type(spec):
     """The rclpy Parameter.Type of a scene ParamSpec."""
     from rclpy.parameter import Parameter
-    return {"double": Parameter.Type.DOUBLE, "integer": Parameter.Type.INTEGER, "bool": Parameter.Type.BOOL,
-            "string": Parameter.Type.STRING, "double_array": Parameter.Type.DOUBLE_ARRAY,
-            "integer_array": Parameter.Type.INTEGER_ARRAY}[spec.kind]
+
+    return {
+        "double": Parameter.Type.DOUBLE,
+        "integer": Parameter.Type.INTEGER,
+        "bool": Parameter.Type.BOOL,
+        "string": Parameter.Type.STRING,
+        "double_array": Parameter.Type.DOUBLE_ARRAY,
+        "integer_array": Parameter.Type.INTEGER_ARRAY,
+    }[spec.kind]
 
 
 def descriptor(spec):
@@ -66,13 +77,17 @@ def descriptor(spec):
     """
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
-    d = ParameterDescriptor(name=spec.key, type=ros_type(spec).value, description=spec.description,
-                            read_only=spec.read_only, dynamic_typing=False)
+    d = ParameterDescriptor(
+        name=spec.key,
+        type=ros_type(spec).value,
+        description=spec.description,
+        read_only=spec.read_only,
+        dynamic_typing=False,
+    )
     notes = []
     if spec.lo is not None and spec.hi is not None:
         if spec.kind == "double":
-            d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo), to_value=float(spec.hi),
-                                                         step=0.0)]
+            d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo), to_value=float(spec.hi), step=0.0)]
         elif spec.kind == "integer":
             d.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi), step=1)]
         else:
@@ -121,7 +136,7 @@ def cloud_arrays(sim):
     from tsm_msgs_py.contract import STATE_FALLING, STATE_IN_MACHINE
 
     s = sim.state
-    act = sim.rows_in_machine()          # in particle-id order, stable from one message to the next
+    act = sim.rows_in_machine()  # in particle-id order, stable from one message to the next
     cls = np.asarray(sim.pid_cls, dtype=np.int64)[s.pid[act]]
     state = np.where(s.st[act] == ST_FALLING, STATE_FALLING, STATE_IN_MACHINE)
     return s.pos[act], s.rad[act], s.lev[act] + 1, cls, state
@@ -134,7 +149,7 @@ def counts_table(sim):
 
     s, g, _, cross = sim.counter.counts()
     passed = np.array(cross)
-    passed[0] = 0   # level 1 has a solid floor
+    passed[0] = 0  # level 1 has a solid floor
     ps, pg = sim.level_content()
     return pack_counts(s, g, sim.present_per_level(), passed, ps, pg)
 
@@ -145,8 +160,7 @@ def markers_at(sim, t):
 
     g = sim.geometry
     angles = 2.0 * math.pi * np.arange(g.outlets) / g.outlets
-    arr = machine_markers(g.radius, g.z, g.H, g.inlet_radius, angles, g.outlet_half_width, g.outlet_height,
-                          stamp_sec=t)
+    arr = machine_markers(g.radius, g.z, g.H, g.inlet_radius, angles, g.outlet_half_width, g.outlet_height, stamp_sec=t)
     pos, quat = sim.motion.pose(t)
     return place_markers(arr, pos, quat, stamp_sec=t)
 
@@ -183,8 +197,9 @@ def transform_stamped(stamp_sec, parent, child, position, quat_xyzw):
     p = np.asarray(position, dtype=np.float64).reshape(3)
     q = np.asarray(quat_xyzw, dtype=np.float64).reshape(4)
     t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = (float(v) for v in p)
-    t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z, t.transform.rotation.w = \
-        (float(v) for v in q)
+    t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z, t.transform.rotation.w = (
+        float(v) for v in q
+    )
     return t
 
 
@@ -201,17 +216,20 @@ def static_frames(sim, prefix):
     """The static TF frames: ``<prefix>level_<k>`` (k = 1 .. M, the floor or deck under level k) in
     ``<prefix>vessel``, as TransformStamped at t = 0."""
     vessel = prefix + tm.FRAME_VESSEL
-    return [transform_stamped(0.0, vessel, f"{prefix}level_{k + 1}", (0.0, 0.0, z), (0.0, 0.0, 0.0, 1.0))
-            for k, z in enumerate(np.asarray(sim.geometry.z, dtype=np.float64))]
+    return [
+        transform_stamped(0.0, vessel, f"{prefix}level_{k + 1}", (0.0, 0.0, z), (0.0, 0.0, 0.0, 1.0))
+        for k, z in enumerate(np.asarray(sim.geometry.z, dtype=np.float64))
+    ]
 
 
 # ---------------------------------------------------------------------------- the node
-DIAGNOSTICS_PERIOD_S = 1.0   # wall period of /diagnostics [s]
-TF_QOS_DEPTH = 100           # tf2_ros' dynamic broadcaster depth
+DIAGNOSTICS_PERIOD_S = 1.0  # wall period of /diagnostics [s]
+TF_QOS_DEPTH = 100  # tf2_ros' dynamic broadcaster depth
 
 
 def _steady_clock():
     from rclpy.clock import Clock, ClockType
+
     return Clock(clock_type=ClockType.STEADY_TIME)
 
 
@@ -224,8 +242,8 @@ class Pacing:
 
     def restart(self, rtf, t_now):
         self.rtf = float(rtf)
-        self.anchor = (time.monotonic(), t_now)   # re-anchored when too far behind (no catch-up burst)
-        self.origin = self.anchor                 # kept: the lag is measured from here
+        self.anchor = (time.monotonic(), t_now)  # re-anchored when too far behind (no catch-up burst)
+        self.origin = self.anchor  # kept: the lag is measured from here
 
     def resume(self, t_now):
         self.restart(self.rtf, t_now)
@@ -255,30 +273,32 @@ class TsmSimNode(Node):
         self.duration = duration
         self.finished = False
         self.fault = None
-        self.paused = bool(start_paused)   # a recorder can subscribe before t = 0 moves on
-        self.wall_running = 0.0            # wall time spent stepping (not paused) [s]
-        self.published = {}                # topic -> messages published (the run summary's "published")
+        self.paused = bool(start_paused)  # a recorder can subscribe before t = 0 moves on
+        self.wall_running = 0.0  # wall time spent stepping (not paused) [s]
+        self.published = {}  # topic -> messages published (the run summary's "published")
         self.clouds_built = 0
         self.clouds_skipped = 0
         self.sim = self._declare_and_build(scene)
         self.prefix = self.sim.scene["publish.frame_prefix"]
         self._create_interfaces()
-        self.jit_time = warm_up(self.sim.scene)   # a throwaway run of this scene: self.sim is untouched
+        self.jit_time = warm_up(self.sim.scene)  # a throwaway run of this scene: self.sim is untouched
         self._refuse_a_twin_of_the_same_name()
         self._reset_clocks()
         self.get_logger().info(
             f"ready: {len(SPECS)} parameters, dt = {self.sim.dt * 1e6:.2f} us, JIT/cache load "
-            f"{self.jit_time:.1f} s; real_time_factor = {self.pacing.rtf:g} (0 = as fast as possible)")
+            f"{self.jit_time:.1f} s; real_time_factor = {self.pacing.rtf:g} (0 = as fast as possible)"
+        )
         if self.get_parameter("use_sim_time").value:
-            self.get_logger().info("use_sim_time is true: the node still steps on the steady clock, and "
-                                   "stamps what it publishes with the simulated time")
+            self.get_logger().info(
+                "use_sim_time is true: the node still steps on the steady clock, and "
+                "stamps what it publishes with the simulated time"
+            )
         self._publish_static()
         self._publish_all(force=True)
-        self.pacing.resume(self.sim.t)   # the warm-up and the first publications are not time to catch up
+        self.pacing.resume(self.sim.t)  # the warm-up and the first publications are not time to catch up
         # steady clocks: the stepping never waits for /clock, whatever use_sim_time says
         self.timer = self.create_timer(TICK_PERIOD_S, self._on_tick, clock=_steady_clock())
-        self.diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
-                                            clock=_steady_clock())
+        self.diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics, clock=_steady_clock())
 
     # ------------------------------------------------------------------ set-up
     def _refuse_a_twin_of_the_same_name(self):
@@ -287,9 +307,12 @@ class TsmSimNode(Node):
         me = (self.get_name(), self.get_namespace())
         if sum(1 for n in self.get_node_names_and_namespaces() if tuple(n) == me) > 1:
             import os
-            raise SceneError(f"a node {self.get_fully_qualified_name()} already runs on ROS_DOMAIN_ID "
-                             f"{os.environ.get('ROS_DOMAIN_ID', '0')}: give this one another name "
-                             f"(--ros-args -r __node:=NAME) or namespace (-r __ns:=/NS)")
+
+            raise SceneError(
+                f"a node {self.get_fully_qualified_name()} already runs on ROS_DOMAIN_ID "
+                f"{os.environ.get('ROS_DOMAIN_ID', '0')}: give this one another name "
+                f"(--ros-args -r __node:=NAME) or namespace (-r __ns:=/NS)"
+            )
 
     def _declare_and_build(self, scene0):
         """Declare every scene key (overrides from --ros-args apply) and build the Simulator."""
@@ -297,9 +320,8 @@ class TsmSimNode(Node):
         for key, spec in SPECS.items():
             v = to_ros_value(spec, scene0[key])
             try:
-                p = self._declare_empty(key, spec) if v is None else \
-                    self.declare_parameter(key, v, descriptor(spec))
-            except Exception as exc:   # rclpy raises its own types for a bad override
+                p = self._declare_empty(key, spec) if v is None else self.declare_parameter(key, v, descriptor(spec))
+            except Exception as exc:  # rclpy raises its own types for a bad override
                 raise SceneError(f"parameter {key}: {exc}") from None
             values[key] = from_ros_value(spec, p.value)
         scene1 = scene0.with_changes({k: v for k, v in values.items() if v != scene0[k]})
@@ -311,10 +333,11 @@ class TsmSimNode(Node):
     def _declare_empty(self, key, spec):
         """Declare an array parameter whose value is [] (rclpy cannot infer a type from [])."""
         from rclpy.parameter import Parameter
+
         d = descriptor(spec)
-        d.read_only = False   # set the empty value first, then apply the real descriptor
+        d.read_only = False  # set the empty value first, then apply the real descriptor
         p = self.declare_parameter(key, ros_type(spec), d)
-        if p.type_ == Parameter.Type.NOT_SET:   # no override from --ros-args / --params-file
+        if p.type_ == Parameter.Type.NOT_SET:  # no override from --ros-args / --params-file
             self.set_parameters([Parameter(key, ros_type(spec), [])])
         self.set_descriptor(key, descriptor(spec))
         return self.get_parameter(key)
@@ -326,29 +349,37 @@ class TsmSimNode(Node):
 
         def pub(topic, qos=None):
             # relative name: /tsm/... in the root namespace, /<ns>/tsm/... under -r __ns:=/<ns>
-            return self.create_publisher(tm.TOPICS[topic].msg_class(), topic.lstrip("/"),
-                                         qos or tm.qos_profile(topic))
+            return self.create_publisher(tm.TOPICS[topic].msg_class(), topic.lstrip("/"), qos or tm.qos_profile(topic))
 
         self.pub_clock = None
         self._set_clock_publisher(self.sim.scene["publish.clock"])
         self.pub_pose = pub(tm.TOPIC_MACHINE_POSE)
         self.pub_counts = pub(tm.TOPIC_LEVEL_COUNTS)
         cloud_qos = tm.qos_profile(tm.TOPIC_PARTICLES)
-        cloud_qos.reliability = ReliabilityPolicy.RELIABLE \
-            if self.sim.scene["publish.particles_reliability"] == tm.RELIABLE else ReliabilityPolicy.BEST_EFFORT
+        cloud_qos.reliability = (
+            ReliabilityPolicy.RELIABLE
+            if self.sim.scene["publish.particles_reliability"] == tm.RELIABLE
+            else ReliabilityPolicy.BEST_EFFORT
+        )
         self.pub_particles = pub(tm.TOPIC_PARTICLES, cloud_qos)
         self.pub_markers = pub(tm.TOPIC_MACHINE_MARKERS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         tf = tf_message_class()
         self.pub_tf = self.pub_tf_static = None
         if tf is None:
-            self.get_logger().warn("tf2_msgs is not installed (make install builds it): no /tf; the vessel "
-                                   "pose is on " + tm.TOPIC_MACHINE_POSE)
-        else:   # tf2_ros' QoS: /tf reliable, depth 100; /tf_static reliable, transient local
+            self.get_logger().warn(
+                "tf2_msgs is not installed (make install builds it): no /tf; the vessel "
+                "pose is on " + tm.TOPIC_MACHINE_POSE
+            )
+        else:  # tf2_ros' QoS: /tf reliable, depth 100; /tf_static reliable, transient local
             self.pub_tf = self.create_publisher(tf, "/tf", QoSProfile(depth=TF_QOS_DEPTH))
             self.pub_tf_static = self.create_publisher(
-                tf, "/tf_static", QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                             durability=DurabilityPolicy.TRANSIENT_LOCAL))
+                tf,
+                "/tf_static",
+                QoSProfile(
+                    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+                ),
+            )
         # private names: /tsm_sim/reset in the root namespace, /<ns>/tsm_sim/reset otherwise
         self.srv_reset = self.create_service(Trigger, "~/" + SERVICE_RESET_NAME, self._on_reset)
         self.srv_pause = self.create_service(SetBool, "~/" + tm.SERVICE_PAUSE.rsplit("/", 1)[1], self._on_pause)
@@ -356,9 +387,9 @@ class TsmSimNode(Node):
     def _set_clock_publisher(self, on):
         """publish.clock: a clock publisher (relative name: /clock, or /<ns>/clock under a namespace)."""
         from rosgraph_msgs.msg import Clock
+
         if on and self.pub_clock is None:
-            self.pub_clock = self.create_publisher(Clock, tm.TOPIC_CLOCK.lstrip("/"),
-                                                   tm.qos_profile(tm.TOPIC_CLOCK))
+            self.pub_clock = self.create_publisher(Clock, tm.TOPIC_CLOCK.lstrip("/"), tm.qos_profile(tm.TOPIC_CLOCK))
         elif not on and self.pub_clock is not None:
             self.destroy_publisher(self.pub_clock)
             self.pub_clock = None
@@ -379,15 +410,20 @@ class TsmSimNode(Node):
         """Validate a set of changes together; refuse all with the reason if one is bad: an unknown name, a
         locked parameter (``security.lock``), a bad value. The reason is clipped to a readable length."""
         from rcl_interfaces.msg import SetParametersResult
+
         try:
             for p in params:
                 if p.name not in SPECS and not self.has_parameter(p.name):
-                    raise SceneError(f"unknown parameter {clip(p.name, 80)!r}: the node has the scene keys "
-                                     f"(tsm-sim param list) and rclpy's use_sim_time")
+                    raise SceneError(
+                        f"unknown parameter {clip(p.name, 80)!r}: the node has the scene keys "
+                        f"(tsm-sim param list) and rclpy's use_sim_time"
+                    )
             locked = self._locked(params)
             if locked:
-                raise SceneError(f"{locked} is locked: security.lock is true and security.writable = "
-                                 f"{self.sim.scene['security.writable']!r}")
+                raise SceneError(
+                    f"{locked} is locked: security.lock is true and security.writable = "
+                    f"{self.sim.scene['security.writable']!r}"
+                )
             changes = self._scene_changes(params)
             for k, v in changes.items():
                 if isinstance(v, float) and not math.isfinite(v):
@@ -416,7 +452,7 @@ class TsmSimNode(Node):
             old = self.sim.scene[key]
             try:
                 self.sim.set_param(key, value)
-            except SceneError as exc:   # validated in _on_set, so only a change of the world since
+            except SceneError as exc:  # validated in _on_set, so only a change of the world since
                 self.get_logger().error(f"could not apply {key} = {value!r}: {exc}")
                 continue
             self.get_logger().info(f"t = {self.sim.t:.3f} s: {key} {old!r} -> {value!r}")
@@ -473,7 +509,8 @@ class TsmSimNode(Node):
             self.get_logger().warn(
                 f"behind real time: simulated {self.sim.t:.2f} s, wall clock wants {target:.2f} s; "
                 f"real_time_factor {pacing.rtf:g} is more than this machine can do for this scene",
-                throttle_duration_sec=10.0)
+                throttle_duration_sec=10.0,
+            )
             pacing.anchor = (now, self.sim.t)
             target = self.sim.t + pacing.rtf * TICK_BUDGET_S
         return target
@@ -501,7 +538,7 @@ class TsmSimNode(Node):
         if self.duration is not None and sim.t >= self.duration - 0.5 * sim.dt and not self.finished:
             self._publish_all(force=True)
             self.finished = True
-            self._publish_diagnostics()   # the final status, however short the run
+            self._publish_diagnostics()  # the final status, however short the run
             self.get_logger().info(f"finished: {self.duration:g} s simulated")
 
     def _step_until(self, w_start):
@@ -516,7 +553,7 @@ class TsmSimNode(Node):
                 t_to = min(target, sim.t + MAX_ADVANCE_S, max(nxt, sim.t + sim.dt))
                 sim.advance(max(t_to - sim.t, sim.dt))
                 self._publish_all()
-        except SimulationFault as exc:   # the simulator rolled back to its last good state
+        except SimulationFault as exc:  # the simulator rolled back to its last good state
             self._set_fault(f"{exc}; call {self._reset_name()} to start again")
         except InvariantError as exc:
             self._set_fault(f"{type(exc).__name__}: {exc}")
@@ -539,7 +576,8 @@ class TsmSimNode(Node):
             self.get_logger().info(
                 f"t = {self.sim.t:.1f} s: c = {row['efficiency']:.1f} % (window "
                 f"{row['efficiency_window']:.1f} %), fed {row['fed']}, in machine {row['in_machine']}, "
-                f"left {row['left']}, lost {row['lost']}")
+                f"left {row['left']}, lost {row['lost']}"
+            )
 
     # ------------------------------------------------------------------ publishing
     def _send(self, pub, msg):
@@ -550,27 +588,40 @@ class TsmSimNode(Node):
     def _publish_clock(self):
         if self.pub_clock is not None:
             from tsm_msgs_py.convert import clock_msg
+
             self._send(self.pub_clock, clock_msg(self.sim.t))
 
     def _publish_static(self):
         """/tf_static (the level frames in the vessel frame) and the machine markers, both latched."""
         from tsm_msgs_py.convert import machine_markers
+
         if self.pub_tf_static is not None:
             self._send(self.pub_tf_static, tf_message_class()(transforms=static_frames(self.sim, self.prefix)))
         g = self.sim.geometry
         angles = 2.0 * math.pi * np.arange(g.outlets) / g.outlets
-        self._send(self.pub_markers, machine_markers(g.radius, g.z, g.H, g.inlet_radius, angles,
-                                                     g.outlet_half_width, g.outlet_height,
-                                                     frame_id=self.prefix + tm.FRAME_VESSEL,
-                                                     stamp_sec=self.sim.t))
+        self._send(
+            self.pub_markers,
+            machine_markers(
+                g.radius,
+                g.z,
+                g.H,
+                g.inlet_radius,
+                angles,
+                g.outlet_half_width,
+                g.outlet_height,
+                frame_id=self.prefix + tm.FRAME_VESSEL,
+                stamp_sec=self.sim.t,
+            ),
+        )
 
     def _publish_all(self, force=False):
         """Publish every topic whose time has come (all of them when force)."""
         from tsm_msgs_py.convert import counts_to_msg, particles_to_cloud, pose_to_msg
+
         sim, t = self.sim, self.sim.t
         tol = 0.5 * sim.dt
         due = {k: s.due(t, tol) or force for k, s in self._sched.items()}
-        for k in due:   # a forced publication (pause, end, fault) never repeats one of this instant
+        for k in due:  # a forced publication (pause, end, fault) never repeats one of this instant
             if force and self._last_pub.get(k) == t:
                 due[k] = False
             elif due[k]:
@@ -596,6 +647,7 @@ class TsmSimNode(Node):
         """The node's diagnostic_msgs/DiagnosticStatus: OK, WARN (behind real time, paused) or ERROR (fault),
         with the simulated time, the real-time factor set and achieved, the lag, the step and the counts."""
         from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
         now = time.monotonic() if now is None else now
         sim = self.sim
         w0, t0 = self._diag_mark
@@ -613,20 +665,32 @@ class TsmSimNode(Node):
         else:
             level, message = DiagnosticStatus.OK, "running"
         row = sim.series[-1] if sim.series else {}
-        values = {"sim_time_s": f"{sim.t:.6f}", "real_time_factor_set": f"{self.pacing.rtf:g}",
-                  "real_time_factor": f"{achieved:.3f}", "lag_s": f"{lag:.3f}", "dt_us": f"{sim.dt * 1e6:.3f}",
-                  "paused": str(self.paused).lower(), "fault": self.fault or "",
-                  "fed": str(sim.fed), "in_machine": str(row.get("in_machine", sim.fed)),
-                  "lost": str(row.get("lost", 0)), "efficiency_pct": f"{row.get('efficiency', float('nan')):.3f}"}
-        return DiagnosticStatus(level=level, name=f"{self.get_name()}: simulation",
-                                message=message, hardware_id=self.get_fully_qualified_name(),
-                                values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        values = {
+            "sim_time_s": f"{sim.t:.6f}",
+            "real_time_factor_set": f"{self.pacing.rtf:g}",
+            "real_time_factor": f"{achieved:.3f}",
+            "lag_s": f"{lag:.3f}",
+            "dt_us": f"{sim.dt * 1e6:.3f}",
+            "paused": str(self.paused).lower(),
+            "fault": self.fault or "",
+            "fed": str(sim.fed),
+            "in_machine": str(row.get("in_machine", sim.fed)),
+            "lost": str(row.get("lost", 0)),
+            "efficiency_pct": f"{row.get('efficiency', float('nan')):.3f}",
+        }
+        return DiagnosticStatus(
+            level=level,
+            name=f"{self.get_name()}: simulation",
+            message=message,
+            hardware_id=self.get_fully_qualified_name(),
+            values=[KeyValue(key=k, value=v) for k, v in values.items()],
+        )
 
     def _publish_diagnostics(self):
         from diagnostic_msgs.msg import DiagnosticArray
         from tsm_msgs_py.convert import stamp
-        self._send(self.pub_diag, DiagnosticArray(header=Header(stamp=stamp(self.sim.t)),
-                                                  status=[self.diagnostics()]))
+
+        self._send(self.pub_diag, DiagnosticArray(header=Header(stamp=stamp(self.sim.t)), status=[self.diagnostics()]))
 
 
 def make_node(scene, duration=None, context=None, node_name=tm.NODE_SIM, start_paused=False):
@@ -637,10 +701,11 @@ def make_node(scene, duration=None, context=None, node_name=tm.NODE_SIM, start_p
 def write_summary(node, path, wall_time):
     """The run summary of ``tsm-sim run --json`` for the node's simulation, to ``path``."""
     import json
+
     summary = node.sim.summary(wall_time)
     summary["jit_time"] = node.jit_time
     summary["fault"] = node.fault
-    summary["published"] = dict(node.published)   # topic -> messages this node published
+    summary["published"] = dict(node.published)  # topic -> messages this node published
     with open(path, "w") as fh:
         json.dump(summary, fh, indent=1)
 
@@ -653,12 +718,20 @@ def write_final_state(node, path):
     uint8 values) in the cloud's order, and ``counts`` (M, 6) (the level_counts table).
     """
     from tsm_msgs_py.contract import pack_particles
+
     xyz, rad, lev, cls, state = cloud_arrays(node.sim)
-    pts = pack_particles(xyz, rad, lev, cls, state)   # the cloud's integer fields, checked for uint8
-    with open(path, "wb") as fh:   # a file object: np.savez would append .npz to a bare name
-        np.savez(fh, t=np.float64(node.sim.t), position=np.asarray(xyz, dtype=np.float64),
-                 radius=np.asarray(rad, dtype=np.float64), level=pts["level"], size_class=pts["size_class"],
-                 state=pts["state"], counts=counts_table(node.sim))
+    pts = pack_particles(xyz, rad, lev, cls, state)  # the cloud's integer fields, checked for uint8
+    with open(path, "wb") as fh:  # a file object: np.savez would append .npz to a bare name
+        np.savez(
+            fh,
+            t=np.float64(node.sim.t),
+            position=np.asarray(xyz, dtype=np.float64),
+            radius=np.asarray(rad, dtype=np.float64),
+            level=pts["level"],
+            size_class=pts["size_class"],
+            state=pts["state"],
+            counts=counts_table(node.sim),
+        )
 
 
 def run_node(scene, ros_args, duration=None, start_paused=False, json_path=None, final_state_path=None):

@@ -24,6 +24,7 @@ The automatic step follows the stiffness (t_c / solver.dt_divisor). With the def
 below the default 1e5 N/m up to 250 rpm for the tumbling vessel; it rises for large eccentricities at
 high speed and for the spinning vessel (docs/paper_comparison.md measures both).
 """
+
 import math
 
 import numpy as np
@@ -31,9 +32,9 @@ import numpy as np
 from .contact import zeta_from_restitution
 from .kinematics import MOTIONS, Pose, frame_at
 
-OVERLAP_TARGET = 0.3    # overlap / radius the stiffness floor allows at the estimated fastest impact
-PHASES = 36             # phases of a revolution sampled for the wall speed
-ANGLES = 8              # wall points per rim sampled
+OVERLAP_TARGET = 0.3  # overlap / radius the stiffness floor allows at the estimated fastest impact
+PHASES = 36  # phases of a revolution sampled for the wall speed
+ANGLES = 8  # wall points per rim sampled
 
 
 def _peak_factor(e):
@@ -55,10 +56,19 @@ def wall_speed(scene, z_top, r_max_vessel):
     v_wall = 0.0
     w_axis = 0.0
     for phi in np.linspace(0.0, 2.0 * math.pi, PHASES, endpoint=False):
-        frame_at(Pose(phi, om, alpha, 0.0, beta, 0.0, scene["machine.eccentricity_m"], 0.0), scene["machine.plate_u_m"],
-                 scene["machine.plate_e_m"], MOTIONS[scene["machine.motion"]], r, A, rd, Ad, wl)
+        frame_at(
+            Pose(phi, om, alpha, 0.0, beta, 0.0, scene["machine.eccentricity_m"], 0.0),
+            scene["machine.plate_u_m"],
+            scene["machine.plate_e_m"],
+            MOTIONS[scene["machine.motion"]],
+            r,
+            A,
+            rd,
+            Ad,
+            wl,
+        )
         w_perp = np.array([wl[0], wl[1], 0.0])
-        v = rd + np.cross(w_perp, rim) @ A      # r_dot + A^T (w_perp x q), row-wise
+        v = rd + np.cross(w_perp, rim) @ A  # r_dot + A^T (w_perp x q), row-wise
         v_wall = max(v_wall, float(np.sqrt((v * v).sum(axis=1)).max()))
         w_axis = max(w_axis, abs(float(wl[2])))
     return v_wall, w_axis
@@ -68,8 +78,9 @@ def impact_speed(scene, z_top, r_max_vessel):
     """The bound v_impact [m/s] of the module docstring for the scene's operating point."""
     g = scene["solver.gravity"]
     if scene["feed.mode"] == "continuous":
-        fall = math.sqrt(2.0 * g * (scene["feed.drop_height_m"] + scene["feed.nozzle_gap_m"]
-                                    + scene["geometry.level_height_m"]))
+        fall = math.sqrt(
+            2.0 * g * (scene["feed.drop_height_m"] + scene["feed.nozzle_gap_m"] + scene["geometry.level_height_m"])
+        )
     else:
         fall = math.sqrt(2.0 * g * scene["geometry.level_height_m"])
     v_wall, w_axis = wall_speed(scene, z_top, r_max_vessel)
@@ -78,7 +89,7 @@ def impact_speed(scene, z_top, r_max_vessel):
 
 def stiffness_floor(scene, v_impact, r_max):
     """(particle, wall) stiffness [N/m] that keeps the overlap at v_impact below OVERLAP_TARGET r_max."""
-    m = scene["particles.density"] * 4.0 / 3.0 * math.pi * r_max ** 3
+    m = scene["particles.density"] * 4.0 / 3.0 * math.pi * r_max**3
     allowed = OVERLAP_TARGET * r_max
     kp = 0.5 * m * (v_impact * _peak_factor(scene["contact.particle.restitution"]) / allowed) ** 2
     kw = m * (v_impact * _peak_factor(scene["contact.wall.restitution"]) / allowed) ** 2

@@ -1,4 +1,5 @@
 """PNG plots of a run's report series: efficiency c(t) (paper Fig. 11-16 style) and counts per level."""
+
 import numpy as np
 
 
@@ -11,6 +12,7 @@ def plot_series(series, path, title=""):
         path: output PNG path.
     """
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

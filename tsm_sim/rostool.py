@@ -20,6 +20,7 @@ a service request too (``'{data: true}'``). Without a ros2 daemon the graph is w
 discovers while it waits (``--spin-time``). Exit codes (tsm_sim.cli_common): 0 done, 1 the work could not
 be done (no reply, no message, a refused change), 2 a bad name, type or value (one line).
 """
+
 from __future__ import annotations
 
 import math
@@ -30,19 +31,35 @@ import time
 
 from .cli_common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, clip, count, positive
 
-WAIT_S = 5.0        # how long to wait for the node, the topic, the service or the next message [s]
-SPIN_TIME_S = 4.0   # how long the list verbs gather the graph [s]: DDS discovery re-announces every 3 s
-HZ_WINDOW = 10000   # ros2 topic hz's default window [messages]
-HZ_PERIOD_S = 1.0   # topic hz prints this often [s]
+WAIT_S = 5.0  # how long to wait for the node, the topic, the service or the next message [s]
+SPIN_TIME_S = 4.0  # how long the list verbs gather the graph [s]: DDS discovery re-announces every 3 s
+HZ_WINDOW = 10000  # ros2 topic hz's default window [messages]
+HZ_PERIOD_S = 1.0  # topic hz prints this often [s]
 
-_TYPE_NAMES = {0: "not set", 1: "boolean", 2: "integer", 3: "double", 4: "string", 5: "byte array",
-               6: "boolean array", 7: "integer array", 8: "double array", 9: "string array"}
-_GET_LABELS = {1: ("Boolean value is:", "bool_value"), 2: ("Integer value is:", "integer_value"),
-               3: ("Double value is:", "double_value"), 4: ("String value is:", "string_value"),
-               5: ("Byte values are:", "byte_array_value"), 6: ("Boolean values are:", "bool_array_value"),
-               7: ("Integer values are:", "integer_array_value"),
-               8: ("Double values are:", "double_array_value"), 9: ("String values are:", "string_array_value")}
-TRUNCATE = 128   # sequences longer than this are cut in echo output, as ros2 topic echo does
+_TYPE_NAMES = {
+    0: "not set",
+    1: "boolean",
+    2: "integer",
+    3: "double",
+    4: "string",
+    5: "byte array",
+    6: "boolean array",
+    7: "integer array",
+    8: "double array",
+    9: "string array",
+}
+_GET_LABELS = {
+    1: ("Boolean value is:", "bool_value"),
+    2: ("Integer value is:", "integer_value"),
+    3: ("Double value is:", "double_value"),
+    4: ("String value is:", "string_value"),
+    5: ("Byte values are:", "byte_array_value"),
+    6: ("Boolean values are:", "bool_array_value"),
+    7: ("Integer values are:", "integer_array_value"),
+    8: ("Double values are:", "double_array_value"),
+    9: ("String values are:", "string_array_value"),
+}
+TRUNCATE = 128  # sequences longer than this are cut in echo output, as ros2 topic echo does
 _TYPE_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*/((msg|srv)/)?[A-Za-z][A-Za-z0-9_]*$")
 
 
@@ -78,12 +95,23 @@ def add_parsers(sub, parser_class):
     ti = tv.add_parser("info", help="a topic's type and its publisher and subscription counts")
     ti.add_argument("topic")
     ti.add_argument("-v", "--verbose", action="store_true", help="each endpoint: node, QoS profile")
-    ti.add_argument("--spin-time", type=_spin_time, default=SPIN_TIME_S, metavar="S",
-                    help=f"how long to gather the graph [s] (default {SPIN_TIME_S:g})")
+    ti.add_argument(
+        "--spin-time",
+        type=_spin_time,
+        default=SPIN_TIME_S,
+        metavar="S",
+        help=f"how long to gather the graph [s] (default {SPIN_TIME_S:g})",
+    )
     th = tv.add_parser("hz", help="the rate at which a topic is published")
     th.add_argument("topic")
-    th.add_argument("-w", "--window", type=count, default=HZ_WINDOW, metavar="N",
-                    help=f"the window of the average [messages] (default {HZ_WINDOW})")
+    th.add_argument(
+        "-w",
+        "--window",
+        type=count,
+        default=HZ_WINDOW,
+        metavar="N",
+        help=f"the window of the average [messages] (default {HZ_WINDOW})",
+    )
     th.add_argument("--times", type=count, metavar="N", help="print N reports and exit (default: until Ctrl-C)")
     e = tv.add_parser("echo", help="print a topic's messages as YAML, separated by ---")
     e.add_argument("topic")
@@ -91,25 +119,50 @@ def add_parsers(sub, parser_class):
     e.add_argument("--once", action="store_true", help="print one message and exit")
     e.add_argument("--times", type=count, metavar="N", help="print N messages and exit")
     e.add_argument("--no-arr", action="store_true", help="do not print array fields")
-    e.add_argument("--timeout", type=positive, default=WAIT_S, metavar="S",
-                   help=f"with --once or --times: give up after S s without a message (default {WAIT_S:g})")
+    e.add_argument(
+        "--timeout",
+        type=positive,
+        default=WAIT_S,
+        metavar="S",
+        help=f"with --once or --times: give up after S s without a message (default {WAIT_S:g})",
+    )
     for q in (th, e):
-        q.add_argument("--spin-time", type=_spin_time, default=WAIT_S, metavar="S",
-                       help=f"how long to wait for the topic to appear on the graph [s] (default {WAIT_S:g})")
-    tl.add_argument("--spin-time", type=_spin_time, default=SPIN_TIME_S, metavar="S",
-                    help=f"how long to gather the graph [s] (default {SPIN_TIME_S:g})")
+        q.add_argument(
+            "--spin-time",
+            type=_spin_time,
+            default=WAIT_S,
+            metavar="S",
+            help=f"how long to wait for the topic to appear on the graph [s] (default {WAIT_S:g})",
+        )
+    tl.add_argument(
+        "--spin-time",
+        type=_spin_time,
+        default=SPIN_TIME_S,
+        metavar="S",
+        help=f"how long to gather the graph [s] (default {SPIN_TIME_S:g})",
+    )
 
     sv = sub.add_parser("service", help="list or call services (like ros2 service)")
     svv = sv.add_subparsers(dest="verb", required=True, parser_class=parser_class)
     sl = svv.add_parser("list", help="the services on the graph, one per line")
     sl.add_argument("-t", "--show-types", action="store_true", help="show each service's type")
-    sl.add_argument("--spin-time", type=_spin_time, default=SPIN_TIME_S, metavar="S",
-                    help=f"how long to gather the graph [s] (default {SPIN_TIME_S:g})")
-    c = svv.add_parser("call", help="call a service: NAME TYPE [YAML] as ros2 does, or NAME [true|false] "
-                                    "(the type from the graph)")
+    sl.add_argument(
+        "--spin-time",
+        type=_spin_time,
+        default=SPIN_TIME_S,
+        metavar="S",
+        help=f"how long to gather the graph [s] (default {SPIN_TIME_S:g})",
+    )
+    c = svv.add_parser(
+        "call", help="call a service: NAME TYPE [YAML] as ros2 does, or NAME [true|false] (the type from the graph)"
+    )
     c.add_argument("service")
-    c.add_argument("args", nargs="*", metavar="TYPE [VALUES] | DATA",
-                   help="pkg/srv/Type and the request as YAML ('{data: true}'), or true/false for a SetBool")
+    c.add_argument(
+        "args",
+        nargs="*",
+        metavar="TYPE [VALUES] | DATA",
+        help="pkg/srv/Type and the request as YAML ('{data: true}'), or true/false for a SetBool",
+    )
 
 
 def add_node_parser(sub, parser_class):
@@ -119,8 +172,13 @@ def add_node_parser(sub, parser_class):
     nl = nv.add_parser("list", help="the nodes on the graph, one fully qualified name per line")
     nl.add_argument("-a", "--all", action="store_true", help="also the hidden nodes")
     nl.add_argument("-c", "--count-nodes", action="store_true", help="only the number of nodes")
-    nl.add_argument("--spin-time", type=_spin_time, default=SPIN_TIME_S, metavar="S",
-                    help=f"how long to gather the graph [s] (default {SPIN_TIME_S:g})")
+    nl.add_argument(
+        "--spin-time",
+        type=_spin_time,
+        default=SPIN_TIME_S,
+        metavar="S",
+        help=f"how long to gather the graph [s] (default {SPIN_TIME_S:g})",
+    )
 
 
 NODE_VERBS = ("list",)
@@ -134,6 +192,7 @@ def is_node_verb(argv):
 def main(argv):
     """``tsm-sim node list ...`` (argv from 'node' on); returns the exit code."""
     from .cli_common import Parser
+
     p = Parser(prog="tsm-sim", description="The ros2-like node verbs.")
     add_node_parser(p.add_subparsers(dest="command", required=True, parser_class=Parser), Parser)
     return run(p.parse_args(argv))
@@ -143,10 +202,11 @@ def main(argv):
 def _scalar(v):
     if isinstance(v, bool):
         return "true" if v else "false"
-    if isinstance(v, (bytes, bytearray)):   # a byte field (DiagnosticStatus.level): "\0", as ros2 prints it
+    if isinstance(v, (bytes, bytearray)):  # a byte field (DiagnosticStatus.level): "\0", as ros2 prints it
         v = bytes(v).decode("latin-1")
-    if isinstance(v, str):   # quoted where YAML needs it ('a: b', '', 'true', '-1', ...), as ros2 prints
+    if isinstance(v, str):  # quoted where YAML needs it ('a: b', '', 'true', '-1', ...), as ros2 prints
         import yaml
+
         out = yaml.safe_dump(v, width=float("inf"), allow_unicode=True).rstrip("\n")
         return out[:-3].rstrip("\n") if out.endswith("\n...") else out
     return repr(v) if isinstance(v, float) else str(v)
@@ -156,7 +216,7 @@ def _abbreviated(msg, name, n):
     """ros2 topic echo --no-arr's text for a sequence or an array field."""
     ftype = msg.get_fields_and_field_types()[name]
     if ftype.startswith("sequence<"):
-        inner = ftype[len("sequence<"):].split(",")[0].rstrip(">")
+        inner = ftype[len("sequence<") :].split(",")[0].rstrip(">")
         if inner.count("/") == 1:
             inner = inner.replace("/", "/msg/")
         return f"'<sequence type: {inner}, length: {n}>'"
@@ -185,7 +245,7 @@ def message_yaml(msg, indent=0, no_arr=False):
                 if hasattr(item, "get_fields_and_field_types"):
                     sub = message_yaml(item, indent + 1, no_arr).split("\n")
                     lines.append(f"{pad}- " + sub[0].lstrip())
-                    lines.extend(f"{pad}  {s[len(pad) + 2:]}" if s.startswith(pad + "  ") else s for s in sub[1:])
+                    lines.extend(f"{pad}  {s[len(pad) + 2 :]}" if s.startswith(pad + "  ") else s for s in sub[1:])
                 else:
                     lines.append(f"{pad}- {_scalar(item)}")
             if len(seq) > TRUNCATE:
@@ -219,11 +279,12 @@ def _topic_name(node, name, is_service=False):
     from rclpy.exceptions import InvalidTopicNameException
     from rclpy.expand_topic_name import expand_topic_name
     from rclpy.validate_full_topic_name import validate_full_topic_name
+
     what = "service" if is_service else "topic"
     try:
         full = expand_topic_name(name, node.get_name(), node.get_namespace())
         validate_full_topic_name(full, is_service=is_service)
-    except (ValueError, InvalidTopicNameException) as exc:   # several lines: the first says why
+    except (ValueError, InvalidTopicNameException) as exc:  # several lines: the first says why
         reason = str(exc).split("\n")[0].split(", at /")[0]
         raise BadInput(f"{clip(name, 80)!r} is not a valid {what} name: {reason}") from None
     return full
@@ -238,8 +299,10 @@ def import_type(type_name, kind="msg"):
         BadInput: not a type name, or no such type.
     """
     if not _TYPE_RE.match(type_name or ""):
-        raise BadInput(f"{clip(type_name, 80)!r} is not a {kind} type: pkg/{kind}/Type is required "
-                       f"(e.g. {'std_msgs/msg/String' if kind == 'msg' else 'std_srvs/srv/SetBool'})")
+        raise BadInput(
+            f"{clip(type_name, 80)!r} is not a {kind} type: pkg/{kind}/Type is required "
+            f"(e.g. {'std_msgs/msg/String' if kind == 'msg' else 'std_srvs/srv/SetBool'})"
+        )
     parts = type_name.split("/")
     if len(parts) == 3 and parts[1] != kind:
         raise BadInput(f"{type_name!r} is a {parts[1]} type; a {kind} type pkg/{kind}/Type is required")
@@ -248,9 +311,11 @@ def import_type(type_name, kind="msg"):
     try:
         try:
             from rosidl_runtime_py import utilities
+
             return (utilities.get_message if kind == "msg" else utilities.get_service)(full)
         except ImportError:
             import importlib
+
             return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
     except (ImportError, AttributeError, ValueError):
         raise BadInput(f"unknown {kind} type {type_name!r}: no {pkg}.{kind}.{name} is installed") from None
@@ -262,6 +327,7 @@ def _hidden(name):
 
 def _spin_for(node, seconds):
     import rclpy
+
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end:
         rclpy.spin_once(node, timeout_sec=min(0.05, max(t_end - time.monotonic(), 0.0)))
@@ -270,6 +336,7 @@ def _spin_for(node, seconds):
 def _wait_on_graph(node, name, seconds, services=False):
     """The types of topic (or service) ``name`` once the graph has it; [] after ``seconds``."""
     import rclpy
+
     t_end = time.monotonic() + seconds
     while True:
         listing = node.get_service_names_and_types() if services else node.get_topic_names_and_types()
@@ -283,8 +350,9 @@ def _not_on_graph(node, name, seconds, services=False):
     listing = node.get_service_names_and_types() if services else node.get_topic_names_and_types()
     known = sorted(n for n, _ in listing if not _hidden(n))
     what = "service" if services else "topic"
-    return BadInput(f"{name} is not a {what} on the graph (waited {seconds:g} s); {what}s: "
-                    f"{clip(', '.join(known), 300) or 'none'}")
+    return BadInput(
+        f"{name} is not a {what} on the graph (waited {seconds:g} s); {what}s: {clip(', '.join(known), 300) or 'none'}"
+    )
 
 
 def _type_on_graph(node, name, seconds):
@@ -299,12 +367,16 @@ def _type_on_graph(node, name, seconds):
 def subscriber_qos(node, name):
     """The QoS ros2 topic echo picks: reliable and transient-local only if every publisher offers it."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
     pubs = node.get_publishers_info_by_topic(name)
     reliable = bool(pubs) and all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in pubs)
     latched = bool(pubs) and all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in pubs)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=10,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
 
 
 def set_fields(msg, values, path=""):
@@ -316,8 +388,10 @@ def set_fields(msg, values, path=""):
     if values is None:
         return msg
     if not isinstance(values, dict):
-        raise BadInput(f"the values of {path or type(msg).__name__} must be a YAML mapping "
-                       f"('{{field: value}}'), got {clip(repr(values), 80)}")
+        raise BadInput(
+            f"the values of {path or type(msg).__name__} must be a YAML mapping "
+            f"('{{field: value}}'), got {clip(repr(values), 80)}"
+        )
     fields = msg.get_fields_and_field_types()
     for key, value in values.items():
         where = f"{path}.{key}" if path else str(key)
@@ -329,8 +403,11 @@ def set_fields(msg, values, path=""):
             continue
         ftype = fields[key]
         if ftype.startswith("sequence<") or ftype.endswith("]"):
-            inner = ftype[len("sequence<"):].split(",")[0].rstrip(">") if ftype.startswith("sequence<") \
+            inner = (
+                ftype[len("sequence<") :].split(",")[0].rstrip(">")
+                if ftype.startswith("sequence<")
                 else ftype.split("[")[0]
+            )
             if not isinstance(value, list):
                 raise BadInput(f"{where} = {clip(repr(value), 80)}: a list ({ftype}) is required")
             if "/" in inner:
@@ -347,15 +424,20 @@ def set_fields(msg, values, path=""):
     return msg
 
 
-_INT_RANGES = {f"{s}int{b}": ((0, 2 ** b - 1) if s else (-2 ** (b - 1), 2 ** (b - 1) - 1))
-               for s in ("", "u") for b in (8, 16, 32, 64)}
+_INT_RANGES = {
+    f"{s}int{b}": ((0, 2**b - 1) if s else (-(2 ** (b - 1)), 2 ** (b - 1) - 1))
+    for s in ("", "u")
+    for b in (8, 16, 32, 64)
+}
 _INT_RANGES.update({"octet": (0, 255), "char": (0, 255)})
 
 
 def _basic(ftype, value, where):
     """A YAML value for a field of a basic type, checked (rclpy does not check by default) and converted."""
+
     def bad(what):
         return BadInput(f"{where} = {clip(repr(value), 80)}: {what} is required")
+
     base = ftype.split("<=")[0]
     if base == "boolean":
         if not isinstance(value, bool):
@@ -384,6 +466,7 @@ def _basic(ftype, value, where):
 # ---------------------------------------------------------------------------- param
 def _wait(node, future, timeout):
     import rclpy
+
     rclpy.spin_until_future_complete(node, future, timeout_sec=timeout)
     if not future.done():
         raise TimeoutError("no reply")
@@ -425,6 +508,7 @@ def _param(node, args):
 
 def _param_msg(name, value):
     from rcl_interfaces.msg import Parameter as ParameterMsg
+
     return ParameterMsg(name=name, value=value)
 
 
@@ -435,8 +519,7 @@ def _plain(v):
 # ---------------------------------------------------------------------------- topic
 def _topic_list(node, args):
     _spin_for(node, args.spin_time)
-    topics = sorted((n, t) for n, t in node.get_topic_names_and_types()
-                    if args.include_hidden_topics or not _hidden(n))
+    topics = sorted((n, t) for n, t in node.get_topic_names_and_types() if args.include_hidden_topics or not _hidden(n))
     if args.count_topics:
         print(len(topics))
         return EXIT_OK
@@ -467,13 +550,14 @@ def _topic_info(node, args):
     return EXIT_OK
 
 
-QUIET_S = 0.5    # endpoints are counted once nothing changed for this long [s]
+QUIET_S = 0.5  # endpoints are counted once nothing changed for this long [s]
 
 
 def _endpoints(node, name, seconds):
     """The publishers' and subscriptions' endpoint infos of a topic once they stay the same for QUIET_S
     with every endpoint's node named (discovery names an endpoint before its node); at most ``seconds``."""
     import rclpy
+
     t0 = time.monotonic()
     last, t_change = None, t0
     while True:
@@ -494,9 +578,9 @@ class RateMeter:
 
     def __init__(self, window=HZ_WINDOW):
         self.window = window
-        self.gaps = []          # [ns]
-        self.last = None        # the arrival of the last message [ns]
-        self.printed = None     # the arrival of the last message reported
+        self.gaps = []  # [ns]
+        self.last = None  # the arrival of the last message [ns]
+        self.printed = None  # the arrival of the last message reported
 
     def add(self, t_ns):
         if self.last is not None and t_ns >= self.last:
@@ -514,18 +598,20 @@ class RateMeter:
         mean = sum(self.gaps) / n
         rate = 1e9 / mean if mean > 0 else 0.0
         std = math.sqrt(sum((g - mean) ** 2 for g in self.gaps) / n)
-        return (f"average rate: {rate:.3f}\n\tmin: {min(self.gaps) * 1e-9:.3f}s max: {max(self.gaps) * 1e-9:.3f}s "
-                f"std dev: {std * 1e-9:.5f}s window: {n + 1}")
+        return (
+            f"average rate: {rate:.3f}\n\tmin: {min(self.gaps) * 1e-9:.3f}s max: {max(self.gaps) * 1e-9:.3f}s "
+            f"std dev: {std * 1e-9:.5f}s window: {n + 1}"
+        )
 
 
 def _topic_hz(node, args):
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
+
     name = _topic_name(node, args.topic)
     cls = import_type(_type_on_graph(node, name, args.spin_time), "msg")
     meter = RateMeter(args.window)
-    node.create_subscription(cls, name, lambda _msg: meter.add(time.monotonic_ns()), qos_profile_sensor_data,
-                             raw=True)
+    node.create_subscription(cls, name, lambda _msg: meter.add(time.monotonic_ns()), qos_profile_sensor_data, raw=True)
     reports, t_next, t_last = 0, time.monotonic() + HZ_PERIOD_S, time.monotonic()
     while rclpy.ok():
         rclpy.spin_once(node, timeout_sec=0.05)
@@ -548,10 +634,11 @@ def _topic_hz(node, args):
 
 def _topic_echo(node, args):
     import rclpy
+
     name = _topic_name(node, args.topic)
     if args.message_type:
         cls = import_type(args.message_type, "msg")
-        _wait_on_graph(node, name, args.spin_time)   # the publishers' QoS, when they come in time
+        _wait_on_graph(node, name, args.spin_time)  # the publishers' QoS, when they come in time
     else:
         cls = import_type(_type_on_graph(node, name, args.spin_time), "msg")
     times = 1 if args.once else args.times
@@ -603,10 +690,13 @@ _SHORT_FORM = {"/pause": "std_srvs/srv/SetBool", "/reset": "std_srvs/srv/Trigger
 def _service_request(node, name, args):
     """(service class, request) from NAME TYPE [YAML] or the short form NAME [true|false]."""
     import yaml
+
     rest = list(args.args)
     if len(rest) > 2:
-        raise BadInput(f"service call {name}: at most TYPE and VALUES, got {len(rest)} arguments "
-                       f"(quote the YAML: '{{data: true}}')")
+        raise BadInput(
+            f"service call {name}: at most TYPE and VALUES, got {len(rest)} arguments "
+            f"(quote the YAML: '{{data: true}}')"
+        )
     if rest and "/" in rest[0]:
         cls = import_type(rest[0], "srv")
         text = rest[1] if len(rest) > 1 else "{}"
@@ -632,8 +722,9 @@ def _service_request(node, name, args):
             raise BadInput(f"{name} is {types[0]}: give true or false, got {got!r}")
         setattr(req, next(iter(fields)), rest[0] == "true")
     elif rest:
-        raise BadInput(f"{name} is {types[0]}: give the type and the request as YAML "
-                       f"(service call {name} {types[0]} '{{...}}')")
+        raise BadInput(
+            f"{name} is {types[0]}: give the type and the request as YAML (service call {name} {types[0]} '{{...}}')"
+        )
     return cls, req
 
 
@@ -654,9 +745,15 @@ def _service_call(node, args):
 
 
 # ---------------------------------------------------------------------------- entry
-_COMMANDS = {("topic", "list"): _topic_list, ("topic", "info"): _topic_info, ("topic", "hz"): _topic_hz,
-             ("topic", "echo"): _topic_echo, ("node", "list"): _node_list, ("service", "list"): _service_list,
-             ("service", "call"): _service_call}
+_COMMANDS = {
+    ("topic", "list"): _topic_list,
+    ("topic", "info"): _topic_info,
+    ("topic", "hz"): _topic_hz,
+    ("topic", "echo"): _topic_echo,
+    ("node", "list"): _node_list,
+    ("service", "list"): _service_list,
+    ("service", "call"): _service_call,
+}
 
 
 def run(args):
@@ -677,7 +774,7 @@ def run(args):
     except TimeoutError:
         print(f"tsm-sim {args.command}: no reply within {WAIT_S:g} s", file=sys.stderr)
         return EXIT_FAILED
-    except (KeyboardInterrupt, BrokenPipeError):   # Ctrl-C, or the reader (| head) went away
+    except (KeyboardInterrupt, BrokenPipeError):  # Ctrl-C, or the reader (| head) went away
         return EXIT_OK
     finally:
         node.destroy_node()

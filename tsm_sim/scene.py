@@ -39,18 +39,27 @@ NODE_NAME = "tsm_sim"
 _NODE_ALIASES = ("tsm_sim", "/tsm_sim", "/**")
 KINDS = ("double", "integer", "bool", "string", "double_array", "integer_array")
 # Parameters that need a restart of the simulator (geometry, package, RNG, integrator).
-_READ_ONLY_EXTRA = ("mesh.half_width_mm", "mesh.w_over_g", "feed.mode", "solver.seed",
-                    "solver.integrator", "machine.motion", "publish.frame_prefix", "publish.particles_reliability",
-                    "security.lock", "security.writable")
+_READ_ONLY_EXTRA = (
+    "mesh.half_width_mm",
+    "mesh.w_over_g",
+    "feed.mode",
+    "solver.seed",
+    "solver.integrator",
+    "machine.motion",
+    "publish.frame_prefix",
+    "publish.particles_reliability",
+    "security.lock",
+    "security.writable",
+)
 
 
 # Caps on what a scene may ask for, checked before any work starts (docs/reliability.md).
-MAX_SCENE_BYTES = 4 * 1024 * 1024   # a scene file larger than this is refused unread
-MAX_YAML_NODES = 500_000            # YAML nodes of a scene file, each alias counted as the nodes it repeats
-MAX_YAML_DEPTH = 32                 # nesting of mappings and sequences (a scene needs about 5)
-MAX_YAML_ALIASES = 64               # alias uses (*name) in one scene file
-MAX_PARTICLES = 1_000_000           # particles of a scene: the package (sum of particles.counts) + particles.initial
-SCENE_MESSAGE_CHARS = 1000          # a SceneError message is clipped to this many characters
+MAX_SCENE_BYTES = 4 * 1024 * 1024  # a scene file larger than this is refused unread
+MAX_YAML_NODES = 500_000  # YAML nodes of a scene file, each alias counted as the nodes it repeats
+MAX_YAML_DEPTH = 32  # nesting of mappings and sequences (a scene needs about 5)
+MAX_YAML_ALIASES = 64  # alias uses (*name) in one scene file
+MAX_PARTICLES = 1_000_000  # particles of a scene: the package (sum of particles.counts) + particles.initial
+SCENE_MESSAGE_CHARS = 1000  # a SceneError message is clipped to this many characters
 
 
 class SceneError(ValueError):
@@ -59,7 +68,7 @@ class SceneError(ValueError):
 
     def __init__(self, message: str = ""):
         text = str(message)
-        head = " ".join(text[:2 * SCENE_MESSAGE_CHARS].split())   # one line; a huge text is not scanned whole
+        head = " ".join(text[: 2 * SCENE_MESSAGE_CHARS].split())  # one line; a huge text is not scanned whole
         rest = max(len(text) - 2 * SCENE_MESSAGE_CHARS, 0)
         if len(head) > SCENE_MESSAGE_CHARS or rest:
             head = f"{head[:SCENE_MESSAGE_CHARS]}... ({len(head) - SCENE_MESSAGE_CHARS + rest} more characters)"
@@ -118,149 +127,306 @@ def _i(key, default, lo, hi, unit, description, **kw) -> ParamSpec:
 def _contact(group: str, what: str) -> list[ParamSpec]:
     g = f"contact.{group}"
     return [
-        _d(f"{g}.stiffness", 1.0e5, 1.0, 1.0e10, "N/m",
-           f"normal spring stiffness k of {what} contacts [N/m]"),
-        _d(f"{g}.restitution", 0.8, 0.01, 1.0, "",
-           f"normal coefficient of restitution e of {what} contacts (dimensionless)"),
-        _d(f"{g}.friction", 0.3, 0.0, 2.0, "",
-           f"Coulomb friction coefficient mu of {what} contacts (dimensionless)"),
+        _d(f"{g}.stiffness", 1.0e5, 1.0, 1.0e10, "N/m", f"normal spring stiffness k of {what} contacts [N/m]"),
+        _d(
+            f"{g}.restitution",
+            0.8,
+            0.01,
+            1.0,
+            "",
+            f"normal coefficient of restitution e of {what} contacts (dimensionless)",
+        ),
+        _d(f"{g}.friction", 0.3, 0.0, 2.0, "", f"Coulomb friction coefficient mu of {what} contacts (dimensionless)"),
     ]
 
 
 def _build_specs() -> list[ParamSpec]:
     s: list[ParamSpec] = [
-        _d("machine.speed_rpm", 50.0, 0.0, 300.0, "rpm",
-           "main shaft speed omega [rpm] (paper optimum 50)"),
+        _d("machine.speed_rpm", 50.0, 0.0, 300.0, "rpm", "main shaft speed omega [rpm] (paper optimum 50)"),
         _d("machine.alpha_deg", 1.0, 0.0, 5.0, "deg", "plate tilt alpha [deg] (paper optimum 1.0)"),
         _d("machine.beta_deg", 0.65, 0.0, 5.0, "deg", "plate tilt beta [deg] (paper optimum 0.65)"),
-        _d("machine.eccentricity_m", 0.04, 0.0, 0.3, "m",
-           "shaft eccentricity eps [m] (paper: best near 40 mm)"),
+        _d("machine.eccentricity_m", 0.04, 0.0, 0.3, "m", "shaft eccentricity eps [m] (paper: best near 40 mm)"),
         _d("machine.plate_u_m", 0.15, 0.0, 1.0, "m", "plate dimension u [m] (not in the paper)"),
         _d("machine.plate_e_m", 0.10, 0.0, 1.0, "m", "plate dimension e [m] (not in the paper)"),
-        _d("machine.ramp_time_s", 0.5, 0.0, 10.0, "s",
-           "ramp duration for changes of alpha, beta and eccentricity [s]"),
-        _d("machine.speed_ramp_time_s", 0.5, 0.0, 60.0, "s",
-           "duration of a speed change [s], the drive accelerating linearly; 0 = a step in speed"),
+        _d("machine.ramp_time_s", 0.5, 0.0, 10.0, "s", "ramp duration for changes of alpha, beta and eccentricity [s]"),
+        _d(
+            "machine.speed_ramp_time_s",
+            0.5,
+            0.0,
+            60.0,
+            "s",
+            "duration of a speed change [s], the drive accelerating linearly; 0 = a step in speed",
+        ),
         _d("machine.phase0_rad", 0.0, -6.2832, 6.2832, "rad", "initial rotation phase phi [rad]"),
-        ParamSpec("machine.motion", "string", "tumbling",
-                  "vessel motion (no unit): tumbling (the axis precesses with the shaft and the centre orbits "
-                  "on the eccentricity, the body does not turn about its own axis) or spinning (paper Eq. 7 "
-                  "as written: the body also turns about its axis with the shaft)",
-                  choices=("tumbling", "spinning")),
+        ParamSpec(
+            "machine.motion",
+            "string",
+            "tumbling",
+            "vessel motion (no unit): tumbling (the axis precesses with the shaft and the centre orbits "
+            "on the eccentricity, the body does not turn about its own axis) or spinning (paper Eq. 7 "
+            "as written: the body also turns about its axis with the shaft)",
+            choices=("tumbling", "spinning"),
+        ),
         _i("geometry.levels", 5, 2, 10, "", "number of levels M (count)"),
-        ParamSpec("geometry.radius_m", "double_array", [0.8],
-                  "vessel radius [m]: one value (uniform) or one per level, level 1 first (stepped)",
-                  0.1, 3.0, unit="m", min_len=1, max_len=10),
+        ParamSpec(
+            "geometry.radius_m",
+            "double_array",
+            [0.8],
+            "vessel radius [m]: one value (uniform) or one per level, level 1 first (stepped)",
+            0.1,
+            3.0,
+            unit="m",
+            min_len=1,
+            max_len=10,
+        ),
         _d("geometry.base_height_m", 0.05, 0.0, 1.0, "m", "height h0 of level 1's floor above O' [m]"),
         _d("geometry.level_height_m", 0.20, 0.05, 2.0, "m", "level height H [m]"),
         _d("geometry.inlet_radius_m", 0.10, 0.02, 1.0, "m", "radius of the lid's central inlet [m]"),
-        _d("geometry.inlet_tube_height_m", 0.3, 0.0, 2.0, "m",
-           "height of the capped feed tube standing on the inlet [m]; the nozzle is inside it, and it "
-           "keeps particles that bounce up through the inlet in the machine; 0 = open inlet"),
-        _i("geometry.outlets_per_level", 2, 1, 8, "",
-           "outlet openings per level (count), equally spaced from phi'=0 in K_l"),
+        _d(
+            "geometry.inlet_tube_height_m",
+            0.3,
+            0.0,
+            2.0,
+            "m",
+            "height of the capped feed tube standing on the inlet [m]; the nozzle is inside it, and it "
+            "keeps particles that bounce up through the inlet in the machine; 0 = open inlet",
+        ),
+        _i(
+            "geometry.outlets_per_level",
+            2,
+            1,
+            8,
+            "",
+            "outlet openings per level (count), equally spaced from phi'=0 in K_l",
+        ),
         _d("geometry.outlet_width_deg", 20.0, 1.0, 90.0, "deg", "angular width of each outlet [deg]"),
         _d("geometry.outlet_height_m", 0.06, 0.01, 1.0, "m", "outlet height above the deck [m]"),
-        ParamSpec("geometry.shape", "string", "cylinder",
-                  "vessel shape (no unit): cylinder (the M-level screening machine) or box (one open-top "
-                  "box of size geometry.box_m, no decks or outlets: benchmarks and tests)",
-                  choices=("cylinder", "box")),
-        ParamSpec("geometry.box_m", "double_array", [0.34, 0.34, 1.2],
-                  "inner size lx, ly, lz [m] of the box vessel (geometry.shape = box): it spans "
-                  "|x'| <= lx/2, |y'| <= ly/2, 0 <= z' <= lz in K_l, walls on all sides but the top",
-                  0.001, 100.0, unit="m", min_len=3, max_len=3),
-        ParamSpec("mesh.model", "string", "reduced_hole",
-                  "deck contact model (no unit): reduced_hole (paper Eq. 14-16) or geometric",
-                  choices=("reduced_hole", "geometric")),
-        _d("mesh.clearance_ratio", 0.8, 0.0, 0.999, "",
-           "hole clearance ratio b/w (dimensionless; paper b = 0.8 w)"),
-        ParamSpec("mesh.half_width_mm", "double_array", [11.0, 13.0, 15.0, 17.0],
-                  "hole half-width w per deck [mm], level 2 (bottom deck) first",
-                  1.0, 200.0, unit="mm", min_len=1, max_len=9),
-        _d("mesh.w_over_g", 1.0, 0.1, 10.0, "",
-           "hole half-width over bar width w/g (dimensionless; paper w/g = 1)"),
+        ParamSpec(
+            "geometry.shape",
+            "string",
+            "cylinder",
+            "vessel shape (no unit): cylinder (the M-level screening machine) or box (one open-top "
+            "box of size geometry.box_m, no decks or outlets: benchmarks and tests)",
+            choices=("cylinder", "box"),
+        ),
+        ParamSpec(
+            "geometry.box_m",
+            "double_array",
+            [0.34, 0.34, 1.2],
+            "inner size lx, ly, lz [m] of the box vessel (geometry.shape = box): it spans "
+            "|x'| <= lx/2, |y'| <= ly/2, 0 <= z' <= lz in K_l, walls on all sides but the top",
+            0.001,
+            100.0,
+            unit="m",
+            min_len=3,
+            max_len=3,
+        ),
+        ParamSpec(
+            "mesh.model",
+            "string",
+            "reduced_hole",
+            "deck contact model (no unit): reduced_hole (paper Eq. 14-16) or geometric",
+            choices=("reduced_hole", "geometric"),
+        ),
+        _d("mesh.clearance_ratio", 0.8, 0.0, 0.999, "", "hole clearance ratio b/w (dimensionless; paper b = 0.8 w)"),
+        ParamSpec(
+            "mesh.half_width_mm",
+            "double_array",
+            [11.0, 13.0, 15.0, 17.0],
+            "hole half-width w per deck [mm], level 2 (bottom deck) first",
+            1.0,
+            200.0,
+            unit="mm",
+            min_len=1,
+            max_len=9,
+        ),
+        _d("mesh.w_over_g", 1.0, 0.1, 10.0, "", "hole half-width over bar width w/g (dimensionless; paper w/g = 1)"),
         _d("particles.density", 2500.0, 100.0, 20000.0, "kg/m^3", "particle density [kg/m^3]"),
-        ParamSpec("particles.radii_mm", "double_array", [10.0, 12.0, 14.0, 16.0, 18.0],
-                  "particle radius of each size class of the package [mm]",
-                  1.0, 100.0, unit="mm", min_len=1),
-        ParamSpec("particles.counts", "integer_array", [1210, 832, 611, 467, 363],
-                  "particle count of each size class (count; paper: 3,483 particles)",
-                  0, 1000000, min_len=1),
-        ParamSpec("particles.initial", "double_array", [],
-                  "explicit particles, 7 numbers each: x, y, z [m], vx, vy, vz [m/s], radius [m] "
-                  "(inertial frame, zero spin); empty by default",
-                  unit="m, m/s", len_multiple=7),
-        ParamSpec("feed.mode", "string", "continuous",
-                  "feed mode (no unit): continuous (nozzle), batch (all at t = 0) or none",
-                  choices=("continuous", "batch", "none")),
-        _d("feed.rate", 147.0, 0.1, 10000.0, "1/s",
-           "feed rate [particles/s] (paper: 147/s with a 30 mm nozzle)"),
-        ParamSpec("feed.rate_from_nozzle", "bool", False,
-                  "derive the feed rate [1/s] from feed.nozzle_radius_mm by Beverloo scaling "
-                  "instead of using feed.rate"),
+        ParamSpec(
+            "particles.radii_mm",
+            "double_array",
+            [10.0, 12.0, 14.0, 16.0, 18.0],
+            "particle radius of each size class of the package [mm]",
+            1.0,
+            100.0,
+            unit="mm",
+            min_len=1,
+        ),
+        ParamSpec(
+            "particles.counts",
+            "integer_array",
+            [1210, 832, 611, 467, 363],
+            "particle count of each size class (count; paper: 3,483 particles)",
+            0,
+            1000000,
+            min_len=1,
+        ),
+        ParamSpec(
+            "particles.initial",
+            "double_array",
+            [],
+            "explicit particles, 7 numbers each: x, y, z [m], vx, vy, vz [m/s], radius [m] "
+            "(inertial frame, zero spin); empty by default",
+            unit="m, m/s",
+            len_multiple=7,
+        ),
+        ParamSpec(
+            "feed.mode",
+            "string",
+            "continuous",
+            "feed mode (no unit): continuous (nozzle), batch (all at t = 0) or none",
+            choices=("continuous", "batch", "none"),
+        ),
+        _d("feed.rate", 147.0, 0.1, 10000.0, "1/s", "feed rate [particles/s] (paper: 147/s with a 30 mm nozzle)"),
+        ParamSpec(
+            "feed.rate_from_nozzle",
+            "bool",
+            False,
+            "derive the feed rate [1/s] from feed.nozzle_radius_mm by Beverloo scaling instead of using feed.rate",
+        ),
         _d("feed.nozzle_radius_mm", 30.0, 5.0, 500.0, "mm", "feed nozzle radius [mm]"),
-        _d("feed.drop_height_m", 0.2, 0.0, 5.0, "m",
-           "free-fall height giving the initial downward speed of fed particles [m]"),
+        _d(
+            "feed.drop_height_m",
+            0.2,
+            0.0,
+            5.0,
+            "m",
+            "free-fall height giving the initial downward speed of fed particles [m]",
+        ),
         _d("feed.nozzle_gap_m", 0.05, 0.0, 2.0, "m", "height of the nozzle exit above the lid [m]"),
         *_contact("particle", "particle-particle"),
         *_contact("wall", "particle-wall (walls, decks, floor, lid)"),
-        _d("contact.slip_speed", 0.01, 1e-6, 1.0, "m/s",
-           "Coulomb regularisation speed [m/s]: friction grows linearly below it"),
-        ParamSpec("contact.limit_force", "bool", False,
-                  "clip the normal force [N] at zero (no attraction at the end of a contact)"),
-        ParamSpec("contact.auto_stiffness", "bool", True,
-                  "raise the stiffness [N/m] to what the operating point's fastest impact needs, so that no "
-                  "overlap nears the fault limit, and derive the automatic step from it; the set stiffness "
-                  "is the least used (docs/model.md section 5)"),
-        ParamSpec("contact.exact_restitution", "bool", True,
-                  "damping computed for the time step and integrator in use, so that a simulated impact "
-                  "returns the set restitution (dimensionless) at any allowed step; false: the "
-                  "continuous-time law, whose restitution is off by up to several % at t_c/10"),
-        ParamSpec("solver.integrator", "string", "velocity_verlet",
-                  "time integrator (no unit): velocity_verlet or position_verlet (paper Eq. 22)",
-                  choices=("velocity_verlet", "position_verlet")),
+        _d(
+            "contact.slip_speed",
+            0.01,
+            1e-6,
+            1.0,
+            "m/s",
+            "Coulomb regularisation speed [m/s]: friction grows linearly below it",
+        ),
+        ParamSpec(
+            "contact.limit_force",
+            "bool",
+            False,
+            "clip the normal force [N] at zero (no attraction at the end of a contact)",
+        ),
+        ParamSpec(
+            "contact.auto_stiffness",
+            "bool",
+            True,
+            "raise the stiffness [N/m] to what the operating point's fastest impact needs, so that no "
+            "overlap nears the fault limit, and derive the automatic step from it; the set stiffness "
+            "is the least used (docs/model.md section 5)",
+        ),
+        ParamSpec(
+            "contact.exact_restitution",
+            "bool",
+            True,
+            "damping computed for the time step and integrator in use, so that a simulated impact "
+            "returns the set restitution (dimensionless) at any allowed step; false: the "
+            "continuous-time law, whose restitution is off by up to several % at t_c/10",
+        ),
+        ParamSpec(
+            "solver.integrator",
+            "string",
+            "velocity_verlet",
+            "time integrator (no unit): velocity_verlet or position_verlet (paper Eq. 22)",
+            choices=("velocity_verlet", "position_verlet"),
+        ),
         _d("solver.dt", 0.0, 0.0, 0.01, "s", "time step [s], 0 = automatic (t_c / solver.dt_divisor)"),
-        _d("solver.dt_divisor", 10.0, 10.0, 1000.0, "",
-           "automatic time step = t_c / dt_divisor (dimensionless)"),
-        _d("solver.skin_ratio", 1.6, 0.01, 5.0, "",
-           "Verlet skin as a fraction of the smallest radius (dimensionless)"),
+        _d("solver.dt_divisor", 10.0, 10.0, 1000.0, "", "automatic time step = t_c / dt_divisor (dimensionless)"),
+        _d("solver.skin_ratio", 1.6, 0.01, 5.0, "", "Verlet skin as a fraction of the smallest radius (dimensionless)"),
         _d("solver.gravity", 9.81, 0.0, 100.0, "m/s^2", "gravitational acceleration [m/s^2]"),
         _d("solver.duration_s", 15.0, 0.0, 1e6, "s", "default simulated duration of a run [s]"),
         _d("solver.report_interval_s", 0.1, 0.001, 100.0, "s", "interval between reports [s]"),
         _d("solver.window_s", 5.0, 0.1, 1000.0, "s", "sliding window of the windowed efficiency [s]"),
-        ParamSpec("solver.counting", "string", "levels",
-                  "which particles the efficiency counts at level i (no unit): outlets (those that left "
-                  "through its outlets) or levels (those in it now plus those that left through its outlets); "
-                  "both are in the run summary",
-                  choices=("outlets", "levels")),
+        ParamSpec(
+            "solver.counting",
+            "string",
+            "levels",
+            "which particles the efficiency counts at level i (no unit): outlets (those that left "
+            "through its outlets) or levels (those in it now plus those that left through its outlets); "
+            "both are in the run summary",
+            choices=("outlets", "levels"),
+        ),
         _i("solver.seed", 1, 0, 2**31 - 1, "", "random seed (no unit)"),
-        _d("solver.real_time_factor", 0.0, 0.0, 100.0, "",
-           "simulated over wall-clock time (dimensionless): 1.0 = wall clock, 0 = as fast as possible"),
-        _d("publish.pose_rate_hz", 30.0, 0.0, 1000.0, "Hz",
-           "rate of /tsm/machine_pose [1/s of simulated time]; 0 = off"),
-        _d("publish.counts_rate_hz", 10.0, 0.0, 1000.0, "Hz",
-           "rate of /tsm/level_counts [1/s of simulated time]; 0 = off"),
-        _d("publish.particles_rate_hz", 10.0, 0.0, 1000.0, "Hz",
-           "rate of /tsm/particles [1/s of simulated time], built only while someone subscribes; 0 = off"),
-        _d("publish.markers_rate_hz", 0.0, 0.0, 1000.0, "Hz",
-           "re-send rate of /tsm/machine_markers [1/s of simulated time]; 0 = once, latched, and again "
-           "after a reset (the machine is drawn in the vessel frame, frame-locked, so it follows TF)"),
-        ParamSpec("publish.clock", "bool", True,
-                  "publish the simulated time on clock (no unit; /clock in the root namespace, <ns>/clock under a "
-                  "namespace); false when another node owns the clock"),
-        ParamSpec("publish.frame_prefix", "string", "",
-                  "prefix of the twin's TF frames (no unit): <prefix>vessel, <prefix>level_<k>; e.g. line1/ "
-                  "lets two twins share one world (letters, digits, _ and /)"),
-        ParamSpec("publish.particles_reliability", "string", "reliable",
-                  "QoS reliability /tsm/particles offers (no unit): reliable (RViz, Foxglove and recorders "
-                  "open it by default) or best_effort (never blocks on a slow subscriber)",
-                  choices=("reliable", "best_effort")),
-        ParamSpec("security.lock", "bool", False,
-                  "lock the running node (no unit): every parameter set from outside is refused, except the "
-                  "keys in security.writable; set it at start (scene file or --ros-args -p)"),
-        ParamSpec("security.writable", "string", "",
-                  "the keys that stay writable under security.lock (no unit): comma-separated, e.g. "
-                  "machine.speed_rpm,machine.alpha_deg; empty = none"),
+        _d(
+            "solver.real_time_factor",
+            0.0,
+            0.0,
+            100.0,
+            "",
+            "simulated over wall-clock time (dimensionless): 1.0 = wall clock, 0 = as fast as possible",
+        ),
+        _d(
+            "publish.pose_rate_hz",
+            30.0,
+            0.0,
+            1000.0,
+            "Hz",
+            "rate of /tsm/machine_pose [1/s of simulated time]; 0 = off",
+        ),
+        _d(
+            "publish.counts_rate_hz",
+            10.0,
+            0.0,
+            1000.0,
+            "Hz",
+            "rate of /tsm/level_counts [1/s of simulated time]; 0 = off",
+        ),
+        _d(
+            "publish.particles_rate_hz",
+            10.0,
+            0.0,
+            1000.0,
+            "Hz",
+            "rate of /tsm/particles [1/s of simulated time], built only while someone subscribes; 0 = off",
+        ),
+        _d(
+            "publish.markers_rate_hz",
+            0.0,
+            0.0,
+            1000.0,
+            "Hz",
+            "re-send rate of /tsm/machine_markers [1/s of simulated time]; 0 = once, latched, and again "
+            "after a reset (the machine is drawn in the vessel frame, frame-locked, so it follows TF)",
+        ),
+        ParamSpec(
+            "publish.clock",
+            "bool",
+            True,
+            "publish the simulated time on clock (no unit; /clock in the root namespace, <ns>/clock under a "
+            "namespace); false when another node owns the clock",
+        ),
+        ParamSpec(
+            "publish.frame_prefix",
+            "string",
+            "",
+            "prefix of the twin's TF frames (no unit): <prefix>vessel, <prefix>level_<k>; e.g. line1/ "
+            "lets two twins share one world (letters, digits, _ and /)",
+        ),
+        ParamSpec(
+            "publish.particles_reliability",
+            "string",
+            "reliable",
+            "QoS reliability /tsm/particles offers (no unit): reliable (RViz, Foxglove and recorders "
+            "open it by default) or best_effort (never blocks on a slow subscriber)",
+            choices=("reliable", "best_effort"),
+        ),
+        ParamSpec(
+            "security.lock",
+            "bool",
+            False,
+            "lock the running node (no unit): every parameter set from outside is refused, except the "
+            "keys in security.writable; set it at start (scene file or --ros-args -p)",
+        ),
+        ParamSpec(
+            "security.writable",
+            "string",
+            "",
+            "the keys that stay writable under security.lock (no unit): comma-separated, e.g. "
+            "machine.speed_rpm,machine.alpha_deg; empty = none",
+        ),
     ]
     out = []
     for spec in s:
@@ -274,6 +440,7 @@ _GROUPS = frozenset(p for k in SPECS for p in (k.rsplit(".", n)[0] for n in rang
 
 
 # ----------------------------------------------------------------------------- value checks
+
 
 def _type_name(value: Any) -> str:
     if value is None:
@@ -320,8 +487,12 @@ def _hint(kind: str, value: Any) -> str:
                 as_float = math.nan
             if math.isfinite(as_float):
                 return f" (write {as_float!r}, without quotes)"
-    if kind == "integer" and isinstance(value, (float, np.floating)) and math.isfinite(value) \
-            and float(value).is_integer():
+    if (
+        kind == "integer"
+        and isinstance(value, (float, np.floating))
+        and math.isfinite(value)
+        and float(value).is_integer()
+    ):
         return f" (write {int(value)})"
     if kind == "bool" and isinstance(value, (int, np.integer)) and value in (0, 1):
         return f" (write {'true' if value else 'false'})"
@@ -344,8 +515,9 @@ def _check_scalar(spec: ParamSpec, kind: str, value: Any, where: str) -> Any:
         "string": isinstance(value, str),
     }[kind]
     if not ok:
-        raise SceneError(f"{where} has type {_type_name(value)}: {_article(kind)} {kind} is required"
-                         f"{_hint(kind, value)}")
+        raise SceneError(
+            f"{where} has type {_type_name(value)}: {_article(kind)} {kind} is required{_hint(kind, value)}"
+        )
     if kind == "double":
         value = float(value)
         if math.isnan(value):
@@ -357,7 +529,8 @@ def _check_scalar(spec: ParamSpec, kind: str, value: Any, where: str) -> Any:
     elif kind == "bool":
         value = bool(value)
     if kind in ("double", "integer") and (
-            (spec.lo is not None and value < spec.lo) or (spec.hi is not None and value > spec.hi)):
+        (spec.lo is not None and value < spec.lo) or (spec.hi is not None and value > spec.hi)
+    ):
         unit = f" {spec.unit}" if spec.unit else ""
         lo = "-inf" if spec.lo is None else spec.lo
         hi = "inf" if spec.hi is None else spec.hi
@@ -375,23 +548,20 @@ def _check_array(spec: ParamSpec, value: Any) -> list:
         value = value.tolist()
     if not isinstance(value, (list, tuple)):
         example = f" (write [{value}])" if not isinstance(value, Mapping) else ""
-        raise SceneError(f"{head} has type {_type_name(value)}: "
-                         f"{_article(spec.kind)} {spec.kind} is required{example}")
+        raise SceneError(f"{head} has type {_type_name(value)}: {_article(spec.kind)} {spec.kind} is required{example}")
     n = len(value)
     if n < spec.min_len or (spec.max_len is not None and n > spec.max_len):
-        allowed = f"{spec.min_len} .. {spec.max_len}" if spec.max_len is not None else \
-            f"at least {spec.min_len}"
+        allowed = f"{spec.min_len} .. {spec.max_len}" if spec.max_len is not None else f"at least {spec.min_len}"
         raise SceneError(f"{head} has {n} values: allowed length {allowed}")
     if n % spec.len_multiple:
-        raise SceneError(f"{head} has {n} values: the length must be a multiple of "
-                         f"{spec.len_multiple}")
-    out = [_check_scalar(spec, spec.element_kind, v, f"{head}: element {i} = {_fmt(v)}")
-           for i, v in enumerate(value)]
+        raise SceneError(f"{head} has {n} values: the length must be a multiple of {spec.len_multiple}")
+    out = [_check_scalar(spec, spec.element_kind, v, f"{head}: element {i} = {_fmt(v)}") for i, v in enumerate(value)]
     if spec.key == "particles.initial":
         for i in range(6, n, 7):
             if out[i] <= 0.0:
-                raise SceneError(f"{head}: element {i} = {_fmt(out[i])} is particle {i // 7}'s "
-                                 f"radius: it must be > 0 m")
+                raise SceneError(
+                    f"{head}: element {i} = {_fmt(out[i])} is particle {i // 7}'s radius: it must be > 0 m"
+                )
     return out
 
 
@@ -401,8 +571,11 @@ def _unknown_key(key: str) -> SceneError:
         group, _, name = key.rpartition(".")
         names = [k.rpartition(".")[2] for k in SPECS if k.rpartition(".")[0] == group]
         close = [f"{group}.{m}" for m in difflib.get_close_matches(name, names, n=1, cutoff=0.5)]
-    hint = f" (did you mean '{close[0]}'?)" if close else \
-        f" (known groups: {', '.join(sorted({k.split('.')[0] for k in SPECS}))})"
+    hint = (
+        f" (did you mean '{close[0]}'?)"
+        if close
+        else f" (known groups: {', '.join(sorted({k.split('.')[0] for k in SPECS}))})"
+    )
     return SceneError(f"unknown key '{key}'{hint}")
 
 
@@ -427,13 +600,17 @@ def validate_value(key: str, value: Any) -> Any:
         return _check_array(spec, value)
     value = _check_scalar(spec, spec.kind, value, f"{key} = {_fmt(value)}")
     if key == "publish.frame_prefix" and not _FRAME_PREFIX.fullmatch(value):
-        raise SceneError(f"{key} = {_fmt(value)}: allowed up to 64 letters, digits, _ and /, not starting "
-                         f"with / (a TF frame name), e.g. line1/")
+        raise SceneError(
+            f"{key} = {_fmt(value)}: allowed up to 64 letters, digits, _ and /, not starting "
+            f"with / (a TF frame name), e.g. line1/"
+        )
     if key == "security.writable" and value.strip():
         for k in (k.strip() for k in value.split(",")):
             if k not in SPECS or SPECS[k].read_only:
-                raise SceneError(f"{key} = {_fmt(value)}: {k!r} is not a live parameter; allowed: a "
-                                 f"comma-separated list of live keys, e.g. machine.speed_rpm,machine.alpha_deg")
+                raise SceneError(
+                    f"{key} = {_fmt(value)}: {k!r} is not a live parameter; allowed: a "
+                    f"comma-separated list of live keys, e.g. machine.speed_rpm,machine.alpha_deg"
+                )
     return value
 
 
@@ -442,32 +619,43 @@ _FRAME_PREFIX = re.compile(r"(?:[A-Za-z0-9_][A-Za-z0-9_/]{0,63})?")
 
 # ----------------------------------------------------------------------------- cross-field checks
 
+
 def _check_cross(p: Mapping[str, Any]) -> None:
     """Checks that involve several keys; ``p`` is a flat dict of validated values."""
     levels = p["geometry.levels"]
     radii = p["geometry.radius_m"]
     if len(radii) not in (1, levels):
-        raise SceneError(f"geometry.radius_m = {_fmt(radii)} has {len(radii)} values but "
-                         f"geometry.levels = {levels}: give 1 value (uniform) or {levels} (one per "
-                         f"level, level 1 first)")
+        raise SceneError(
+            f"geometry.radius_m = {_fmt(radii)} has {len(radii)} values but "
+            f"geometry.levels = {levels}: give 1 value (uniform) or {levels} (one per "
+            f"level, level 1 first)"
+        )
     w = p["mesh.half_width_mm"]
     if len(w) != levels - 1:
-        raise SceneError(f"mesh.half_width_mm = {_fmt(w)} has {len(w)} values but geometry.levels = "
-                         f"{levels} needs {levels - 1} (one per deck, level 2 first)")
+        raise SceneError(
+            f"mesh.half_width_mm = {_fmt(w)} has {len(w)} values but geometry.levels = "
+            f"{levels} needs {levels - 1} (one per deck, level 2 first)"
+        )
     for i in range(1, len(w)):
         if not w[i] > w[i - 1]:
-            raise SceneError(f"mesh.half_width_mm = {_fmt(w)} must be strictly increasing: level 2 "
-                             f"(bottom deck) first, mesh openings shrink towards the bottom "
-                             f"(element {i} = {w[i]} <= element {i - 1} = {w[i - 1]})")
+            raise SceneError(
+                f"mesh.half_width_mm = {_fmt(w)} must be strictly increasing: level 2 "
+                f"(bottom deck) first, mesh openings shrink towards the bottom "
+                f"(element {i} = {w[i]} <= element {i - 1} = {w[i - 1]})"
+            )
     r_mm, counts = p["particles.radii_mm"], p["particles.counts"]
     if len(r_mm) != len(counts):
-        raise SceneError(f"particles.radii_mm has {len(r_mm)} values but particles.counts = "
-                         f"{_fmt(counts)} has {len(counts)}: one count per size class is required")
+        raise SceneError(
+            f"particles.radii_mm has {len(r_mm)} values but particles.counts = "
+            f"{_fmt(counts)} has {len(counts)}: one count per size class is required"
+        )
     n_init = len(p["particles.initial"]) // 7
     n_package = sum(counts) if p["feed.mode"] != "none" else 0
     if n_package + n_init > MAX_PARTICLES:
-        raise SceneError(f"the scene has {n_package + n_init} particles (particles.counts sum {n_package} "
-                         f"+ {n_init} in particles.initial): at most {MAX_PARTICLES} are allowed")
+        raise SceneError(
+            f"the scene has {n_package + n_init} particles (particles.counts sum {n_package} "
+            f"+ {n_init} in particles.initial): at most {MAX_PARTICLES} are allowed"
+        )
     h_out, h = p["geometry.outlet_height_m"], p["geometry.level_height_m"]
     if not h_out < h:
         raise SceneError(f"geometry.outlet_height_m = {h_out} must be < geometry.level_height_m = {h}")
@@ -475,21 +663,26 @@ def _check_cross(p: Mapping[str, Any]) -> None:
         _check_cylinder(p, levels, radii, w, r_mm, h)
     inlet = p["geometry.inlet_radius_m"]
     if not inlet < min(radii):
-        raise SceneError(f"geometry.inlet_radius_m = {inlet} must be < the smallest "
-                         f"geometry.radius_m = {min(radii)}")
+        raise SceneError(f"geometry.inlet_radius_m = {inlet} must be < the smallest geometry.radius_m = {min(radii)}")
     nozzle = p["feed.nozzle_radius_mm"]
     if not nozzle > max(r_mm):
-        raise SceneError(f"feed.nozzle_radius_mm = {nozzle} must be > the largest "
-                         f"particles.radii_mm = {max(r_mm)} (a particle must fit the nozzle)")
+        raise SceneError(
+            f"feed.nozzle_radius_mm = {nozzle} must be > the largest "
+            f"particles.radii_mm = {max(r_mm)} (a particle must fit the nozzle)"
+        )
     tube, gap = p["geometry.inlet_tube_height_m"], p["feed.nozzle_gap_m"]
     need = gap + 9.0 * max(r_mm) * 1e-3
     if tube > 0.0 and not tube >= need:
-        raise SceneError(f"geometry.inlet_tube_height_m = {tube} is too low for the nozzle inside it: "
-                         f"feed.nozzle_gap_m = {gap} plus the nozzle queue of 9 radii of the largest "
-                         f"particle needs at least {need:.3f} m (or 0 for an open inlet)")
+        raise SceneError(
+            f"geometry.inlet_tube_height_m = {tube} is too low for the nozzle inside it: "
+            f"feed.nozzle_gap_m = {gap} plus the nozzle queue of 9 radii of the largest "
+            f"particle needs at least {need:.3f} m (or 0 for an open inlet)"
+        )
     if p["geometry.shape"] == "box" and p["feed.mode"] != "none":
-        raise SceneError(f"geometry.shape = 'box' needs feed.mode = 'none' (got {p['feed.mode']!r}): the box "
-                         f"has no inlet or deck to feed; give its particles in particles.initial")
+        raise SceneError(
+            f"geometry.shape = 'box' needs feed.mode = 'none' (got {p['feed.mode']!r}): the box "
+            f"has no inlet or deck to feed; give its particles in particles.initial"
+        )
     if p["solver.dt"] < 0.0:  # the range already refuses it; kept so the rule is written down
         raise SceneError(f"solver.dt = {p['solver.dt']} must be 0 (automatic) or positive")
 
@@ -502,37 +695,47 @@ def _check_cylinder(p: Mapping[str, Any], levels: int, radii: list, w: list, r_m
         rm = min(per_level[k - 1], per_level[k])
         wk = w[k - 1] / 1000.0
         if wk * math.sqrt(2.0) > rm:
-            raise SceneError(f"mesh.half_width_mm = {_fmt(w)}: element {k - 1} = {w[k - 1]} mm gives holes "
-                             f"of {2 * w[k - 1]:g} mm, wider than the deck of level {k + 1} (radius {rm:g} m) "
-                             f"holds: the deck would be solid; allowed up to {rm / math.sqrt(2.0) * 1000:.1f} mm")
+            raise SceneError(
+                f"mesh.half_width_mm = {_fmt(w)}: element {k - 1} = {w[k - 1]} mm gives holes "
+                f"of {2 * w[k - 1]:g} mm, wider than the deck of level {k + 1} (radius {rm:g} m) "
+                f"holds: the deck would be solid; allowed up to {rm / math.sqrt(2.0) * 1000:.1f} mm"
+            )
     n_out, width = p["geometry.outlets_per_level"], p["geometry.outlet_width_deg"]
     if not n_out * width < 360.0:
-        raise SceneError(f"geometry.outlets_per_level = {n_out} outlets of geometry.outlet_width_deg = "
-                         f"{width} deg cover the whole wall ({n_out * width:g} deg of 360): the level would "
-                         f"have no wall; allowed a total width < 360 deg")
+        raise SceneError(
+            f"geometry.outlets_per_level = {n_out} outlets of geometry.outlet_width_deg = "
+            f"{width} deg cover the whole wall ({n_out * width:g} deg of 360): the level would "
+            f"have no wall; allowed a total width < 360 deg"
+        )
     if p["feed.mode"] != "none" and r_mm and not 2.0 * max(r_mm) / 1000.0 < h:
-        raise SceneError(f"particles.radii_mm = {_fmt(r_mm)}: a particle of radius {max(r_mm)} mm does not "
-                         f"fit a level of geometry.level_height_m = {h} m (its diameter must be < the level "
-                         f"height)")
+        raise SceneError(
+            f"particles.radii_mm = {_fmt(r_mm)}: a particle of radius {max(r_mm)} mm does not "
+            f"fit a level of geometry.level_height_m = {h} m (its diameter must be < the level "
+            f"height)"
+        )
 
 
 # ----------------------------------------------------------------------------- flattening
+
 
 def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     """Flatten nested groups to dotted keys; dotted keys inside groups are allowed too."""
     flat: dict[str, Any] = {}
     for name, value in tree.items():
         if not isinstance(name, str):
-            raise SceneError(f"key {name!r} in group '{prefix or '(top)'}' has type "
-                             f"{_type_name(name)}: parameter names are strings")
+            raise SceneError(
+                f"key {name!r} in group '{prefix or '(top)'}' has type {_type_name(name)}: parameter names are strings"
+            )
         key = f"{prefix}.{name}" if prefix else name
         if isinstance(value, Mapping) and key not in SPECS:
             if not value and key not in _GROUPS:
                 raise _unknown_key(key)
             flat.update(_flatten(value, key))
         elif key in _GROUPS and key not in SPECS:
-            raise SceneError(f"group '{key}' = {_fmt(value)} has type {_type_name(value)}: a mapping "
-                             f"of parameters is expected (e.g. {key}: {{...}})")
+            raise SceneError(
+                f"group '{key}' = {_fmt(value)} has type {_type_name(value)}: a mapping "
+                f"of parameters is expected (e.g. {key}: {{...}})"
+            )
         else:
             if key in flat:
                 raise SceneError(f"key '{key}' is given twice")
@@ -580,7 +783,7 @@ class _StrictLoader(yaml.SafeLoader):
         self._nodes = 0
         self._depth = 0
         self._aliases = 0
-        self._sizes: dict[int, int] = {}   # id(node) -> nodes it stands for, its aliases expanded
+        self._sizes: dict[int, int] = {}  # id(node) -> nodes it stands for, its aliases expanded
 
     def _limit(self, what, mark):
         raise _YamlLimit(None, None, what, mark)
@@ -590,14 +793,18 @@ class _StrictLoader(yaml.SafeLoader):
             event = self.peek_event()
             self._aliases += 1
             if self._aliases > MAX_YAML_ALIASES:
-                self._limit(f"more than {MAX_YAML_ALIASES} aliases (*name): not allowed in a parameter file",
-                            event.start_mark)
+                self._limit(
+                    f"more than {MAX_YAML_ALIASES} aliases (*name): not allowed in a parameter file", event.start_mark
+                )
             target = self.anchors.get(event.anchor)
             if target is not None:
                 self._nodes += self._sizes.get(id(target), 1)
                 if self._nodes > MAX_YAML_NODES:
-                    self._limit(f"alias *{event.anchor} repeats its anchor's nodes beyond {MAX_YAML_NODES} "
-                                f"nodes in all (an alias bomb?): not allowed in a parameter file", event.start_mark)
+                    self._limit(
+                        f"alias *{event.anchor} repeats its anchor's nodes beyond {MAX_YAML_NODES} "
+                        f"nodes in all (an alias bomb?): not allowed in a parameter file",
+                        event.start_mark,
+                    )
             return super().compose_node(parent, index)
         self._depth += 1
         self._nodes += 1
@@ -617,9 +824,12 @@ class _StrictLoader(yaml.SafeLoader):
 
 _StrictLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
-    re.compile(r"^(?:[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+"
-               r"|[-+]?\.[0-9][0-9_]*[eE][-+]?[0-9]+)$"),
-    list("-+0123456789."))
+    re.compile(
+        r"^(?:[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+"
+        r"|[-+]?\.[0-9][0-9_]*[eE][-+]?[0-9]+)$"
+    ),
+    list("-+0123456789."),
+)
 
 
 def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False):
@@ -628,11 +838,13 @@ def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool
         key = loader.construct_object(key_node, deep=deep)
         if not isinstance(key, collections.abc.Hashable):
             raise yaml.constructor.ConstructorError(
-                None, None, f"a key of type {_type_name(key)} (a complex '? ...' key): keys are names",
-                key_node.start_mark)
+                None,
+                None,
+                f"a key of type {_type_name(key)} (a complex '? ...' key): keys are names",
+                key_node.start_mark,
+            )
         if key in seen:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r}", key_node.start_mark)
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
         seen.add(key)
     return yaml.SafeLoader.construct_mapping(loader, node, deep)
 
@@ -645,8 +857,8 @@ class _Dumper(yaml.SafeDumper):
 
 
 _Dumper.add_representer(
-    list, lambda dumper, data: dumper.represent_sequence("tag:yaml.org,2002:seq", data,
-                                                         flow_style=True))
+    list, lambda dumper, data: dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=True)
+)
 
 
 def _read_text(path: str) -> str:
@@ -663,14 +875,17 @@ def _read_text(path: str) -> str:
     except OSError as exc:
         raise SceneError(f"scene file '{path}' cannot be read: {exc.strerror or exc}") from None
     if len(data) > MAX_SCENE_BYTES:
-        raise SceneError(f"scene file '{path}' is longer than {MAX_SCENE_BYTES} bytes: at most "
-                         f"{MAX_SCENE_BYTES} are allowed")
+        raise SceneError(
+            f"scene file '{path}' is longer than {MAX_SCENE_BYTES} bytes: at most {MAX_SCENE_BYTES} are allowed"
+        )
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
-        raise SceneError(f"{path}:{line}: not UTF-8 text: byte 0x{data[exc.start]:02x} at offset "
-                         f"{exc.start} ({exc.reason}); a scene file is UTF-8") from None
+        raise SceneError(
+            f"{path}:{line}: not UTF-8 text: byte 0x{data[exc.start]:02x} at offset "
+            f"{exc.start} ({exc.reason}); a scene file is UTF-8"
+        ) from None
 
 
 def load_yaml_text(text: str, source: str) -> Any:
@@ -688,11 +903,13 @@ def load_yaml_text(text: str, source: str) -> Any:
         raise SceneError(f"{source}: YAML error: {' '.join(str(exc).split())}") from None
     except RecursionError:
         raise SceneError(f"{source}: nesting too deep: at most {MAX_YAML_DEPTH} levels are allowed") from None
-    except (ValueError, OverflowError) as exc:   # e.g. an integer of more than 4,300 digits
+    except (ValueError, OverflowError) as exc:  # e.g. an integer of more than 4,300 digits
         why = str(exc)
         if "digits" in why:
-            why = (f"an integer of more than {sys.get_int_max_str_digits()} digits (every integer parameter "
-                   f"is below 2**31)")
+            why = (
+                f"an integer of more than {sys.get_int_max_str_digits()} digits (every integer parameter "
+                f"is below 2**31)"
+            )
         raise SceneError(f"{source}: a value cannot be read: {why}") from None
 
 
@@ -701,6 +918,7 @@ def _load_yaml(path: str) -> Any:
 
 
 # ----------------------------------------------------------------------------- Scene
+
 
 class Scene:
     """An immutable, validated, complete parameter set (defaults filled in).
@@ -751,8 +969,7 @@ class Scene:
         path = os.fspath(path)
         tree = _load_yaml(path)
         if tree is None:
-            raise SceneError(f"{path}: the file is empty: expected 'tsm_sim:' with a "
-                             f"'ros__parameters:' mapping inside")
+            raise SceneError(f"{path}: the file is empty: expected 'tsm_sim:' with a 'ros__parameters:' mapping inside")
         try:
             flat = _flatten(_unwrap(tree, path))
         except SceneError as exc:
@@ -785,8 +1002,10 @@ class Scene:
         if not allow_read_only:
             for key, value in checked.items():
                 if SPECS[key].read_only and value != self._p[key]:
-                    raise SceneError(f"{key} = {_fmt(value)} cannot be changed while running: "
-                                     f"it is read-only (a change needs a restart)")
+                    raise SceneError(
+                        f"{key} = {_fmt(value)} cannot be changed while running: "
+                        f"it is read-only (a change needs a restart)"
+                    )
         return Scene({**self._p, **checked})
 
     # access
@@ -843,8 +1062,8 @@ class Scene:
             path: file to write; None only returns the text.
         """
         text = "# tsm_sim scene written by tsm_sim.scene.Scene.to_yaml\n" + yaml.dump(
-            self.as_nested_dict(), Dumper=_Dumper, sort_keys=False, default_flow_style=False,
-            width=100)
+            self.as_nested_dict(), Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=100
+        )
         if path is not None:
             with open(path, "w", encoding="utf-8") as f:
                 f.write(text)
@@ -877,12 +1096,10 @@ def parse_set_argument(text: str) -> tuple[str, Any]:
         value = yaml.load(raw, Loader=_StrictLoader) if raw.strip() else None
     except (yaml.YAMLError, ValueError, OverflowError, RecursionError) as exc:
         problem = getattr(exc, "problem", None) or str(exc) or type(exc).__name__
-        raise SceneError(f"--set {key} = {raw!r} is not a valid YAML value: "
-                         f"{' '.join(str(problem).split())}") from None
+        raise SceneError(f"--set {key} = {raw!r} is not a valid YAML value: {' '.join(str(problem).split())}") from None
     if value is None:
         raise SceneError(f"--set {key} has no value after '=': write {key}=VALUE")
     return key, value
 
 
-__all__ = ["SceneError", "ParamSpec", "SPECS", "KINDS", "NODE_NAME", "Scene", "validate_value",
-           "parse_set_argument"]
+__all__ = ["SceneError", "ParamSpec", "SPECS", "KINDS", "NODE_NAME", "Scene", "validate_value", "parse_set_argument"]

@@ -7,6 +7,7 @@ events (deck crossings, exits, lost particles), drops particles that have left, 
 faults (tsm_sim.faults) after every call and the particle invariant at every report. Live changes
 (``set_param``) go through the same Scene validation as the scene file and act through :data:`LIVE`.
 """
+
 import math
 import time
 
@@ -25,11 +26,20 @@ from .operating import impact_speed, stiffness_floor
 from .scene import Scene, SceneError
 from .state import ParticleState
 
-__all__ = ["Simulator", "SimulationFault", "ADVICE", "FAULT_OVERLAP_RATIO", "FAULT_SPEED_FACTOR", "LIVE",
-           "warm_up", "inlet_excursion", "check_feed_reaches_inlet"]
+__all__ = [
+    "Simulator",
+    "SimulationFault",
+    "ADVICE",
+    "FAULT_OVERLAP_RATIO",
+    "FAULT_SPEED_FACTOR",
+    "LIVE",
+    "warm_up",
+    "inlet_excursion",
+    "check_feed_reaches_inlet",
+]
 
-FEED_RETRY_S = 1e-3      # a delayed insertion is retried this much later [s]
-MAX_CHUNK_STEPS = 5000   # keeps progress and events responsive
+FEED_RETRY_S = 1e-3  # a delayed insertion is retried this much later [s]
+MAX_CHUNK_STEPS = 5000  # keeps progress and events responsive
 
 
 _LAWS = {}
@@ -57,11 +67,18 @@ class Simulator:
             scene = scene.with_changes({"solver.seed": int(seed)})
         self.scene = scene
         self.geometry = Geometry.from_scene(scene)
-        self.motion = MachineMotion(scene["machine.speed_rpm"], scene["machine.alpha_deg"],
-                                    scene["machine.beta_deg"], scene["machine.eccentricity_m"],
-                                    scene["machine.plate_u_m"], scene["machine.plate_e_m"],
-                                    scene["machine.ramp_time_s"], scene["machine.phase0_rad"],
-                                    scene["machine.speed_ramp_time_s"], scene["machine.motion"])
+        self.motion = MachineMotion(
+            scene["machine.speed_rpm"],
+            scene["machine.alpha_deg"],
+            scene["machine.beta_deg"],
+            scene["machine.eccentricity_m"],
+            scene["machine.plate_u_m"],
+            scene["machine.plate_e_m"],
+            scene["machine.ramp_time_s"],
+            scene["machine.phase0_rad"],
+            scene["machine.speed_ramp_time_s"],
+            scene["machine.motion"],
+        )
         self.rng = np.random.default_rng(scene["solver.seed"])
         self.state = ParticleState()
         self.counter = Counter(self.geometry.levels)
@@ -72,14 +89,17 @@ class Simulator:
         self.max_overlap_ratio = 0.0
         self.pid_radius = []
         self.pid_cls = []
-        self.pid_t0 = []      # time each particle entered [s]
-        self.residence = []   # time in the machine of each particle that left [s]
+        self.pid_t0 = []  # time each particle entered [s]
+        self.residence = []  # time in the machine of each particle that left [s]
         self.series = []
         self.faults = []
         self.engine = Engine()
         init = np.asarray(scene["particles.initial"], dtype=np.float64).reshape(-1, 7)
-        self.package = (package_radii(np.asarray(scene["particles.radii_mm"]) / 1000.0, scene["particles.counts"],
-                                      self.rng) if scene["feed.mode"] != "none" else np.zeros(0))
+        self.package = (
+            package_radii(np.asarray(scene["particles.radii_mm"]) / 1000.0, scene["particles.counts"], self.rng)
+            if scene["feed.mode"] != "none"
+            else np.zeros(0)
+        )
         all_r = np.concatenate([init[:, 6], self.package])
         if len(all_r) == 0:
             raise SceneError("the scene has no particles: feed.mode = none and particles.initial = []")
@@ -87,7 +107,7 @@ class Simulator:
         self.r_max = float(all_r.max())
         self.solver = None
         self._set_vessel()
-        self._stiffness_hold = None   # (until [s], particle, wall stiffness [N/m]) kept through a ramp
+        self._stiffness_hold = None  # (until [s], particle, wall stiffness [N/m]) kept through a ramp
         self._apply_contact_and_solver(scene)
         check_feed_reaches_inlet(scene, self.r_max)
         self.feeder = None
@@ -97,11 +117,14 @@ class Simulator:
             self._add_initial(init)
         mode = scene["feed.mode"]
         if mode == "continuous":
-            self.feeder = ContinuousFeeder(self.package, self._feed_rate(scene),
-                                           scene["feed.nozzle_radius_mm"] / 1000.0,
-                                           self.geometry.z_top + scene["feed.nozzle_gap_m"],
-                                           math.sqrt(2 * scene["solver.gravity"] * scene["feed.drop_height_m"]),
-                                           self.rng)
+            self.feeder = ContinuousFeeder(
+                self.package,
+                self._feed_rate(scene),
+                scene["feed.nozzle_radius_mm"] / 1000.0,
+                self.geometry.z_top + scene["feed.nozzle_gap_m"],
+                math.sqrt(2 * scene["solver.gravity"] * scene["feed.drop_height_m"]),
+                self.rng,
+            )
         elif mode == "batch":
             self._add_batch()
         self._next_report = 0.0
@@ -113,10 +136,20 @@ class Simulator:
         g, sc = self.geometry, self.scene
         self.geo = g.table()
         box = (0.5 * g.box[0], 0.5 * g.box[1], g.box[2]) if g.shape == "box" else (0.0, 0.0, 0.0)
-        self.vessel = Vessel(SHAPE_BOX if g.shape == "box" else SHAPE_CYLINDER, int(g.levels), self.geo, float(g.H),
-                             float(g.z_top), float(g.inlet_radius), float(sc["geometry.inlet_tube_height_m"]),
-                             float(g.outlet_height), int(g.outlets), float(g.outlet_half_width),
-                             sc["mesh.model"] == "geometric", box)
+        self.vessel = Vessel(
+            SHAPE_BOX if g.shape == "box" else SHAPE_CYLINDER,
+            int(g.levels),
+            self.geo,
+            float(g.H),
+            float(g.z_top),
+            float(g.inlet_radius),
+            float(sc["geometry.inlet_tube_height_m"]),
+            float(g.outlet_height),
+            int(g.outlets),
+            float(g.outlet_half_width),
+            sc["mesh.model"] == "geometric",
+            box,
+        )
 
     @property
     def kernel_time(self):
@@ -154,7 +187,7 @@ class Simulator:
         """Contact times [s] of the lightest particle-particle and particle-wall pairs."""
         scene = scene or self.scene
         kp, kw = self.stiffness(scene)
-        m_min = scene["particles.density"] * 4.0 / 3.0 * math.pi * self.r_min ** 3
+        m_min = scene["particles.density"] * 4.0 / 3.0 * math.pi * self.r_min**3
         tpp = contact_time(kp, m_min / 2, scene["contact.particle.restitution"])
         tpw = contact_time(kw, m_min, scene["contact.wall.restitution"])
         return tpp, tpw
@@ -167,13 +200,19 @@ class Simulator:
             return tc / scene["solver.dt_divisor"], tc
         if dt > tc / 10.0:
             kp, kw = self.stiffness(scene)
-            raised = ((kp, kw) != (scene["contact.particle.stiffness"], scene["contact.wall.stiffness"]))
-            why = (f"stiffness {kp:.4g} / {kw:.4g} N/m (particle / wall), raised by contact.auto_stiffness for "
-                   f"this operating point's impacts" if raised else "contact.*.stiffness")
-            raise SceneError(f"solver.dt = {dt:g} s is too large: the lightest contact lasts t_c = {tc:.4g} s "
-                             f"({why}, particles.density, smallest radius {self.r_min * 1e3:g} mm) "
-                             f"and the step may be at most t_c/10 = {tc / 10:.4g} s; use 0 for automatic "
-                             f"(t_c/solver.dt_divisor)")
+            raised = (kp, kw) != (scene["contact.particle.stiffness"], scene["contact.wall.stiffness"])
+            why = (
+                f"stiffness {kp:.4g} / {kw:.4g} N/m (particle / wall), raised by contact.auto_stiffness for "
+                f"this operating point's impacts"
+                if raised
+                else "contact.*.stiffness"
+            )
+            raise SceneError(
+                f"solver.dt = {dt:g} s is too large: the lightest contact lasts t_c = {tc:.4g} s "
+                f"({why}, particles.density, smallest radius {self.r_min * 1e3:g} mm) "
+                f"and the step may be at most t_c/10 = {tc / 10:.4g} s; use 0 for automatic "
+                f"(t_c/solver.dt_divisor)"
+            )
         return dt, tc
 
     def _apply_contact_and_solver(self, scene):
@@ -183,15 +222,31 @@ class Simulator:
         integrator = POSITION_VERLET if scene["solver.integrator"] == "position_verlet" else VELOCITY_VERLET
         exact = scene["contact.exact_restitution"]
         h_edge = dt if exact else 0.0
-        laws = [_damping_law(scene[f"contact.{who}.restitution"], integrator, scene["contact.limit_force"], exact)
-                + (h_edge,) for who in ("particle", "wall")]
+        laws = [
+            _damping_law(scene[f"contact.{who}.restitution"], integrator, scene["contact.limit_force"], exact)
+            + (h_edge,)
+            for who in ("particle", "wall")
+        ]
         kp, kw = self.stiffness(scene)
         mup, muw = scene["contact.particle.friction"], scene["contact.wall.friction"]
-        self.contact = Contact(float(kp), laws[0], float(mup), float(kw), laws[1], float(muw),
-                               float(scene["contact.slip_speed"]), bool(scene["contact.limit_force"]),
-                               bool(mup > 0.0 or muw > 0.0))
-        self.solver = Solver(float(dt), float(scene["solver.gravity"]), float(scene["solver.skin_ratio"] * self.r_min),
-                             float(self.r_max), integrator)
+        self.contact = Contact(
+            float(kp),
+            laws[0],
+            float(mup),
+            float(kw),
+            laws[1],
+            float(muw),
+            float(scene["contact.slip_speed"]),
+            bool(scene["contact.limit_force"]),
+            bool(mup > 0.0 or muw > 0.0),
+        )
+        self.solver = Solver(
+            float(dt),
+            float(scene["solver.gravity"]),
+            float(scene["solver.skin_ratio"] * self.r_min),
+            float(self.r_max),
+            integrator,
+        )
         self.dt = dt
         self.t_contact = tc
         if old_dt and old_dt != dt:
@@ -221,27 +276,45 @@ class Simulator:
             i = int(outside[0])
             x, y, z = (float(v) for v in init[i, :3])
             more = f" ({len(outside)} particles in all)" if len(outside) > 1 else ""
-            raise SceneError(f"particles.initial: particle {i} at ({x:.4g}, {y:.4g}, {z:.4g}) m is outside the "
-                             f"vessel: {why}{more}; initial particles must be in the vessel")
+            raise SceneError(
+                f"particles.initial: particle {i} at ({x:.4g}, {y:.4g}, {z:.4g}) m is outside the "
+                f"vessel: {why}{more}; initial particles must be in the vessel"
+            )
         bad = initial_overlap(init[:, :3], init[:, 6])
         if bad is not None:
             i, j, ratio = bad
             if math.isnan(ratio):
-                raise SceneError(f"particles.initial: the spheres around particle {i} (centre "
-                                 f"{np.round(init[i, :3], 6).tolist()} m) are packed denser than spheres overlapping "
-                                 f"by at most {FAULT_OVERLAP_RATIO:.0%} of a radius can be: they overlap")
-            what = ("have the same centre" if ratio == math.inf else
-                    f"overlap by {ratio:.0%} of the smaller radius (at most {FAULT_OVERLAP_RATIO:.0%} allowed)")
-            raise SceneError(f"particles.initial: particles {i} and {j} (centres {np.round(init[i, :3], 6).tolist()} "
-                             f"and {np.round(init[j, :3], 6).tolist()} m, radii {init[i, 6]:g} and {init[j, 6]:g} m) "
-                             f"{what}")
+                raise SceneError(
+                    f"particles.initial: the spheres around particle {i} (centre "
+                    f"{np.round(init[i, :3], 6).tolist()} m) are packed denser than spheres overlapping "
+                    f"by at most {FAULT_OVERLAP_RATIO:.0%} of a radius can be: they overlap"
+                )
+            what = (
+                "have the same centre"
+                if ratio == math.inf
+                else f"overlap by {ratio:.0%} of the smaller radius (at most {FAULT_OVERLAP_RATIO:.0%} allowed)"
+            )
+            raise SceneError(
+                f"particles.initial: particles {i} and {j} (centres {np.round(init[i, :3], 6).tolist()} "
+                f"and {np.round(init[j, :3], 6).tolist()} m, radii {init[i, 6]:g} and {init[j, 6]:g} m) "
+                f"{what}"
+            )
 
     def _add_initial(self, init):
         r, A, rd, Ad, _ = self.motion.frame(self.t)
         ql = (init[:, :3] - r) @ A.T
         pid, cls = self._new_pids(init[:, 6])
-        self.state.append(init[:, :3], init[:, 3:6], init[:, 6], self.scene["particles.density"],
-                          self._level_of(ql[:, 2]), cls, pid, self.dt, self.solver.g)
+        self.state.append(
+            init[:, :3],
+            init[:, 3:6],
+            init[:, 6],
+            self.scene["particles.density"],
+            self._level_of(ql[:, 2]),
+            cls,
+            pid,
+            self.dt,
+            self.solver.g,
+        )
 
     def _add_batch(self):
         g = self.geometry
@@ -250,10 +323,12 @@ class Simulator:
         except FeedError as exc:
             raise SceneError(str(exc)) from None
         r, A, rd, Ad, _ = self.motion.frame(self.t)
-        qg = r + ql @ A          # A^T q_l, row-wise
-        vg = rd + ql @ Ad        # d/dt (A^T) q_l: at rest relative to the vessel
+        qg = r + ql @ A  # A^T q_l, row-wise
+        vg = rd + ql @ Ad  # d/dt (A^T) q_l: at rest relative to the vessel
         pid, cls = self._new_pids(self.package)
-        self.state.append(qg, vg, self.package, self.scene["particles.density"], g.levels - 1, cls, pid, self.dt, self.solver.g)
+        self.state.append(
+            qg, vg, self.package, self.scene["particles.density"], g.levels - 1, cls, pid, self.dt, self.solver.g
+        )
 
     # ------------------------------------------------------------------ counts
     @property
@@ -295,12 +370,26 @@ class Simulator:
         s, g, over, cross = self.counter.counts()
         ls, lg = self.level_content()
         other = {k: self.efficiency(k)[0] for k in COUNTING}
-        row = dict(t=self.t, efficiency=c, efficiency_window=cw, c_i=ci.tolist(), c_i_window=ciw.tolist(),
-                   efficiency_outlets=other["outlets"], efficiency_levels=other["levels"],
-                   sorted=s.tolist(), gangue=g.tolist(), crossings=cross.tolist(),
-                   present=self.present_per_level().tolist(), present_sorted=ls.tolist(),
-                   present_gangue=lg.tolist(), fed=self.fed, in_machine=self.in_machine,
-                   left=self.counter.left, lost=self.counter.lost, delayed=self.delayed)
+        row = dict(
+            t=self.t,
+            efficiency=c,
+            efficiency_window=cw,
+            c_i=ci.tolist(),
+            c_i_window=ciw.tolist(),
+            efficiency_outlets=other["outlets"],
+            efficiency_levels=other["levels"],
+            sorted=s.tolist(),
+            gangue=g.tolist(),
+            crossings=cross.tolist(),
+            present=self.present_per_level().tolist(),
+            present_sorted=ls.tolist(),
+            present_gangue=lg.tolist(),
+            fed=self.fed,
+            in_machine=self.in_machine,
+            left=self.counter.left,
+            lost=self.counter.lost,
+            delayed=self.delayed,
+        )
         self.series.append(row)
         dt_rep = self.scene["solver.report_interval_s"]
         self._next_report = (math.floor((self.t + 0.5 * self.dt) / dt_rep) + 1) * dt_rep
@@ -321,7 +410,9 @@ class Simulator:
             v = np.array([n[1] for n in new])
             r = np.array([n[2] for n in new])
             pid, cls = self._new_pids(r)
-            s.append(p, v, r, self.scene["particles.density"], self.geometry.levels - 1, cls, pid, self.dt, self.solver.g)
+            s.append(
+                p, v, r, self.scene["particles.density"], self.geometry.levels - 1, cls, pid, self.dt, self.solver.g
+            )
         self._next_feed_try = self.t + FEED_RETRY_S if f.due(self.t + 1e-12) > f.fed else 0.0
 
     def _next_stop(self, t_end):
@@ -347,9 +438,16 @@ class Simulator:
             elif kind == EV_CROSS:
                 self.counter.record_cross(t, lev + 1)
             else:
-                self.counter.record_lost(dict(pid=pid, t=t, level=lev, reason=LOST_REASONS.get(kind, "unknown"),
-                                              position_vessel=ev.pos[k].tolist(),
-                                              radius=self.pid_radius[pid]))
+                self.counter.record_lost(
+                    dict(
+                        pid=pid,
+                        t=t,
+                        level=lev,
+                        reason=LOST_REASONS.get(kind, "unknown"),
+                        position_vessel=ev.pos[k].tolist(),
+                        radius=self.pid_radius[pid],
+                    )
+                )
         ev.n[0] = 0
         return n
 
@@ -381,8 +479,16 @@ class Simulator:
     def _run_kernel(self, nsteps, good=None):
         """One engine call from self.t (time and counters not advanced); returns the steps done."""
         good = good or faults.save(self)
-        c = self.engine.run(self.state, nsteps, self.t, self.motion.packed(), self.vessel, self.contact,
-                            self.solver, lambda: faults.restore(self, good))
+        c = self.engine.run(
+            self.state,
+            nsteps,
+            self.t,
+            self.motion.packed(),
+            self.vessel,
+            self.contact,
+            self.solver,
+            lambda: faults.restore(self, good),
+        )
         self.rebuilds += int(c["rebuilds"])
         return int(c["steps"])
 
@@ -418,6 +524,7 @@ class Simulator:
         step too large or the feed rate impossible.
         """
         from .scene import SPECS
+
         for key in changes:
             spec = SPECS.get(key)
             if spec is not None and spec.read_only:
@@ -483,8 +590,15 @@ class Simulator:
         (K_g), level, falling."""
         s = self.state
         act = self.rows_in_machine()
-        return dict(t=self.t, pid=s.pid[act].copy(), position=s.pos[act].copy(), velocity=s.vel[act].copy(),
-                    angular_velocity=s.omg[act].copy(), level=s.lev[act] + 1, falling=s.st[act] == ST_FALLING)
+        return dict(
+            t=self.t,
+            pid=s.pid[act].copy(),
+            position=s.pos[act].copy(),
+            velocity=s.vel[act].copy(),
+            angular_velocity=s.omg[act].copy(),
+            level=s.lev[act] + 1,
+            falling=s.st[act] == ST_FALLING,
+        )
 
     def summary(self, wall_time=None):
         """The run summary (the ``tsm-sim run --json`` schema of docs/architecture.md)."""
@@ -496,29 +610,57 @@ class Simulator:
         ls, lg = self.level_content()
         levels = []
         for k in range(self.geometry.levels):
-            levels.append(dict(level=k + 1, sorted=int(s[k]), gangue=int(g[k]), oversize=int(over[k]),
-                               left=int(s[k] + g[k] + over[k]), efficiency=float(100.0 * ci[k]),
-                               has_data=bool(has[k]), efficiency_window=float(100.0 * ciw[k]),
-                               efficiency_outlets=float(100.0 * by["outlets"][1][k]),
-                               efficiency_levels=float(100.0 * by["levels"][1][k]),
-                               present=int(present[k]), present_sorted=int(ls[k]), present_gangue=int(lg[k]),
-                               deck_crossings=int(cross[k]) if k > 0 else 0))
+            levels.append(
+                dict(
+                    level=k + 1,
+                    sorted=int(s[k]),
+                    gangue=int(g[k]),
+                    oversize=int(over[k]),
+                    left=int(s[k] + g[k] + over[k]),
+                    efficiency=float(100.0 * ci[k]),
+                    has_data=bool(has[k]),
+                    efficiency_window=float(100.0 * ciw[k]),
+                    efficiency_outlets=float(100.0 * by["outlets"][1][k]),
+                    efficiency_levels=float(100.0 * by["levels"][1][k]),
+                    present=int(present[k]),
+                    present_sorted=int(ls[k]),
+                    present_gangue=int(lg[k]),
+                    deck_crossings=int(cross[k]) if k > 0 else 0,
+                )
+            )
         wall = self.kernel_time if wall_time is None else wall_time
-        return dict(motion=self.motion.motion, counting=self.scene["solver.counting"], efficiency=float(c),
-                    efficiency_window=float(cw), efficiency_outlets=float(by["outlets"][0]),
-                    efficiency_levels=float(by["levels"][0]), window_s=self.scene["solver.window_s"],
-                    levels=levels, fed=self.fed, in_machine=self.in_machine, left=self.counter.left,
-                    lost=self.counter.lost, lost_events=self.counter.lost_events, delayed=self.delayed,
-                    sim_time=self.t, wall_time=wall, kernel_time=self.kernel_time, steps=self.steps,
-                    particle_steps=self.particle_steps,
-                    particle_steps_per_s=self.particle_steps / wall if wall > 0 else 0.0,
-                    mean_residence_time=float(np.mean(self.residence)) if self.residence else None,
-                    dt=self.dt, contact_time=self.t_contact, stiffness=dict(particle=self.contact.kp,
-                                                                            wall=self.contact.kw),
-                    neighbour_builds=self.rebuilds,
-                    max_overlap_ratio=self.max_overlap_ratio, seed=self.scene["solver.seed"],
-                    faults=self.faults,
-                    parameters=self.scene.as_flat_dict(), series=self.series)
+        return dict(
+            motion=self.motion.motion,
+            counting=self.scene["solver.counting"],
+            efficiency=float(c),
+            efficiency_window=float(cw),
+            efficiency_outlets=float(by["outlets"][0]),
+            efficiency_levels=float(by["levels"][0]),
+            window_s=self.scene["solver.window_s"],
+            levels=levels,
+            fed=self.fed,
+            in_machine=self.in_machine,
+            left=self.counter.left,
+            lost=self.counter.lost,
+            lost_events=self.counter.lost_events,
+            delayed=self.delayed,
+            sim_time=self.t,
+            wall_time=wall,
+            kernel_time=self.kernel_time,
+            steps=self.steps,
+            particle_steps=self.particle_steps,
+            particle_steps_per_s=self.particle_steps / wall if wall > 0 else 0.0,
+            mean_residence_time=float(np.mean(self.residence)) if self.residence else None,
+            dt=self.dt,
+            contact_time=self.t_contact,
+            stiffness=dict(particle=self.contact.kp, wall=self.contact.kw),
+            neighbour_builds=self.rebuilds,
+            max_overlap_ratio=self.max_overlap_ratio,
+            seed=self.scene["solver.seed"],
+            faults=self.faults,
+            parameters=self.scene.as_flat_dict(),
+            series=self.series,
+        )
 
 
 # Live changes that act on a part of the simulator besides the contact and solver bundles: key -> action
@@ -550,9 +692,17 @@ def inlet_excursion(scene, samples=72):
     alpha, beta = math.radians(scene["machine.alpha_deg"]), math.radians(scene["machine.beta_deg"])
     out = 0.0
     for phi in np.linspace(0.0, 2.0 * math.pi, samples, endpoint=False):
-        frame_at(Pose(phi, 0.0, alpha, 0.0, beta, 0.0, scene["machine.eccentricity_m"], 0.0),
-                 scene["machine.plate_u_m"], scene["machine.plate_e_m"], MOTIONS[scene["machine.motion"]],
-                 r, A, rd, Ad, wl)
+        frame_at(
+            Pose(phi, 0.0, alpha, 0.0, beta, 0.0, scene["machine.eccentricity_m"], 0.0),
+            scene["machine.plate_u_m"],
+            scene["machine.plate_e_m"],
+            MOTIONS[scene["machine.motion"]],
+            r,
+            A,
+            rd,
+            Ad,
+            wl,
+        )
         c = r + A.T @ lid
         out = max(out, math.hypot(c[0], c[1]))
     return out
@@ -574,7 +724,8 @@ def check_feed_reaches_inlet(scene, r_max):
             f"and beta {scene['machine.beta_deg']:g} deg moves the inlet up to {exc:.3f} m off the fixed nozzle's axis: "
             f"the feed stream (feed.nozzle_radius_mm {scene['feed.nozzle_radius_mm']:g} + largest particle "
             f"{r_max * 1e3:g} mm) would miss the inlet of geometry.inlet_radius_m = {scene['geometry.inlet_radius_m']:g} m; "
-            f"it needs an inlet radius >= {need:.3f} m, or a smaller eccentricity or tilt")
+            f"it needs an inlet radius >= {need:.3f} m, or a smaller eccentricity or tilt"
+        )
 
 
 def initial_outside(geometry, scene, ql, rad):
@@ -605,18 +756,24 @@ def initial_outside(geometry, scene, ql, rad):
         return out, ""
     i = out[0]
     if below[i]:
-        why = (f"its vessel-frame height {z[i]:.4g} m is more than its radius below the floor of level 1 "
-               f"(z' = {g.z[0]:g} m)")
+        why = (
+            f"its vessel-frame height {z[i]:.4g} m is more than its radius below the floor of level 1 "
+            f"(z' = {g.z[0]:g} m)"
+        )
     elif above[i]:
-        why = (f"its vessel-frame height {z[i]:.4g} m is more than its radius above the lid "
-               f"(z' = {g.z_top:g} m), outside the feed tube")
+        why = (
+            f"its vessel-frame height {z[i]:.4g} m is more than its radius above the lid "
+            f"(z' = {g.z_top:g} m), outside the feed tube"
+        )
     else:
-        why = (f"its distance {rho[i]:.4g} m from the vessel axis is more than its radius beyond the wall of "
-               f"level {kk[i] + 1} (radius {g.radius[kk[i]]:g} m)")
+        why = (
+            f"its distance {rho[i]:.4g} m from the vessel axis is more than its radius beyond the wall of "
+            f"level {kk[i] + 1} (radius {g.radius[kk[i]]:g} m)"
+        )
     return out, why
 
 
-PAIR_BLOCK = 1 << 22   # candidate pairs the initial-overlap check measures at a time
+PAIR_BLOCK = 1 << 22  # candidate pairs the initial-overlap check measures at a time
 
 
 def _most_per_cell(cell, r_min):
@@ -625,7 +782,7 @@ def _most_per_cell(cell, r_min):
     half that radius around them do not overlap and lie in the cell grown by that radius; Kepler's density
     bound 0.7405 gives the count, doubled for a small cell's boundary."""
     a = (1.0 - 0.5 * FAULT_OVERLAP_RATIO) * r_min
-    return int(2.0 * 0.7405 * (cell + 2.0 * a) ** 3 / (4.0 / 3.0 * math.pi * a ** 3)) + 1
+    return int(2.0 * 0.7405 * (cell + 2.0 * a) ** 3 / (4.0 / 3.0 * math.pi * a**3)) + 1
 
 
 def initial_overlap(pos, rad):
@@ -648,14 +805,15 @@ def initial_overlap(pos, rad):
         return i, j, math.inf
     lo = pos.min(axis=0)
     extent = float(np.max(pos.max(axis=0) - lo))
-    cell = max(2.0 * float(rad.max()), extent / 2.0 ** 20, 1e-300)
+    cell = max(2.0 * float(rad.max()), extent / 2.0**20, 1e-300)
     c = np.floor((pos - lo) / cell).astype(np.int64) + 1
     dims = c.max(axis=0) + 2
     key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
     order = np.argsort(key, kind="stable")
     ks = key[order]
-    offsets = [(0, 0, 0)] + [(a, b, d) for a in (-1, 0, 1) for b in (-1, 0, 1) for d in (-1, 0, 1)
-                             if (a, b, d) > (0, 0, 0)]
+    offsets = [(0, 0, 0)] + [
+        (a, b, d) for a in (-1, 0, 1) for b in (-1, 0, 1) for d in (-1, 0, 1) if (a, b, d) > (0, 0, 0)
+    ]
     budget = len(offsets) * _most_per_cell(cell, float(rad.min())) * n
     seen = 0
     worst = None
@@ -664,7 +822,7 @@ def initial_overlap(pos, rad):
         start = np.searchsorted(ks, ks + shift, side="left")
         end = np.searchsorted(ks, ks + shift, side="right")
         if shift == 0:
-            start = np.arange(n) + 1     # the same cell: each pair once
+            start = np.arange(n) + 1  # the same cell: each pair once
         cnt = np.maximum(end - start, 0)
         seen += int(cnt.sum())
         if seen > budget:
@@ -672,7 +830,7 @@ def initial_overlap(pos, rad):
             return i, i, math.nan
         cum = np.cumsum(cnt)
         b0 = 0
-        while b0 < n:     # rows b0 .. b1 - 1 hold at most PAIR_BLOCK pairs (or one row, all its pairs)
+        while b0 < n:  # rows b0 .. b1 - 1 hold at most PAIR_BLOCK pairs (or one row, all its pairs)
             done = int(cum[b0 - 1]) if b0 else 0
             b1 = max(int(np.searchsorted(cum, done + PAIR_BLOCK, side="right")), b0 + 1)
             cb = cnt[b0:b1]
@@ -691,7 +849,7 @@ def initial_overlap(pos, rad):
     return worst
 
 
-WARM_UP_STEPS = 2   # steps of the throwaway simulators of warm_up
+WARM_UP_STEPS = 2  # steps of the throwaway simulators of warm_up
 
 
 def warm_up(scene=None):
@@ -705,13 +863,17 @@ def warm_up(scene=None):
     meets and reports it).
     """
     t0 = time.perf_counter()
-    tiny = Scene.from_dict({"feed.mode": "none", "machine.speed_rpm": 10.0,
-                            "particles.initial": [0.0, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01,
-                                                  0.021, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01]})
+    tiny = Scene.from_dict(
+        {
+            "feed.mode": "none",
+            "machine.speed_rpm": 10.0,
+            "particles.initial": [0.0, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01, 0.021, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01],
+        }
+    )
     Simulator(tiny).step_chunk(WARM_UP_STEPS)
     if scene is not None:
         try:
             Simulator(scene).step_chunk(WARM_UP_STEPS)
         except SimulationFault:
-            pass   # the scene's own run meets the fault again and reports it where it happens
+            pass  # the scene's own run meets the fault again and reports it where it happens
     return time.perf_counter() - t0

@@ -3,6 +3,7 @@
 Only particles still in the machine are held (the working set); a particle that leaves or is lost is
 dropped at the next compaction, and its id, radius and fate stay in the simulator's records.
 """
+
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -24,6 +25,7 @@ class ParticleState:
         lev (N,) level index, 0-based; st (N,) state (tsm_sim.geometry.ST_*); pid (N,) particle id;
         cls (N,) target level, 1-based (size class).
     """
+
     pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     vel: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     omg: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
@@ -44,8 +46,22 @@ class ParticleState:
 
     def particles(self):
         """The kernels' Particles bundle over these arrays (the same arrays: the kernels change them)."""
-        return Particles(self.pos, self.vel, self.omg, self.frc, self.trq, self.prev, self.rad, self.mass,
-                         self.imass, self.inv_i, self.lev, self.st, self.pid, self.cls)
+        return Particles(
+            self.pos,
+            self.vel,
+            self.omg,
+            self.frc,
+            self.trq,
+            self.prev,
+            self.rad,
+            self.mass,
+            self.imass,
+            self.inv_i,
+            self.lev,
+            self.st,
+            self.pid,
+            self.cls,
+        )
 
     def append(self, pos, vel, rad, density, level, cls, pid, dt, gravity):
         """Add particles at rest in spin. pos, vel (k, 3); rad (k,) [m]; density [kg/m^3];
@@ -54,15 +70,24 @@ class ParticleState:
         pos = np.atleast_2d(np.asarray(pos, dtype=np.float64))
         vel = np.atleast_2d(np.asarray(vel, dtype=np.float64))
         rad = np.asarray(rad, dtype=np.float64).reshape(-1)
-        mass = density * 4.0 / 3.0 * np.pi * rad ** 3
+        mass = density * 4.0 / 3.0 * np.pi * rad**3
         k = len(rad)
-        new = dict(pos=pos, vel=vel, omg=np.zeros((k, 3)), frc=np.zeros((k, 3)), trq=np.zeros((k, 3)),
-                   prev=self._history(pos, vel, dt, gravity), rad=rad, mass=mass, imass=1.0 / mass,
-                   inv_i=1.0 / (0.4 * mass * rad ** 2),
-                   lev=np.broadcast_to(np.asarray(level, dtype=np.int64), (k,)).copy(),
-                   st=np.full(k, ST_NORMAL, dtype=np.int64),
-                   pid=np.asarray(pid, dtype=np.int64).reshape(-1),
-                   cls=np.asarray(cls, dtype=np.int64).reshape(-1))
+        new = dict(
+            pos=pos,
+            vel=vel,
+            omg=np.zeros((k, 3)),
+            frc=np.zeros((k, 3)),
+            trq=np.zeros((k, 3)),
+            prev=self._history(pos, vel, dt, gravity),
+            rad=rad,
+            mass=mass,
+            imass=1.0 / mass,
+            inv_i=1.0 / (0.4 * mass * rad**2),
+            lev=np.broadcast_to(np.asarray(level, dtype=np.int64), (k,)).copy(),
+            st=np.full(k, ST_NORMAL, dtype=np.int64),
+            pid=np.asarray(pid, dtype=np.int64).reshape(-1),
+            cls=np.asarray(cls, dtype=np.int64).reshape(-1),
+        )
         for f in fields(self):
             setattr(self, f.name, np.ascontiguousarray(np.concatenate([getattr(self, f.name), new[f.name]])))
 

@@ -23,33 +23,32 @@ The blocks are re-balanced every step from the threads' measured busy cycles (:f
 thread computes the same bounds from the same shared numbers). A waiting thread spins, then sleeps on a
 futex (x86-64 Linux; elsewhere it spins: tsm_sim.lowlevel).
 """
+
 import threading
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from .bundles import (VELOCITY_VERLET, Frame, unowned_events, unowned_particles, unowned_vessel,
-                      unowned_work)
+from .bundles import VELOCITY_VERLET, Frame, unowned_events, unowned_particles, unowned_vessel, unowned_work
 from .integrate import _finish, collect_events, cross_rows, pair_rows, pass_one, shift_rows, sort_for_build
 from .kinematics import machine_at
-from .lowlevel import (FUTEX_WAIT_PRIVATE, FUTEX_WAKE_PRIVATE, atomic_add, atomic_load, cpu_relax, cycles, futex,
-                       unowned)
+from .lowlevel import FUTEX_WAIT_PRIVATE, FUTEX_WAKE_PRIVATE, atomic_add, atomic_load, cpu_relax, cycles, futex, unowned
 from .neighbours import fill_rows
 
 MAX_THREADS = 64
 SPINS = int(__import__("os").environ.get("TSM_TEAM_SPINS", 100000))  # spins before a waiting thread sleeps
 
 # the shared control block (int64)
-C_COUNT = 0       # threads arrived at the barrier
-C_GEN = 1         # barrier generation
-C_SLEEPERS = 2    # threads asleep on the barrier's futex
-C_ABORT = 3       # 1: a build needed more room; every thread leaves the loop
-C_NEED = 4        # the row width or cell count a build needed
-C_DIMS = 5        # the cell grid's dims of the last build (3 entries)
-C_THREAD = 16     # per thread t and step parity p: C_THREAD + 4 t + 2 p (events flagged), + 1 (rows moved)
-C_BUSY = C_THREAD + 4 * MAX_THREADS    # per thread t and parity p: busy cycles of the last step
-C_NEEDS = C_BUSY + 2 * MAX_THREADS     # per thread: the longest row of its share of a build
+C_COUNT = 0  # threads arrived at the barrier
+C_GEN = 1  # barrier generation
+C_SLEEPERS = 2  # threads asleep on the barrier's futex
+C_ABORT = 3  # 1: a build needed more room; every thread leaves the loop
+C_NEED = 4  # the row width or cell count a build needed
+C_DIMS = 5  # the cell grid's dims of the last build (3 entries)
+C_THREAD = 16  # per thread t and step parity p: C_THREAD + 4 t + 2 p (events flagged), + 1 (rows moved)
+C_BUSY = C_THREAD + 4 * MAX_THREADS  # per thread t and parity p: busy cycles of the last step
+C_NEEDS = C_BUSY + 2 * MAX_THREADS  # per thread: the longest row of its share of a build
 CTL_SIZE = C_NEEDS + MAX_THREADS
 
 
@@ -57,6 +56,7 @@ class Crew(NamedTuple):
     """What the threads share besides the physics: ctl (CTL_SIZE,) int64 control block; share
     (threads + 1,) int64 block bounds and rate (threads,) rows per busy cycle, kept across calls;
     nthreads; spins."""
+
     ctl: np.ndarray
     share: np.ndarray
     rate: np.ndarray
@@ -211,10 +211,10 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
             if s > 0:
                 busy += _pair_phase(lo, hi, p, w, contact, solver, crew)
                 done += 1
-        if s == nsteps or ev.n[0] + n > cap:    # ev.n changes only in thread 0's event phase, between barriers
+        if s == nsteps or ev.n[0] + n > cap:  # ev.n changes only in thread 0's event phase, between barriers
             break
-        par = s & 1              # this step's reduction slots (a fast thread may write the next step's
-        mine = C_THREAD + 4 * tid + 2 * par    # before a slow one has read these)
+        par = s & 1  # this step's reduction slots (a fast thread may write the next step's
+        mine = C_THREAD + 4 * tid + 2 * par  # before a slow one has read these)
         tm = t0 + (s + 1) * h if vv else t0 + s * h
         machine_at(mach, tm, f.r, f.A, f.rd, f.Ad, f.wl)
         c0 = cycles()
@@ -248,7 +248,7 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
         else:
             _finish(n, p, w, counters, done)
             counters[0].rebuilds = rebuilds
-        for t in range(nthreads + 1):     # the bounds for the next call (the others have read them)
+        for t in range(nthreads + 1):  # the bounds for the next call (the others have read them)
             share[t] = bnd[t]
         for t in range(nthreads):
             rate_kept[t] = rate[t]
@@ -261,13 +261,20 @@ class Team:
         self.nthreads = int(nthreads)
         if not 1 <= self.nthreads <= MAX_THREADS:
             raise ValueError(f"team threads: {nthreads!r} is not allowed; use 1 to {MAX_THREADS}")
-        self.crew = Crew(np.zeros(CTL_SIZE, np.int64), np.full(self.nthreads + 1, -1, np.int64),
-                         np.zeros(self.nthreads), self.nthreads, int(spins))
+        self.crew = Crew(
+            np.zeros(CTL_SIZE, np.int64),
+            np.full(self.nthreads + 1, -1, np.int64),
+            np.zeros(self.nthreads),
+            self.nthreads,
+            int(spins),
+        )
 
     def run(self, args):
         self.crew.ctl[:] = 0
-        threads = [threading.Thread(target=team_worker, args=(t, self.crew) + args, daemon=True)
-                   for t in range(1, self.nthreads)]
+        threads = [
+            threading.Thread(target=team_worker, args=(t, self.crew) + args, daemon=True)
+            for t in range(1, self.nthreads)
+        ]
         for th in threads:
             th.start()
         team_worker(0, self.crew, *args)

@@ -31,18 +31,70 @@ numerical fault (SimulationFault, or lost particles) is stored with its message,
 """
 
 from .cli import build_parser, main, run_study
-from .grid import (POINT_SCHEMA, Point, Study, StudyError, case_label, expand_grid, format_value,
-                   parse_overrides, parse_sweep, point_key, seed_list, validate_cases)
+from .grid import (
+    POINT_SCHEMA,
+    Point,
+    Study,
+    StudyError,
+    case_label,
+    expand_grid,
+    format_value,
+    parse_overrides,
+    parse_sweep,
+    point_key,
+    seed_list,
+    validate_cases,
+)
 from .presets import PRESETS, Preset, build_study
 from .report import aggregate, plot_study, print_table, write_csv, write_results
-from .runners import (SCHEDULER_PROTOCOLS, SERIES_KEYS, DaskRunner, LocalRunner, RunnerHandle, check_scheduler,
-                      execute, run_point)
+from .runners import (
+    SCHEDULER_PROTOCOLS,
+    SERIES_KEYS,
+    DaskRunner,
+    LocalRunner,
+    RunnerHandle,
+    check_scheduler,
+    execute,
+    run_point,
+)
 from .stats import CONFIDENCE, mean_ci, t_quantile
 from .store import PointStore, jsonable
 
-__all__ = ["CONFIDENCE", "POINT_SCHEMA", "PRESETS", "SCHEDULER_PROTOCOLS", "SERIES_KEYS", "DaskRunner",
-           "LocalRunner", "Point", "PointStore", "Preset", "RunnerHandle", "Study", "StudyError", "aggregate",
-           "build_parser", "build_study", "case_label", "check_scheduler", "execute", "expand_grid",
-           "format_value", "jsonable", "main", "mean_ci", "parse_overrides", "parse_sweep", "plot_study",
-           "point_key", "print_table", "run_point", "run_study", "seed_list", "t_quantile", "validate_cases",
-           "write_csv", "write_results"]
+__all__ = [
+    "CONFIDENCE",
+    "POINT_SCHEMA",
+    "PRESETS",
+    "SCHEDULER_PROTOCOLS",
+    "SERIES_KEYS",
+    "DaskRunner",
+    "LocalRunner",
+    "Point",
+    "PointStore",
+    "Preset",
+    "RunnerHandle",
+    "Study",
+    "StudyError",
+    "aggregate",
+    "build_parser",
+    "build_study",
+    "case_label",
+    "check_scheduler",
+    "execute",
+    "expand_grid",
+    "format_value",
+    "jsonable",
+    "main",
+    "mean_ci",
+    "parse_overrides",
+    "parse_sweep",
+    "plot_study",
+    "point_key",
+    "print_table",
+    "run_point",
+    "run_study",
+    "seed_list",
+    "t_quantile",
+    "validate_cases",
+    "write_csv",
+    "write_results",
+]

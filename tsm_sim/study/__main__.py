@@ -1,4 +1,5 @@
 """``python -m tsm_sim.study``: the ``tsm-study`` command line."""
+
 import sys
 
 from .cli import main

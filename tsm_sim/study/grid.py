@@ -3,6 +3,7 @@
 A *case* is a dict of scene overrides; a *point* is one (case, seed) run over ``duration`` simulated
 seconds, identified by :func:`point_key` (a hash of the full scene, the seed and the duration).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -13,7 +14,7 @@ from typing import Any
 
 from ..scene import SPECS, Scene, SceneError, parse_set_argument, validate_value
 
-POINT_SCHEMA = 2          # bump when a point file's meaning changes: old files are then rerun
+POINT_SCHEMA = 2  # bump when a point file's meaning changes: old files are then rerun
 
 
 class StudyError(ValueError):
@@ -63,15 +64,23 @@ def seed_list(scene: Scene, n: int) -> list[int]:
     """The study's seeds: ``solver.seed`` .. ``solver.seed + n - 1`` (1..n with the shipped scenes)."""
     first = scene["solver.seed"]
     if first + n - 1 > SPECS["solver.seed"].hi:
-        raise StudyError(f"--seeds {n} with solver.seed = {first} goes beyond the largest seed "
-                         f"{SPECS['solver.seed'].hi}")
+        raise StudyError(
+            f"--seeds {n} with solver.seed = {first} goes beyond the largest seed {SPECS['solver.seed'].hi}"
+        )
     return list(range(first, first + n))
 
 
 def point_key(scene_flat: dict, seed: int, duration: float) -> str:
     """Identity of a point: sha1 of the full scene, the seed and the duration (16 hex digits)."""
-    blob = json.dumps(dict(schema=POINT_SCHEMA, scene={**scene_flat, "solver.seed": int(seed)},
-                           seed=int(seed), duration=repr(float(duration))), sort_keys=True)
+    blob = json.dumps(
+        dict(
+            schema=POINT_SCHEMA,
+            scene={**scene_flat, "solver.seed": int(seed)},
+            seed=int(seed),
+            duration=repr(float(duration)),
+        ),
+        sort_keys=True,
+    )
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
@@ -85,7 +94,7 @@ def format_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float):
-        return repr(v)     # 30.0, not 30: the value as a scene file must hold it
+        return repr(v)  # 30.0, not 30: the value as a scene file must hold it
     return str(v)
 
 
@@ -97,7 +106,7 @@ class Point:
     params: dict
     seed: int
     duration: float
-    scene: dict          # the full flat scene, solver.seed = seed
+    scene: dict  # the full flat scene, solver.seed = seed
     key: str
 
 
@@ -128,17 +137,25 @@ class Study:
         for i, params in enumerate(self.cases):
             for seed in self.seeds:
                 flat = {**self.base, **params, "solver.seed": seed}
-                out.append(Point(i, dict(params), seed, self.duration, flat,
-                                 point_key(flat, seed, self.duration)))
+                out.append(Point(i, dict(params), seed, self.duration, flat, point_key(flat, seed, self.duration)))
         return out
 
     def describe(self) -> dict:
         """The study as JSON-able data (results.json's ``study``)."""
-        return dict(name=self.name, title=self.title, scene_file=self.scene_file, fixed=self.fixed,
-                    sweeps=[dict(key=k, values=v) for k, v in self.sweeps],
-                    cases=[dict(case=i, label=case_label(c), params=c) for i, c in enumerate(self.cases)],
-                    seeds=self.seeds, duration=self.duration, notes=self.notes, x_key=self.x_key,
-                    line_key=self.line_key, base_scene=self.base)
+        return dict(
+            name=self.name,
+            title=self.title,
+            scene_file=self.scene_file,
+            fixed=self.fixed,
+            sweeps=[dict(key=k, values=v) for k, v in self.sweeps],
+            cases=[dict(case=i, label=case_label(c), params=c) for i, c in enumerate(self.cases)],
+            seeds=self.seeds,
+            duration=self.duration,
+            notes=self.notes,
+            x_key=self.x_key,
+            line_key=self.line_key,
+            base_scene=self.base,
+        )
 
 
 def validate_cases(base: dict, cases: list[dict], seed: int) -> None:
@@ -149,6 +166,7 @@ def validate_cases(base: dict, cases: list[dict], seed: int) -> None:
         StudyError: one line naming the grid point and the problem.
     """
     from ..simulator import Simulator
+
     for params in cases:
         try:
             Simulator(Scene({**base, **params}), seed=seed)

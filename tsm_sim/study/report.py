@@ -6,6 +6,7 @@ plots in the paper's form (Alkhaldi & Eberhard 2007, Figs. 12, 14, 15, 16).
   feed study) as horizontal lines with their CI band.
 - ``c_t.png``: c(t) [%] per case, the mean over the seeds at each report time (Figs. 12, 14, 15 left).
 """
+
 from __future__ import annotations
 
 import csv
@@ -23,6 +24,7 @@ from .store import jsonable
 
 # ----------------------------------------------------------------------------- statistics and files
 
+
 def aggregate(study: Study, records: list[dict | None]) -> list[dict]:
     """Per case, over the seeds without a fault: mean, std and 95 % CI of c, of each c_i and of the
     sorted count of level 1 (the paper's "lowest sorting level"), all in % or counts.
@@ -36,15 +38,22 @@ def aggregate(study: Study, records: list[dict | None]) -> list[dict]:
         recs = [r for r in records if r is not None and r["case"] == i]
         ok = [r for r in recs if not r["fault"]]
         m = len(ok[0]["levels"]) if ok else len(Scene(study.base).radii_per_level())
-        rows.append(dict(case=i, label=case_label(params), params=params, n=len(ok),
-                         faults=len(recs) - len(ok), seeds=[r["seed"] for r in ok],
-                         c=mean_ci(r["efficiency"] for r in ok),
-                         c_outlets=mean_ci(r["efficiency_outlets"] for r in ok),
-                         c_levels=mean_ci(r["efficiency_levels"] for r in ok),
-                         c_i=[mean_ci(r["levels"][k]["efficiency"] for r in ok) for k in range(m)],
-                         sorted_level1=mean_ci(r["levels"][0]["sorted"] for r in ok),
-                         sorted_level1_levels=mean_ci(r["levels"][0]["sorted"] + r["levels"][0]["present_sorted"]
-                                                      for r in ok)))
+        rows.append(
+            dict(
+                case=i,
+                label=case_label(params),
+                params=params,
+                n=len(ok),
+                faults=len(recs) - len(ok),
+                seeds=[r["seed"] for r in ok],
+                c=mean_ci(r["efficiency"] for r in ok),
+                c_outlets=mean_ci(r["efficiency_outlets"] for r in ok),
+                c_levels=mean_ci(r["efficiency_levels"] for r in ok),
+                c_i=[mean_ci(r["levels"][k]["efficiency"] for r in ok) for k in range(m)],
+                sorted_level1=mean_ci(r["levels"][0]["sorted"] for r in ok),
+                sorted_level1_levels=mean_ci(r["levels"][0]["sorted"] + r["levels"][0]["present_sorted"] for r in ok),
+            )
+        )
     return rows
 
 
@@ -53,16 +62,23 @@ def write_csv(path: Path, study: Study, rows: list[dict]) -> None:
     readings of tsm_sim.counting and s_1 on the levels reading."""
     keys = list(dict.fromkeys(k for c in study.cases for k in c))
     m = max((len(r["c_i"]) for r in rows), default=0)
-    stats = ["c"] + [f"c{k + 1}" for k in range(m)] + ["sorted_level1", "c_outlets", "c_levels",
-                                                        "sorted_level1_levels"]
+    stats = ["c"] + [f"c{k + 1}" for k in range(m)] + ["sorted_level1", "c_outlets", "c_levels", "sorted_level1_levels"]
     header = ["case", "label", *keys, "n", "faults"] + [f"{s}_{q}" for s in stats for q in ("mean", "std", "ci95")]
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(header)
         for r in rows:
             cells = [r["c"], *r["c_i"], r["sorted_level1"], r["c_outlets"], r["c_levels"], r["sorted_level1_levels"]]
-            w.writerow([r["case"], r["label"], *(_fmt_cell(r["params"].get(k, "")) for k in keys), r["n"],
-                        r["faults"], *(_fmt_cell(c[q]) for c in cells for q in ("mean", "std", "ci95"))])
+            w.writerow(
+                [
+                    r["case"],
+                    r["label"],
+                    *(_fmt_cell(r["params"].get(k, "")) for k in keys),
+                    r["n"],
+                    r["faults"],
+                    *(_fmt_cell(c[q]) for c in cells for q in ("mean", "std", "ci95")),
+                ]
+            )
 
 
 def _fmt_cell(v: Any) -> str:
@@ -73,11 +89,18 @@ def _fmt_cell(v: Any) -> str:
 def write_results(out: Path, study: Study, records: list, rows: list, errors: list, wall: float) -> dict:
     """results.json (study, points, grid, faults) and summary.csv under ``out``; returns the results."""
     points = [{k: v for k, v in r.items() if k not in ("scene", "schema")} for r in records if r is not None]
-    results = dict(study=study.describe(), points=points, grid=rows, wall_time=wall,
-                   faults=[dict(case=r["case"], params=r["params"], seed=r["seed"], key=r["key"], fault=r["fault"])
-                           for r in records if r is not None and r["fault"]],
-                   errors=[dict(case=p.case, params=p.params, seed=p.seed, key=p.key, error=msg)
-                           for p, msg in errors])
+    results = dict(
+        study=study.describe(),
+        points=points,
+        grid=rows,
+        wall_time=wall,
+        faults=[
+            dict(case=r["case"], params=r["params"], seed=r["seed"], key=r["key"], fault=r["fault"])
+            for r in records
+            if r is not None and r["fault"]
+        ],
+        errors=[dict(case=p.case, params=p.params, seed=p.seed, key=p.key, error=msg) for p, msg in errors],
+    )
     (out / "results.json").write_text(json.dumps(jsonable(results), indent=1))
     write_csv(out / "summary.csv", study, rows)
     return results
@@ -87,21 +110,27 @@ def print_table(study: Study, rows: list[dict], out: Path, files: list[str]) -> 
     """The result table on stdout: one line per case with c (the scene's reading) and its 95 % CI, c on the
     outlets and the levels readings, and the particles sorted at level 1 on both (tsm_sim.counting)."""
     width = max([len(r["label"]) for r in rows] + [4])
-    print(f"{'case':<{width}}  {'seeds':>5}  {'c [%]':>7}  {'95% CI':>8}  {'outlets':>7}  {'levels':>7}  "
-          f"{'s_1 outlets':>11}  {'s_1 levels':>10}")
+    print(
+        f"{'case':<{width}}  {'seeds':>5}  {'c [%]':>7}  {'95% CI':>8}  {'outlets':>7}  {'levels':>7}  "
+        f"{'s_1 outlets':>11}  {'s_1 levels':>10}"
+    )
 
     def f(ci, w, d=2):
         return f"{ci['mean']:{w}.{d}f}" if ci and ci["mean"] is not None else f"{'-':>{w}}"
+
     for r in rows:
         c = r["c"]
         ci = f"+-{c['ci95']:6.2f}" if c["ci95"] is not None else f"{'-':>8}"
-        print(f"{r['label']:<{width}}  {r['n']:>5}  {f(c, 7)}  {ci}  {f(r.get('c_outlets'), 7, 1)}  "
-              f"{f(r.get('c_levels'), 7, 1)}  {f(r['sorted_level1'], 11, 1)}  {f(r.get('sorted_level1_levels'), 10, 1)}"
-              + (f"  ({r['faults']} faulted)" if r["faults"] else ""))
+        print(
+            f"{r['label']:<{width}}  {r['n']:>5}  {f(c, 7)}  {ci}  {f(r.get('c_outlets'), 7, 1)}  "
+            f"{f(r.get('c_levels'), 7, 1)}  {f(r['sorted_level1'], 11, 1)}  {f(r.get('sorted_level1_levels'), 10, 1)}"
+            + (f"  ({r['faults']} faulted)" if r["faults"] else "")
+        )
     print("written: " + ", ".join(str(out / f) for f in files))
 
 
 # ----------------------------------------------------------------------------- plots
+
 
 def _numeric(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
@@ -140,6 +169,7 @@ def plot_c_against(path: Path, study, rows: list[dict]) -> None:
         path: PNG to write; study: the Study; rows: :func:`aggregate`'s output.
     """
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -185,6 +215,7 @@ def plot_c_t(path: Path, study, records: list[dict | None]) -> None:
         path: PNG to write; study: the Study; records: the point records (None for failed ones).
     """
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -196,8 +227,12 @@ def plot_c_t(path: Path, study, records: list[dict | None]) -> None:
             continue
         t, c = seed_mean_series(recs)
         ax.plot(t, c, color=colors[i], lw=1.5, label=case_label(params))
-    ax.set(xlabel="simulated time [s]", ylabel="efficiency c [%] (cumulative)", ylim=(0, 100),
-           title=f"{study.title}: c(t), mean of {len(study.seeds)} seeds")
+    ax.set(
+        xlabel="simulated time [s]",
+        ylabel="efficiency c [%] (cumulative)",
+        ylim=(0, 100),
+        title=f"{study.title}: c(t), mean of {len(study.seeds)} seeds",
+    )
     ax.title.set_fontsize(9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)

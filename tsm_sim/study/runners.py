@@ -1,5 +1,6 @@
 """Running the points of a study: the worker function, a local process pool or a Dask cluster, and
 :func:`execute`, which runs what the point store does not hold yet."""
+
 from __future__ import annotations
 
 import contextlib
@@ -16,8 +17,23 @@ from .grid import Point, StudyError
 from .store import PointStore
 
 SCHEDULER_PROTOCOLS = ("tcp", "tls", "inproc", "ucx", "ws", "wss")
-SERIES_KEYS = ("t", "efficiency", "efficiency_window", "efficiency_outlets", "efficiency_levels", "c_i", "sorted",
-               "gangue", "present", "present_sorted", "present_gangue", "crossings", "fed", "left", "in_machine")
+SERIES_KEYS = (
+    "t",
+    "efficiency",
+    "efficiency_window",
+    "efficiency_outlets",
+    "efficiency_levels",
+    "c_i",
+    "sorted",
+    "gangue",
+    "present",
+    "present_sorted",
+    "present_gangue",
+    "crossings",
+    "fed",
+    "left",
+    "in_machine",
+)
 
 
 _WORKER = {"ready": False}
@@ -33,6 +49,7 @@ def _prepare_worker() -> float:
     if _WORKER["ready"]:
         return 0.0
     from ..simulator import warm_up
+
     jit = warm_up()
     _WORKER["ready"] = True
     return jit
@@ -62,6 +79,7 @@ def run_point(scene_flat: dict, seed: int, duration: float) -> dict:
     """
     jit = _prepare_worker()
     from ..simulator import SimulationFault, Simulator
+
     t0 = time.perf_counter()
     sim = Simulator(Scene(scene_flat), seed=seed)
     fault, info = None, None
@@ -75,15 +93,31 @@ def run_point(scene_flat: dict, seed: int, duration: float) -> dict:
     if fault is None and s["lost"]:
         fault = f"{s['lost']} particles lost (numerical fault): {s['lost_events'][0]}"
     digest = hashlib.sha1(b"".join(a.tobytes() for a in (sim.state.pos, sim.state.vel, sim.state.pid)))
-    return dict(efficiency=s["efficiency"], efficiency_outlets=s["efficiency_outlets"],
-                efficiency_levels=s["efficiency_levels"], motion=s["motion"], counting=s["counting"],
-                levels=s["levels"], series=_series(s["series"]), fed=s["fed"],
-                in_machine=s["in_machine"], left=s["left"], lost=s["lost"], sim_time=s["sim_time"],
-                wall_time=wall, jit_time=jit, steps=s["steps"], state_sha1=digest.hexdigest(),
-                fault=fault, fault_info=info, worker=f"{socket.gethostname()}:{os.getpid()}")
+    return dict(
+        efficiency=s["efficiency"],
+        efficiency_outlets=s["efficiency_outlets"],
+        efficiency_levels=s["efficiency_levels"],
+        motion=s["motion"],
+        counting=s["counting"],
+        levels=s["levels"],
+        series=_series(s["series"]),
+        fed=s["fed"],
+        in_machine=s["in_machine"],
+        left=s["left"],
+        lost=s["lost"],
+        sim_time=s["sim_time"],
+        wall_time=wall,
+        jit_time=jit,
+        steps=s["steps"],
+        state_sha1=digest.hexdigest(),
+        fault=fault,
+        fault_info=info,
+        worker=f"{socket.gethostname()}:{os.getpid()}",
+    )
 
 
 # ----------------------------------------------------------------------------- runners
+
 
 @contextlib.contextmanager
 def _environment(**values: str):
@@ -114,8 +148,9 @@ class LocalRunner:
     def run(self, points: list[Point]) -> Iterator[tuple[Point, Any]]:
         """Yield (point, result dict or the exception it raised) as points finish."""
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=min(self.workers, max(len(points), 1)),
-                                             mp_context=get_context("spawn"))
+            self._pool = ProcessPoolExecutor(
+                max_workers=min(self.workers, max(len(points), 1)), mp_context=get_context("spawn")
+            )
         # Workers start during submit(); NUMBA_NUM_THREADS must be in their environment before numba
         # is imported there, so that they do not start one thread per core each.
         with _environment(NUMBA_NUM_THREADS="1"):
@@ -153,6 +188,7 @@ class DaskRunner:
 
     def __init__(self, address: str, timeout_s: float = 20.0):
         from dask.distributed import Client
+
         try:
             self.client = Client(address, timeout=f"{timeout_s}s")
         except (OSError, TimeoutError) as exc:
@@ -161,8 +197,13 @@ class DaskRunner:
     def run(self, points: list[Point]) -> Iterator[tuple[Point, Any]]:
         """Yield (point, result dict or the exception it raised) as points finish."""
         from dask.distributed import as_completed as dask_completed
-        futures = {self.client.submit(run_point, p.scene, p.seed, p.duration, key=f"tsm-point-{p.key}",
-                                      pure=False, retries=0): p for p in points}
+
+        futures = {
+            self.client.submit(
+                run_point, p.scene, p.seed, p.duration, key=f"tsm-point-{p.key}", pure=False, retries=0
+            ): p
+            for p in points
+        }
         self._futures = list(futures)
         for fut in dask_completed(futures):
             exc = fut.exception()
@@ -211,8 +252,10 @@ def check_scheduler(address: str | None, workers: int | None) -> None:
         return
     proto, sep, rest = address.partition("://")
     if not sep or proto not in SCHEDULER_PROTOCOLS or not rest:
-        raise StudyError(f"--scheduler {address!r}: expected an address like tcp://HOST:PORT "
-                         f"(protocols: {', '.join(SCHEDULER_PROTOCOLS)})")
+        raise StudyError(
+            f"--scheduler {address!r}: expected an address like tcp://HOST:PORT "
+            f"(protocols: {', '.join(SCHEDULER_PROTOCOLS)})"
+        )
     if workers is not None:
         raise StudyError("--workers is for the local process pool: a Dask cluster has its own workers")
 

@@ -1,4 +1,5 @@
 """Seed statistics of a study: the mean and the two-sided Student-t confidence interval, in pure Python."""
+
 from __future__ import annotations
 
 import math
@@ -36,7 +37,7 @@ def t_quantile(confidence: float, df: int) -> float:
     lo, hi = 0.0, 1.0
     while _t_two_sided_prob(hi, df) < confidence:
         hi *= 2.0
-    for _ in range(200):      # bisection: the probability is monotone in t
+    for _ in range(200):  # bisection: the probability is monotone in t
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if _t_two_sided_prob(mid, df) < confidence else (lo, mid)
         if hi - lo < 1e-12 * hi:

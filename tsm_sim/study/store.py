@@ -1,4 +1,5 @@
 """The point store: one JSON file per finished point, so that a study resumes and shares its points."""
+
 from __future__ import annotations
 
 import json
@@ -27,16 +28,24 @@ class PointStore:
             return None
         if not isinstance(rec, dict) or rec.get("key") != point.key or rec.get("schema") != POINT_SCHEMA:
             return None
-        return {**rec, "case": point.case, "params": point.params}   # this study's names for it
+        return {**rec, "case": point.case, "params": point.params}  # this study's names for it
 
     def save(self, point: Point, result: dict) -> dict:
         """Store a finished point (result of run_point) and return the record."""
-        rec = dict(schema=POINT_SCHEMA, key=point.key, case=point.case, params=point.params, seed=point.seed,
-                   duration=point.duration, **result, scene=point.scene)
+        rec = dict(
+            schema=POINT_SCHEMA,
+            key=point.key,
+            case=point.case,
+            params=point.params,
+            seed=point.seed,
+            duration=point.duration,
+            **result,
+            scene=point.scene,
+        )
         self.root.mkdir(parents=True, exist_ok=True)
         tmp = self.path(point.key).with_suffix(f".tmp{os.getpid()}")
         tmp.write_text(json.dumps(jsonable(rec)))
-        os.replace(tmp, self.path(point.key))   # a study killed mid-write leaves no half file
+        os.replace(tmp, self.path(point.key))  # a study killed mid-write leaves no half file
         return rec
 
 
