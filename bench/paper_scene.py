@@ -42,7 +42,8 @@ sim.advance(float(sys.argv[2]))
 wall = time.perf_counter() - t0
 s = sim.summary(wall)
 print(json.dumps(dict(wall_time=wall, sim_time=s["sim_time"], steps=s["steps"], particle_steps=s["particle_steps"],
-                      efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"], in_machine=s["in_machine"], jit_time=jit)))
+                      efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"], in_machine=s["in_machine"],
+                      jit_time=jit)))
 """
 
 
@@ -159,8 +160,9 @@ def main(argv=None):
             rows.append(row)
             print(
                 f"this engine, {'team ' + str(tm) if tm > 1 else 'one thread'}: {row['sim_time']:.2f} s simulated in "
-                f"{row['wall_time']:.1f} s wall (real-time factor {row['real_time_factor']:.3f}), {row['steps']} steps, "
-                f"{row['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, c = {row['efficiency']:.1f} %, "
+                f"{row['wall_time']:.1f} s wall (real-time factor {row['real_time_factor']:.3f}), "
+                f"{row['steps']} steps, {row['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, "
+                f"c = {row['efficiency']:.1f} %, "
                 f"fed {row['fed']}, in machine {row['in_machine']}, lost {row['lost']}",
                 flush=True,
             )

@@ -12,9 +12,9 @@ lattice falls onto the floor and the columns compress), Verlet skin 4 mm in both
 Ours runs through the normal engine (Simulator, geometry.shape = box, the same neighbour list, pair
 forces, integrator and time loop as the screening machine), with the continuous-time damping law and the
 stiffness as set (contact.exact_restitution and contact.auto_stiffness off), LIGGGHTS' law. The probe tries
-one thread and a team of 2 threads (tsm_sim.team: OS threads that stay in compiled code for the whole call and meet at spin
-barriers; each pair evaluated once), each in a fresh process; the fastest is used for the timed
-repetitions. LIGGGHTS runs ``pair_style gran model hooke/stiffness tangential
+one thread and a team of 2 threads (tsm_sim.team: OS threads that stay in compiled code for the whole call
+and meet at spin barriers; each pair evaluated once), each in a fresh process; the fastest is used for the
+timed repetitions. LIGGGHTS runs ``pair_style gran model hooke/stiffness tangential
 no_history``, five ``fix wall/gran ... primitive`` planes and ``fix nve/sphere``, on 1 and 2 MPI ranks in a
 probe; the faster rank count is used for the timed repetitions. The two codes alternate in every
 repetition (the machine is shared, so only ratios taken side by side mean much), and the load average is

@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from tsm_sim.scene import Scene  # noqa: E402
+from tsm_sim.scene import Scene
 
 
 def still_machine(initial, **changes):

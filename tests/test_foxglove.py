@@ -27,13 +27,13 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")
-from websockets.exceptions import ConnectionClosed  # noqa: E402
+from websockets.exceptions import ConnectionClosed
 
-from tsm_monitor import foxglove_view  # noqa: E402
-from tsm_monitor.efficiency import EfficiencyTracker  # noqa: E402
-from tsm_monitor.foxglove_view import FoxgloveView  # noqa: E402
-from tsm_monitor.rerun_log import CLASS_COLORS, class_labels  # noqa: E402
-from tsm_msgs_py import contract as tm  # noqa: E402
+from tsm_monitor import foxglove_view
+from tsm_monitor.efficiency import EfficiencyTracker
+from tsm_monitor.foxglove_view import FoxgloveView
+from tsm_monitor.rerun_log import CLASS_COLORS, class_labels
+from tsm_msgs_py import contract as tm
 
 # the Foxglove WebSocket protocol v1: foxglove.websocket.v1 is its name in the Foxglove app and the
 # older servers, foxglove.sdk.v1 in foxglove-sdk's server; a client offers both, the server picks one

@@ -16,8 +16,8 @@ _REPO = Path(__file__).resolve().parents[1]
 if str(_REPO) not in sys.path:
     sys.path.insert(0, str(_REPO))
 
-from tsm_sim import kinematics as km  # noqa: E402
-from tsm_sim.kinematics import (  # noqa: E402
+from tsm_sim import kinematics as km
+from tsm_sim.kinematics import (
     MOTIONS,
     MachineMotion,
     Pose,

@@ -27,20 +27,20 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 rclpy = pytest.importorskip("rclpy")
 pytest.importorskip("mcap_ros2")
-from mcap.reader import NonSeekingReader, SeekingReader, make_reader  # noqa: E402
-from mcap.stream_reader import StreamReader  # noqa: E402
-from mcap_ros2.decoder import DecoderFactory  # noqa: E402
-from rclpy.duration import Duration  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.node import Node  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+from mcap.reader import NonSeekingReader, SeekingReader, make_reader
+from mcap.stream_reader import StreamReader
+from mcap_ros2.decoder import DecoderFactory
+from rclpy.duration import Duration
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
 
-from tsm_monitor import mcap_io, record, replay, report  # noqa: E402
-from tsm_monitor.efficiency import EfficiencyTracker  # noqa: E402
-from tsm_msgs_py import contract as tm  # noqa: E402
-from tsm_msgs_py import convert  # noqa: E402
-from tsm_msgs_py.definitions import message_definition  # noqa: E402
+from tsm_monitor import mcap_io, record, replay, report
+from tsm_monitor.efficiency import EfficiencyTracker
+from tsm_msgs_py import contract as tm
+from tsm_msgs_py import convert
+from tsm_msgs_py.definitions import message_definition
 
 ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 180.0  # a cold numba cache compiles the kernels in the node process first

@@ -19,17 +19,17 @@ os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 rclpy = pytest.importorskip("rclpy")
 
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
-from std_srvs.srv import SetBool  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from std_srvs.srv import SetBool
 
-from tsm_monitor.efficiency import level_efficiency  # noqa: E402
-from tsm_monitor.node import make_monitor  # noqa: E402
-from tsm_monitor.rerun_log import RerunLog, class_labels  # noqa: E402
-from tsm_msgs_py import contract as tm  # noqa: E402
-from tsm_msgs_py import convert  # noqa: E402
+from tsm_monitor.efficiency import level_efficiency
+from tsm_monitor.node import make_monitor
+from tsm_monitor.rerun_log import RerunLog, class_labels
+from tsm_msgs_py import contract as tm
+from tsm_msgs_py import convert
 
 
 def spin_until(ex, pred, timeout, what):

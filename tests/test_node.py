@@ -23,18 +23,18 @@ os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 rclpy = pytest.importorskip("rclpy")
-from rclpy.node import Node  # noqa: E402
-from rclpy.parameter import Parameter, parameter_value_to_python  # noqa: E402
-from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
-from rcl_interfaces.msg import ParameterEvent  # noqa: E402
-from std_srvs.srv import SetBool, Trigger  # noqa: E402
+from rclpy.node import Node
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.parameter_client import AsyncParameterClient
+from rcl_interfaces.msg import ParameterEvent
+from std_srvs.srv import SetBool, Trigger
 
-from tsm_msgs_py import contract as tm  # noqa: E402
-from tsm_msgs_py import convert  # noqa: E402
-from tsm_sim.geometry import Geometry  # noqa: E402
-from tsm_sim.kinematics import MachineMotion  # noqa: E402
-from tsm_sim.scene import SPECS, Scene, SceneError  # noqa: E402
-from tsm_sim.simulator import Simulator  # noqa: E402
+from tsm_msgs_py import contract as tm
+from tsm_msgs_py import convert
+from tsm_sim.geometry import Geometry
+from tsm_sim.kinematics import MachineMotion
+from tsm_sim.scene import SPECS, Scene, SceneError
+from tsm_sim.simulator import Simulator
 
 START_TIMEOUT_S = 180.0  # a cold numba cache compiles the kernels in the node process first
 

@@ -15,12 +15,12 @@ DOMAIN_ID = ros_domain.allocate(__name__)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 rclpy = pytest.importorskip("rclpy")
 
-from tests.conftest import still_machine  # noqa: E402
-from tsm_msgs_py import contract as tm  # noqa: E402
-from tsm_msgs_py import convert  # noqa: E402
-from tsm_sim import node as tn  # noqa: E402
-from tsm_sim.scene import SPECS, Scene  # noqa: E402
-from tsm_sim.simulator import Simulator, warm_up  # noqa: E402
+from tests.conftest import still_machine
+from tsm_msgs_py import contract as tm
+from tsm_msgs_py import convert
+from tsm_sim import node as tn
+from tsm_sim.scene import SPECS, Scene
+from tsm_sim.simulator import Simulator, warm_up
 
 
 @pytest.fixture(scope="module")

@@ -20,15 +20,15 @@ os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 rclpy = pytest.importorskip("rclpy")
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
-from rclpy.node import Node  # noqa: E402
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from rosgraph_msgs.msg import Clock  # noqa: E402
-from sensor_msgs.msg import PointCloud2  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import PointCloud2
 
-from tsm_msgs_py import contract as tm  # noqa: E402
-from tsm_msgs_py import convert  # noqa: E402
-from tsm_sim.scene import Scene  # noqa: E402
+from tsm_msgs_py import contract as tm
+from tsm_msgs_py import convert
+from tsm_sim.scene import Scene
 
 START_TIMEOUT_S = 180.0  # a cold numba cache compiles the kernels in the node process first
 SMALL = ["-p", "feed.rate:=40.0", "-p", "solver.real_time_factor:=1.0"]

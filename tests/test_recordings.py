@@ -31,14 +31,14 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 rclpy = pytest.importorskip("rclpy")
 pytest.importorskip("mcap_ros2")
 pytest.importorskip("rosbags")
-from mcap.reader import make_reader  # noqa: E402
-from mcap_ros2.decoder import DecoderFactory  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.node import Node  # noqa: E402
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
 
-from tsm_monitor import mcap_io, record, replay, report  # noqa: E402
-from tsm_msgs_py import contract as tm  # noqa: E402
-from tsm_msgs_py import convert  # noqa: E402
+from tsm_monitor import mcap_io, record, replay, report
+from tsm_msgs_py import contract as tm
+from tsm_msgs_py import convert
 
 ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 180.0  # a cold numba cache compiles the kernels in the node process first

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 pytest.importorskip("rerun")
-from tsm_monitor.rerun_log import RerunLog  # noqa: E402
-from tsm_msgs_py import convert  # noqa: E402
+from tsm_monitor.rerun_log import RerunLog
+from tsm_msgs_py import convert
 
 
 class _Rec:

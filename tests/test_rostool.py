@@ -19,7 +19,7 @@ DOMAIN_ID = ros_domain.allocate(__name__)
 os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
-from tsm_sim import rostool  # noqa: E402
+from tsm_sim import rostool
 
 START_TIMEOUT_S = 180.0  # a cold numba cache compiles the kernels in the node process first
 HZ_LINE = re.compile(
@@ -136,15 +136,15 @@ def test_request_fields_from_yaml():
 
 # ----------------------------------------------------------------------------- against a sim node
 rclpy = pytest.importorskip("rclpy")
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
-from rosgraph_msgs.msg import Clock  # noqa: E402
-from std_msgs.msg import String, UInt32MultiArray  # noqa: E402
-from std_srvs.srv import SetBool  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import String, UInt32MultiArray
+from std_srvs.srv import SetBool
 
-from tsm_msgs_py import contract as tm  # noqa: E402
+from tsm_msgs_py import contract as tm
 
 
 class Probe:

@@ -16,9 +16,9 @@ Layouts
   level, undersized for it), present (in the level now), passed (through its deck), present_sorted,
   present_gangue (in the level now: oversized for its deck, undersized); dims labelled
   ``COUNT_DIM_LABELS`` = 'level (1 first)' and the column names, so a plain ``ros2 topic echo`` names the
-  rows and the columns. Recordings made before the last two columns have four (``COUNT_COLUMNS_V1``). The type has no header, so the simulated time rides in the layout's padding:
-  data_offset = 2, data[0:2] = (sec, nanosec); the table follows (MultiArrayLayout readers skip the
-  padding).
+  rows and the columns. Recordings made before the last two columns have four (``COUNT_COLUMNS_V1``). The
+  type has no header, so the simulated time rides in the layout's padding: data_offset = 2, data[0:2] =
+  (sec, nanosec); the table follows (MultiArrayLayout readers skip the padding).
 * ``/tsm/efficiency`` (std_msgs/Float64MultiArray): a (2, M + 1) table, rows ``EFFICIENCY_ROWS`` =
   cumulative, window; columns c, c_1 .. c_M (``efficiency_columns(M)``); dims labelled
   ``efficiency_dim_labels(M)`` = 'cumulative,window' and 'c,c_1,...,c_M' (the names spelled out);

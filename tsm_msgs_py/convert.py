@@ -100,8 +100,8 @@ def cloud_dtype(msg) -> np.dtype:
 def cloud_to_particles(msg) -> np.ndarray:
     """PointCloud2 -> structured array (N,) of PARTICLE_DTYPE.
 
-    Zero copy (a view of msg.data: writing to it changes the message) when the cloud has exactly the contract layout, unpadded
-    rows and little-endian data; otherwise the fields are copied by name and missing ones are zero.
+    Zero copy (a view of msg.data: writing to it changes the message) when the cloud has exactly the contract
+    layout, unpadded rows and little-endian data; otherwise the fields are copied by name and missing ones are zero.
     """
     n = msg.width * msg.height
     buf = msg.data  # array.array('B') from rclpy, or bytes; both expose the buffer protocol

@@ -720,10 +720,11 @@ def check_feed_reaches_inlet(scene, r_max):
     need = exc + scene["feed.nozzle_radius_mm"] / 1000.0 + r_max
     if need > scene["geometry.inlet_radius_m"] + 1e-12:
         raise SceneError(
-            f"machine.eccentricity_m = {scene['machine.eccentricity_m']:g} m with alpha {scene['machine.alpha_deg']:g} "
-            f"and beta {scene['machine.beta_deg']:g} deg moves the inlet up to {exc:.3f} m off the fixed nozzle's axis: "
-            f"the feed stream (feed.nozzle_radius_mm {scene['feed.nozzle_radius_mm']:g} + largest particle "
-            f"{r_max * 1e3:g} mm) would miss the inlet of geometry.inlet_radius_m = {scene['geometry.inlet_radius_m']:g} m; "
+            f"machine.eccentricity_m = {scene['machine.eccentricity_m']:g} m with alpha "
+            f"{scene['machine.alpha_deg']:g} and beta {scene['machine.beta_deg']:g} deg moves the inlet up to "
+            f"{exc:.3f} m off the fixed nozzle's axis: the feed stream (feed.nozzle_radius_mm "
+            f"{scene['feed.nozzle_radius_mm']:g} + largest particle {r_max * 1e3:g} mm) would miss the inlet of "
+            f"geometry.inlet_radius_m = {scene['geometry.inlet_radius_m']:g} m; "
             f"it needs an inlet radius >= {need:.3f} m, or a smaller eccentricity or tilt"
         )
 
