@@ -28,10 +28,12 @@ Layouts
 
 from __future__ import annotations
 
+import builtins
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 NODE_SIM = "tsm_sim"
 NODE_MONITOR = "tsm_monitor"
@@ -87,7 +89,7 @@ class TopicSpec:
         pkg, _, name = self.type.split("/")
         return f"{pkg}/{name}"
 
-    def msg_class(self):
+    def msg_class(self) -> builtins.type:
         """The rclpy message class (imports the message package)."""
         return message_class(self.type)
 
@@ -144,7 +146,7 @@ TOPICS = {
 }
 
 
-def topic_spec(topic) -> TopicSpec:
+def topic_spec(topic: TopicSpec | str) -> TopicSpec:
     """A TopicSpec from a spec, a topic name ('/tsm/particles') or its last part ('particles')."""
     if isinstance(topic, TopicSpec):
         return topic
@@ -156,7 +158,7 @@ def topic_spec(topic) -> TopicSpec:
     raise KeyError(f"unknown topic {topic!r}; known: {sorted(TOPICS)}")
 
 
-def qos_profile(topic):
+def qos_profile(topic: TopicSpec | str) -> Any:  # an rclpy QoSProfile (this module imports no rclpy)
     """The rclpy QoSProfile of a contract topic (name, short name or TopicSpec)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -171,7 +173,7 @@ def qos_profile(topic):
 SENSOR_TOPICS = frozenset({TOPIC_PARTICLES})
 
 
-def consumer_qos(topic):
+def consumer_qos(topic: TopicSpec | str) -> Any:  # an rclpy QoSProfile
     """The QoSProfile a consumer (monitor, viewer) subscribes with: the offered profile, but best effort
     for the sensor-like topics (SENSOR_TOPICS), so it matches whatever ``publish.particles_reliability``
     the node offers."""
@@ -184,7 +186,7 @@ def consumer_qos(topic):
     return q
 
 
-def message_class(type_name: str):
+def message_class(type_name: str) -> type:
     """Import the rclpy class of 'pkg/msg/Type' (or 'pkg/Type')."""
     import importlib
 
@@ -218,16 +220,20 @@ POINTFIELD_TO_NUMPY = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4",
 NUMPY_TO_POINTFIELD = {np.dtype(v).str: k for k, v in POINTFIELD_TO_NUMPY.items()}
 
 
-def particle_fields():
+def particle_fields() -> list[tuple[str, int, int, int]]:
     """[(name, offset, PointField datatype, count)] of PARTICLE_DTYPE, in offset order."""
+    fields = PARTICLE_DTYPE.fields
+    assert fields is not None  # a structured dtype
     out = []
-    for name in PARTICLE_DTYPE.names:
-        dt, off = PARTICLE_DTYPE.fields[name][:2]
+    for name in PARTICLE_FIELDS:
+        dt, off = fields[name][:2]
         out.append((name, int(off), NUMPY_TO_POINTFIELD[dt.str], 1))
     return out
 
 
-def pack_particles(xyz, radius, level, size_class, state) -> np.ndarray:
+def pack_particles(
+    xyz: ArrayLike, radius: ArrayLike, level: ArrayLike, size_class: ArrayLike, state: ArrayLike
+) -> np.ndarray:
     """Pack per-particle arrays into a PARTICLE_DTYPE array (N,).
 
     Args:
@@ -259,25 +265,32 @@ COUNT_DIM_LABELS = ("level (1 first)", ",".join(COUNT_COLUMNS))
 EFFICIENCY_ROWS = ("cumulative", "window")
 
 
-def efficiency_columns(levels: int):
+def efficiency_columns(levels: int) -> tuple[str, ...]:
     """('c', 'c_1', ..., 'c_M')."""
     return ("c",) + tuple(f"c_{k}" for k in range(1, levels + 1))
 
 
-def efficiency_dim_labels(levels: int):
+def efficiency_dim_labels(levels: int) -> tuple[str, str]:
     """Dim labels of the (2, M + 1) efficiency table: ('cumulative,window', 'c,c_1,...,c_M')."""
     return ",".join(EFFICIENCY_ROWS), ",".join(efficiency_columns(levels))
 
 
 # ---------------------------------------------------------------------------- time
-def split_sec(sec: float):
+def split_sec(sec: float) -> tuple[int, int]:
     """Seconds -> (sec, nanosec) with 0 <= nanosec < 1e9 (builtin_interfaces/Time convention)."""
     total_ns = int(round(float(sec) * 1e9))
     s, ns = divmod(total_ns, 1_000_000_000)
     return int(s), int(ns)
 
 
-def pack_counts(sorted_counts, gangue, present, passed, present_sorted, present_gangue) -> np.ndarray:
+def pack_counts(
+    sorted_counts: ArrayLike,
+    gangue: ArrayLike,
+    present: ArrayLike,
+    passed: ArrayLike,
+    present_sorted: ArrayLike,
+    present_gangue: ArrayLike,
+) -> np.ndarray:
     """The (M, 6) uint32 level_counts table from six per-level arrays (level 1 first; COUNT_COLUMNS)."""
     cols = [np.asarray(a).reshape(-1) for a in (sorted_counts, gangue, present, passed, present_sorted, present_gangue)]
     if any(c.shape != cols[0].shape for c in cols) or any(c.size and c.min() < 0 for c in cols):

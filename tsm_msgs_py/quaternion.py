@@ -6,10 +6,15 @@ the message converters and the rerun logger both place the machine with these tw
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
+from numpy.typing import ArrayLike
+
+Quaternion = Sequence[float] | np.ndarray  # (x, y, z, w)
 
 
-def quat_multiply(a, b) -> tuple[float, float, float, float]:
+def quat_multiply(a: Quaternion, b: Quaternion) -> tuple[float, float, float, float]:
     """Hamilton product a * b of quaternions (x, y, z, w): the rotation b, then a."""
     ax, ay, az, aw = (float(c) for c in a)
     bx, by, bz, bw = (float(c) for c in b)
@@ -21,7 +26,7 @@ def quat_multiply(a, b) -> tuple[float, float, float, float]:
     )
 
 
-def quat_rotate(q, v) -> np.ndarray:
+def quat_rotate(q: Quaternion, v: ArrayLike) -> np.ndarray:
     """Rotate v, one vector (3,) or rows (N, 3), by the unit quaternion q (x, y, z, w)."""
     x, y, z, w = (float(c) for c in q)
     u = np.array([x, y, z])

@@ -9,6 +9,10 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from typing import TYPE_CHECKING, Any, NoReturn
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 EXIT_OK = 0
 EXIT_FAILED = 1  # the work could not be done (a node did not start, a service did not answer)
@@ -30,7 +34,7 @@ def clip(text: str, limit: int = MESSAGE_CHARS) -> str:
 class Parser(argparse.ArgumentParser):
     """An ``ArgumentParser`` that refuses a bad option with one line on stderr and exit code 2."""
 
-    def error(self, message):
+    def error(self, message: str) -> NoReturn:
         sys.stderr.write(f"{self.prog}: error: {clip(message)}\n")
         raise SystemExit(EXIT_BAD_INPUT)
 
@@ -97,7 +101,7 @@ def port(text: str) -> int:
     return v
 
 
-def progress(total: float | None, unit: str, enabled: bool = True, **tqdm_options):
+def progress(total: float | None, unit: str, enabled: bool = True, **tqdm_options: Any) -> tqdm | None:
     """A tqdm bar on stderr when stderr is a terminal and ``enabled``, else None (no bar in logs and pipes)."""
     if not enabled or not sys.stderr.isatty():
         return None

@@ -30,7 +30,7 @@ import os
 import re
 import sys
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 import yaml
@@ -778,7 +778,7 @@ class _StrictLoader(yaml.SafeLoader):
     PyYAML also silently keeps the last of two equal keys.
     """
 
-    def __init__(self, stream):
+    def __init__(self, stream: str) -> None:
         super().__init__(stream)
         self._nodes = 0
         self._depth = 0
@@ -1021,7 +1021,7 @@ class Scene:
     def __contains__(self, key: object) -> bool:
         return key in self._p
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[str]:
         return iter(self._p)
 
     def __len__(self) -> int:
