@@ -2,7 +2,7 @@
 #   make run    creates .venv if missing, installs, runs the main job: the twin (sim node + monitor) on the
 #               paper's continuous scene, writing run/run.mcap, run/run.rrd, run/summary.json
 #   make test   creates .venv if missing, installs, runs the tests
-#   make lint   the same set-up, then ruff: lint (ruff check) and formatting (ruff format --check)
+#   make lint   the same set-up, then ruff (lint and formatting) and mypy (the typed API)
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -36,6 +36,7 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
+	$(PY) -m mypy
 
 clean:
 	rm -rf $(VENV) build *.egg-info run_summary.json run_efficiency.png run
