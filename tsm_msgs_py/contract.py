@@ -16,21 +16,24 @@ Layouts
   level, undersized for it), present (in the level now), passed (through its deck), present_sorted,
   present_gangue (in the level now: oversized for its deck, undersized); dims labelled
   ``COUNT_DIM_LABELS`` = 'level (1 first)' and the column names, so a plain ``ros2 topic echo`` names the
-  rows and the columns. Recordings made before the last two columns have four (``COUNT_COLUMNS_V1``). The type has no header, so the simulated time rides in the layout's padding:
-  data_offset = 2, data[0:2] = (sec, nanosec); the table follows (MultiArrayLayout readers skip the
-  padding).
+  rows and the columns. Recordings made before the last two columns have four (``COUNT_COLUMNS_V1``). The
+  type has no header, so the simulated time rides in the layout's padding: data_offset = 2, data[0:2] =
+  (sec, nanosec); the table follows (MultiArrayLayout readers skip the padding).
 * ``/tsm/efficiency`` (std_msgs/Float64MultiArray): a (2, M + 1) table, rows ``EFFICIENCY_ROWS`` =
   cumulative, window; columns c, c_1 .. c_M (``efficiency_columns(M)``); dims labelled
   ``efficiency_dim_labels(M)`` = 'cumulative,window' and 'c,c_1,...,c_M' (the names spelled out);
   data_offset = 1, data[0] = the simulated time [s].
   The monitor publishes c and every c_i in percent (paper Eq. 23-24), NaN where a level has no data.
 """
+
 from __future__ import annotations
 
+import builtins
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 NODE_SIM = "tsm_sim"
 NODE_MONITOR = "tsm_monitor"
@@ -67,6 +70,7 @@ class TopicSpec:
         frame_id: header frame id of the messages, None where the type has no header.
         description: one line for docs and ``--help``.
     """
+
     name: str
     type: str
     reliability: str
@@ -85,33 +89,64 @@ class TopicSpec:
         pkg, _, name = self.type.split("/")
         return f"{pkg}/{name}"
 
-    def msg_class(self):
+    def msg_class(self) -> builtins.type:
         """The rclpy message class (imports the message package)."""
         return message_class(self.type)
 
 
 TOPICS = {
-    TOPIC_CLOCK: TopicSpec(TOPIC_CLOCK, "rosgraph_msgs/msg/Clock", RELIABLE, VOLATILE, 1, None,
-                           "simulated time, published every tick"),
-    TOPIC_MACHINE_POSE: TopicSpec(TOPIC_MACHINE_POSE, "geometry_msgs/msg/PoseStamped", RELIABLE, VOLATILE,
-                                  10, FRAME_WORLD,
-                                  "origin and orientation of the vessel frame in world (Eq. 6-7)"),
-    TOPIC_PARTICLES: TopicSpec(TOPIC_PARTICLES, "sensor_msgs/msg/PointCloud2", RELIABLE, VOLATILE, 5,
-                               FRAME_WORLD, "particles: x y z radius level size_class state"),
-    TOPIC_LEVEL_COUNTS: TopicSpec(TOPIC_LEVEL_COUNTS, "std_msgs/msg/UInt32MultiArray", RELIABLE,
-                                  TRANSIENT_LOCAL, 1, None,
-                                  "per level: sorted, gangue, present, passed"),
-    TOPIC_EFFICIENCY: TopicSpec(TOPIC_EFFICIENCY, "std_msgs/msg/Float64MultiArray", RELIABLE,
-                                TRANSIENT_LOCAL, 1, None,
-                                "efficiency c and c_i, cumulative and windowed (Eq. 23-24)"),
-    TOPIC_MACHINE_MARKERS: TopicSpec(TOPIC_MACHINE_MARKERS, "visualization_msgs/msg/MarkerArray", RELIABLE,
-                                     TRANSIENT_LOCAL, 1, FRAME_WORLD,
-                                     "vessel walls, decks and outlets for RViz / Foxglove, placed at the "
-                                     "machine pose (no tf needed)"),
+    TOPIC_CLOCK: TopicSpec(
+        TOPIC_CLOCK, "rosgraph_msgs/msg/Clock", RELIABLE, VOLATILE, 1, None, "simulated time, published every tick"
+    ),
+    TOPIC_MACHINE_POSE: TopicSpec(
+        TOPIC_MACHINE_POSE,
+        "geometry_msgs/msg/PoseStamped",
+        RELIABLE,
+        VOLATILE,
+        10,
+        FRAME_WORLD,
+        "origin and orientation of the vessel frame in world (Eq. 6-7)",
+    ),
+    TOPIC_PARTICLES: TopicSpec(
+        TOPIC_PARTICLES,
+        "sensor_msgs/msg/PointCloud2",
+        RELIABLE,
+        VOLATILE,
+        5,
+        FRAME_WORLD,
+        "particles: x y z radius level size_class state",
+    ),
+    TOPIC_LEVEL_COUNTS: TopicSpec(
+        TOPIC_LEVEL_COUNTS,
+        "std_msgs/msg/UInt32MultiArray",
+        RELIABLE,
+        TRANSIENT_LOCAL,
+        1,
+        None,
+        "per level: sorted, gangue, present, passed",
+    ),
+    TOPIC_EFFICIENCY: TopicSpec(
+        TOPIC_EFFICIENCY,
+        "std_msgs/msg/Float64MultiArray",
+        RELIABLE,
+        TRANSIENT_LOCAL,
+        1,
+        None,
+        "efficiency c and c_i, cumulative and windowed (Eq. 23-24)",
+    ),
+    TOPIC_MACHINE_MARKERS: TopicSpec(
+        TOPIC_MACHINE_MARKERS,
+        "visualization_msgs/msg/MarkerArray",
+        RELIABLE,
+        TRANSIENT_LOCAL,
+        1,
+        FRAME_WORLD,
+        "vessel walls, decks and outlets for RViz / Foxglove, placed at the machine pose (no tf needed)",
+    ),
 }
 
 
-def topic_spec(topic) -> TopicSpec:
+def topic_spec(topic: TopicSpec | str) -> TopicSpec:
     """A TopicSpec from a spec, a topic name ('/tsm/particles') or its last part ('particles')."""
     if isinstance(topic, TopicSpec):
         return topic
@@ -123,7 +158,7 @@ def topic_spec(topic) -> TopicSpec:
     raise KeyError(f"unknown topic {topic!r}; known: {sorted(TOPICS)}")
 
 
-def qos_profile(topic):
+def qos_profile(topic: TopicSpec | str) -> Any:  # an rclpy QoSProfile (this module imports no rclpy)
     """The rclpy QoSProfile of a contract topic (name, short name or TopicSpec)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -138,7 +173,7 @@ def qos_profile(topic):
 SENSOR_TOPICS = frozenset({TOPIC_PARTICLES})
 
 
-def consumer_qos(topic):
+def consumer_qos(topic: TopicSpec | str) -> Any:  # an rclpy QoSProfile
     """The QoSProfile a consumer (monitor, viewer) subscribes with: the offered profile, but best effort
     for the sensor-like topics (SENSOR_TOPICS), so it matches whatever ``publish.particles_reliability``
     the node offers."""
@@ -151,7 +186,7 @@ def consumer_qos(topic):
     return q
 
 
-def message_class(type_name: str):
+def message_class(type_name: str) -> type:
     """Import the rclpy class of 'pkg/msg/Type' (or 'pkg/Type')."""
     import importlib
 
@@ -161,20 +196,21 @@ def message_class(type_name: str):
 
 
 # ---------------------------------------------------------------------------- particles (PointCloud2)
-STATE_IN_MACHINE = 0   # moving inside its level
-STATE_FALLING = 1      # falling through a deck
-STATE_LEFT = 2         # left through an outlet
-STATE_LOST = 3         # numerical fault (tsm_sim ST_LOST); normally not published
-STATE_NAMES = {STATE_IN_MACHINE: "in_machine", STATE_FALLING: "falling", STATE_LEFT: "left",
-               STATE_LOST: "lost"}
+STATE_IN_MACHINE = 0  # moving inside its level
+STATE_FALLING = 1  # falling through a deck
+STATE_LEFT = 2  # left through an outlet
+STATE_LOST = 3  # numerical fault (tsm_sim ST_LOST); normally not published
+STATE_NAMES = {STATE_IN_MACHINE: "in_machine", STATE_FALLING: "falling", STATE_LEFT: "left", STATE_LOST: "lost"}
 
 PARTICLE_FIELDS = ("x", "y", "z", "radius", "level", "size_class", "state")
-PARTICLE_DTYPE = np.dtype({
-    "names": list(PARTICLE_FIELDS),
-    "formats": ["<f4", "<f4", "<f4", "<f4", "u1", "u1", "u1"],
-    "offsets": [0, 4, 8, 12, 16, 17, 18],
-    "itemsize": 20,
-})
+PARTICLE_DTYPE = np.dtype(
+    {
+        "names": list(PARTICLE_FIELDS),
+        "formats": ["<f4", "<f4", "<f4", "<f4", "u1", "u1", "u1"],
+        "offsets": [0, 4, 8, 12, 16, 17, 18],
+        "itemsize": 20,
+    }
+)
 POINT_STEP = PARTICLE_DTYPE.itemsize
 
 # sensor_msgs/PointField datatype codes <-> numpy (little endian)
@@ -184,16 +220,20 @@ POINTFIELD_TO_NUMPY = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4",
 NUMPY_TO_POINTFIELD = {np.dtype(v).str: k for k, v in POINTFIELD_TO_NUMPY.items()}
 
 
-def particle_fields():
+def particle_fields() -> list[tuple[str, int, int, int]]:
     """[(name, offset, PointField datatype, count)] of PARTICLE_DTYPE, in offset order."""
+    fields = PARTICLE_DTYPE.fields
+    assert fields is not None  # a structured dtype
     out = []
-    for name in PARTICLE_DTYPE.names:
-        dt, off = PARTICLE_DTYPE.fields[name][:2]
+    for name in PARTICLE_FIELDS:
+        dt, off = fields[name][:2]
         out.append((name, int(off), NUMPY_TO_POINTFIELD[dt.str], 1))
     return out
 
 
-def pack_particles(xyz, radius, level, size_class, state) -> np.ndarray:
+def pack_particles(
+    xyz: ArrayLike, radius: ArrayLike, level: ArrayLike, size_class: ArrayLike, state: ArrayLike
+) -> np.ndarray:
     """Pack per-particle arrays into a PARTICLE_DTYPE array (N,).
 
     Args:
@@ -225,28 +265,34 @@ COUNT_DIM_LABELS = ("level (1 first)", ",".join(COUNT_COLUMNS))
 EFFICIENCY_ROWS = ("cumulative", "window")
 
 
-def efficiency_columns(levels: int):
+def efficiency_columns(levels: int) -> tuple[str, ...]:
     """('c', 'c_1', ..., 'c_M')."""
     return ("c",) + tuple(f"c_{k}" for k in range(1, levels + 1))
 
 
-def efficiency_dim_labels(levels: int):
+def efficiency_dim_labels(levels: int) -> tuple[str, str]:
     """Dim labels of the (2, M + 1) efficiency table: ('cumulative,window', 'c,c_1,...,c_M')."""
     return ",".join(EFFICIENCY_ROWS), ",".join(efficiency_columns(levels))
 
 
 # ---------------------------------------------------------------------------- time
-def split_sec(sec: float):
+def split_sec(sec: float) -> tuple[int, int]:
     """Seconds -> (sec, nanosec) with 0 <= nanosec < 1e9 (builtin_interfaces/Time convention)."""
     total_ns = int(round(float(sec) * 1e9))
     s, ns = divmod(total_ns, 1_000_000_000)
     return int(s), int(ns)
 
 
-def pack_counts(sorted_counts, gangue, present, passed, present_sorted, present_gangue) -> np.ndarray:
+def pack_counts(
+    sorted_counts: ArrayLike,
+    gangue: ArrayLike,
+    present: ArrayLike,
+    passed: ArrayLike,
+    present_sorted: ArrayLike,
+    present_gangue: ArrayLike,
+) -> np.ndarray:
     """The (M, 6) uint32 level_counts table from six per-level arrays (level 1 first; COUNT_COLUMNS)."""
-    cols = [np.asarray(a).reshape(-1) for a in (sorted_counts, gangue, present, passed, present_sorted,
-                                                present_gangue)]
+    cols = [np.asarray(a).reshape(-1) for a in (sorted_counts, gangue, present, passed, present_sorted, present_gangue)]
     if any(c.shape != cols[0].shape for c in cols) or any(c.size and c.min() < 0 for c in cols):
         raise ValueError("counts must be six non-negative arrays of the same length")
     return np.stack(cols, axis=1).astype(np.uint32)
