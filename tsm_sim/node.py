@@ -687,10 +687,12 @@ class TsmSimNode(Node):
         )
 
     def _publish_diagnostics(self):
+        """/diagnostics, stamped with the node's clock as every node's diagnostics are (the wall clock, or
+        /clock under use_sim_time), so they interleave in order with the monitor's."""
         from diagnostic_msgs.msg import DiagnosticArray
-        from tsm_msgs_py.convert import stamp
 
-        self._send(self.pub_diag, DiagnosticArray(header=Header(stamp=stamp(self.sim.t)), status=[self.diagnostics()]))
+        header = Header(stamp=self.get_clock().now().to_msg())
+        self._send(self.pub_diag, DiagnosticArray(header=header, status=[self.diagnostics()]))
 
 
 def make_node(scene, duration=None, context=None, node_name=tm.NODE_SIM, start_paused=False):
