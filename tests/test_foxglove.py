@@ -577,3 +577,52 @@ def test_monitor_command_line_serves_the_view():
             proc.communicate(timeout=30)
     assert proc.returncode == 0, out
     assert "Traceback" not in out, out
+
+
+def test_a_prefixed_vessel_frame_names_the_transform_too(view):
+    """With publish.frame_prefix the markers come in e.g. line1/vessel: the world -> vessel transform the
+    view sends takes that name, so Foxglove places the frame-locked machine at the pose."""
+    pytest.importorskip("visualization_msgs")
+    client = Client(view.url)
+    try:
+        _subscribed(view, client, ["/tf"])
+        dec = Decoder(client.channels.values())
+        view.log_markers(0.5, _markers("line1/vessel"))
+        view.log_pose(0.5, [0.0, 0.0, 0.1], [0.0, 0.0, 0.0, 1.0])
+        client.wait(lambda: len(client.messages.get("/tf", [])) == 1, 10.0, "the transform")
+        tfs = dec.decode("foxglove.FrameTransforms", client.got("/tf")[0][1])["transforms"]
+        assert [t["child_frame_id"] for t in tfs] == [[b"line1/vessel"]]
+        assert [t["parent_frame_id"] for t in tfs] == [[b"world"]]
+    finally:
+        client.close()
+
+
+def test_tsm_twin_serves_foxglove_on_localhost(tmp_path):
+    """tsm-twin --foxglove PORT: the URL is printed, on 127.0.0.1, and the run finishes as without it."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    scene = os.path.join(os.path.dirname(__file__), "..", "config", "paper_continuous.yaml")
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tsm_monitor.twin",
+            scene,
+            "--duration",
+            "0.3",
+            "--out",
+            str(tmp_path / "run"),
+            "--foxglove",
+            str(port),
+        ],
+        env=dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert f"foxglove: open ws://127.0.0.1:{port}" in proc.stdout
+    assert (tmp_path / "run" / "summary.json").exists()

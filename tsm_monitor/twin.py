@@ -1,6 +1,7 @@
 """``tsm-twin``: the main job. Starts the sim node and the monitor, runs a scene, records it, reports.
 
-    tsm-twin [SCENE.yaml] [--duration S] [--out DIR] [--overwrite] [--viewer] [--seed N] [--domain-id N]
+    tsm-twin [SCENE.yaml] [--duration S] [--out DIR] [--overwrite] [--viewer] [--foxglove [HOST:]PORT]
+             [--seed N] [--domain-id N]
 
 The sim node runs in its own process (``tsm-sim node --start-paused``, as fast as possible) so it has
 a core to itself; this process runs the monitor node, the MCAP recorder and the rerun log. Once the
@@ -58,6 +59,12 @@ DRAIN_S = 1.0  # wall time to receive the last messages after the sim node ends 
 SETTLE_S = 0.5  # wall time between seeing the sim node's publishers and resuming it [s]
 
 
+def _foxglove_address(text):
+    from .cli import foxglove_address
+
+    return foxglove_address(text)
+
+
 def build_parser():
     p = Parser(
         prog="tsm-twin",
@@ -75,6 +82,12 @@ def build_parser():
         help="replace the files of an earlier run in --out (only once this run's files are finished)",
     )
     p.add_argument("--viewer", action="store_true", help="also show the run live in a rerun viewer")
+    p.add_argument(
+        "--foxglove",
+        type=_foxglove_address,
+        metavar="[HOST:]PORT",
+        help="also serve the run live to Foxglove (WebSocket) on PORT, on 127.0.0.1 unless HOST is named",
+    )
     p.add_argument("--seed", type=seed, help="random seed (overrides solver.seed)")
     p.add_argument(
         "--domain-id", type=domain_id, help="ROS_DOMAIN_ID for both nodes (default: the environment's, else 0)"
@@ -284,7 +297,14 @@ def _run(args, scene, work, out):
             radii_mm=scene["particles.radii_mm"],
             half_width_mm=scene["mesh.half_width_mm"],
         )
-        node = make_monitor(window_s=scene["solver.window_s"], rerun_log=rlog)
+        fox = None
+        if args.foxglove:
+            from .cli import start_foxglove
+
+            fox = start_foxglove(args.foxglove, scene["geometry.levels"])
+            if fox is None:
+                raise SystemExit(EXIT_BAD_INPUT)
+        node = make_monitor(window_s=scene["solver.window_s"], rerun_log=rlog, foxglove=fox)
         recorder = McapRecorder(node, str(paths["mcap"]))
         ex = SingleThreadedExecutor()
         ex.add_node(node)
@@ -344,6 +364,8 @@ def _run(args, scene, work, out):
                 proc.wait()
         recorder.close()
         rlog.close()
+        if fox is not None:
+            fox.close()
         table = format_table(node.tracker)
         last = node.tracker.points[-1] if node.tracker.points else None
         monitor = dict(
