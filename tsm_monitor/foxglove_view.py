@@ -297,7 +297,7 @@ class FoxgloveView:
         frame = marker_array.markers[0].header.frame_id if marker_array.markers else self.world_frame
         locked = frame != self.world_frame
         if locked:
-            self.vessel_frame = frame   # the twin's own name for it (publish.frame_prefix + vessel)
+            self.vessel_frame = frame  # the twin's own name for it (publish.frame_prefix + vessel)
         key = _geometry_key(marker_array)
         self._clock(t)
         if locked and self._machine is not None and self._machine[0] == key:
