@@ -734,3 +734,62 @@ def test_a_reset_of_the_simulation_starts_a_new_epoch_of_log_time(own_domain, tm
             assert recorder.reordered == {tm.TOPIC_CLOCK: 0, tm.TOPIC_LEVEL_COUNTS: 0}
         else:
             assert counts[20] - counts[19] < 0.5e9  # the wall clock went on
+
+
+@pytest.fixture
+def small_tmpfs(tmp_path):
+    """A real filesystem of 256 kB with about 8 kB left, or a skip where this process may not mount."""
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    if (
+        os.geteuid() != 0
+        or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mnt)], capture_output=True
+        ).returncode
+        != 0
+    ):
+        pytest.skip("mounting a tmpfs needs root (the ENOSPC tests above stand in for it)")
+    try:
+        free = os.statvfs(mnt).f_bavail * os.statvfs(mnt).f_frsize
+        with open(mnt / "filler", "wb") as fh:
+            fh.write(b"\0" * max(0, free - 8192))
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def test_a_real_full_disk_stops_tsm_record_with_one_line_and_no_summary(own_domain, small_tmpfs, tmp_path):
+    """tsm-record into a filesystem that fills up: one error line, exit 1, no metadata.yaml, no traceback."""
+    context, dom = own_domain
+    path = small_tmpfs / "x.mcap"
+    log = tmp_path / "record.log"  # outside the full filesystem
+    proc = start(
+        "tsm_monitor.record",
+        "--out",
+        str(path),
+        "--topics",
+        tm.TOPIC_CLOCK,
+        tm.TOPIC_LEVEL_COUNTS,
+        "--duration",
+        "4",
+        log=log,
+        domain_id=dom,
+    )
+    node = Node("tsm_test_pub_full", context=context)
+    pubs = _publishers(node)
+    try:
+        wait_for(
+            lambda: proc.poll() is not None or all(p.get_subscription_count() for p in pubs),
+            60.0,
+            "the recorder's subscriptions",
+        )
+        _paced(pubs, int(3.0 * RATE_HZ))
+        proc.wait(timeout=60)
+    finally:
+        node.destroy_node()
+        if proc.poll() is None:
+            proc.kill()
+    text = log.read_text()
+    assert proc.returncode == 1, text
+    assert f"cannot write {path}: No space left on device" in text and "Traceback" not in text
+    assert not (small_tmpfs / "metadata.yaml").exists()
