@@ -121,8 +121,9 @@ def test_monitor_live_against_the_sim_node(tmp_path):
         assert np.all(np.isnan(e["c_i"][~has]))
     final = mon.tracker.points[-1]
     assert final.t == pytest.approx(3.0, abs=1e-3) and final.c > 0
-    # diagnostics: the machine and one status per level
-    last = diags[-1]
+    # diagnostics: the machine and one status per level (the monitor's; the sim node reports on
+    # /diagnostics too)
+    last = [d for d in diags if d.status[0].name.startswith("tsm_monitor")][-1]
     names = [s.name for s in last.status]
     assert names[0] == "tsm_monitor: screening efficiency" and len(names) == 6
     assert f"{final.c:.1f} %" in last.status[0].message

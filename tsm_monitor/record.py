@@ -76,7 +76,8 @@ DEFAULT_TIME_BASE = "sim"
 # viewer) reads several point clouds of one chunk as out of order on every timeline
 ONE_PER_CHUNK = frozenset({"sensor_msgs/msg/PointCloud2"})
 EXTRA_TOPICS = {
-    # not in the contract, recorded when something publishes them; stamps are not simulated time
+    # not in the contract, recorded when something publishes them; stamps are not simulated time, but for
+    # the frames (SIMULATED_EXTRAS)
     "/parameter_events": tm.TopicSpec(
         "/parameter_events",
         "rcl_interfaces/msg/ParameterEvent",
@@ -103,6 +104,10 @@ EXTRA_TOPICS = {
         "static TF: the level frames in the vessel frame",
     ),
 }
+
+
+# extras whose stamps are simulated time: the sim node stamps its transforms with it
+SIMULATED_EXTRAS = frozenset({"/tf", "/tf_static"})
 
 
 def _library() -> str:
@@ -181,7 +186,7 @@ def resolve_topic(name) -> _Topic:
     if isinstance(name, tm.TopicSpec):
         spec, simulated = name, True
     elif name in EXTRA_TOPICS:
-        spec, simulated = EXTRA_TOPICS[name], False
+        spec, simulated = EXTRA_TOPICS[name], name in SIMULATED_EXTRAS
     elif ":" in name:
         spec, simulated = _custom_spec(name), True
     else:

@@ -298,7 +298,7 @@ def _run(args, scene, work, out):
             half_width_mm=scene["mesh.half_width_mm"],
         )
         fox = None
-        if args.foxglove:
+        if getattr(args, "foxglove", None):
             from .cli import start_foxglove
 
             fox = start_foxglove(args.foxglove, scene["geometry.levels"])

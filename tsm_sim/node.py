@@ -223,6 +223,7 @@ def static_frames(sim, prefix):
 
 
 # ---------------------------------------------------------------------------- the node
+DISCOVERY_S = 1.0  # wall time from the node's creation to its check for a node of the same name [s]
 DIAGNOSTICS_PERIOD_S = 1.0  # wall period of /diagnostics [s]
 TF_QOS_DEPTH = 100  # tf2_ros' dynamic broadcaster depth
 
@@ -270,6 +271,7 @@ class TsmSimNode(Node):
         # undeclared names reach _on_set, which refuses them naming the parameter (rclpy's own refusal
         # names none)
         super().__init__(node_name, context=context, allow_undeclared_parameters=True)
+        self._created = time.monotonic()
         self.duration = duration
         self.finished = False
         self.fault = None
@@ -305,7 +307,15 @@ class TsmSimNode(Node):
         """Two nodes of one name in one domain answer each other's parameter and service calls at random:
         refuse to start beside one (the check runs after the warm-up, so discovery has had time)."""
         me = (self.get_name(), self.get_namespace())
-        if sum(1 for n in self.get_node_names_and_namespaces() if tuple(n) == me) > 1:
+
+        def twins():
+            return sum(1 for n in self.get_node_names_and_namespaces() if tuple(n) == me) > 1
+
+        # the graph fills in the background: give discovery DISCOVERY_S since the node was created (the
+        # warm-up usually covers it)
+        while not twins() and time.monotonic() < self._created + DISCOVERY_S:
+            time.sleep(0.05)
+        if twins():
             import os
 
             raise SceneError(
