@@ -300,7 +300,11 @@ def _check_decoded(path, summary):
     for ch, m, d in msgs:
         seqs[ch.topic].append(m.sequence)
         logs[ch.topic].append(m.log_time)
-        if ch.topic not in tm.TOPICS:  # extras: stamped by the latest /clock
+        if ch.topic in record.SIMULATED_EXTRAS:  # the frames: the transforms' simulated stamp
+            t = d.transforms[0].header.stamp
+            assert m.publish_time == t.sec * 10**9 + t.nanosec, ch.topic
+            continue
+        if ch.topic not in tm.TOPICS:  # other extras: stamped by the latest /clock
             assert m.publish_time <= clock_max or clock_max == 0
             continue
         if ch.topic == tm.TOPIC_LEVEL_COUNTS:
