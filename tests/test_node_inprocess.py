@@ -329,3 +329,26 @@ def test_a_stop_during_start_up_is_a_clean_exit(monkeypatch):
     with pytest.raises(ValueError, match="not a stop"):
         tn.run_node(Scene.defaults(), [])
     assert not rclpy.ok()  # run_node shut its context down on the way out
+
+
+def test_of_two_nodes_of_one_name_the_newer_stops(context, monkeypatch):
+    """A node of the same name that discovery shows only after the start-up check: the two tell their
+    start times on /diagnostics, and the newer one stops (``refused``), the older one runs on."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    old = tn.make_node(Scene.defaults(), context=context, node_name="tsm_sim_twin")
+    monkeypatch.setattr(tn.TsmSimNode, "_refuse_a_twin_of_the_same_name", lambda self: None)  # missed at start
+    new = tn.make_node(Scene.defaults(), context=context, node_name="tsm_sim_twin")
+    ex = SingleThreadedExecutor(context=context)
+    ex.add_node(old)
+    ex.add_node(new)
+    try:
+        t_end = time.monotonic() + 20.0
+        while new.refused is None and time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.05)
+        assert new.refused is not None and "already runs on ROS_DOMAIN_ID" in new.refused
+        assert old.refused is None
+    finally:
+        ex.shutdown()
+        old.destroy_node()
+        new.destroy_node()

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import array
 import math
+import os
 import time
 
 import numpy as np
@@ -223,7 +224,7 @@ def static_frames(sim, prefix):
 
 
 # ---------------------------------------------------------------------------- the node
-DISCOVERY_S = 1.0  # wall time from the node's creation to its check for a node of the same name [s]
+TWIN_WATCH_S = 10.0  # wall time after the start in which a node of the same name is looked for [s]
 DIAGNOSTICS_PERIOD_S = 1.0  # wall period of /diagnostics [s]
 TF_QOS_DEPTH = 100  # tf2_ros' dynamic broadcaster depth
 
@@ -272,6 +273,11 @@ class TsmSimNode(Node):
         # names none)
         super().__init__(node_name, context=context, allow_undeclared_parameters=True)
         self._created = time.monotonic()
+        self._started_ns = time.time_ns()  # told on /diagnostics, so that of two twins the newer one stops
+        self._status_name = f"{self.get_name()}: simulation"
+        self._instance = f"{os.getpid()}.{id(self)}"  # this node among others of its name
+        self._peers = {}  # instance -> start time [ns] of other nodes of this name (their /diagnostics)
+        self.refused = None  # why this node stopped: an older node of the same name runs
         self.duration = duration
         self.finished = False
         self.fault = None
@@ -303,26 +309,45 @@ class TsmSimNode(Node):
         self.diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics, clock=_steady_clock())
 
     # ------------------------------------------------------------------ set-up
+    def _twin_message(self):
+        return (
+            f"a node {self.get_fully_qualified_name()} already runs on ROS_DOMAIN_ID "
+            f"{os.environ.get('ROS_DOMAIN_ID', '0')}: give this one another name "
+            f"(--ros-args -r __node:=NAME) or namespace (-r __ns:=/NS)"
+        )
+
+    def _twins_in_graph(self):
+        me = (self.get_name(), self.get_namespace())
+        return sum(1 for n in self.get_node_names_and_namespaces() if tuple(n) == me) > 1
+
     def _refuse_a_twin_of_the_same_name(self):
         """Two nodes of one name in one domain answer each other's parameter and service calls at random:
-        refuse to start beside one (the check runs after the warm-up, so discovery has had time)."""
-        me = (self.get_name(), self.get_namespace())
+        refuse to start beside one already in the graph. Discovery can take longer than the warm-up on a
+        loaded host, so for TWIN_WATCH_S the node goes on looking (:meth:`_watch_for_an_older_twin`)."""
+        if self._twins_in_graph():
+            raise SceneError(self._twin_message())
 
-        def twins():
-            return sum(1 for n in self.get_node_names_and_namespaces() if tuple(n) == me) > 1
+    def _on_peer_status(self, msg):
+        """/diagnostics of nodes with this node's name: their pid and start time (the older one stays)."""
+        for st in msg.status:
+            if st.name == self._status_name and st.hardware_id == self.get_fully_qualified_name():
+                vals = {kv.key: kv.value for kv in st.values}
+                try:
+                    who, started = vals["instance"], int(vals["started_ns"])
+                except (KeyError, ValueError):
+                    continue
+                if who != self._instance:
+                    self._peers[who] = started
 
-        # the graph fills in the background: give discovery DISCOVERY_S since the node was created (the
-        # warm-up usually covers it)
-        while not twins() and time.monotonic() < self._created + DISCOVERY_S:
-            time.sleep(0.05)
-        if twins():
-            import os
-
-            raise SceneError(
-                f"a node {self.get_fully_qualified_name()} already runs on ROS_DOMAIN_ID "
-                f"{os.environ.get('ROS_DOMAIN_ID', '0')}: give this one another name "
-                f"(--ros-args -r __node:=NAME) or namespace (-r __ns:=/NS)"
-            )
+    def _watch_for_an_older_twin(self):
+        """Within TWIN_WATCH_S of the start: a node of this name that started earlier makes this one stop
+        (``refused``; ``tsm-sim node`` then exits 2 with the reason)."""
+        if self.refused or time.monotonic() - self._created > TWIN_WATCH_S:
+            return
+        me = (self._started_ns, self._instance)
+        if self._twins_in_graph() and any((t, who) < me for who, t in self._peers.items()):
+            self.refused = self._twin_message()
+            self.get_logger().error(self.refused)
 
     def _declare_and_build(self, scene0):
         """Declare every scene key (overrides from --ros-args apply) and build the Simulator."""
@@ -374,6 +399,7 @@ class TsmSimNode(Node):
         self.pub_particles = pub(tm.TOPIC_PARTICLES, cloud_qos)
         self.pub_markers = pub(tm.TOPIC_MACHINE_MARKERS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_peer_status, 10)
         tf = tf_message_class()
         self.pub_tf = self.pub_tf_static = None
         if tf is None:
@@ -687,10 +713,12 @@ class TsmSimNode(Node):
             "in_machine": str(row.get("in_machine", sim.fed)),
             "lost": str(row.get("lost", 0)),
             "efficiency_pct": f"{row.get('efficiency', float('nan')):.3f}",
+            "instance": self._instance,
+            "started_ns": str(self._started_ns),
         }
         return DiagnosticStatus(
             level=level,
-            name=f"{self.get_name()}: simulation",
+            name=self._status_name,
             message=message,
             hardware_id=self.get_fully_qualified_name(),
             values=[KeyValue(key=k, value=v) for k, v in values.items()],
@@ -703,6 +731,7 @@ class TsmSimNode(Node):
 
         header = Header(stamp=self.get_clock().now().to_msg())
         self._send(self.pub_diag, DiagnosticArray(header=header, status=[self.diagnostics()]))
+        self._watch_for_an_older_twin()
 
 
 def make_node(scene, duration=None, context=None, node_name=tm.NODE_SIM, start_paused=False):
@@ -766,8 +795,10 @@ def run_node(scene, ros_args, duration=None, start_paused=False, json_path=None,
         node = make_node(scene, duration, start_paused=start_paused)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        while rclpy.ok() and not node.finished:
+        while rclpy.ok() and not node.finished and node.refused is None:
             executor.spin_once(timeout_sec=0.1)
+        if node.refused is not None:
+            raise SceneError(node.refused)
         return 0
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
