@@ -77,12 +77,38 @@ def run_once(scene, duration, team=1):
     )
 
 
+def _scene_for(directory):
+    """This scene, for the code of ``directory``: the keys its own copy of the scene file has, with this
+    file's values (its loader refuses keys added since, such as the node's publish.* and security.*)."""
+    import tempfile
+
+    import yaml
+
+    own = directory / "config" / SCENE.name
+    if not own.exists():
+        return SCENE
+
+    def known(ours, theirs):
+        return {
+            k: (known(v, theirs[k]) if isinstance(v, dict) and isinstance(theirs.get(k), dict) else v)
+            for k, v in ours.items()
+            if k in theirs
+        }
+
+    text = yaml.safe_dump(known(yaml.safe_load(SCENE.read_text()), yaml.safe_load(own.read_text())))
+    fh = tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False)
+    fh.write(text)
+    fh.close()
+    return Path(fh.name)
+
+
 def run_baseline(directory, duration):
     """The same scene through the code of ``directory`` in a child process; returns a row."""
     env = dict(os.environ, PYTHONPATH=str(Path(directory).resolve()))
+    scene = _scene_for(Path(directory))
     out = (
         subprocess.run(
-            [sys.executable, "-c", CHILD, str(SCENE), str(duration)],
+            [sys.executable, "-c", CHILD, str(scene), str(duration)],
             env=env,
             check=True,
             capture_output=True,
