@@ -101,8 +101,8 @@ def test_cloud_and_counts_arrays_are_the_simulator_state():
 def test_markers_follow_the_vessel_pose():
     sim = Simulator(Scene.defaults())
     t = 0.37
-    arr = tn.markers_at(sim, t)
     r, q = sim.motion.pose(t)
+    arr = convert.place_markers(tn.vessel_markers(sim, "vessel", t), r, q, stamp_sec=t)
     _, A, _, _, _ = sim.motion.frame(t)
     walls = [m for m in arr.markers if m.ns == "wall"]
     g = sim.geometry

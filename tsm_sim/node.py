@@ -155,15 +155,15 @@ def counts_table(sim):
     return pack_counts(s, g, sim.present_per_level(), passed, ps, pg)
 
 
-def markers_at(sim, t):
-    """The machine's MarkerArray placed in world at the vessel pose at time t [s]."""
-    from tsm_msgs_py.convert import machine_markers, place_markers
+def vessel_markers(sim, frame_id, t):
+    """The machine's MarkerArray in the vessel frame ``frame_id``, stamped t [s] (frame-locked)."""
+    from tsm_msgs_py.convert import machine_markers
 
     g = sim.geometry
     angles = 2.0 * math.pi * np.arange(g.outlets) / g.outlets
-    arr = machine_markers(g.radius, g.z, g.H, g.inlet_radius, angles, g.outlet_half_width, g.outlet_height, stamp_sec=t)
-    pos, quat = sim.motion.pose(t)
-    return place_markers(arr, pos, quat, stamp_sec=t)
+    return machine_markers(
+        g.radius, g.z, g.H, g.inlet_radius, angles, g.outlet_half_width, g.outlet_height, frame_id=frame_id, stamp_sec=t
+    )
 
 
 class Schedule:
@@ -629,26 +629,9 @@ class TsmSimNode(Node):
 
     def _publish_static(self):
         """/tf_static (the level frames in the vessel frame) and the machine markers, both latched."""
-        from tsm_msgs_py.convert import machine_markers
-
         if self.pub_tf_static is not None:
             self._send(self.pub_tf_static, tf_message_class()(transforms=static_frames(self.sim, self.prefix)))
-        g = self.sim.geometry
-        angles = 2.0 * math.pi * np.arange(g.outlets) / g.outlets
-        self._send(
-            self.pub_markers,
-            machine_markers(
-                g.radius,
-                g.z,
-                g.H,
-                g.inlet_radius,
-                angles,
-                g.outlet_half_width,
-                g.outlet_height,
-                frame_id=self.prefix + tm.FRAME_VESSEL,
-                stamp_sec=self.sim.t,
-            ),
-        )
+        self._send(self.pub_markers, vessel_markers(self.sim, self.prefix + tm.FRAME_VESSEL, self.sim.t))
 
     def _publish_all(self, force=False):
         """Publish every topic whose time has come (all of them when force)."""
