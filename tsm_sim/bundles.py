@@ -39,10 +39,12 @@ COUNTERS = np.dtype(
 class Particles(NamedTuple):
     """The working particles, one row each (struct of arrays, K_g).
 
-    pos, vel, omg (N, 3) [m, m/s, rad/s]; frc, trq (N, 3) [N, N m] at the current positions (velocity
-    Verlet); prev (N, 3) [m] one step back (position Verlet); rad, mass, imass = 1/mass, inv_i = 1/I
-    (N,) [m, kg, 1/kg, 1/(kg m^2)]; lev (N,) 0-based level; st (N,) state ST_*; pid (N,) particle id;
-    cls (N,) 1-based target level. A rebuild sorts the rows in space (tsm_sim.neighbours.sort_rows).
+    The (N, 3) fields are Fortran-ordered (column-major: each component contiguous, so ``a.T`` is a C
+    (3, N) array the loops of pass one run over in SIMD lanes). pos, vel, omg (N, 3) [m, m/s, rad/s];
+    frc, trq (N, 3) [N, N m] at the current positions (velocity Verlet); prev (N, 3) [m] one step back
+    (position Verlet); rad, mass, imass = 1/mass, inv_i = 1/I (N,) [m, kg, 1/kg, 1/(kg m^2)]; lev (N,)
+    0-based level; st (N,) state ST_*; pid (N,) particle id; cls (N,) 1-based target level. A rebuild
+    sorts the rows in space (tsm_sim.neighbours.sort_rows).
     """
 
     pos: np.ndarray
@@ -143,20 +145,32 @@ class Events(NamedTuple):
 
 
 class Work(NamedTuple):
-    """Per-call scratch of a kernel call (N rows): veval, weval (N, 3) the velocities the forces see;
+    """Per-call scratch of a kernel call.
+
+    Struct of arrays, (3, cap) with cap >= N rows (SOA_ARRAYS; the loops of pass one run over them in
+    SIMD lanes): veval, weval the velocities the forces see; ref positions at the last build; ql, vl, wl
+    a row's position, velocity and spin relative to the vessel in K_l; fl, tl its machine force and
+    torque in K_l. Per row (N rows): mc (N,) 1 for an active row whose predicted state is finite (pass one
+    computes its machine force into fl, tl);
     xnew (N, 3) position Verlet's next positions; evc (N,) an event flagged in pass one, evx (N, 3) its
-    place (K_l); ovl (N,) the largest overlap / radius; ref (N, 3) positions at the last build;
-    nb (N, width) int32 half list (j > i), nbc (N,) its row lengths, nbmax (N,) the largest j of a row;
-    cstart (C + 1,), cfill (C,), cidx (N,), corder (N,): the cell grid of tsm_sim.neighbours; swap3 (N, 3),
-    swap1 (N,), swapi (N,): scratch of the rows' spatial sort."""
+    place (K_l); ovl (N,) the largest overlap / radius; nb (N, width) int32 half list (j > i), nbc (N,)
+    its row lengths, nbmax (N,) the largest j of a row; cstart (C + 1,), cfill (C,), cidx (N,),
+    corder (N,): the cell grid of tsm_sim.neighbours; swap3 (N, 3), swap1 (N,), swapi (N,): scratch of
+    the rows' spatial sort."""
 
     veval: np.ndarray
     weval: np.ndarray
+    ref: np.ndarray
+    ql: np.ndarray
+    vl: np.ndarray
+    wl: np.ndarray
+    fl: np.ndarray
+    tl: np.ndarray
+    mc: np.ndarray
     xnew: np.ndarray
     evc: np.ndarray
     evx: np.ndarray
     ovl: np.ndarray
-    ref: np.ndarray
     nb: np.ndarray
     nbc: np.ndarray
     nbmax: np.ndarray
@@ -169,30 +183,35 @@ class Work(NamedTuple):
     swapi: np.ndarray
 
 
+# the Work arrays laid out (3, cap): a view of the first n rows is [:, :n], so a caller that keeps a
+# larger scratch passes these whole (the kernels index rows below n only)
+SOA_ARRAYS = ("veval", "weval", "ref", "ql", "vl", "wl", "fl", "tl")
+
+
 def new_counters():
     return np.zeros(1, dtype=COUNTERS)
 
 
 def new_work(n, width, cells):
     """Scratch for n rows, a half list of ``width`` entries per row, a cell grid of ``cells`` cells."""
+    soa = {name: np.zeros((3, n)) for name in SOA_ARRAYS}
     return Work(
-        np.empty((n, 3)),
-        np.empty((n, 3)),
-        np.empty((n, 3)),
-        np.zeros(n, np.int64),
-        np.zeros((n, 3)),
-        np.zeros(n),
-        np.empty((n, 3)),
-        np.empty((n, width), np.int32),
-        np.zeros(n, np.int64),
-        np.full(n, -1, np.int64),
-        np.zeros(cells + 1, np.int64),
-        np.zeros(cells, np.int64),
-        np.zeros(n, np.int64),
-        np.zeros(n, np.int64),
-        np.empty((n, 3)),
-        np.empty(n),
-        np.empty(n, np.int64),
+        **soa,
+        mc=np.zeros(n, np.uint8),
+        xnew=np.empty((n, 3)),
+        evc=np.zeros(n, np.int64),
+        evx=np.zeros((n, 3)),
+        ovl=np.zeros(n),
+        nb=np.empty((n, width), np.int32),
+        nbc=np.zeros(n, np.int64),
+        nbmax=np.full(n, -1, np.int64),
+        cstart=np.zeros(cells + 1, np.int64),
+        cfill=np.zeros(cells, np.int64),
+        cidx=np.zeros(n, np.int64),
+        corder=np.zeros(n, np.int64),
+        swap3=np.empty((n, 3)),
+        swap1=np.empty(n),
+        swapi=np.empty(n, np.int64),
     )
 
 
@@ -226,11 +245,17 @@ def unowned_work(w):
     return Work(
         unowned(w.veval),
         unowned(w.weval),
+        unowned(w.ref),
+        unowned(w.ql),
+        unowned(w.vl),
+        unowned(w.wl),
+        unowned(w.fl),
+        unowned(w.tl),
+        unowned(w.mc),
         unowned(w.xnew),
         unowned(w.evc),
         unowned(w.evx),
         unowned(w.ovl),
-        unowned(w.ref),
         unowned(w.nb),
         unowned(w.nbc),
         unowned(w.nbmax),

@@ -10,8 +10,10 @@ import time
 
 import numpy as np
 
-from .bundles import Events, new_counters, new_work
+from .bundles import SOA_ARRAYS, Events, new_counters, new_work
+from .geometry import ST_LEFT
 from .integrate import run_chunk
+from .state import ParticleState
 
 # Threads of the team (tsm_sim.team: OS threads that stay in compiled code for a whole kernel call);
 # 1 = the one-thread loop. Same bits either way.
@@ -21,8 +23,12 @@ TEAM_THREADS = int(os.environ.get("TSM_TEAM_THREADS", 1))
 TEAM_MIN_PARTICLES = int(os.environ.get("TSM_TEAM_MIN_PARTICLES", 1000))
 
 
-# the Work arrays sized by the cell grid, not by the rows
-CELL_ARRAYS = ("cstart", "cfill")
+# the Work arrays passed whole to a call with fewer rows: sized by the cell grid, or laid out (3, cap)
+WHOLE_ARRAYS = ("cstart", "cfill") + SOA_ARRAYS
+# numpy calls an (N, 3) array of fewer than two rows both C- and Fortran-contiguous, and numba would
+# compile a second variant of every kernel for it; such a state runs with inert rows added (state
+# ST_LEFT, id -1: no kernel moves them or lets them touch), which are dropped again after the call
+MIN_ROWS = 2
 
 
 def new_events(cap):
@@ -70,7 +76,7 @@ class Engine:
         w = kept[3]
         if kept[0] == n:
             return w
-        return type(w)(*(a if name in CELL_ARRAYS else a[:n] for name, a in zip(w._fields, w)))
+        return type(w)(*(a if name in WHOLE_ARRAYS else a[:n] for name, a in zip(w._fields, w)))
 
     def _ensure_events(self, n):
         if len(self.events.t) < 2 * n + 64:
@@ -85,6 +91,8 @@ class Engine:
         restore: called to put the state back as it was before the call when a build needs more room
         than the call had (the call is then repeated with the room it needed).
         """
+        if len(state) < MIN_ROWS:
+            return self._run_padded(state, nsteps, t0, mach, vessel, contact, solver, restore)
         n = len(state)
         self._ensure_events(n)
         t_start = time.perf_counter()
@@ -110,3 +118,33 @@ class Engine:
             restore()
         self.kernel_time += time.perf_counter() - t_start
         return self.counters[0]
+
+    def _run_padded(self, state, nsteps, t0, mach, vessel, contact, solver, restore):
+        """:meth:`run` for a state of fewer than MIN_ROWS rows, with inert rows added (see MIN_ROWS)."""
+        k = MIN_ROWS - len(state)
+        padded = ParticleState()
+        padded.append(
+            np.zeros((k, 3)),
+            np.zeros((k, 3)),
+            np.full(k, solver.rmax),
+            1.0,
+            np.zeros(k, np.int64),
+            np.ones(k, np.int64),
+            np.full(k, -1),
+            solver.dt,
+            solver.g,
+        )
+        padded.st[:] = ST_LEFT
+        for name in state.__dataclass_fields__:
+            setattr(padded, name, np.concatenate([getattr(state, name), getattr(padded, name)]))
+
+        def restore_padded():
+            restore()
+            for name in state.__dataclass_fields__:
+                getattr(padded, name)[: len(state)] = getattr(state, name)
+
+        c = self.run(padded, nsteps, t0, mach, vessel, contact, solver, restore_padded)
+        real = padded.pid >= 0
+        for name in state.__dataclass_fields__:
+            setattr(state, name, getattr(padded, name)[real])
+        return c

@@ -78,13 +78,13 @@ def speed_limit(sim):
 def save(sim):
     """The simulator's time and a copy of every particle array."""
     s = sim.state
-    return dict(t=sim.t, arrays={f.name: getattr(s, f.name).copy() for f in fields(s)})
+    return dict(t=sim.t, arrays={f.name: getattr(s, f.name).copy(order="K") for f in fields(s)})
 
 
 def restore(sim, good):
     """Put :func:`save`'s state back; the failed stretch's events (exits, crossings) never happened."""
     for name, arr in good["arrays"].items():
-        setattr(sim.state, name, arr.copy())
+        setattr(sim.state, name, arr.copy(order="K"))
     sim.t = good["t"]
     sim.engine.events.n[0] = 0
 
@@ -106,11 +106,12 @@ def find(sim):
     v2 = np.einsum("ij,ij->i", s.vel, s.vel)
     if not np.all(np.isfinite(v2)):
         return ("nan", "particle", int(np.nonzero(~np.isfinite(v2))[0][0]), None)
-    pair = coincident(s)
-    if pair is not None:
-        return ("coincident", "particle", pair[0], pair[1])
     c = sim.engine.counters[0]
     if float(c["max_overlap"]) > FAULT_OVERLAP_RATIO:
+        # coincident centres show as a full overlap (forces.pair_law); only then are the centres sorted
+        pair = coincident(s)
+        if pair is not None:
+            return ("coincident", "particle", pair[0], pair[1])
         return ("overlap", "particle", int(c["max_overlap_at"]), float(c["max_overlap"]))
     i = int(np.argmax(v2)) if len(v2) else 0
     # the machine's share of the limit is only evaluated for a speed above its gravity share

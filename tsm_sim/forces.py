@@ -370,25 +370,26 @@ def pair_law(d, d2, rs, mi, mj, dv, a, contact):
         d: q_i - q_j [m] (3-tuple); d2: its squared length [m^2]; rs = r_i + r_j [m]; mi, mj [kg];
         dv: v_i - v_j [m/s]; a: r_i w_i + r_j w_j [m/s]; contact: the Contact bundle.
     Returns:
-        (ok, fx, fy, fz, ex, ey, ez, delta): ok False for coincident centres; the torque on i is r_i e and
-        on j r_j e; delta = rs - |d| [m]. Swapping i and j gives exactly -F and the same e (every
-        operation is mirrored).
+        (fx, fy, fz, ex, ey, ez, delta): the torque on i is r_i e and on j r_j e; delta = rs - |d| [m].
+        Swapping i and j gives exactly -F and the same e (every operation is mirrored). Coincident
+        centres give no direction for a force: no force, and delta = rs, an overlap the fault check
+        (tsm_sim.faults) stops the run for and names.
     """
     dist = math.sqrt(d2)
     if dist <= 0.0:
-        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, rs
     inv = 1.0 / dist
     k = contact.kp
     c = damping_law_coefficient(contact.law_p, k, mi * mj / (mi + mj))
     fx, fy, fz, ex, ey, ez = apply_contact(
         (d[0] * inv, d[1] * inv, d[2] * inv), rs - dist, dv, a, 1.0, (k, c, contact.mup, contact.law_p[5]), contact
     )
-    return True, fx, fy, fz, ex, ey, ez, rs - dist
+    return fx, fy, fz, ex, ey, ez, rs - dist
 
 
 @njit(cache=True, inline="always")
 def pair_contact(i, j, p, veval, weval, contact):
-    """The contact of row j on row i as :func:`pair_law` returns it (p: Particles; veval, weval: the
+    """The contact of row j on row i as :func:`pair_law` returns it (p: Particles; veval, weval (3, N): the
     velocities the forces are evaluated with). ok is False when they do not touch, j has left, or a deck
     lies between them (different levels and neither is passing a deck). Most list entries are within the
     skin but not touching, so the distance is tested first."""
@@ -403,13 +404,13 @@ def pair_contact(i, j, p, veval, weval, contact):
     st = p.st
     if d2 >= rs * rs or st[j] >= ST_LEFT or (p.lev[j] != p.lev[i] and st[i] != ST_FALLING and st[j] != ST_FALLING):
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    return pair_law(
+    return (True,) + pair_law(
         (dx, dy, dz),
         d2,
         rs,
         p.mass[i],
         p.mass[j],
-        (veval[i, 0] - veval[j, 0], veval[i, 1] - veval[j, 1], veval[i, 2] - veval[j, 2]),
-        (ri * weval[i, 0] + rj * weval[j, 0], ri * weval[i, 1] + rj * weval[j, 1], ri * weval[i, 2] + rj * weval[j, 2]),
+        (veval[0, i] - veval[0, j], veval[1, i] - veval[1, j], veval[2, i] - veval[2, j]),
+        (ri * weval[0, i] + rj * weval[0, j], ri * weval[1, i] + rj * weval[1, j], ri * weval[2, i] + rj * weval[2, j]),
         contact,
     )

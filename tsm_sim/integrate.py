@@ -2,10 +2,13 @@
 
 One call of :func:`run_chunk` advances the particles by many steps inside compiled code. A step is:
 
-1. pass one (:func:`pass_one`): kick-drift (velocity Verlet) or the velocity estimate (position Verlet),
-   then the machine contacts of each particle in the vessel frame K_l (Eq. 8-10:
-   q_l = A (q_g - r), v_l = A (v_g - dr/dt) + dA/dt (q_g - r)), transformed back with A^T. State changes
-   (deck crossing, exit, lost) are flagged per row and collected in row order afterwards.
+1. pass one (:func:`pass_one`), four loops over the rows: kick-drift (velocity Verlet) or the velocity
+   estimate (position Verlet) (:func:`kick_drift`); the rows into the vessel frame K_l (Eq. 8-10:
+   q_l = A (q_g - r), v_l = A (v_g - dr/dt) + dA/dt (q_g - r); :func:`to_vessel_rows`); the machine
+   contacts of each row there (:func:`machine_rows`); their forces back to K_g with A^T
+   (:func:`to_world_rows`). The first, second and fourth run in SIMD lanes over struct-of-arrays views;
+   the contacts, which branch, row by row. State changes (deck crossing, exit, lost) are flagged per row
+   and collected in row order afterwards.
 2. a rebuild when a particle has moved half the skin: the rows are sorted in space and the half list
    refilled (tsm_sim.neighbours).
 3. the pair pass (:func:`pair_rows`): each pair of the half list once, in increasing row order; its force
@@ -58,173 +61,248 @@ def frame_is_still(f):
     return True
 
 
-@njit(cache=True, inline="always")
-def _to_vessel(i, p, w, f, still):
-    """Row i's position, velocity and spin relative to the vessel, in K_l (3-tuples); the identity when
-    the frame is still."""
-    pos, ve, we = p.pos, w.veval, w.weval
-    if still:
-        return ((pos[i, 0], pos[i, 1], pos[i, 2]), (ve[i, 0], ve[i, 1], ve[i, 2]), (we[i, 0], we[i, 1], we[i, 2]))
-    r, A, rd, Ad, wl = f.r, f.A, f.rd, f.Ad, f.wl
-    qx = pos[i, 0] - r[0]
-    qy = pos[i, 1] - r[1]
-    qz = pos[i, 2] - r[2]
-    ux = ve[i, 0] - rd[0]
-    uy = ve[i, 1] - rd[1]
-    uz = ve[i, 2] - rd[2]
-    x = A[0, 0] * qx + A[0, 1] * qy + A[0, 2] * qz
-    y = A[1, 0] * qx + A[1, 1] * qy + A[1, 2] * qz
-    z = A[2, 0] * qx + A[2, 1] * qy + A[2, 2] * qz
-    vx = A[0, 0] * ux + A[0, 1] * uy + A[0, 2] * uz + Ad[0, 0] * qx + Ad[0, 1] * qy + Ad[0, 2] * qz
-    vy = A[1, 0] * ux + A[1, 1] * uy + A[1, 2] * uz + Ad[1, 0] * qx + Ad[1, 1] * qy + Ad[1, 2] * qz
-    vz = A[2, 0] * ux + A[2, 1] * uy + A[2, 2] * uz + Ad[2, 0] * qx + Ad[2, 1] * qy + Ad[2, 2] * qz
-    ox = we[i, 0]
-    oy = we[i, 1]
-    oz = we[i, 2]
-    wx = A[0, 0] * ox + A[0, 1] * oy + A[0, 2] * oz - wl[0]
-    wy = A[1, 0] * ox + A[1, 1] * oy + A[1, 2] * oz - wl[1]
-    wz = A[2, 0] * ox + A[2, 1] * oy + A[2, 2] * oz - wl[2]
-    return (x, y, z), (vx, vy, vz), (wx, wy, wz)
+# The loops of pass one that run over whole rows of components (kick and drift, the frame transforms)
+# are written for SIMD lanes: they index struct-of-arrays views (a.T of the column-major particle fields,
+# the (3, cap) work arrays) with an unsigned row index (numba then emits no negative-index wraparound, and
+# LLVM vectorises the loop), and a row that has left keeps its values through a select instead of a
+# branch. Each lane does the same IEEE operations in the same order as a scalar loop would: the same bits.
 
 
 @njit(cache=True, inline="always")
-def _predict(i, p, w, solver, rot):
-    """Kick and drift (velocity Verlet) or the backward velocity (position Verlet) of row i; the velocity
-    and spin the forces see go to w.veval, w.weval. Returns the row's position (3-tuple)."""
-    pos, vel, omg, frc, trq = p.pos, p.vel, p.omg, p.frc, p.trq
+def _row(lo, k):
+    """Row lo + k as an unsigned index (see above)."""
+    return np.uint64(lo + k)
+
+
+@njit(cache=True, inline="always")
+def _entries(m):
+    """The nine entries of a 3 x 3 matrix, row by row (loaded once, outside a loop over rows)."""
+    return m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0], m[2, 1], m[2, 2]
+
+
+@njit(cache=True)
+def kick_drift(lo, hi, p, w, solver, rot):
+    """Velocity Verlet's first half kick and drift of the active rows [lo, hi), or position Verlet's
+    backward velocity; the velocity and spin the forces see into w.veval, w.weval; w.mc = 1 for an active
+    row whose predicted state is finite. Returns the rows that moved past half the skin since the last
+    build."""
+    p, w = unowned_particles(p), unowned_work(w)
+    P, V, Om, F, T, X = p.pos.T, p.vel.T, p.omg.T, p.frc.T, p.trq.T, p.prev.T
+    E, W, R = w.veval, w.weval, w.ref
+    imass, inv_i, st = p.imass, p.inv_i, p.st
     h = solver.dt
     hh = 0.5 * h
+    g = solver.g
+    half2 = 0.25 * solver.skin * solver.skin
+    moved = 0
     if solver.integrator == VELOCITY_VERLET:
-        im = p.imass[i]
-        ax = frc[i, 0] * im
-        ay = frc[i, 1] * im
-        az = frc[i, 2] * im - solver.g
-        ux = vel[i, 0] + hh * ax
-        uy = vel[i, 1] + hh * ay
-        uz = vel[i, 2] + hh * az
-        vel[i, 0] = ux
-        vel[i, 1] = uy
-        vel[i, 2] = uz
-        px = pos[i, 0] + h * ux
-        py = pos[i, 1] + h * uy
-        pz = pos[i, 2] + h * uz
-        pos[i, 0] = px
-        pos[i, 1] = py
-        pos[i, 2] = pz
-        ex = ux + hh * ax
-        ey = uy + hh * ay
-        ez = uz + hh * az
+        for k in range(hi - lo):
+            i = _row(lo, k)
+            keep = st[i] < ST_LEFT
+            im = imass[i]
+            ax = F[0, i] * im
+            ay = F[1, i] * im
+            az = F[2, i] * im - g
+            ux = V[0, i] + hh * ax
+            uy = V[1, i] + hh * ay
+            uz = V[2, i] + hh * az
+            px = P[0, i] + h * ux
+            py = P[1, i] + h * uy
+            pz = P[2, i] + h * uz
+            V[0, i] = ux if keep else V[0, i]
+            V[1, i] = uy if keep else V[1, i]
+            V[2, i] = uz if keep else V[2, i]
+            P[0, i] = px if keep else P[0, i]
+            P[1, i] = py if keep else P[1, i]
+            P[2, i] = pz if keep else P[2, i]
+            E[0, i] = ux + hh * ax
+            E[1, i] = uy + hh * ay
+            E[2, i] = uz + hh * az
         if rot:
-            ii = p.inv_i[i]
-            bx = trq[i, 0] * ii
-            by = trq[i, 1] * ii
-            bz = trq[i, 2] * ii
-            ox = omg[i, 0] + hh * bx
-            oy = omg[i, 1] + hh * by
-            oz = omg[i, 2] + hh * bz
-            omg[i, 0] = ox
-            omg[i, 1] = oy
-            omg[i, 2] = oz
-            wx = ox + hh * bx
-            wy = oy + hh * by
-            wz = oz + hh * bz
-        else:
-            wx = wy = wz = 0.0
+            for k in range(hi - lo):
+                i = _row(lo, k)
+                keep = st[i] < ST_LEFT
+                ii = inv_i[i]
+                bx = T[0, i] * ii
+                by = T[1, i] * ii
+                bz = T[2, i] * ii
+                ox = Om[0, i] + hh * bx
+                oy = Om[1, i] + hh * by
+                oz = Om[2, i] + hh * bz
+                Om[0, i] = ox if keep else Om[0, i]
+                Om[1, i] = oy if keep else Om[1, i]
+                Om[2, i] = oz if keep else Om[2, i]
+                W[0, i] = ox + hh * bx
+                W[1, i] = oy + hh * by
+                W[2, i] = oz + hh * bz
     else:
-        prev = p.prev
-        px = pos[i, 0]
-        py = pos[i, 1]
-        pz = pos[i, 2]
-        ex = (px - prev[i, 0]) / h
-        ey = (py - prev[i, 1]) / h
-        ez = (pz - prev[i, 2]) / h
+        for k in range(hi - lo):
+            i = _row(lo, k)
+            E[0, i] = (P[0, i] - X[0, i]) / h
+            E[1, i] = (P[1, i] - X[1, i]) / h
+            E[2, i] = (P[2, i] - X[2, i]) / h
         if rot:
-            wx = omg[i, 0]
-            wy = omg[i, 1]
-            wz = omg[i, 2]
-        else:
-            wx = wy = wz = 0.0
-    w.veval[i, 0] = ex
-    w.veval[i, 1] = ey
-    w.veval[i, 2] = ez
-    w.weval[i, 0] = wx
-    w.weval[i, 1] = wy
-    w.weval[i, 2] = wz
-    return px, py, pz
+            for k in range(hi - lo):
+                i = _row(lo, k)
+                W[0, i] = Om[0, i]
+                W[1, i] = Om[1, i]
+                W[2, i] = Om[2, i]
+    if not rot:
+        for k in range(hi - lo):
+            i = _row(lo, k)
+            W[0, i] = 0.0
+            W[1, i] = 0.0
+            W[2, i] = 0.0
+    mc = w.mc
+    for k in range(hi - lo):
+        i = _row(lo, k)
+        keep = st[i] < ST_LEFT
+        dx = P[0, i] - R[0, i]
+        dy = P[1, i] - R[1, i]
+        dz = P[2, i] - R[2, i]
+        moved += (dx * dx + dy * dy + dz * dz > half2) & keep
+        fin = (
+            math.isfinite(P[0, i])
+            & math.isfinite(P[1, i])
+            & math.isfinite(P[2, i])
+            & math.isfinite(E[0, i])
+            & math.isfinite(E[1, i])
+            & math.isfinite(E[2, i])
+            & math.isfinite(W[0, i])
+            & math.isfinite(W[1, i])
+            & math.isfinite(W[2, i])
+        )
+        mc[i] = keep & fin
+    return moved
 
 
-@njit(cache=True, inline="always")
-def pass_one_row(i, p, w, f, still, vessel, contact, solver):
-    """Pass one of active row i (module docstring); returns (1 if it flagged an event, 1 if it moved past
-    half the skin since the last build)."""
-    px, py, pz = _predict(i, p, w, solver, contact.rot)
-    ref = w.ref
-    dx = px - ref[i, 0]
-    dy = py - ref[i, 1]
-    dz = pz - ref[i, 2]
-    moved = 1 if dx * dx + dy * dy + dz * dz > 0.25 * solver.skin * solver.skin else 0
-    ve, we = w.veval, w.weval
-    fin = (
-        math.isfinite(px)
-        & math.isfinite(py)
-        & math.isfinite(pz)
-        & math.isfinite(ve[i, 0])
-        & math.isfinite(ve[i, 1])
-        & math.isfinite(ve[i, 2])
-        & math.isfinite(we[i, 0])
-        & math.isfinite(we[i, 1])
-        & math.isfinite(we[i, 2])
-    )
-    if not fin:
-        p.st[i] = ST_LOST
-        w.evc[i] = EV_LOST_NAN
-        return 1, moved
-    q, v, om = _to_vessel(i, p, w, f, still)
-    fx, fy, fz, tx, ty, tz, kk, s, ev, o = machine_contact(
-        q, v, om, p.rad[i], p.mass[i], p.lev[i], p.st[i], vessel, contact
-    )
-    frc, trq = p.frc, p.trq
-    if still:
-        frc[i, 0] = fx
-        frc[i, 1] = fy
-        frc[i, 2] = fz
-        trq[i, 0] = tx
-        trq[i, 1] = ty
-        trq[i, 2] = tz
-    else:
-        A = f.A
-        frc[i, 0] = A[0, 0] * fx + A[1, 0] * fy + A[2, 0] * fz
-        frc[i, 1] = A[0, 1] * fx + A[1, 1] * fy + A[2, 1] * fz
-        frc[i, 2] = A[0, 2] * fx + A[1, 2] * fy + A[2, 2] * fz
-        trq[i, 0] = A[0, 0] * tx + A[1, 0] * ty + A[2, 0] * tz
-        trq[i, 1] = A[0, 1] * tx + A[1, 1] * ty + A[2, 1] * tz
-        trq[i, 2] = A[0, 2] * tx + A[1, 2] * ty + A[2, 2] * tz
-    p.lev[i] = kk
-    p.st[i] = s
-    if o > w.ovl[i]:
-        w.ovl[i] = o
-    if ev != EV_NONE:
-        w.evc[i] = ev
-        w.evx[i, 0] = q[0]
-        w.evx[i, 1] = q[1]
-        w.evx[i, 2] = q[2]
-        return 1, moved
-    return 0, moved
+@njit(cache=True)
+def to_vessel_rows(lo, hi, p, w, f):
+    """Rows [lo, hi)'s position, velocity and spin relative to the vessel in K_l (Eq. 8-10:
+    q_l = A (q_g - r), v_l = A (v_g - dr/dt) + dA/dt (q_g - r), w_l = A w_g - omega_l) into w.ql, w.vl,
+    w.wl."""
+    p, w, f = unowned_particles(p), unowned_work(w), unowned_frame(f)
+    P, E, W, Q, U, S = p.pos.T, w.veval, w.weval, w.ql, w.vl, w.wl
+    r0, r1, r2 = f.r[0], f.r[1], f.r[2]
+    s0, s1, s2 = f.rd[0], f.rd[1], f.rd[2]
+    o0, o1, o2 = f.wl[0], f.wl[1], f.wl[2]
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = _entries(f.A)
+    d00, d01, d02, d10, d11, d12, d20, d21, d22 = _entries(f.Ad)
+    for k in range(hi - lo):
+        i = _row(lo, k)
+        qx = P[0, i] - r0
+        qy = P[1, i] - r1
+        qz = P[2, i] - r2
+        ux = E[0, i] - s0
+        uy = E[1, i] - s1
+        uz = E[2, i] - s2
+        Q[0, i] = a00 * qx + a01 * qy + a02 * qz
+        Q[1, i] = a10 * qx + a11 * qy + a12 * qz
+        Q[2, i] = a20 * qx + a21 * qy + a22 * qz
+        U[0, i] = a00 * ux + a01 * uy + a02 * uz + d00 * qx + d01 * qy + d02 * qz
+        U[1, i] = a10 * ux + a11 * uy + a12 * uz + d10 * qx + d11 * qy + d12 * qz
+        U[2, i] = a20 * ux + a21 * uy + a22 * uz + d20 * qx + d21 * qy + d22 * qz
+        ox = W[0, i]
+        oy = W[1, i]
+        oz = W[2, i]
+        S[0, i] = a00 * ox + a01 * oy + a02 * oz - o0
+        S[1, i] = a10 * ox + a11 * oy + a12 * oz - o1
+        S[2, i] = a20 * ox + a21 * oy + a22 * oz - o2
+
+
+@njit(cache=True)
+def to_world_rows(lo, hi, p, w, f):
+    """The machine force and torque of the rows [lo, hi) that pass one computed (w.mc), from K_l back to
+    K_g (A^T) into p.frc, p.trq; the other rows keep theirs."""
+    p, w, f = unowned_particles(p), unowned_work(w), unowned_frame(f)
+    Fg, Tg, Fl, Tl, mc = p.frc.T, p.trq.T, w.fl, w.tl, w.mc
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = _entries(f.A)
+    for k in range(hi - lo):
+        i = _row(lo, k)
+        on = mc[i] != 0
+        fx = Fl[0, i]
+        fy = Fl[1, i]
+        fz = Fl[2, i]
+        tx = Tl[0, i]
+        ty = Tl[1, i]
+        tz = Tl[2, i]
+        Fg[0, i] = a00 * fx + a10 * fy + a20 * fz if on else Fg[0, i]
+        Fg[1, i] = a01 * fx + a11 * fy + a21 * fz if on else Fg[1, i]
+        Fg[2, i] = a02 * fx + a12 * fy + a22 * fz if on else Fg[2, i]
+        Tg[0, i] = a00 * tx + a10 * ty + a20 * tz if on else Tg[0, i]
+        Tg[1, i] = a01 * tx + a11 * ty + a21 * tz if on else Tg[1, i]
+        Tg[2, i] = a02 * tx + a12 * ty + a22 * tz if on else Tg[2, i]
+
+
+@njit(cache=True)
+def machine_rows(lo, hi, p, w, still, vessel, contact):
+    """The machine contacts of the active rows [lo, hi) (forces.machine_contact), from the vessel-frame
+    state that :func:`to_vessel_rows` left in w (from K_g itself when the frame is still): the force and
+    torque into p.frc, p.trq (still) or w.fl, w.tl; level, state, overlap and the events. A row whose
+    predicted state is not finite (w.mc = 0) is lost (EV_LOST_NAN) and keeps its force. Returns the
+    events flagged."""
+    p, w, vessel = unowned_particles(p), unowned_work(w), unowned_vessel(vessel)
+    pos, frc, trq = p.pos, p.frc, p.trq
+    E, W = w.veval, w.weval
+    Q, U, S = (E, E, E) if still else (w.ql, w.vl, w.wl)
+    nev = 0
+    for i in range(lo, hi):
+        if p.st[i] >= ST_LEFT:
+            continue
+        if w.mc[i] == 0:  # not finite (kick_drift)
+            p.st[i] = ST_LOST
+            w.evc[i] = EV_LOST_NAN
+            nev += 1
+            continue
+        if still:
+            q = (pos[i, 0], pos[i, 1], pos[i, 2])
+            v = (E[0, i], E[1, i], E[2, i])
+            om = (W[0, i], W[1, i], W[2, i])
+        else:
+            q = (Q[0, i], Q[1, i], Q[2, i])
+            v = (U[0, i], U[1, i], U[2, i])
+            om = (S[0, i], S[1, i], S[2, i])
+        fx, fy, fz, tx, ty, tz, kk, s, ev, o = machine_contact(
+            q, v, om, p.rad[i], p.mass[i], p.lev[i], p.st[i], vessel, contact
+        )
+        if still:
+            frc[i, 0] = fx
+            frc[i, 1] = fy
+            frc[i, 2] = fz
+            trq[i, 0] = tx
+            trq[i, 1] = ty
+            trq[i, 2] = tz
+        else:
+            w.fl[0, i] = fx
+            w.fl[1, i] = fy
+            w.fl[2, i] = fz
+            w.tl[0, i] = tx
+            w.tl[1, i] = ty
+            w.tl[2, i] = tz
+        p.lev[i] = kk
+        p.st[i] = s
+        if o > w.ovl[i]:
+            w.ovl[i] = o
+        if ev != EV_NONE:
+            w.evc[i] = ev
+            w.evx[i, 0] = q[0]
+            w.evx[i, 1] = q[1]
+            w.evx[i, 2] = q[2]
+            nev += 1
+    return nev
 
 
 @njit(cache=True)
 def pass_one(lo, hi, p, w, f, vessel, contact, solver):
-    """Pass one of rows [lo, hi); returns (events flagged, rows past half the skin)."""
-    p, w, f, vessel = unowned_particles(p), unowned_work(w), unowned_frame(f), unowned_vessel(vessel)
+    """Pass one of rows [lo, hi) (module docstring): kick and drift, the rows to the vessel frame, their
+    machine contacts, the forces back to K_g. Returns (events flagged, rows past half the skin)."""
     still = frame_is_still(f)
-    nev = 0
-    moved = 0
-    for i in range(lo, hi):
-        if p.st[i] >= ST_LEFT:
-            continue
-        a, b = pass_one_row(i, p, w, f, still, vessel, contact, solver)
-        nev += a
-        moved += b
+    moved = kick_drift(lo, hi, p, w, solver, contact.rot)
+    if not still:
+        to_vessel_rows(lo, hi, p, w, f)
+    nev = machine_rows(lo, hi, p, w, still, vessel, contact)
+    if not still:
+        to_world_rows(lo, hi, p, w, f)
     return nev, moved
 
 
@@ -387,9 +465,9 @@ def sort_for_build(p, w, n, solver, dims):
         return ncell
     sort_rows(p, w, n, cell, lo, dims, ncell)
     for i in range(n):
-        w.ref[i, 0] = p.pos[i, 0]
-        w.ref[i, 1] = p.pos[i, 1]
-        w.ref[i, 2] = p.pos[i, 2]
+        w.ref[0, i] = p.pos[i, 0]
+        w.ref[1, i] = p.pos[i, 1]
+        w.ref[2, i] = p.pos[i, 2]
     return 0
 
 
@@ -483,14 +561,14 @@ def pair_forces(pos, vel, omg, rad, mass, lev, st, contact, solver):
     from .bundles import Solver, new_work
 
     n = len(rad)
-    z3, z1 = np.zeros((n, 3)), np.zeros(n)
+    z3, z1 = np.zeros((n, 3), order="F"), np.zeros(n)
     p = Particles(
-        np.array(pos, dtype=np.float64),
-        np.array(vel, dtype=np.float64),
-        np.array(omg, dtype=np.float64),
-        z3.copy(),
-        z3.copy(),
-        z3.copy(),
+        np.array(pos, dtype=np.float64, order="F"),
+        np.array(vel, dtype=np.float64, order="F"),
+        np.array(omg, dtype=np.float64, order="F"),
+        z3.copy(order="F"),
+        z3.copy(order="F"),
+        z3.copy(order="F"),
         np.array(rad, dtype=np.float64),
         np.array(mass, dtype=np.float64),
         1.0 / np.asarray(mass, dtype=np.float64),
@@ -504,9 +582,9 @@ def pair_forces(pos, vel, omg, rad, mass, lev, st, contact, solver):
     width, cells = 16, 64
     while True:
         w = new_work(n, width, cells)
-        w.veval[:] = p.vel
-        w.weval[:] = p.omg
-        q = Particles(*(a.copy() for a in p))
+        w.veval[:] = p.vel.T
+        w.weval[:] = p.omg.T
+        q = Particles(*(a.copy(order="K") for a in p))
         dims = np.ones(3, np.int64)
         need = sort_for_build(q, w, n, still, dims)
         if need:

@@ -118,7 +118,9 @@ def sort_rows(p, w, n, cell, lo, dims, ncell):
     while last > first and order[last - 1] == last - 1:
         last -= 1
     t3, t1, ti = w.swap3, w.swap1, w.swapi
-    for a in (p.pos, p.vel, p.omg, p.frc, p.trq, p.prev, w.veval, w.weval):
+    for a in (p.pos, p.vel, p.omg, p.frc, p.trq, p.prev):
+        _permute3(a, order, first, last, t3)
+    for a in (w.veval.T, w.weval.T):
         _permute3(a, order, first, last, t3)
     for a in (p.rad, p.mass, p.imass, p.inv_i, w.ovl):
         _permute1(a, order, first, last, t1)
@@ -190,16 +192,17 @@ def build_neighbours(pos, rad, st, n, skin, rmax, width):
     """
     from .bundles import new_work
 
-    pos, rad, st = np.array(pos[:n], dtype=np.float64), np.array(rad[:n], dtype=np.float64), np.array(st[:n])
-    z3 = np.zeros((n, 3))
+    pos = np.array(pos[:n], dtype=np.float64, order="F")
+    rad, st = np.array(rad[:n], dtype=np.float64), np.array(st[:n])
+    z3 = np.zeros((n, 3), order="F")
     z1 = np.zeros(n)
     p = Particles(
         pos,
-        z3.copy(),
-        z3.copy(),
-        z3.copy(),
-        z3.copy(),
-        z3.copy(),
+        z3.copy(order="F"),
+        z3.copy(order="F"),
+        z3.copy(order="F"),
+        z3.copy(order="F"),
+        z3.copy(order="F"),
         rad,
         z1.copy(),
         z1.copy(),

@@ -1,4 +1,5 @@
-"""Particle state, struct-of-arrays: one contiguous float64/int64 array per field.
+"""Particle state, struct-of-arrays: one contiguous float64/int64 array per field; the (N, 3) fields are
+column-major (Fortran order), so each of their components is contiguous too.
 
 Only particles still in the machine are held (the working set); a particle that leaves or is lost is
 dropped at the next compaction, and its id, radius and fate stay in the simulator's records.
@@ -10,6 +11,14 @@ import numpy as np
 
 from .bundles import Particles
 from .geometry import ST_LEFT, ST_NORMAL
+
+
+def kernel_layout(a):
+    """``a`` in the layout the kernels take: (N, 3) column-major, (N,) contiguous; ``a`` itself when it
+    is already."""
+    if a.ndim == 2:
+        return a if a.flags.f_contiguous else np.asfortranarray(a)
+    return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
 @dataclass
@@ -26,12 +35,12 @@ class ParticleState:
         cls (N,) target level, 1-based (size class).
     """
 
-    pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    vel: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    omg: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    frc: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    trq: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    prev: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), order="F"))
+    vel: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), order="F"))
+    omg: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), order="F"))
+    frc: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), order="F"))
+    trq: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), order="F"))
+    prev: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), order="F"))
     rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
     mass: np.ndarray = field(default_factory=lambda: np.zeros(0))
     imass: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -45,7 +54,14 @@ class ParticleState:
         return len(self.rad)
 
     def particles(self):
-        """The kernels' Particles bundle over these arrays (the same arrays: the kernels change them)."""
+        """The kernels' Particles bundle over these arrays (the same arrays: the kernels change them).
+        A field that a caller replaced with an array of another layout is put back in the kernels' layout
+        first (one compiled variant of each kernel)."""
+        for f in fields(self):
+            a = getattr(self, f.name)
+            b = kernel_layout(a)
+            if b is not a:
+                setattr(self, f.name, b)
         return Particles(
             self.pos,
             self.vel,
@@ -89,7 +105,7 @@ class ParticleState:
             cls=np.asarray(cls, dtype=np.int64).reshape(-1),
         )
         for f in fields(self):
-            setattr(self, f.name, np.ascontiguousarray(np.concatenate([getattr(self, f.name), new[f.name]])))
+            setattr(self, f.name, kernel_layout(np.concatenate([getattr(self, f.name), new[f.name]])))
 
     def compact(self):
         """Drop particles that have left or are lost; returns how many were dropped."""
@@ -97,7 +113,7 @@ class ParticleState:
         dropped = int(len(keep) - keep.sum())
         if dropped:
             for f in fields(self):
-                setattr(self, f.name, np.ascontiguousarray(getattr(self, f.name)[keep]))
+                setattr(self, f.name, kernel_layout(getattr(self, f.name)[keep]))
         return dropped
 
     @staticmethod
@@ -109,4 +125,4 @@ class ParticleState:
 
     def reset_prev(self, dt, gravity):
         """Re-seed the position-Verlet history (at the start and after a time-step change)."""
-        self.prev = self._history(self.pos, self.vel, dt, gravity)
+        self.prev = kernel_layout(self._history(self.pos, self.vel, dt, gravity))
