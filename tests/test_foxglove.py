@@ -504,9 +504,12 @@ def _monitor_feeds_the_view(monkeypatch, proc, rclpy, SingleThreadedExecutor, Se
         fut = pause.call_async(SetBool.Request(data=False))
         spin_until(fut.done, 10.0, "resume")
         spin_until(lambda: proc.poll() is not None, 300.0, "the end of the run")
-        t_end = time.monotonic() + 1.0
-        spin_until(lambda: time.monotonic() > t_end, 2.0, "")
-        client.wait(lambda: client.messages.get(tm.TOPIC_EFFICIENCY), 10.0, "the efficiency")
+
+        def last_efficiency_came():
+            return any(json.loads(b)["t"] > 1.5 - 1e-3 for _, b in client.got(tm.TOPIC_EFFICIENCY))
+
+        # the monitor keeps spinning until the run's last efficiency has come through the view
+        spin_until(last_efficiency_came, 20.0, "the run's last efficiency")
     finally:
         if proc.poll() is None:
             proc.terminate()

@@ -28,6 +28,7 @@ so the monitor feeds both the same way.
 from __future__ import annotations
 
 import math
+import socket
 import threading
 import time
 
@@ -125,6 +126,18 @@ class _Listener(ServerListener):
         with self.lock:
             out, self.topics = self.topics, set()
         return out
+
+
+def _port_free(host, port):
+    """Whether a TCP listener could bind (host, port) now (no socket listens there)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+    return True
 
 
 class FoxgloveView:
@@ -320,11 +333,16 @@ class FoxgloveView:
             t,
         )
 
-    def close(self):
-        """Stop the server (clients are disconnected)."""
+    def close(self, timeout=2.0):
+        """Stop the server (clients are disconnected). The server's thread closes its listening socket a
+        moment after stop(); this waits (up to ``timeout`` seconds) until the port is free again, so that
+        a new view can take the same port at once."""
         for c in self.channels.values():
             c.close()
         self.server.stop()
+        t_end = time.monotonic() + timeout
+        while not _port_free(self.host, self.port) and time.monotonic() < t_end:
+            time.sleep(0.01)
 
     # ------------------------------------------------------------------ the machine
     def _scene(self, t, marker_array, frame, locked):
