@@ -1,14 +1,15 @@
 """Where a step of the paper scene spends its time: the engine's phases timed one by one.
 
-    python -m bench.phases [--at S] [--reps N] [--json PATH]
+    python -m bench.phases [--at S] [--reps N] [--json PATH] [--png PATH]
 
 Runs the default scene to ``--at`` simulated seconds (10 by default: about 1,300 particles in the
 machine), then times each phase of a step (tsm_sim.integrate) on that state, one thread, ``--reps`` calls
-each after a warm call: pass one (kick, drift, the machine contacts in the vessel frame), the pair pass
+each after a warm call: pass one (kick, drift, the machine contacts in the vessel frame; then each of its
+four loops alone: kick and drift, to the vessel frame, the machine contacts, back to K_g), the pair pass
 (the half list, each pair once, the closing kick), a neighbour-list build (the spatial sort and the
 half-list fill), the frame evaluation (Eq. 6-7) and the event collection. Each call starts from the same
 copy of the state. Reports nanoseconds per particle per call and the share of a step with the measured
-build frequency; writes bench/results/phases.json.
+build frequency; writes bench/results/phases.json and .png.
 """
 
 import argparse
@@ -22,7 +23,16 @@ import numpy as np
 from numba import njit
 
 from tsm_sim.bundles import Frame, new_work
-from tsm_sim.integrate import pair_rows, pass_one, sort_for_build
+from tsm_sim.integrate import (
+    frame_is_still,
+    kick_drift,
+    machine_rows,
+    pair_rows,
+    pass_one,
+    sort_for_build,
+    to_vessel_rows,
+    to_world_rows,
+)
 from tsm_sim.kinematics import machine_at
 from tsm_sim.neighbours import fill_rows
 from tsm_sim.scene import Scene
@@ -32,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _copy(p):
-    return type(p)(*(a.copy() for a in p))
+    return type(p)(*(a.copy(order="K") for a in p))  # the kernels' layout (column-major (N, 3))
 
 
 @njit(cache=True)
@@ -45,6 +55,31 @@ def _rep_frame(reps, mach, t, f):
 def _rep_pass_one(reps, n, p, w, f, vessel, contact, solver):
     for _ in range(reps):
         pass_one(0, n, p, w, f, vessel, contact, solver)
+
+
+@njit(cache=True)
+def _rep_kick(reps, n, p, w, contact, solver):
+    for _ in range(reps):
+        kick_drift(0, n, p, w, solver, contact.rot)
+
+
+@njit(cache=True)
+def _rep_to_vessel(reps, n, p, w, f):
+    for _ in range(reps):
+        to_vessel_rows(0, n, p, w, f)
+
+
+@njit(cache=True)
+def _rep_machine(reps, n, p, w, f, vessel, contact):
+    still = frame_is_still(f)
+    for _ in range(reps):
+        machine_rows(0, n, p, w, still, vessel, contact)
+
+
+@njit(cache=True)
+def _rep_to_world(reps, n, p, w, f):
+    for _ in range(reps):
+        to_world_rows(0, n, p, w, f)
 
 
 @njit(cache=True)
@@ -70,6 +105,7 @@ def main(argv=None):
     ap.add_argument("--at", type=float, default=10.0)
     ap.add_argument("--reps", type=int, default=200)
     ap.add_argument("--json", default=str(ROOT / "bench" / "results" / "phases.json"))
+    ap.add_argument("--png", default=None, help="the bar chart (default: the JSON path with .png)")
     a = ap.parse_args(argv)
     warm_up()
     sim = Simulator(Scene.defaults())
@@ -88,7 +124,7 @@ def main(argv=None):
     def prepared():
         p, w = _copy(base), type(w0)(*(x.copy() for x in w0))
         machine_at(mach, t, f.r, f.A, f.rd, f.Ad, f.wl)
-        w.ref[:] = p.pos
+        w.ref[:] = p.pos.T
         sort_for_build(p, w, n, sim.solver, dims)
         fill_rows(0, n, p, w, dims, sim.solver.skin)
         pass_one(0, n, p, w, f, sim.vessel, sim.contact, sim.solver)
@@ -100,6 +136,10 @@ def main(argv=None):
         "pass one (kick, drift, machine contacts)": lambda p, w: _rep_pass_one(
             k, n, p, w, f, sim.vessel, sim.contact, sim.solver
         ),
+        "  kick and drift (SIMD)": lambda p, w: _rep_kick(k, n, p, w, sim.contact, sim.solver),
+        "  to the vessel frame (SIMD)": lambda p, w: _rep_to_vessel(k, n, p, w, f),
+        "  machine contacts (row by row)": lambda p, w: _rep_machine(k, n, p, w, f, sim.vessel, sim.contact),
+        "  back to K_g (SIMD)": lambda p, w: _rep_to_world(k, n, p, w, f),
         "pair pass (half list, closing kick)": lambda p, w: _rep_pairs(k, n, p, w, sim.contact, sim.solver),
         "build: spatial sort": lambda p, w: _rep_sort(k, n, p, w, sim.solver, dims),
         "build: half-list fill": lambda p, w: _rep_fill(k, n, p, w, dims, sim.solver.skin),
@@ -129,6 +169,7 @@ def main(argv=None):
         seconds_per_call=rows,
         step_s=step,
         share={k: (v / per_build if k.startswith("build") else v) / step for k, v in rows.items()},
+        note="the rows indented by two spaces are the loops of pass one, each timed alone (not in the step)",
     )
     print(
         f"{n} particles at t = {a.at:g} s, a build every {per_build:.1f} steps; one thread, {a.reps} calls in a "
@@ -140,7 +181,31 @@ def main(argv=None):
     print(f"  a step: {step * 1e6:.1f} us = {step / n * 1e9:.1f} ns per particle")
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(out, indent=1))
-    print(f"wrote {a.json}")
+    png = a.png or str(Path(a.json).with_suffix(".png"))
+    _plot(rows, n, a.at, png)
+    print(f"wrote {a.json} and {png}")
+
+
+def _plot(rows, n, at, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(rows)[::-1]
+    ns = [rows[k] / n * 1e9 for k in names]
+    fig, ax = plt.subplots(figsize=(8, 4.2), constrained_layout=True)
+    colors = ["tab:blue" if k.startswith("  ") else "tab:gray" for k in names]
+    ax.barh([k.strip() for k in names], ns, color=colors)
+    for y, v in enumerate(ns):
+        ax.text(v, y, f" {v:.1f}", va="center", fontsize=8)
+    ax.set(
+        xlabel="ns per particle per call (one thread)",
+        title=f"a step's phases, paper scene at t = {at:g} s ({n:,} particles)",
+    )
+    ax.grid(axis="x", alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

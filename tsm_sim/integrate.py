@@ -70,7 +70,9 @@ def frame_is_still(f):
 
 @njit(cache=True, inline="always")
 def _row(lo, k):
-    """Row lo + k as an unsigned index (see above)."""
+    """Row lo + k as an unsigned index (see above; the row loops of the pair pass and of the machine
+    contacts use it too: numba's wraparound test on a signed index costs a compare and a select at
+    every array access)."""
     return np.uint64(lo + k)
 
 
@@ -246,7 +248,8 @@ def machine_rows(lo, hi, p, w, still, vessel, contact):
     E, W = w.veval, w.weval
     Q, U, S = (E, E, E) if still else (w.ql, w.vl, w.wl)
     nev = 0
-    for i in range(lo, hi):
+    for k in range(hi - lo):
+        i = _row(lo, k)
         if p.st[i] >= ST_LEFT:
             continue
         if w.mc[i] == 0:  # not finite (kick_drift)
@@ -376,14 +379,16 @@ def pair_rows(lo, hi, p, w, contact, solver):
     rad, ovl = p.rad, w.ovl
     nb, nbc = w.nb, w.nbc
     rot = contact.rot
-    for i in range(lo, hi):
+    for k in range(hi - lo):
+        i = _row(lo, k)
         if p.st[i] >= ST_LEFT:
             continue
         fx = fy = fz = tx = ty = tz = 0.0
         o = 0.0
         ri = rad[i]
         for q in range(nbc[i]):
-            j = nb[i, q]
+            jj = nb[i, q]
+            j = np.uint64(jj)
             ok, a, b, c, e, f, g, dl = pair_contact(i, j, p, w.veval, w.weval, contact)
             if not ok:
                 continue
@@ -394,7 +399,7 @@ def pair_rows(lo, hi, p, w, contact, solver):
             ty += ri * f
             tz += ri * g
             o = max(o, dl / ri)
-            if j < hi:
+            if jj < hi:
                 _add_to_row(j, (a, b, c), (e, f, g), dl, p, ovl)
         if o > ovl[i]:
             ovl[i] = o
@@ -413,9 +418,10 @@ def cross_rows(lo, hi, p, w, contact):
         if nbmax[i] < lo or p.st[i] >= ST_LEFT:
             continue
         for q in range(nbc[i]):
-            j = nb[i, q]
-            if j < lo or j >= hi:
+            jj = nb[i, q]
+            if jj < lo or jj >= hi:
                 continue
+            j = np.uint64(jj)
             ok, a, b, c, e, f, g, dl = pair_contact(i, j, p, w.veval, w.weval, contact)
             if ok:
                 _add_to_row(j, (a, b, c), (e, f, g), dl, p, ovl)
