@@ -20,7 +20,8 @@ one-thread pass, so a team of any size gives the same bits. A pair across two bl
 both: rows sorted in space (tsm_sim.neighbours) keep those few. Every thread writes only its own rows.
 
 The blocks are re-balanced every step from the threads' measured busy cycles (:func:`_balance`; every
-thread computes the same bounds from the same shared numbers). A waiting thread spins, then sleeps on a
+thread computes the same bounds from the same shared numbers); pass one, whose rows are independent,
+splits the rows by its own bounds, balanced on its own cycles. A waiting thread spins, then sleeps on a
 futex (x86-64 Linux; elsewhere it spins: tsm_sim.lowlevel).
 """
 
@@ -47,8 +48,9 @@ C_ABORT = 3  # 1: a build needed more room; every thread leaves the loop
 C_NEED = 4  # the row width or cell count a build needed
 C_DIMS = 5  # the cell grid's dims of the last build (3 entries)
 C_THREAD = 16  # per thread t and step parity p: C_THREAD + 4 t + 2 p (events flagged), + 1 (rows moved)
-C_BUSY = C_THREAD + 4 * MAX_THREADS  # per thread t and parity p: busy cycles of the last step
-C_NEEDS = C_BUSY + 2 * MAX_THREADS  # per thread: the longest row of its share of a build
+C_BUSY = C_THREAD + 4 * MAX_THREADS  # per thread t and parity p: busy cycles of its last pair phase
+C_BUSY_ONE = C_BUSY + 2 * MAX_THREADS  # per thread t and parity p: busy cycles of its last pass one
+C_NEEDS = C_BUSY_ONE + 2 * MAX_THREADS  # per thread: the longest row of its share of a build
 CTL_SIZE = C_NEEDS + MAX_THREADS
 
 
@@ -96,17 +98,18 @@ def team_barrier(ctl, nthreads, spins):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _balance(bnd, rate, ctl, par, nthreads, n):
+def _balance(bnd, rate, ctl, slots, nthreads, n):
     """Move the block bounds toward equal busy times (every thread computes the same bounds).
 
-    rate[t] is a running mean of thread t's rows per busy cycle; the new shares are proportional to it.
+    ctl[slots + 2 t]: thread t's busy cycles in the phase these bounds split. rate[t] is a running mean of
+    thread t's rows per busy cycle; the new shares are proportional to it.
     A bound moves at most n / 64 rows per step, and a block keeps at least n / (4 nthreads) rows, so a
     thread stalled once shifts little work. No cycle counter (0 cycles): equal shares.
     """
     total = 0.0
     for t in range(nthreads):
         rows = bnd[t + 1] - bnd[t]
-        cyc = ctl[C_BUSY + 2 * t + par]
+        cyc = ctl[slots + 2 * t]
         if cyc <= 0:
             return
         inst = rows / cyc
@@ -157,17 +160,18 @@ def _build(tid, crew, s, p, w, n, solver, dims, counters):
 
 
 @njit(cache=True, nogil=True)
-def _pair_phase(lo, hi, p, w, contact, solver, crew):
+def _pair_phase(lo, hi, one, p, w, contact, solver, crew):
     """The pair pass of the block [lo, hi) (cross phase, then its rows), the step's closing barrier, and
-    position Verlet's shift of its rows (after the barrier: other blocks read these positions before it).
-    Returns the busy cycles of the pair pass."""
+    position Verlet's shift of the rows one = (lo1, hi1) that this thread's next pass one takes (after the
+    barrier: other blocks read these positions before it; a thread's pass one reads only rows it shifted
+    itself). Returns the busy cycles of the pair pass."""
     c0 = cycles()
     cross_rows(lo, hi, p, w, contact)
     pair_rows(lo, hi, p, w, contact, solver)
     busy = cycles() - c0
     team_barrier(crew.ctl, crew.nthreads, crew.spins)
     if solver.integrator != VELOCITY_VERLET:
-        shift_rows(lo, hi, p, w)
+        shift_rows(one[0], one[1], p, w)
     return busy
 
 
@@ -194,6 +198,13 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
         bnd[t] = share[t] if again else n * t // nthreads
     for t in range(nthreads):
         rate[t] = rate_kept[t] if again else 0.0
+    # pass one has its own bounds: its rows are independent, and its cost per row differs from the pair
+    # phase's (which is heavier where the bed is denser), so one split would leave a thread waiting at
+    # each of the two barriers
+    bnd1 = np.empty(nthreads + 1, np.int64)
+    rate1 = np.zeros(nthreads)
+    for t in range(nthreads + 1):
+        bnd1[t] = n * t // nthreads
     build = True
     done = 0
     rebuilds = 0
@@ -209,7 +220,7 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
             rebuilds += 1
             build = False
             if s > 0:
-                busy += _pair_phase(lo, hi, p, w, contact, solver, crew)
+                busy += _pair_phase(lo, hi, (bnd1[tid], bnd1[tid + 1]), p, w, contact, solver, crew)
                 done += 1
         if s == nsteps or ev.n[0] + n > cap:  # ev.n changes only in thread 0's event phase, between barriers
             break
@@ -218,8 +229,8 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
         tm = t0 + (s + 1) * h if vv else t0 + s * h
         machine_at(mach, tm, f.r, f.A, f.rd, f.Ad, f.wl)
         c0 = cycles()
-        nev, moved = pass_one(lo, hi, p, w, f, vessel, contact, solver)
-        busy += cycles() - c0
+        nev, moved = pass_one(bnd1[tid], bnd1[tid + 1], p, w, f, vessel, contact, solver)
+        ctl[C_BUSY_ONE + 2 * tid + par] = cycles() - c0
         ctl[mine] = nev
         ctl[mine + 1] = moved
         ctl[C_BUSY + 2 * tid + par] = busy
@@ -236,10 +247,11 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
             build = True
             continue
         if nthreads > 1:
-            _balance(bnd, rate, ctl, par, nthreads, n)
+            _balance(bnd, rate, ctl, C_BUSY + par, nthreads, n)
+            _balance(bnd1, rate1, ctl, C_BUSY_ONE + par, nthreads, n)
             lo = bnd[tid]
             hi = bnd[tid + 1]
-        busy += _pair_phase(lo, hi, p, w, contact, solver, crew)
+        busy += _pair_phase(lo, hi, (bnd1[tid], bnd1[tid + 1]), p, w, contact, solver, crew)
         done += 1
     team_barrier(ctl, nthreads, spins)
     if tid == 0:
