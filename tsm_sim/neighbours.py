@@ -85,7 +85,8 @@ def sort_rows(p, w, n, cell, lo, dims, ncell):
     """
     pos, st = p.pos, p.st
     count, fill, cidx, order = w.cstart, w.cfill, w.cidx, w.corder
-    count[: ncell + 1] = 0
+    for c in range(ncell + 1):  # loops, not slice assignments: those compile numba's shape-error path
+        count[c] = 0
     for i in range(n):
         if st[i] >= ST_LEFT:
             cidx[i] = -1
@@ -98,7 +99,8 @@ def sort_rows(p, w, n, cell, lo, dims, ncell):
         count[c + 1] += 1
     for c in range(ncell):
         count[c + 1] += count[c]
-    fill[:ncell] = count[:ncell]
+    for c in range(ncell):
+        fill[c] = count[c]
     gone = count[ncell]
     for i in range(n):
         c = cidx[i]
@@ -120,7 +122,7 @@ def sort_rows(p, w, n, cell, lo, dims, ncell):
     t3, t1, ti = w.swap3, w.swap1, w.swapi
     for a in (p.pos, p.vel, p.omg, p.frc, p.trq, p.prev):
         _permute3(a, order, first, last, t3)
-    for a in (w.veval.T, w.weval.T):
+    for a in (w.veval.T, w.weval.T):  # column-major views; the fields above are too, except below 2 rows
         _permute3(a, order, first, last, t3)
     for a in (p.rad, p.mass, p.imass, p.inv_i, w.ovl):
         _permute1(a, order, first, last, t1)
