@@ -45,6 +45,10 @@ from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
 from .kinematics import machine_at
 from .neighbours import cell_grid, fill_rows, sort_rows
 
+# pass one runs its four loops tile by tile, so that a tile's rows stay in cache from the first loop to
+# the last (rows are independent in pass one: the same bits for any tile)
+PASS_ONE_TILE = 256
+
 INTEGRATOR_VELOCITY_VERLET = VELOCITY_VERLET
 INTEGRATOR_POSITION_VERLET = POSITION_VERLET
 
@@ -300,12 +304,16 @@ def pass_one(lo, hi, p, w, f, vessel, contact, solver):
     """Pass one of rows [lo, hi) (module docstring): kick and drift, the rows to the vessel frame, their
     machine contacts, the forces back to K_g. Returns (events flagged, rows past half the skin)."""
     still = frame_is_still(f)
-    moved = kick_drift(lo, hi, p, w, solver, contact.rot)
-    if not still:
-        to_vessel_rows(lo, hi, p, w, f)
-    nev = machine_rows(lo, hi, p, w, still, vessel, contact)
-    if not still:
-        to_world_rows(lo, hi, p, w, f)
+    nev = 0
+    moved = 0
+    for a in range(lo, hi, PASS_ONE_TILE):
+        b = min(a + PASS_ONE_TILE, hi)
+        moved += kick_drift(a, b, p, w, solver, contact.rot)
+        if not still:
+            to_vessel_rows(a, b, p, w, f)
+        nev += machine_rows(a, b, p, w, still, vessel, contact)
+        if not still:
+            to_world_rows(a, b, p, w, f)
     return nev, moved
 
 
