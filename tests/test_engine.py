@@ -1,6 +1,7 @@
 """The engine's data layout: column-major particle fields, one compiled variant per kernel, and states of
 fewer than two rows (which numpy calls both C- and Fortran-contiguous) run padded with inert rows."""
 
+import os
 import subprocess
 import sys
 
@@ -68,19 +69,28 @@ def test_a_lone_sphere_falls_as_the_closed_form():
     assert abs(sim.state.vel[0, 2] + g * t) < 1e-9
 
 
-def test_every_kernel_compiles_once_from_an_empty_machine_to_many_particles():
-    # the default scene starts empty (no rows), runs through one and two rows to hundreds: each kernel
-    # keeps one compiled variant (a second layout would compile every kernel again)
+def test_every_kernel_compiles_once_from_an_empty_machine_to_many_particles(tmp_path):
+    # the default scene starts empty (no rows), runs through one and two rows to hundreds, on one thread
+    # and then on a team of two: each kernel keeps one compiled variant (a second layout, or a literal
+    # bound where the team passes an int64, would compile every row kernel again). An empty numba cache,
+    # so that the kernels called from the top-level loops are compiled here, not loaded inside them.
     code = (
         "import numba, sys\n"
         "from tsm_sim.scene import Scene\n"
         "from tsm_sim.simulator import Simulator\n"
-        "import tsm_sim.integrate as i, tsm_sim.neighbours as n, tsm_sim.kinematics as k\n"
+        "import tsm_sim.integrate as i, tsm_sim.neighbours as n, tsm_sim.kinematics as k, tsm_sim.forces as f\n"
         "s = Simulator(Scene.defaults()); s.advance(0.6)\n"
         "assert len(s.state) > 50, len(s.state)\n"
-        "many = [(m.__name__, a, len(d.signatures)) for m in (i, n, k) for a, d in vars(m).items()\n"
-        "        if isinstance(d, numba.core.registry.CPUDispatcher) and len(d.signatures) > 1]\n"
+        "s.engine.threads, s.engine.team_min_particles = 2, 2\n"
+        "s.advance(0.05)\n"
+        "assert s.engine._team is not None\n"
+        "seen = [(m.__name__, a, len(d.signatures)) for m in (i, n, k, f) for a, d in vars(m).items()\n"
+        "        if isinstance(d, numba.core.registry.CPUDispatcher) and len(d.signatures) > 0]\n"
+        "names = {a for _, a, _ in seen}\n"
+        "assert {'pass_one', 'pair_rows', 'fill_rows', 'cross_rows'} <= names, names\n"
+        "many = [x for x in seen if x[2] > 1]\n"
         "print(many); sys.exit(1 if many else 0)\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0, r.stdout + r.stderr

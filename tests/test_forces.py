@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from tsm_sim.bundles import SHAPE_BOX
 from tsm_sim.forces import machine_contact
 from tsm_sim.geometry import (
     EV_CROSS,
@@ -12,6 +13,7 @@ from tsm_sim.geometry import (
     EV_LOST_WALL,
     EV_NONE,
     G_P,
+    G_R,
     G_W,
     G_WR,
     G_Z,
@@ -325,3 +327,78 @@ def test_geometric_deck_funnels_a_sphere_over_a_hole():
     red = _rest_on_deck("reduced_hole", offsets)
     inner = np.array([max(abs(a), abs(b)) < 0.2 for a, b in offsets])
     assert np.all(red[inner] < 2) and np.all(red[~inner] == 2)
+
+
+def _far_cases(sim, rng, n):
+    """Points around every surface of sim's vessel (K_l): each level's deck, ceiling or lid and wall."""
+    v = sim.vessel
+    rad = rng.choice([0.010, 0.012, 0.014, 0.016, 0.018], n)
+    if v.shape == SHAPE_BOX:
+        hx, hy, hz = v.box
+        q = np.column_stack(
+            [
+                rng.uniform(-hx - 0.03, hx + 0.03, n),
+                rng.uniform(-hy - 0.03, hy + 0.03, n),
+                rng.uniform(-0.03, hz + 0.05, n),
+            ]
+        )
+        return q, rad, np.zeros(n, np.int64), np.full(n, ST_NORMAL)
+    kk = rng.integers(0, v.levels, n)
+    st = np.where(rng.random(n) < 0.8, ST_NORMAL, ST_FALLING)
+    zk, R = v.geo[kk, G_Z], v.geo[kk, G_R]
+    top = kk == v.levels - 1
+    ceiling = np.where(top, v.z_top, zk + v.h)
+    z = zk + rng.uniform(-0.03, 1.0, n) * (ceiling - zk + 0.03)
+    rho = np.sqrt(rng.random(n)) * (R + 0.03)
+    phi = rng.uniform(0, 2 * np.pi, n)
+    # a share exactly at a threshold: one radius above the deck, below the ceiling, inside the wall
+    edge = rng.integers(0, 6, n)
+    z = np.where(edge == 0, zk + rad, np.where(edge == 1, ceiling - rad, z))
+    rho = np.where(edge == 2, R - rad, rho)
+    return np.column_stack([rho * np.cos(phi), rho * np.sin(phi), z]), rad, kk, st
+
+
+@pytest.mark.parametrize("which", ["reduced", "geometric", "box"])
+def test_machine_far_rows_have_no_machine_contact(rng, sim, geo_sim, which):
+    # the screen that lets pass one skip rows (forces.machine_far) must never skip a row with a contact,
+    # a change of level or state, an event or an overlap: where it says far, machine_contact returns
+    # exactly nothing, to the bit
+    from tsm_sim.forces import machine_far
+
+    if which == "box":
+        s = Simulator(
+            Scene.from_dict(
+                {
+                    "geometry.shape": "box",
+                    "geometry.box_m": [0.34, 0.34, 1.2],
+                    "feed.mode": "none",
+                    "machine.speed_rpm": 0.0,
+                    "machine.alpha_deg": 0.0,
+                    "machine.beta_deg": 0.0,
+                    "machine.eccentricity_m": 0.0,
+                    "particles.initial": [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.01],
+                }
+            )
+        )
+    else:
+        s = geo_sim if which == "geometric" else sim
+    q, rad, kk, st = _far_cases(s, rng, 4000)
+    far = 0
+    for i in range(len(rad)):
+        m = 2500 * 4 / 3 * math.pi * rad[i] ** 3
+        qi = (float(q[i, 0]), float(q[i, 1]), float(q[i, 2]))
+        if not machine_far(qi, float(rad[i]), int(kk[i]), int(st[i]), s.vessel):
+            continue
+        far += 1
+        out = machine_contact(
+            qi, (0.1, -0.2, 0.3), (1.0, 2.0, -3.0), float(rad[i]), m, int(kk[i]), int(st[i]), s.vessel, s.contact
+        )
+        assert out == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, int(kk[i]), int(st[i]), EV_NONE, 0.0), (
+            qi,
+            rad[i],
+            kk[i],
+            st[i],
+            out,
+        )
+    # the screen does find the rows away from every surface (most of these points)
+    assert 0.3 * len(rad) < far < len(rad)

@@ -152,6 +152,30 @@ def box_contact(q, v, w, rad, m, kk, st, vessel, contact):
 
 
 @njit(cache=True, inline="always")
+def machine_far(q, rad, kk, st, vessel):
+    """True when a particle at q (K_l, 3-tuple) of radius rad, level kk and state st certainly has no
+    machine contact: :func:`machine_contact` would return no force and torque, the same level and state,
+    no event and no overlap. False means only that it may have one.
+
+    Each test is the negation of the first test machine_contact makes for that surface, with the same
+    operations in the same order, so the two agree to the last bit: the box's floor, side walls and top;
+    the cylinder's floor or deck below (a particle passing a deck is never far), its ceiling or, on the top
+    level, the lid, and the wall. Written without branches (the loop over rows runs in SIMD lanes).
+    """
+    x, y, z = q
+    if vessel.shape == SHAPE_BOX:
+        hx, hy, hz = vessel.box
+        return (z >= rad) & (z <= hz) & (x + hx >= rad) & (hx - x >= rad) & (y + hy >= rad) & (hy - y >= rad)
+    geo = vessel.geo
+    zk = geo[kk, G_Z]
+    rr = geo[kk, G_R] - rad
+    top = kk >= vessel.levels - 1
+    below_lid = z - vessel.z_top <= -rad
+    below_ceiling = zk + vessel.h - z >= rad
+    return (st == ST_NORMAL) & (z - zk >= rad) & (below_lid if top else below_ceiling) & (x * x + y * y <= rr * rr)
+
+
+@njit(cache=True, inline="always")
 def machine_contact(q, v, w, rad, m, kk, st, vessel, contact):
     """All machine contacts of one particle at level kk (0-based), everything in K_l: the box vessel's
     walls (:func:`box_contact`) for SHAPE_BOX, the cylinder's (:func:`cylinder_contact`) otherwise.

@@ -5,10 +5,10 @@ One call of :func:`run_chunk` advances the particles by many steps inside compil
 1. pass one (:func:`pass_one`), four loops over the rows: kick-drift (velocity Verlet) or the velocity
    estimate (position Verlet) (:func:`kick_drift`); the rows into the vessel frame K_l (Eq. 8-10:
    q_l = A (q_g - r), v_l = A (v_g - dr/dt) + dA/dt (q_g - r); :func:`to_vessel_rows`); the machine
-   contacts of each row there (:func:`machine_rows`); their forces back to K_g with A^T
-   (:func:`to_world_rows`). The first, second and fourth run in SIMD lanes over struct-of-arrays views;
-   the contacts, which branch, row by row. State changes (deck crossing, exit, lost) are flagged per row
-   and collected in row order afterwards.
+   contacts of each row there (:func:`machine_rows`; a row clear of every surface skips them); their
+   forces back to K_g with A^T (:func:`to_world_rows`). The first, second and fourth run in SIMD lanes
+   over struct-of-arrays views; the contacts, which branch, row by row. State changes (deck crossing,
+   exit, lost) are flagged per row and collected in row order afterwards.
 2. a rebuild when a particle has moved half the skin: the rows are sorted in space and the half list
    refilled (tsm_sim.neighbours).
 3. the pair pass (:func:`pair_rows`): each pair of the half list once, in increasing row order; its force
@@ -40,7 +40,7 @@ from .bundles import (
     unowned_vessel,
     unowned_work,
 )
-from .forces import machine_contact, pair_contact
+from .forces import machine_contact, machine_far, pair_contact
 from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
 from .kinematics import machine_at
 from .neighbours import cell_grid, fill_rows, sort_rows
@@ -245,7 +245,9 @@ def machine_rows(lo, hi, p, w, still, vessel, contact):
     """The machine contacts of the active rows [lo, hi) (forces.machine_contact), from the vessel-frame
     state that :func:`to_vessel_rows` left in w (from K_g itself when the frame is still): the force and
     torque into p.frc, p.trq (still) or w.fl, w.tl; level, state, overlap and the events. A row whose
-    predicted state is not finite (w.mc = 0) is lost (EV_LOST_NAN) and keeps its force. Returns the
+    predicted state is not finite (w.mc = 0) is lost (EV_LOST_NAN) and keeps its force. A row that
+    forces.machine_far clears of every surface (inside the bed, away from deck, ceiling and wall) skips
+    the contact code: its machine force is zero, the same bits machine_contact gives it. Returns the
     events flagged."""
     p, w, vessel = unowned_particles(p), unowned_work(w), unowned_vessel(vessel)
     pos, frc, trq = p.pos, p.frc, p.trq
@@ -269,9 +271,14 @@ def machine_rows(lo, hi, p, w, still, vessel, contact):
             q = (Q[0, i], Q[1, i], Q[2, i])
             v = (U[0, i], U[1, i], U[2, i])
             om = (S[0, i], S[1, i], S[2, i])
-        fx, fy, fz, tx, ty, tz, kk, s, ev, o = machine_contact(
-            q, v, om, p.rad[i], p.mass[i], p.lev[i], p.st[i], vessel, contact
-        )
+        if machine_far(q, p.rad[i], p.lev[i], p.st[i], vessel):
+            # no machine contact: no force, and level, state and overlap as they are
+            fx = fy = fz = tx = ty = tz = 0.0
+            kk, s, ev, o = p.lev[i], p.st[i], EV_NONE, 0.0
+        else:
+            fx, fy, fz, tx, ty, tz, kk, s, ev, o = machine_contact(
+                q, v, om, p.rad[i], p.mass[i], p.lev[i], p.st[i], vessel, contact
+            )
         if still:
             frc[i, 0] = fx
             frc[i, 1] = fy
@@ -498,6 +505,9 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
     caller restores it and repeats with more room).
     """
     n = p.rad.shape[0]
+    # the first row as an int64 variable: a literal 0 would compile the row kernels a second time, apart
+    # from the int64 bounds the thread team passes them
+    first = np.int64(0)
     f = Frame(np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3))
     dims = np.ones(3, np.int64)
     c = counters[0]
@@ -518,31 +528,31 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
             if need > 0:
                 c.need_cells = need
                 break
-            need = fill_rows(0, n, p, w, dims, solver.skin)
+            need = fill_rows(first, n, p, w, dims, solver.skin)
             if need > w.nb.shape[1]:
                 c.need_width = need
                 break
             c.rebuilds += 1
             build = False
             if s > 0:
-                pair_rows(0, n, p, w, contact, solver)
+                pair_rows(first, n, p, w, contact, solver)
                 if solver.integrator == POSITION_VERLET:
-                    shift_rows(0, n, p, w)
+                    shift_rows(first, n, p, w)
                 done += 1
         if s == nsteps or ev.n[0] + n > cap:
             break
         # time at which pass one evaluates the machine: after the drift (VV) or now (PV)
         tm = t0 + (s + 1) * h if solver.integrator == VELOCITY_VERLET else t0 + s * h
         machine_at(mach, tm, f.r, f.A, f.rd, f.Ad, f.wl)
-        nev, moved = pass_one(0, n, p, w, f, vessel, contact, solver)
+        nev, moved = pass_one(first, n, p, w, f, vessel, contact, solver)
         if nev > 0:
             collect_events(n, tm, p, w, ev)
         if moved > 0:
             build = True
             continue
-        pair_rows(0, n, p, w, contact, solver)
+        pair_rows(first, n, p, w, contact, solver)
         if solver.integrator == POSITION_VERLET:
-            shift_rows(0, n, p, w)
+            shift_rows(first, n, p, w)
         done += 1
     _finish(n, p, w, counters, done)
 
