@@ -1,15 +1,21 @@
 """Where a step of the paper scene spends its time: the engine's phases timed one by one.
 
-    python -m bench.phases [--at S] [--reps N] [--json PATH] [--png PATH]
+    python -m bench.phases [--scene paper|box] [--at S] [--reps N] [--json PATH] [--png PATH]
 
 Runs the default scene to ``--at`` simulated seconds (10 by default: about 1,300 particles in the
-machine), then times each phase of a step (tsm_sim.integrate) on that state, one thread, ``--reps`` calls
-each after a warm call: pass one (kick, drift, the machine contacts in the vessel frame; then each of its
-four loops alone: kick and drift, to the vessel frame, the machine contacts, back to K_g), the pair pass
-(the half list, each pair once, the closing kick), a neighbour-list build (the spatial sort and the
-half-list fill), the frame evaluation (Eq. 6-7) and the event collection. Each call starts from the same
-copy of the state. Reports nanoseconds per particle per call and the share of a step with the measured
-build frequency; writes bench/results/phases.json and .png.
+machine), or with ``--scene box`` the settling box of bench.peer_liggghts (3,375 spheres; ``--at``
+0.08 s by default, when the columns have landed and compress). Then times each phase of a step
+(tsm_sim.integrate) on that state, one thread, ``--reps`` calls each after a warm call:
+
+* pass one (kick, drift, the machine contacts in the vessel frame), and each of its four loops alone:
+  kick and drift, to the vessel frame, the machine contacts, back to K_g;
+* the pair pass (the half list, each pair once, the closing kick);
+* a neighbour-list build (the spatial sort and the half-list fill);
+* the frame evaluation (Eq. 6-7).
+
+Each call starts from the same copy of the state. Reports nanoseconds per particle per call and the
+share of a step with the measured build frequency; writes bench/results/phases.json and .png
+(phases_box.json and .png for the box).
 """
 
 import argparse
@@ -102,16 +108,25 @@ def _rep_fill(reps, n, p, w, dims, skin):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m bench.phases", description=__doc__.splitlines()[0])
-    ap.add_argument("--at", type=float, default=10.0)
+    ap.add_argument("--scene", choices=("paper", "box"), default="paper")
+    ap.add_argument("--at", type=float, default=None, help="simulated seconds (paper: 10; box: 0.08)")
     ap.add_argument("--reps", type=int, default=200)
-    ap.add_argument("--json", default=str(ROOT / "bench" / "results" / "phases.json"))
+    ap.add_argument("--json", default=None, help="default bench/results/phases.json (box: phases_box.json)")
     ap.add_argument("--png", default=None, help="the bar chart (default: the JSON path with .png)")
     a = ap.parse_args(argv)
     warm_up()
-    sim = Simulator(Scene.defaults())
-    sim.advance(a.at)
+    if a.scene == "box":
+        from bench.peer_liggghts import lattice, our_scene
+
+        scene, at, span = our_scene(lattice()), 0.08 if a.at is None else a.at, 0.01
+    else:
+        scene, at, span = Scene.defaults(), 10.0 if a.at is None else a.at, 0.5
+    a.at = at
+    a.json = a.json or str(ROOT / "bench" / "results" / ("phases_box.json" if a.scene == "box" else "phases.json"))
+    sim = Simulator(scene)
+    sim.advance(at)
     steps0, builds0 = sim.steps, sim.rebuilds
-    sim.advance(0.5)  # the build frequency at this state
+    sim.advance(span)  # the build frequency at this state
     per_build = (sim.steps - steps0) / max(sim.rebuilds - builds0, 1)
     base = sim.state.particles()
     n = len(base.rad)
@@ -162,6 +177,7 @@ def main(argv=None):
     )
     out = dict(
         benchmark="phases",
+        scene=a.scene,
         at_s=a.at,
         particles=n,
         steps_per_build=per_build,
@@ -182,11 +198,11 @@ def main(argv=None):
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(out, indent=1))
     png = a.png or str(Path(a.json).with_suffix(".png"))
-    _plot(rows, n, a.at, png)
+    _plot(rows, n, a.at, png, "box scene" if a.scene == "box" else "paper scene")
     print(f"wrote {a.json} and {png}")
 
 
-def _plot(rows, n, at, path):
+def _plot(rows, n, at, path, scene):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -201,7 +217,7 @@ def _plot(rows, n, at, path):
         ax.text(v, y, f" {v:.1f}", va="center", fontsize=8)
     ax.set(
         xlabel="ns per particle per call (one thread)",
-        title=f"a step's phases, paper scene at t = {at:g} s ({n:,} particles)",
+        title=f"a step's phases, {scene} at t = {at:g} s ({n:,} particles)",
     )
     ax.grid(axis="x", alpha=0.3)
     fig.savefig(path, dpi=110)
