@@ -158,21 +158,26 @@ def machine_far(q, rad, kk, st, vessel):
     no event and no overlap. False means only that it may have one.
 
     Each test is the negation of the first test machine_contact makes for that surface, with the same
-    operations in the same order, so the two agree to the last bit: the box's floor, side walls and top;
-    the cylinder's floor or deck below (a particle passing a deck is never far), its ceiling or, on the top
-    level, the lid, and the wall. Written without branches (the loop over rows runs in SIMD lanes).
+    operations in the same order, so the two agree to the last bit: the box's floor, top and side walls;
+    the cylinder's floor or deck below (a particle passing a deck is never far), its wall and its ceiling
+    or, on the top level, the lid. The test most rows of a bed fail (the deck below) comes first.
     """
     x, y, z = q
     if vessel.shape == SHAPE_BOX:
         hx, hy, hz = vessel.box
-        return (z >= rad) & (z <= hz) & (x + hx >= rad) & (hx - x >= rad) & (y + hy >= rad) & (hy - y >= rad)
+        return z >= rad and z <= hz and x + hx >= rad and hx - x >= rad and y + hy >= rad and hy - y >= rad
+    if st != ST_NORMAL:
+        return False
     geo = vessel.geo
     zk = geo[kk, G_Z]
+    if not z - zk >= rad:
+        return False
     rr = geo[kk, G_R] - rad
-    top = kk >= vessel.levels - 1
-    below_lid = z - vessel.z_top <= -rad
-    below_ceiling = zk + vessel.h - z >= rad
-    return (st == ST_NORMAL) & (z - zk >= rad) & (below_lid if top else below_ceiling) & (x * x + y * y <= rr * rr)
+    if not x * x + y * y <= rr * rr:
+        return False
+    if kk >= vessel.levels - 1:
+        return z - vessel.z_top <= -rad
+    return zk + vessel.h - z >= rad
 
 
 @njit(cache=True, inline="always")
