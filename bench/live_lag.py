@@ -1,13 +1,16 @@
 """A live node at real_time_factor 1.0: how far its /clock falls behind wall time.
 
-    python -m bench.live_lag [--duration S] [--scene SCENE.yaml] [--json PATH] [--png PATH]
+    python -m bench.live_lag [--duration S] [--scene SCENE.yaml] [--baseline DIR] [--json PATH] [--png PATH]
 
 Starts ``tsm-sim node`` on the default scene (or SCENE.yaml) with ``solver.real_time_factor:=1.0`` in its
 own process and ROS domain, subscribes to /clock, and records, for every message over ``--duration``
 seconds of wall time (60 by default), the wall time it arrived and the simulated time it carries. The
 lag is (wall - wall at the first message) - (simulated - simulated at the first message): 0 when the
 twin keeps up, growing when it falls behind. Reported: the lag's largest value and its last, and the
-simulated over wall time of the whole run. Writes bench/results/live_lag.json and .png.
+simulated over wall time of the whole run. ``--baseline DIR`` first runs the node of another checkout
+(its code, on the same scene: config/paper_continuous.yaml, the default, unless --scene) the same way,
+so that the two factors are taken minutes apart on the same machine, and reports their ratio. Writes
+bench/results/live_lag.json and .png.
 """
 
 import argparse
@@ -22,27 +25,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m bench.live_lag", description=__doc__.splitlines()[0])
-    p.add_argument("--duration", type=float, default=60.0, help="wall seconds to record")
-    p.add_argument("--scene", default=None)
-    p.add_argument("--domain", type=int, default=77, help="ROS_DOMAIN_ID of the node and the listener")
-    p.add_argument("--json", default=str(ROOT / "bench" / "results" / "live_lag.json"))
-    p.add_argument("--png", default=None)
-    a = p.parse_args(argv)
-    os.environ["ROS_DOMAIN_ID"] = str(a.domain)
-    os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+def record(cmd, duration, cwd, env):
+    """Run the node command ``cmd`` and record its /clock for ``duration`` wall seconds: (rows, output)
+    with rows (wall time [s], simulated time [s]) per message."""
     import rclpy
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
 
-    cmd = (
-        [sys.executable, "-m", "tsm_sim.cli", "node"]
-        + ([a.scene] if a.scene else [])
-        + ["--ros-args", "-p", "solver.real_time_factor:=1.0"]
-    )
-    proc = subprocess.Popen(cmd, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     rclpy.init()
     node = Node("tsm_live_lag")
     rows = []
@@ -54,7 +45,7 @@ def main(argv=None):
     )
     t_start = time.monotonic()
     try:
-        while proc.poll() is None and (not rows or rows[-1][0] - rows[0][0] < a.duration):
+        while proc.poll() is None and (not rows or rows[-1][0] - rows[0][0] < duration):
             rclpy.spin_once(node, timeout_sec=0.1)
             if not rows and time.monotonic() - t_start > 300:
                 raise SystemExit("no /clock within 300 s")
@@ -66,13 +57,16 @@ def main(argv=None):
         out = proc.communicate(timeout=30)[0]
     if len(rows) < 2:
         raise SystemExit(f"the node published no /clock:\n{out}")
+    return rows, out
+
+
+def summarise(rows):
+    """The lag series and its figures from the recorded rows."""
     w0, s0 = rows[0]
     wall = [w - w0 for w, _ in rows]
     sim = [s - s0 for _, s in rows]
     lag = [w - s for w, s in zip(wall, sim)]
-    res = dict(
-        benchmark="live_lag",
-        scene=a.scene or "default",
+    return dict(
         duration_wall_s=wall[-1],
         messages=len(rows),
         sim_time_s=sim[-1],
@@ -84,11 +78,48 @@ def main(argv=None):
         wall=wall[::10],
         lag=lag[::10],
     )
-    print(
-        f"{len(rows)} /clock messages over {wall[-1]:.1f} s of wall time: {sim[-1]:.2f} s simulated "
-        f"(factor {res['real_time_factor']:.3f}); lag behind wall time: largest {res['lag_max_s']:.3f} s, "
-        f"last {res['lag_last_s']:.3f} s"
+
+
+def _line(who, r):
+    return (
+        f"{who}: {r['messages']} /clock messages over {r['duration_wall_s']:.1f} s of wall time: "
+        f"{r['sim_time_s']:.2f} s simulated (factor {r['real_time_factor']:.3f}); lag behind wall time: "
+        f"largest {r['lag_max_s']:.3f} s, last {r['lag_last_s']:.3f} s"
     )
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m bench.live_lag", description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=60.0, help="wall seconds to record")
+    p.add_argument("--scene", default=None)
+    p.add_argument("--baseline", default=None, help="a checkout whose node runs first, the same way")
+    p.add_argument("--domain", type=int, default=77, help="ROS_DOMAIN_ID of the node and the listener")
+    p.add_argument("--json", default=str(ROOT / "bench" / "results" / "live_lag.json"))
+    p.add_argument("--png", default=None)
+    a = p.parse_args(argv)
+    os.environ["ROS_DOMAIN_ID"] = str(a.domain)
+    os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    args = ["--ros-args", "-p", "solver.real_time_factor:=1.0"]
+    node = [sys.executable, "-m", "tsm_sim.cli", "node"]
+    base = None
+    scene = a.scene
+    if a.baseline:
+        from bench.paper_scene import SCENE, _scene_for
+
+        scene = scene or str(SCENE)
+        directory = Path(a.baseline).resolve()
+        theirs = str(_scene_for(directory)) if a.scene is None else a.scene
+        env = dict(os.environ, PYTHONPATH=str(directory))
+        base = summarise(record(node + [theirs] + args, a.duration, str(directory), env)[0])
+        base["directory"] = str(directory)
+        print(_line("baseline", base))
+    rows, _ = record(node + ([scene] if scene else []) + args, a.duration, str(ROOT), dict(os.environ))
+    res = dict(benchmark="live_lag", scene=scene or "default", **summarise(rows))
+    print(_line("this engine", res))
+    if base is not None:
+        res["baseline"] = base
+        res["factor_ratio"] = res["real_time_factor"] / base["real_time_factor"]
+        print(f"real-time factor against the baseline: {res['factor_ratio']:.3f}x")
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(res, indent=1))
     import matplotlib
@@ -97,12 +128,15 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 3.8), constrained_layout=True)
-    ax.plot(wall, lag, "-", lw=1)
+    ax.plot(res["wall"], res["lag"], "-", lw=1, label=f"this engine ({res['real_time_factor']:.3f})")
+    if base is not None:
+        ax.plot(base["wall"], base["lag"], "--", lw=1, label=f"baseline ({base['real_time_factor']:.3f})")
     ax.set(
         xlabel="wall time since the first /clock [s]",
         ylabel="lag of /clock behind wall time [s]",
-        title=f"live node at real_time_factor 1.0 (simulated / wall = {res['real_time_factor']:.3f})",
+        title="live node at real_time_factor 1.0 (simulated / wall in the legend)",
     )
+    ax.legend()
     ax.grid(alpha=0.3)
     png = a.png or str(Path(a.json).with_suffix(".png"))
     fig.savefig(png, dpi=110)
