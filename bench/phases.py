@@ -10,7 +10,7 @@ machine), or with ``--scene box`` the settling box of bench.peer_liggghts (3,375
 * pass one (kick, drift, the machine contacts in the vessel frame), and each of its four loops alone:
   kick and drift, to the vessel frame, the machine contacts, back to K_g;
 * the pair pass (the half list, each pair once, the closing kick);
-* a neighbour-list build (the spatial sort and the half-list fill);
+* a neighbour-list build (the spatial sort with the rows' constants, and the half-list fill);
 * the frame evaluation (Eq. 6-7).
 
 Each call starts from the same copy of the state. Reports nanoseconds per particle per call and the
@@ -35,6 +35,7 @@ from tsm_sim.integrate import (
     machine_rows,
     pair_rows,
     pass_one,
+    row_constants,
     sort_for_build,
     to_vessel_rows,
     to_world_rows,
@@ -95,9 +96,10 @@ def _rep_pairs(reps, n, p, w, contact, solver):
 
 
 @njit(cache=True)
-def _rep_sort(reps, n, p, w, solver, dims):
+def _rep_sort(reps, n, p, w, contact, solver, dims):
     for _ in range(reps):
         sort_for_build(p, w, n, solver, dims)
+        row_constants(p, w, n, contact)
 
 
 @njit(cache=True)
@@ -141,6 +143,7 @@ def main(argv=None):
         machine_at(mach, t, f.r, f.A, f.rd, f.Ad, f.wl)
         w.ref[:] = p.pos.T
         sort_for_build(p, w, n, sim.solver, dims)
+        row_constants(p, w, n, sim.contact)
         fill_rows(0, n, p, w, dims, sim.solver.skin)
         pass_one(0, n, p, w, f, sim.vessel, sim.contact, sim.solver)
         return p, w
@@ -156,7 +159,7 @@ def main(argv=None):
         "  machine contacts (row by row)": lambda p, w: _rep_machine(k, n, p, w, f, sim.vessel, sim.contact),
         "  back to K_g (SIMD)": lambda p, w: _rep_to_world(k, n, p, w, f),
         "pair pass (half list, closing kick)": lambda p, w: _rep_pairs(k, n, p, w, sim.contact, sim.solver),
-        "build: spatial sort": lambda p, w: _rep_sort(k, n, p, w, sim.solver, dims),
+        "build: spatial sort": lambda p, w: _rep_sort(k, n, p, w, sim.contact, sim.solver, dims),
         "build: half-list fill": lambda p, w: _rep_fill(k, n, p, w, dims, sim.solver.skin),
     }
     rows = {}

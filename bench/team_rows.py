@@ -32,7 +32,7 @@ from numba import njit
 from bench.peer_liggghts import lattice, our_scene
 from tsm_sim.bundles import Frame, Particles, new_work, unowned_particles, unowned_work
 from tsm_sim.geometry import ST_LEFT
-from tsm_sim.integrate import pair_rows, pass_one, sort_for_build
+from tsm_sim.integrate import pair_rows, pass_one, row_constants, sort_for_build
 from tsm_sim.kinematics import machine_at
 from tsm_sim.lowlevel import cycles
 from tsm_sim.neighbours import fill_rows
@@ -95,6 +95,7 @@ def main(argv=None):
         machine_at(mach, t, f.r, f.A, f.rd, f.Ad, f.wl)
         w.ref[:] = p.pos.T
         sort_for_build(p, w, rows, sim.solver, dims)
+        row_constants(p, w, rows, sim.contact)
         fill_rows(0, rows, p, w, dims, sim.solver.skin)
         pass_one(0, rows, p, w, f, sim.vessel, sim.contact, sim.solver)
         return p, w, f

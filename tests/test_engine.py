@@ -9,7 +9,9 @@ import numpy as np
 
 from conftest import still_machine
 from tsm_sim.bundles import SOA_ARRAYS, new_work
+from tsm_sim.contact import damping_law_coefficient
 from tsm_sim.engine import MIN_ROWS
+from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator
 from tsm_sim.state import ParticleState, kernel_layout
 
@@ -67,6 +69,23 @@ def test_a_lone_sphere_falls_as_the_closed_form():
     assert y == 0.2
     assert abs(z - (0.5 - 0.5 * g * t * t)) < 1e-9
     assert abs(sim.state.vel[0, 2] + g * t) < 1e-9
+
+
+def test_each_row_carries_its_own_wall_damping_after_the_builds_sort():
+    # the kernels keep the wall law's damping coefficient per row (it depends on the mass only), set at
+    # each build after the spatial sort has reordered the rows: it must be the row's own, c_w(m_i)
+    sim = Simulator(Scene.defaults())
+    sim.advance(1.0)  # particles of several sizes fed, sorted in space at every build
+    n = len(sim.state)
+    assert len(np.unique(sim.state.mass)) > 3
+    sim._run_kernel(200)  # the state as the last build left it (no compaction after it)
+    w = sim.engine._work[3]
+    c = sim.contact
+    want = [damping_law_coefficient(c.law_w, c.kw, m) for m in sim.state.mass]
+    assert np.array_equal(w.cw[:n], want)
+    # heavier spheres are damped more: c_w = 2 zeta_d sqrt(k m) grows with m
+    order = np.argsort(sim.state.mass)
+    assert np.all(np.diff(w.cw[:n][order]) >= 0.0)
 
 
 def test_every_kernel_compiles_once_from_an_empty_machine_to_many_particles(tmp_path):

@@ -153,7 +153,8 @@ class Work(NamedTuple):
     torque in K_l. Per row (N rows): mc (N,) 1 for an active row whose predicted state is finite (pass one
     computes its machine force into fl, tl);
     xnew (N, 3) position Verlet's next positions; evc (N,) an event flagged in pass one, evx (N, 3) its
-    place (K_l); ovl (N,) the largest overlap / radius; nb (N, width) int32 half list (j > i), nbc (N,)
+    place (K_l); ovl (N,) the largest overlap / radius; cw (N,) the row's wall damping coefficient [N s/m]
+    (forces.wall_damping, set at each build: integrate.row_constants); nb (N, width) int32 half list (j > i), nbc (N,)
     its row lengths, nbmax (N,) the largest j of a row; cstart (C + 1,), cfill (C,), cidx (N,),
     corder (N,): the cell grid of tsm_sim.neighbours; swap3 (N, 3), swap1 (N,), swapi (N,): scratch of
     the rows' spatial sort."""
@@ -171,6 +172,7 @@ class Work(NamedTuple):
     evc: np.ndarray
     evx: np.ndarray
     ovl: np.ndarray
+    cw: np.ndarray
     nb: np.ndarray
     nbc: np.ndarray
     nbmax: np.ndarray
@@ -202,6 +204,7 @@ def new_work(n, width, cells):
         evc=np.zeros(n, np.int64),
         evx=np.zeros((n, 3)),
         ovl=np.zeros(n),
+        cw=np.zeros(n),
         nb=np.empty((n, width), np.int32),
         nbc=np.zeros(n, np.int64),
         nbmax=np.full(n, -1, np.int64),
@@ -256,6 +259,7 @@ def unowned_work(w):
         unowned(w.evc),
         unowned(w.evx),
         unowned(w.ovl),
+        unowned(w.cw),
         unowned(w.nb),
         unowned(w.nbc),
         unowned(w.nbmax),

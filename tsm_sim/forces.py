@@ -82,28 +82,42 @@ def apply_contact(n, delta, v, w, rad, law, contact):
     return fx, fy, fz, tx, ty, tz
 
 
-@njit(cache=True)
-def surface_contact(d, dist, rad, m, v, w, contact):
+@njit(cache=True, inline="always")
+def wall_law(d, dist, rad, cw, v, w, contact):
     """Wall-law contact of a sphere with a surface point at distance ``dist`` < rad.
 
-    d: the vector (3-tuple) from the surface point to the centre, in K_l.
-    Returns (fx, fy, fz, tx, ty, tz, overlap ratio).
+    d: the vector (3-tuple) from the surface point to the centre, in K_l; cw: the sphere's wall damping
+    coefficient (:func:`wall_damping`) [N s/m]. Returns (fx, fy, fz, tx, ty, tz, overlap ratio).
 
-    A called function, not inlined: the machine contacts call it from about fifteen places, and an
-    inlined copy at each would be compiled (type-inferred and optimised) fifteen times. The paths most
-    particles take (the deck or floor, the ceiling, the wall) are inlined into the pass; the rare ones
-    (the geometric deck, the lid and feed tube, an outlet's edges) are called functions too.
+    Inlined where it is called: only the path most particles take (the floor or deck below) calls it
+    directly; every other surface calls it through :func:`surface_contact`.
     """
     if dist <= 0.0:
         dist = 1e-300
     inv = 1.0 / dist
-    k = contact.kw
-    c = damping_law_coefficient(contact.law_w, k, m)
     delta = rad - dist
     fx, fy, fz, tx, ty, tz = apply_contact(
-        (d[0] * inv, d[1] * inv, d[2] * inv), delta, v, w, rad, (k, c, contact.muw, contact.law_w[5]), contact
+        (d[0] * inv, d[1] * inv, d[2] * inv), delta, v, w, rad, (contact.kw, cw, contact.muw, contact.law_w[5]), contact
     )
     return fx, fy, fz, tx, ty, tz, delta / rad
+
+
+@njit(cache=True)
+def surface_contact(d, dist, rad, cw, v, w, contact):
+    """:func:`wall_law` as a called function, not inlined: the machine contacts call it from about fifteen
+    places, and an inlined copy at each would be compiled (type-inferred and optimised) fifteen times.
+    The rare paths (the geometric deck, the lid and feed tube, an outlet's edges) are called functions
+    too; the floor or deck below, the path most particles take, inlines :func:`wall_law`.
+    """
+    return wall_law(d, dist, rad, cw, v, w, contact)
+
+
+@njit(cache=True, inline="always")
+def wall_damping(m, contact):
+    """The wall law's damping coefficient [N s/m] of a sphere of mass m [kg]: it depends on the sphere's
+    mass and the wall law only, so the kernels compute it once per row and build
+    (integrate.row_constants), not at every contact."""
+    return damping_law_coefficient(contact.law_w, contact.kw, m)
 
 
 @njit(cache=True, inline="always")
@@ -119,7 +133,7 @@ def _add(acc, f):
 
 
 @njit(cache=True, inline="always")
-def box_contact(q, v, w, rad, m, kk, st, vessel, contact):
+def box_contact(q, v, w, rad, cw, kk, st, vessel, contact):
     """Contacts of one particle with the box vessel's floor z' = 0 and side walls x' = +-lx/2,
     y' = +-ly/2 (of height lz; above it the top is open). Arguments and return as machine_contact."""
     x, y, z = q
@@ -127,7 +141,7 @@ def box_contact(q, v, w, rad, m, kk, st, vessel, contact):
     if z < rad:
         if z <= 0.0:
             return ZERO6 + (kk, ST_LOST, EV_LOST_FLOOR, 1.0)
-        acc = _add(acc, surface_contact((0.0, 0.0, z), z, rad, m, v, w, contact))
+        acc = _add(acc, surface_contact((0.0, 0.0, z), z, rad, cw, v, w, contact))
     hx, hy, hz = vessel.box
     if z > hz:
         if abs(x) >= hx or abs(y) >= hy:
@@ -147,7 +161,7 @@ def box_contact(q, v, w, rad, m, kk, st, vessel, contact):
             if dist < rad:
                 if dist <= 0.0:
                     return ZERO6 + (kk, ST_LOST, EV_LOST_WALL, 1.0)
-                acc = _add(acc, surface_contact((ex * dist, ey * dist, 0.0), dist, rad, m, v, w, contact))
+                acc = _add(acc, surface_contact((ex * dist, ey * dist, 0.0), dist, rad, cw, v, w, contact))
     return acc[:6] + (kk, st, EV_NONE, acc[6])
 
 
@@ -191,13 +205,20 @@ def machine_contact(q, v, w, rad, m, kk, st, vessel, contact):
     Returns:
         (fx, fy, fz, tx, ty, tz, kk', st', event, max overlap ratio).
     """
+    return machine_contact_row(q, v, w, rad, wall_damping(m, contact), kk, st, vessel, contact)
+
+
+@njit(cache=True, inline="always")
+def machine_contact_row(q, v, w, rad, cw, kk, st, vessel, contact):
+    """:func:`machine_contact` with the particle's wall damping coefficient cw (:func:`wall_damping`) in
+    place of its mass: the kernels keep it per row (integrate.row_constants)."""
     if vessel.shape == SHAPE_BOX:
-        return box_contact(q, v, w, rad, m, kk, st, vessel, contact)
-    return cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact)
+        return box_contact(q, v, w, rad, cw, kk, st, vessel, contact)
+    return cylinder_contact(q, v, w, rad, cw, kk, st, vessel, contact)
 
 
 @njit(cache=True)
-def _geometric_deck(q, v, w, rad, m, kk, st, vessel, contact):
+def _geometric_deck(q, v, w, rad, cw, kk, st, vessel, contact):
     """The geometric deck under a particle at level kk >= 1 (tsm_sim.geometry): (acc, kk', st', event).
     Called, not inlined, like the other paths most particles never take: it is compiled once."""
     x, y, z = q
@@ -226,17 +247,17 @@ def _geometric_deck(q, v, w, rad, m, kk, st, vessel, contact):
                     ex, ey = 0.0, hy + hw
                 d2 = ex * ex + ey * ey + dz * dz
                 if d2 < rad * rad:
-                    acc = _add(acc, surface_contact((ex, ey, dz), math.sqrt(d2), rad, m, v, w, contact))
+                    acc = _add(acc, surface_contact((ex, ey, dz), math.sqrt(d2), rad, cw, v, w, contact))
         else:
             st = ST_NORMAL
-            acc = _add(acc, surface_contact((0.0, 0.0, dz), abs(dz), rad, m, v, w, contact))
+            acc = _add(acc, surface_contact((0.0, 0.0, dz), abs(dz), rad, cw, v, w, contact))
     else:
         st = ST_NORMAL
     return acc, kk, st, ev
 
 
 @njit(cache=True, inline="always")
-def _deck(q, v, w, rad, m, kk, st, vessel, contact):
+def _deck(q, v, w, rad, cw, kk, st, vessel, contact):
     """The floor or deck under a particle at level kk: (acc, kk', st', event, lost) with acc the
     force, torque and overlap so far; lost is the loss event or EV_NONE."""
     x, y, z = q
@@ -248,9 +269,9 @@ def _deck(q, v, w, rad, m, kk, st, vessel, contact):
         if dz < rad:
             if dz <= 0.0:
                 return acc, kk, ST_LOST, EV_NONE, EV_LOST_FLOOR
-            acc = _add(acc, surface_contact((0.0, 0.0, dz), dz, rad, m, v, w, contact))
+            acc = _add(acc, wall_law((0.0, 0.0, dz), dz, rad, cw, v, w, contact))
     elif vessel.geometric:
-        acc, kk, st, ev = _geometric_deck(q, v, w, rad, m, kk, st, vessel, contact)
+        acc, kk, st, ev = _geometric_deck(q, v, w, rad, cw, kk, st, vessel, contact)
     else:
         if st == ST_FALLING:
             if dz < -rad:
@@ -265,12 +286,12 @@ def _deck(q, v, w, rad, m, kk, st, vessel, contact):
             elif dz <= 0.0:
                 return acc, kk, ST_LOST, EV_NONE, EV_LOST_DECK
             else:
-                acc = _add(acc, surface_contact((0.0, 0.0, dz), dz, rad, m, v, w, contact))
+                acc = _add(acc, wall_law((0.0, 0.0, dz), dz, rad, cw, v, w, contact))
     return acc, kk, st, ev, EV_NONE
 
 
 @njit(cache=True)
-def _lid(q, v, w, rad, m, R, vessel, contact):
+def _lid(q, v, w, rad, cw, R, vessel, contact):
     """The lid, its inlet's rim and the capped feed tube over a particle of the top level (wall radius R):
     (acc, loss event or EV_NONE, above) with above True when the particle is clear above the lid (no wall
     contact then). Called, not inlined (only the top level's particles come here)."""
@@ -289,15 +310,15 @@ def _lid(q, v, w, rad, m, R, vessel, contact):
         dr = rho - inlet
         if abs(dr) < rad and rho > 0.0:
             s = dr / rho
-            acc = _add(acc, surface_contact((s * x, s * y, 0.0), abs(dr), rad, m, v, w, contact))
+            acc = _add(acc, surface_contact((s * x, s * y, 0.0), abs(dr), rad, cw, v, w, contact))
         dcap = tube - dzl
         if dcap < rad and dr < 0.0:
-            acc = _add(acc, surface_contact((0.0, 0.0, -dcap), dcap, rad, m, v, w, contact))
+            acc = _add(acc, surface_contact((0.0, 0.0, -dcap), dcap, rad, cw, v, w, contact))
     elif tube > 0.0 and dzl >= tube and rho2 < inlet * inlet:
         return acc, EV_LOST_CEILING, False
     if abs(dzl) < rad:
         if rho2 >= inlet * inlet:
-            acc = _add(acc, surface_contact((0.0, 0.0, dzl), abs(dzl), rad, m, v, w, contact))
+            acc = _add(acc, surface_contact((0.0, 0.0, dzl), abs(dzl), rad, cw, v, w, contact))
         elif dzl <= 0.0 or tube <= 0.0:
             # rim of the inlet (above the lid the tube wall is nearer)
             rho = math.sqrt(rho2)
@@ -305,12 +326,12 @@ def _lid(q, v, w, rad, m, R, vessel, contact):
             d2 = dr * dr + dzl * dzl
             if d2 < rad * rad and rho > 0.0:
                 s = -dr / rho
-                acc = _add(acc, surface_contact((s * x, s * y, dzl), math.sqrt(d2), rad, m, v, w, contact))
+                acc = _add(acc, surface_contact((s * x, s * y, dzl), math.sqrt(d2), rad, cw, v, w, contact))
     return acc, EV_NONE, dzl > rad
 
 
 @njit(cache=True)
-def _outlet_edges(q, v, w, rad, m, R, j_out, zrel, vessel, contact):
+def _outlet_edges(q, v, w, rad, cw, R, j_out, zrel, vessel, contact):
     """An outlet's two vertical edges and its top edge near a particle inside the opening's angular window
     (the wall never appears under a particle): their force, torque and overlap. Called, not inlined."""
     x, y, z = q
@@ -323,23 +344,23 @@ def _outlet_edges(q, v, w, rad, m, R, j_out, zrel, vessel, contact):
         ddy = y - R * math.sin(pe)
         d2 = ddx * ddx + ddy * ddy
         if d2 < rad * rad:
-            acc = _add(acc, surface_contact((ddx, ddy, 0.0), math.sqrt(d2), rad, m, v, w, contact))
+            acc = _add(acc, surface_contact((ddx, ddy, 0.0), math.sqrt(d2), rad, cw, v, w, contact))
     dzt = zrel - vessel.out_h
     if -dzt < rad:
         rho = math.sqrt(x * x + y * y)
         s = (rho - R) / rho
         d2 = (R - rho) * (R - rho) + dzt * dzt
         if d2 < rad * rad:
-            acc = _add(acc, surface_contact((s * x, s * y, dzt), math.sqrt(d2), rad, m, v, w, contact))
+            acc = _add(acc, surface_contact((s * x, s * y, dzt), math.sqrt(d2), rad, cw, v, w, contact))
     return acc
 
 
 @njit(cache=True, inline="always")
-def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
+def cylinder_contact(q, v, w, rad, cw, kk, st, vessel, contact):
     """Contacts with the M-level cylindrical vessel: floor or deck, ceiling or lid and feed tube, wall
     and outlets. Arguments and return as :func:`machine_contact`."""
     x, y, z = q
-    acc, kk, st, ev, lost = _deck(q, v, w, rad, m, kk, st, vessel, contact)
+    acc, kk, st, ev, lost = _deck(q, v, w, rad, cw, kk, st, vessel, contact)
     if lost != EV_NONE:
         return ZERO6 + (kk, ST_LOST, lost, 1.0)
     geo = vessel.geo
@@ -355,9 +376,9 @@ def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
         if dzc < rad:
             if dzc <= 0.0:
                 return ZERO6 + (kk, ST_LOST, EV_LOST_CEILING, 1.0)
-            acc = _add(acc, surface_contact((0.0, 0.0, -dzc), dzc, rad, m, v, w, contact))
+            acc = _add(acc, surface_contact((0.0, 0.0, -dzc), dzc, rad, cw, v, w, contact))
     else:
-        lid, lost, above = _lid(q, v, w, rad, m, R, vessel, contact)
+        lid, lost, above = _lid(q, v, w, rad, cw, R, vessel, contact)
         if lost != EV_NONE:
             return ZERO6 + (kk, ST_LOST, lost, 0.0 if lost == EV_LOST_LID else 1.0)
         acc = _merge(acc, lid)
@@ -377,17 +398,17 @@ def cylinder_contact(q, v, w, rad, m, kk, st, vessel, contact):
         if zrel < vessel.out_h and abs(dphi) < half and (st != ST_FALLING or zrel >= 0.0):
             if rho >= R:
                 return acc[:6] + (kk, ST_LEFT, EV_EXIT, acc[6])
-            acc = _merge(acc, _outlet_edges(q, v, w, rad, m, R, j_out, zrel, vessel, contact))
+            acc = _merge(acc, _outlet_edges(q, v, w, rad, cw, R, j_out, zrel, vessel, contact))
             if st == ST_FALLING:
                 d2 = (R - rho) * (R - rho) + zrel * zrel  # the top edge of the wall below the deck
                 if d2 < rad * rad:
                     s = (rho - R) / rho
-                    acc = _add(acc, surface_contact((s * x, s * y, zrel), math.sqrt(d2), rad, m, v, w, contact))
+                    acc = _add(acc, surface_contact((s * x, s * y, zrel), math.sqrt(d2), rad, cw, v, w, contact))
         elif rho >= R:
             return ZERO6 + (kk, ST_LOST, EV_LOST_WALL, 1.0)
         else:
             s = (rho - R) / rho
-            acc = _add(acc, surface_contact((s * x, s * y, 0.0), R - rho, rad, m, v, w, contact))
+            acc = _add(acc, surface_contact((s * x, s * y, 0.0), R - rho, rad, cw, v, w, contact))
     return acc[:6] + (kk, st, ev, acc[6])
 
 

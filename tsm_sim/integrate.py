@@ -40,7 +40,7 @@ from .bundles import (
     unowned_vessel,
     unowned_work,
 )
-from .forces import machine_contact, machine_far, pair_contact
+from .forces import machine_contact_row, machine_far, pair_contact, wall_damping
 from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
 from .kinematics import machine_at
 from .neighbours import cell_grid, fill_rows, sort_rows
@@ -242,7 +242,8 @@ def to_world_rows(lo, hi, p, w, f):
 
 @njit(cache=True, inline="always")
 def machine_rows(lo, hi, p, w, still, vessel, contact):
-    """The machine contacts of the active rows [lo, hi) (forces.machine_contact), from the vessel-frame
+    """The machine contacts of the active rows [lo, hi) (forces.machine_contact_row with the row's wall
+    damping coefficient w.cw, see :func:`row_constants`), from the vessel-frame
     state that :func:`to_vessel_rows` left in w (from K_g itself when the frame is still): the force and
     torque into p.frc, p.trq (still) or w.fl, w.tl; level, state, overlap and the events. A row whose
     predicted state is not finite (w.mc = 0) is lost (EV_LOST_NAN) and keeps its force. A row that
@@ -276,8 +277,8 @@ def machine_rows(lo, hi, p, w, still, vessel, contact):
             fx = fy = fz = tx = ty = tz = 0.0
             kk, s, ev, o = p.lev[i], p.st[i], EV_NONE, 0.0
         else:
-            fx, fy, fz, tx, ty, tz, kk, s, ev, o = machine_contact(
-                q, v, om, p.rad[i], p.mass[i], p.lev[i], p.st[i], vessel, contact
+            fx, fy, fz, tx, ty, tz, kk, s, ev, o = machine_contact_row(
+                q, v, om, p.rad[i], w.cw[i], p.lev[i], p.st[i], vessel, contact
             )
         if still:
             frc[i, 0] = fx
@@ -493,6 +494,14 @@ def sort_for_build(p, w, n, solver, dims):
 
 
 @njit(cache=True)
+def row_constants(p, w, n, contact):
+    """What a row's contacts need that depends only on the row and the contact laws, once per build (the
+    build's sort reorders the rows): its wall damping coefficient (forces.wall_damping) into w.cw."""
+    for i in range(n):
+        w.cw[i] = wall_damping(p.mass[i], contact)
+
+
+@njit(cache=True)
 def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
     """Advance the rows of ``p`` by up to ``nsteps`` steps of solver.dt from time t0, on this thread.
 
@@ -528,6 +537,7 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
             if need > 0:
                 c.need_cells = need
                 break
+            row_constants(p, w, n, contact)
             need = fill_rows(first, n, p, w, dims, solver.skin)
             if need > w.nb.shape[1]:
                 c.need_width = need

@@ -32,7 +32,16 @@ import numpy as np
 from numba import njit
 
 from .bundles import VELOCITY_VERLET, Frame, unowned_events, unowned_particles, unowned_vessel, unowned_work
-from .integrate import _finish, collect_events, cross_rows, pair_rows, pass_one, shift_rows, sort_for_build
+from .integrate import (
+    _finish,
+    collect_events,
+    cross_rows,
+    pair_rows,
+    pass_one,
+    row_constants,
+    shift_rows,
+    sort_for_build,
+)
 from .kinematics import machine_at
 from .lowlevel import FUTEX_WAIT_PRIVATE, FUTEX_WAKE_PRIVATE, atomic_add, atomic_load, cpu_relax, cycles, futex, unowned
 from .neighbours import fill_rows
@@ -129,7 +138,7 @@ def _balance(bnd, rate, ctl, slots, nthreads, n):
 
 
 @njit(cache=True, nogil=True)
-def _build(tid, crew, s, p, w, n, solver, dims, counters):
+def _build(tid, crew, p, w, n, contact, solver, dims, counters):
     """A build on every thread (module docstring); returns False when it needed more room (then every
     thread leaves, C_ABORT and C_NEED say why)."""
     ctl = crew.ctl
@@ -140,6 +149,8 @@ def _build(tid, crew, s, p, w, n, solver, dims, counters):
         if need > 0:
             counters[0].need_cells = need
             ctl[C_ABORT] = 1
+        else:
+            row_constants(p, w, n, contact)
     team_barrier(ctl, crew.nthreads, crew.spins)
     if ctl[C_ABORT] != 0:
         return False
@@ -214,7 +225,7 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
         lo = bnd[tid]
         hi = bnd[tid + 1]
         if build:
-            if not _build(tid, crew, s, p, w, n, solver, dims, counters):
+            if not _build(tid, crew, p, w, n, contact, solver, dims, counters):
                 aborted = True
                 break
             rebuilds += 1
