@@ -1,16 +1,18 @@
 """Wall time of the paper's continuous scene against real time, beside a baseline engine in the same run.
 
-    python -m bench.paper_scene [--duration S] [--team T ...] [--baseline DIR] [--rounds R] [--json PATH]
-                                [--png PATH]
+    python -m bench.paper_scene [--duration S] [--team T ...] [--baseline DIR] [--rounds R] [--fresh]
+                                [--json PATH] [--png PATH]
 
 Runs config/paper_continuous.yaml (the default scene) for the given simulated time on one thread, and on
 a thread team of each ``--team`` size (tsm_sim.team), and reports wall time, real-time factor (simulated
 over wall time; the target is >= 1), steps, particle-steps per second and the efficiency. ``--baseline DIR``
 names a checkout of another version of this project (e.g. ``git worktree add DIR <commit>``): the same
 scene file runs through its code in a child process, alternating with ours ``--rounds`` times, so both are
-measured on the same machine at the same time (this machine is shared: compare the ratio). JIT and cache
-loads are excluded and reported apart. The PNG (default: the JSON path with .png) shows simulated against
-wall time for each run, with real time.
+measured on the same machine at the same time (this machine is shared: compare the ratio). With
+``--fresh`` our one-thread runs are child processes too, as the baseline's, and every second round runs
+the baseline first, so neither side gains from its order or from sharing a process with the team's
+threads. JIT and cache loads are excluded and reported apart. The PNG (default: the JSON path with
+.png) shows simulated against wall time for each run, with real time.
 """
 
 import argparse
@@ -102,7 +104,18 @@ def _scene_for(directory):
     return Path(fh.name)
 
 
-def run_baseline(directory, duration):
+def cpu_model():
+    """The CPU's model name (Linux), or the platform's processor string."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def run_baseline(directory, duration, engine="baseline"):
     """The same scene through the code of ``directory`` in a child process; returns a row."""
     env = dict(os.environ, PYTHONPATH=str(Path(directory).resolve()))
     scene = _scene_for(Path(directory))
@@ -120,7 +133,8 @@ def run_baseline(directory, duration):
     )
     r = json.loads(out)
     r.update(
-        engine="baseline",
+        engine=engine,
+        fresh=True,
         team=1,
         real_time_factor=r["sim_time"] / r["wall_time"],
         particle_steps_per_s=r["particle_steps"] / r["wall_time"],
@@ -141,6 +155,16 @@ def plot(out, path):
     top = max(r["wall_time"] for r in rows) * 1.05
     for k, r in enumerate(r for r in rows if r["engine"] == "this"):
         who = f"team of {r['team']}" if r["team"] > 1 else "one thread"
+        if "trace_wall_s" not in r:  # a child process's run (--fresh): its end only
+            ax.plot(
+                [r["wall_time"]],
+                [r["sim_time"]],
+                "o",
+                color=f"C{k}",
+                ms=6,
+                label=f"this engine, {who} (own process): {r['wall_time']:.1f} s (RTF {r['real_time_factor']:.2f})",
+            )
+            continue
         ax.plot(
             r["trace_wall_s"],
             r["trace_sim_s"],
@@ -174,15 +198,35 @@ def main(argv=None):
     p.add_argument("--team", type=int, nargs="*", default=[], help="thread-team sizes to run as well")
     p.add_argument("--baseline", help="a checkout of another version to run side by side")
     p.add_argument("--rounds", type=int, default=1, help="alternations of ours and the baseline")
+    p.add_argument(
+        "--fresh", action="store_true", help="our one-thread runs in child processes too; rounds alternate the order"
+    )
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "paper_scene.json"))
     p.add_argument("--png", default=None, help="plot (default: the JSON path with .png)")
     a = p.parse_args(argv)
     jit = warm_up()
     scene = Scene.from_file(SCENE)
     rows = []
-    for _ in range(max(a.rounds, 1)):
+
+    def baseline_run():
+        row = run_baseline(a.baseline, a.duration)
+        rows.append(row)
+        print(
+            f"baseline ({a.baseline}): {row['sim_time']:.2f} s simulated in {row['wall_time']:.1f} s wall "
+            f"(real-time factor {row['real_time_factor']:.3f}), c = {row['efficiency']:.1f} %, "
+            f"in machine {row['in_machine']}",
+            flush=True,
+        )
+
+    for k in range(max(a.rounds, 1)):
+        baseline_first = a.fresh and k % 2 == 1
+        if a.baseline and baseline_first:
+            baseline_run()
         for tm in [1] + list(a.team):
-            row = run_once(scene, a.duration, tm)
+            if a.fresh and tm == 1:
+                row = run_baseline(ROOT, a.duration, engine="this")
+            else:
+                row = run_once(scene, a.duration, tm)
             rows.append(row)
             print(
                 f"this engine, {'team ' + str(tm) if tm > 1 else 'one thread'}: {row['sim_time']:.2f} s simulated in "
@@ -192,15 +236,8 @@ def main(argv=None):
                 f"fed {row['fed']}, in machine {row['in_machine']}, lost {row['lost']}",
                 flush=True,
             )
-        if a.baseline:
-            row = run_baseline(a.baseline, a.duration)
-            rows.append(row)
-            print(
-                f"baseline ({a.baseline}): {row['sim_time']:.2f} s simulated in {row['wall_time']:.1f} s wall "
-                f"(real-time factor {row['real_time_factor']:.3f}), c = {row['efficiency']:.1f} %, "
-                f"in machine {row['in_machine']}",
-                flush=True,
-            )
+        if a.baseline and not baseline_first:
+            baseline_run()
     ours = [r["wall_time"] for r in rows if r["engine"] == "this" and r["team"] == 1]
     base = [r["wall_time"] for r in rows if r["engine"] == "baseline"]
     out = dict(
@@ -209,8 +246,13 @@ def main(argv=None):
         duration=a.duration,
         jit_time=jit,
         machine=dict(
-            cpus=os.cpu_count(), load=os.getloadavg()[0], python=platform.python_version(), numba=numba.__version__
+            cpus=os.cpu_count(),
+            cpu=cpu_model(),
+            load=os.getloadavg()[0],
+            python=platform.python_version(),
+            numba=numba.__version__,
         ),
+        fresh=a.fresh,
         baseline=a.baseline,
         rows=rows,
         median_wall_s=statistics.median(ours),
