@@ -88,6 +88,89 @@ def test_each_row_carries_its_own_wall_damping_after_the_builds_sort():
     assert np.all(np.diff(w.cw[:n][order]) >= 0.0)
 
 
+def _bed(n_side=4, r=0.004, gap=0.0012, z0=0.07):
+    """A small lattice of spheres above the centre of a still vessel's floor (falling into a bed)."""
+    out = []
+    step = 2 * r + gap
+    for i in range(n_side):
+        for j in range(n_side):
+            for k in range(3):
+                x = (i - (n_side - 1) / 2) * step + 1e-4 * k
+                y = (j - (n_side - 1) / 2) * step - 1e-4 * i
+                out.append((x, y, z0 + k * step, 0.0, 0.0, -0.1 * k, r * (1.0 - 0.05 * ((i + j + k) % 3))))
+    return out
+
+
+def test_a_still_vessels_run_does_not_depend_on_where_it_is_cut_into_calls():
+    # the engine keeps the half list from one call to the next while it holds (the rows as the last call
+    # left them): a bed falling onto the floor for 0.11 s in one call and in six calls is the same
+    # trajectory to the last bit, with the same builds (a call no longer starts with a build of its own).
+    # A still vessel: a moving one's time is summed call by call, so its frame differs in the last bits
+    scene = still_machine(_bed())
+    one, six = Simulator(scene), Simulator(scene)
+    k = int(0.11 / one.dt) // 6
+    assert one.step_chunk(6 * k) == 6 * k
+    for _ in range(6):
+        assert six.step_chunk(k) == k
+    assert len(one.state) == len(six.state) == 48
+    for name in ("pos", "vel", "omg", "frc", "trq", "lev", "st", "pid"):
+        assert np.array_equal(getattr(one.state, name), getattr(six.state, name)), name
+    assert one.rebuilds == six.rebuilds
+    # the bed moved: it fell and its spheres touched (else the test would prove nothing)
+    assert one.rebuilds > 2 and one.max_overlap_ratio > 0.0
+
+
+def test_rows_added_between_calls_get_a_new_list():
+    # a sphere appended between two calls (as the feed does), overlapping one already there, meets it at
+    # once: the rows changed, so the call starts with a build. Equal and opposite impulses, apart.
+    r = 0.004
+    sim = Simulator(
+        still_machine([(0.0, 0.0, 0.15, 0.0, 0.0, 0.0, r), (0.05, 0.0, 0.15, 0.0, 0.0, 0.0, r)], solver__gravity=0.0)
+    )
+    sim.step_chunk(10)
+    builds = sim.rebuilds
+    m = float(sim.state.mass[0])
+    sim.state.append(
+        np.array([[0.0018, 0.0, 0.15 + 1.8 * r]]),
+        np.zeros((1, 3)),
+        np.array([r]),
+        m / (4.0 / 3.0 * np.pi * r**3),
+        np.zeros(1, np.int64),
+        np.ones(1, np.int64),
+        np.array([7]),
+        sim.dt,
+        0.0,
+    )
+    sim.step_chunk(1)
+    assert sim.rebuilds == builds + 1
+    new, old = (int(np.flatnonzero(sim.state.pid == k)[0]) for k in (7, 0))
+    assert sim.state.vel[new, 2] > 0.0 > sim.state.vel[old, 2]
+    p = sim.state.mass[new] * sim.state.vel[new] + sim.state.mass[old] * sim.state.vel[old]
+    assert np.all(np.abs(p) < 1e-12 * m * abs(sim.state.vel[new, 2]))
+
+
+def test_a_row_moved_between_calls_gets_a_new_list():
+    # a sphere put by hand onto another between two calls (far beyond the skin from where the last build
+    # saw it) must meet it at once: the kept list does not hold it, and the kernels' skin test builds a
+    # new one in the first step. Without
+    # gravity or walls near, the pair's contact alone acts: equal and opposite impulses, pushing apart.
+    r = 0.004
+    sim = Simulator(
+        still_machine([(-0.02, 0.0, 0.15, 0.0, 0.0, 0.0, r), (0.02, 0.0, 0.15, 0.0, 0.0, 0.0, r)], solver__gravity=0.0)
+    )
+    sim.step_chunk(10)
+    assert np.all(sim.state.vel == 0.0)
+    builds = sim.rebuilds
+    a, b = (0, 1) if sim.state.pid[0] == 0 else (1, 0)
+    sim.state.pos[a] = sim.state.pos[b] + (1.8 * r, 0.0, 0.0)  # 10 % of a radius deep
+    sim.step_chunk(1)
+    assert sim.rebuilds == builds + 1
+    va, vb = sim.state.vel[a], sim.state.vel[b]
+    assert va[0] > 0.0 > vb[0]  # pushed apart along x
+    ma, mb = sim.state.mass[a], sim.state.mass[b]
+    assert abs(ma * va[0] + mb * vb[0]) < 1e-12 * ma * abs(va[0])
+
+
 def test_every_kernel_compiles_once_from_an_empty_machine_to_many_particles(tmp_path):
     # the default scene starts empty (no rows), runs through one and two rows to hundreds, on one thread
     # and then on a team of two: each kernel keeps one compiled variant (a second layout, or a literal

@@ -31,9 +31,12 @@ COUNTERS = np.dtype(
         ("max_overlap_at", np.int64),  # row of the particle with it (-1: none)
         ("pair_entries", np.int64),  # half-list entries at the last build
         ("need_width", np.int64),  # a row width the list needed and did not have (0: none)
-        ("need_cells", np.int64),
+        ("need_cells", np.int64),  # a cell count the grid needed and did not have (0: none)
+        # set by the caller: 1 when the rows, their order, the half list and the rows' constants are as
+        # the last call left them and still hold (tsm_sim.engine), so the call starts without a build
+        ("list_kept", np.int64),
     ]
-)  # a cell count the grid needed and did not have (0: none)
+)
 
 
 class Particles(NamedTuple):

@@ -23,6 +23,13 @@ TEAM_THREADS = int(os.environ.get("TSM_TEAM_THREADS", 1))
 TEAM_MIN_PARTICLES = int(os.environ.get("TSM_TEAM_MIN_PARTICLES", 1000))
 
 
+# what a half list and the rows' constants (integrate.row_constants) depend on besides the positions: a
+# call may start without a build only when these are as the last call left them (Engine.run). Positions
+# need no check: the kernels' own skin test rebuilds as soon as a row is past half the skin from where
+# the last build saw it, whoever moved it
+LIST_FIELDS = ("rad", "mass", "lev", "st", "pid")
+
+
 # the Work arrays passed whole to a call with fewer rows: sized by the cell grid, or laid out (3, cap)
 WHOLE_ARRAYS = ("cstart", "cfill") + SOA_ARRAYS
 # numpy calls an (N, 3) array of fewer than two rows both C- and Fortran-contiguous, and numba would
@@ -63,11 +70,13 @@ class Engine:
         self.kernel_time = 0.0
         self._team = None
         self._work = None  # scratch kept from call to call (rows, width, cells, Work)
+        self._kept = None  # what the last call's list was built for (see _list_holds)
 
     def _scratch(self, n):
         """Scratch for n rows: the kept one's first n rows while it is large enough and its list width
         and grid match, else a new one with room for 25 % more rows (the feed adds rows call by call).
-        Every kernel call writes what it reads of it first (the call starts with a build)."""
+        A call reads of it only what it wrote itself first (it starts with a build), or what the last
+        call left there when that still holds (:meth:`_list_holds`)."""
         kept = self._work
         if kept is None or kept[0] < n or kept[1] != self.width or kept[2] != self.cells:
             rows = max(n + n // 4, 64)
@@ -85,6 +94,23 @@ class Engine:
     def uses_team(self, n):
         return self.threads > 1 and n >= max(2 * self.threads, self.team_min_particles)
 
+    def _list_holds(self, state, solver, contact):
+        """True when the scratch holds the last call's half list and it still holds for ``state``: the
+        same scratch, the same skin, largest radius and contact laws, and the rows as the call left them
+        (radii, masses, levels, states, ids: nothing added, removed or reordered since).
+        The kernels then go on with that list as one longer call would have, and a call costs no build
+        of its own."""
+        k = self._kept
+        return (
+            k is not None
+            and k[0] is self._work
+            and k[1] == (solver.skin, solver.rmax, contact)
+            and all(np.array_equal(a, getattr(state, name)) for name, a in zip(LIST_FIELDS, k[2]))
+        )
+
+    def _keep_list(self, state, solver, contact):
+        self._kept = (self._work, (solver.skin, solver.rmax, contact), [getattr(state, f).copy() for f in LIST_FIELDS])
+
     def run(self, state, nsteps, t0, mach, vessel, contact, solver, restore):
         """Advance ``state`` (tsm_sim.state.ParticleState) by up to nsteps steps from t0; returns the counters.
 
@@ -96,9 +122,12 @@ class Engine:
         n = len(state)
         self._ensure_events(n)
         t_start = time.perf_counter()
+        first = True
         while True:
             p = state.particles()
             w = self._scratch(n)
+            self.counters[0]["list_kept"] = int(first and self._list_holds(state, solver, contact))
+            first = False
             if self.uses_team(n):
                 from .team import Team, run_chunk_team
 
@@ -116,6 +145,7 @@ class Engine:
                 self.cells = max(2 * self.cells, 2 * int(c["need_cells"]))
             self.events.n[0] = 0
             restore()
+        self._keep_list(state, solver, contact)
         self.kernel_time += time.perf_counter() - t_start
         return self.counters[0]
 

@@ -509,9 +509,10 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
     log (a call stops early when fewer free entries than rows remain); counters: the COUNTERS record,
     filled; w: scratch (tsm_sim.bundles.new_work) for len(p.rad) rows. With velocity Verlet, p.frc and
     p.trq hold the forces of the current positions on return (the next call's first half kick uses them);
-    position Verlet recomputes them. The call starts with a build; a build that needs a wider list or a
-    larger cell grid stops the call with need_width or need_cells set (the state is then mid-step: the
-    caller restores it and repeats with more room).
+    position Verlet recomputes them. The call starts with a build unless counters' list_kept is 1 (the
+    caller vouches that the last call's list still holds: tsm_sim.engine). A build that needs a wider
+    list or a larger cell grid stops the call with need_width or need_cells set (the state is then
+    mid-step: the caller restores it and repeats with more room).
     """
     n = p.rad.shape[0]
     # the first row as an int64 variable: a literal 0 would compile the row kernels a second time, apart
@@ -529,7 +530,7 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
         w.evc[i] = EV_NONE
     h = solver.dt
     cap = ev.t.shape[0]
-    build = True
+    build = c.list_kept == 0
     done = 0
     for s in range(nsteps + 1):
         if build:

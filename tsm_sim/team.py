@@ -216,7 +216,7 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
     rate1 = np.zeros(nthreads)
     for t in range(nthreads + 1):
         bnd1[t] = n * t // nthreads
-    build = True
+    build = counters[0].list_kept == 0
     done = 0
     rebuilds = 0
     busy = 0
