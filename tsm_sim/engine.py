@@ -7,6 +7,7 @@ the engine then has the caller restore its state and repeats the call with more 
 
 import os
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -28,6 +29,15 @@ TEAM_MIN_PARTICLES = int(os.environ.get("TSM_TEAM_MIN_PARTICLES", 1000))
 # need no check: the kernels' own skin test rebuilds as soon as a row is past half the skin from where
 # the last build saw it, whoever moved it
 LIST_FIELDS = ("rad", "mass", "lev", "st", "pid")
+
+
+class KeptList(NamedTuple):
+    """What the last call's half list was built for: its scratch (Engine._work), the (skin, largest
+    radius, contact laws) it used, and copies of the state's LIST_FIELDS as the call left them."""
+
+    work: tuple
+    laws: tuple
+    rows: list
 
 
 # the Work arrays passed whole to a call with fewer rows: sized by the cell grid, or laid out (3, cap)
@@ -70,7 +80,7 @@ class Engine:
         self.kernel_time = 0.0
         self._team = None
         self._work = None  # scratch kept from call to call (rows, width, cells, Work)
-        self._kept = None  # what the last call's list was built for (see _list_holds)
+        self._kept = None  # KeptList: what the last call's list was built for (see _list_holds)
 
     def _scratch(self, n):
         """Scratch for n rows: the kept one's first n rows while it is large enough and its list width
@@ -103,13 +113,14 @@ class Engine:
         k = self._kept
         return (
             k is not None
-            and k[0] is self._work
-            and k[1] == (solver.skin, solver.rmax, contact)
-            and all(np.array_equal(a, getattr(state, name)) for name, a in zip(LIST_FIELDS, k[2]))
+            and k.work is self._work
+            and k.laws == (solver.skin, solver.rmax, contact)
+            and all(np.array_equal(a, getattr(state, name)) for name, a in zip(LIST_FIELDS, k.rows))
         )
 
     def _keep_list(self, state, solver, contact):
-        self._kept = (self._work, (solver.skin, solver.rmax, contact), [getattr(state, f).copy() for f in LIST_FIELDS])
+        rows = [getattr(state, name).copy() for name in LIST_FIELDS]
+        self._kept = KeptList(self._work, (solver.skin, solver.rmax, contact), rows)
 
     def run(self, state, nsteps, t0, mach, vessel, contact, solver, restore):
         """Advance ``state`` (tsm_sim.state.ParticleState) by up to nsteps steps from t0; returns the counters.
