@@ -9,7 +9,14 @@ The ROS-free core: scene validation (scene), kinematics, the vessel geometry (ge
 import hashlib
 import os
 import shutil
+import sys
 from pathlib import Path
+
+# numba's LLVM optimisation level for the kernels: level 1 compiles them in 11 % less time than numba's
+# default 3 and ran the paper scene 6-9 % faster, to the same bits (docs/performance.md). A user's
+# NUMBA_OPT wins; so does a numba imported before this package (its configuration is left alone).
+if "numba" not in sys.modules:
+    os.environ.setdefault("NUMBA_OPT", "1")
 
 __version__ = "0.1.0"
 _KERNEL_MODULES = (
@@ -39,11 +46,13 @@ def _numba_cache_dir():
     # the portable team fallback (tsm_sim.lowlevel) compiles other code from the same sources: its own folder
     folders = {mode: f"numba-{hashlib.sha1(sources + mode).hexdigest()[:12]}" for mode in (b"", b"portable")}
     root = here / "__pycache__"
-    target = root / folders[b"portable" if os.environ.get("TSM_TEAM_PORTABLE", "") == "1" else b""]
+    # code compiled at each optimisation level (NUMBA_OPT) in a folder of its own, kept beside the others
+    level = f"-o{os.environ.get('NUMBA_OPT', '')}"
+    target = root / (folders[b"portable" if os.environ.get("TSM_TEAM_PORTABLE", "") == "1" else b""] + level)
     try:
         target.mkdir(parents=True, exist_ok=True)
         for old in root.glob("numba-*"):
-            if old.name not in folders.values():
+            if old.name.split("-o")[0] not in folders.values():
                 shutil.rmtree(old, ignore_errors=True)
     except OSError:
         return  # read-only install: numba falls back to its own locations
