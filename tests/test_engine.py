@@ -152,8 +152,8 @@ def test_rows_added_between_calls_get_a_new_list():
 def test_a_row_moved_between_calls_gets_a_new_list():
     # a sphere put by hand onto another between two calls (far beyond the skin from where the last build
     # saw it) must meet it at once: the kept list does not hold it, and the kernels' skin test builds a
-    # new one in the first step. Without
-    # gravity or walls near, the pair's contact alone acts: equal and opposite impulses, pushing apart.
+    # new one in the first step. Without gravity or walls near, the pair's contact alone acts: equal and
+    # opposite impulses, pushing apart.
     r = 0.004
     sim = Simulator(
         still_machine([(-0.02, 0.0, 0.15, 0.0, 0.0, 0.0, r), (0.02, 0.0, 0.15, 0.0, 0.0, 0.0, r)], solver__gravity=0.0)

@@ -133,12 +133,10 @@ class Engine:
         n = len(state)
         self._ensure_events(n)
         t_start = time.perf_counter()
-        first = True
         while True:
             p = state.particles()
             w = self._scratch(n)
-            self.counters[0]["list_kept"] = int(first and self._list_holds(state, solver, contact))
-            first = False
+            self.counters[0]["list_kept"] = int(self._list_holds(state, solver, contact))
             if self.uses_team(n):
                 from .team import Team, run_chunk_team
 
@@ -155,6 +153,7 @@ class Engine:
             if c["need_cells"]:
                 self.cells = max(2 * self.cells, 2 * int(c["need_cells"]))
             self.events.n[0] = 0
+            self._kept = None  # the call stopped mid-step: its list is not the restored state's
             restore()
         self._keep_list(state, solver, contact)
         self.kernel_time += time.perf_counter() - t_start
