@@ -122,6 +122,14 @@ class Engine:
         rows = [getattr(state, name).copy() for name in LIST_FIELDS]
         self._kept = KeptList(self._work, (solver.skin, solver.rmax, contact), rows)
 
+    def chunk_args(self, state, t0, mach, vessel, contact, solver):
+        """The arguments of a one-thread kernel call (integrate.run_chunk) of no steps for ``state`` as
+        :meth:`run` would pass them: what tsm_sim.compiling compiles the kernels for."""
+        assert len(state) >= MIN_ROWS, "a state of fewer than MIN_ROWS rows runs padded"
+        self._ensure_events(len(state))
+        w = self._scratch(len(state))
+        return (0, t0, state.particles(), mach, vessel, contact, solver, self.events, self.counters, w)
+
     def run(self, state, nsteps, t0, mach, vessel, contact, solver, restore):
         """Advance ``state`` (tsm_sim.state.ParticleState) by up to nsteps steps from t0; returns the counters.
 

@@ -17,7 +17,7 @@ from .bundles import POSITION_VERLET, SHAPE_BOX, SHAPE_CYLINDER, VELOCITY_VERLET
 from .contact import contact_time, discrete_damping_law
 from .counting import COUNTING, Counter, check_invariant, level_content
 from .engine import Engine
-from . import faults
+from . import compiling, faults
 from .faults import ADVICE, FAULT_OVERLAP_RATIO, FAULT_SPEED_FACTOR, SimulationFault
 from .feed import ContinuousFeeder, FeedError, batch_positions, beverloo_rate, package_radii
 from .geometry import EV_CROSS, EV_EXIT, LOST_REASONS, ST_FALLING, ST_LEFT, Geometry
@@ -476,6 +476,10 @@ class Simulator:
             self.state.compact()
         return done
 
+    def chunk_args(self):
+        """The arguments of a one-thread kernel call from here (tsm_sim.engine.Engine.chunk_args)."""
+        return self.engine.chunk_args(self.state, self.t, self.motion.packed(), self.vessel, self.contact, self.solver)
+
     def _run_kernel(self, nsteps, good=None):
         """One engine call from self.t (time and counters not advanced); returns the steps done."""
         good = good or faults.save(self)
@@ -853,8 +857,26 @@ def initial_overlap(pos, rad):
 WARM_UP_STEPS = 2  # steps of the throwaway simulators of warm_up
 
 
+def _warm_up_scene():
+    """Two particles in contact on the floor: a scene whose steps go through every kernel."""
+    return Scene.from_dict(
+        {
+            "feed.mode": "none",
+            "machine.speed_rpm": 10.0,
+            "particles.initial": [0.0, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01, 0.021, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01],
+        }
+    )
+
+
+def compile_aside():
+    """The second compiling process of tsm_sim.compiling: pass one, for warm_up's scene, into the cache."""
+    args = Simulator(_warm_up_scene()).chunk_args()
+    compiling.kernel(compiling.ASIDE).compile(compiling.kernel_signatures(args)[compiling.ASIDE])
+
+
 def warm_up(scene=None):
-    """Compile (or load from the numba cache) the kernels; returns seconds.
+    """Compile (or load from the numba cache) the kernels; returns seconds. On an empty cache and two
+    cores, a second process compiles pass one meanwhile (tsm_sim.compiling).
 
     A two-particle scene in contact runs WARM_UP_STEPS steps (every kernel, the pair force included).
     With ``scene``, a throwaway Simulator of that scene then runs WARM_UP_STEPS steps too, so the
@@ -864,14 +886,9 @@ def warm_up(scene=None):
     meets and reports it).
     """
     t0 = time.perf_counter()
-    tiny = Scene.from_dict(
-        {
-            "feed.mode": "none",
-            "machine.speed_rpm": 10.0,
-            "particles.initial": [0.0, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01, 0.021, 0.0, 0.06, 0.0, 0.0, 0.0, 0.01],
-        }
-    )
-    Simulator(tiny).step_chunk(WARM_UP_STEPS)
+    sim = Simulator(_warm_up_scene())
+    compiling.compile_kernels(sim.chunk_args())
+    sim.step_chunk(WARM_UP_STEPS)
     if scene is not None:
         try:
             Simulator(scene).step_chunk(WARM_UP_STEPS)

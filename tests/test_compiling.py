@@ -1,0 +1,67 @@
+"""Compiling the kernels on an empty cache in two processes (tsm_sim.compiling) gives the kernels, and the
+bits, that one process gives."""
+
+import json
+import os
+import subprocess
+import sys
+
+from tsm_sim import compiling
+from tsm_sim.scene import Scene
+from tsm_sim.simulator import Simulator, warm_up
+
+COLD = (
+    "import hashlib, json, sys\n"
+    "import numpy as np\n"
+    "from tsm_sim import compiling\n"
+    "from tsm_sim.scene import Scene\n"
+    "from tsm_sim.simulator import Simulator, _warm_up_scene, warm_up\n"
+    "warm_up()\n"
+    "sigs = compiling.kernel_signatures(Simulator(_warm_up_scene()).chunk_args())\n"
+    "kinds = {n: [list(map(str, s)) == list(map(str, sigs[n])) for s in compiling.kernel(n).signatures]\n"
+    "         for n in sigs}\n"
+    "hits = sum(compiling.kernel('pass_one').stats.cache_hits.values())\n"
+    "s = Simulator(Scene.defaults()); s.advance(0.6)\n"
+    "st = s.state\n"
+    "h = hashlib.sha1(b''.join(np.ascontiguousarray(a).tobytes() for a in (st.pid, st.pos, st.vel, st.omg)))\n"
+    "print(json.dumps(dict(kinds=kinds, pass_one_hits=hits, rows=len(st), state=h.hexdigest())))\n"
+)
+
+
+def _cold(tmp_path, name, **env):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / name), **env)
+    r = subprocess.run([sys.executable, "-c", COLD], capture_output=True, text=True, timeout=900, env=env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_signatures_are_those_the_engine_compiles():
+    # every kernel was compiled for the types kernel_signatures names: a kernel the second process
+    # compiled for other types would be compiled again here, for nothing
+    warm_up()
+    sim = Simulator(Scene.defaults().with_changes({"feed.mode": "batch"}))
+    sigs = compiling.kernel_signatures(sim.chunk_args())
+    assert set(compiling.LEAF_KERNELS) | {compiling.ASIDE, "run_chunk"} == set(sigs)
+    for name, sig in sigs.items():
+        compiled = [list(map(str, s)) for s in compiling.kernel(name).signatures]
+        assert list(map(str, sig)) in compiled, name
+
+
+def test_a_warm_cache_starts_no_second_process():
+    warm_up()
+    sim = Simulator(Scene.defaults().with_changes({"feed.mode": "batch"}))
+    assert len(sim.state) >= 2
+    assert compiling.compile_kernels(sim.chunk_args(), parallel=True) is False
+
+
+def test_two_processes_compile_each_kernel_once_and_give_the_same_bits(tmp_path):
+    # an empty cache: pass one comes from the second process's cache into this one (a cache hit here),
+    # each kernel has one compiled variant, of the types named; the one-process compile gives the same run
+    two = _cold(tmp_path, "two")
+    one = _cold(tmp_path, "one", TSM_PARALLEL_COMPILE="0")
+    assert two["pass_one_hits"] == 1
+    assert one["pass_one_hits"] == 0
+    for res in (one, two):
+        assert all(v == [True] for v in res["kinds"].values()), res["kinds"]
+    assert one["rows"] > 50
+    assert (two["rows"], two["state"]) == (one["rows"], one["state"])
