@@ -3,8 +3,9 @@
 numba compiles a kernel and every kernel it calls in one Python thread. The one-thread engine's time loop
 (integrate.run_chunk) calls about ten kernels, and pass one (integrate.pass_one, which inlines the machine
 contacts) alone costs about half of the compile. On an empty cache :func:`compile_kernels` therefore has a
-second process compile pass one into the cache while this one compiles the other kernels that run_chunk
-calls; run_chunk, compiled last, then loads pass one from the cache. Both processes compile for the same
+second process compile pass one into the cache while this one compiles the machine contacts that pass one
+calls (the second process finds them in the cache) and the other kernels that run_chunk calls; run_chunk,
+compiled last, then loads pass one from the cache. Both processes compile for the same
 argument types (:func:`kernel_signatures`), so each kernel is compiled once, in one of them, and the code is
 the code a single process compiles: the same bits.
 
@@ -20,20 +21,26 @@ from pathlib import Path
 import numpy as np
 from numba import typeof
 
-from . import integrate
+from . import forces, integrate
 from .bundles import Frame
 from .kinematics import machine_at
 
-# the kernels run_chunk calls, compiled here while the second process compiles pass one
+# the machine contacts that pass one calls (forces: not inlined); compiled here first, the second process
+# then finds them in the cache
+CALLED_BY_PASS_ONE = ("surface_contact", "_geometric_deck", "_lid", "_outlet_edges", "reduced_hole_passes")
+# what this process compiles while the second one compiles pass one: those, then the kernels run_chunk calls
 LEAF_KERNELS = (
-    "_finish",
-    "machine_at",
-    "sort_for_build",
-    "row_constants",
-    "fill_rows",
-    "pair_rows",
-    "shift_rows",
-    "collect_events",
+    ("_finish",)
+    + CALLED_BY_PASS_ONE
+    + (
+        "machine_at",
+        "sort_for_build",
+        "row_constants",
+        "fill_rows",
+        "pair_rows",
+        "shift_rows",
+        "collect_events",
+    )
 )
 ASIDE = "pass_one"  # the kernel the second process compiles
 PROBE = "_finish"  # a small kernel that only run_chunk calls: tells a warm cache from a cold one
@@ -51,7 +58,14 @@ def kernel_signatures(args):
     frame = Frame(np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3))
     dims = typeof(np.ones(3, np.int64))
     v1, v2 = typeof(frame.r), typeof(frame.A)
+    V, C = typeof(vessel), typeof(contact)
+    t3 = typeof((0.0, 0.0, 0.0))  # a position, velocity or spin in the machine contacts
     return {
+        "surface_contact": (t3, f64, f64, f64, t3, t3, C),
+        "_geometric_deck": (t3, t3, t3, f64, f64, i64, i64, V, C),
+        "_lid": (t3, t3, t3, f64, f64, f64, V, C),
+        "_outlet_edges": (t3, t3, t3, f64, f64, f64, i64, f64, V, C),
+        "reduced_hole_passes": (f64, f64, f64, typeof(vessel.geo), i64),
         "run_chunk": tuple(typeof(a) for a in args),
         "machine_at": (typeof(mach), f64, v1, v2, v1, v2, v1),
         "sort_for_build": (P, W, i64, typeof(solver), dims),
@@ -67,7 +81,9 @@ def kernel_signatures(args):
 
 def kernel(name):
     """The dispatcher of a kernel named in kernel_signatures."""
-    return machine_at if name == "machine_at" else getattr(integrate, name)
+    if name == "machine_at":
+        return machine_at
+    return getattr(forces if name in CALLED_BY_PASS_ONE else integrate, name)
 
 
 def _cores():
