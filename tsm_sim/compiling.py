@@ -5,9 +5,10 @@ numba compiles a kernel and every kernel it calls in one Python thread. The one-
 contacts) alone costs about half of the compile. On an empty cache :func:`compile_kernels` therefore has a
 second process compile pass one into the cache while this one compiles the machine contacts that pass one
 calls (the second process finds them in the cache) and the other kernels that run_chunk calls; run_chunk,
-compiled last, then loads pass one from the cache. Both processes compile for the same
-argument types (:func:`kernel_signatures`), so each kernel is compiled once, in one of them, and the code is
-the code a single process compiles: the same bits.
+compiled last, then loads pass one from the cache. Both processes compile for the same argument types
+(:func:`kernel_signatures`), so each kernel is compiled once, in one of them, and gives the bits a
+single process's compile gives (run_chunk calls the pass one it loaded instead of inlining it; one call per
+step, which costs nothing measurable: docs/performance.md).
 
 A warm cache (every kernel loaded), one usable core, or TSM_PARALLEL_COMPILE=0 compile in this process
 only, as numba does by itself.
