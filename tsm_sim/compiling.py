@@ -59,7 +59,7 @@ def kernel_signatures(args):
     frame = Frame(np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3))
     dims = typeof(np.ones(3, np.int64))
     v1, v2 = typeof(frame.r), typeof(frame.A)
-    V, C = typeof(vessel), typeof(contact)
+    V, C, S = typeof(vessel), typeof(contact), typeof(solver)
     t3 = typeof((0.0, 0.0, 0.0))  # a position, velocity or spin in the machine contacts
     return {
         "surface_contact": (t3, f64, f64, f64, t3, t3, C),
@@ -69,14 +69,14 @@ def kernel_signatures(args):
         "reduced_hole_passes": (f64, f64, f64, typeof(vessel.geo), i64),
         "run_chunk": tuple(typeof(a) for a in args),
         "machine_at": (typeof(mach), f64, v1, v2, v1, v2, v1),
-        "sort_for_build": (P, W, i64, typeof(solver), dims),
-        "row_constants": (P, W, i64, typeof(contact)),
+        "sort_for_build": (P, W, i64, S, dims),
+        "row_constants": (P, W, i64, C),
         "fill_rows": (i64, i64, P, W, dims, typeof(float(solver.skin))),
-        "pair_rows": (i64, i64, P, W, typeof(contact), typeof(solver)),
+        "pair_rows": (i64, i64, P, W, C, S),
         "shift_rows": (i64, i64, P, W),
         "collect_events": (i64, f64, P, W, typeof(ev)),
         "_finish": (i64, P, W, typeof(counters), i64),
-        "pass_one": (i64, i64, P, W, typeof(frame), typeof(vessel), typeof(contact), typeof(solver)),
+        "pass_one": (i64, i64, P, W, typeof(frame), V, C, S),
     }
 
 
@@ -135,7 +135,7 @@ def compile_kernels(args, parallel=None):
             kernel(name).compile(sigs[name])
         aside.wait(timeout=ASIDE_TIMEOUT_S)
     except subprocess.TimeoutExpired:
-        aside.kill()
+        pass  # compiled here below instead
     finally:
         if aside.poll() is None:
             aside.kill()
