@@ -7,7 +7,10 @@ own process and ROS domain, subscribes to /clock, and records, for every message
 seconds of wall time (60 by default), the wall time it arrived and the simulated time it carries. The
 lag is (wall - wall at the first message) - (simulated - simulated at the first message): 0 when the
 twin keeps up, growing when it falls behind. Reported: the lag's largest value and its last, and the
-simulated over wall time of the whole run. ``--baseline DIR`` first runs the node of another checkout
+simulated over wall time of the whole run and of its last LATE_S seconds (the machine is fullest then:
+the speed-up real time needs there is one over that factor). From the node's own run summary (``tsm-sim
+node --json``), where its stepping time went: the kernels, and the rest (the feed, the fault checks, the
+publishing), with the kernels' time per particle-step. ``--baseline DIR`` first runs the node of another checkout
 (its code, on the same scene: config/paper_continuous.yaml, the default, unless --scene) the same way,
 so that the two factors are taken minutes apart on the same machine, and reports their ratio. Writes
 bench/results/live_lag.json and .png.
@@ -19,10 +22,12 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+LATE_S = 10.0  # the end of the run the late factor is taken over [s of wall time]
 
 
 def record(cmd, duration, cwd, env):
@@ -66,11 +71,14 @@ def summarise(rows):
     wall = [w - w0 for w, _ in rows]
     sim = [s - s0 for _, s in rows]
     lag = [w - s for w, s in zip(wall, sim)]
+    k = next(i for i, w in enumerate(wall) if w >= wall[-1] - LATE_S)
+    late = (sim[-1] - sim[k]) / (wall[-1] - wall[k]) if wall[-1] > wall[k] else float("nan")
     return dict(
         duration_wall_s=wall[-1],
         messages=len(rows),
         sim_time_s=sim[-1],
         real_time_factor=sim[-1] / wall[-1],
+        late_real_time_factor=late,
         lag_max_s=max(lag),
         lag_last_s=lag[-1],
         lag_min_s=min(lag),
@@ -80,11 +88,38 @@ def summarise(rows):
     )
 
 
+def stepping_split(summary):
+    """Where the node's stepping time went, from its run summary (tsm-sim run --json schema): the wall time
+    of its ticks [s], of that the kernels' [s] and their share, the rest [s], the kernels' time per
+    particle-step [ns], and the particles in the machine at the end."""
+    wall, kernel = float(summary["wall_time"]), float(summary["kernel_time"])
+    ps = int(summary["particle_steps"])
+    return dict(
+        stepping_wall_s=wall,
+        kernel_s=kernel,
+        kernel_share=kernel / wall if wall > 0 else float("nan"),
+        outside_kernels_s=wall - kernel,
+        kernel_ns_per_particle_step=1e9 * kernel / ps if ps else float("nan"),
+        steps=int(summary["steps"]),
+        in_machine_end=int(summary["in_machine"]),
+    )
+
+
+def _split_line(sp):
+    return (
+        f"  stepping {sp['stepping_wall_s']:.1f} s of wall time: the kernels {sp['kernel_s']:.1f} s "
+        f"({100 * sp['kernel_share']:.0f} %), the rest (feed, fault checks, publishing) "
+        f"{sp['outside_kernels_s']:.1f} s; {sp['kernel_ns_per_particle_step']:.1f} ns per particle-step in the "
+        f"kernels; {sp['in_machine_end']} particles in the machine at the end"
+    )
+
+
 def _line(who, r):
     return (
         f"{who}: {r['messages']} /clock messages over {r['duration_wall_s']:.1f} s of wall time: "
         f"{r['sim_time_s']:.2f} s simulated (factor {r['real_time_factor']:.3f}); lag behind wall time: "
-        f"largest {r['lag_max_s']:.3f} s, last {r['lag_last_s']:.3f} s"
+        f"largest {r['lag_max_s']:.3f} s, last {r['lag_last_s']:.3f} s; factor over the last {LATE_S:g} s "
+        f"{r['late_real_time_factor']:.3f}"
     )
 
 
@@ -113,9 +148,14 @@ def main(argv=None):
         base = summarise(record(node + [theirs] + args, a.duration, str(directory), env)[0])
         base["directory"] = str(directory)
         print(_line("baseline", base))
-    rows, _ = record(node + ([scene] if scene else []) + args, a.duration, str(ROOT), dict(os.environ))
-    res = dict(benchmark="live_lag", scene=scene or "default", **summarise(rows))
+    with tempfile.TemporaryDirectory() as tmp:
+        summary_path = Path(tmp) / "summary.json"
+        cmd = node + ([scene] if scene else []) + ["--json", str(summary_path)] + args
+        rows, _ = record(cmd, a.duration, str(ROOT), dict(os.environ))
+        summary = json.loads(summary_path.read_text())
+    res = dict(benchmark="live_lag", scene=scene or "default", **summarise(rows), split=stepping_split(summary))
     print(_line("this engine", res))
+    print(_split_line(res["split"]))
     if base is not None:
         res["baseline"] = base
         res["factor_ratio"] = res["real_time_factor"] / base["real_time_factor"]
