@@ -126,6 +126,34 @@ def test_the_portable_fallback_gives_the_same_bits(tmp_path):
     np.testing.assert_array_equal(np.load(out), np.concatenate([one.state.pos, one.state.vel, one.state.omg]))
 
 
+def test_warm_up_compiles_the_team_when_it_is_switched_on():
+    """With TSM_TEAM_THREADS=2, warm_up compiles (or loads) the team's loop for the types a run passes it:
+    the run's first team call, when the machine first holds enough particles, compiles nothing more (a
+    child process: the team size is read at import)."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.path.insert(0, 'tests'); from test_team import box_lattice; "
+        "from tsm_sim import team as tt; from tsm_sim.simulator import Simulator, warm_up; "
+        "warm_up(); assert len(tt.team_worker.signatures) == 1, tt.team_worker.signatures; "
+        "s = Simulator(box_lattice()); s.engine.team_min_particles = 0; s.advance(0.002); "
+        "assert s.engine._team is not None and s.steps == 100, s.steps; "
+        "assert len(tt.team_worker.signatures) == 1, tt.team_worker.signatures"
+    )
+    env = dict(os.environ, TSM_TEAM_THREADS="2")
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        env=env,
+        timeout=900,
+        capture_output=True,
+        text=True,
+        cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]),
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
 def test_team_size_is_checked():
     with pytest.raises(ValueError, match="team threads: 0 is not allowed"):
         tt.Team(0)

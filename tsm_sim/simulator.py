@@ -876,7 +876,8 @@ def compile_aside():
 
 def warm_up(scene=None):
     """Compile (or load from the numba cache) the kernels; returns seconds. On an empty cache and two
-    cores, a second process compiles pass one meanwhile (tsm_sim.compiling).
+    cores, a second process compiles pass one meanwhile (tsm_sim.compiling). With the thread team
+    switched on (TSM_TEAM_THREADS), the team's loop too (tsm_sim.team.compile_team).
 
     A two-particle scene in contact runs WARM_UP_STEPS steps (every kernel, the pair force included).
     With ``scene``, a throwaway Simulator of that scene then runs WARM_UP_STEPS steps too, so the
@@ -888,6 +889,10 @@ def warm_up(scene=None):
     t0 = time.perf_counter()
     sim = Simulator(_warm_up_scene())
     compiling.compile_kernels(sim.chunk_args())
+    if sim.engine.threads > 1:  # the team is switched on (TSM_TEAM_THREADS)
+        from .team import compile_team
+
+        compile_team(sim.chunk_args(), sim.engine.threads)
     sim.step_chunk(WARM_UP_STEPS)
     if scene is not None:
         try:

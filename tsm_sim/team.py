@@ -29,7 +29,7 @@ import threading
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, typeof
 
 from .bundles import VELOCITY_VERLET, Frame, unowned_events, unowned_particles, unowned_vessel, unowned_work
 from .integrate import (
@@ -312,3 +312,15 @@ def run_chunk_team(team, nsteps, t0, p, mach, vessel, contact, solver, ev, count
     w.ovl[:] = 0.0
     w.evc[:] = 0
     team.run((nsteps, t0, p, mach, vessel, contact, solver, ev, w, counters))
+
+
+def compile_team(args, nthreads):
+    """Compile (or load from the numba cache) the team's loop (:func:`team_worker`) for a kernel call with
+    ``args`` (run_chunk's, as tsm_sim.engine.Engine.chunk_args gives them), for the types
+    :meth:`Team.run` passes it. warm_up does this when the team is switched on, so that a run does not
+    stop to compile the loop when the machine first holds enough particles for the team."""
+    nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w = args
+    crew = Team(nthreads).crew
+    team_worker.compile(
+        tuple(typeof(a) for a in (0, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, counters))
+    )
