@@ -888,11 +888,12 @@ def warm_up(scene=None):
     """
     t0 = time.perf_counter()
     sim = Simulator(_warm_up_scene())
-    compiling.compile_kernels(sim.chunk_args())
+    args = sim.chunk_args()
+    compiling.compile_kernels(args)
     if sim.engine.threads > 1:  # the team is switched on (TSM_TEAM_THREADS)
         from .team import compile_team
 
-        compile_team(sim.chunk_args(), sim.engine.threads)
+        compile_team(args, sim.engine.threads)
     sim.step_chunk(WARM_UP_STEPS)
     if scene is not None:
         try:

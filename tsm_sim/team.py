@@ -311,7 +311,12 @@ def run_chunk_team(team, nsteps, t0, p, mach, vessel, contact, solver, ev, count
         counters[0][name] = 0
     w.ovl[:] = 0.0
     w.evc[:] = 0
-    team.run((nsteps, t0, p, mach, vessel, contact, solver, ev, w, counters))
+    team.run(_worker_args(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w))
+
+
+def _worker_args(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
+    """run_chunk's arguments in the order :func:`team_worker` takes them after (tid, crew)."""
+    return (nsteps, t0, p, mach, vessel, contact, solver, ev, w, counters)
 
 
 def compile_team(args, nthreads):
@@ -319,8 +324,5 @@ def compile_team(args, nthreads):
     ``args`` (run_chunk's, as tsm_sim.engine.Engine.chunk_args gives them), for the types
     :meth:`Team.run` passes it. warm_up does this when the team is switched on, so that a run does not
     stop to compile the loop when the machine first holds enough particles for the team."""
-    nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w = args
     crew = Team(nthreads).crew
-    team_worker.compile(
-        tuple(typeof(a) for a in (0, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, counters))
-    )
+    team_worker.compile(tuple(typeof(a) for a in (0, crew) + _worker_args(*args)))
