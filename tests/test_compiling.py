@@ -39,7 +39,7 @@ def test_every_kernel_named_has_a_signature():
     # the types themselves are checked against numba's own typing in the one-process compile below
     sim = Simulator(Scene.defaults().with_changes({"feed.mode": "batch"}))
     sigs = compiling.kernel_signatures(sim.chunk_args())
-    assert set(compiling.LEAF_KERNELS) | {compiling.ASIDE, "run_chunk"} == set(sigs)
+    assert set(compiling.LEAF_KERNELS) | set(compiling.OUTSIDE_LOOP) | {compiling.ASIDE, "run_chunk"} == set(sigs)
     for name in sigs:
         assert compiling.kernel(name).py_func.__name__ == name
 

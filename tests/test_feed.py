@@ -21,6 +21,7 @@ from tsm_sim.feed import (
 )
 from tsm_sim import feed as feed_module
 from tsm_sim.scene import Scene
+from tsm_sim.geometry import ST_LEFT, ST_NORMAL
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_RADII = np.array([10.0, 12.0, 14.0, 16.0, 18.0]) / 1000.0  # as the simulator converts mm
@@ -206,6 +207,22 @@ def test_fully_blocked_nozzle_waits_and_counts_one_delay():
         pos, rad = np.zeros((0, 3)), np.zeros(0)  # they drop away before the next try
     assert f.fed == f.due(0.105) == 10
     assert len(new) == 10
+
+
+def test_a_particle_that_has_left_does_not_block_the_nozzle():
+    # the same blocker as above, once in the machine and once with a state past ST_LEFT (it has left
+    # through an outlet and waits for the next compaction): only the first blocks
+    block_p = np.array([[0.0, 0.0, 1.05], [0.5, 0.5, 0.0]])
+    block_r = np.array([0.2, 0.01])
+    f = _feeder(rate=100.0, radius=0.03, z=1.0)
+    assert f.insert(0.0101, block_p, block_r, np.array([ST_NORMAL, ST_NORMAL])) == []
+    assert f.delayed == 1
+    g = _feeder(rate=100.0, radius=0.03, z=1.0)
+    got = g.insert(0.0101, block_p, block_r, np.array([ST_LEFT, ST_NORMAL]))
+    assert len(got) == 1 and g.delayed == 0
+    # and it lies where the blocker was: the blocker alone was in the way
+    p, _, r = got[0]
+    assert math.dist(p, block_p[0]) < block_r[0] + r
 
 
 def test_crowded_nozzle_never_overlaps_and_catches_up():

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from numba import typeof
 
-from . import forces, integrate
+from . import feed, forces, integrate
 from .bundles import Frame
 from .kinematics import machine_at
 
@@ -43,6 +43,9 @@ LEAF_KERNELS = (
         "collect_events",
     )
 )
+# kernels a run calls outside the time loop: the feed's fit test (compiled here too while the second
+# process compiles pass one, and by warm_up in any case, so a run's first insertion does not stop to compile)
+OUTSIDE_LOOP = ("first_fit",)
 ASIDE = "pass_one"  # the kernel the second process compiles
 PROBE = "_finish"  # a small kernel that only run_chunk calls: tells a warm cache from a cold one
 ASIDE_TIMEOUT_S = 600.0
@@ -77,6 +80,8 @@ def kernel_signatures(args):
         "collect_events": (i64, f64, P, W, typeof(ev)),
         "_finish": (i64, P, W, typeof(counters), i64),
         "pass_one": (i64, i64, P, W, typeof(frame), V, C, S),
+        # centres (3, N), radii, states, radius, uniforms (INSERT_TRIES, 2), lifts, spread, nozzle height
+        "first_fit": (typeof(np.zeros((3, 2))), f64[::1], i64[::1], f64, typeof(np.zeros((2, 2))), f64[::1], f64, f64),
     }
 
 
@@ -84,6 +89,8 @@ def kernel(name):
     """The dispatcher of a kernel named in kernel_signatures."""
     if name == "machine_at":
         return machine_at
+    if name in OUTSIDE_LOOP:
+        return getattr(feed, name)
     return getattr(forces if name in CALLED_BY_PASS_ONE else integrate, name)
 
 
@@ -131,7 +138,7 @@ def compile_kernels(args, parallel=None):
         return False
     aside = _start_aside()
     try:
-        for name in LEAF_KERNELS:
+        for name in LEAF_KERNELS + OUTSIDE_LOOP:
             kernel(name).compile(sigs[name])
         aside.wait(timeout=ASIDE_TIMEOUT_S)
     except subprocess.TimeoutExpired:
@@ -144,3 +151,10 @@ def compile_kernels(args, parallel=None):
     kernel(ASIDE).compile(sigs[ASIDE])
     kernel("run_chunk").compile(sigs["run_chunk"])
     return aside.returncode == 0
+
+
+def compile_outside_loop(args):
+    """Compile (or load) the kernels a run calls outside the time loop (OUTSIDE_LOOP)."""
+    sigs = kernel_signatures(args)
+    for name in OUTSIDE_LOOP:
+        kernel(name).compile(sigs[name])

@@ -104,7 +104,10 @@ def find(sim):
             return ("escape", "event", k, None)
     s = sim.state
     v2 = np.einsum("ij,ij->i", s.vel, s.vel)
-    if not np.all(np.isfinite(v2)):
+    # argmax gives the first NaN when there is one, else the first of the largest: v2[i] is finite only
+    # when every speed is
+    i = int(np.argmax(v2)) if len(v2) else 0
+    if len(v2) and not math.isfinite(v2[i]):
         return ("nan", "particle", int(np.nonzero(~np.isfinite(v2))[0][0]), None)
     c = sim.engine.counters[0]
     if float(c["max_overlap"]) > FAULT_OVERLAP_RATIO:
@@ -113,9 +116,9 @@ def find(sim):
         if pair is not None:
             return ("coincident", "particle", pair[0], pair[1])
         return ("overlap", "particle", int(c["max_overlap_at"]), float(c["max_overlap"]))
-    i = int(np.argmax(v2)) if len(v2) else 0
-    # the machine's share of the limit is only evaluated for a speed above its gravity share
-    if len(v2) and v2[i] > (FAULT_SPEED_FACTOR * (_fall_speed(sim) + 1.0)) ** 2:
+    # the machine's share of the limit is only evaluated for a speed above its gravity share, and that
+    # only for a speed above the share's least value (a fall of no height)
+    if len(v2) and v2[i] > FAULT_SPEED_FACTOR**2 and v2[i] > (FAULT_SPEED_FACTOR * (_fall_speed(sim) + 1.0)) ** 2:
         vmax = speed_limit(sim)
         if v2[i] > vmax * vmax:
             return ("speed", "particle", i, math.sqrt(v2[i]))

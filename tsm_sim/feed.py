@@ -17,6 +17,9 @@
 import math
 
 import numpy as np
+from numba import njit
+
+from .geometry import ST_LEFT
 
 PAPER_RATE = 147.0  # particles/s through the 30 mm radius nozzle [paper]
 PAPER_NOZZLE_RADIUS = 0.030  # m
@@ -26,6 +29,51 @@ QUEUE_DEPTH = 8.0
 # candidate k's height step above the nozzle exit (of QUEUE_LEVELS - 1 up to QUEUE_DEPTH r)
 LIFT_STEP = np.arange(INSERT_TRIES) * QUEUE_LEVELS // INSERT_TRIES
 UNIFORM_BLOCK = 4096  # uniforms drawn from the generator at a time
+
+
+@njit(cache=True)
+def first_fit(pos, rad, st, r, u, lift, spread, z0):
+    """Index of the first candidate start position of a particle of radius r [m] that overlaps none of the
+    particles in the machine (centres pos (3, N) [m], rad (N,) [m], state st (N,) below ST_LEFT); -1 when
+    every candidate does.
+
+    Candidate k lies at radius spread sqrt(u[k, 0]) [m] and angle 2 pi u[k, 1] in the nozzle disc, lift[k]
+    [m] above the nozzle exit at height z0 [m]: the same operations as ContinuousFeeder._position, so the
+    position tested is the position placed, to the last bit. Only the particles within reach of the
+    candidates' heights are tested. Compiled: a blocked nozzle is tried every millisecond.
+    """
+    n = rad.shape[0]
+    lo = hi = z0 + lift[0]
+    for k in range(1, lift.shape[0]):
+        lo = min(lo, z0 + lift[k])
+        hi = max(hi, z0 + lift[k])
+    near = np.empty(n, np.int64)
+    m = 0
+    for j in range(n):
+        reach = rad[j] + r
+        if st[j] < ST_LEFT and pos[2, j] > lo - reach and pos[2, j] < hi + reach:
+            near[m] = j
+            m += 1
+    two_pi = 2.0 * math.pi
+    for k in range(u.shape[0]):
+        rr = spread * math.sqrt(u[k, 0])
+        a = two_pi * u[k, 1]
+        cx = rr * math.cos(a)
+        cy = rr * math.sin(a)
+        cz = z0 + lift[k]
+        fits = True
+        for q in range(m):
+            j = near[q]
+            dx = pos[0, j] - cx
+            dy = pos[1, j] - cy
+            dz = pos[2, j] - cz
+            reach = rad[j] + r
+            if not dx * dx + dy * dy + dz * dz >= reach * reach:
+                fits = False
+                break
+        if fits:
+            return k
+    return -1
 
 
 class FeedError(ValueError):
@@ -126,26 +174,19 @@ class ContinuousFeeder:
         self._consume(2)
         return self._position(r, u[0], u[1], lift)
 
-    def _first_fit(self, r, near_p, near_r):
+    def _first_fit(self, r, pos, rad, st):
         """Index of the first of the INSERT_TRIES candidates of a particle of radius r that overlaps none
-        of ``near_p``, ``near_r``, and its position; (None, None) when none fits. Uses (but does not
-        consume) the next 2 INSERT_TRIES uniforms: candidate k takes the pair 2k, 2k + 1."""
+        of the particles (pos (3, N), rad, st: :func:`first_fit`), and its position; (None,
+        None) when none fits. Uses (but does not consume) the next 2 INSERT_TRIES uniforms: candidate k
+        takes the pair 2k, 2k + 1."""
         u = self._uniforms(2 * INSERT_TRIES).reshape(INSERT_TRIES, 2)
         lift = LIFT_STEP * QUEUE_DEPTH * r / (QUEUE_LEVELS - 1)
-        if len(near_r) == 0:
-            return 0, self._position(r, u[0, 0], u[0, 1], lift[0])
-        rr = max(self.nozzle_radius - r, 0.0) * np.sqrt(u[:, 0])
-        a = 2.0 * np.pi * u[:, 1]
-        c = np.column_stack([rr * np.cos(a), rr * np.sin(a), self.nozzle_z + lift])
-        d2 = np.sum((near_p[None, :, :] - c[:, None, :]) ** 2, axis=2)
-        fits = np.all(d2 >= (near_r + r) ** 2, axis=1)
-        if not fits.any():
+        k = first_fit(pos, rad, st, r, u, lift, max(self.nozzle_radius - r, 0.0), self.nozzle_z)
+        if k < 0:
             return None, None
-        k = int(np.argmax(fits))
-        # the position from the scalar formula (the vectorised cosines may differ in the last bit)
         return k, self._position(r, u[k, 0], u[k, 1], lift[k])
 
-    def insert(self, t, pos, rad):
+    def insert(self, t, pos, rad, st=None):
         """Place the particles due at time t that fit without overlap.
 
         Each particle tries INSERT_TRIES random positions in the nozzle, at QUEUE_LEVELS heights from the
@@ -153,19 +194,31 @@ class ContinuousFeeder:
         insertion) and the later ones wait behind it.
 
         Args:
-            t: time [s]; pos (N, 3), rad (N,): particles present [m].
+            t: time [s]; pos (N, 3), rad (N,): the particles [m]; st (N,): their states (tsm_sim.geometry;
+            those at ST_LEFT or beyond are not in the machine; None: all are).
         Returns:
             list of (position (3,), velocity (3,), radius) of the new particles, in feed order.
         """
         out = []
-        others_p = pos
-        others_r = rad
+        # the compiled test takes the centres as (3, N) rows (the state's column-major (N, 3) array
+        # transposed, no copy); the particles placed in this call are added only when another is due
+        others = (
+            np.ascontiguousarray(np.asarray(pos, dtype=np.float64).T),
+            np.ascontiguousarray(rad, dtype=np.float64),
+            np.zeros(len(rad), np.int64) if st is None else np.ascontiguousarray(st, dtype=np.int64),
+        )
+        added = 0
         while self.fed < self.due(t):
+            if added < len(out):
+                new = out[added:]
+                others = (
+                    np.hstack([others[0]] + [o[0][:, None] for o in new]),
+                    np.append(others[1], [o[2] for o in new]),
+                    np.append(others[2], np.zeros(len(new), np.int64)),
+                )
+                added = len(out)
             r = self.radii[self.fed]
-            top = QUEUE_DEPTH * r
-            dz = others_p[:, 2] - self.nozzle_z
-            near = (dz > -(others_r + r)) & (dz < top + others_r + r)
-            k, placed = self._first_fit(r, others_p[near], others_r[near])
+            k, placed = self._first_fit(r, *others)
             if placed is None:
                 self._consume(2 * INSERT_TRIES)
                 if not self._waiting:
@@ -176,8 +229,6 @@ class ContinuousFeeder:
             self._waiting = False
             v = np.array([0.0, 0.0, -self.speed])
             out.append((placed, v, r))
-            others_p = np.vstack([others_p, placed[None, :]])
-            others_r = np.append(others_r, r)
             self.fed += 1
         return out
 

@@ -403,8 +403,7 @@ class Simulator:
         if f.due(self.t + 1e-12) <= f.fed:
             return
         s = self.state
-        act = s.st < ST_LEFT
-        new = f.insert(self.t + 1e-12, s.pos[act], s.rad[act])
+        new = f.insert(self.t + 1e-12, s.pos, s.rad, s.st)
         if new:
             p = np.array([n[0] for n in new])
             v = np.array([n[1] for n in new])
@@ -890,6 +889,7 @@ def warm_up(scene=None):
     sim = Simulator(_warm_up_scene())
     args = sim.chunk_args()
     compiling.compile_kernels(args)
+    compiling.compile_outside_loop(args)
     if sim.engine.threads > 1:  # the team is switched on (TSM_TEAM_THREADS)
         from .team import compile_team
 

@@ -88,24 +88,30 @@ class ParticleState:
         rad = np.asarray(rad, dtype=np.float64).reshape(-1)
         mass = density * 4.0 / 3.0 * np.pi * rad**3
         k = len(rad)
+        # what each field gains: arrays of k rows, or one value for every new row
         new = dict(
             pos=pos,
             vel=vel,
-            omg=np.zeros((k, 3)),
-            frc=np.zeros((k, 3)),
-            trq=np.zeros((k, 3)),
+            omg=0.0,
+            frc=0.0,
+            trq=0.0,
             prev=self._history(pos, vel, dt, gravity),
             rad=rad,
             mass=mass,
             imass=1.0 / mass,
             inv_i=1.0 / (0.4 * mass * rad**2),
-            lev=np.broadcast_to(np.asarray(level, dtype=np.int64), (k,)).copy(),
-            st=np.full(k, ST_NORMAL, dtype=np.int64),
+            lev=np.asarray(level, dtype=np.int64),
+            st=ST_NORMAL,
             pid=np.asarray(pid, dtype=np.int64).reshape(-1),
             cls=np.asarray(cls, dtype=np.int64).reshape(-1),
         )
+        n = len(self)
         for f in fields(self):
-            setattr(self, f.name, kernel_layout(np.concatenate([getattr(self, f.name), new[f.name]])))
+            old = getattr(self, f.name)
+            grown = np.empty((n + k,) + old.shape[1:], old.dtype, order="F")
+            grown[:n] = old
+            grown[n:] = new[f.name]
+            setattr(self, f.name, grown)
 
     def compact(self):
         """Drop particles that have left or are lost; returns how many were dropped."""
