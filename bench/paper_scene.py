@@ -43,7 +43,8 @@ t0 = time.perf_counter()
 sim.advance(float(sys.argv[2]))
 wall = time.perf_counter() - t0
 s = sim.summary(wall)
-print(json.dumps(dict(wall_time=wall, sim_time=s["sim_time"], steps=s["steps"], particle_steps=s["particle_steps"],
+print(json.dumps(dict(wall_time=wall, kernel_time=s.get("kernel_time"), sim_time=s["sim_time"], steps=s["steps"],
+                      particle_steps=s["particle_steps"],
                       efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"], in_machine=s["in_machine"],
                       jit_time=jit)))
 """
@@ -63,6 +64,7 @@ def run_once(scene, duration, team=1):
         team=team,
         sim_time=s["sim_time"],
         wall_time=wall,
+        kernel_time=s["kernel_time"],
         real_time_factor=s["sim_time"] / wall,
         steps=s["steps"],
         particle_steps=s["particle_steps"],
@@ -141,6 +143,17 @@ def run_baseline(directory, duration, engine="baseline"):
     return r
 
 
+def outside(row):
+    """Wall time outside the engine's calls (the feed, the fault checks, the reports) [s], when known."""
+    k = row.get("kernel_time")
+    return None if k is None else row["wall_time"] - k
+
+
+def _outside_text(row):
+    o = outside(row)
+    return "" if o is None else f", {o:.2f} s of it outside the engine"
+
+
 def plot(out, path):
     """PNG: simulated time against wall time, one line per run of ours, with real time; the baseline's
     medians as points."""
@@ -212,7 +225,7 @@ def main(argv=None):
         rows.append(row)
         print(
             f"baseline ({a.baseline}): {row['sim_time']:.2f} s simulated in {row['wall_time']:.1f} s wall "
-            f"(real-time factor {row['real_time_factor']:.3f}), c = {row['efficiency']:.1f} %, "
+            f"(real-time factor {row['real_time_factor']:.3f}{_outside_text(row)}), c = {row['efficiency']:.1f} %, "
             f"in machine {row['in_machine']}",
             flush=True,
         )
@@ -229,7 +242,7 @@ def main(argv=None):
             rows.append(row)
             print(
                 f"this engine, {'team ' + str(tm) if tm > 1 else 'one thread'}: {row['sim_time']:.2f} s simulated in "
-                f"{row['wall_time']:.1f} s wall (real-time factor {row['real_time_factor']:.3f}), "
+                f"{row['wall_time']:.1f} s wall (real-time factor {row['real_time_factor']:.3f}{_outside_text(row)}), "
                 f"{row['steps']} steps, {row['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, "
                 f"c = {row['efficiency']:.1f} %, "
                 f"fed {row['fed']}, in machine {row['in_machine']}, lost {row['lost']}",
@@ -257,6 +270,12 @@ def main(argv=None):
         median_wall_s=statistics.median(ours),
         real_time_factor=a.duration / statistics.median(ours),
     )
+    ours_out = [outside(r) for r in rows if r["engine"] == "this" and r["team"] == 1 and outside(r) is not None]
+    base_out = [outside(r) for r in rows if r["engine"] == "baseline" and outside(r) is not None]
+    if ours_out:
+        out.update(median_outside_engine_s=statistics.median(ours_out))
+    if base_out:
+        out.update(baseline_median_outside_engine_s=statistics.median(base_out))
     if base:
         out.update(
             baseline_median_wall_s=statistics.median(base),

@@ -26,5 +26,8 @@ def test_fresh_rounds_alternate_and_the_same_code_gives_the_same_run(tmp_path):
             first["efficiency"],
         )
     assert first["fed"] > 0 and first["steps"] > 0
+    # the engine's share of each run's wall time is reported, and is a share
+    assert all(0 < r["kernel_time"] <= r["wall_time"] for r in d["rows"])
+    assert 0 <= d["median_outside_engine_s"] and 0 <= d["baseline_median_outside_engine_s"]
     assert d["machine"]["cpu"]
     assert (tmp_path / "paper_scene.png").exists()
