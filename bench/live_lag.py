@@ -139,7 +139,7 @@ def main(argv=None):
     base = None
     scene = a.scene
     if a.baseline:
-        from bench.paper_scene import SCENE, _scene_for
+        from bench.paper_scene import SCENE, _scene_for, commit_of
 
         scene = scene or str(SCENE)
         directory = Path(a.baseline).resolve()
@@ -147,13 +147,22 @@ def main(argv=None):
         env = dict(os.environ, PYTHONPATH=str(directory))
         base = summarise(record(node + [theirs] + args, a.duration, str(directory), env)[0])
         base["directory"] = str(directory)
+        base["commit"] = commit_of(directory)
         print(_line("baseline", base))
     with tempfile.TemporaryDirectory() as tmp:
         summary_path = Path(tmp) / "summary.json"
         cmd = node + ([scene] if scene else []) + ["--json", str(summary_path)] + args
         rows, _ = record(cmd, a.duration, str(ROOT), dict(os.environ))
         summary = json.loads(summary_path.read_text())
-    res = dict(benchmark="live_lag", scene=scene or "default", **summarise(rows), split=stepping_split(summary))
+    from bench.paper_scene import commit_of
+
+    res = dict(
+        benchmark="live_lag",
+        scene=scene or "default",
+        commit=commit_of(ROOT),
+        **summarise(rows),
+        split=stepping_split(summary),
+    )
     print(_line("this engine", res))
     print(_split_line(res["split"]))
     if base is not None:

@@ -106,6 +106,17 @@ def _scene_for(directory):
     return Path(fh.name)
 
 
+def commit_of(directory):
+    """The git commit a checkout is at (short form), or None when it is not a git checkout."""
+    try:
+        r = subprocess.run(
+            ["git", "-C", str(directory), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=30
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return r.stdout.strip() or None
+
+
 def cpu_model():
     """The CPU's model name (Linux), or the platform's processor string."""
     try:
@@ -265,7 +276,9 @@ def main(argv=None):
             numba=numba.__version__,
         ),
         fresh=a.fresh,
+        commit=commit_of(ROOT),
         baseline=a.baseline,
+        baseline_commit=commit_of(a.baseline) if a.baseline else None,
         rows=rows,
         median_wall_s=statistics.median(ours),
         real_time_factor=a.duration / statistics.median(ours),
