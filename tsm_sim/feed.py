@@ -19,7 +19,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .geometry import ST_LEFT
+from .geometry import ST_LEFT, ST_NORMAL
 
 PAPER_RATE = 147.0  # particles/s through the 30 mm radius nozzle [paper]
 PAPER_NOZZLE_RADIUS = 0.030  # m
@@ -205,7 +205,7 @@ class ContinuousFeeder:
         others = (
             np.ascontiguousarray(np.asarray(pos, dtype=np.float64).T),
             np.ascontiguousarray(rad, dtype=np.float64),
-            np.zeros(len(rad), np.int64) if st is None else np.ascontiguousarray(st, dtype=np.int64),
+            np.full(len(rad), ST_NORMAL, np.int64) if st is None else np.ascontiguousarray(st, dtype=np.int64),
         )
         added = 0
         while self.fed < self.due(t):
@@ -214,7 +214,7 @@ class ContinuousFeeder:
                 others = (
                     np.hstack([others[0]] + [o[0][:, None] for o in new]),
                     np.append(others[1], [o[2] for o in new]),
-                    np.append(others[2], np.zeros(len(new), np.int64)),
+                    np.append(others[2], np.full(len(new), ST_NORMAL, np.int64)),
                 )
                 added = len(out)
             r = self.radii[self.fed]
