@@ -132,6 +132,8 @@ def main(argv=None):
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "live_lag.json"))
     p.add_argument("--png", default=None)
     a = p.parse_args(argv)
+    from bench.paper_scene import SCENE, _scene_for, commit_of
+
     os.environ["ROS_DOMAIN_ID"] = str(a.domain)
     os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
     args = ["--ros-args", "-p", "solver.real_time_factor:=1.0"]
@@ -139,8 +141,6 @@ def main(argv=None):
     base = None
     scene = a.scene
     if a.baseline:
-        from bench.paper_scene import SCENE, _scene_for, commit_of
-
         scene = scene or str(SCENE)
         directory = Path(a.baseline).resolve()
         theirs = str(_scene_for(directory)) if a.scene is None else a.scene
@@ -154,8 +154,6 @@ def main(argv=None):
         cmd = node + ([scene] if scene else []) + ["--json", str(summary_path)] + args
         rows, _ = record(cmd, a.duration, str(ROOT), dict(os.environ))
         summary = json.loads(summary_path.read_text())
-    from bench.paper_scene import commit_of
-
     res = dict(
         benchmark="live_lag",
         scene=scene or "default",

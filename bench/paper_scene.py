@@ -283,8 +283,8 @@ def main(argv=None):
         median_wall_s=statistics.median(ours),
         real_time_factor=a.duration / statistics.median(ours),
     )
-    ours_out = [outside(r) for r in rows if r["engine"] == "this" and r["team"] == 1 and outside(r) is not None]
-    base_out = [outside(r) for r in rows if r["engine"] == "baseline" and outside(r) is not None]
+    ours_out = [o for r in rows if r["engine"] == "this" and r["team"] == 1 and (o := outside(r)) is not None]
+    base_out = [o for r in rows if r["engine"] == "baseline" and (o := outside(r)) is not None]
     if ours_out:
         out.update(median_outside_engine_s=statistics.median(ours_out))
     if base_out:

@@ -1,6 +1,11 @@
 """The thread team (tsm_sim.team): the same bits as the one-thread sweep for any team size, with events,
 rebuilds, both integrators and a neighbour list that outgrows its width mid-call."""
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -10,6 +15,7 @@ from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator
 
 R = 0.01
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def box_lattice(nx=5, ny=5, nz=4, **changes):
@@ -104,10 +110,6 @@ def test_rebuilds_grow_a_small_list_and_cell_grid():
 def test_the_portable_fallback_gives_the_same_bits(tmp_path):
     """Without the x86-64 Linux intrinsics (TSM_TEAM_PORTABLE=1: no PAUSE, no futex sleep) the team
     still runs and gives the bits of one thread (a child process: the choice is made at import)."""
-    import os
-    import subprocess
-    import sys
-
     code = (
         "import numpy as np, sys; sys.path.insert(0, 'tests'); from test_team import box_lattice, run; "
         "from tsm_sim import lowlevel; assert not lowlevel.NATIVE; s = run(box_lattice(), 0.02, 2); "
@@ -120,7 +122,7 @@ def test_the_portable_fallback_gives_the_same_bits(tmp_path):
         check=True,
         env=env,
         timeout=900,
-        cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]),
+        cwd=str(ROOT),
     )
     one = run(box_lattice(), 0.02, 1)
     np.testing.assert_array_equal(np.load(out), np.concatenate([one.state.pos, one.state.vel, one.state.omg]))
@@ -130,10 +132,6 @@ def test_warm_up_compiles_the_team_when_it_is_switched_on():
     """With TSM_TEAM_THREADS=2, warm_up compiles (or loads) the team's loop for the types a run passes it:
     the run's first team call, when the machine first holds enough particles, compiles nothing more (a
     child process: the team size is read at import)."""
-    import os
-    import subprocess
-    import sys
-
     code = (
         "import sys; sys.path.insert(0, 'tests'); from test_team import box_lattice; "
         "from tsm_sim import team as tt; from tsm_sim.simulator import Simulator, warm_up; "
@@ -149,7 +147,7 @@ def test_warm_up_compiles_the_team_when_it_is_switched_on():
         timeout=900,
         capture_output=True,
         text=True,
-        cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]),
+        cwd=str(ROOT),
     )
     assert r.returncode == 0, r.stdout + r.stderr
 
