@@ -132,7 +132,8 @@ def main(argv=None):
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "live_lag.json"))
     p.add_argument("--png", default=None)
     a = p.parse_args(argv)
-    from bench.paper_scene import SCENE, _scene_for, commit_of
+    from bench import commit_of
+    from bench.paper_scene import SCENE, _scene_for
 
     os.environ["ROS_DOMAIN_ID"] = str(a.domain)
     os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numba
 
+from bench import commit_of
 from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator, warm_up
 
@@ -104,17 +105,6 @@ def _scene_for(directory):
     fh.write(text)
     fh.close()
     return Path(fh.name)
-
-
-def commit_of(directory):
-    """The git commit a checkout is at (short form), or None when it is not a git checkout."""
-    try:
-        r = subprocess.run(
-            ["git", "-C", str(directory), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=30
-        )
-    except (OSError, subprocess.TimeoutExpired):
-        return None
-    return r.stdout.strip() or None
 
 
 def cpu_model():

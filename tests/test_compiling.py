@@ -20,11 +20,11 @@ COLD = (
     "sigs = compiling.kernel_signatures(Simulator(_warm_up_scene()).chunk_args())\n"
     "kinds = {n: [list(map(str, s)) == list(map(str, sigs[n])) for s in compiling.kernel(n).signatures]\n"
     "         for n in sigs}\n"
-    "hits = sum(compiling.kernel('pass_one').stats.cache_hits.values())\n"
+    "hits = {n: sum(compiling.kernel(n).stats.cache_hits.values()) for n in compiling.ASIDE}\n"
     "s = Simulator(Scene.defaults()); s.advance(0.6)\n"
     "st = s.state\n"
     "h = hashlib.sha1(b''.join(np.ascontiguousarray(a).tobytes() for a in (st.pid, st.pos, st.vel, st.omg)))\n"
-    "print(json.dumps(dict(kinds=kinds, pass_one_hits=hits, rows=len(st), state=h.hexdigest())))\n"
+    "print(json.dumps(dict(kinds=kinds, aside_hits=hits, rows=len(st), state=h.hexdigest())))\n"
 )
 
 
@@ -36,10 +36,11 @@ def _cold(tmp_path, name, **env):
 
 
 def test_every_kernel_named_has_a_signature():
-    # the types themselves are checked against numba's own typing in the one-process compile below
+    # the types themselves are checked against numba's own typing in the cold compiles below
     sim = Simulator(Scene.defaults().with_changes({"feed.mode": "batch"}))
     sigs = compiling.kernel_signatures(sim.chunk_args())
-    assert set(compiling.LEAF_KERNELS) | set(compiling.OUTSIDE_LOOP) | {compiling.ASIDE, "run_chunk"} == set(sigs)
+    assert set(compiling.LEAF_KERNELS) | set(compiling.OUTSIDE_LOOP) | set(compiling.ASIDE) | {"run_chunk"} == set(sigs)
+    assert not set(compiling.LEAF_KERNELS) & set(compiling.ASIDE)
     for name in sigs:
         assert compiling.kernel(name).py_func.__name__ == name
 
@@ -52,13 +53,14 @@ def test_a_warm_cache_starts_no_second_process():
 
 
 def test_two_processes_compile_each_kernel_once_and_give_the_same_bits(tmp_path):
-    # an empty cache: pass one comes from the second process's cache into this one (a cache hit here),
-    # each kernel has one compiled variant, of the types kernel_signatures names (in the one-process
-    # compile numba types them itself, inside run_chunk); the one-process compile gives the same run
+    # an empty cache: the second process's kernels come from its cache into this one (a cache hit each),
+    # each kernel has one compiled variant, of the types kernel_signatures names (a named type that
+    # differed from numba's own typing of the call inside its caller would compile a second variant);
+    # the one-process compile gives the same run
     two = _cold(tmp_path, "two")
     one = _cold(tmp_path, "one", TSM_PARALLEL_COMPILE="0")
-    assert two["pass_one_hits"] == 1
-    assert one["pass_one_hits"] == 0
+    assert two["aside_hits"] == {name: 1 for name in compiling.ASIDE}
+    assert one["aside_hits"] == {name: 0 for name in compiling.ASIDE}
     for res in (one, two):
         assert all(v == [True] for v in res["kinds"].values()), res["kinds"]
     assert one["rows"] > 50

@@ -1,17 +1,21 @@
 """Compiling the kernels on an empty numba cache with two of the machine's cores.
 
 numba compiles a kernel and every kernel it calls in one Python thread. The one-thread engine's time loop
-(integrate.run_chunk) calls about ten kernels, and pass one (integrate.pass_one, which inlines the machine
-contacts) alone costs about half of the compile. On an empty cache :func:`compile_kernels` therefore has a
-second process compile pass one into the cache while this one compiles the machine contacts that pass one
-calls (the second process finds them in the cache) and the other kernels that run_chunk calls; run_chunk,
-compiled last, then loads pass one from the cache. Both processes compile for the same argument types
-(:func:`kernel_signatures`), so each kernel is compiled once, in one of them, and gives the bits a
-single process's compile gives (run_chunk calls the pass one it loaded instead of inlining it; one call per
-step, which costs nothing measurable: docs/performance.md).
+(integrate.run_chunk) calls about ten kernels. Pass one (integrate.pass_one) calls four: the kick and
+drift, the two frame transforms, and the machine contacts of the rows (integrate.machine_rows, which
+inlines the contact laws), the largest compile of all. On an empty cache :func:`compile_kernels`
+therefore has a second process compile the sort of a build, the machine contacts and pass one into the
+cache (ASIDE), while this one compiles the contact laws that the machine contacts call, the kick and the
+transforms (the second process finds them in the cache) and the other kernels that run_chunk calls;
+run_chunk, compiled last, then loads the second process's kernels from the cache. Both processes
+compile for the same argument types (:func:`kernel_signatures`), so each kernel is compiled once, in
+one of them, and gives the bits a single process's compile gives (a kernel loaded from the cache is
+called, not inlined by LLVM into its caller; one call per tile of rows or per build, which costs nothing
+measurable: docs/performance.md).
 
 A warm cache (every kernel loaded), one usable core, or TSM_PARALLEL_COMPILE=0 compile in this process
-only, as numba does by itself.
+only, callees before callers: compiled from inside its caller's typing (as numba does by itself when
+run_chunk is first called), the same kernels took 20-40 % longer (docs/performance.md).
 """
 
 import os
@@ -26,16 +30,19 @@ from . import feed, forces, integrate
 from .bundles import Frame
 from .kinematics import machine_at
 
-# the machine contacts that pass one calls (forces: not inlined); compiled here first, the second process
-# then finds them in the cache
-CALLED_BY_PASS_ONE = ("surface_contact", "_geometric_deck", "_lid", "_outlet_edges", "reduced_hole_passes")
-# what this process compiles while the second one compiles pass one: those, then the kernels run_chunk calls
+# the contact laws that the machine contacts call (forces: not inlined); compiled here first, the second
+# process then finds them in the cache
+CALLED_BY_MACHINE_ROWS = ("surface_contact", "_geometric_deck", "_lid", "_outlet_edges", "reduced_hole_passes")
+# what this process compiles while the second one compiles ASIDE: those, then the other kernels that pass
+# one and run_chunk call
 LEAF_KERNELS = (
     ("_finish",)
-    + CALLED_BY_PASS_ONE
+    + CALLED_BY_MACHINE_ROWS
     + (
+        "kick_drift",
+        "to_vessel_rows",
+        "to_world_rows",
         "machine_at",
-        "sort_for_build",
         "row_constants",
         "fill_rows",
         "pair_rows",
@@ -44,9 +51,12 @@ LEAF_KERNELS = (
     )
 )
 # kernels a run calls outside the time loop: the feed's fit test (compiled here too while the second
-# process compiles pass one, and by warm_up in any case, so a run's first insertion does not stop to compile)
+# process compiles ASIDE, and by warm_up in any case, so a run's first insertion does not stop to compile)
 OUTSIDE_LOOP = ("first_fit",)
-ASIDE = "pass_one"  # the kernel the second process compiles
+# the kernels the second process compiles, in this order: the sort first, so that by the time the machine
+# contacts call the contact laws, and pass one the kick and the transforms, this process has put those in
+# the cache. About as long as this process's share.
+ASIDE = ("sort_for_build", "machine_rows", "pass_one")
 PROBE = "_finish"  # a small kernel that only run_chunk calls: tells a warm cache from a cold one
 ASIDE_TIMEOUT_S = 600.0
 
@@ -63,6 +73,7 @@ def kernel_signatures(args):
     dims = typeof(np.ones(3, np.int64))
     v1, v2 = typeof(frame.r), typeof(frame.A)
     V, C, S = typeof(vessel), typeof(contact), typeof(solver)
+    F = typeof(frame)
     t3 = typeof((0.0, 0.0, 0.0))  # a position, velocity or spin in the machine contacts
     return {
         "surface_contact": (t3, f64, f64, f64, t3, t3, C),
@@ -70,6 +81,10 @@ def kernel_signatures(args):
         "_lid": (t3, t3, t3, f64, f64, f64, V, C),
         "_outlet_edges": (t3, t3, t3, f64, f64, f64, i64, f64, V, C),
         "reduced_hole_passes": (f64, f64, f64, typeof(vessel.geo), i64),
+        "kick_drift": (i64, i64, P, W, S, typeof(contact.rot)),
+        "to_vessel_rows": (i64, i64, P, W, F),
+        "machine_rows": (i64, i64, P, W, typeof(True), V, C),
+        "to_world_rows": (i64, i64, P, W, F),
         "run_chunk": tuple(typeof(a) for a in args),
         "machine_at": (typeof(mach), f64, v1, v2, v1, v2, v1),
         "sort_for_build": (P, W, i64, S, dims),
@@ -79,7 +94,7 @@ def kernel_signatures(args):
         "shift_rows": (i64, i64, P, W),
         "collect_events": (i64, f64, P, W, typeof(ev)),
         "_finish": (i64, P, W, typeof(counters), i64),
-        "pass_one": (i64, i64, P, W, typeof(frame), V, C, S),
+        "pass_one": (i64, i64, P, W, F, V, C, S),
         # centres (3, N), radii, states, radius, uniforms (INSERT_TRIES, 2), lifts, spread, nozzle height
         "first_fit": (typeof(np.zeros((3, 2))), f64[::1], i64[::1], f64, typeof(np.zeros((2, 2))), f64[::1], f64, f64),
     }
@@ -91,7 +106,7 @@ def kernel(name):
         return machine_at
     if name in OUTSIDE_LOOP:
         return getattr(feed, name)
-    return getattr(forces if name in CALLED_BY_PASS_ONE else integrate, name)
+    return getattr(forces if name in CALLED_BY_MACHINE_ROWS else integrate, name)
 
 
 def _cores():
@@ -115,7 +130,7 @@ def _loaded_from_cache(name, sig):
 
 
 def _start_aside():
-    """The second process: it builds the warm-up scene itself and compiles pass one into the cache."""
+    """The second process: it builds the warm-up scene itself and compiles ASIDE into the cache."""
     root = str(Path(__file__).resolve().parents[1])
     env = dict(os.environ, TSM_PARALLEL_COMPILE="0")
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
@@ -125,32 +140,35 @@ def _start_aside():
 
 def compile_kernels(args, parallel=None):
     """Compile (or load) the one-thread engine's kernels for a run_chunk call with ``args``; returns
-    whether a second process compiled pass one (see the module docstring). Nothing runs: the kernels are
-    only compiled, and the caller's first call then finds them ready."""
+    whether a second process compiled ASIDE (see the module docstring). Nothing runs: the kernels are
+    only compiled, and the caller's first call then finds them ready. Without the second process
+    (``parallel`` False) this process compiles them all, callees before callers."""
     sigs = kernel_signatures(args)
     if parallel is None:
         parallel = parallel_wanted()
-    if not parallel or tuple(sigs["run_chunk"]) in kernel("run_chunk").overloads:
+    if tuple(sigs["run_chunk"]) in kernel("run_chunk").overloads:
         return False
     # a small kernel that only run_chunk calls: loaded from the cache means the cache is warm (it is
-    # keyed on all the kernels' sources: tsm_sim._numba_cache_dir), and no process is worth starting
+    # keyed on all the kernels' sources: tsm_sim._numba_cache_dir), and nothing is left to compile here
     if _loaded_from_cache(PROBE, sigs[PROBE]):
         return False
-    aside = _start_aside()
+    aside = _start_aside() if parallel else None
     try:
         for name in LEAF_KERNELS + OUTSIDE_LOOP:
             kernel(name).compile(sigs[name])
-        aside.wait(timeout=ASIDE_TIMEOUT_S)
+        if aside is not None:
+            aside.wait(timeout=ASIDE_TIMEOUT_S)
     except subprocess.TimeoutExpired:
         pass  # compiled here below instead
     finally:
-        if aside.poll() is None:
-            aside.kill()
-        aside.wait()
-    # pass one from the cache when the second process wrote it there, else compiled here; run_chunk after it
-    kernel(ASIDE).compile(sigs[ASIDE])
-    kernel("run_chunk").compile(sigs["run_chunk"])
-    return aside.returncode == 0
+        if aside is not None:
+            if aside.poll() is None:
+                aside.kill()
+            aside.wait()
+    # ASIDE from the cache when the second process wrote it there, else compiled here; run_chunk after them
+    for name in ASIDE + ("run_chunk",):
+        kernel(name).compile(sigs[name])
+    return aside is not None and aside.returncode == 0
 
 
 def compile_outside_loop(args):

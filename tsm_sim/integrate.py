@@ -86,7 +86,7 @@ def _entries(m):
     return m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0], m[2, 1], m[2, 2]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def kick_drift(lo, hi, p, w, solver, rot):
     """Velocity Verlet's first half kick and drift of the active rows [lo, hi), or position Verlet's
     backward velocity; the velocity and spin the forces see into w.veval, w.weval; w.mc = 1 for an active
@@ -182,7 +182,7 @@ def kick_drift(lo, hi, p, w, solver, rot):
     return moved
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def to_vessel_rows(lo, hi, p, w, f):
     """Rows [lo, hi)'s position, velocity and spin relative to the vessel in K_l (Eq. 8-10:
     q_l = A (q_g - r), v_l = A (v_g - dr/dt) + dA/dt (q_g - r), w_l = A w_g - omega_l) into w.ql, w.vl,
@@ -216,7 +216,7 @@ def to_vessel_rows(lo, hi, p, w, f):
         S[2, i] = a20 * ox + a21 * oy + a22 * oz - o2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def to_world_rows(lo, hi, p, w, f):
     """The machine force and torque of the rows [lo, hi) that pass one computed (w.mc), from K_l back to
     K_g (A^T) into p.frc, p.trq; the other rows keep theirs."""
@@ -240,7 +240,7 @@ def to_world_rows(lo, hi, p, w, f):
         Tg[2, i] = a02 * tx + a12 * ty + a22 * tz if on else Tg[2, i]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def machine_rows(lo, hi, p, w, still, vessel, contact):
     """The machine contacts of the active rows [lo, hi) (forces.machine_contact_row with the row's wall
     damping coefficient w.cw, see :func:`row_constants`), from the vessel-frame

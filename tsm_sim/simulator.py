@@ -868,14 +868,16 @@ def _warm_up_scene():
 
 
 def compile_aside():
-    """The second compiling process of tsm_sim.compiling: pass one, for warm_up's scene, into the cache."""
-    args = Simulator(_warm_up_scene()).chunk_args()
-    compiling.kernel(compiling.ASIDE).compile(compiling.kernel_signatures(args)[compiling.ASIDE])
+    """The second compiling process of tsm_sim.compiling: its kernels (compiling.ASIDE), for warm_up's
+    scene, into the cache."""
+    sigs = compiling.kernel_signatures(Simulator(_warm_up_scene()).chunk_args())
+    for name in compiling.ASIDE:
+        compiling.kernel(name).compile(sigs[name])
 
 
 def warm_up(scene=None):
     """Compile (or load from the numba cache) the kernels; returns seconds. On an empty cache and two
-    cores, a second process compiles pass one meanwhile (tsm_sim.compiling). With the thread team
+    cores, a second process compiles some of them meanwhile (tsm_sim.compiling). With the thread team
     switched on (TSM_TEAM_THREADS), the team's loop too (tsm_sim.team.compile_team).
 
     A two-particle scene in contact runs WARM_UP_STEPS steps (every kernel, the pair force included).
