@@ -125,7 +125,8 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 3.6), constrained_layout=True)
-    names = list(rows)
+    order = ("cold_engine", "cold_baseline", "cold_engine_serial", "cold_team", "warm_engine", "warm_baseline")
+    names = [k for k in order if k in rows] + [k for k in rows if k not in order]
     colours = ["C7" if k.endswith("baseline") else "C3" if k.startswith("cold") else "C0" for k in names]
     ax.barh(names, [rows[k][0] for k in names], color=colours)
     ax.axvline(30.0, color="C3", ls=":", label="cold target 30 s")

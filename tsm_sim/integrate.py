@@ -2,7 +2,8 @@
 
 One call of :func:`run_chunk` advances the particles by many steps inside compiled code. A step is:
 
-1. pass one (:func:`pass_one`), four loops over the rows: kick-drift (velocity Verlet) or the velocity
+1. pass one (:func:`pass_one`), four loops over the rows, each a kernel of its own (called, not inlined:
+   their compiles can be shared out, tsm_sim.compiling): kick-drift (velocity Verlet) or the velocity
    estimate (position Verlet) (:func:`kick_drift`); the rows into the vessel frame K_l (Eq. 8-10:
    q_l = A (q_g - r), v_l = A (v_g - dr/dt) + dA/dt (q_g - r); :func:`to_vessel_rows`); the machine
    contacts of each row there (:func:`machine_rows`; a row clear of every surface skips them); their
