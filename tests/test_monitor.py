@@ -204,8 +204,14 @@ def test_rerun_serve_and_rrd_together_both_get_everything(tmp_path):
                 last, t_last = size, time.monotonic()
             time.sleep(0.1)
     finally:
+        # the viewer's own exit is not under test: what it saved is (it stopped growing above). The viewer
+        # once took more than 30 s to exit after SIGINT; it is then killed
         client.send_signal(signal.SIGINT)
-        out = client.communicate(timeout=30)[0]
+        try:
+            out = client.communicate(timeout=30)[0]
+        except subprocess.TimeoutExpired:
+            client.kill()
+            out = client.communicate(timeout=30)[0]
     assert b.exists(), out
     r = subprocess.run([_rerun_exe(), "rrd", "verify", str(a)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
