@@ -14,8 +14,8 @@ called, not inlined by LLVM into its caller; one call per tile of rows or per bu
 measurable: docs/performance.md).
 
 A warm cache (every kernel loaded), one usable core, or TSM_PARALLEL_COMPILE=0 compile in this process
-only, callees before callers: compiled from inside its caller's typing (as numba does by itself when
-run_chunk is first called), the same kernels took 20-40 % longer (docs/performance.md).
+only, callees before callers (each compiled from inside its caller's typing, as numba does by itself on
+run_chunk's first call, the same kernels took 25-40 % longer: docs/performance.md).
 """
 
 import os
