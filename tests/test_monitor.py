@@ -184,11 +184,18 @@ def test_rerun_serve_and_rrd_together_both_get_everything(tmp_path):
     port = _free_port()
     rlog = RerunLog(rrd=a, serve=True, serve_port=port, levels=2, radii_mm=[10.0, 12.0], half_width_mm=[11.0])
     assert rlog.url.endswith(f":{port}/proxy")
+    # the viewer in a process group of its own (the `rerun` command is a Python launcher of the viewer's
+    # binary: a signal to the group reaches both), started with SIGINT's default action: a shell that runs
+    # this test in the background without job control leaves SIGINT ignored, and the launcher would
+    # inherit that (a shim resets it and execs the launcher)
+    reset = "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); os.execv(sys.argv[1], sys.argv[1:])"
+    viewer = [_rerun_exe(), "--port", str(_free_port()), "--save", str(b), f"rerun+http://127.0.0.1:{port}/proxy"]
     client = subprocess.Popen(
-        [_rerun_exe(), "--port", str(_free_port()), "--save", str(b), f"rerun+http://127.0.0.1:{port}/proxy"],
+        [sys.executable, "-c", reset, *viewer],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        start_new_session=True,
     )
     try:
         tracker, n = EfficiencyTracker(window_s=1.0), 20
@@ -204,13 +211,13 @@ def test_rerun_serve_and_rrd_together_both_get_everything(tmp_path):
                 last, t_last = size, time.monotonic()
             time.sleep(0.1)
     finally:
-        # the viewer's own exit is not under test: what it saved is (it stopped growing above). The viewer
-        # once took more than 30 s to exit after SIGINT; it is then killed
-        client.send_signal(signal.SIGINT)
+        # the viewer's own exit is not under test, what it saved is (it stopped growing above): a viewer
+        # still running 30 s after SIGINT is killed
+        os.killpg(client.pid, signal.SIGINT)
         try:
             out = client.communicate(timeout=30)[0]
         except subprocess.TimeoutExpired:
-            client.kill()
+            os.killpg(client.pid, signal.SIGKILL)
             out = client.communicate(timeout=30)[0]
     assert b.exists(), out
     r = subprocess.run([_rerun_exe(), "rrd", "verify", str(a)], capture_output=True, text=True, timeout=120)
