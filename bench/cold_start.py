@@ -6,7 +6,7 @@ Each measurement is a fresh Python process (as a new clone's first ``tsm-sim`` o
 * cold: an empty numba cache (NUMBA_CACHE_DIR a new folder): the process imports the simulator and
   runs warm_up (every kernel of the one-thread engine compiled, a two-particle scene stepped) and, in a
   second cold process, the thread team too (a team of two stepping the paper scene). The default compile
-  (pass one in a second process, tsm_sim.compiling) alternates --rounds times with the one-process
+  (two processes, tsm_sim.compiling) alternates --rounds times with the one-process
   compile (TSM_PARALLEL_COMPILE=0), each on a cache of its own; with --baseline, the default cold
   compile of another checkout (its own sources, the same interpreter) joins the alternation, and a
   warm start of it follows ours;
