@@ -88,7 +88,7 @@ def main(argv=None):
         scene = [timed(SCENE, cache) for _ in range(a.repeats)]
     if base is not None:
         with tempfile.TemporaryDirectory() as cache:
-            timed(ENGINE, cache, root=base)
+            runs["cold_baseline"].append(timed(ENGINE, cache, root=base))  # as ours above: one cold run more
             rows["warm_baseline"] = tuple(
                 statistics.median(v) for v in zip(*(timed(ENGINE, cache, root=base) for _ in range(a.repeats)))
             )
