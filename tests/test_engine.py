@@ -37,6 +37,7 @@ def test_state_fields_stay_column_major_through_append_compact_and_restore():
     assert s.compact() == 1
     _assert_kernel_layout(s)
     assert np.array_equal(s.pid, [0, 2, 3, 4])
+    assert np.array_equal(s.pos, pos[[0, 2, 3, 4]])  # an (N, 3) field is taken column by column
     # a field replaced by a C-ordered copy is put back in the kernels' layout by particles(), and the
     # bundle then holds the state's own arrays (what a kernel writes stays in the state)
     s.vel = np.ascontiguousarray(s.vel + 1.0)

@@ -81,6 +81,7 @@ class Engine:
         self._team = None
         self._work = None  # scratch kept from call to call (rows, width, cells, Work)
         self._kept = None  # KeptList: what the last call's list was built for (see _list_holds)
+        self._sliced = None  # (scratch, n, its first n rows): the last view _scratch made
 
     def _scratch(self, n):
         """Scratch for n rows: the kept one's first n rows while it is large enough and its list width
@@ -95,7 +96,12 @@ class Engine:
         w = kept[3]
         if kept[0] == n:
             return w
-        return type(w)(*(a if name in WHOLE_ARRAYS else a[:n] for name, a in zip(w._fields, w)))
+        last = self._sliced
+        if last is not None and last[0] is w and last[1] == n:
+            return last[2]
+        sliced = type(w)(*(a if name in WHOLE_ARRAYS else a[:n] for name, a in zip(w._fields, w)))
+        self._sliced = (w, n, sliced)
+        return sliced
 
     def _ensure_events(self, n):
         if len(self.events.t) < 2 * n + 64:
@@ -111,12 +117,13 @@ class Engine:
         The kernels then go on with that list as one longer call would have, and a call costs no build
         of its own."""
         k = self._kept
-        return (
-            k is not None
-            and k.work is self._work
-            and k.laws == (solver.skin, solver.rmax, contact)
-            and all(np.array_equal(a, getattr(state, name)) for name, a in zip(LIST_FIELDS, k.rows))
-        )
+        if k is None or k.work is not self._work or k.laws != (solver.skin, solver.rmax, contact):
+            return False
+        for name, kept in zip(LIST_FIELDS, k.rows):
+            a = getattr(state, name)
+            if a.shape != kept.shape or not (a == kept).all():
+                return False
+        return True
 
     def _keep_list(self, state, solver, contact):
         rows = [getattr(state, name).copy() for name in LIST_FIELDS]

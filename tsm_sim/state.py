@@ -57,27 +57,12 @@ class ParticleState:
         """The kernels' Particles bundle over these arrays (the same arrays: the kernels change them).
         A field that a caller replaced with an array of another layout is put back in the kernels' layout
         first (one compiled variant of each kernel)."""
-        for f in fields(self):
-            a = getattr(self, f.name)
+        for name in FIELDS:
+            a = getattr(self, name)
             b = kernel_layout(a)
             if b is not a:
-                setattr(self, f.name, b)
-        return Particles(
-            self.pos,
-            self.vel,
-            self.omg,
-            self.frc,
-            self.trq,
-            self.prev,
-            self.rad,
-            self.mass,
-            self.imass,
-            self.inv_i,
-            self.lev,
-            self.st,
-            self.pid,
-            self.cls,
-        )
+                setattr(self, name, b)
+        return Particles(*(getattr(self, name) for name in FIELDS))
 
     def append(self, pos, vel, rad, density, level, cls, pid, dt, gravity):
         """Add particles at rest in spin. pos, vel (k, 3); rad (k,) [m]; density [kg/m^3];
@@ -106,20 +91,20 @@ class ParticleState:
             cls=np.asarray(cls, dtype=np.int64).reshape(-1),
         )
         n = len(self)
-        for f in fields(self):
-            old = getattr(self, f.name)
+        for name in FIELDS:
+            old = getattr(self, name)
             grown = np.empty((n + k,) + old.shape[1:], old.dtype, order="F")
             grown[:n] = old
-            grown[n:] = new[f.name]
-            setattr(self, f.name, grown)
+            grown[n:] = new[name]
+            setattr(self, name, grown)
 
     def compact(self):
         """Drop particles that have left or are lost; returns how many were dropped."""
         keep = self.st < ST_LEFT
         dropped = int(len(keep) - keep.sum())
         if dropped:
-            for f in fields(self):
-                setattr(self, f.name, kernel_layout(getattr(self, f.name)[keep]))
+            for name in FIELDS:
+                setattr(self, name, _kept_rows(getattr(self, name), keep, len(keep) - dropped))
         return dropped
 
     @staticmethod
@@ -132,3 +117,19 @@ class ParticleState:
     def reset_prev(self, dt, gravity):
         """Re-seed the position-Verlet history (at the start and after a time-step change)."""
         self.prev = kernel_layout(self._history(self.pos, self.vel, dt, gravity))
+
+
+# the fields in their order, which is the kernels' Particles bundle's
+FIELDS = tuple(f.name for f in fields(ParticleState))
+assert FIELDS == Particles._fields
+
+
+def _kept_rows(a, keep, k):
+    """The k rows of ``a`` where ``keep`` holds, in the kernels' layout. An (N, 3) column-major array is
+    taken column by column: numpy's boolean index of its rows is several times slower."""
+    if a.ndim == 1:
+        return kernel_layout(a[keep])
+    out = np.empty((k,) + a.shape[1:], a.dtype, order="F")
+    for c in range(a.shape[1]):
+        out[:, c] = a[:, c][keep]
+    return out
