@@ -213,3 +213,39 @@ def test_rotation_skipped_without_friction_changes_nothing():
         s.advance(0.02)
     assert np.array_equal(a.state.pos, b.state.pos) and np.array_equal(a.state.vel, b.state.vel)
     assert not np.any(b.state.omg)
+
+
+def test_a_blocked_nozzle_retried_inside_the_kernel_call_gives_the_same_run(monkeypatch):
+    """A kernel call makes the blocked nozzle's retries itself (simulator.MAX_FOLDED_TRIES at a time, where
+    the feed would otherwise end a call at each): the same run to the last bit, in fewer calls. A feed
+    four times the paper's rate keeps the nozzle blocked most of the time."""
+    import tsm_sim.simulator as simulator_module
+    from tsm_sim.state import FIELDS
+
+    scene = Scene.from_file("config/paper_continuous.yaml").with_changes({"feed.rate": 600.0})
+
+    def run(tries):
+        monkeypatch.setattr(simulator_module, "MAX_FOLDED_TRIES", tries)
+        sim = Simulator(scene)
+        calls = []
+        real = sim.engine.run
+
+        def counting(*args, **kw):
+            calls.append(kw.get("nozzle", args[8] if len(args) > 8 else None))
+            return real(*args, **kw)
+
+        monkeypatch.setattr(sim.engine, "run", counting)
+        sim.advance(0.2)
+        return sim, calls
+
+    apart, calls_apart = run(0)
+    folded, calls_folded = run(64)
+    assert all(noz is None for noz in calls_apart)
+    assert sum(noz is not None for noz in calls_folded) > 0
+    assert len(calls_folded) < len(calls_apart) / 2
+    assert apart.delayed == folded.delayed > 0
+    assert (apart.t, apart.steps, apart.fed, apart.rebuilds) == (folded.t, folded.steps, folded.fed, folded.rebuilds)
+    assert apart.feeder._u_at == folded.feeder._u_at  # the same uniforms used
+    for name in FIELDS:
+        np.testing.assert_array_equal(getattr(apart.state, name), getattr(folded.state, name), err_msg=name)
+    assert apart.series == folded.series

@@ -84,7 +84,7 @@ def test_a_list_that_outgrows_its_width_repeats_the_call(monkeypatch):
     real = eng.run_chunk
 
     def counting(*args):
-        calls.append(args[-1].nb.shape[1])
+        calls.append(args[9].nb.shape[1])  # w, the scratch
         return real(*args)
 
     monkeypatch.setattr(eng, "run_chunk", counting)

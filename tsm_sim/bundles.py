@@ -35,6 +35,12 @@ COUNTERS = np.dtype(
         # set by the caller: 1 when the rows, their order, the half list and the rows' constants are as
         # the last call left them and still hold (tsm_sim.engine), so the call starts without a build
         ("list_kept", np.int64),
+        # the blocked nozzle's tries the call made (Nozzle): tries that found no room, the time [s] and
+        # step of the call's last retry boundary, and when the next try is due [s]
+        ("tries", np.int64),
+        ("t_mark", np.float64),
+        ("s_mark", np.int64),
+        ("next_try", np.float64),
     ]
 )
 
@@ -145,6 +151,37 @@ class Events(NamedTuple):
     t: np.ndarray
     pos: np.ndarray
     n: np.ndarray
+
+
+class Nozzle(NamedTuple):
+    """A blocked feed nozzle whose retries a one-thread call makes itself (tsm_sim.simulator folds them
+    into one call): at each retry the caller would make between two of its own stops, the call tests the
+    nozzle for room as the feed would (tsm_sim.feed.first_fit) and goes on while there is none.
+
+    u (tries, INSERT_TRIES, 2): the uniforms of the next tries, in order; lift (INSERT_TRIES,) [m], r [m],
+    spread [m], z0 [m]: the waiting particle's candidates (feed.first_fit); tries: how many; 0: the call
+    makes none and ends after nsteps. t_other [s]: the caller's next stop other than the nozzle;
+    t_quit [s]: a boundary at or after it ends the call (a report or the end of the run is due there);
+    next_due [s]: when the next particle is due; next_try [s]: when the nozzle may be tried; retry_s [s]:
+    the wait after a try that found no room; max_steps: the most steps between two boundaries."""
+
+    u: np.ndarray
+    lift: np.ndarray
+    r: float
+    spread: float
+    z0: float
+    tries: int
+    t_other: float
+    t_quit: float
+    next_due: float
+    next_try: float
+    retry_s: float
+    max_steps: int
+
+
+def no_nozzle():
+    """A Nozzle with no tries: the call ends after its nsteps, as every call of the thread team does."""
+    return Nozzle(np.zeros((0, 1, 2)), np.zeros(1), 0.0, 0.0, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
 
 
 class Work(NamedTuple):

@@ -51,7 +51,8 @@ LEAF_KERNELS = (
     )
 )
 # kernels a run calls outside the time loop: the feed's fit test (compiled here too while the second
-# process compiles ASIDE, and by warm_up in any case, so a run's first insertion does not stop to compile)
+# process compiles ASIDE, and by warm_up in any case, so a run's first insertion does not stop to compile;
+# run_chunk calls it too, for a blocked nozzle's retries)
 OUTSIDE_LOOP = ("first_fit",)
 # the kernels the second process compiles, in this order: the sort first, so that by the time the machine
 # contacts call the contact laws, and pass one the kick and the transforms, this process has put those in
@@ -63,10 +64,10 @@ ASIDE_TIMEOUT_S = 600.0
 
 def kernel_signatures(args):
     """The argument types of run_chunk and of each kernel it calls, by name, for a call
-    run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w) with these ``args``:
+    run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz) with these ``args``:
     the types run_chunk's own calls give them (an int64 row count and first row, a float64 time, the Frame
     it makes of C-contiguous arrays)."""
-    nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w = args
+    nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz = args
     i64, f64 = typeof(np.int64(0)), typeof(0.0)
     P, W = typeof(p), typeof(w)
     frame = Frame(np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3))

@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .bundles import SOA_ARRAYS, Events, new_counters, new_work
+from .bundles import SOA_ARRAYS, Events, new_counters, new_work, no_nozzle
 from .geometry import ST_LEFT
 from .integrate import run_chunk
 from .state import ParticleState
@@ -46,6 +46,7 @@ WHOLE_ARRAYS = ("cstart", "cfill") + SOA_ARRAYS
 # compile a second variant of every kernel for it; such a state runs with inert rows added (state
 # ST_LEFT, id -1: no kernel moves them or lets them touch), which are dropped again after the call
 MIN_ROWS = 2
+NO_NOZZLE = no_nozzle()
 
 
 def new_events(cap):
@@ -110,6 +111,11 @@ class Engine:
     def uses_team(self, n):
         return self.threads > 1 and n >= max(2 * self.threads, self.team_min_particles)
 
+    def folds_retries(self, n):
+        """Whether a call for n rows takes a nozzle (:meth:`run`): the one-thread loop on MIN_ROWS rows
+        or more. Same bits either way."""
+        return n >= MIN_ROWS and not self.uses_team(n)
+
     def _list_holds(self, state, solver, contact):
         """True when the scratch holds the last call's half list and it still holds for ``state``: the
         same scratch, the same skin, largest radius and contact laws, and the rows as the call left them
@@ -135,13 +141,15 @@ class Engine:
         assert len(state) >= MIN_ROWS, "a state of fewer than MIN_ROWS rows runs padded"
         self._ensure_events(len(state))
         w = self._scratch(len(state))
-        return (0, t0, state.particles(), mach, vessel, contact, solver, self.events, self.counters, w)
+        return (0, t0, state.particles(), mach, vessel, contact, solver, self.events, self.counters, w, NO_NOZZLE)
 
-    def run(self, state, nsteps, t0, mach, vessel, contact, solver, restore):
+    def run(self, state, nsteps, t0, mach, vessel, contact, solver, restore, nozzle=None):
         """Advance ``state`` (tsm_sim.state.ParticleState) by up to nsteps steps from t0; returns the counters.
 
         restore: called to put the state back as it was before the call when a build needs more room
-        than the call had (the call is then repeated with the room it needed).
+        than the call had (the call is then repeated with the room it needed). nozzle: a blocked feed
+        nozzle whose retries the call makes itself (tsm_sim.bundles.Nozzle), or None; only the one-thread
+        loop takes it (:meth:`folds_retries`).
         """
         if len(state) < MIN_ROWS:
             return self._run_padded(state, nsteps, t0, mach, vessel, contact, solver, restore)
@@ -159,7 +167,8 @@ class Engine:
                     self._team = Team(self.threads)
                 run_chunk_team(self._team, nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w)
             else:
-                run_chunk(nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w)
+                noz = NO_NOZZLE if nozzle is None else nozzle
+                run_chunk(nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w, noz)
             c = self.counters[0]
             if c["need_width"] == 0 and c["need_cells"] == 0:
                 break

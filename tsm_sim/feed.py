@@ -174,14 +174,37 @@ class ContinuousFeeder:
         self._consume(2)
         return self._position(r, u[0], u[1], lift)
 
+    def _candidates(self, r):
+        """The heights [m] of a particle of radius r's candidates above the nozzle exit, and the spread
+        [m] of their radii in the nozzle disc (first_fit's lift and spread)."""
+        return LIFT_STEP * QUEUE_DEPTH * r / (QUEUE_LEVELS - 1), max(self.nozzle_radius - r, 0.0)
+
+    def retry_plan(self, most):
+        """The waiting particle's next tries, for a kernel call that makes them itself (tsm_sim.bundles.Nozzle):
+        (u (m, INSERT_TRIES, 2), lift, r, spread, z0), m <= ``most``, the uniforms the feed's own tries
+        would use, in order, from those already drawn (a try in the feed draws more); None when no
+        particle is due or none are left drawn. Nothing is consumed (:meth:`tried`)."""
+        m = min(most, (len(self._u) - self._u_at) // (2 * INSERT_TRIES))
+        if self.exhausted or m <= 0:
+            return None
+        u = self._u[self._u_at : self._u_at + 2 * INSERT_TRIES * m].reshape(m, INSERT_TRIES, 2)
+        r = self.radii[self.fed]
+        lift, spread = self._candidates(r)
+        return u, lift, r, spread, self.nozzle_z
+
+    def tried(self, m):
+        """m tries of the waiting particle found no room elsewhere (a kernel call's, :meth:`retry_plan`):
+        their uniforms are used, as :meth:`insert`'s own tries use theirs."""
+        self._consume(2 * INSERT_TRIES * m)
+
     def _first_fit(self, r, pos, rad, st):
         """Index of the first of the INSERT_TRIES candidates of a particle of radius r that overlaps none
         of the particles (pos (3, N), rad, st: :func:`first_fit`), and its position; (None,
         None) when none fits. Uses (but does not consume) the next 2 INSERT_TRIES uniforms: candidate k
         takes the pair 2k, 2k + 1."""
         u = self._uniforms(2 * INSERT_TRIES).reshape(INSERT_TRIES, 2)
-        lift = LIFT_STEP * QUEUE_DEPTH * r / (QUEUE_LEVELS - 1)
-        k = first_fit(pos, rad, st, r, u, lift, max(self.nozzle_radius - r, 0.0), self.nozzle_z)
+        lift, spread = self._candidates(r)
+        k = first_fit(pos, rad, st, r, u, lift, spread, self.nozzle_z)
         if k < 0:
             return None, None
         return k, self._position(r, u[k, 0], u[k, 1], lift[k])

@@ -42,6 +42,7 @@ from .bundles import (
     unowned_work,
 )
 from .forces import machine_contact_row, machine_far, pair_contact, wall_damping
+from .feed import first_fit
 from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
 from .kinematics import machine_at
 from .neighbours import cell_grid, fill_rows, sort_rows
@@ -502,8 +503,18 @@ def row_constants(p, w, n, contact):
         w.cw[i] = wall_damping(p.mass[i], contact)
 
 
+@njit(cache=True, inline="always")
+def _segment(t_mark, next_try, noz, h):
+    """Steps from a boundary at t_mark [s] to the caller's next stop, as it counts them
+    (tsm_sim.simulator.Simulator.advance), and whether that stop is a retry of the nozzle noz (Nozzle)."""
+    t_try = max(noz.next_due, next_try)
+    t_stop = min(noz.t_other, t_try)
+    k = int(math.ceil((t_stop - t_mark) / h - 1e-9))
+    return min(max(k, 1), noz.max_steps), t_try < noz.t_other
+
+
 @njit(cache=True)
-def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
+def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz):
     """Advance the rows of ``p`` by up to ``nsteps`` steps of solver.dt from time t0, on this thread.
 
     mach: the packed machine state (tsm_sim.kinematics); vessel, contact, solver: bundles; ev: the event
@@ -514,6 +525,14 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
     caller vouches that the last call's list still holds: tsm_sim.engine). A build that needs a wider
     list or a larger cell grid stops the call with need_width or need_cells set (the state is then
     mid-step: the caller restores it and repeats with more room).
+
+    noz (tsm_sim.bundles.Nozzle): with tries > 0, the nsteps steps end at a retry of a blocked feed
+    nozzle, and the call goes on from there as the caller would from its own stop: it tests the nozzle
+    (tsm_sim.feed.first_fit) where the caller would, and while there is no room, and no event has come
+    in the last stretch, steps on to the next retry, counting the steps and keeping the time as the
+    caller does. It ends where the caller has something to do: room in the nozzle, an event, its next
+    other stop, or the tries given used up. The counters say how many tries found no room and where the
+    last boundary was. The steps are those the caller's own calls would make, to the last bit.
     """
     n = p.rad.shape[0]
     # the first row as an int64 variable: a literal 0 would compile the row kernels a second time, apart
@@ -533,7 +552,15 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
     cap = ev.t.shape[0]
     build = c.list_kept == 0
     done = 0
-    for s in range(nsteps + 1):
+    # the nozzle's retries: the step and time of the last boundary, the end of the stretch to the next
+    end = nsteps
+    fold = noz.tries > 0
+    t_mark = t0
+    s_mark = 0
+    tries = 0
+    next_try = noz.next_try
+    s = 0
+    while True:
         if build:
             need = sort_for_build(p, w, n, solver, dims)
             if need > 0:
@@ -551,14 +578,33 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
                 if solver.integrator == POSITION_VERLET:
                     shift_rows(first, n, p, w)
                 done += 1
-        if s == nsteps or ev.n[0] + n > cap:
+        if s == end:
+            # a stop of the caller's: the end, or a retry of the nozzle the caller would make here
+            if not fold or ev.n[0] > 0:
+                break
+            t_mark = t_mark + (s - s_mark) * h
+            s_mark = s
+            if t_mark >= noz.t_quit:
+                break
+            if t_mark + 1e-12 >= next_try:
+                if tries == noz.tries:
+                    break
+                if first_fit(p.pos.T, p.rad, p.st, noz.r, noz.u[tries], noz.lift, noz.spread, noz.z0) >= 0:
+                    break
+                tries += 1
+                next_try = t_mark + noz.retry_s
+            k, fold = _segment(t_mark, next_try, noz, h)
+            end = s + k
+        if ev.n[0] + n > cap:
             break
         # time at which pass one evaluates the machine: after the drift (VV) or now (PV)
-        tm = t0 + (s + 1) * h if solver.integrator == VELOCITY_VERLET else t0 + s * h
+        s_here = s - s_mark
+        tm = t_mark + (s_here + 1) * h if solver.integrator == VELOCITY_VERLET else t_mark + s_here * h
         machine_at(mach, tm, f.r, f.A, f.rd, f.Ad, f.wl)
         nev, moved = pass_one(first, n, p, w, f, vessel, contact, solver)
         if nev > 0:
             collect_events(n, tm, p, w, ev)
+        s += 1
         if moved > 0:
             build = True
             continue
@@ -566,6 +612,10 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
         if solver.integrator == POSITION_VERLET:
             shift_rows(first, n, p, w)
         done += 1
+    c.tries = tries
+    c.t_mark = t_mark
+    c.s_mark = s_mark
+    c.next_try = next_try
     _finish(n, p, w, counters, done)
 
 

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from .bundles import POSITION_VERLET, SHAPE_BOX, SHAPE_CYLINDER, VELOCITY_VERLET, Contact, Solver, Vessel
+from .bundles import POSITION_VERLET, SHAPE_BOX, SHAPE_CYLINDER, VELOCITY_VERLET, Contact, Nozzle, Solver, Vessel
 from .contact import contact_time, discrete_damping_law
 from .counting import COUNTING, Counter, check_invariant, level_content
 from .engine import Engine
@@ -39,6 +39,7 @@ __all__ = [
 ]
 
 FEED_RETRY_S = 1e-3  # a delayed insertion is retried this much later [s]
+MAX_FOLDED_TRIES = 64  # the most retries of a blocked nozzle that one kernel call makes itself
 MAX_CHUNK_STEPS = 5000  # keeps progress and events responsive
 
 
@@ -414,14 +415,20 @@ class Simulator:
             )
         self._next_feed_try = self.t + FEED_RETRY_S if f.due(self.t + 1e-12) > f.fed else 0.0
 
-    def _next_stop(self, t_end):
+    def _other_stop(self, t_end):
+        """The next stop of :meth:`advance`'s loop other than the feed's [s]: the end, a report, the end of
+        a stiffness hold."""
         stops = [t_end, self._next_report]
         if self._stiffness_hold is not None:
             stops.append(max(self._stiffness_hold[0], self.t + self.dt))
+        return min(stops)
+
+    def _next_stop(self, t_end):
+        t_stop = self._other_stop(t_end)
         f = self.feeder
         if f is not None and not f.exhausted:
-            stops.append(max(f.next_due_time(), self._next_feed_try))
-        return min(stops)
+            t_stop = min(t_stop, max(f.next_due_time(), self._next_feed_try))
+        return t_stop
 
     def _drain_events(self):
         ev = self.engine.events
@@ -450,8 +457,54 @@ class Simulator:
         ev.n[0] = 0
         return n
 
-    def step_chunk(self, nsteps):
+    def _nozzle(self, t_end):
+        """The blocked nozzle's retries for :meth:`advance`'s next kernel call (tsm_sim.bundles.Nozzle), when
+        the call's steps end at the first of them; None when they end at another stop, or when the call is
+        to make no retries (the thread team, a stiffness hold, no uniforms drawn ahead).
+
+        The call then goes on from each retry as advance's loop would go on from its own stop: the loop's
+        time keeping, its stops (:meth:`_other_stop`, the report and the end) and the feed's try are
+        repeated in integrate.run_chunk, and the call hands back where the loop has more to do. A new stop,
+        or a new action between two of the loop's calls, goes into both (tests/test_simulator.py runs
+        both ways and compares the bits)."""
+        f = self.feeder
+        if (
+            f is None
+            or f.exhausted
+            or self._next_feed_try <= 0.0
+            or self._stiffness_hold is not None
+            or not self.engine.folds_retries(len(self.state))
+            or f.due(self.t + 1e-12) <= f.fed
+        ):
+            return None
+        t_other = self._other_stop(t_end)
+        t_try = max(f.next_due_time(), self._next_feed_try)
+        if not t_try < t_other:  # the call ends at t_other (_next_stop)
+            return None
+        plan = f.retry_plan(MAX_FOLDED_TRIES)
+        if plan is None:
+            return None
+        u, lift, r, spread, z0 = plan
+        return Nozzle(
+            u=u,
+            lift=lift,
+            r=float(r),
+            spread=spread,
+            z0=z0,
+            tries=len(u),
+            t_other=t_other,
+            t_quit=min(self._next_report - 0.5 * self.dt, t_end - 0.5 * self.dt),
+            next_due=f.next_due_time(),
+            next_try=self._next_feed_try,
+            retry_s=FEED_RETRY_S,
+            max_steps=MAX_CHUNK_STEPS,
+        )
+
+    def step_chunk(self, nsteps, nozzle=None):
         """Run the kernel for up to nsteps steps from the current time; returns the steps done.
+
+        nozzle: the blocked feed nozzle's retries that the call makes itself (:meth:`_nozzle`); it may
+        then go on beyond nsteps, to where this loop would stop for something else (:meth:`advance`).
 
         Raises SimulationFault (with the state rolled back to before this chunk) on a numerical fault
         (tsm_sim.faults): a particle leaving the vessel other than through an outlet, NaN/inf, an overlap
@@ -462,12 +515,19 @@ class Simulator:
             self.steps += nsteps
             return nsteps
         good = faults.save(self)
-        done = self._run_kernel(nsteps, good)
+        done = self._run_kernel(nsteps, good, nozzle)
         fault = faults.find(self)
         if fault is not None:
             faults.restore(self, good)
             faults.raise_fault(self, fault, done, good)
-        self.t += done * self.dt
+        if nozzle is None:
+            self.t += done * self.dt
+        else:
+            # the time as this loop keeps it, from the call's last retry, and the tries that found no room
+            c = self.engine.counters[0]
+            self.t = float(c["t_mark"]) + (done - int(c["s_mark"])) * self.dt
+            self.feeder.tried(int(c["tries"]))
+            self._next_feed_try = float(c["next_try"])
         self.steps += done
         self.particle_steps += done * len(self.state)
         self.max_overlap_ratio = max(self.max_overlap_ratio, float(self.engine.counters[0]["max_overlap"]))
@@ -479,7 +539,7 @@ class Simulator:
         """The arguments of a one-thread kernel call from here (tsm_sim.engine.Engine.chunk_args)."""
         return self.engine.chunk_args(self.state, self.t, self.motion.packed(), self.vessel, self.contact, self.solver)
 
-    def _run_kernel(self, nsteps, good=None):
+    def _run_kernel(self, nsteps, good=None, nozzle=None):
         """One engine call from self.t (time and counters not advanced); returns the steps done."""
         good = good or faults.save(self)
         c = self.engine.run(
@@ -491,6 +551,7 @@ class Simulator:
             self.contact,
             self.solver,
             lambda: faults.restore(self, good),
+            nozzle,
         )
         self.rebuilds += int(c["rebuilds"])
         return int(c["steps"])
@@ -510,8 +571,8 @@ class Simulator:
         while self.t < t_end - 0.5 * self.dt:
             self._feed()
             t_stop = self._next_stop(t_end)
-            n = int(math.ceil((t_stop - self.t) / self.dt - 1e-9))
-            self.step_chunk(min(max(n, 1), MAX_CHUNK_STEPS))
+            n = min(max(int(math.ceil((t_stop - self.t) / self.dt - 1e-9)), 1), MAX_CHUNK_STEPS)
+            self.step_chunk(n, self._nozzle(t_end))
             self._release_stiffness_hold()
             if self.t >= self._next_report - 0.5 * self.dt:
                 row = self.report()

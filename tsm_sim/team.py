@@ -325,4 +325,5 @@ def compile_team(args, nthreads):
     :meth:`Team.run` passes it. warm_up does this when the team is switched on, so that a run does not
     stop to compile the loop when the machine first holds enough particles for the team."""
     crew = Team(nthreads).crew
-    team_worker.compile(tuple(typeof(a) for a in (0, crew) + _worker_args(*args)))
+    # run_chunk's arguments less the nozzle, which the team does not take (engine.Engine.folds_retries)
+    team_worker.compile(tuple(typeof(a) for a in (0, crew) + _worker_args(*args[:10])))
