@@ -215,14 +215,17 @@ def test_rotation_skipped_without_friction_changes_nothing():
     assert not np.any(b.state.omg)
 
 
-def test_a_blocked_nozzle_retried_inside_the_kernel_call_gives_the_same_run(monkeypatch):
+@pytest.mark.parametrize("integrator", ["velocity_verlet", "position_verlet"])
+def test_a_blocked_nozzle_retried_inside_the_kernel_call_gives_the_same_run(monkeypatch, integrator):
     """A kernel call makes the blocked nozzle's retries itself (simulator.MAX_FOLDED_TRIES at a time, where
     the feed would otherwise end a call at each): the same run to the last bit, in fewer calls. A feed
     four times the paper's rate keeps the nozzle blocked most of the time."""
     import tsm_sim.simulator as simulator_module
     from tsm_sim.state import FIELDS
 
-    scene = Scene.from_file("config/paper_continuous.yaml").with_changes({"feed.rate": 600.0})
+    scene = Scene.from_file("config/paper_continuous.yaml").with_changes(
+        {"feed.rate": 600.0, "solver.integrator": integrator}
+    )
 
     def run(tries):
         monkeypatch.setattr(simulator_module, "MAX_FOLDED_TRIES", tries)
