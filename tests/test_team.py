@@ -155,3 +155,25 @@ def test_warm_up_compiles_the_team_when_it_is_switched_on():
 def test_team_size_is_checked():
     with pytest.raises(ValueError, match="team threads: 0 is not allowed"):
         tt.Team(0)
+
+
+def test_the_team_keeps_its_threads_from_call_to_call_and_ends_them_when_closed():
+    import threading
+    import time
+
+    def workers():
+        return [th for th in threading.enumerate() if getattr(th, "_target", None) is tt._serve]
+
+    before = len(workers())
+    sim = run(box_lattice(), 0.002, 3)
+    assert len(workers()) == before + 2  # two threads besides the caller's, started once
+    sim.advance(0.002)
+    assert len(workers()) == before + 2
+    sim.engine._team.close()
+    deadline = time.monotonic() + 10.0
+    while len(workers()) > before and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert len(workers()) == before
+    sim.advance(0.002)  # a closed team starts new threads on its next call
+    assert len(workers()) == before + 2
+    assert_same(run(box_lattice(), 0.006, 1), sim)

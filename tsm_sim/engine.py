@@ -164,6 +164,8 @@ class Engine:
                 from .team import Team, run_chunk_team
 
                 if self._team is None or self._team.nthreads != self.threads:
+                    if self._team is not None:
+                        self._team.close()
                     self._team = Team(self.threads)
                 run_chunk_team(self._team, nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w)
             else:

@@ -25,6 +25,7 @@ splits the rows by its own bounds, balanced on its own cycles. A waiting thread 
 futex (x86-64 Linux; elsewhere it spins: tsm_sim.lowlevel).
 """
 
+import os
 import threading
 from typing import NamedTuple
 
@@ -47,7 +48,7 @@ from .lowlevel import FUTEX_WAIT_PRIVATE, FUTEX_WAKE_PRIVATE, atomic_add, atomic
 from .neighbours import fill_rows
 
 MAX_THREADS = 64
-SPINS = int(__import__("os").environ.get("TSM_TEAM_SPINS", 100000))  # spins before a waiting thread sleeps
+SPINS = int(os.environ.get("TSM_TEAM_SPINS", 100000))  # spins before a waiting thread sleeps
 
 # the shared control block (int64)
 C_COUNT = 0  # threads arrived at the barrier
@@ -277,10 +278,38 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
             rate_kept[t] = rate[t]
 
 
+class _Mailbox:
+    """What the team's worker threads share with the Team, and nothing more (so that a Team no longer
+    referenced is collected, and its threads told to end): the next call's arguments, a semaphore per
+    worker to start it, and one that counts the calls finished."""
+
+    def __init__(self, nworkers):
+        self.args = None
+        self.go = [threading.Semaphore(0) for _ in range(nworkers)]
+        self.done = threading.Semaphore(0)
+        self.open = True
+
+
+def _serve(box, tid, crew):
+    """A worker thread of the team: thread tid's share of every call, until the team is closed."""
+    while True:
+        box.go[tid - 1].acquire()
+        if not box.open:
+            return
+        try:
+            team_worker(tid, crew, *box.args)
+        finally:
+            box.done.release()
+
+
 class Team:
-    """``nthreads`` worker threads for run_chunk_team (thread 0 is the caller's own)."""
+    """``nthreads`` threads for run_chunk_team: thread 0 is the caller's own, the others are started on the
+    first call and wait between calls (starting a thread per call took about 150 us, a wake-up about
+    40 us), until :meth:`close` or the Team is collected."""
 
     def __init__(self, nthreads, spins=SPINS):
+        self._box = None  # the threads' mailbox, once they are started (_start)
+        self._pid = None  # the process that started them (a forked child has none of them)
         self.nthreads = int(nthreads)
         if not 1 <= self.nthreads <= MAX_THREADS:
             raise ValueError(f"team threads: {nthreads!r} is not allowed; use 1 to {MAX_THREADS}")
@@ -292,17 +321,41 @@ class Team:
             int(spins),
         )
 
+    def _start(self):
+        self._box = _Mailbox(self.nthreads - 1)
+        self._pid = os.getpid()
+        for t in range(1, self.nthreads):
+            threading.Thread(target=_serve, args=(self._box, t, self.crew), daemon=True).start()
+
     def run(self, args):
         self.crew.ctl[:] = 0
-        threads = [
-            threading.Thread(target=team_worker, args=(t, self.crew) + args, daemon=True)
-            for t in range(1, self.nthreads)
-        ]
-        for th in threads:
-            th.start()
-        team_worker(0, self.crew, *args)
-        for th in threads:
-            th.join()
+        if self._box is None or self._pid != os.getpid():
+            self._start()
+        box = self._box
+        box.args = args
+        for go in box.go:
+            go.release()
+        try:
+            team_worker(0, self.crew, *args)
+        finally:
+            for _ in box.go:
+                box.done.acquire()
+            box.args = None
+
+    def close(self):
+        """End the worker threads (they end when they next wake; a later call starts new ones)."""
+        box = self._box
+        if box is not None and self._pid == os.getpid():
+            box.open = False
+            for go in box.go:
+                go.release()
+        self._box = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # at the interpreter's exit the threads end with it anyway
+            pass
 
 
 def run_chunk_team(team, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
