@@ -177,3 +177,28 @@ def test_the_team_keeps_its_threads_from_call_to_call_and_ends_them_when_closed(
     sim.advance(0.002)  # a closed team starts new threads on its next call
     assert len(workers()) == before + 2
     assert_same(run(box_lattice(), 0.006, 1), sim)
+
+
+def test_a_blocked_nozzle_retried_inside_the_team_call_gives_the_bits_of_one_thread(monkeypatch):
+    """The team makes a blocked nozzle's retries inside its call as one thread does (a phase between two
+    barriers): the bits of one thread, and of one thread whose every retry ends its call."""
+    import tsm_sim.simulator as simulator_module
+
+    scene = Scene.from_file(ROOT / "config" / "paper_continuous.yaml").with_changes({"feed.rate": 600.0})
+    calls = []
+    real = tt.team_worker
+
+    def counting(tid, crew, *args):
+        if tid == 0:
+            calls.append(args[-1].tries)
+        return real(tid, crew, *args)
+
+    monkeypatch.setattr(tt, "team_worker", counting)
+    two = run(scene, 0.2, 2)
+    assert sum(tries > 0 for tries in calls) > 0  # the team's calls made retries
+    one = run(scene, 0.2, 1)
+    monkeypatch.setattr(simulator_module, "MAX_FOLDED_TRIES", 0)
+    apart = run(scene, 0.2, 1)
+    for other in (one, apart):
+        assert_same(two, other)
+        assert (two.t, two.fed, two.delayed) == (other.t, other.fed, other.delayed)

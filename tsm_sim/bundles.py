@@ -154,9 +154,10 @@ class Events(NamedTuple):
 
 
 class Nozzle(NamedTuple):
-    """A blocked feed nozzle whose retries a one-thread call makes itself (tsm_sim.simulator folds them
-    into one call): at each retry the caller would make between two of its own stops, the call tests the
-    nozzle for room as the feed would (tsm_sim.feed.first_fit) and goes on while there is none.
+    """A blocked feed nozzle whose retries a kernel call makes itself, on one thread or on the team
+    (tsm_sim.simulator folds them into one call): at each retry the caller would make between two of its
+    own stops, the call tests the nozzle for room as the feed would (tsm_sim.feed.first_fit) and goes on
+    while there is none.
 
     u (tries, INSERT_TRIES, 2): the uniforms of the next tries, in order; lift (INSERT_TRIES,) [m], r [m],
     spread [m], z0 [m]: the waiting particle's candidates (feed.first_fit); tries: how many; 0: the call
@@ -180,7 +181,7 @@ class Nozzle(NamedTuple):
 
 
 def no_nozzle():
-    """A Nozzle with no tries: the call ends after its nsteps, as every call of the thread team does."""
+    """A Nozzle with no tries: the call ends after its nsteps."""
     return Nozzle(np.zeros((0, 1, 2)), np.zeros(1), 0.0, 0.0, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
 
 

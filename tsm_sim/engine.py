@@ -112,9 +112,9 @@ class Engine:
         return self.threads > 1 and n >= max(2 * self.threads, self.team_min_particles)
 
     def folds_retries(self, n):
-        """Whether a call for n rows takes a nozzle (:meth:`run`): the one-thread loop on MIN_ROWS rows
-        or more. Same bits either way."""
-        return n >= MIN_ROWS and not self.uses_team(n)
+        """Whether a call for n rows takes a nozzle (:meth:`run`): on MIN_ROWS rows or more (a padded call
+        does not). Same bits either way."""
+        return n >= MIN_ROWS
 
     def _list_holds(self, state, solver, contact):
         """True when the scratch holds the last call's half list and it still holds for ``state``: the
@@ -148,18 +148,19 @@ class Engine:
 
         restore: called to put the state back as it was before the call when a build needs more room
         than the call had (the call is then repeated with the room it needed). nozzle: a blocked feed
-        nozzle whose retries the call makes itself (tsm_sim.bundles.Nozzle), or None; only the one-thread
-        loop takes it (:meth:`folds_retries`).
+        nozzle whose retries the call makes itself (tsm_sim.bundles.Nozzle), or None (:meth:`folds_retries`).
         """
         if len(state) < MIN_ROWS:
             return self._run_padded(state, nsteps, t0, mach, vessel, contact, solver, restore)
         n = len(state)
         self._ensure_events(n)
         t_start = time.perf_counter()
+        noz = NO_NOZZLE if nozzle is None else nozzle
         while True:
             p = state.particles()
             w = self._scratch(n)
             self.counters[0]["list_kept"] = int(self._list_holds(state, solver, contact))
+            args = (nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w, noz)
             if self.uses_team(n):
                 from .team import Team, run_chunk_team
 
@@ -167,10 +168,9 @@ class Engine:
                     if self._team is not None:
                         self._team.close()
                     self._team = Team(self.threads)
-                run_chunk_team(self._team, nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w)
+                run_chunk_team(self._team, *args)
             else:
-                noz = NO_NOZZLE if nozzle is None else nozzle
-                run_chunk(nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w, noz)
+                run_chunk(*args)
             c = self.counters[0]
             if c["need_width"] == 0 and c["need_cells"] == 0:
                 break

@@ -33,8 +33,10 @@ import numpy as np
 from numba import njit, typeof
 
 from .bundles import VELOCITY_VERLET, Frame, unowned_events, unowned_particles, unowned_vessel, unowned_work
+from .feed import first_fit
 from .integrate import (
     _finish,
+    _segment,
     collect_events,
     cross_rows,
     pair_rows,
@@ -188,9 +190,11 @@ def _pair_phase(lo, hi, one, p, w, contact, solver, crew):
 
 
 @njit(cache=True, nogil=True)
-def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, counters):
+def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, counters, noz):
     """Thread ``tid``'s share of run_chunk_team for up to nsteps steps (the module docstring; arguments as
-    integrate.run_chunk, crew: the Crew)."""
+    integrate.run_chunk, crew: the Crew). A blocked nozzle's retry (noz, as run_chunk makes it) is a
+    phase of its own: a barrier (every row's step done), every thread tests the nozzle (the same rows,
+    the same answer), a barrier (no row moves before every thread has tested)."""
     p, w, ev, vessel = unowned_particles(p), unowned_work(w), unowned_events(ev), unowned_vessel(vessel)
     ctl, share, rate_kept = unowned(crew.ctl), unowned(crew.share), unowned(crew.rate)
     nthreads = crew.nthreads
@@ -222,7 +226,15 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
     rebuilds = 0
     busy = 0
     aborted = False
-    for s in range(nsteps + 1):
+    # the nozzle's retries, as integrate.run_chunk keeps them (every thread the same)
+    end = nsteps
+    fold = noz.tries > 0
+    t_mark = t0
+    s_mark = 0
+    tries = 0
+    next_try = noz.next_try
+    s = 0
+    while True:
         lo = bnd[tid]
         hi = bnd[tid + 1]
         if build:
@@ -234,11 +246,31 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
             if s > 0:
                 busy += _pair_phase(lo, hi, (bnd1[tid], bnd1[tid + 1]), p, w, contact, solver, crew)
                 done += 1
-        if s == nsteps or ev.n[0] + n > cap:  # ev.n changes only in thread 0's event phase, between barriers
+        if s == end:  # ev.n changes only in thread 0's event phase, between barriers
+            if not fold or ev.n[0] > 0:
+                break
+            t_mark = t_mark + (s - s_mark) * h
+            s_mark = s
+            if t_mark >= noz.t_quit:
+                break
+            if t_mark + 1e-12 >= next_try:
+                if tries == noz.tries:
+                    break
+                team_barrier(ctl, nthreads, spins)
+                room = first_fit(p.pos.T, p.rad, p.st, noz.r, noz.u[tries], noz.lift, noz.spread, noz.z0) >= 0
+                team_barrier(ctl, nthreads, spins)
+                if room:
+                    break
+                tries += 1
+                next_try = t_mark + noz.retry_s
+            k, fold = _segment(t_mark, next_try, noz, h)
+            end = s + k
+        if ev.n[0] + n > cap:
             break
         par = s & 1  # this step's reduction slots (a fast thread may write the next step's
         mine = C_THREAD + 4 * tid + 2 * par  # before a slow one has read these)
-        tm = t0 + (s + 1) * h if vv else t0 + s * h
+        s_here = s - s_mark
+        tm = t_mark + (s_here + 1) * h if vv else t_mark + s_here * h
         machine_at(mach, tm, f.r, f.A, f.rd, f.Ad, f.wl)
         c0 = cycles()
         nev, moved = pass_one(bnd1[tid], bnd1[tid + 1], p, w, f, vessel, contact, solver)
@@ -255,6 +287,7 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
             moved += ctl[C_THREAD + 4 * t + 2 * par + 1]
         if tid == 0 and nev > 0:
             collect_events(n, tm, p, w, ev)
+        s += 1
         if moved > 0:
             build = True
             continue
@@ -272,6 +305,10 @@ def team_worker(tid, crew, nsteps, t0, p, mach, vessel, contact, solver, ev, w, 
         else:
             _finish(n, p, w, counters, done)
             counters[0].rebuilds = rebuilds
+            counters[0].tries = tries
+            counters[0].t_mark = t_mark
+            counters[0].s_mark = s_mark
+            counters[0].next_try = next_try
         for t in range(nthreads + 1):  # the bounds for the next call (the others have read them)
             share[t] = bnd[t]
         for t in range(nthreads):
@@ -358,18 +395,18 @@ class Team:
             pass
 
 
-def run_chunk_team(team, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
+def run_chunk_team(team, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz):
     """integrate.run_chunk on a team of threads: the same arguments, the same results to the last bit."""
     for name in ("steps", "rebuilds", "need_width", "need_cells"):
         counters[0][name] = 0
     w.ovl[:] = 0.0
     w.evc[:] = 0
-    team.run(_worker_args(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w))
+    team.run(_worker_args(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz))
 
 
-def _worker_args(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w):
+def _worker_args(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz):
     """run_chunk's arguments in the order :func:`team_worker` takes them after (tid, crew)."""
-    return (nsteps, t0, p, mach, vessel, contact, solver, ev, w, counters)
+    return (nsteps, t0, p, mach, vessel, contact, solver, ev, w, counters, noz)
 
 
 def compile_team(args, nthreads):
@@ -378,5 +415,4 @@ def compile_team(args, nthreads):
     :meth:`Team.run` passes it. warm_up does this when the team is switched on, so that a run does not
     stop to compile the loop when the machine first holds enough particles for the team."""
     crew = Team(nthreads).crew
-    # run_chunk's arguments less the nozzle, which the team does not take (engine.Engine.folds_retries)
-    team_worker.compile(tuple(typeof(a) for a in (0, crew) + _worker_args(*args[:10])))
+    team_worker.compile(tuple(typeof(a) for a in (0, crew) + _worker_args(*args)))
