@@ -25,6 +25,7 @@ splits the rows by its own bounds, balanced on its own cycles. A waiting thread 
 futex (x86-64 Linux; elsewhere it spins: tsm_sim.lowlevel).
 """
 
+import contextlib
 import os
 import threading
 from typing import NamedTuple
@@ -389,10 +390,8 @@ class Team:
         self._box = None
 
     def __del__(self):
-        try:
+        with contextlib.suppress(Exception):  # at the interpreter's exit the threads end with it anyway
             self.close()
-        except Exception:  # at the interpreter's exit the threads end with it anyway
-            pass
 
 
 def run_chunk_team(team, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz):
