@@ -182,8 +182,8 @@ class ContinuousFeeder:
     def retry_plan(self, most):
         """The waiting particle's next tries, for a kernel call that makes them itself (tsm_sim.bundles.Nozzle):
         (u (m, INSERT_TRIES, 2), lift, r, spread, z0), m <= ``most``, the uniforms the feed's own tries
-        would use, in order, from those already drawn (a try in the feed draws more); None when no
-        particle is due or none are left drawn. Nothing is consumed (:meth:`tried`)."""
+        would use, in order, from those already drawn (a try in the feed draws more); None when the
+        package is used up or no uniforms are left drawn. Nothing is consumed (:meth:`tried`)."""
         m = min(most, (len(self._u) - self._u_at) // (2 * INSERT_TRIES))
         if self.exhausted or m <= 0:
             return None
