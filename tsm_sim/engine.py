@@ -111,11 +111,6 @@ class Engine:
     def uses_team(self, n):
         return self.threads > 1 and n >= max(2 * self.threads, self.team_min_particles)
 
-    def folds_retries(self, n):
-        """Whether a call for n rows takes a nozzle (:meth:`run`): on MIN_ROWS rows or more (a padded call
-        does not). Same bits either way."""
-        return n >= MIN_ROWS
-
     def _list_holds(self, state, solver, contact):
         """True when the scratch holds the last call's half list and it still holds for ``state``: the
         same scratch, the same skin, largest radius and contact laws, and the rows as the call left them
@@ -148,10 +143,10 @@ class Engine:
 
         restore: called to put the state back as it was before the call when a build needs more room
         than the call had (the call is then repeated with the room it needed). nozzle: a blocked feed
-        nozzle whose retries the call makes itself (tsm_sim.bundles.Nozzle), or None (:meth:`folds_retries`).
+        nozzle whose retries the call makes itself (tsm_sim.bundles.Nozzle), or None.
         """
         if len(state) < MIN_ROWS:
-            return self._run_padded(state, nsteps, t0, mach, vessel, contact, solver, restore)
+            return self._run_padded(state, nsteps, t0, mach, vessel, contact, solver, restore, nozzle)
         n = len(state)
         self._ensure_events(n)
         t_start = time.perf_counter()
@@ -185,7 +180,7 @@ class Engine:
         self.kernel_time += time.perf_counter() - t_start
         return self.counters[0]
 
-    def _run_padded(self, state, nsteps, t0, mach, vessel, contact, solver, restore):
+    def _run_padded(self, state, nsteps, t0, mach, vessel, contact, solver, restore, nozzle):
         """:meth:`run` for a state of fewer than MIN_ROWS rows, with inert rows added (see MIN_ROWS)."""
         k = MIN_ROWS - len(state)
         padded = ParticleState()
@@ -209,7 +204,7 @@ class Engine:
             for name in state.__dataclass_fields__:
                 getattr(padded, name)[: len(state)] = getattr(state, name)
 
-        c = self.run(padded, nsteps, t0, mach, vessel, contact, solver, restore_padded)
+        c = self.run(padded, nsteps, t0, mach, vessel, contact, solver, restore_padded, nozzle)
         real = padded.pid >= 0
         for name in state.__dataclass_fields__:
             setattr(state, name, getattr(padded, name)[real])

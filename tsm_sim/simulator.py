@@ -460,7 +460,7 @@ class Simulator:
     def _nozzle(self, t_end):
         """The blocked nozzle's retries for :meth:`advance`'s next kernel call (tsm_sim.bundles.Nozzle), when
         the call's steps end at the first of them; None when they end at another stop, or when the call is
-        to make no retries (a stiffness hold, fewer than the engine's MIN_ROWS rows, no uniforms drawn ahead).
+        to make no retries (a stiffness hold, no uniforms drawn ahead).
 
         The call then goes on from each retry as advance's loop would go on from its own stop: the loop's
         time keeping, its stops (:meth:`_other_stop`, the report and the end) and the feed's try are
@@ -473,7 +473,6 @@ class Simulator:
             or f.exhausted
             or self._next_feed_try <= 0.0
             or self._stiffness_hold is not None
-            or not self.engine.folds_retries(len(self.state))
             or f.due(self.t + 1e-12) <= f.fed
         ):
             return None
