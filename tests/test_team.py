@@ -84,7 +84,7 @@ def test_a_list_that_outgrows_its_width_repeats_the_call(monkeypatch):
     real = eng.run_chunk
 
     def counting(*args):
-        calls.append(args[9].nb.shape[1])  # w, the scratch
+        calls.append(args[10].nb.shape[1])  # w, the scratch
         return real(*args)
 
     monkeypatch.setattr(eng, "run_chunk", counting)
@@ -128,17 +128,19 @@ def test_the_portable_fallback_gives_the_same_bits(tmp_path):
     np.testing.assert_array_equal(np.load(out), np.concatenate([one.state.pos, one.state.vel, one.state.omg]))
 
 
-def test_warm_up_compiles_the_team_when_it_is_switched_on():
-    """With TSM_TEAM_THREADS=2, warm_up compiles (or loads) the team's loop for the types a run passes it:
-    the run's first team call, when the machine first holds enough particles, compiles nothing more (a
-    child process: the team size is read at import)."""
+def test_the_team_runs_the_loop_warm_up_compiled():
+    """The team runs the one-thread engine's compiled loop: after warm_up on one thread, a run on a team
+    (switched on by TSM_TEAM_THREADS, or on the engine) compiles nothing more (a child process: the team
+    size is read at import)."""
     code = (
         "import sys; sys.path.insert(0, 'tests'); from test_team import box_lattice; "
-        "from tsm_sim import team as tt; from tsm_sim.simulator import Simulator, warm_up; "
-        "warm_up(); assert len(tt.team_worker.signatures) == 1, tt.team_worker.signatures; "
+        "from tsm_sim import integrate; from tsm_sim.simulator import Simulator, warm_up; "
+        "warm_up(); assert len(integrate.run_chunk.signatures) == 1, integrate.run_chunk.signatures; "
         "s = Simulator(box_lattice()); s.engine.team_min_particles = 0; s.advance(0.002); "
         "assert s.engine._team is not None and s.steps == 100, s.steps; "
-        "assert len(tt.team_worker.signatures) == 1, tt.team_worker.signatures"
+        "s = Simulator(box_lattice()); s.engine.threads = 3; s.engine.team_min_particles = 0; s.advance(0.002); "
+        "assert s.engine._team.nthreads == 3; "
+        "assert len(integrate.run_chunk.signatures) == 1, integrate.run_chunk.signatures"
     )
     env = dict(os.environ, TSM_TEAM_THREADS="2")
     r = subprocess.run(
@@ -186,14 +188,14 @@ def test_a_blocked_nozzle_retried_inside_the_team_call_gives_the_bits_of_one_thr
 
     scene = Scene.from_file(ROOT / "config" / "paper_continuous.yaml").with_changes({"feed.rate": 600.0})
     calls = []
-    real = tt.team_worker
+    real = tt.run_chunk
 
-    def counting(tid, crew, *args):
-        if tid == 0:
+    def counting(crew, *args):
+        if crew.tid == 0:
             calls.append(args[-1].tries)
-        return real(tid, crew, *args)
+        return real(crew, *args)
 
-    monkeypatch.setattr(tt, "team_worker", counting)
+    monkeypatch.setattr(tt, "run_chunk", counting)
     two = run(scene, 0.2, 2)
     assert sum(tries > 0 for tries in calls) > 0  # the team's calls made retries
     one = run(scene, 0.2, 1)

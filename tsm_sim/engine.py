@@ -12,12 +12,13 @@ from typing import NamedTuple
 import numpy as np
 
 from .bundles import SOA_ARRAYS, Events, new_counters, new_work, no_nozzle
+from .crew import new_crews
 from .geometry import ST_LEFT
 from .integrate import run_chunk
 from .state import ParticleState
 
 # Threads of the team (tsm_sim.team: OS threads that stay in compiled code for a whole kernel call);
-# 1 = the one-thread loop. Same bits either way.
+# 1 = the one-thread loop (the same compiled loop, on a crew of one). Same bits either way.
 TEAM_THREADS = int(os.environ.get("TSM_TEAM_THREADS", 1))
 # Fewer working particles than this run on one thread even with a team: a step's share per thread must
 # outweigh its barriers (about 1 us each on free cores).
@@ -80,6 +81,7 @@ class Engine:
         self.counters = new_counters()
         self.kernel_time = 0.0
         self._team = None
+        self._crew = new_crews(1, 0)[0]  # the crew of the one-thread calls
         self._work = None  # scratch kept from call to call (rows, width, cells, Work)
         self._kept = None  # KeptList: what the last call's list was built for (see _list_holds)
         self._sliced = None  # (scratch, n, its first n rows): the last view _scratch made
@@ -136,7 +138,8 @@ class Engine:
         assert len(state) >= MIN_ROWS, "a state of fewer than MIN_ROWS rows runs padded"
         self._ensure_events(len(state))
         w = self._scratch(len(state))
-        return (0, t0, state.particles(), mach, vessel, contact, solver, self.events, self.counters, w, NO_NOZZLE)
+        p = state.particles()
+        return (self._crew, 0, t0, p, mach, vessel, contact, solver, self.events, self.counters, w, NO_NOZZLE)
 
     def run(self, state, nsteps, t0, mach, vessel, contact, solver, restore, nozzle=None):
         """Advance ``state`` (tsm_sim.state.ParticleState) by up to nsteps steps from t0; returns the counters.
@@ -165,7 +168,7 @@ class Engine:
                     self._team = Team(self.threads)
                 run_chunk_team(self._team, *args)
             else:
-                run_chunk(*args)
+                run_chunk(self._crew, *args)
             c = self.counters[0]
             if c["need_width"] == 0 and c["need_cells"] == 0:
                 break

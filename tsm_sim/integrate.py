@@ -30,6 +30,7 @@ import math
 import numpy as np
 from numba import njit
 
+from .crew import C_ABORT, C_BUSY, C_BUSY_ONE, C_DIMS, C_NEEDS, C_THREAD, balance, crew_barrier
 from .bundles import (
     POSITION_VERLET,
     VELOCITY_VERLET,
@@ -45,6 +46,7 @@ from .forces import machine_contact_row, machine_far, pair_contact, wall_damping
 from .feed import first_fit
 from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
 from .kinematics import machine_at
+from .lowlevel import cycles, unowned
 from .neighbours import cell_grid, fill_rows, sort_rows
 
 # pass one runs its four loops tile by tile, so that a tile's rows stay in cache from the first loop to
@@ -390,59 +392,49 @@ def _add_to_row(j, force, torque, dl, p, ovl):
 
 @njit(cache=True)
 def pair_rows(lo, hi, p, w, contact, solver):
-    """The pair pass over rows [lo, hi): each half-list pair (i, j) once, its force summed into row i
-    and, for j < hi, added straight to row j (a j >= hi is another block's: tsm_sim.team's cross phase
-    adds it there); then row i's closing step. Rows below lo must be done already."""
+    """The pair pass of the block of rows [lo, hi) (one thread: every row, lo = 0).
+
+    First the block's cross phase: for every lower row i < lo, in increasing order, the pairs with a j in
+    the block, their force added to row j as row i's own turn adds it (row i's own sum is its block's).
+    Then the block's rows in increasing order: each half-list pair (i, j) once, its force summed into row
+    i and, for j < hi, added straight to row j (a j >= hi is another block's: that block's cross phase
+    adds it there); then row i's closing step. Every thread so writes only its own rows, and a pair
+    across two blocks is evaluated by both (rows sorted in space keep those few).
+    """
     p, w = unowned_particles(p), unowned_work(w)
     rad, ovl = p.rad, w.ovl
-    nb, nbc = w.nb, w.nbc
+    nb, nbc, nbmax = w.nb, w.nbc, w.nbmax
     rot = contact.rot
-    for k in range(hi - lo):
-        i = _row(lo, k)
-        if p.st[i] >= ST_LEFT:
+    for k in range(hi):
+        i = _row(0, k)
+        own = k >= lo
+        if p.st[i] >= ST_LEFT or (not own and nbmax[i] < lo):
             continue
         fx = fy = fz = tx = ty = tz = 0.0
         o = 0.0
         ri = rad[i]
         for q in range(nbc[i]):
             jj = nb[i, q]
+            if not own and (jj < lo or jj >= hi):
+                continue
             j = np.uint64(jj)
             ok, a, b, c, e, f, g, dl = pair_contact(i, j, p, w.veval, w.weval, contact)
             if not ok:
                 continue
-            fx += a
-            fy += b
-            fz += c
-            tx += ri * e
-            ty += ri * f
-            tz += ri * g
-            o = max(o, dl / ri)
+            if own:
+                fx += a
+                fy += b
+                fz += c
+                tx += ri * e
+                ty += ri * f
+                tz += ri * g
+                o = max(o, dl / ri)
             if jj < hi:
                 _add_to_row(j, (a, b, c), (e, f, g), dl, p, ovl)
-        if o > ovl[i]:
-            ovl[i] = o
-        _close_row(i, (fx, fy, fz), (tx, ty, tz), p, w, solver, rot)
-
-
-@njit(cache=True)
-def cross_rows(lo, hi, p, w, contact):
-    """The cross phase of the block [lo, hi): for every lower row i < lo, in increasing order, the pairs
-    with a j in the block, their force added to row j as :func:`pair_rows` adds it in row i's turn (row
-    i's own sum is its block's)."""
-    p, w = unowned_particles(p), unowned_work(w)
-    ovl = w.ovl
-    nb, nbc, nbmax = w.nb, w.nbc, w.nbmax
-    for i in range(lo):
-        if nbmax[i] < lo or p.st[i] >= ST_LEFT:
-            continue
-        for q in range(nbc[i]):
-            jj = nb[i, q]
-            if jj < lo or jj >= hi:
-                continue
-            j = np.uint64(jj)
-            ok, a, b, c, e, f, g, dl = pair_contact(i, j, p, w.veval, w.weval, contact)
-            if ok:
-                _add_to_row(j, (a, b, c), (e, f, g), dl, p, ovl)
+        if own:
+            if o > ovl[i]:
+                ovl[i] = o
+            _close_row(i, (fx, fy, fz), (tx, ty, tz), p, w, solver, rot)
 
 
 @njit(cache=True)
@@ -513,9 +505,60 @@ def _segment(t_mark, next_try, noz, h):
     return min(max(k, 1), noz.max_steps), t_try < noz.t_other
 
 
-@njit(cache=True)
-def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz):
-    """Advance the rows of ``p`` by up to ``nsteps`` steps of solver.dt from time t0, on this thread.
+@njit(cache=True, nogil=True)
+def _build(crew, p, w, n, contact, solver, dims, counters):
+    """A build, on every thread of the crew: thread 0 sorts the rows in space and sets their constants,
+    then each thread fills the half list of its share of the rows. Returns False when it needed more
+    room (counters' need_cells or need_width say how much; every thread then leaves the call)."""
+    ctl = crew.ctl
+    if crew.tid == 0:
+        need = sort_for_build(p, w, n, solver, dims)
+        for d in range(3):
+            ctl[C_DIMS + d] = dims[d]
+        if need > 0:
+            counters[0].need_cells = need
+            ctl[C_ABORT] = 1
+        else:
+            row_constants(p, w, n, contact)
+    crew_barrier(ctl, crew.nthreads, crew.spins)
+    if ctl[C_ABORT] != 0:
+        return False
+    for d in range(3):
+        dims[d] = ctl[C_DIMS + d]
+    lo = n * crew.tid // crew.nthreads
+    hi = n * (crew.tid + 1) // crew.nthreads
+    ctl[C_NEEDS + crew.tid] = fill_rows(lo, hi, p, w, dims, solver.skin)
+    crew_barrier(ctl, crew.nthreads, crew.spins)
+    need = 0
+    for t in range(crew.nthreads):
+        need = max(need, ctl[C_NEEDS + t])
+    if need > w.nb.shape[1]:
+        if crew.tid == 0:
+            counters[0].need_width = need
+        return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _pair_phase(lo, hi, one, p, w, contact, solver, crew):
+    """The pair pass of the block [lo, hi) (the cross phase, then its rows), the step's closing barrier,
+    and position Verlet's shift of the rows one = (lo1, hi1) that this thread's next pass one takes (after
+    the barrier: other blocks read these positions before it; a thread's pass one reads only rows it
+    shifted itself). Returns the busy cycles of the pair pass."""
+    c0 = cycles()
+    pair_rows(lo, hi, p, w, contact, solver)
+    busy = cycles() - c0
+    crew_barrier(crew.ctl, crew.nthreads, crew.spins)
+    if solver.integrator != VELOCITY_VERLET:
+        shift_rows(one[0], one[1], p, w)
+    return busy
+
+
+@njit(cache=True, nogil=True)
+def run_chunk(crew, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz):
+    """Advance the rows of ``p`` by up to ``nsteps`` steps of solver.dt from time t0, as thread crew.tid of
+    a crew of crew.nthreads (tsm_sim.crew; a crew of one is the one-thread engine, and tsm_sim.team runs
+    the other threads of a larger one, each calling this with its own view of the crew).
 
     mach: the packed machine state (tsm_sim.kinematics); vessel, contact, solver: bundles; ev: the event
     log (a call stops early when fewer free entries than rows remain); counters: the COUNTERS record,
@@ -533,25 +576,59 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz
     caller does. It ends where the caller has something to do: room in the nozzle, an event, its next
     other stop, or the tries given used up. The counters say how many tries found no room and where the
     last boundary was. The steps are those the caller's own calls would make, to the last bit.
+
+    On a crew of several threads each step runs as the module docstring says, block by block: pass one
+    of the thread's rows (barrier); thread 0 collects the events; a build when a row moved half the skin
+    (thread 0 sorts, barrier, every thread fills its rows, barrier); the pair pass of the thread's block,
+    its cross phase first (:func:`pair_rows`; barrier); position Verlet's shift. A
+    blocked nozzle's retry is a phase of its own between two barriers: every thread tests the same rows
+    and gets the same answer. The blocks are re-balanced every step from the threads' busy cycles
+    (tsm_sim.crew.balance; every thread computes the same bounds from the same shared numbers); pass one,
+    whose rows are independent, has bounds of its own, balanced on its own cycles.
     """
+    p, w, ev, vessel = unowned_particles(p), unowned_work(w), unowned_events(ev), unowned_vessel(vessel)
+    ctl, share, rate_kept = unowned(crew.ctl), unowned(crew.share), unowned(crew.rate)
+    tid = crew.tid
+    nthreads = crew.nthreads
+    spins = crew.spins
     n = p.rad.shape[0]
-    # the first row as an int64 variable: a literal 0 would compile the row kernels a second time, apart
-    # from the int64 bounds the thread team passes them
-    first = np.int64(0)
+    c = counters[0]
+    if tid == 0:  # the call's counters and per-row maxima start from zero (the others wait below)
+        c.steps = 0
+        c.rebuilds = 0
+        c.need_width = 0
+        c.need_cells = 0
+        ctl[C_ABORT] = 0
+        for i in range(n):
+            w.ovl[i] = 0.0
+            w.evc[i] = EV_NONE
+    crew_barrier(ctl, nthreads, spins)
+    h = solver.dt
+    vv = solver.integrator == VELOCITY_VERLET
     f = Frame(np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3))
     dims = np.ones(3, np.int64)
-    c = counters[0]
-    c.steps = 0
-    c.rebuilds = 0
-    c.need_width = 0
-    c.need_cells = 0
-    for i in range(n):
-        w.ovl[i] = 0.0
-        w.evc[i] = EV_NONE
-    h = solver.dt
     cap = ev.t.shape[0]
+    # the row blocks (every thread computes the same ones from the same shared timings; they start from
+    # the last call's when it had as many rows: share[nthreads] == n)
+    bnd = np.empty(nthreads + 1, np.int64)
+    rate = np.zeros(nthreads)
+    again = share[nthreads] == n
+    for t in range(nthreads + 1):
+        bnd[t] = share[t] if again else n * t // nthreads
+    for t in range(nthreads):
+        rate[t] = rate_kept[t] if again else 0.0
+    # pass one has its own bounds: its rows are independent, and its cost per row differs from the pair
+    # phase's (which is heavier where the bed is denser), so one split would leave a thread waiting at
+    # each of the two barriers
+    bnd1 = np.empty(nthreads + 1, np.int64)
+    rate1 = np.zeros(nthreads)
+    for t in range(nthreads + 1):
+        bnd1[t] = n * t // nthreads
     build = c.list_kept == 0
     done = 0
+    rebuilds = 0
+    busy = 0
+    aborted = False
     # the nozzle's retries: the step and time of the last boundary, the end of the stretch to the next
     end = nsteps
     fold = noz.tries > 0
@@ -561,26 +638,19 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz
     next_try = noz.next_try
     s = 0
     while True:
+        lo = bnd[tid]
+        hi = bnd[tid + 1]
         if build:
-            need = sort_for_build(p, w, n, solver, dims)
-            if need > 0:
-                c.need_cells = need
+            if not _build(crew, p, w, n, contact, solver, dims, counters):
+                aborted = True
                 break
-            row_constants(p, w, n, contact)
-            need = fill_rows(first, n, p, w, dims, solver.skin)
-            if need > w.nb.shape[1]:
-                c.need_width = need
-                break
-            c.rebuilds += 1
+            rebuilds += 1
             build = False
             if s > 0:
-                pair_rows(first, n, p, w, contact, solver)
-                if solver.integrator == POSITION_VERLET:
-                    shift_rows(first, n, p, w)
+                busy += _pair_phase(lo, hi, (bnd1[tid], bnd1[tid + 1]), p, w, contact, solver, crew)
                 done += 1
-        if s == end:
-            # a stop of the caller's: the end, or a retry of the nozzle the caller would make here
-            if not fold or ev.n[0] > 0:
+        if s == end:  # a stop of the caller's: the end, or a retry of the nozzle the caller would make here
+            if not fold or ev.n[0] > 0:  # ev.n changes only in thread 0's event phase, between barriers
                 break
             t_mark = t_mark + (s - s_mark) * h
             s_mark = s
@@ -589,7 +659,10 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz
             if t_mark + 1e-12 >= next_try:
                 if tries == noz.tries:
                     break
-                if first_fit(p.pos.T, p.rad, p.st, noz.r, noz.u[tries], noz.lift, noz.spread, noz.z0) >= 0:
+                crew_barrier(ctl, nthreads, spins)
+                room = first_fit(p.pos.T, p.rad, p.st, noz.r, noz.u[tries], noz.lift, noz.spread, noz.z0) >= 0
+                crew_barrier(ctl, nthreads, spins)
+                if room:
                     break
                 tries += 1
                 next_try = t_mark + noz.retry_s
@@ -597,26 +670,51 @@ def run_chunk(nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz
             end = s + k
         if ev.n[0] + n > cap:
             break
+        par = s & 1  # this step's reduction slots (a fast thread may write the next step's
+        mine = C_THREAD + 4 * tid + 2 * par  # before a slow one has read these)
         # time at which pass one evaluates the machine: after the drift (VV) or now (PV)
         s_here = s - s_mark
-        tm = t_mark + (s_here + 1) * h if solver.integrator == VELOCITY_VERLET else t_mark + s_here * h
+        tm = t_mark + (s_here + 1) * h if vv else t_mark + s_here * h
         machine_at(mach, tm, f.r, f.A, f.rd, f.Ad, f.wl)
-        nev, moved = pass_one(first, n, p, w, f, vessel, contact, solver)
-        if nev > 0:
+        c0 = cycles()
+        nev, moved = pass_one(bnd1[tid], bnd1[tid + 1], p, w, f, vessel, contact, solver)
+        ctl[C_BUSY_ONE + 2 * tid + par] = cycles() - c0
+        ctl[mine] = nev
+        ctl[mine + 1] = moved
+        ctl[C_BUSY + 2 * tid + par] = busy
+        busy = 0
+        crew_barrier(ctl, nthreads, spins)
+        nev = 0
+        moved = 0
+        for t in range(nthreads):
+            nev += ctl[C_THREAD + 4 * t + 2 * par]
+            moved += ctl[C_THREAD + 4 * t + 2 * par + 1]
+        if tid == 0 and nev > 0:
             collect_events(n, tm, p, w, ev)
         s += 1
         if moved > 0:
             build = True
             continue
-        pair_rows(first, n, p, w, contact, solver)
-        if solver.integrator == POSITION_VERLET:
-            shift_rows(first, n, p, w)
+        if nthreads > 1:
+            balance(bnd, rate, ctl, C_BUSY + par, nthreads, n)
+            balance(bnd1, rate1, ctl, C_BUSY_ONE + par, nthreads, n)
+            lo = bnd[tid]
+            hi = bnd[tid + 1]
+        busy += _pair_phase(lo, hi, (bnd1[tid], bnd1[tid + 1]), p, w, contact, solver, crew)
         done += 1
-    c.tries = tries
-    c.t_mark = t_mark
-    c.s_mark = s_mark
-    c.next_try = next_try
-    _finish(n, p, w, counters, done)
+    crew_barrier(ctl, nthreads, spins)
+    if tid == 0:
+        if not aborted:
+            _finish(n, p, w, counters, done)
+            c.rebuilds = rebuilds
+            c.tries = tries
+            c.t_mark = t_mark
+            c.s_mark = s_mark
+            c.next_try = next_try
+        for t in range(nthreads + 1):  # the bounds for the next call (the others have read them)
+            share[t] = bnd[t]
+        for t in range(nthreads):
+            rate_kept[t] = rate[t]
 
 
 @njit(cache=True)

@@ -937,8 +937,8 @@ def compile_aside():
 
 def warm_up(scene=None):
     """Compile (or load from the numba cache) the kernels; returns seconds. On an empty cache and two
-    cores, a second process compiles some of them meanwhile (tsm_sim.compiling). With the thread team
-    switched on (TSM_TEAM_THREADS), the team's loop too (tsm_sim.team.compile_team).
+    cores, a second process compiles some of them meanwhile (tsm_sim.compiling). The thread team runs
+    the same compiled loop, so it needs nothing more.
 
     A two-particle scene in contact runs WARM_UP_STEPS steps (every kernel, the pair force included).
     With ``scene``, a throwaway Simulator of that scene then runs WARM_UP_STEPS steps too, so the
@@ -952,10 +952,6 @@ def warm_up(scene=None):
     args = sim.chunk_args()
     compiling.compile_kernels(args)
     compiling.compile_outside_loop(args)
-    if sim.engine.threads > 1:  # the team is switched on (TSM_TEAM_THREADS)
-        from .team import compile_team
-
-        compile_team(args, sim.engine.threads)
     sim.step_chunk(WARM_UP_STEPS)
     if scene is not None:
         try:
