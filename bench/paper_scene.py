@@ -4,7 +4,8 @@
                                 [--json PATH] [--png PATH]
 
 Runs config/paper_continuous.yaml (the default scene) for the given simulated time on one thread, and on
-a thread team of each ``--team`` size (tsm_sim.team), and reports wall time, real-time factor (simulated
+a thread team of each ``--team`` size (tsm_sim.team; ``auto``: the engine's default, the team while it is
+faster than one thread, with the share of particle-steps it ran), and reports wall time, real-time factor (simulated
 over wall time; the target is >= 1), steps, particle-steps per second and the efficiency. ``--baseline DIR``
 names a checkout of another version of this project (e.g. ``git worktree add DIR <commit>``): the same
 scene file runs through its code in a child process, alternating with ours ``--rounds`` times, so both are
@@ -51,8 +52,18 @@ print(json.dumps(dict(wall_time=wall, kernel_time=s.get("kernel_time"), sim_time
 """
 
 
+def _team_arg(text):
+    """A --team value: a team size, or auto (the engine's default: tsm_sim.engine.team_setting)."""
+    return "auto" if text == "auto" else int(text)
+
+
+def _who(team):
+    return "one thread" if team == 1 else ("the default team (auto)" if team == "auto" else f"team of {team}")
+
+
 def run_once(scene, duration, team=1):
-    """One run of our engine on one thread (team 1) or on a thread team; returns a row."""
+    """One run of our engine on one thread (team 1), on a thread team, or as the default chooses (auto);
+    returns a row."""
     sim = Simulator(scene)
     sim.engine.threads = team
     trace = [(0.0, sim.t)]
@@ -77,6 +88,7 @@ def run_once(scene, duration, team=1):
         in_machine=s["in_machine"],
         max_overlap_ratio=s["max_overlap_ratio"],
         motion=s["motion"],
+        team_share=sim.engine.team_particle_steps / max(sim.engine.particle_steps, 1),
         trace_wall_s=[w for w, _ in trace],
         trace_sim_s=[t for _, t in trace],
     )
@@ -118,8 +130,8 @@ def cpu_model():
 
 
 def run_baseline(directory, duration, engine="baseline"):
-    """The same scene through the code of ``directory`` in a child process; returns a row."""
-    env = dict(os.environ, PYTHONPATH=str(Path(directory).resolve()))
+    """The same scene through the code of ``directory`` in a child process, on one thread; returns a row."""
+    env = dict(os.environ, PYTHONPATH=str(Path(directory).resolve()), TSM_TEAM_THREADS="1")
     scene = _scene_for(Path(directory))
     out = (
         subprocess.run(
@@ -167,7 +179,7 @@ def plot(out, path):
     rows = out["rows"]
     top = max(r["wall_time"] for r in rows) * 1.05
     for k, r in enumerate(r for r in rows if r["engine"] == "this"):
-        who = f"team of {r['team']}" if r["team"] > 1 else "one thread"
+        who = _who(r["team"])
         if "trace_wall_s" not in r:  # a child process's run (--fresh): its end only
             ax.plot(
                 [r["wall_time"]],
@@ -208,7 +220,9 @@ def plot(out, path):
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.paper_scene", description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=15.0)
-    p.add_argument("--team", type=int, nargs="*", default=[], help="thread-team sizes to run as well")
+    p.add_argument(
+        "--team", type=_team_arg, nargs="*", default=[], help="thread-team sizes to run as well, or auto (the default)"
+    )
     p.add_argument("--baseline", help="a checkout of another version to run side by side")
     p.add_argument("--rounds", type=int, default=1, help="alternations of ours and the baseline")
     p.add_argument(
@@ -242,7 +256,7 @@ def main(argv=None):
                 row = run_once(scene, a.duration, tm)
             rows.append(row)
             print(
-                f"this engine, {'team ' + str(tm) if tm > 1 else 'one thread'}: {row['sim_time']:.2f} s simulated in "
+                f"this engine, {_who(tm)}: {row['sim_time']:.2f} s simulated in "
                 f"{row['wall_time']:.1f} s wall (real-time factor {row['real_time_factor']:.3f}{_outside_text(row)}), "
                 f"{row['steps']} steps, {row['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, "
                 f"c = {row['efficiency']:.1f} %, "
@@ -272,6 +286,10 @@ def main(argv=None):
         rows=rows,
         median_wall_s=statistics.median(ours),
         real_time_factor=a.duration / statistics.median(ours),
+        median_wall_s_by_team={
+            str(tm): statistics.median(r["wall_time"] for r in rows if r["engine"] == "this" and r["team"] == tm)
+            for tm in [1] + list(a.team)
+        },
     )
     ours_out = [o for r in rows if r["engine"] == "this" and r["team"] == 1 and (o := outside(r)) is not None]
     base_out = [o for r in rows if r["engine"] == "baseline" and (o := outside(r)) is not None]

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import still_machine
+from tsm_sim import engine as tt_engine
 from tsm_sim import team as tt
 from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator
@@ -204,3 +205,79 @@ def test_a_blocked_nozzle_retried_inside_the_team_call_gives_the_bits_of_one_thr
     for other in (one, apart):
         assert_same(two, other)
         assert (two.t, two.fed, two.delayed) == (other.t, other.fed, other.delayed)
+
+
+def test_the_auto_team_switches_between_the_paths_with_the_bits_of_one_thread():
+    """TSM_TEAM_THREADS=auto: the chooser moves the calls between the team and one thread (windows of no
+    time here, so every call ends one); the run keeps the bits of one thread."""
+    sim = Simulator(box_lattice())
+    sim.engine.threads = "auto"
+    sim.engine._threads = 2  # a team of two even on a one-core machine
+    sim.engine.team_min_particles = 0
+    sim.engine.chooser = tt_engine.PathChooser(probe_s=0.0, keep_s=0.0)
+    calls = []
+    real = sim.engine.run
+
+    def counting(*args, **kwargs):
+        calls.append(sim.engine.uses_team(len(sim.state)))
+        return real(*args, **kwargs)
+
+    sim.engine.run = counting
+    for _ in range(10):
+        sim.advance(0.002)
+    assert sim.engine.auto and True in calls and False in calls
+    assert 0 < sim.engine.team_particle_steps < sim.engine.particle_steps
+    one = Simulator(box_lattice())
+    one.engine.threads = 1
+    for _ in range(10):
+        one.advance(0.002)
+    assert_same(one, sim)
+
+
+def test_the_chooser_runs_the_faster_path_and_probes_the_other():
+    """PathChooser on given costs per particle-step: after one probe window of each path it keeps the
+    faster, gives the other a probe window after each kept window, and follows a change of which is
+    faster within one kept and one probe window."""
+    chooser = tt_engine.PathChooser(probe_s=1.0, keep_s=10.0)
+    cost = {True: 2e-9, False: 1e-9}  # the team slower (its second core taken)
+    spent = {True: 0.0, False: 0.0}
+    for _ in range(1000):  # 100 s of kernel time in calls of 0.1 s
+        path = chooser.team
+        spent[path] += 0.1
+        chooser.record(0.1, round(0.1 / cost[path]))
+    assert chooser.cost[True] == pytest.approx(2e-9) and chooser.cost[False] == pytest.approx(1e-9)
+    assert spent[True] == pytest.approx(100.0 / 11.0, abs=1.0)  # probes only: 1 s in every 11 s
+    cost[True] = 0.5e-9  # the core is free again: the team faster
+    switched = None
+    for k in range(200):
+        path = chooser.team
+        chooser.record(0.1, round(0.1 / cost[path]))
+        if chooser.team and not chooser.probing and switched is None:
+            switched = 0.1 * (k + 1)
+    assert switched is not None and switched <= 11.0 + 1e-9
+    assert chooser.team and not chooser.probing
+
+
+def test_the_team_setting_is_checked():
+    auto, threads = tt_engine.team_setting("auto")
+    assert auto and 1 <= threads <= tt_engine.TEAM_AUTO_MAX
+    assert tt_engine.team_setting("3") == (False, 3)
+    for bad in ("0", "65", "two", ""):
+        with pytest.raises(
+            ValueError, match="TSM_TEAM_THREADS: .* is not allowed; use auto or a team size from 1 to 64"
+        ):
+            tt_engine.team_setting(bad)
+
+
+def test_a_bad_team_setting_is_refused_at_the_command_line():
+    env = dict(os.environ, TSM_TEAM_THREADS="many")
+    r = subprocess.run(
+        [sys.executable, "-m", "tsm_sim.cli", "run", str(ROOT / "config" / "two_spheres.yaml"), "--duration", "0.01"],
+        env=env,
+        timeout=300,
+        capture_output=True,
+        text=True,
+        cwd=str(ROOT),
+    )
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "TSM_TEAM_THREADS: 'many' is not allowed" in r.stderr

@@ -435,6 +435,13 @@ def main(argv=None):
         i = argv.index("--ros-args")
         argv, ros_args = argv[:i], ["tsm-sim"] + argv[i:]
     args = build_parser().parse_args(argv)
+    if args.command in ("run", "node"):
+        from .engine import team_setting
+
+        try:
+            team_setting(os.environ.get("TSM_TEAM_THREADS", "auto"))
+        except ValueError as exc:
+            return _error(f"tsm-sim {args.command}", exc)
     if args.command == "run":
         if ros_args:
             build_parser().error("--ros-args is only for 'tsm-sim node'")

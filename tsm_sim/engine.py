@@ -12,14 +12,16 @@ from typing import NamedTuple
 import numpy as np
 
 from .bundles import SOA_ARRAYS, Events, new_counters, new_work, no_nozzle
-from .crew import new_crews
+from .crew import MAX_THREADS, new_crews
 from .geometry import ST_LEFT
 from .integrate import run_chunk
 from .state import ParticleState
 
-# Threads of the team (tsm_sim.team: OS threads that stay in compiled code for a whole kernel call);
-# 1 = the one-thread loop (the same compiled loop, on a crew of one). Same bits either way.
-TEAM_THREADS = int(os.environ.get("TSM_TEAM_THREADS", 1))
+# Threads of the team (tsm_sim.team: OS threads that stay in compiled code for a whole kernel call):
+# TSM_TEAM_THREADS, a team size (1: one thread; the same compiled loop on a crew of one) or "auto" (the
+# default): a team of the usable cores, at most TEAM_AUTO_MAX, run while it is faster than one thread
+# (PathChooser). The same bits either way.
+TEAM_AUTO_MAX = 2  # the team sizes measured (docs/performance.md): two threads on two cores
 # Fewer working particles than this run on one thread even with a team: a step's share per thread must
 # outweigh its barriers (about 1 us each on free cores).
 TEAM_MIN_PARTICLES = int(os.environ.get("TSM_TEAM_MIN_PARTICLES", 1000))
@@ -48,6 +50,67 @@ WHOLE_ARRAYS = ("cstart", "cfill") + SOA_ARRAYS
 # ST_LEFT, id -1: no kernel moves them or lets them touch), which are dropped again after the call
 MIN_ROWS = 2
 NO_NOZZLE = no_nozzle()
+# the auto team's windows of kernel time (PathChooser): the faster path for KEEP_S, the other for PROBE_S
+PROBE_S = 0.3
+KEEP_S = 6.0
+
+
+def usable_cores():
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def team_setting(value):
+    """(auto, threads) for a TSM_TEAM_THREADS value: "auto", or a team size from 1 to MAX_THREADS.
+    Raises ValueError naming the variable, the value and what is allowed."""
+    text = str(value).strip().lower()
+    if text == "auto":
+        return True, max(1, min(usable_cores(), TEAM_AUTO_MAX))
+    try:
+        threads = int(text)
+    except ValueError:
+        threads = 0
+    if not 1 <= threads <= MAX_THREADS:
+        raise ValueError(f"TSM_TEAM_THREADS: {value!r} is not allowed; use auto or a team size from 1 to {MAX_THREADS}")
+    return False, threads
+
+
+class PathChooser:
+    """Which of the team and one thread runs the calls that could use the team, for the auto team.
+
+    Both give the same bits, so only their speed decides. Each path runs in windows of kernel time and
+    its cost per particle-step is measured over its window: the faster runs for ``keep_s``, then the
+    other for ``probe_s``, and the faster of those two latest windows is chosen again. A team whose
+    second core is taken by other work (a study, a monitor or a second twin beside it) so falls back to
+    one thread, and comes back when the core is free again.
+    """
+
+    def __init__(self, probe_s=PROBE_S, keep_s=KEEP_S):
+        self.probe_s = probe_s
+        self.keep_s = keep_s
+        self.team = True  # the path of the window running now
+        self.probing = True  # this window is a probe (probe_s long), else the chosen path's (keep_s)
+        self.cost = {True: None, False: None}  # s per particle-step of each path's latest window
+        self._s = 0.0
+        self._steps = 0
+
+    def record(self, seconds, particle_steps):
+        """A call of ``seconds`` and ``particle_steps`` ran on the path of this window."""
+        self._s += seconds
+        self._steps += particle_steps
+        if self._s < (self.probe_s if self.probing else self.keep_s):
+            return
+        self.cost[self.team] = self._s / max(self._steps, 1)
+        self._s, self._steps = 0.0, 0
+        if self.probing and self.cost[not self.team] is not None:
+            self.team = self.cost[True] <= self.cost[False]  # the faster, for keep_s
+            self.probing = False
+        else:
+            self.team = not self.team  # a probe of the other path
+            self.probing = True
 
 
 def new_events(cap):
@@ -65,15 +128,23 @@ class Engine:
     """Runs kernel calls for one simulator.
 
     Args:
-        threads: team size (1: the one-thread loop); team_min_particles: fewer rows than this run on one
-            thread.
+        threads: team size (1: one thread), or "auto" (a team of the usable cores, at most TEAM_AUTO_MAX,
+            while it is faster than one thread: PathChooser); None: TSM_TEAM_THREADS, default "auto".
+            team_min_particles: fewer rows than this run on one thread.
     Attributes:
         events: the event log (tsm_sim.bundles.Events) of the last call, drained by the caller;
-        counters: the COUNTERS record of the last call; kernel_time: wall time in kernel calls [s].
+        counters: the COUNTERS record of the last call; kernel_time: wall time in kernel calls [s];
+        threads: the team size (setting it turns auto off); auto: whether the chooser picks the path;
+        team_particle_steps, particle_steps: those run on the team, and in all.
     """
 
-    def __init__(self, threads=TEAM_THREADS, team_min_particles=TEAM_MIN_PARTICLES):
-        self.threads = int(threads)
+    def __init__(self, threads=None, team_min_particles=TEAM_MIN_PARTICLES):
+        self.auto, self._threads = team_setting(
+            os.environ.get("TSM_TEAM_THREADS", "auto") if threads is None else threads
+        )
+        self.chooser = PathChooser()
+        self.team_particle_steps = 0
+        self.particle_steps = 0
         self.team_min_particles = int(team_min_particles)
         self.width = 16
         self.cells = 64
@@ -110,8 +181,22 @@ class Engine:
         if len(self.events.t) < 2 * n + 64:
             self.events = new_events(4 * n + 64)
 
+    @property
+    def threads(self):
+        return self._threads
+
+    @threads.setter
+    def threads(self, value):
+        """A team size (the team runs whenever it may), or "auto" (team_setting)."""
+        self.auto, self._threads = team_setting(value)
+
+    def may_use_team(self, n):
+        """Whether a call of n rows could run on the team: a team of two or more threads, and enough rows."""
+        return self._threads > 1 and n >= max(2 * self._threads, self.team_min_particles)
+
     def uses_team(self, n):
-        return self.threads > 1 and n >= max(2 * self.threads, self.team_min_particles)
+        """Whether the next call of n rows runs on the team (auto: as the chooser says)."""
+        return self.may_use_team(n) and (not self.auto or self.chooser.team)
 
     def _list_holds(self, state, solver, contact):
         """True when the scratch holds the last call's half list and it still holds for ``state``: the
@@ -159,7 +244,8 @@ class Engine:
             w = self._scratch(n)
             self.counters[0]["list_kept"] = int(self._list_holds(state, solver, contact))
             args = (nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w, noz)
-            if self.uses_team(n):
+            on_team = self.uses_team(n)
+            if on_team:
                 from .team import Team, run_chunk_team
 
                 if self._team is None or self._team.nthreads != self.threads:
@@ -180,7 +266,14 @@ class Engine:
             self._kept = None  # the call stopped mid-step: its list is not the restored state's
             restore()
         self._keep_list(state, solver, contact)
-        self.kernel_time += time.perf_counter() - t_start
+        seconds = time.perf_counter() - t_start
+        self.kernel_time += seconds
+        steps = int(self.counters[0]["steps"]) * n
+        self.particle_steps += steps
+        if on_team:
+            self.team_particle_steps += steps
+        if self.auto and self.may_use_team(n):
+            self.chooser.record(seconds, steps)
         return self.counters[0]
 
     def _run_padded(self, state, nsteps, t0, mach, vessel, contact, solver, restore, nozzle):

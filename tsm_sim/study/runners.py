@@ -41,7 +41,7 @@ _WORKER = {"ready": False}
 
 def _prepare_worker() -> float:
     """Once per worker process: the kernels compiled (or loaded from the cache). Points run side by side,
-    one per core, each on one thread (the engine's default).
+    one per core, each on one thread (run_point sets it).
 
     Returns:
         the warm-up time [s] (0 after the first call in this process).
@@ -82,6 +82,7 @@ def run_point(scene_flat: dict, seed: int, duration: float) -> dict:
 
     t0 = time.perf_counter()
     sim = Simulator(Scene(scene_flat), seed=seed)
+    sim.engine.threads = 1  # the points run side by side, one per core: a team would wait on the others
     fault, info = None, None
     try:
         sim.advance(duration)
