@@ -82,10 +82,11 @@ class PathChooser:
     """Which of the team and one thread runs the calls that could use the team, for the auto team.
 
     Both give the same bits, so only their speed decides. Each path runs in windows of kernel time and
-    its cost per particle-step is measured over its window: the faster runs for ``keep_s``, then the
-    other for ``probe_s``, and the faster of those two latest windows is chosen again. A team whose
-    second core is taken by other work (a study, a monitor or a second twin beside it) so falls back to
-    one thread, and comes back when the core is free again.
+    its cost per particle-step is measured: the faster runs for ``keep_s``, then the other for a probe of
+    ``probe_s``, and the faster is chosen again from the probe and the kept path's last ``probe_s`` before
+    it (the cost per particle-step grows as the machine fills: the two are compared at nearly the same
+    state). A team whose second core is taken by other work (a study, a monitor or a second twin beside
+    it) so falls back to one thread, and comes back when the core is free again.
     """
 
     def __init__(self, probe_s=PROBE_S, keep_s=KEEP_S):
@@ -93,18 +94,23 @@ class PathChooser:
         self.keep_s = keep_s
         self.team = True  # the path of the window running now
         self.probing = True  # this window is a probe (probe_s long), else the chosen path's (keep_s)
-        self.cost = {True: None, False: None}  # s per particle-step of each path's latest window
-        self._s = 0.0
-        self._steps = 0
+        self.cost = {True: None, False: None}  # s per particle-step of each path's latest probe_s
+        self._s = 0.0  # this window's kernel time so far
+        self._part = [0.0, 0]  # its latest part: kernel time and particle-steps
 
     def record(self, seconds, particle_steps):
         """A call of ``seconds`` and ``particle_steps`` ran on the path of this window."""
         self._s += seconds
-        self._steps += particle_steps
+        part = self._part
+        part[0] += seconds
+        part[1] += particle_steps
+        if part[0] >= self.probe_s:
+            self.cost[self.team] = part[0] / max(part[1], 1)
+            self._part = [0.0, 0]
         if self._s < (self.probe_s if self.probing else self.keep_s):
             return
-        self.cost[self.team] = self._s / max(self._steps, 1)
-        self._s, self._steps = 0.0, 0
+        self._s = 0.0
+        self._part = [0.0, 0]
         if self.probing and self.cost[not self.team] is not None:
             self.team = self.cost[True] <= self.cost[False]  # the faster, for keep_s
             self.probing = False

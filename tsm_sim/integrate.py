@@ -405,30 +405,33 @@ def pair_rows(lo, hi, p, w, contact, solver):
     rad, ovl = p.rad, w.ovl
     nb, nbc, nbmax = w.nb, w.nbc, w.nbmax
     rot = contact.rot
+    n = rad.shape[0]
     for k in range(hi):
         i = _row(0, k)
         own = k >= lo
         if p.st[i] >= ST_LEFT or (not own and nbmax[i] < lo):
             continue
+        # the js this row's turn takes: all of its own row's, those in the block for a lower row's
+        j_lo = 0 if own else lo
+        j_hi = n if own else hi
         fx = fy = fz = tx = ty = tz = 0.0
         o = 0.0
         ri = rad[i]
         for q in range(nbc[i]):
             jj = nb[i, q]
-            if not own and (jj < lo or jj >= hi):
+            if jj < j_lo or jj >= j_hi:
                 continue
             j = np.uint64(jj)
             ok, a, b, c, e, f, g, dl = pair_contact(i, j, p, w.veval, w.weval, contact)
             if not ok:
                 continue
-            if own:
-                fx += a
-                fy += b
-                fz += c
-                tx += ri * e
-                ty += ri * f
-                tz += ri * g
-                o = max(o, dl / ri)
+            fx += a
+            fy += b
+            fz += c
+            tx += ri * e
+            ty += ri * f
+            tz += ri * g
+            o = max(o, dl / ri)
             if jj < hi:
                 _add_to_row(j, (a, b, c), (e, f, g), dl, p, ovl)
         if own:
