@@ -102,6 +102,7 @@ def stepping_split(summary):
         kernel_ns_per_particle_step=1e9 * kernel / ps if ps else float("nan"),
         steps=int(summary["steps"]),
         in_machine_end=int(summary["in_machine"]),
+        team_share=summary.get("team_share"),  # of the particle-steps, run on the thread team
     )
 
 
@@ -111,6 +112,7 @@ def _split_line(sp):
         f"({100 * sp['kernel_share']:.0f} %), the rest (feed, fault checks, publishing) "
         f"{sp['outside_kernels_s']:.1f} s; {sp['kernel_ns_per_particle_step']:.1f} ns per particle-step in the "
         f"kernels; {sp['in_machine_end']} particles in the machine at the end"
+        + ("" if sp.get("team_share") is None else f"; {100 * sp['team_share']:.0f} % of them on the team")
     )
 
 

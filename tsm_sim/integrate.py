@@ -1,6 +1,8 @@
 """Time integration (paper Eq. 22): velocity Verlet (default) and the paper's position Verlet.
 
-One call of :func:`run_chunk` advances the particles by many steps inside compiled code. A step is:
+One call of :func:`run_chunk` advances the particles by many steps inside compiled code, on one thread or
+on each thread of a crew (tsm_sim.crew, tsm_sim.team: the same loop, each thread on its block of rows, the
+phases below separated by barriers). A step is:
 
 1. pass one (:func:`pass_one`), four loops over the rows, each a kernel of its own (called, not inlined:
    their compiles can be shared out, tsm_sim.compiling): kick-drift (velocity Verlet) or the velocity

@@ -710,6 +710,8 @@ class Simulator:
             sim_time=self.t,
             wall_time=wall,
             kernel_time=self.kernel_time,
+            team_threads=self.engine.threads,
+            team_share=self.engine.team_particle_steps / max(self.engine.particle_steps, 1),
             steps=self.steps,
             particle_steps=self.particle_steps,
             particle_steps_per_s=self.particle_steps / wall if wall > 0 else 0.0,
