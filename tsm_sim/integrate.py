@@ -510,7 +510,7 @@ def _segment(t_mark, next_try, noz, h):
     return min(max(k, 1), noz.max_steps), t_try < noz.t_other
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _build(crew, p, w, n, contact, solver, dims, counters):
     """A build, on every thread of the crew: thread 0 sorts the rows in space and sets their constants,
     then each thread fills the half list of its share of the rows. Returns False when it needed more
@@ -544,7 +544,7 @@ def _build(crew, p, w, n, contact, solver, dims, counters):
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _pair_phase(lo, hi, one, p, w, contact, solver, crew):
     """The pair pass of the block [lo, hi) (the cross phase, then its rows), the step's closing barrier,
     and position Verlet's shift of the rows one = (lo1, hi1) that this thread's next pass one takes (after
