@@ -140,7 +140,7 @@ class Engine:
     Attributes:
         events: the event log (tsm_sim.bundles.Events) of the last call, drained by the caller;
         counters: the COUNTERS record of the last call; kernel_time: wall time in kernel calls [s];
-        threads: the team size (setting it turns auto off); auto: whether the chooser picks the path;
+        threads: the team size (set a number to fix it, "auto" to let the chooser pick the path); auto;
         team_particle_steps, particle_steps: those run on the team, and in all.
     """
 
