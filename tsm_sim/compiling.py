@@ -110,7 +110,8 @@ def kernel(name):
     return getattr(forces if name in CALLED_BY_MACHINE_ROWS else integrate, name)
 
 
-def _cores():
+def usable_cores():
+    """The cores this process may run on."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
@@ -119,7 +120,7 @@ def _cores():
 
 def parallel_wanted():
     """True when a second compiling process may help: two usable cores, and TSM_PARALLEL_COMPILE is not 0."""
-    return os.environ.get("TSM_PARALLEL_COMPILE", "1") != "0" and _cores() >= 2
+    return os.environ.get("TSM_PARALLEL_COMPILE", "1") != "0" and usable_cores() >= 2
 
 
 def _loaded_from_cache(name, sig):

@@ -24,7 +24,6 @@ C_COUNT = 0  # threads arrived at the barrier
 C_GEN = 1  # barrier generation
 C_SLEEPERS = 2  # threads asleep on the barrier's futex
 C_ABORT = 3  # 1: a build needed more room; every thread leaves the loop
-C_NEED = 4  # the row width or cell count a build needed
 C_DIMS = 5  # the cell grid's dims of the last build (3 entries)
 C_THREAD = 16  # per thread t and step parity p: C_THREAD + 4 t + 2 p (events flagged), + 1 (rows moved)
 C_BUSY = C_THREAD + 4 * MAX_THREADS  # per thread t and parity p: busy cycles of its last pair phase

@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .compiling import usable_cores
 from .bundles import SOA_ARRAYS, Events, new_counters, new_work, no_nozzle
 from .crew import MAX_THREADS, new_crews
 from .geometry import ST_LEFT
@@ -53,14 +54,6 @@ NO_NOZZLE = no_nozzle()
 # the auto team's windows of kernel time (PathChooser): the faster path for KEEP_S, the other for PROBE_S
 PROBE_S = 0.3
 KEEP_S = 6.0
-
-
-def usable_cores():
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 def team_setting(value):
