@@ -402,3 +402,54 @@ def test_machine_far_rows_have_no_machine_contact(rng, sim, geo_sim, which):
         )
     # the screen does find the rows away from every surface (most of these points)
     assert 0.3 * len(rad) < far < len(rad)
+
+
+@pytest.mark.parametrize("which", ["reduced", "geometric"])
+def test_pass_one_machine_contacts_are_machine_contact_to_the_bit(rng, sim, geo_sim, which):
+    # pass one's machine contacts (integrate.machine_rows: the screen, the row's wall damping kept from
+    # the build, the tiles) are forces.machine_contact's, row by row, to the bit: force, torque, level,
+    # state and overlap, over points around every surface (resting, touching, passing a deck, lost),
+    # moving and spinning, in a still frame (K_l = K_g)
+    from tsm_sim.bundles import VELOCITY_VERLET, Frame, Particles, Solver, new_work
+    from tsm_sim.integrate import pass_one, row_constants
+
+    s = geo_sim if which == "geometric" else sim
+    n = 3000
+    q, rad, kk, st = _far_cases(s, rng, n)
+    vel = rng.normal(0.0, 0.3, (n, 3))
+    omg = rng.normal(0.0, 20.0, (n, 3))
+    mass = 2500 * 4 / 3 * np.pi * rad**3
+    z3 = np.zeros((n, 3), order="F")
+    p = Particles(
+        np.asfortranarray(q),
+        np.asfortranarray(vel),
+        np.asfortranarray(omg),
+        z3.copy(order="F"),
+        z3.copy(order="F"),
+        z3.copy(order="F"),
+        rad.copy(),
+        mass,
+        1.0 / mass,
+        1.0 / (0.4 * mass * rad**2),
+        kk.astype(np.int64),
+        st.astype(np.int64),
+        np.arange(n, dtype=np.int64),
+        np.zeros(n, np.int64),
+    )
+    w = new_work(n, 16, 64)
+    w.ref[:] = p.pos.T
+    row_constants(p, w, n, s.contact)
+    still = Frame(np.zeros(3), np.eye(3), np.zeros(3), np.zeros((3, 3)), np.zeros(3))
+    # a zero step: the kick and drift leave every row where it is, with the velocity and spin given
+    pass_one(0, n, p, w, still, s.vessel, s.contact, Solver(0.0, 0.0, 1e-3, 0.018, VELOCITY_VERLET))
+    resting = 0
+    for i in range(n):
+        qi = (float(q[i, 0]), float(q[i, 1]), float(q[i, 2]))
+        out = machine_contact(
+            qi, tuple(vel[i]), tuple(omg[i]), float(rad[i]), float(mass[i]), int(kk[i]), int(st[i]), s.vessel, s.contact
+        )
+        got = tuple(p.frc[i]) + tuple(p.trq[i]) + (int(p.lev[i]), int(p.st[i]))
+        assert got == out[:8], (i, qi, rad[i], kk[i], st[i], got, out)
+        assert w.ovl[i] == max(out[9], 0.0) or p.st[i] == ST_LOST, (i, w.ovl[i], out)
+        resting += out[2] != 0.0
+    assert resting > 0.1 * n  # many rows do touch a floor, deck or wall
