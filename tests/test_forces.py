@@ -452,4 +452,4 @@ def test_pass_one_machine_contacts_are_machine_contact_to_the_bit(rng, sim, geo_
         assert got == out[:8], (i, qi, rad[i], kk[i], st[i], got, out)
         assert w.ovl[i] == max(out[9], 0.0) or p.st[i] == ST_LOST, (i, w.ovl[i], out)
         resting += out[2] != 0.0
-    assert resting > 0.1 * n  # many rows do touch a floor, deck or wall
+    assert resting > 0.1 * n  # many rows have a vertical machine force: they touch a floor, deck or ceiling
