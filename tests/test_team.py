@@ -258,6 +258,33 @@ def test_the_chooser_runs_the_faster_path_and_probes_the_other():
     assert chooser.team and not chooser.probing
 
 
+def test_the_chooser_probes_again_when_the_rows_have_grown():
+    """A machine that fills: one thread faster below 600 rows, the team faster above (its barriers weigh
+    less). A choice of one thread made at 400 rows holds only until the rows have grown by row_drift: the
+    team runs again within one probe window of that, long before the kept window's keep_s is over; with
+    no row drift the choice holds for the whole keep_s."""
+
+    def run(row_drift):
+        chooser = tt_engine.PathChooser(probe_s=1.0, keep_s=100.0, row_drift=row_drift)
+        rows = 400
+        on_team_from = None
+        for k in range(600):  # calls of 0.1 s, two more rows each
+            path = chooser.team
+            cost = (2e-9 if rows < 600 else 1e-9) if path else 1.5e-9
+            chooser.record(0.1, round(0.1 / cost), rows)
+            if k >= 20 and chooser.team and not chooser.probing and on_team_from is None:
+                on_team_from = rows
+            rows += 2
+        return on_team_from
+
+    # the probes of both at 400-440 rows choose one thread; it is kept until the rows reach 1.3 x those of
+    # its window's start, the team's probe at 578-600 rows is still slower, one thread is kept from 600
+    # rows, and the next drift's probe (from 780 rows) finds the team faster
+    grown = run(1.3)
+    assert grown is not None and grown <= 600 * 1.3 + 2 * 20
+    assert run(float("inf")) is None  # 60 s of one thread: the keep window never ends in this run
+
+
 def test_the_team_setting_is_checked():
     auto, threads = tt_engine.team_setting("auto")
     assert auto and 1 <= threads <= tt_engine.TEAM_AUTO_MAX

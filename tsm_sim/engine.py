@@ -25,7 +25,7 @@ from .state import ParticleState
 TEAM_AUTO_MAX = 2  # the team sizes measured (docs/performance.md): two threads on two cores
 # Fewer working particles than this run on one thread even with a team: a step's share per thread must
 # outweigh its barriers (about 1 us each on free cores).
-TEAM_MIN_PARTICLES = int(os.environ.get("TSM_TEAM_MIN_PARTICLES", 1000))
+TEAM_MIN_PARTICLES = int(os.environ.get("TSM_TEAM_MIN_PARTICLES", 400))
 
 
 # what a half list and the rows' constants (integrate.row_constants) depend on besides the positions: a
@@ -51,9 +51,12 @@ WHOLE_ARRAYS = ("cstart", "cfill") + SOA_ARRAYS
 # ST_LEFT, id -1: no kernel moves them or lets them touch), which are dropped again after the call
 MIN_ROWS = 2
 NO_NOZZLE = no_nozzle()
-# the auto team's windows of kernel time (PathChooser): the faster path for KEEP_S, the other for PROBE_S
+# the auto team's windows of kernel time (PathChooser): the faster path for KEEP_S, the other for PROBE_S;
+# a kept window ends early once the rows have grown or shrunk by ROW_DRIFT since it began (the two paths'
+# costs per particle-step move apart as the machine fills: a choice made at 400 rows says little at 800)
 PROBE_S = 0.3
 KEEP_S = 6.0
+ROW_DRIFT = 1.3
 
 
 def team_setting(value):
@@ -78,21 +81,28 @@ class PathChooser:
     its cost per particle-step is measured: the faster runs for ``keep_s``, then the other for a probe of
     ``probe_s``, and the faster is chosen again from the probe and the kept path's last ``probe_s`` before
     it (the cost per particle-step grows as the machine fills: the two are compared at nearly the same
-    state). A team whose second core is taken by other work (a study, a monitor or a second twin beside
-    it) so falls back to one thread, and comes back when the core is free again.
+    state). A kept window also ends, and the other path is probed, once the rows have grown or shrunk by
+    a factor of ``row_drift`` since the window began: which path is faster depends on the rows (the team's
+    barriers weigh more on a small machine). A team whose second core is taken by other work (a study, a
+    monitor or a second twin beside it) so falls back to one thread, and comes back when the core is free
+    again.
     """
 
-    def __init__(self, probe_s=PROBE_S, keep_s=KEEP_S):
+    def __init__(self, probe_s=PROBE_S, keep_s=KEEP_S, row_drift=ROW_DRIFT):
         self.probe_s = probe_s
         self.keep_s = keep_s
+        self.row_drift = row_drift
         self.team = True  # the path of the window running now
         self.probing = True  # this window is a probe (probe_s long), else the chosen path's (keep_s)
         self.cost = {True: None, False: None}  # s per particle-step of each path's latest probe_s
         self._s = 0.0  # this window's kernel time so far
         self._part = [0.0, 0]  # its latest part: kernel time and particle-steps
+        self._rows = None  # the rows when this window began
 
-    def record(self, seconds, particle_steps):
-        """A call of ``seconds`` and ``particle_steps`` ran on the path of this window."""
+    def record(self, seconds, particle_steps, rows=None):
+        """A call of ``seconds`` and ``particle_steps`` (over ``rows`` rows) ran on the path of this window."""
+        if self._rows is None:
+            self._rows = rows
         self._s += seconds
         part = self._part
         part[0] += seconds
@@ -100,8 +110,15 @@ class PathChooser:
         if part[0] >= self.probe_s:
             self.cost[self.team] = part[0] / max(part[1], 1)
             self._part = [0.0, 0]
-        if self._s < (self.probe_s if self.probing else self.keep_s):
+        drifted = (
+            not self.probing
+            and rows is not None
+            and self._rows is not None
+            and max(rows, self._rows) > self.row_drift * min(rows, self._rows)
+        )
+        if self._s < (self.probe_s if self.probing else self.keep_s) and not drifted:
             return
+        self._rows = None
         self._s = 0.0
         self._part = [0.0, 0]
         if self.probing and self.cost[not self.team] is not None:
@@ -272,7 +289,7 @@ class Engine:
         if on_team:
             self.team_particle_steps += steps
         if self.auto and self.may_use_team(n):
-            self.chooser.record(seconds, steps)
+            self.chooser.record(seconds, steps, n)
         return self.counters[0]
 
     def _run_padded(self, state, nsteps, t0, mach, vessel, contact, solver, restore, nozzle):
