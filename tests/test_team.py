@@ -85,7 +85,7 @@ def test_a_list_that_outgrows_its_width_repeats_the_call(monkeypatch):
     real = eng.run_chunk
 
     def counting(*args):
-        calls.append(args[10].nb.shape[1])  # w, the scratch
+        calls.append(args[-1].nb.shape[1])  # w, the scratch
         return real(*args)
 
     monkeypatch.setattr(eng, "run_chunk", counting)
@@ -193,7 +193,7 @@ def test_a_blocked_nozzle_retried_inside_the_team_call_gives_the_bits_of_one_thr
 
     def counting(crew, *args):
         if crew.tid == 0:
-            calls.append(args[-1].tries)
+            calls.append(args[0].noz.tries)
         return real(crew, *args)
 
     monkeypatch.setattr(tt, "run_chunk", counting)

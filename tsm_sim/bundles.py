@@ -185,6 +185,16 @@ def no_nozzle():
     return Nozzle(np.zeros((0, 1, 2)), np.zeros(1), 0.0, 0.0, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
 
 
+class Call(NamedTuple):
+    """What one kernel call (tsm_sim.integrate.run_chunk) is to do: up to nsteps steps of solver.dt from
+    the time t0 [s], and the retries of a blocked feed nozzle it makes itself (noz; noz.tries = 0: none,
+    the call ends after nsteps)."""
+
+    nsteps: int
+    t0: float
+    noz: Nozzle
+
+
 class Work(NamedTuple):
     """Per-call scratch of a kernel call.
 

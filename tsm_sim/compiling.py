@@ -64,10 +64,10 @@ ASIDE_TIMEOUT_S = 600.0
 
 def kernel_signatures(args):
     """The argument types of run_chunk and of each kernel it calls, by name, for a call
-    run_chunk(crew, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz) with these
+    run_chunk(crew, call, p, mach, vessel, contact, solver, ev, counters, w) with these
     ``args``: the types run_chunk's own calls give them (int64 row bounds, a float64 time, the Frame it
     makes of C-contiguous arrays). A crew of any size has the same types: the team runs the same loop."""
-    crew, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz = args
+    crew, call, p, mach, vessel, contact, solver, ev, counters, w = args
     i64, f64 = typeof(np.int64(0)), typeof(0.0)
     P, W = typeof(p), typeof(w)
     frame = Frame(np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3))

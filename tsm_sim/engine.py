@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .compiling import usable_cores
-from .bundles import SOA_ARRAYS, Events, new_counters, new_work, no_nozzle
+from .bundles import SOA_ARRAYS, Call, Events, new_counters, new_work, no_nozzle
 from .crew import MAX_THREADS, new_crews
 from .geometry import ST_LEFT
 from .integrate import run_chunk
@@ -240,7 +240,8 @@ class Engine:
         self._ensure_events(len(state))
         w = self._scratch(len(state))
         p = state.particles()
-        return (self._crew, 0, t0, p, mach, vessel, contact, solver, self.events, self.counters, w, NO_NOZZLE)
+        call = Call(0, float(t0), NO_NOZZLE)
+        return (self._crew, call, p, mach, vessel, contact, solver, self.events, self.counters, w)
 
     def run(self, state, nsteps, t0, mach, vessel, contact, solver, restore, nozzle=None):
         """Advance ``state`` (tsm_sim.state.ParticleState) by up to nsteps steps from t0; returns the counters.
@@ -254,12 +255,12 @@ class Engine:
         n = len(state)
         self._ensure_events(n)
         t_start = time.perf_counter()
-        noz = NO_NOZZLE if nozzle is None else nozzle
+        call = Call(int(nsteps), float(t0), NO_NOZZLE if nozzle is None else nozzle)
         while True:
             p = state.particles()
             w = self._scratch(n)
             self.counters[0]["list_kept"] = int(self._list_holds(state, solver, contact))
-            args = (nsteps, t0, p, mach, vessel, contact, solver, self.events, self.counters, w, noz)
+            args = (call, p, mach, vessel, contact, solver, self.events, self.counters, w)
             on_team = self.uses_team(n)
             if on_team:
                 from .team import Team, run_chunk_team

@@ -560,10 +560,11 @@ def _pair_phase(lo, hi, one, p, w, contact, solver, crew):
 
 
 @njit(cache=True, nogil=True)
-def run_chunk(crew, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz):
-    """Advance the rows of ``p`` by up to ``nsteps`` steps of solver.dt from time t0, as thread crew.tid of
-    a crew of crew.nthreads (tsm_sim.crew; a crew of one is the one-thread engine, and tsm_sim.team runs
-    the other threads of a larger one, each calling this with its own view of the crew).
+def run_chunk(crew, call, p, mach, vessel, contact, solver, ev, counters, w):
+    """Advance the rows of ``p`` by up to call.nsteps steps of solver.dt from the time call.t0
+    (tsm_sim.bundles.Call), as thread crew.tid of a crew of crew.nthreads (tsm_sim.crew; a crew of one is
+    the one-thread engine, and tsm_sim.team runs the other threads of a larger one, each calling this with
+    its own view of the crew).
 
     mach: the packed machine state (tsm_sim.kinematics); vessel, contact, solver: bundles; ev: the event
     log (a call stops early when fewer free entries than rows remain); counters: the COUNTERS record,
@@ -574,7 +575,7 @@ def run_chunk(crew, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, 
     list or a larger cell grid stops the call with need_width or need_cells set (the state is then
     mid-step: the caller restores it and repeats with more room).
 
-    noz (tsm_sim.bundles.Nozzle): with tries > 0, the nsteps steps end at a retry of a blocked feed
+    call.noz (tsm_sim.bundles.Nozzle): with tries > 0, the nsteps steps end at a retry of a blocked feed
     nozzle, and the call goes on from there as the caller would from its own stop: it tests the nozzle
     (tsm_sim.feed.first_fit) where the caller would, and while there is no room, and no event has come
     in the last stretch, steps on to the next retry, counting the steps and keeping the time as the
@@ -592,6 +593,7 @@ def run_chunk(crew, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, 
     whose rows are independent, has bounds of its own, balanced on its own cycles.
     """
     p, w, ev, vessel = unowned_particles(p), unowned_work(w), unowned_events(ev), unowned_vessel(vessel)
+    nsteps, t0, noz = call.nsteps, call.t0, call.noz
     ctl, share, rate_kept = unowned(crew.ctl), unowned(crew.share), unowned(crew.rate)
     tid = crew.tid
     nthreads = crew.nthreads

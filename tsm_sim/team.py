@@ -108,7 +108,7 @@ class Team:
             self.close()
 
 
-def run_chunk_team(team, nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz):
+def run_chunk_team(team, call, p, mach, vessel, contact, solver, ev, counters, w):
     """integrate.run_chunk on a team of threads: the same arguments after the crew, the same results to the
     last bit."""
-    team.run((nsteps, t0, p, mach, vessel, contact, solver, ev, counters, w, noz))
+    team.run((call, p, mach, vessel, contact, solver, ev, counters, w))
