@@ -1,7 +1,7 @@
 """Wall time of the paper's continuous scene against real time, beside a baseline engine in the same run.
 
-    python -m bench.paper_scene [--duration S] [--team T ...] [--baseline DIR] [--rounds R] [--fresh]
-                                [--json PATH] [--png PATH]
+    python -m bench.paper_scene [--duration S] [--team T ...] [--baseline DIR] [--baseline-team T]
+                                [--rounds R] [--fresh] [--json PATH] [--png PATH]
 
 Runs config/paper_continuous.yaml (the default scene) for the given simulated time on one thread, and on
 a thread team of each ``--team`` size (tsm_sim.team; ``auto``: the engine's default, the team while it is
@@ -9,10 +9,11 @@ faster than one thread, with the share of particle-steps it ran), and reports wa
 over wall time; the target is >= 1), steps, particle-steps per second and the efficiency. ``--baseline DIR``
 names a checkout of another version of this project (e.g. ``git worktree add DIR <commit>``): the same
 scene file runs through its code in a child process, alternating with ours ``--rounds`` times, so both are
-measured on the same machine at the same time (this machine is shared: compare the ratio). With
-``--fresh`` our one-thread runs are child processes too, as the baseline's, and every second round runs
-the baseline first, so neither side gains from its order or from sharing a process with the team's
-threads. JIT and cache loads are excluded and reported apart. The PNG (default: the JSON path with
+measured on the same machine at the same time (this machine is shared: compare the ratio). The baseline
+runs on one thread, or as ``--baseline-team`` says (``auto``: its own default), and is compared with our
+runs of the same setting. With ``--fresh`` our runs are child processes too, as the baseline's, and every
+second round runs the baseline first, so neither side gains from its order or from sharing a process
+with the team's threads. JIT and cache loads are excluded and reported apart. The PNG (default: the JSON path with
 .png) shows simulated against wall time for each run, with real time.
 """
 
@@ -46,7 +47,7 @@ sim.advance(float(sys.argv[2]))
 wall = time.perf_counter() - t0
 s = sim.summary(wall)
 print(json.dumps(dict(wall_time=wall, kernel_time=s.get("kernel_time"), sim_time=s["sim_time"], steps=s["steps"],
-                      particle_steps=s["particle_steps"],
+                      particle_steps=s["particle_steps"], team_share=s.get("team_share"),
                       efficiency=s["efficiency"], fed=s["fed"], lost=s["lost"], in_machine=s["in_machine"],
                       jit_time=jit)))
 """
@@ -129,9 +130,10 @@ def cpu_model():
     return names[0] if names else platform.processor()
 
 
-def run_baseline(directory, duration, engine="baseline"):
-    """The same scene through the code of ``directory`` in a child process, on one thread; returns a row."""
-    env = dict(os.environ, PYTHONPATH=str(Path(directory).resolve()), TSM_TEAM_THREADS="1")
+def run_baseline(directory, duration, engine="baseline", team=1):
+    """The same scene through the code of ``directory`` in a child process, on one thread or as ``team``
+    says (a team size, or auto); returns a row."""
+    env = dict(os.environ, PYTHONPATH=str(Path(directory).resolve()), TSM_TEAM_THREADS=str(team))
     scene = _scene_for(Path(directory))
     out = (
         subprocess.run(
@@ -149,7 +151,7 @@ def run_baseline(directory, duration, engine="baseline"):
     r.update(
         engine=engine,
         fresh=True,
-        team=1,
+        team=team,
         real_time_factor=r["sim_time"] / r["wall_time"],
         particle_steps_per_s=r["particle_steps"] / r["wall_time"],
     )
@@ -224,10 +226,11 @@ def main(argv=None):
         "--team", type=_team_arg, nargs="*", default=[], help="thread-team sizes to run as well, or auto (the default)"
     )
     p.add_argument("--baseline", help="a checkout of another version to run side by side")
-    p.add_argument("--rounds", type=int, default=1, help="alternations of ours and the baseline")
     p.add_argument(
-        "--fresh", action="store_true", help="our one-thread runs in child processes too; rounds alternate the order"
+        "--baseline-team", type=_team_arg, default=1, help="the baseline's team size, or auto (its default); 1"
     )
+    p.add_argument("--rounds", type=int, default=1, help="alternations of ours and the baseline")
+    p.add_argument("--fresh", action="store_true", help="our runs in child processes too; rounds alternate the order")
     p.add_argument("--json", default=str(ROOT / "bench" / "results" / "paper_scene.json"))
     p.add_argument("--png", default=None, help="plot (default: the JSON path with .png)")
     a = p.parse_args(argv)
@@ -236,7 +239,7 @@ def main(argv=None):
     rows = []
 
     def baseline_run():
-        row = run_baseline(a.baseline, a.duration)
+        row = run_baseline(a.baseline, a.duration, team=a.baseline_team)
         rows.append(row)
         print(
             f"baseline ({a.baseline}): {row['sim_time']:.2f} s simulated in {row['wall_time']:.1f} s wall "
@@ -245,13 +248,16 @@ def main(argv=None):
             flush=True,
         )
 
+    teams = [1] + [tm for tm in a.team if tm != 1]
+    if a.baseline_team not in teams:
+        teams.append(a.baseline_team)
     for k in range(max(a.rounds, 1)):
         baseline_first = a.fresh and k % 2 == 1
         if a.baseline and baseline_first:
             baseline_run()
-        for tm in [1] + list(a.team):
-            if a.fresh and tm == 1:
-                row = run_baseline(ROOT, a.duration, engine="this")
+        for tm in teams:
+            if a.fresh:
+                row = run_baseline(ROOT, a.duration, engine="this", team=tm)
             else:
                 row = run_once(scene, a.duration, tm)
             rows.append(row)
@@ -265,7 +271,7 @@ def main(argv=None):
             )
         if a.baseline and not baseline_first:
             baseline_run()
-    ours = [r["wall_time"] for r in rows if r["engine"] == "this" and r["team"] == 1]
+    ours = [r["wall_time"] for r in rows if r["engine"] == "this" and r["team"] == a.baseline_team]
     base = [r["wall_time"] for r in rows if r["engine"] == "baseline"]
     out = dict(
         benchmark="paper_scene",
@@ -283,12 +289,13 @@ def main(argv=None):
         commit=commit_of(ROOT),
         baseline=a.baseline,
         baseline_commit=commit_of(a.baseline) if a.baseline else None,
+        baseline_team=a.baseline_team,
         rows=rows,
         median_wall_s=statistics.median(ours),
         real_time_factor=a.duration / statistics.median(ours),
         median_wall_s_by_team={
             str(tm): statistics.median(r["wall_time"] for r in rows if r["engine"] == "this" and r["team"] == tm)
-            for tm in [1] + list(a.team)
+            for tm in teams
         },
     )
     ours_out = [o for r in rows if r["engine"] == "this" and r["team"] == 1 and (o := outside(r)) is not None]
@@ -303,7 +310,8 @@ def main(argv=None):
             speedup_over_baseline=statistics.median(base) / statistics.median(ours),
         )
         print(
-            f"median: this engine {out['median_wall_s']:.1f} s, baseline {out['baseline_median_wall_s']:.1f} s: "
+            f"median ({_who(a.baseline_team)}): this engine {out['median_wall_s']:.1f} s, "
+            f"baseline {out['baseline_median_wall_s']:.1f} s: "
             f"{out['speedup_over_baseline']:.2f}x"
         )
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)

@@ -31,3 +31,16 @@ def test_fresh_rounds_alternate_and_the_same_code_gives_the_same_run(tmp_path):
     assert 0 <= d["median_outside_engine_s"] and 0 <= d["baseline_median_outside_engine_s"]
     assert d["machine"]["cpu"]
     assert (tmp_path / "paper_scene.png").exists()
+
+
+def test_the_baseline_runs_with_the_team_setting_it_is_compared_at(tmp_path):
+    """--baseline-team auto: the baseline runs its default, our default runs beside it (each in a child
+    process), and the ratio compares those two; the same code on both sides simulates the same thing."""
+    out = tmp_path / "paper_scene.json"
+    argv = ["--duration", "0.05", "--baseline", str(ROOT), "--baseline-team", "auto", "--fresh", "--json", str(out)]
+    paper_scene.main(argv)
+    d = json.loads(out.read_text())
+    assert [(r["engine"], r["team"]) for r in d["rows"]] == [("this", 1), ("this", "auto"), ("baseline", "auto")]
+    assert d["baseline_team"] == "auto"
+    assert d["median_wall_s"] == d["rows"][1]["wall_time"]  # ours at the baseline's setting
+    assert d["rows"][1]["particle_steps"] == d["rows"][2]["particle_steps"] == d["rows"][0]["particle_steps"]
