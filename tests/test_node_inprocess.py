@@ -177,6 +177,27 @@ def test_live_change_is_validated_then_applied(context):
         node.destroy_node()
 
 
+def test_diagnostics_tell_the_pace_the_kernels_allow(context):
+    """/diagnostics' kernel_real_time_factor is simulated time over the kernels' own wall time since the
+    last status: never below the achieved factor over the same stretch (the kernels are part of that wall
+    time), nan when nothing was simulated; kernel_threads says where the kernels ran."""
+    node = tn.make_node(Scene.defaults(), context=context, node_name="tsm_sim_diag")
+    try:
+        node.pacing.restart(0.0, node.sim.t)  # as fast as it can: every tick simulates its budget
+        node.diagnostics()  # the stretch starts here
+        _ticks(node, 5)
+        kv = {v.key: v.value for v in node.diagnostics().values}
+        assert float(node.sim.t) > 0.0
+        assert float(kv["kernel_real_time_factor"]) >= float(kv["real_time_factor"]) > 0.0
+        assert kv["kernel_threads"] == str(
+            node.sim.engine.threads if node.sim.engine.uses_team(len(node.sim.state)) else 1
+        )
+        kv = {v.key: v.value for v in node.diagnostics().values}  # nothing simulated since
+        assert math.isnan(float(kv["kernel_real_time_factor"]))
+    finally:
+        node.destroy_node()
+
+
 def test_echo_and_describe_text_have_the_ros2_layout():
     from tsm_sim import rostool
 

@@ -436,7 +436,7 @@ class TsmSimNode(Node):
         self._sched = {k: Schedule(sc[k], t) for k in PUBLISH_KEYS}
         self._last_pub = {}
         self._next_status = t + STATUS_EVERY_S
-        self._diag_mark = (time.monotonic(), t)
+        self._diag_mark = (time.monotonic(), t, self.sim.engine.kernel_time)
 
     # ------------------------------------------------------------------ parameters
     def _scene_changes(self, params):
@@ -669,9 +669,12 @@ class TsmSimNode(Node):
 
         now = time.monotonic() if now is None else now
         sim = self.sim
-        w0, t0 = self._diag_mark
+        w0, t0, k0 = self._diag_mark
         achieved = (sim.t - t0) / (now - w0) if now > w0 else 0.0
-        self._diag_mark = (now, sim.t)
+        # the kernels' own pace over the same stretch: the most real-time factor they allow now
+        kernel_s = sim.engine.kernel_time - k0
+        kernel_rtf = (sim.t - t0) / kernel_s if kernel_s > 0.0 else math.nan
+        self._diag_mark = (now, sim.t, sim.engine.kernel_time)
         lag = 0.0 if self.paused or self.finished else self.pacing.lag(sim.t, now)
         if self.fault:
             level, message = DiagnosticStatus.ERROR, f"fault: {self.fault}"
@@ -690,6 +693,8 @@ class TsmSimNode(Node):
             "real_time_factor": f"{achieved:.3f}",
             "lag_s": f"{lag:.3f}",
             "dt_us": f"{sim.dt * 1e6:.3f}",
+            "kernel_real_time_factor": f"{kernel_rtf:.3f}",
+            "kernel_threads": str(sim.engine.threads if sim.engine.uses_team(len(sim.state)) else 1),
             "paused": str(self.paused).lower(),
             "fault": self.fault or "",
             "fed": str(sim.fed),
