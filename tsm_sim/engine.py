@@ -214,6 +214,10 @@ class Engine:
         """Whether the next call of n rows runs on the team (auto: as the chooser says)."""
         return self.may_use_team(n) and (not self.auto or self.chooser.team)
 
+    def threads_for(self, n):
+        """The threads the next call of n rows runs on: the team's, or 1."""
+        return self._threads if self.uses_team(n) else 1
+
     def _list_holds(self, state, solver, contact):
         """True when the scratch holds the last call's half list and it still holds for ``state``: the
         same scratch, the same skin, largest radius and contact laws, and the rows as the call left them

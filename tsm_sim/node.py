@@ -694,7 +694,7 @@ class TsmSimNode(Node):
             "lag_s": f"{lag:.3f}",
             "dt_us": f"{sim.dt * 1e6:.3f}",
             "kernel_real_time_factor": f"{kernel_rtf:.3f}",
-            "kernel_threads": str(sim.engine.threads if sim.engine.uses_team(len(sim.state)) else 1),
+            "kernel_threads": str(sim.engine.threads_for(len(sim.state))),
             "paused": str(self.paused).lower(),
             "fault": self.fault or "",
             "fed": str(sim.fed),
