@@ -191,7 +191,8 @@ def test_every_kernel_compiles_once_from_an_empty_machine_to_many_particles(tmp_
         "seen = [(m.__name__, a, len(d.signatures)) for m in (i, n, k, f, c) for a, d in vars(m).items()\n"
         "        if isinstance(d, numba.core.registry.CPUDispatcher) and len(d.signatures) > 0]\n"
         "names = {a for _, a, _ in seen}\n"
-        "assert {'run_chunk', 'pass_one', 'pair_rows', 'fill_rows', 'crew_barrier', 'balance'} <= names, names\n"
+        "kernels = {'run_chunk', 'machine_rows', 'kick_drift', 'pair_rows', 'fill_rows', 'crew_barrier', 'balance'}\n"
+        "assert kernels <= names, names\n"
         "many = [x for x in seen if x[2] > 1]\n"
         "print(many); sys.exit(1 if many else 0)\n"
     )

@@ -1,12 +1,12 @@
 """Compiling the kernels on an empty numba cache with two of the machine's cores.
 
 numba compiles a kernel and every kernel it calls in one Python thread. The one-thread engine's time loop
-(integrate.run_chunk) calls about ten kernels. Pass one (integrate.pass_one) calls four: the kick and
-drift, the two frame transforms, and the machine contacts of the rows (integrate.machine_rows, which
-inlines the contact laws), the largest compile of all. On an empty cache :func:`compile_kernels`
-therefore has a second process compile the sort of a build, the machine contacts and pass one into the
-cache (ASIDE), while this one compiles the contact laws that the machine contacts call, the kick and the
-transforms (the second process finds them in the cache) and the other kernels that run_chunk calls;
+(integrate.run_chunk) calls about a dozen kernels. Pass one (integrate.pass_one, inlined into run_chunk)
+calls four: the kick and drift, the two frame transforms, and the machine contacts of the rows
+(integrate.machine_rows, which inlines the contact laws), the largest compile of all. On an empty cache
+:func:`compile_kernels` therefore has a second process compile the sort of a build, the machine contacts
+and the half list's fill into the cache (ASIDE), while this one compiles the contact laws that the machine
+contacts call (the second process finds them in the cache) and the other kernels that run_chunk calls;
 run_chunk, compiled last, then loads the second process's kernels from the cache. Both processes
 compile for the same argument types (:func:`kernel_signatures`), so each kernel is compiled once, in
 one of them, and gives the bits a single process's compile gives (a kernel loaded from the cache is
@@ -44,7 +44,6 @@ LEAF_KERNELS = (
         "to_world_rows",
         "machine_at",
         "row_constants",
-        "fill_rows",
         "pair_rows",
         "shift_rows",
         "collect_events",
@@ -55,9 +54,9 @@ LEAF_KERNELS = (
 # run_chunk calls it too, for a blocked nozzle's retries)
 OUTSIDE_LOOP = ("first_fit",)
 # the kernels the second process compiles, in this order: the sort first, so that by the time the machine
-# contacts call the contact laws, and pass one the kick and the transforms, this process has put those in
-# the cache. About as long as this process's share.
-ASIDE = ("sort_for_build", "machine_rows", "pass_one")
+# contacts call the contact laws this process has put those in the cache. About as long as this process's
+# share (docs/performance.md).
+ASIDE = ("sort_for_build", "machine_rows", "fill_rows")
 PROBE = "_finish"  # a small kernel that only run_chunk calls: tells a warm cache from a cold one
 ASIDE_TIMEOUT_S = 600.0
 
@@ -95,7 +94,6 @@ def kernel_signatures(args):
         "shift_rows": (i64, i64, P, W),
         "collect_events": (i64, f64, P, W, typeof(ev)),
         "_finish": (i64, P, W, typeof(counters), i64),
-        "pass_one": (i64, i64, P, W, F, V, C, S),
         # centres (3, N), radii, states, radius, uniforms (INSERT_TRIES, 2), lifts, spread, nozzle height
         "first_fit": (typeof(np.zeros((3, 2))), f64[::1], i64[::1], f64, typeof(np.zeros((2, 2))), f64[::1], f64, f64),
     }

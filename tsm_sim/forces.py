@@ -211,7 +211,8 @@ def machine_contact(q, v, w, rad, m, kk, st, vessel, contact):
 @njit(cache=True, inline="always")
 def machine_contact_row(q, v, w, rad, cw, kk, st, vessel, contact):
     """:func:`machine_contact` with the particle's wall damping coefficient cw (:func:`wall_damping`) in
-    place of its mass: the kernels keep it per row (integrate.row_constants)."""
+    place of its mass: the kernels keep it per row (integrate.row_constants). integrate.machine_rows makes
+    the same choice of shape itself (one level of inlining less to compile)."""
     if vessel.shape == SHAPE_BOX:
         return box_contact(q, v, w, rad, cw, kk, st, vessel, contact)
     return cylinder_contact(q, v, w, rad, cw, kk, st, vessel, contact)

@@ -35,6 +35,7 @@ from numba import njit
 from .crew import C_ABORT, C_BUSY, C_BUSY_ONE, C_DIMS, C_NEEDS, C_THREAD, balance, crew_barrier
 from .bundles import (
     POSITION_VERLET,
+    SHAPE_BOX,
     VELOCITY_VERLET,
     Frame,
     Particles,
@@ -44,7 +45,7 @@ from .bundles import (
     unowned_vessel,
     unowned_work,
 )
-from .forces import machine_contact_row, machine_far, pair_contact, wall_damping
+from .forces import box_contact, cylinder_contact, machine_far, pair_contact, wall_damping
 from .feed import first_fit
 from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
 from .kinematics import machine_at
@@ -248,14 +249,19 @@ def to_world_rows(lo, hi, p, w, f):
 
 @njit(cache=True)
 def machine_rows(lo, hi, p, w, still, vessel, contact):
-    """The machine contacts of the active rows [lo, hi) (forces.machine_contact_row with the row's wall
-    damping coefficient w.cw, see :func:`row_constants`), from the vessel-frame
+    """The machine contacts of the active rows [lo, hi) (forces.box_contact or forces.cylinder_contact,
+    as forces.machine_contact_row chooses, with the row's wall damping coefficient w.cw, see
+    :func:`row_constants`), from the vessel-frame
     state that :func:`to_vessel_rows` left in w (from K_g itself when the frame is still): the force and
     torque into p.frc, p.trq (still) or w.fl, w.tl; level, state, overlap and the events. A row whose
     predicted state is not finite (w.mc = 0) is lost (EV_LOST_NAN) and keeps its force. A row that
     forces.machine_far clears of every surface (inside the bed, away from deck, ceiling and wall) skips
     the contact code: its machine force is zero, the same bits machine_contact gives it. Returns the
-    events flagged."""
+    events flagged.
+
+    The vessel's shape is chosen here rather than through machine_contact_row: numba copies an inlined
+    function's whole tree into its caller at every level of inlining, and one level less compiles this
+    kernel about 2 s faster (docs/performance.md), for the same bits."""
     p, w, vessel = unowned_particles(p), unowned_work(w), unowned_vessel(vessel)
     pos, frc, trq = p.pos, p.frc, p.trq
     E, W = w.veval, w.weval
@@ -282,8 +288,12 @@ def machine_rows(lo, hi, p, w, still, vessel, contact):
             # no machine contact: no force, and level, state and overlap as they are
             fx = fy = fz = tx = ty = tz = 0.0
             kk, s, ev, o = p.lev[i], p.st[i], EV_NONE, 0.0
+        elif vessel.shape == SHAPE_BOX:
+            fx, fy, fz, tx, ty, tz, kk, s, ev, o = box_contact(
+                q, v, om, p.rad[i], w.cw[i], p.lev[i], p.st[i], vessel, contact
+            )
         else:
-            fx, fy, fz, tx, ty, tz, kk, s, ev, o = machine_contact_row(
+            fx, fy, fz, tx, ty, tz, kk, s, ev, o = cylinder_contact(
                 q, v, om, p.rad[i], w.cw[i], p.lev[i], p.st[i], vessel, contact
             )
         if still:
@@ -313,10 +323,13 @@ def machine_rows(lo, hi, p, w, still, vessel, contact):
     return nev
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pass_one(lo, hi, p, w, f, vessel, contact, solver):
     """Pass one of rows [lo, hi) (module docstring): kick and drift, the rows to the vessel frame, their
-    machine contacts, the forces back to K_g. Returns (events flagged, rows past half the skin)."""
+    machine contacts, the forces back to K_g. Returns (events flagged, rows past half the skin).
+
+    Inlined into run_chunk: it is only a loop over tiles that calls the four kernels, and as a kernel of
+    its own its module (the four linked in) was compiled and optimised once more before run_chunk's."""
     still = frame_is_still(f)
     nev = 0
     moved = 0
