@@ -657,6 +657,7 @@ def run_chunk(crew, call, p, mach, vessel, contact, solver, ev, counters, w):
     tries = 0
     next_try = noz.next_try
     s = 0
+    pair_due = False  # step s - 1's pair phase is still to run (after the build its pass one called for)
     while True:
         lo = bnd[tid]
         hi = bnd[tid + 1]
@@ -666,9 +667,10 @@ def run_chunk(crew, call, p, mach, vessel, contact, solver, ev, counters, w):
                 break
             rebuilds += 1
             build = False
-            if s > 0:
-                busy += _pair_phase(lo, hi, (bnd1[tid], bnd1[tid + 1]), p, w, contact, solver, crew)
-                done += 1
+        if pair_due:
+            busy += _pair_phase(lo, hi, (bnd1[tid], bnd1[tid + 1]), p, w, contact, solver, crew)
+            done += 1
+            pair_due = False
         if s == end:  # a stop of the caller's: the end, or a retry of the nozzle the caller would make here
             if not fold or ev.n[0] > 0:  # ev.n changes only in thread 0's event phase, between barriers
                 break
@@ -714,14 +716,10 @@ def run_chunk(crew, call, p, mach, vessel, contact, solver, ev, counters, w):
         s += 1
         if moved > 0:
             build = True
-            continue
-        if nthreads > 1:
+        elif nthreads > 1:
             balance(bnd, rate, ctl, C_BUSY + par, nthreads, n)
             balance(bnd1, rate1, ctl, C_BUSY_ONE + par, nthreads, n)
-            lo = bnd[tid]
-            hi = bnd[tid + 1]
-        busy += _pair_phase(lo, hi, (bnd1[tid], bnd1[tid + 1]), p, w, contact, solver, crew)
-        done += 1
+        pair_due = True
     crew_barrier(ctl, nthreads, spins)
     if tid == 0:
         if not aborted:
