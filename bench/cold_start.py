@@ -31,8 +31,9 @@ from bench import commit_of
 
 ROOT = Path(__file__).resolve().parents[1]
 ENGINE = (
-    "import time; t0 = time.perf_counter(); from tsm_sim.simulator import warm_up; warm_up(); "
-    "print(time.perf_counter() - t0)"
+    "import json, time; t0 = time.perf_counter(); from tsm_sim.simulator import warm_up; warm_up(); "
+    "t = time.perf_counter() - t0; from tsm_sim import compiling; "
+    "print(json.dumps(dict(s=t, timeline=getattr(compiling, 'timeline', {}))))"
 )
 TEAM = (
     "import time; t0 = time.perf_counter(); from tsm_sim.scene import Scene; "
@@ -45,10 +46,13 @@ SCENE = (
 )
 
 
+TIMELINES = []  # the compile timelines (tsm_sim.compiling.timeline) of the default cold compiles
+
+
 def timed(code, cache, root=ROOT, **env_extra):
     """Wall time [s] of a fresh interpreter running ``code`` in the checkout ``root`` (its tsm_sim) with
     NUMBA_CACHE_DIR = cache, and the time the code itself reports (imports and kernels, the
-    interpreter's start excluded)."""
+    interpreter's start excluded). A report with a compile timeline (ENGINE's) adds it to TIMELINES."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), **env_extra)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH", "")) if p)
     t0 = time.perf_counter()
@@ -57,7 +61,13 @@ def timed(code, cache, root=ROOT, **env_extra):
         .stdout.strip()
         .splitlines()[-1]
     )
-    return time.perf_counter() - t0, float(out)
+    wall = time.perf_counter() - t0
+    if not out.startswith("{"):
+        return wall, float(out)
+    report = json.loads(out)
+    if report["timeline"] and root == ROOT and env_extra.get("TSM_PARALLEL_COMPILE") != "0":
+        TIMELINES.append(report["timeline"])
+    return wall, float(report["s"])
 
 
 def main(argv=None):
@@ -103,6 +113,9 @@ def main(argv=None):
         rows={k: dict(process_s=v[0], code_s=v[1]) for k, v in rows.items()},
         cold_runs_s={k: [v[0] for v in vs] for k, vs in runs.items()},
         cold_speedup=rows["cold_engine_serial"][0] / rows["cold_engine"][0],
+        # the default cold compiles in this process: its kernels done, the wait for the second process,
+        # run_chunk, in all (medians; tsm_sim.compiling.timeline)
+        compile_timeline_s={k: statistics.median(t[k] for t in TIMELINES) for k in TIMELINES[0]} if TIMELINES else {},
         commit=commit_of(ROOT),
         targets=dict(cold_compile_s=30.0, warm_node_ready_s=1.0),
     )
@@ -114,6 +127,13 @@ def main(argv=None):
         )
     for k, v in rows.items():
         print(f"{k:18s} {v[0]:7.2f} s from the process start ({v[1]:.2f} s in imports and kernels)")
+    tl = out["compile_timeline_s"]
+    if tl:
+        print(
+            f"inside the default compile (medians): this process's kernels done at {tl['here_s']:.1f} s, "
+            f"then {tl['aside_wait_s']:.1f} s waiting for the second process, run_chunk {tl['run_chunk_s']:.1f} s, "
+            f"{tl['total_s']:.1f} s in all"
+        )
     print(f"the default cold compile {out['cold_speedup']:.2f}x faster than in one process")
     if base is not None:
         print(f"the default cold compile {out['cold_speedup_over_baseline']:.2f}x faster than the baseline's")

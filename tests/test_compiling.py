@@ -24,7 +24,8 @@ COLD = (
     "s = Simulator(Scene.defaults()); s.advance(0.6)\n"
     "st = s.state\n"
     "h = hashlib.sha1(b''.join(np.ascontiguousarray(a).tobytes() for a in (st.pid, st.pos, st.vel, st.omg)))\n"
-    "print(json.dumps(dict(kinds=kinds, aside_hits=hits, rows=len(st), state=h.hexdigest())))\n"
+    "print(json.dumps(dict(kinds=kinds, aside_hits=hits, rows=len(st), state=h.hexdigest(),\n"
+    "                      timeline=compiling.timeline)))\n"
 )
 
 
@@ -65,3 +66,9 @@ def test_two_processes_compile_each_kernel_once_and_give_the_same_bits(tmp_path)
         assert all(v == [True] for v in res["kinds"].values()), res["kinds"]
     assert one["rows"] > 50
     assert (two["rows"], two["state"]) == (one["rows"], one["state"])
+    # the compile's timeline: each part, in order, within the whole
+    for res in (one, two):
+        tl = res["timeline"]
+        assert set(tl) == {"here_s", "aside_wait_s", "run_chunk_s", "total_s"}, tl
+        assert min(tl.values()) >= 0.0 and tl["here_s"] > 0.0 and tl["run_chunk_s"] > 0.0, tl
+        assert tl["here_s"] + tl["aside_wait_s"] + tl["run_chunk_s"] <= tl["total_s"] + 1e-9, tl

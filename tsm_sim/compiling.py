@@ -21,6 +21,7 @@ run_chunk's first call, the same kernels took 25-40 % longer: docs/performance.m
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +60,10 @@ OUTSIDE_LOOP = ("first_fit",)
 ASIDE = ("sort_for_build", "machine_rows", "fill_rows")
 PROBE = "_finish"  # a small kernel that only run_chunk calls: tells a warm cache from a cold one
 ASIDE_TIMEOUT_S = 600.0
+# the last compile on an empty cache, in seconds from its start (bench.cold_start prints it): this
+# process's own kernels done (here_s), then the wait for the second process (aside_wait_s, 0 without one),
+# run_chunk with what the second process left in the cache (run_chunk_s), and the whole (total_s)
+timeline = {}
 
 
 def kernel_signatures(args):
@@ -152,10 +157,12 @@ def compile_kernels(args, parallel=None):
     # keyed on all the kernels' sources: tsm_sim._numba_cache_dir), and nothing is left to compile here
     if _loaded_from_cache(PROBE, sigs[PROBE]):
         return False
+    t0 = time.perf_counter()
     aside = _start_aside() if parallel else None
     try:
         for name in LEAF_KERNELS + OUTSIDE_LOOP:
             kernel(name).compile(sigs[name])
+        here = time.perf_counter() - t0
         if aside is not None:
             aside.wait(timeout=ASIDE_TIMEOUT_S)
     except subprocess.TimeoutExpired:
@@ -165,9 +172,15 @@ def compile_kernels(args, parallel=None):
             if aside.poll() is None:
                 aside.kill()
             aside.wait()
+    waited = time.perf_counter() - t0 - here
     # ASIDE from the cache when the second process wrote it there, else compiled here; run_chunk after them
-    for name in ASIDE + ("run_chunk",):
+    for name in ASIDE:
         kernel(name).compile(sigs[name])
+    t1 = time.perf_counter()
+    kernel("run_chunk").compile(sigs["run_chunk"])
+    total = time.perf_counter() - t0
+    timeline.clear()
+    timeline.update(here_s=here, aside_wait_s=waited, run_chunk_s=total - (t1 - t0), total_s=total)
     return aside is not None and aside.returncode == 0
 
 
