@@ -201,14 +201,14 @@ class Work(NamedTuple):
     Struct of arrays, (3, cap) with cap >= N rows (SOA_ARRAYS; the loops of pass one run over them in
     SIMD lanes): veval, weval the velocities the forces see; ref positions at the last build; ql, vl, wl
     a row's position, velocity and spin relative to the vessel in K_l; fl, tl its machine force and
-    torque in K_l. Per row (N rows): mc (N,) 1 for an active row whose predicted state is finite (pass one
-    computes its machine force into fl, tl);
-    xnew (N, 3) position Verlet's next positions; evc (N,) an event flagged in pass one, evx (N, 3) its
-    place (K_l); ovl (N,) the largest overlap / radius; cw (N,) the row's wall damping coefficient [N s/m]
-    (forces.wall_damping, set at each build: integrate.row_constants); nb (N, width) int32 half list (j > i), nbc (N,)
-    its row lengths, nbmax (N,) the largest j of a row; cstart (C + 1,), cfill (C,), cidx (N,),
-    corder (N,): the cell grid of tsm_sim.neighbours; swap3 (N, 3), swap1 (N,), swapi (N,): scratch of
-    the rows' spatial sort."""
+    torque in K_l in pass one, its pair sums in the pair pass (integrate.close_rows). Per row (N rows):
+    mc (N,) 1 for an active row whose predicted state is finite (pass one computes its machine force
+    into fl, tl); xnew (N, 3) position Verlet's next positions; evc (N,) an event flagged in pass one,
+    evx (N, 3) its place (K_l); ovl (N,) the largest overlap / radius; cw (N,) the row's wall damping
+    coefficient [N s/m] (forces.wall_damping, set at each build: integrate.row_constants); nb (N, width)
+    int32 half list (j > i), nbc (N,) its row lengths, nbmax (N,) the largest j of a row; cstart (C + 1,),
+    cfill (C,), cidx (N,), corder (N,): the cell grid of tsm_sim.neighbours; swap3 (N, 3), swap1 (N,),
+    swapi (N,): scratch of the rows' spatial sort."""
 
     veval: np.ndarray
     weval: np.ndarray

@@ -16,10 +16,11 @@ phases below separated by barriers). A step is:
    refilled (tsm_sim.neighbours).
 3. the pair pass (:func:`pair_rows`): each pair of the half list once, in increasing row order; its force
    goes straight to both particles (Newton's third law): to row i through a running sum, to row j > i
-   at once. Then row i's closing kick (velocity Verlet) or next position (position Verlet). Row j's
-   force therefore sums, in this order, its machine force, the pairs of every lower row in increasing
-   row order, then its own row: the order the thread team (tsm_sim.team) keeps too, so both give the
-   same bits.
+   at once. Row i's own sum is kept for its closing step; once the rows are done, every row's closing
+   kick (velocity Verlet) or next position (position Verlet) runs in a loop of its own, in SIMD lanes
+   (:func:`close_rows`). Row j's force therefore sums, in this order, its machine force, the pairs of
+   every lower row in increasing row order, then its own row: the order the thread team
+   (tsm_sim.team) keeps too, so both give the same bits.
 
 Velocity-dependent forces (damping, friction) need a velocity at the force time. Velocity Verlet uses
 the prediction v_(n+1) ~ v_(n+1/2) + h/2 a_n (second order); position Verlet uses the paper's
@@ -344,50 +345,87 @@ def pass_one(lo, hi, p, w, f, vessel, contact, solver):
     return nev, moved
 
 
-@njit(cache=True, inline="always")
-def _close_row(i, force, torque, p, w, solver, rot):
-    """Row i's pair sums (force, torque: 3-tuples) added to its force and torque, then its closing kick
-    (velocity Verlet) or its next position into w.xnew (position Verlet)."""
-    frc, trq, vel, omg = p.frc, p.trq, p.vel, p.omg
-    fx, fy, fz = force
-    tx, ty, tz = torque
-    fx += frc[i, 0]
-    fy += frc[i, 1]
-    fz += frc[i, 2]
-    tx += trq[i, 0]
-    ty += trq[i, 1]
-    tz += trq[i, 2]
-    frc[i, 0] = fx
-    frc[i, 1] = fy
-    frc[i, 2] = fz
-    trq[i, 0] = tx
-    trq[i, 1] = ty
-    trq[i, 2] = tz
+@njit(cache=True)
+def close_rows(lo, hi, p, w, solver, rot):
+    """The closing step of the active rows [lo, hi), after their pair turns: each row's pair sums (w.fl,
+    w.tl, written in its turn) added to its force and torque, which hold its machine force and the shares
+    of the lower rows by then, then its closing kick (velocity Verlet) or its next position into w.xnew
+    (position Verlet). Velocity Verlet's loops run in SIMD lanes (see above); a row that has left keeps
+    its values.
+
+    Rows are independent here, and the pair pass reads nothing this writes (it reads positions, radii,
+    masses, levels, states and the velocities the forces see), so closing the rows after the pass gives
+    the bits that closing each at the end of its own turn gives."""
+    p, w = unowned_particles(p), unowned_work(w)
+    F, T, V, Om, SF, ST = p.frc.T, p.trq.T, p.vel.T, p.omg.T, w.fl, w.tl
+    imass, inv_i, st = p.imass, p.inv_i, p.st
     h = solver.dt
-    im = p.imass[i]
-    ax = fx * im
-    ay = fy * im
-    az = fz * im - solver.g
+    g = solver.g
     if solver.integrator == VELOCITY_VERLET:
         hh = 0.5 * h
-        vel[i, 0] += hh * ax
-        vel[i, 1] += hh * ay
-        vel[i, 2] += hh * az
-        if rot:
-            ii = p.inv_i[i]
-            omg[i, 0] += hh * tx * ii
-            omg[i, 1] += hh * ty * ii
-            omg[i, 2] += hh * tz * ii
-    else:
-        pos, prev, xnew = p.pos, p.prev, w.xnew
-        h2 = h * h
+        # a row's values loaded first, the selects between locals, the stores last: a select against an
+        # element loaded after a store to the same array kept LLVM from vectorising the loop
+        for k in range(hi - lo):
+            i = _row(lo, k)
+            keep = st[i] < ST_LEFT
+            f0, f1, f2 = F[0, i], F[1, i], F[2, i]
+            v0, v1, v2 = V[0, i], V[1, i], V[2, i]
+            fx = SF[0, i] + f0
+            fy = SF[1, i] + f1
+            fz = SF[2, i] + f2
+            im = imass[i]
+            ux = v0 + hh * (fx * im)
+            uy = v1 + hh * (fy * im)
+            uz = v2 + hh * (fz * im - g)
+            F[0, i] = fx if keep else f0
+            F[1, i] = fy if keep else f1
+            F[2, i] = fz if keep else f2
+            V[0, i] = ux if keep else v0
+            V[1, i] = uy if keep else v1
+            V[2, i] = uz if keep else v2
+        for k in range(hi - lo):
+            i = _row(lo, k)
+            keep = st[i] < ST_LEFT
+            t0, t1, t2 = T[0, i], T[1, i], T[2, i]
+            tx = ST[0, i] + t0
+            ty = ST[1, i] + t1
+            tz = ST[2, i] + t2
+            T[0, i] = tx if keep else t0
+            T[1, i] = ty if keep else t1
+            T[2, i] = tz if keep else t2
+            if rot:
+                o0, o1, o2 = Om[0, i], Om[1, i], Om[2, i]
+                ii = inv_i[i]
+                ox = o0 + hh * tx * ii
+                oy = o1 + hh * ty * ii
+                oz = o2 + hh * tz * ii
+                Om[0, i] = ox if keep else o0
+                Om[1, i] = oy if keep else o1
+                Om[2, i] = oz if keep else o2
+        return
+    pos, prev, vel, omg, trq, xnew = p.pos, p.prev, p.vel, p.omg, p.trq, w.xnew
+    h2 = h * h
+    for k in range(hi - lo):
+        i = _row(lo, k)
+        if st[i] >= ST_LEFT:
+            continue
+        fx = SF[0, i] + F[0, i]
+        fy = SF[1, i] + F[1, i]
+        fz = SF[2, i] + F[2, i]
+        F[0, i] = fx
+        F[1, i] = fy
+        F[2, i] = fz
+        T[0, i] = ST[0, i] + T[0, i]
+        T[1, i] = ST[1, i] + T[1, i]
+        T[2, i] = ST[2, i] + T[2, i]
+        im = imass[i]
         for d in range(3):
-            a = ax if d == 0 else (ay if d == 1 else az)
+            a = fx * im if d == 0 else (fy * im if d == 1 else fz * im - g)
             xn = 2.0 * pos[i, d] - prev[i, d] + h2 * a
             xnew[i, d] = xn
             vel[i, d] = (xn - pos[i, d]) / h
             if rot:
-                omg[i, d] += h * trq[i, d] * p.inv_i[i]
+                omg[i, d] += h * trq[i, d] * inv_i[i]
 
 
 @njit(cache=True, inline="always")
@@ -413,11 +451,13 @@ def pair_rows(lo, hi, p, w, contact, solver):
     the block, their force added to row j as row i's own turn adds it (row i's own sum is its block's).
     Then the block's rows in increasing order: each half-list pair (i, j) once, its force summed into row
     i and, for j < hi, added straight to row j (a j >= hi is another block's: that block's cross phase
-    adds it there); then row i's closing step. Every thread so writes only its own rows, and a pair
-    across two blocks is evaluated by both (rows sorted in space keep those few).
+    adds it there), row i's own sum kept in w.fl, w.tl; then the block's closing step (:func:`close_rows`).
+    Every thread so writes only its own rows, and a pair across two blocks is evaluated by both (rows
+    sorted in space keep those few).
     """
     p, w = unowned_particles(p), unowned_work(w)
     rad, ovl = p.rad, w.ovl
+    sf, stq = w.fl, w.tl  # the rows' pair sums, for close_rows (pass one is done with fl, tl by now)
     nb, nbc, nbmax = w.nb, w.nbc, w.nbmax
     rot = contact.rot
     n = rad.shape[0]
@@ -452,7 +492,13 @@ def pair_rows(lo, hi, p, w, contact, solver):
         if own:
             if o > ovl[i]:
                 ovl[i] = o
-            _close_row(i, (fx, fy, fz), (tx, ty, tz), p, w, solver, rot)
+            sf[0, i] = fx
+            sf[1, i] = fy
+            sf[2, i] = fz
+            stq[0, i] = tx
+            stq[1, i] = ty
+            stq[2, i] = tz
+    close_rows(lo, hi, p, w, solver, rot)
 
 
 @njit(cache=True)
