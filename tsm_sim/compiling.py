@@ -47,7 +47,6 @@ LEAF_KERNELS = (
         "row_constants",
         "pair_rows",
         "shift_rows",
-        "collect_events",
     )
 )
 # kernels a run calls outside the time loop: the feed's fit test (compiled here too while the second
@@ -57,7 +56,7 @@ OUTSIDE_LOOP = ("first_fit",)
 # the kernels the second process compiles, in this order: the sort first, so that by the time the machine
 # contacts call the contact laws this process has put those in the cache. About as long as this process's
 # share (docs/performance.md).
-ASIDE = ("sort_for_build", "machine_rows", "fill_rows")
+ASIDE = ("sort_for_build", "machine_rows", "fill_rows", "collect_events")
 PROBE = "_finish"  # a small kernel that only run_chunk calls: tells a warm cache from a cold one
 ASIDE_TIMEOUT_S = 600.0
 # the last compile on an empty cache, in seconds from its start (bench.cold_start prints it): this
