@@ -206,7 +206,9 @@ class Work(NamedTuple):
     into fl, tl); xnew (N, 3) position Verlet's next positions; evc (N,) an event flagged in pass one,
     evx (N, 3) its place (K_l); ovl (N,) the largest overlap / radius; cw (N,) the row's wall damping
     coefficient [N s/m] (forces.wall_damping, set at each build: integrate.row_constants); nb (N, width)
-    int32 half list (j > i), nbc (N,) its row lengths, nbmax (N,) the largest j of a row; cstart (C + 1,),
+    int32 half list (j > i), nbc (N,) its row lengths, nbmax (N,) the largest j of a row; after a build the
+    rows are packed end to end in nb's memory (neighbours.pack_rows), row i's entries from nbs[i] to
+    nbs[i + 1] (nbs (N + 1,)), nbi (N * width,) int32 each packed entry's row; cstart (C + 1,),
     cfill (C,), cidx (N,), corder (N,): the cell grid of tsm_sim.neighbours; swap3 (N, 3), swap1 (N,),
     swapi (N,): scratch of the rows' spatial sort."""
 
@@ -227,6 +229,8 @@ class Work(NamedTuple):
     nb: np.ndarray
     nbc: np.ndarray
     nbmax: np.ndarray
+    nbs: np.ndarray
+    nbi: np.ndarray
     cstart: np.ndarray
     cfill: np.ndarray
     cidx: np.ndarray
@@ -259,6 +263,8 @@ def new_work(n, width, cells):
         nb=np.empty((n, width), np.int32),
         nbc=np.zeros(n, np.int64),
         nbmax=np.full(n, -1, np.int64),
+        nbs=np.zeros(n + 1, np.int64),
+        nbi=np.zeros(n * width, np.int32),
         cstart=np.zeros(cells + 1, np.int64),
         cfill=np.zeros(cells, np.int64),
         cidx=np.zeros(n, np.int64),
@@ -314,6 +320,8 @@ def unowned_work(w):
         unowned(w.nb),
         unowned(w.nbc),
         unowned(w.nbmax),
+        unowned(w.nbs),
+        unowned(w.nbi),
         unowned(w.cstart),
         unowned(w.cfill),
         unowned(w.cidx),

@@ -45,6 +45,7 @@ LEAF_KERNELS = (
         "to_world_rows",
         "machine_at",
         "row_constants",
+        "pack_rows",
         "pair_rows",
         "shift_rows",
     )
@@ -94,6 +95,7 @@ def kernel_signatures(args):
         "sort_for_build": (P, W, i64, S, dims),
         "row_constants": (P, W, i64, C),
         "fill_rows": (i64, i64, P, W, dims, typeof(float(solver.skin))),
+        "pack_rows": (i64, W),
         "pair_rows": (i64, i64, P, W, C, S),
         "shift_rows": (i64, i64, P, W),
         "collect_events": (i64, f64, P, W, typeof(ev)),

@@ -45,7 +45,7 @@ class KeptList(NamedTuple):
 
 
 # the Work arrays passed whole to a call with fewer rows: sized by the cell grid, or laid out (3, cap)
-WHOLE_ARRAYS = ("cstart", "cfill") + SOA_ARRAYS
+WHOLE_ARRAYS = ("cstart", "cfill", "nbs", "nbi") + SOA_ARRAYS
 # numpy calls an (N, 3) array of fewer than two rows both C- and Fortran-contiguous, and numba would
 # compile a second variant of every kernel for it; such a state runs with inert rows added (state
 # ST_LEFT, id -1: no kernel moves them or lets them touch), which are dropped again after the call

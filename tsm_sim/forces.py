@@ -441,7 +441,7 @@ def pair_law(d, d2, rs, mi, mj, dv, a, contact):
 @njit(cache=True, inline="always")
 def pair_contact(i, j, p, veval, weval, contact):
     """The contact of row j on row i as :func:`pair_law` returns it (p: Particles; veval, weval (3, N): the
-    velocities the forces are evaluated with). ok is False when they do not touch, j has left, or a deck
+    velocities the forces are evaluated with). ok is False when they do not touch, either has left, or a deck
     lies between them (different levels and neither is passing a deck). Most list entries are within the
     skin but not touching, so the distance is tested first."""
     pos = p.pos
@@ -453,7 +453,12 @@ def pair_contact(i, j, p, veval, weval, contact):
     rs = ri + rj
     d2 = dx * dx + dy * dy + dz * dz
     st = p.st
-    if d2 >= rs * rs or st[j] >= ST_LEFT or (p.lev[j] != p.lev[i] and st[i] != ST_FALLING and st[j] != ST_FALLING):
+    if (
+        d2 >= rs * rs
+        or st[j] >= ST_LEFT
+        or st[i] >= ST_LEFT
+        or (p.lev[j] != p.lev[i] and st[i] != ST_FALLING and st[j] != ST_FALLING)
+    ):
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     return (True,) + pair_law(
         (dx, dy, dz),

@@ -14,9 +14,9 @@ phases below separated by barriers). A step is:
    exit, lost) are flagged per row and collected in row order afterwards.
 2. a rebuild when a particle has moved half the skin: the rows are sorted in space and the half list
    refilled (tsm_sim.neighbours).
-3. the pair pass (:func:`pair_rows`): each pair of the half list once, in increasing row order; its force
-   goes straight to both particles (Newton's third law): to row i through a running sum, to row j > i
-   at once. Row i's own sum is kept for its closing step; once the rows are done, every row's closing
+3. the pair pass (:func:`pair_rows`): each pair of the half list once, in increasing row order, as one
+   loop over the list's entries packed end to end (tsm_sim.neighbours.pack_rows); its force goes
+   straight to both particles (Newton's third law): to row i's pair sums, to row j > i at once. Row i's own sum is kept for its closing step; once the rows are done, every row's closing
    kick (velocity Verlet) or next position (position Verlet) runs in a loop of its own, in SIMD lanes
    (:func:`close_rows`). Row j's force therefore sums, in this order, its machine force, the pairs of
    every lower row in increasing row order, then its own row: the order the thread team
@@ -51,7 +51,7 @@ from .feed import first_fit
 from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
 from .kinematics import machine_at
 from .lowlevel import cycles, unowned
-from .neighbours import cell_grid, fill_rows, sort_rows
+from .neighbours import cell_grid, fill_rows, pack_rows, sort_rows
 
 # pass one runs its four loops tile by tile, so that a tile's rows stay in cache from the first loop to
 # the last (rows are independent in pass one: the same bits for any tile)
@@ -445,60 +445,63 @@ def _add_to_row(j, force, torque, dl, p, ovl):
 
 @njit(cache=True)
 def pair_rows(lo, hi, p, w, contact, solver):
-    """The pair pass of the block of rows [lo, hi) (one thread: every row, lo = 0).
+    """The pair pass of the block of rows [lo, hi) (one thread: every row, lo = 0), as one loop over the
+    entries of the packed half list (neighbours.pack_rows: row by row, each row's in order).
 
-    First the block's cross phase: for every lower row i < lo, in increasing order, the pairs with a j in
-    the block, their force added to row j as row i's own turn adds it (row i's own sum is its block's).
-    Then the block's rows in increasing order: each half-list pair (i, j) once, its force summed into row
-    i and, for j < hi, added straight to row j (a j >= hi is another block's: that block's cross phase
-    adds it there), row i's own sum kept in w.fl, w.tl; then the block's closing step (:func:`close_rows`).
-    Every thread so writes only its own rows, and a pair across two blocks is evaluated by both (rows
-    sorted in space keep those few).
+    First the block's cross phase: the entries (i, j) of the lower rows i < lo with a j in the block, in
+    order, each pair's force added to row j as row i's own turn adds it (row i's own sum is its block's).
+    Then the entries of the block's rows: each pair (i, j) once, its force summed into row i's pair sums
+    (w.fl, w.tl, from zero) and, for j < hi, added straight to row j (a j >= hi is another block's: that
+    block's cross phase adds it there); then the block's closing step (:func:`close_rows`). Every thread
+    so writes only its own rows, and a pair across two blocks is evaluated by both (rows sorted in space
+    keep those few). A row's sums add its pairs in the order a running sum over its row would: one loop
+    over the entries gives the bits a loop per row gives, without a loop's start and end per row.
     """
     p, w = unowned_particles(p), unowned_work(w)
     rad, ovl = p.rad, w.ovl
     sf, stq = w.fl, w.tl  # the rows' pair sums, for close_rows (pass one is done with fl, tl by now)
-    nb, nbc, nbmax = w.nb, w.nbc, w.nbmax
-    rot = contact.rot
-    n = rad.shape[0]
-    for k in range(hi):
-        i = _row(0, k)
-        own = k >= lo
-        if p.st[i] >= ST_LEFT or (not own and nbmax[i] < lo):
+    nb = w.nb.reshape(w.nb.size)
+    nbs, nbi, nbmax = w.nbs, w.nbi, w.nbmax
+    veval, weval = w.veval, w.weval
+    # the cross phase, from the first lower row whose list reaches into the block
+    first = lo
+    for k in range(lo):
+        if nbmax[k] >= lo:
+            first = k
+            break
+    for e in range(nbs[first], nbs[lo]):
+        jj = nb[e]
+        if jj < lo or jj >= hi:
             continue
-        # the js this row's turn takes: all of its own row's, those in the block for a lower row's
-        j_lo = 0 if own else lo
-        j_hi = n if own else hi
-        fx = fy = fz = tx = ty = tz = 0.0
-        o = 0.0
+        j = np.uint64(jj)
+        ok, a, b, c, d, f, g, dl = pair_contact(np.uint64(nbi[e]), j, p, veval, weval, contact)
+        if ok:
+            _add_to_row(j, (a, b, c), (d, f, g), dl, p, ovl)
+    for k in range(hi - lo):
+        i = _row(lo, k)
+        for x in range(3):
+            sf[x, i] = 0.0
+            stq[x, i] = 0.0
+    for e in range(nbs[lo], nbs[hi]):
+        i = np.uint64(nbi[e])
+        jj = nb[e]
+        j = np.uint64(jj)
+        ok, a, b, c, d, f, g, dl = pair_contact(i, j, p, veval, weval, contact)
+        if not ok:
+            continue
         ri = rad[i]
-        for q in range(nbc[i]):
-            jj = nb[i, q]
-            if jj < j_lo or jj >= j_hi:
-                continue
-            j = np.uint64(jj)
-            ok, a, b, c, e, f, g, dl = pair_contact(i, j, p, w.veval, w.weval, contact)
-            if not ok:
-                continue
-            fx += a
-            fy += b
-            fz += c
-            tx += ri * e
-            ty += ri * f
-            tz += ri * g
-            o = max(o, dl / ri)
-            if jj < hi:
-                _add_to_row(j, (a, b, c), (e, f, g), dl, p, ovl)
-        if own:
-            if o > ovl[i]:
-                ovl[i] = o
-            sf[0, i] = fx
-            sf[1, i] = fy
-            sf[2, i] = fz
-            stq[0, i] = tx
-            stq[1, i] = ty
-            stq[2, i] = tz
-    close_rows(lo, hi, p, w, solver, rot)
+        sf[0, i] += a
+        sf[1, i] += b
+        sf[2, i] += c
+        stq[0, i] += ri * d
+        stq[1, i] += ri * f
+        stq[2, i] += ri * g
+        o = dl / ri
+        if o > ovl[i]:
+            ovl[i] = o
+        if jj < hi:
+            _add_to_row(j, (a, b, c), (d, f, g), dl, p, ovl)
+    close_rows(lo, hi, p, w, solver, contact.rot)
 
 
 @njit(cache=True)
@@ -600,6 +603,9 @@ def _build(crew, p, w, n, contact, solver, dims, counters):
         if crew.tid == 0:
             counters[0].need_width = need
         return False
+    if crew.tid == 0:
+        pack_rows(n, w)
+    crew_barrier(ctl, crew.nthreads, crew.spins)
     return True
 
 

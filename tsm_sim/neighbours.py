@@ -7,7 +7,9 @@ memory, and make a block of consecutive rows a compact region of space, so that 
 (tsm_sim.team) has few pairs across its blocks. Row i then scans its own cell from row i + 1 on and the
 neighbouring cells of higher index (a lower cell holds only lower rows), and keeps each active j > i
 with |q_i - q_j| < r_i + r_j + skin (:func:`fill_half_row`). The list is half: each pair
-once, its force added to both particles (Newton's third law, tsm_sim.integrate). It stays valid while
+once, its force added to both particles (Newton's third law, tsm_sim.integrate). The rows are then
+packed end to end (:func:`pack_rows`), so that the pair pass runs over the list's entries as one loop,
+not a loop per row. It stays valid while
 no particle has moved more than skin / 2 since the build (the caller checks the displacement each step).
 """
 
@@ -183,12 +185,33 @@ def fill_rows(lo, hi, p, w, dims, skin):
     return need
 
 
+@njit(cache=True)
+def pack_rows(n, w):
+    """The half list's rows packed end to end, for the pair pass to run over as one loop: the fill leaves
+    row i's entries at w.nb[i, :nbc[i]]; after this the list's entries, row by row and each row's in order,
+    lie at the front of w.nb's memory (row i's from w.nbs[i] to w.nbs[i + 1]), w.nbi holding each entry's
+    row. Each row moves to a place no later than its own, so the move reads nothing it has overwritten."""
+    w = unowned_work(w)
+    width = w.nb.shape[1]
+    flat = w.nb.reshape(w.nb.size)
+    nbs, nbi, nbc = w.nbs, w.nbi, w.nbc
+    e = 0
+    for i in range(n):
+        nbs[i] = e
+        src = i * width
+        for q in range(nbc[i]):
+            flat[e] = flat[src + q]
+            nbi[e] = i
+            e += 1
+    nbs[n] = e
+
+
 # ----------------------------------------------------------------------------- for tests and benchmarks
 
 
 def build_neighbours(pos, rad, st, n, skin, rmax, width):
     """The full neighbour list of the first n particles in their given order, from the kernels' own
-    sort and half list (each half entry mirrored): (nb (n, width') int32, nbc (n,)), for tests.
+    sort and packed half list (each half entry mirrored): (nb (n, width') int32, nbc (n,)), for tests.
 
     The arrays given are not changed (the sort runs on copies).
     """
@@ -227,12 +250,13 @@ def build_neighbours(pos, rad, st, n, skin, rmax, width):
             break
         width = need
     rows = [[] for _ in range(n)]
-    for i in range(n):
-        for q in range(w.nbc[i]):
-            j = int(w.nb[i, q])
-            a, b = int(p.pid[i]), int(p.pid[j])
-            rows[a].append(b)
-            rows[b].append(a)
+    pack_rows(n, w)  # read as the pair pass reads it: packed
+    flat = w.nb.reshape(-1)
+    for e in range(w.nbs[n]):
+        i, j = int(w.nbi[e]), int(flat[e])
+        a, b = int(p.pid[i]), int(p.pid[j])
+        rows[a].append(b)
+        rows[b].append(a)
     full = max([len(r) for r in rows] + [1])
     nb = np.zeros((n, full), np.int32)
     nbc = np.zeros(n, np.int64)
