@@ -10,7 +10,7 @@ machine), or with ``--scene box`` the settling box of bench.peer_liggghts (3,375
 * pass one (kick, drift, the machine contacts in the vessel frame), and each of its four loops alone:
   kick and drift, to the vessel frame, the machine contacts, back to K_g;
 * the pair pass (the half list, each pair once, the closing kick);
-* a neighbour-list build (the spatial sort with the rows' constants, and the half-list fill);
+* a neighbour-list build (the spatial sort with the rows' constants, and the half-list fill and pack);
 * the frame evaluation (Eq. 6-7).
 
 Each call starts from the same copy of the state. Reports nanoseconds per particle per call and the
@@ -41,7 +41,7 @@ from tsm_sim.integrate import (
     to_world_rows,
 )
 from tsm_sim.kinematics import machine_at
-from tsm_sim.neighbours import fill_rows
+from tsm_sim.neighbours import fill_rows, pack_rows
 from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator, warm_up
 
@@ -106,6 +106,7 @@ def _rep_sort(reps, n, p, w, contact, solver, dims):
 def _rep_fill(reps, n, p, w, dims, skin):
     for _ in range(reps):
         fill_rows(0, n, p, w, dims, skin)
+        pack_rows(n, w)
 
 
 def main(argv=None):
@@ -145,6 +146,7 @@ def main(argv=None):
         sort_for_build(p, w, n, sim.solver, dims)
         row_constants(p, w, n, sim.contact)
         fill_rows(0, n, p, w, dims, sim.solver.skin)
+        pack_rows(n, w)
         pass_one(0, n, p, w, f, sim.vessel, sim.contact, sim.solver)
         return p, w
 
@@ -160,7 +162,7 @@ def main(argv=None):
         "  back to K_g (SIMD)": lambda p, w: _rep_to_world(k, n, p, w, f),
         "pair pass (half list, closing kick)": lambda p, w: _rep_pairs(k, n, p, w, sim.contact, sim.solver),
         "build: spatial sort": lambda p, w: _rep_sort(k, n, p, w, sim.contact, sim.solver, dims),
-        "build: half-list fill": lambda p, w: _rep_fill(k, n, p, w, dims, sim.solver.skin),
+        "build: half-list fill and pack": lambda p, w: _rep_fill(k, n, p, w, dims, sim.solver.skin),
     }
     rows = {}
     for name, fn in phases.items():
@@ -176,7 +178,7 @@ def main(argv=None):
         rows["frame (Eq. 6-7)"]
         + rows["pass one (kick, drift, machine contacts)"]
         + rows["pair pass (half list, closing kick)"]
-        + (rows["build: spatial sort"] + rows["build: half-list fill"]) / per_build
+        + (rows["build: spatial sort"] + rows["build: half-list fill and pack"]) / per_build
     )
     out = dict(
         benchmark="phases",

@@ -1,4 +1,5 @@
-"""The peer and throughput benchmarks' set-up: lattice, matched LIGGGHTS coefficients, scaled boxes.
+"""The peer and throughput benchmarks' set-up: lattice, matched LIGGGHTS coefficients, scaled boxes; the
+kernel A/B benchmark's input checks.
 
 The timed runs themselves are benchmarks (bench/), never tests; LIGGGHTS is not needed here.
 """
@@ -14,7 +15,7 @@ from tsm_sim.contact import damping_coefficient, zeta_from_restitution
 from tsm_sim.simulator import Simulator
 
 
-def test_lattice_matches_the_brief():
+def test_lattice_is_the_peer_scenes():
     pos = pl.lattice()
     assert pos.shape == (3375, 3)
     assert pos.min() == pytest.approx(0.011) and pos.max() == pytest.approx(0.011 + 14 * 0.022)
@@ -82,3 +83,20 @@ def test_throughput_boxes_keep_the_bed_height(n):
 def test_static_column_top():
     m = pl.liggghts_coefficients()["mass"]
     assert pl.static_column_top() == pytest.approx(0.3 - 120 * m * pl.G / pl.K)
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["--baseline", "/nonexistent"], "--baseline /nonexistent"),
+        (["--baseline", ".", "--rounds", "0"], "--rounds 0: allowed 1 to 10000"),
+        (["--baseline", ".", "--scene", "box", "--state", "s.npz"], "--state"),
+    ],
+)
+def test_kernels_ab_refuses_bad_input_before_work(argv, says, capsys):
+    from bench import kernels_ab
+
+    with pytest.raises(SystemExit) as e:
+        kernels_ab.main(argv)
+    assert e.value.code == 2
+    assert says in capsys.readouterr().err

@@ -11,7 +11,7 @@ from tsm_sim.scene import SPECS, ParamSpec, Scene, SceneError, parse_set_argumen
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 CONFIG_FILES = ["paper_continuous.yaml", "paper_batch.yaml", "stepped.yaml", "two_spheres.yaml"]
 
-# The table of the design brief: key -> (kind, default, lo, hi).
+# The scene parameters, written out independently of tsm_sim.scene: key -> (kind, default, lo, hi).
 TABLE = {
     "machine.speed_rpm": ("double", 50.0, 0.0, 300.0),
     "machine.alpha_deg": ("double", 1.0, 0.0, 5.0),

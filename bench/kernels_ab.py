@@ -1,0 +1,200 @@
+"""A step's row kernels against another checkout's, in one process, their calls alternated.
+
+    python -m bench.kernels_ab --baseline DIR [--scene paper|box] [--at S] [--state NPZ] [--rounds R]
+                               [--calls K] [--json PATH] [--png PATH]
+
+On a shared machine the speed of a core drifts by up to 1.7x from one second to the next, and by core,
+so two processes run one after the other compare the machine as much as the code. This benchmark loads
+the kernels of the checkout ``--baseline DIR`` (e.g. ``git worktree add DIR <commit>``) beside this
+checkout's in the same process (its ``tsm_sim`` copied into a temporary package of another name), and
+times pass one, the machine contacts alone and the pair pass of both on the same state, ``--calls``
+calls at a time from a fresh copy of the state, the two alternated ``--rounds`` times in turn; the best
+slice of each is kept (ns per particle per call, one thread). It also says whether each kernel of the
+two gives the same bits.
+
+The state: the default scene run to ``--at`` simulated seconds (10 by default), a state saved as the
+arrays of tsm_sim.state.ParticleState (``--state NPZ``, with its time ``t``), or with ``--scene box``
+the settling box of bench.peer_liggghts at ``--at`` (0.1 s by default: the columns have landed). Writes
+bench/results/kernels_ab.json and .png (the PNG: both checkouts' ns per particle per kernel).
+"""
+
+import argparse
+import importlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench import commit_of
+from tsm_sim import integrate, neighbours
+from tsm_sim.bundles import Frame, new_work
+from tsm_sim.kinematics import machine_at
+from tsm_sim.scene import Scene
+from tsm_sim.simulator import Simulator, warm_up
+from tsm_sim.state import ParticleState
+
+ROOT = Path(__file__).resolve().parents[1]
+KERNELS = ("pass one", "machine contacts", "pair pass")
+
+
+def load_baseline(checkout, where):
+    """The baseline's integrate and neighbours modules, from a copy of DIR/tsm_sim named tsm_baseline."""
+    src = Path(checkout) / "tsm_sim"
+    shutil.copytree(src, Path(where) / "tsm_baseline", ignore=shutil.ignore_patterns("__pycache__"))
+    sys.path.insert(0, str(where))
+    return importlib.import_module("tsm_baseline.integrate"), importlib.import_module("tsm_baseline.neighbours")
+
+
+def _state(a):
+    if a.scene == "box":
+        from bench.peer_liggghts import lattice, our_scene
+
+        sim = Simulator(our_scene(lattice()))
+        sim.advance(0.1 if a.at is None else a.at)
+        return sim
+    sim = Simulator(Scene.defaults())
+    if a.state:
+        z = np.load(a.state)
+        arrays = {k: (np.asfortranarray(z[k]) if z[k].ndim == 2 else z[k].copy()) for k in z.files if k != "t"}
+        sim.feeder = None
+        sim.state = ParticleState(**arrays)
+        sim.t = float(z["t"])
+    else:
+        sim.advance(10.0 if a.at is None else a.at)
+    return sim
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m bench.kernels_ab", description=__doc__.splitlines()[0])
+    ap.add_argument("--baseline", required=True, help="a checkout of another version of this project")
+    ap.add_argument("--scene", choices=("paper", "box"), default="paper")
+    ap.add_argument("--at", type=float, default=None, help="simulated seconds (paper: 10; box: 0.1)")
+    ap.add_argument("--state", default=None, help="a saved state (.npz of ParticleState's arrays and t)")
+    ap.add_argument("--rounds", type=int, default=16)
+    ap.add_argument("--calls", type=int, default=30)
+    ap.add_argument("--json", default=str(ROOT / "bench" / "results" / "kernels_ab.json"))
+    ap.add_argument("--png", default=None)
+    a = ap.parse_args(argv)
+    for key in ("rounds", "calls"):
+        if not 1 <= getattr(a, key) <= 10_000:
+            ap.error(f"--{key} {getattr(a, key)}: allowed 1 to 10000")
+    if not (Path(a.baseline) / "tsm_sim" / "integrate.py").exists():
+        ap.error(f"--baseline {a.baseline}: no tsm_sim/integrate.py there (allowed: a checkout of this project)")
+    if a.state and a.scene == "box":
+        ap.error("--state: a saved state of the default scene (allowed with --scene paper only)")
+    tmp = tempfile.mkdtemp(prefix="kernels_ab_")
+    try:
+        base_int, base_nb = load_baseline(a.baseline, tmp)
+        warm_up()
+        sim = _state(a)
+        res = _compare(sim, {"this": (integrate, neighbours), "baseline": (base_int, base_nb)}, a)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    res.update(
+        benchmark="kernels_ab",
+        scene=a.scene,
+        at_s=sim.t,
+        baseline=str(a.baseline),
+        commit=commit_of(ROOT),
+        baseline_commit=commit_of(Path(a.baseline)),
+        rounds=a.rounds,
+        calls=a.calls,
+        load=os.getloadavg()[0],
+    )
+    print(f"{res['particles']} particles, {a.scene} at t = {sim.t:g} s; best of {a.rounds} alternated slices:")
+    for k in KERNELS:
+        t, b = res["ns_per_particle"]["this"][k], res["ns_per_particle"]["baseline"][k]
+        same = "the same bits" if res["same_bits"][k] else "other bits"
+        print(f"  {k:18s} this {t:6.2f} ns  baseline {b:6.2f} ns  ({b / t:.2f}x; {same})")
+    Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.json).write_text(json.dumps(res, indent=1))
+    png = a.png or str(Path(a.json).with_suffix(".png"))
+    _plot(res, png)
+    print(f"wrote {a.json} and {png}")
+
+
+def _compare(sim, mods, a):
+    base = sim.state.particles()
+    n = len(base.rad)
+    w0 = new_work(n, 64, 1 << 16)
+    dims = np.ones(3, np.int64)
+    f = Frame(np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3))
+    machine_at(sim.motion.packed(), sim.t, f.r, f.A, f.rd, f.Ad, f.wl)
+    still = bool(integrate.frame_is_still(f))
+    solver, contact, vessel = sim.solver, sim.contact, sim.vessel
+
+    def prepared(mod):
+        kin, nb = mod
+        p, w = type(base)(*(x.copy(order="K") for x in base)), type(w0)(*(x.copy() for x in w0))
+        w.ref[:] = p.pos.T
+        kin.sort_for_build(p, w, n, solver, dims)
+        kin.row_constants(p, w, n, contact)
+        kin.fill_rows(0, n, p, w, dims, solver.skin)
+        if hasattr(nb, "pack_rows"):
+            nb.pack_rows(n, w)
+        kin.pass_one(0, n, p, w, f, vessel, contact, solver)
+        return p, w
+
+    def calls(kin):
+        return {
+            "pass one": lambda p, w: kin.pass_one(0, n, p, w, f, vessel, contact, solver),
+            "machine contacts": lambda p, w: kin.machine_rows(0, n, p, w, still, vessel, contact),
+            "pair pass": lambda p, w: kin.pair_rows(0, n, p, w, contact, solver),
+        }
+
+    fns = {name: calls(mod[0]) for name, mod in mods.items()}
+    same = {}
+    for k in KERNELS:
+        out = []
+        for name, mod in mods.items():
+            p, w = prepared(mod)
+            fns[name][k](p, w)
+            out.append(b"".join(np.ascontiguousarray(x).tobytes() for x in p) + w.fl.tobytes() + w.ovl.tobytes())
+        same[k] = out[0] == out[1]
+    best = {name: dict.fromkeys(KERNELS, float("inf")) for name in mods}
+    names = list(mods)
+    for r in range(a.rounds):
+        for k in KERNELS:
+            for name in names if r % 2 == 0 else names[::-1]:
+                p, w = prepared(mods[name])
+                t0 = time.perf_counter()
+                for _ in range(a.calls):
+                    fns[name][k](p, w)
+                best[name][k] = min(best[name][k], (time.perf_counter() - t0) / a.calls / n * 1e9)
+    ns = {m: {k: round(v, 3) for k, v in b.items()} for m, b in best.items()}
+    return dict(particles=n, ns_per_particle=ns, same_bits=same)
+
+
+def _plot(res, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    y = np.arange(len(KERNELS))
+    sides = ((-0.2, "this", res["commit"], "tab:blue"), (0.2, "baseline", res["baseline_commit"], "tab:gray"))
+    for off, name, commit, color in sides:
+        v = [res["ns_per_particle"][name][k] for k in KERNELS]
+        ax.barh(y + off, v, height=0.38, color=color, label=f"{name} ({commit or 'not a git checkout'})")
+        for yy, x in zip(y + off, v):
+            ax.text(x, yy, f" {x:.1f}", va="center", fontsize=8)
+    ax.set_yticks(y, KERNELS)
+    ax.invert_yaxis()
+    ax.set(
+        xlabel="ns per particle per call (one thread, best slice)",
+        title=f"{res['scene']} at t = {res['at_s']:.3g} s, {res['particles']:,} particles: one process, alternated",
+    )
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(axis="x", alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
