@@ -1,7 +1,7 @@
-"""A step's row kernels against another checkout's, in one process, their calls alternated.
+"""A step's row kernels, and whole steps, against another checkout's, in one process, alternated.
 
     python -m bench.kernels_ab --baseline DIR [--scene paper|box] [--at S] [--state NPZ] [--rounds R]
-                               [--calls K] [--json PATH] [--png PATH]
+                               [--calls K] [--steps N] [--team T] [--json PATH] [--png PATH]
 
 On a shared machine the speed of a core drifts by up to 1.7x from one second to the next, and by core,
 so two processes run one after the other compare the machine as much as the code. This benchmark loads
@@ -9,8 +9,10 @@ the kernels of the checkout ``--baseline DIR`` (e.g. ``git worktree add DIR <com
 checkout's in the same process (its ``tsm_sim`` copied into a temporary package of another name), and
 times pass one, the machine contacts alone and the pair pass of both on the same state, ``--calls``
 calls at a time from a fresh copy of the state, the two alternated ``--rounds`` times in turn; the best
-slice of each is kept (ns per particle per call, one thread). It also says whether each kernel of the
-two gives the same bits.
+slice of each is kept (ns per particle per call, one thread). Then whole steps: each checkout's own
+Simulator, on one thread and on a team of ``--team`` threads, steps ``--steps`` steps (one kernel call,
+Simulator.step_chunk) from the same state, the two alternated ``--rounds`` times (ns per particle-step,
+best call). It also says whether each kernel and each run of the two gives the same bits.
 
 The state: the default scene run to ``--at`` simulated seconds (10 by default), a state saved as the
 arrays of tsm_sim.state.ParticleState (``--state NPZ``, with its time ``t``), or with ``--scene box``
@@ -19,6 +21,7 @@ bench/results/kernels_ab.json and .png (the PNG: both checkouts' ns per particle
 """
 
 import argparse
+import dataclasses
 import importlib
 import json
 import os
@@ -32,14 +35,15 @@ import numpy as np
 
 from bench import commit_of
 from tsm_sim import integrate, neighbours
+from tsm_sim import scene as this_scene
 from tsm_sim.bundles import Frame, new_work
 from tsm_sim.kinematics import machine_at
-from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator, warm_up
 from tsm_sim.state import ParticleState
 
 ROOT = Path(__file__).resolve().parents[1]
 KERNELS = ("pass one", "machine contacts", "pair pass")
+STEPS = ("steps, one thread", "steps, the team")
 
 
 def load_baseline(checkout, where):
@@ -47,17 +51,23 @@ def load_baseline(checkout, where):
     src = Path(checkout) / "tsm_sim"
     shutil.copytree(src, Path(where) / "tsm_baseline", ignore=shutil.ignore_patterns("__pycache__"))
     sys.path.insert(0, str(where))
-    return importlib.import_module("tsm_baseline.integrate"), importlib.import_module("tsm_baseline.neighbours")
+    return [importlib.import_module(f"tsm_baseline.{m}") for m in ("integrate", "neighbours", "simulator", "scene")]
+
+
+def _scene(scene_module, a):
+    """The benchmark's scene as ``scene_module`` (this checkout's tsm_sim.scene or the baseline's) builds it."""
+    if a.scene == "box":
+        from bench.peer_liggghts import box_flat, lattice
+
+        return scene_module.Scene.from_dict(box_flat(lattice()))
+    return scene_module.Scene.defaults()
 
 
 def _state(a):
+    sim = Simulator(_scene(this_scene, a))
     if a.scene == "box":
-        from bench.peer_liggghts import lattice, our_scene
-
-        sim = Simulator(our_scene(lattice()))
         sim.advance(0.1 if a.at is None else a.at)
         return sim
-    sim = Simulator(Scene.defaults())
     if a.state:
         z = np.load(a.state)
         arrays = {k: (np.asfortranarray(z[k]) if z[k].ndim == 2 else z[k].copy()) for k in z.files if k != "t"}
@@ -77,22 +87,32 @@ def main(argv=None):
     ap.add_argument("--state", default=None, help="a saved state (.npz of ParticleState's arrays and t)")
     ap.add_argument("--rounds", type=int, default=16)
     ap.add_argument("--calls", type=int, default=30)
+    ap.add_argument("--steps", type=int, default=200, help="steps of each timed call of the whole-step runs")
+    ap.add_argument("--team", type=int, default=2, help="the team's threads in the whole-step runs")
     ap.add_argument("--json", default=str(ROOT / "bench" / "results" / "kernels_ab.json"))
     ap.add_argument("--png", default=None)
     a = ap.parse_args(argv)
-    for key in ("rounds", "calls"):
+    for key in ("rounds", "calls", "steps"):
         if not 1 <= getattr(a, key) <= 10_000:
             ap.error(f"--{key} {getattr(a, key)}: allowed 1 to 10000")
+    if not 2 <= a.team <= 64:
+        ap.error(f"--team {a.team}: allowed 2 to 64")
     if not (Path(a.baseline) / "tsm_sim" / "integrate.py").exists():
         ap.error(f"--baseline {a.baseline}: no tsm_sim/integrate.py there (allowed: a checkout of this project)")
     if a.state and a.scene == "box":
         ap.error("--state: a saved state of the default scene (allowed with --scene paper only)")
     tmp = tempfile.mkdtemp(prefix="kernels_ab_")
     try:
-        base_int, base_nb = load_baseline(a.baseline, tmp)
+        base_int, base_nb, base_sim, base_scene = load_baseline(a.baseline, tmp)
         warm_up()
+        base_sim.warm_up()
         sim = _state(a)
         res = _compare(sim, {"this": (integrate, neighbours), "baseline": (base_int, base_nb)}, a)
+        makers = {
+            "this": lambda: Simulator(_scene(this_scene, a)),
+            "baseline": lambda: base_sim.Simulator(_scene(base_scene, a)),
+        }
+        _compare_steps(sim, makers, a, res)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     res.update(
@@ -107,7 +127,7 @@ def main(argv=None):
         load=os.getloadavg()[0],
     )
     print(f"{res['particles']} particles, {a.scene} at t = {sim.t:g} s; best of {a.rounds} alternated slices:")
-    for k in KERNELS:
+    for k in KERNELS + STEPS:
         t, b = res["ns_per_particle"]["this"][k], res["ns_per_particle"]["baseline"][k]
         same = "the same bits" if res["same_bits"][k] else "other bits"
         print(f"  {k:18s} this {t:6.2f} ns  baseline {b:6.2f} ns  ({b / t:.2f}x; {same})")
@@ -170,24 +190,55 @@ def _compare(sim, mods, a):
     return dict(particles=n, ns_per_particle=ns, same_bits=same)
 
 
+def _compare_steps(sim, makers, a, res):
+    """Whole steps of each checkout's Simulator from sim's state, one thread and the team, alternated."""
+    arrays = {f.name: getattr(sim.state, f.name) for f in dataclasses.fields(sim.state)}
+    n = len(sim.state)
+    for label, threads in zip(STEPS, (1, a.team)):
+        sims = {}
+        for name, make in makers.items():
+            s = make()
+            s.feeder = None  # pure stepping: no insertions during the timed calls
+            s.engine.threads = threads
+            sims[name] = s
+        best = dict.fromkeys(sims, float("inf"))
+        bits = {}
+        names = list(sims)
+        for r in range(a.rounds + 1):  # the first round warms each engine (its team started) and is not timed
+            for name in names if r % 2 == 0 else names[::-1]:
+                s = sims[name]
+                s.state = type(s.state)(**{k: v.copy(order="K") for k, v in arrays.items()})
+                s.t = sim.t
+                t0 = time.perf_counter()
+                done = s.step_chunk(a.steps)
+                if r > 0:
+                    best[name] = min(best[name], (time.perf_counter() - t0) / done / n * 1e9)
+                st = s.state
+                bits[name] = b"".join(np.ascontiguousarray(x).tobytes() for x in (st.pos, st.vel, st.omg, st.frc))
+        for name in names:
+            res["ns_per_particle"][name][label] = round(best[name], 3)
+        res["same_bits"][label] = bits["this"] == bits["baseline"]
+
+
 def _plot(res, path):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
-    y = np.arange(len(KERNELS))
+    fig, ax = plt.subplots(figsize=(7.5, 4.4), constrained_layout=True)
+    rows = KERNELS + STEPS
+    y = np.arange(len(rows))
     sides = ((-0.2, "this", res["commit"], "tab:blue"), (0.2, "baseline", res["baseline_commit"], "tab:gray"))
     for off, name, commit, color in sides:
-        v = [res["ns_per_particle"][name][k] for k in KERNELS]
+        v = [res["ns_per_particle"][name][k] for k in rows]
         ax.barh(y + off, v, height=0.38, color=color, label=f"{name} ({commit or 'not a git checkout'})")
         for yy, x in zip(y + off, v):
             ax.text(x, yy, f" {x:.1f}", va="center", fontsize=8)
-    ax.set_yticks(y, KERNELS)
+    ax.set_yticks(y, rows)
     ax.invert_yaxis()
     ax.set(
-        xlabel="ns per particle per call (one thread, best slice)",
+        xlabel="ns per particle per call, or per particle-step (best of the alternated slices)",
         title=f"{res['scene']} at t = {res['at_s']:.3g} s, {res['particles']:,} particles: one process, alternated",
     )
     ax.legend(fontsize=8, loc="lower right")

@@ -97,6 +97,11 @@ def lattice(shape=(SIDE, SIDE, SIDE), count=None, spacing=SPACING, offset=OFFSET
 
 def our_scene(pos, box=BOX, dt=DT):
     """The box scene for our engine; pos has the box corner at the origin (shifted to the centred box)."""
+    return Scene.from_dict(box_flat(pos, box, dt))
+
+
+def box_flat(pos, box=BOX, dt=DT):
+    """The box scene's parameters, flat (Scene.from_dict), for pos as :func:`our_scene` takes it."""
     q = pos - np.array([box[0] / 2, box[1] / 2, 0.0])
     init = np.zeros((len(q), 7))
     init[:, :3] = q
@@ -122,7 +127,7 @@ def our_scene(pos, box=BOX, dt=DT):
     }
     for who in ("particle", "wall"):
         flat.update({f"contact.{who}.stiffness": K, f"contact.{who}.restitution": E, f"contact.{who}.friction": MU})
-    return Scene.from_dict(flat)
+    return flat
 
 
 def settle_state(pos, vel, omg, rad, mass):

@@ -5,7 +5,7 @@ numba compiles a kernel and every kernel it calls in one Python thread. The one-
 calls four: the kick and drift, the two frame transforms, and the machine contacts of the rows
 (integrate.machine_rows, which inlines the contact laws), the largest compile of all. On an empty cache
 :func:`compile_kernels` therefore has a second process compile the sort of a build, the machine contacts
-and the half list's fill into the cache (ASIDE), while this one compiles the contact laws that the machine
+and the half list's fill and pack into the cache (ASIDE), while this one compiles the contact laws that the machine
 contacts call (the second process finds them in the cache) and the other kernels that run_chunk calls;
 run_chunk, compiled last, then loads the second process's kernels from the cache. Both processes
 compile for the same argument types (:func:`kernel_signatures`), so each kernel is compiled once, in
@@ -45,7 +45,6 @@ LEAF_KERNELS = (
         "to_world_rows",
         "machine_at",
         "row_constants",
-        "pack_rows",
         "pair_rows",
         "shift_rows",
     )
@@ -57,7 +56,7 @@ OUTSIDE_LOOP = ("first_fit",)
 # the kernels the second process compiles, in this order: the sort first, so that by the time the machine
 # contacts call the contact laws this process has put those in the cache. About as long as this process's
 # share (docs/performance.md).
-ASIDE = ("sort_for_build", "machine_rows", "fill_rows", "collect_events")
+ASIDE = ("sort_for_build", "machine_rows", "fill_rows", "pack_rows", "collect_events")
 PROBE = "_finish"  # a small kernel that only run_chunk calls: tells a warm cache from a cold one
 ASIDE_TIMEOUT_S = 600.0
 # the last compile on an empty cache, in seconds from its start (bench.cold_start prints it): this

@@ -16,11 +16,12 @@ phases below separated by barriers). A step is:
    refilled (tsm_sim.neighbours).
 3. the pair pass (:func:`pair_rows`): each pair of the half list once, in increasing row order, as one
    loop over the list's entries packed end to end (tsm_sim.neighbours.pack_rows); its force goes
-   straight to both particles (Newton's third law): to row i's pair sums, to row j > i at once. Row i's own sum is kept for its closing step; once the rows are done, every row's closing
-   kick (velocity Verlet) or next position (position Verlet) runs in a loop of its own, in SIMD lanes
-   (:func:`close_rows`). Row j's force therefore sums, in this order, its machine force, the pairs of
-   every lower row in increasing row order, then its own row: the order the thread team
-   (tsm_sim.team) keeps too, so both give the same bits.
+   straight to both particles (Newton's third law): to row i's pair sums, kept for its closing step,
+   and to row j > i at once. Once the rows are done, every row's closing kick (velocity Verlet) or
+   next position (position Verlet) runs in a loop of its own, in SIMD lanes (:func:`close_rows`).
+   Row j's force therefore sums, in this order, its machine force, the pairs of every lower row in
+   increasing row order, then its own row: the order the thread team (tsm_sim.team) keeps too, so both
+   give the same bits.
 
 Velocity-dependent forces (damping, friction) need a velocity at the force time. Velocity Verlet uses
 the prediction v_(n+1) ~ v_(n+1/2) + h/2 a_n (second order); position Verlet uses the paper's
@@ -463,42 +464,40 @@ def pair_rows(lo, hi, p, w, contact, solver):
     nb = w.nb.reshape(w.nb.size)
     nbs, nbi, nbmax = w.nbs, w.nbi, w.nbmax
     veval, weval = w.veval, w.weval
-    # the cross phase, from the first lower row whose list reaches into the block
-    first = lo
-    for k in range(lo):
-        if nbmax[k] >= lo:
-            first = k
-            break
-    for e in range(nbs[first], nbs[lo]):
-        jj = nb[e]
-        if jj < lo or jj >= hi:
-            continue
-        j = np.uint64(jj)
-        ok, a, b, c, d, f, g, dl = pair_contact(np.uint64(nbi[e]), j, p, veval, weval, contact)
-        if ok:
-            _add_to_row(j, (a, b, c), (d, f, g), dl, p, ovl)
     for k in range(hi - lo):
         i = _row(lo, k)
         for x in range(3):
             sf[x, i] = 0.0
             stq[x, i] = 0.0
-    for e in range(nbs[lo], nbs[hi]):
-        i = np.uint64(nbi[e])
+    # the cross phase from the first lower row whose list reaches into the block, then the block's own
+    # entries, in one loop (one copy of the contact law to compile)
+    first = lo
+    for k in range(lo):
+        if nbmax[k] >= lo:
+            first = k
+            break
+    own_from = nbs[lo]
+    for e in range(nbs[first], nbs[hi]):
+        own = e >= own_from
         jj = nb[e]
+        if not own and (jj < lo or jj >= hi):
+            continue
+        i = np.uint64(nbi[e])
         j = np.uint64(jj)
         ok, a, b, c, d, f, g, dl = pair_contact(i, j, p, veval, weval, contact)
         if not ok:
             continue
-        ri = rad[i]
-        sf[0, i] += a
-        sf[1, i] += b
-        sf[2, i] += c
-        stq[0, i] += ri * d
-        stq[1, i] += ri * f
-        stq[2, i] += ri * g
-        o = dl / ri
-        if o > ovl[i]:
-            ovl[i] = o
+        if own:
+            ri = rad[i]
+            sf[0, i] += a
+            sf[1, i] += b
+            sf[2, i] += c
+            stq[0, i] += ri * d
+            stq[1, i] += ri * f
+            stq[2, i] += ri * g
+            o = dl / ri
+            if o > ovl[i]:
+                ovl[i] = o
         if jj < hi:
             _add_to_row(j, (a, b, c), (d, f, g), dl, p, ovl)
     close_rows(lo, hi, p, w, solver, contact.rot)
