@@ -5,9 +5,9 @@ numba compiles a kernel and every kernel it calls in one Python thread. The one-
 calls four: the kick and drift, the two frame transforms, and the machine contacts of the rows
 (integrate.machine_rows, which inlines the contact laws), the largest compile of all. On an empty cache
 :func:`compile_kernels` therefore has a second process compile the sort of a build, the machine contacts
-and the half list's fill and pack into the cache (ASIDE), while this one compiles the contact laws that the machine
-contacts call (the second process finds them in the cache) and the other kernels that run_chunk calls;
-run_chunk, compiled last, then loads the second process's kernels from the cache. Both processes
+and the half list's fill and pack into the cache (ASIDE), while this one compiles the contact laws that
+the machine contacts call (the second process finds them in the cache) and the other kernels that
+run_chunk calls; run_chunk, compiled last, then loads the second process's kernels from the cache. Both processes
 compile for the same argument types (:func:`kernel_signatures`), so each kernel is compiled once, in
 one of them, and gives the bits a single process's compile gives (a kernel loaded from the cache is
 called, not inlined by LLVM into its caller; one call per tile of rows or per build, which costs nothing

@@ -848,6 +848,7 @@ def pair_forces(pos, vel, omg, rad, mass, lev, st, contact, solver):
             width = need
             continue
         break
+    pack_rows(n, w)
     pair_rows(0, n, q, w, contact, still)
     frc, trq = np.empty((n, 3)), np.empty((n, 3))
     frc[q.pid] = q.frc

@@ -9,8 +9,8 @@ neighbouring cells of higher index (a lower cell holds only lower rows), and kee
 with |q_i - q_j| < r_i + r_j + skin (:func:`fill_half_row`). The list is half: each pair
 once, its force added to both particles (Newton's third law, tsm_sim.integrate). The rows are then
 packed end to end (:func:`pack_rows`), so that the pair pass runs over the list's entries as one loop,
-not a loop per row. It stays valid while
-no particle has moved more than skin / 2 since the build (the caller checks the displacement each step).
+not a loop per row. The list stays valid while no particle has moved more than skin / 2 since the build
+(the caller checks the displacement each step).
 """
 
 import numpy as np
