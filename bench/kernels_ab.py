@@ -44,10 +44,12 @@ from tsm_sim.state import ParticleState
 ROOT = Path(__file__).resolve().parents[1]
 KERNELS = ("pass one", "machine contacts", "pair pass")
 STEPS = ("steps, one thread", "steps, the team")
+AT_MAX = {"paper": 120.0, "box": 1.0}  # the longest run to the state, simulated seconds (minutes of wall time)
 
 
 def load_baseline(checkout, where):
-    """The baseline's integrate and neighbours modules, from a copy of DIR/tsm_sim named tsm_baseline."""
+    """The baseline's integrate, neighbours, simulator and scene modules, from a copy of DIR/tsm_sim named
+    tsm_baseline (a fresh package: its kernels compile on each run, about half a minute)."""
     src = Path(checkout) / "tsm_sim"
     shutil.copytree(src, Path(where) / "tsm_baseline", ignore=shutil.ignore_patterns("__pycache__"))
     sys.path.insert(0, str(where))
@@ -101,6 +103,11 @@ def main(argv=None):
         ap.error(f"--baseline {a.baseline}: no tsm_sim/integrate.py there (allowed: a checkout of this project)")
     if a.state and a.scene == "box":
         ap.error("--state: a saved state of the default scene (allowed with --scene paper only)")
+    if a.state and not Path(a.state).is_file():
+        ap.error(f"--state {a.state}: no such file (allowed: an .npz of ParticleState's arrays and t)")
+    top = AT_MAX[a.scene]
+    if a.at is not None and not 0.0 <= a.at <= top:
+        ap.error(f"--at {a.at}: allowed 0 to {top:g} simulated seconds for --scene {a.scene}")
     tmp = tempfile.mkdtemp(prefix="kernels_ab_")
     try:
         base_int, base_nb, base_sim, base_scene = load_baseline(a.baseline, tmp)

@@ -91,6 +91,8 @@ def test_static_column_top():
         (["--baseline", "/nonexistent"], "--baseline /nonexistent"),
         (["--baseline", ".", "--rounds", "0"], "--rounds 0: allowed 1 to 10000"),
         (["--baseline", ".", "--scene", "box", "--state", "s.npz"], "--state"),
+        (["--baseline", ".", "--state", "/nonexistent.npz"], "--state /nonexistent.npz: no such file"),
+        (["--baseline", ".", "--scene", "box", "--at", "5"], "--at 5.0: allowed 0 to 1 simulated seconds"),
     ],
 )
 def test_kernels_ab_refuses_bad_input_before_work(argv, says, capsys):
