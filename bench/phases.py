@@ -41,7 +41,7 @@ from tsm_sim.integrate import (
     to_world_rows,
 )
 from tsm_sim.kinematics import machine_at
-from tsm_sim.neighbours import fill_rows, pack_rows
+from tsm_sim.neighbours import fill_list, fill_rows, pack_rows
 from tsm_sim.scene import Scene
 from tsm_sim.simulator import Simulator, warm_up
 
@@ -145,8 +145,7 @@ def main(argv=None):
         w.ref[:] = p.pos.T
         sort_for_build(p, w, n, sim.solver, dims)
         row_constants(p, w, n, sim.contact)
-        fill_rows(0, n, p, w, dims, sim.solver.skin)
-        pack_rows(n, w)
+        fill_list(p, w, n, dims, sim.solver.skin)
         pass_one(0, n, p, w, f, sim.vessel, sim.contact, sim.solver)
         return p, w
 

@@ -35,7 +35,7 @@ from tsm_sim.geometry import ST_LEFT
 from tsm_sim.integrate import pair_rows, pass_one, row_constants, sort_for_build
 from tsm_sim.kinematics import machine_at
 from tsm_sim.lowlevel import cycles
-from tsm_sim.neighbours import fill_rows, pack_rows
+from tsm_sim.neighbours import fill_list
 from tsm_sim.simulator import Simulator, warm_up
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -96,8 +96,7 @@ def main(argv=None):
         w.ref[:] = p.pos.T
         sort_for_build(p, w, rows, sim.solver, dims)
         row_constants(p, w, rows, sim.contact)
-        fill_rows(0, rows, p, w, dims, sim.solver.skin)
-        pack_rows(rows, w)
+        fill_list(p, w, rows, dims, sim.solver.skin)
         pass_one(0, rows, p, w, f, sim.vessel, sim.contact, sim.solver)
         return p, w, f
 

@@ -52,7 +52,7 @@ from .feed import first_fit
 from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
 from .kinematics import machine_at
 from .lowlevel import cycles, unowned
-from .neighbours import cell_grid, fill_rows, pack_rows, sort_rows
+from .neighbours import cell_grid, fill_list, fill_rows, pack_rows, sort_rows
 
 # pass one runs its four loops tile by tile, so that a tile's rows stay in cache from the first loop to
 # the last (rows are independent in pass one: the same bits for any tile)
@@ -843,12 +843,11 @@ def pair_forces(pos, vel, omg, rad, mass, lev, st, contact, solver):
         if need:
             cells = need
             continue
-        need = fill_rows(0, n, q, w, dims, still.skin)
+        need = fill_list(q, w, n, dims, still.skin)
         if need > width:
             width = need
             continue
         break
-    pack_rows(n, w)
     pair_rows(0, n, q, w, contact, still)
     frc, trq = np.empty((n, 3)), np.empty((n, 3))
     frc[q.pid] = q.frc

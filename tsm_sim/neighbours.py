@@ -209,6 +209,15 @@ def pack_rows(n, w):
 # ----------------------------------------------------------------------------- for tests and benchmarks
 
 
+def fill_list(p, w, n, dims, skin):
+    """The half list of rows [0, n) as a build leaves it for the pair pass: filled (:func:`fill_rows`) and,
+    when every row fits w's width, packed (:func:`pack_rows`). Returns the longest row's length."""
+    need = fill_rows(0, n, p, w, dims, skin)
+    if need <= w.nb.shape[1]:
+        pack_rows(n, w)
+    return need
+
+
 def build_neighbours(pos, rad, st, n, skin, rmax, width):
     """The full neighbour list of the first n particles in their given order, from the kernels' own
     sort and packed half list (each half entry mirrored): (nb (n, width') int32, nbc (n,)), for tests.
@@ -245,12 +254,11 @@ def build_neighbours(pos, rad, st, n, skin, rmax, width):
         w = new_work(n, width, ncell)
         if n:
             sort_rows(p, w, n, cell, lo, dims, ncell)
-        need = fill_rows(0, n, p, w, dims, skin) if n else 0
+        need = fill_list(p, w, n, dims, skin) if n else 0  # read as the pair pass reads it: packed
         if need <= width:
             break
         width = need
     rows = [[] for _ in range(n)]
-    pack_rows(n, w)  # read as the pair pass reads it: packed
     flat = w.nb.reshape(-1)
     for e in range(w.nbs[n]):
         i, j = int(w.nbi[e]), int(flat[e])
