@@ -89,8 +89,7 @@ def wall_law(d, dist, rad, cw, v, w, contact):
     d: the vector (3-tuple) from the surface point to the centre, in K_l; cw: the sphere's wall damping
     coefficient (:func:`wall_damping`) [N s/m]. Returns (fx, fy, fz, tx, ty, tz, overlap ratio).
 
-    Inlined where it is called: only the path most particles take (the floor or deck below) calls it
-    directly; every other surface calls it through :func:`surface_contact`.
+    Every surface but the floor or deck below (:func:`floor_law`) calls it through :func:`surface_contact`.
     """
     if dist <= 0.0:
         dist = 1e-300
@@ -102,12 +101,37 @@ def wall_law(d, dist, rad, cw, v, w, contact):
     return fx, fy, fz, tx, ty, tz, delta / rad
 
 
+@njit(cache=True, inline="always")
+def floor_law(dz, rad, cw, v, w, contact):
+    """:func:`wall_law` for a horizontal surface dz (0 < dz < rad) below the centre: the floor or a deck.
+    The normal is +z' exactly, so the law's products with its zero components drop out (the same law as
+    :func:`wall_law` with n = (0, 0, 1); that one's n_z = dz (1 / dz) may differ from 1 in the last bit)."""
+    vx, vy, vz = v
+    wx, wy, wz = w
+    delta = rad - dz
+    cvx = vx - rad * wy
+    cvy = vy + rad * wx
+    fn = normal_force(delta, vz, contact.kw, cw, contact.law_w[5], contact.limit)
+    fx = 0.0
+    fy = 0.0
+    tx = 0.0
+    ty = 0.0
+    if contact.rot and contact.muw > 0.0:
+        vt = math.sqrt(cvx * cvx + cvy * cvy)
+        s = friction_scale(vt, fn, contact.muw, contact.vreg)
+        fx = -s * cvx
+        fy = -s * cvy
+        tx = rad * fy
+        ty = -rad * fx
+    return fx, fy, fn, tx, ty, 0.0, delta / rad
+
+
 @njit(cache=True)
 def surface_contact(d, dist, rad, cw, v, w, contact):
     """:func:`wall_law` as a called function, not inlined: the machine contacts call it from about fifteen
     places, and an inlined copy at each would be compiled (type-inferred and optimised) fifteen times.
     The rare paths (the geometric deck, the lid and feed tube, an outlet's edges) are called functions
-    too; the floor or deck below, the path most particles take, inlines :func:`wall_law`.
+    too; the floor or deck below, the path most particles take, inlines :func:`floor_law`.
     """
     return wall_law(d, dist, rad, cw, v, w, contact)
 
@@ -141,7 +165,7 @@ def box_contact(q, v, w, rad, cw, kk, st, vessel, contact):
     if z < rad:
         if z <= 0.0:
             return ZERO6 + (kk, ST_LOST, EV_LOST_FLOOR, 1.0)
-        acc = _add(acc, surface_contact((0.0, 0.0, z), z, rad, cw, v, w, contact))
+        acc = _add(acc, floor_law(z, rad, cw, v, w, contact))
     hx, hy, hz = vessel.box
     if z > hz:
         if abs(x) >= hx or abs(y) >= hy:
@@ -270,7 +294,7 @@ def _deck(q, v, w, rad, cw, kk, st, vessel, contact):
         if dz < rad:
             if dz <= 0.0:
                 return acc, kk, ST_LOST, EV_NONE, EV_LOST_FLOOR
-            acc = _add(acc, wall_law((0.0, 0.0, dz), dz, rad, cw, v, w, contact))
+            acc = _add(acc, floor_law(dz, rad, cw, v, w, contact))
     elif vessel.geometric:
         acc, kk, st, ev = _geometric_deck(q, v, w, rad, cw, kk, st, vessel, contact)
     else:
@@ -287,7 +311,7 @@ def _deck(q, v, w, rad, cw, kk, st, vessel, contact):
             elif dz <= 0.0:
                 return acc, kk, ST_LOST, EV_NONE, EV_LOST_DECK
             else:
-                acc = _add(acc, wall_law((0.0, 0.0, dz), dz, rad, cw, v, w, contact))
+                acc = _add(acc, floor_law(dz, rad, cw, v, w, contact))
     return acc, kk, st, ev, EV_NONE
 
 
