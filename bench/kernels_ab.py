@@ -6,13 +6,15 @@
 On a shared machine the speed of a core drifts by up to 1.7x from one second to the next, and by core,
 so two processes run one after the other compare the machine as much as the code. This benchmark loads
 the kernels of the checkout ``--baseline DIR`` (e.g. ``git worktree add DIR <commit>``) beside this
-checkout's in the same process (its ``tsm_sim`` copied into a temporary package of another name), and
+checkout's in the same process (each side's ``tsm_sim`` copied into a temporary package of its own, and
+compiled there, so that neither side is favoured: a baseline of the same commit times 0.99-1.03x), and
 times pass one, the machine contacts alone and the pair pass of both on the same state, ``--calls``
 calls at a time from a fresh copy of the state, the two alternated ``--rounds`` times in turn; the best
 slice of each is kept (ns per particle per call, one thread). Then whole steps: each checkout's own
 Simulator, on one thread and on a team of ``--team`` threads, steps ``--steps`` steps (one kernel call,
-Simulator.step_chunk) from the same state, the two alternated ``--rounds`` times (ns per particle-step,
-best call). It also says whether each kernel and each run of the two gives the same bits.
+Simulator.step_chunk) from the same state, the two alternated ``--rounds`` times, which side's engine is
+built first alternating too (ns per particle-step, best call). It also says whether each kernel and each
+run of the two gives the same bits.
 
 The state: the default scene run to ``--at`` simulated seconds (10 by default), a state saved as the
 arrays of tsm_sim.state.ParticleState (``--state NPZ``, with its time ``t``), or with ``--scene box``
@@ -34,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import commit_of
-from tsm_sim import integrate, neighbours
+from tsm_sim import integrate
 from tsm_sim import scene as this_scene
 from tsm_sim.bundles import Frame, new_work
 from tsm_sim.kinematics import machine_at
@@ -47,13 +49,16 @@ STEPS = ("steps, one thread", "steps, the team")
 AT_MAX = {"paper": 120.0, "box": 1.0}  # the longest run to the state, simulated seconds (minutes of wall time)
 
 
-def load_baseline(checkout, where):
-    """The baseline's integrate, neighbours, simulator and scene modules, from a copy of DIR/tsm_sim named
-    tsm_baseline (a fresh package: its kernels compile on each run, about half a minute)."""
+def load_checkout(checkout, name, where):
+    """A checkout's integrate, neighbours, simulator and scene modules, from a copy of DIR/tsm_sim named
+    ``name`` (a fresh package: its kernels compile on each run, about half a minute). Both sides of the
+    comparison are loaded so, this checkout's too: a side loaded from the numba cache and a side compiled
+    in the process, or a side whose engine was built first, timed 1.03-1.16x apart with the same code."""
     src = Path(checkout) / "tsm_sim"
-    shutil.copytree(src, Path(where) / "tsm_baseline", ignore=shutil.ignore_patterns("__pycache__"))
-    sys.path.insert(0, str(where))
-    return [importlib.import_module(f"tsm_baseline.{m}") for m in ("integrate", "neighbours", "simulator", "scene")]
+    shutil.copytree(src, Path(where) / name, ignore=shutil.ignore_patterns("__pycache__"))
+    if str(where) not in sys.path:
+        sys.path.insert(0, str(where))
+    return [importlib.import_module(f"{name}.{m}") for m in ("integrate", "neighbours", "simulator", "scene")]
 
 
 def _scene(scene_module, a):
@@ -110,15 +115,16 @@ def main(argv=None):
         ap.error(f"--at {a.at}: allowed 0 to {top:g} simulated seconds for --scene {a.scene}")
     tmp = tempfile.mkdtemp(prefix="kernels_ab_")
     try:
-        base_int, base_nb, base_sim, base_scene = load_baseline(a.baseline, tmp)
-        warm_up()
-        base_sim.warm_up()
-        sim = _state(a)
-        res = _compare(sim, {"this": (integrate, neighbours), "baseline": (base_int, base_nb)}, a)
-        makers = {
-            "this": lambda: Simulator(_scene(this_scene, a)),
-            "baseline": lambda: base_sim.Simulator(_scene(base_scene, a)),
+        sides = {
+            "this": load_checkout(ROOT, "tsm_this", tmp),
+            "baseline": load_checkout(a.baseline, "tsm_baseline", tmp),
         }
+        warm_up()
+        for _, _, side_sim, _ in sides.values():
+            side_sim.warm_up()
+        sim = _state(a)
+        res = _compare(sim, {name: (m[0], m[1]) for name, m in sides.items()}, a)
+        makers = {name: (lambda m=m: m[2].Simulator(_scene(m[3], a))) for name, m in sides.items()}
         _compare_steps(sim, makers, a, res)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -203,19 +209,22 @@ def _compare_steps(sim, makers, a, res):
     n = len(sim.state)
     for label, threads in zip(STEPS, (1, a.team)):
         sims = {}
-        for name, make in makers.items():
-            s = make()
+        order = list(makers) if threads == 1 else list(makers)[::-1]  # which engine is built first alternates
+        for name in order:
+            s = makers[name]()
             s.feeder = None  # pure stepping: no insertions during the timed calls
             s.engine.threads = threads
             sims[name] = s
         best = dict.fromkeys(sims, float("inf"))
         bits = {}
-        names = list(sims)
+        names = list(makers)
         for r in range(a.rounds + 1):  # the first round warms each engine (its team started) and is not timed
             for name in names if r % 2 == 0 else names[::-1]:
                 s = sims[name]
                 s.state = type(s.state)(**{k: v.copy(order="K") for k, v in arrays.items()})
                 s.t = sim.t
+                for key in ("pid_radius", "pid_cls", "pid_t0"):  # the fed particles (the events name them)
+                    setattr(s, key, list(getattr(sim, key)))
                 t0 = time.perf_counter()
                 done = s.step_chunk(a.steps)
                 if r > 0:
