@@ -481,3 +481,26 @@ def test_floor_law_is_the_wall_law_with_an_exact_upward_normal(rng, sim, rot):
         slip = (v[0] - r * w[1], v[1] + r * w[0])
         assert got[0] * slip[0] + got[1] * slip[1] <= 0.0
     assert exact > 100
+
+
+def test_pair_damping_kept_per_row_gives_the_pair_law_to_the_bit(rng, sim):
+    """A pair of equal masses takes its damping coefficient from the row (forces.pair_damping, kept by
+    integrate.row_constants): the same force, torque and overlap as the law forming it per contact, and a
+    pair of unequal masses ignores it."""
+    from tsm_sim.forces import pair_damping, pair_law
+
+    c = sim.contact
+    for _ in range(200):
+        ri, rj = float(rng.choice([0.010, 0.014])), float(rng.choice([0.010, 0.014]))
+        mi, mj = 2500 * 4 / 3 * math.pi * ri**3, 2500 * 4 / 3 * math.pi * rj**3
+        d = tuple(float(x) for x in rng.normal(size=3))
+        scale = (ri + rj) * float(rng.uniform(0.9, 0.999)) / math.sqrt(sum(x * x for x in d))
+        d = tuple(x * scale for x in d)
+        d2 = sum(x * x for x in d)
+        dv = tuple(float(x) for x in rng.normal(size=3))
+        a = tuple(float(x) for x in rng.normal(size=3) * 0.3)
+        kept = pair_law(d, d2, ri + rj, mi, mj, dv, a, c, pair_damping(mi, c))
+        assert kept == pair_law(d, d2, ri + rj, mi, mj, dv, a, c)
+        assert kept[6] > 0.0
+        if mi != mj:  # the row's coefficient is another mass's: not used
+            assert kept == pair_law(d, d2, ri + rj, mi, mj, dv, a, c, 1e9)

@@ -205,9 +205,10 @@ class Work(NamedTuple):
     mc (N,) 1 for an active row whose predicted state is finite (pass one computes its machine force
     into fl, tl); xnew (N, 3) position Verlet's next positions; evc (N,) an event flagged in pass one,
     evx (N, 3) its place (K_l); ovl (N,) the largest overlap / radius; cw (N,) the row's wall damping
-    coefficient [N s/m] (forces.wall_damping, set at each build: integrate.row_constants); nb (N, width)
-    int32 half list (j > i), nbc (N,) its row lengths, nbmax (N,) the largest j of a row; after a build the
-    rows are packed end to end in nb's memory (neighbours.pack_rows), row i's entries from nbs[i] to
+    coefficient [N s/m] (forces.wall_damping, set at each build: integrate.row_constants); cp (N,) its
+    pair damping coefficient with a partner of the same mass [N s/m] (forces.pair_damping, set with cw);
+    nb (N, width) int32 half list (j > i), nbc (N,) its row lengths, nbmax (N,) the largest j of a row;
+    after a build the rows are packed end to end in nb's memory (neighbours.pack_rows), row i's entries from nbs[i] to
     nbs[i + 1] (nbs (N + 1,)), nbi (N * width,) int32 each packed entry's row; cstart (C + 1,),
     cfill (C,), cidx (N,), corder (N,): the cell grid of tsm_sim.neighbours; swap3 (N, 3), swap1 (N,),
     swapi (N,): scratch of the rows' spatial sort."""
@@ -226,6 +227,7 @@ class Work(NamedTuple):
     evx: np.ndarray
     ovl: np.ndarray
     cw: np.ndarray
+    cp: np.ndarray
     nb: np.ndarray
     nbc: np.ndarray
     nbmax: np.ndarray
@@ -260,6 +262,7 @@ def new_work(n, width, cells):
         evx=np.zeros((n, 3)),
         ovl=np.zeros(n),
         cw=np.zeros(n),
+        cp=np.zeros(n),
         nb=np.empty((n, width), np.int32),
         nbc=np.zeros(n, np.int64),
         nbmax=np.full(n, -1, np.int64),
@@ -317,6 +320,7 @@ def unowned_work(w):
         unowned(w.evx),
         unowned(w.ovl),
         unowned(w.cw),
+        unowned(w.cp),
         unowned(w.nb),
         unowned(w.nbc),
         unowned(w.nbmax),

@@ -438,12 +438,22 @@ def cylinder_contact(q, v, w, rad, cw, kk, st, vessel, contact):
 
 
 @njit(cache=True, inline="always")
-def pair_law(d, d2, rs, mi, mj, dv, a, contact):
+def pair_damping(m, contact):
+    """The pair law's damping coefficient [N s/m] of two spheres of the same mass m [kg] (effective mass
+    m m / (m + m), as pair_law forms it): the kernels keep it per row (integrate.row_constants), and a pair
+    of equal masses takes it from there instead of two divisions and a square root per contact."""
+    return damping_law_coefficient(contact.law_p, contact.kp, m * m / (m + m))
+
+
+@njit(cache=True, inline="always")
+def pair_law(d, d2, rs, mi, mj, dv, a, contact, ci=-1.0):
     """Contact law of a touching pair (d2 < rs^2): force on i and torque on i over r_i.
 
     Args:
         d: q_i - q_j [m] (3-tuple); d2: its squared length [m^2]; rs = r_i + r_j [m]; mi, mj [kg];
-        dv: v_i - v_j [m/s]; a: r_i w_i + r_j w_j [m/s]; contact: the Contact bundle.
+        dv: v_i - v_j [m/s]; a: r_i w_i + r_j w_j [m/s]; contact: the Contact bundle; ci: row i's
+        :func:`pair_damping`, used when mj == mi (the same bits: the same operations on the same masses),
+        or negative for none.
     Returns:
         (fx, fy, fz, ex, ey, ez, delta): the torque on i is r_i e and on j r_j e; delta = rs - |d| [m].
         Swapping i and j gives exactly -F and the same e (every operation is mirrored). Coincident
@@ -455,7 +465,7 @@ def pair_law(d, d2, rs, mi, mj, dv, a, contact):
         return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, rs
     inv = 1.0 / dist
     k = contact.kp
-    c = damping_law_coefficient(contact.law_p, k, mi * mj / (mi + mj))
+    c = ci if mj == mi and ci >= 0.0 else damping_law_coefficient(contact.law_p, k, mi * mj / (mi + mj))
     fx, fy, fz, ex, ey, ez = apply_contact(
         (d[0] * inv, d[1] * inv, d[2] * inv), rs - dist, dv, a, 1.0, (k, c, contact.mup, contact.law_p[5]), contact
     )
@@ -463,11 +473,12 @@ def pair_law(d, d2, rs, mi, mj, dv, a, contact):
 
 
 @njit(cache=True, inline="always")
-def pair_contact(i, j, p, veval, weval, contact):
+def pair_contact(i, j, p, veval, weval, cp, contact):
     """The contact of row j on row i as :func:`pair_law` returns it (p: Particles; veval, weval (3, N): the
-    velocities the forces are evaluated with). ok is False when they do not touch, either has left, or a deck
-    lies between them (different levels and neither is passing a deck). Most list entries are within the
-    skin but not touching, so the distance is tested first."""
+    velocities the forces are evaluated with; cp (N,): each row's :func:`pair_damping`). ok is False when
+    they do not touch, either has left, or a deck lies between them (different levels and neither is
+    passing a deck). Most list entries are within the skin but not touching, so the distance is tested
+    first."""
     pos = p.pos
     dx = pos[i, 0] - pos[j, 0]
     dy = pos[i, 1] - pos[j, 1]
@@ -493,4 +504,5 @@ def pair_contact(i, j, p, veval, weval, contact):
         (veval[0, i] - veval[0, j], veval[1, i] - veval[1, j], veval[2, i] - veval[2, j]),
         (ri * weval[0, i] + rj * weval[0, j], ri * weval[1, i] + rj * weval[1, j], ri * weval[2, i] + rj * weval[2, j]),
         contact,
+        cp[i],
     )

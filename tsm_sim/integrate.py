@@ -47,7 +47,7 @@ from .bundles import (
     unowned_vessel,
     unowned_work,
 )
-from .forces import box_contact, cylinder_contact, machine_far, pair_contact, wall_damping
+from .forces import box_contact, cylinder_contact, machine_far, pair_contact, pair_damping, wall_damping
 from .feed import first_fit
 from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
 from .kinematics import machine_at
@@ -484,7 +484,7 @@ def pair_rows(lo, hi, p, w, contact, solver):
             continue
         i = np.uint64(nbi[e])
         j = np.uint64(jj)
-        ok, a, b, c, d, f, g, dl = pair_contact(i, j, p, veval, weval, contact)
+        ok, a, b, c, d, f, g, dl = pair_contact(i, j, p, veval, weval, w.cp, contact)
         if not ok:
             continue
         if own:
@@ -556,9 +556,11 @@ def sort_for_build(p, w, n, solver, dims):
 @njit(cache=True)
 def row_constants(p, w, n, contact):
     """What a row's contacts need that depends only on the row and the contact laws, once per build (the
-    build's sort reorders the rows): its wall damping coefficient (forces.wall_damping) into w.cw."""
+    build's sort reorders the rows): its wall damping coefficient (forces.wall_damping) into w.cw, its
+    pair damping coefficient with a partner of its mass (forces.pair_damping) into w.cp."""
     for i in range(n):
         w.cw[i] = wall_damping(p.mass[i], contact)
+        w.cp[i] = pair_damping(p.mass[i], contact)
 
 
 @njit(cache=True, inline="always")
@@ -848,6 +850,7 @@ def pair_forces(pos, vel, omg, rad, mass, lev, st, contact, solver):
             width = need
             continue
         break
+    row_constants(q, w, n, contact)
     pair_rows(0, n, q, w, contact, still)
     frc, trq = np.empty((n, 3)), np.empty((n, 3))
     frc[q.pid] = q.frc
