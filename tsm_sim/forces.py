@@ -35,11 +35,14 @@ ZERO6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @njit(cache=True, inline="always")
-def apply_contact(n, delta, v, w, rad, law, contact):
+def apply_contact(n, vn, delta, v, w, rad, law, contact):
     """Force and torque on a sphere from one contact.
 
     Args:
-        n: unit normal (3-tuple) from the other body to the sphere's centre; delta: overlap [m].
+        n: unit normal (3-tuple) from the other body to the sphere's centre; vn: v . n, the normal
+        relative velocity [m/s] (the spin adds nothing along n: (w x n) . n = 0); the caller forms it
+        from the unnormalised distance vector, beside the square root and division that n waits for,
+        so that the normal force does not wait for n; delta: overlap [m].
         v: velocity of the sphere's centre relative to the other body's contact point [m/s]; w: the
         sphere's angular velocity relative to the other body [rad/s] (for pairs: r_i w_i + r_j w_j
         over r_i, see pair_law). rad: lever arm from centre to contact point [m].
@@ -55,7 +58,6 @@ def apply_contact(n, delta, v, w, rad, law, contact):
     cvx = vx - rad * (wy * nz - wz * ny)
     cvy = vy - rad * (wz * nx - wx * nz)
     cvz = vz - rad * (wx * ny - wy * nx)
-    vn = cvx * nx + cvy * ny + cvz * nz
     fn = normal_force(delta, vn, k, c, h_edge, contact.limit)
     fx = fn * nx
     fy = fn * ny
@@ -95,9 +97,9 @@ def wall_law(d, dist, rad, cw, v, w, contact):
         dist = 1e-300
     inv = 1.0 / dist
     delta = rad - dist
-    fx, fy, fz, tx, ty, tz = apply_contact(
-        (d[0] * inv, d[1] * inv, d[2] * inv), delta, v, w, rad, (contact.kw, cw, contact.muw, contact.law_w[5]), contact
-    )
+    vn = (v[0] * d[0] + v[1] * d[1] + v[2] * d[2]) * inv
+    law = (contact.kw, cw, contact.muw, contact.law_w[5])
+    fx, fy, fz, tx, ty, tz = apply_contact((d[0] * inv, d[1] * inv, d[2] * inv), vn, delta, v, w, rad, law, contact)
     return fx, fy, fz, tx, ty, tz, delta / rad
 
 
@@ -105,7 +107,8 @@ def wall_law(d, dist, rad, cw, v, w, contact):
 def floor_law(dz, rad, cw, v, w, contact):
     """:func:`wall_law` for a horizontal surface dz (0 < dz < rad) below the centre: the floor or a deck.
     The normal is +z' exactly, so the law's products with its zero components drop out (the same law as
-    :func:`wall_law` with n = (0, 0, 1); that one's n_z = dz (1 / dz) may differ from 1 in the last bit)."""
+    :func:`wall_law` with n = (0, 0, 1); that one forms n and v . n through 1 / dz, which may differ in the
+    last bit)."""
     vx, vy, vz = v
     wx, wy, wz = w
     delta = rad - dz
@@ -466,8 +469,10 @@ def pair_law(d, d2, rs, mi, mj, dv, a, contact, ci=-1.0):
     inv = 1.0 / dist
     k = contact.kp
     c = ci if mj == mi and ci >= 0.0 else damping_law_coefficient(contact.law_p, k, mi * mj / (mi + mj))
+    vn = (dv[0] * d[0] + dv[1] * d[1] + dv[2] * d[2]) * inv
+    law = (k, c, contact.mup, contact.law_p[5])
     fx, fy, fz, ex, ey, ez = apply_contact(
-        (d[0] * inv, d[1] * inv, d[2] * inv), rs - dist, dv, a, 1.0, (k, c, contact.mup, contact.law_p[5]), contact
+        (d[0] * inv, d[1] * inv, d[2] * inv), vn, rs - dist, dv, a, 1.0, law, contact
     )
     return fx, fy, fz, ex, ey, ez, rs - dist
 
