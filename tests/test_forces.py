@@ -351,9 +351,11 @@ def _far_cases(sim, rng, n):
     z = zk + rng.uniform(-0.03, 1.0, n) * (ceiling - zk + 0.03)
     rho = np.sqrt(rng.random(n)) * (R + 0.03)
     phi = rng.uniform(0, 2 * np.pi, n)
-    # a share exactly at a threshold: one radius above the deck, below the ceiling, inside the wall
-    edge = rng.integers(0, 6, n)
+    # a share exactly at a threshold: one radius above the deck, below the ceiling, inside the wall; a
+    # share resting on the deck (touching it, over a hole or beside one)
+    edge = rng.integers(0, 7, n)
     z = np.where(edge == 0, zk + rad, np.where(edge == 1, ceiling - rad, z))
+    z = np.where(edge == 6, zk + rng.uniform(0.02, 0.98, n) * rad, z)
     rho = np.where(edge == 2, R - rad, rho)
     return np.column_stack([rho * np.cos(phi), rho * np.sin(phi), z]), rad, kk, st
 
@@ -402,6 +404,49 @@ def test_machine_far_rows_have_no_machine_contact(rng, sim, geo_sim, which):
         )
     # the screen does find the rows away from every surface (most of these points)
     assert 0.3 * len(rad) < far < len(rad)
+
+
+@pytest.mark.parametrize("which", ["reduced", "geometric"])
+def test_deck_only_rows_get_machine_contact_to_the_bit(rng, sim, geo_sim, which):
+    # the short path for a row resting on the floor or a deck and touching nothing else (forces.deck_only,
+    # forces.floor_contact) gives what machine_contact gives, to the bit: force, torque and overlap, the
+    # same level and state and no event; and it takes no row that falls through a hole or is lost
+    from tsm_sim.forces import deck_only, floor_contact, wall_damping
+
+    s = geo_sim if which == "geometric" else sim
+    v = s.vessel
+    n = 4000
+    rad = rng.choice([0.010, 0.012, 0.014, 0.016, 0.018], n)
+    kk = rng.integers(0, v.levels, n)
+    st = np.where(rng.random(n) < 0.9, ST_NORMAL, ST_FALLING)
+    zk, R = v.geo[kk, G_Z], v.geo[kk, G_R]
+    # resting on the deck (some exactly on its plane or one radius above it), anywhere across it, some
+    # against the wall
+    dz = rng.uniform(0.0, 1.0, n) * rad
+    dz[rng.random(n) < 0.02] = 0.0
+    dz[rng.random(n) < 0.02] = rad[0]
+    rho = np.sqrt(rng.random(n)) * (R + 0.01)
+    phi = rng.uniform(0, 2 * np.pi, n)
+    q = np.column_stack([rho * np.cos(phi), rho * np.sin(phi), zk + dz])
+    taken = passes = 0
+    for i in range(n):
+        qi = (float(q[i, 0]), float(q[i, 1]), float(q[i, 2]))
+        m = 2500 * 4 / 3 * math.pi * rad[i] ** 3
+        vel = tuple(float(x) for x in rng.normal(0.0, 0.3, 3))
+        omg = tuple(float(x) for x in rng.normal(0.0, 20.0, 3))
+        out = machine_contact(qi, vel, omg, float(rad[i]), m, int(kk[i]), int(st[i]), v, s.contact)
+        passes += out[7] == ST_FALLING
+        if not deck_only(qi, float(rad[i]), int(kk[i]), int(st[i]), v):
+            continue
+        taken += 1
+        got = floor_contact(qi[2] - zk[i], float(rad[i]), wall_damping(m, s.contact), vel, omg, s.contact)
+        assert got[:6] + (int(kk[i]), int(st[i]), EV_NONE, got[6]) == out, (i, qi, rad[i], kk[i], st[i], got, out)
+        assert got[6] == (rad[i] - (qi[2] - zk[i])) / rad[i] > 0.0  # the overlap with the deck below
+    # most rows resting on a reduced-hole deck take the short path; the geometric decks' never do (but
+    # for the floor), and some rows of every kind pass a hole
+    share = taken / n
+    assert (0.5 < share < 0.95) if which == "reduced" else (0.05 < share < 0.3), share
+    assert passes > 0.02 * n
 
 
 @pytest.mark.parametrize("which", ["reduced", "geometric"])

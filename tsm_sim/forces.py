@@ -22,6 +22,7 @@ from .geometry import (
     EV_NONE,
     G_R,
     G_W,
+    G_WR,
     G_Z,
     ST_FALLING,
     ST_LEFT,
@@ -219,6 +220,52 @@ def machine_far(q, rad, kk, st, vessel):
     if kk >= vessel.levels - 1:
         return z - vessel.z_top <= -rad
     return zk + vessel.h - z >= rad
+
+
+@njit(cache=True, inline="always")
+def deck_only(q, rad, kk, st, vessel):
+    """True when a particle of the cylinder vessel at q (K_l, 3-tuple) of radius rad, level kk and state
+    st touches the floor or reduced-hole deck below it and no other surface, above that surface's plane
+    and not over a hole it passes: :func:`cylinder_contact` then gives it :func:`floor_contact`'s force,
+    torque and overlap, the same level and state and no event. False means only that it may not.
+
+    Each test repeats the test cylinder_contact makes for that surface, with the same operations in the
+    same order; the hole's is geometry.reduced_hole_passes inlined. About half the rows of a bed rest on
+    a deck, and this path spares them the general one (the lid's and the hole's called functions)."""
+    x, y, z = q
+    if st != ST_NORMAL:
+        return False
+    geo = vessel.geo
+    zk = geo[kk, G_Z]
+    dz = z - zk
+    if not (dz > 0.0 and dz < rad):
+        return False
+    rr = geo[kk, G_R] - rad
+    if not x * x + y * y <= rr * rr:
+        return False
+    if kk >= vessel.levels - 1:
+        if not z - vessel.z_top <= -rad:
+            return False
+    elif not zk + vessel.h - z >= rad:
+        return False
+    if kk == 0:
+        return True
+    if vessel.geometric:
+        return False
+    if rad >= geo[kk, G_W]:
+        return True
+    ok, hx, hy = hole_at(x, y, geo, kk)
+    wr = geo[kk, G_WR]
+    return not (ok and abs(hx) < wr and abs(hy) < wr)
+
+
+@njit(cache=True, inline="always")
+def floor_contact(dz, rad, cw, v, w, contact):
+    """The force, torque and overlap ratio of the floor or deck dz (0 < dz < rad) below a particle that
+    touches nothing else (:func:`deck_only`): :func:`floor_law`, summed as cylinder_contact sums its
+    contacts (0.0 + each term, so a -0.0 gives the same +0.0)."""
+    fx, fy, fz, tx, ty, tz, o = floor_law(dz, rad, cw, v, w, contact)
+    return 0.0 + fx, 0.0 + fy, 0.0 + fz, 0.0 + tx, 0.0 + ty, 0.0 + tz, max(0.0, o)
 
 
 @njit(cache=True, inline="always")

@@ -47,9 +47,18 @@ from .bundles import (
     unowned_vessel,
     unowned_work,
 )
-from .forces import box_contact, cylinder_contact, machine_far, pair_contact, pair_damping, wall_damping
+from .forces import (
+    box_contact,
+    cylinder_contact,
+    deck_only,
+    floor_contact,
+    machine_far,
+    pair_contact,
+    pair_damping,
+    wall_damping,
+)
 from .feed import first_fit
-from .geometry import EV_LOST_NAN, EV_NONE, ST_LEFT, ST_LOST
+from .geometry import EV_LOST_NAN, EV_NONE, G_Z, ST_LEFT, ST_LOST
 from .kinematics import machine_at
 from .lowlevel import cycles, unowned
 from .neighbours import cell_grid, fill_list, fill_rows, pack_rows, sort_rows
@@ -258,8 +267,10 @@ def machine_rows(lo, hi, p, w, still, vessel, contact):
     torque into p.frc, p.trq (still) or w.fl, w.tl; level, state, overlap and the events. A row whose
     predicted state is not finite (w.mc = 0) is lost (EV_LOST_NAN) and keeps its force. A row that
     forces.machine_far clears of every surface (inside the bed, away from deck, ceiling and wall) skips
-    the contact code: its machine force is zero, the same bits machine_contact gives it. Returns the
-    events flagged.
+    the contact code: its machine force is zero, the same bits machine_contact gives it. A row that
+    forces.deck_only finds resting on the floor or a deck and touching nothing else (about half of a bed)
+    takes forces.floor_contact, the same bits again, without the general path's tests and called
+    functions. Returns the events flagged.
 
     The vessel's shape is chosen here rather than through machine_contact_row: numba copies an inlined
     function's whole tree into its caller at every level of inlining, and one level less compiles this
@@ -294,6 +305,11 @@ def machine_rows(lo, hi, p, w, still, vessel, contact):
             fx, fy, fz, tx, ty, tz, kk, s, ev, o = box_contact(
                 q, v, om, p.rad[i], w.cw[i], p.lev[i], p.st[i], vessel, contact
             )
+        elif deck_only(q, p.rad[i], p.lev[i], p.st[i], vessel):
+            # the floor or deck below only: its force, and level and state as they are
+            kk, s, ev = p.lev[i], p.st[i], EV_NONE
+            dz = q[2] - vessel.geo[kk, G_Z]
+            fx, fy, fz, tx, ty, tz, o = floor_contact(dz, p.rad[i], w.cw[i], v, om, contact)
         else:
             fx, fy, fz, tx, ty, tz, kk, s, ev, o = cylinder_contact(
                 q, v, om, p.rad[i], w.cw[i], p.lev[i], p.st[i], vessel, contact
