@@ -22,13 +22,13 @@ from .geometry import (
     EV_NONE,
     G_R,
     G_W,
-    G_WR,
     G_Z,
     ST_FALLING,
     ST_LEFT,
     ST_LOST,
     ST_NORMAL,
     hole_at,
+    hole_passes,
     reduced_hole_passes,
 )
 
@@ -210,11 +210,18 @@ def machine_far(q, rad, kk, st, vessel):
         return z >= rad and z <= hz and x + hx >= rad and hx - x >= rad and y + hy >= rad and hy - y >= rad
     if st != ST_NORMAL:
         return False
-    geo = vessel.geo
-    zk = geo[kk, G_Z]
+    zk = vessel.geo[kk, G_Z]
     if not z - zk >= rad:
         return False
-    rr = geo[kk, G_R] - rad
+    return _clear_of_wall_and_ceiling(x, y, z, rad, kk, zk, vessel)
+
+
+@njit(cache=True, inline="always")
+def _clear_of_wall_and_ceiling(x, y, z, rad, kk, zk, vessel):
+    """True when a particle at (x, y, z) (K_l) of radius rad at level kk (deck height zk) is clear of its
+    level's wall and of the ceiling above it, or on the top level the lid: the negations of the first
+    tests :func:`cylinder_contact` makes for them, with the same operations in the same order."""
+    rr = vessel.geo[kk, G_R] - rad
     if not x * x + y * y <= rr * rr:
         return False
     if kk >= vessel.levels - 1:
@@ -230,33 +237,20 @@ def deck_only(q, rad, kk, st, vessel):
     torque and overlap, the same level and state and no event. False means only that it may not.
 
     Each test repeats the test cylinder_contact makes for that surface, with the same operations in the
-    same order; the hole's is geometry.reduced_hole_passes inlined. About half the rows of a bed rest on
-    a deck, and this path spares them the general one (the lid's and the hole's called functions)."""
+    same order; the hole's is geometry.hole_passes inlined. Most rows of a settled bed rest on a deck,
+    and this path spares them the general one (the lid's and the hole's called functions)."""
     x, y, z = q
     if st != ST_NORMAL:
         return False
-    geo = vessel.geo
-    zk = geo[kk, G_Z]
+    zk = vessel.geo[kk, G_Z]
     dz = z - zk
     if not (dz > 0.0 and dz < rad):
         return False
-    rr = geo[kk, G_R] - rad
-    if not x * x + y * y <= rr * rr:
-        return False
-    if kk >= vessel.levels - 1:
-        if not z - vessel.z_top <= -rad:
-            return False
-    elif not zk + vessel.h - z >= rad:
+    if not _clear_of_wall_and_ceiling(x, y, z, rad, kk, zk, vessel):
         return False
     if kk == 0:
         return True
-    if vessel.geometric:
-        return False
-    if rad >= geo[kk, G_W]:
-        return True
-    ok, hx, hy = hole_at(x, y, geo, kk)
-    wr = geo[kk, G_WR]
-    return not (ok and abs(hx) < wr and abs(hy) < wr)
+    return not vessel.geometric and not hole_passes(x, y, rad, vessel.geo, kk)
 
 
 @njit(cache=True, inline="always")

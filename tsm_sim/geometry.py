@@ -211,11 +211,17 @@ def hole_at(x, y, geo, kk):
     return ex * ex + ey * ey <= rm * rm, dx, dy
 
 
-@njit(cache=True)
-def reduced_hole_passes(x, y, r, geo, kk):
+@njit(cache=True, inline="always")
+def hole_passes(x, y, r, geo, kk):
     """Paper Eq. 14-16: may a particle of radius r [m] centred over (x', y') [m] pass deck kk?"""
     if kk == 0 or r >= geo[kk, G_W]:
         return False
     ok, dx, dy = hole_at(x, y, geo, kk)
     wr = geo[kk, G_WR]
     return ok and abs(dx) < wr and abs(dy) < wr
+
+
+@njit(cache=True)
+def reduced_hole_passes(x, y, r, geo, kk):
+    """:func:`hole_passes` as a called function: the machine contacts' general path calls it, compiled once."""
+    return hole_passes(x, y, r, geo, kk)

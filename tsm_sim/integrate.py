@@ -268,8 +268,8 @@ def machine_rows(lo, hi, p, w, still, vessel, contact):
     predicted state is not finite (w.mc = 0) is lost (EV_LOST_NAN) and keeps its force. A row that
     forces.machine_far clears of every surface (inside the bed, away from deck, ceiling and wall) skips
     the contact code: its machine force is zero, the same bits machine_contact gives it. A row that
-    forces.deck_only finds resting on the floor or a deck and touching nothing else (about half of a bed)
-    takes forces.floor_contact, the same bits again, without the general path's tests and called
+    forces.deck_only finds resting on the floor or a deck and touching nothing else (most of a settled
+    bed) takes forces.floor_contact, the same bits again, without the general path's tests and called
     functions. Returns the events flagged.
 
     The vessel's shape is chosen here rather than through machine_contact_row: numba copies an inlined
